@@ -1,0 +1,160 @@
+"""The closed loop of the kinematic scheme, plant plus adaptive controller, as pure functions.
+
+``init(config, params, draw) -> LoopState`` and ``step(config, params, draw, state) -> LoopState``
+compose the stages the way the paper's block diagram does: measure -> contact switch ->
+controller -> plant, integrated as one ODE. :func:`rollout` scans it. Everything is for
+ONE draw; batch with ``jax.vmap`` outside (see :mod:`jaxhybrid.simulate`).
+
+Pytrees kept apart (STYLE): ``LoopConfig`` (static), ``Params`` (gains + controller
+settings, tunable/differentiable), ``Draw`` (the drawn truth and initial estimates),
+``LoopState`` (dynamic).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import integrators, metrics
+from .control import controller
+from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
+from .plants import kinematic as plant
+from .plants.kinematic import KinematicTruth
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static configuration: anything here changes the compiled program."""
+
+    controller: ControllerOptions = ControllerOptions()
+    integrator: str = "rk4"
+    dt: float = 1e-3
+    duration: float = 30.0
+    record_every: int = 10        # one record (and one sigma_min(J_hat)) every this many steps
+    steady_start: float = 15.0    # start of the steady-state window of the metrics [s]
+    sensor_noise: bool = False    # draw force-sensor noise each step
+    sigma_singular: float = 1e-3  # sigma_min(J_hat) below this flags "singular"
+    contact_loss_s: float = 0.02  # time out of contact after first contact that flags "contact_lost"
+
+    @property
+    def n_records(self) -> int:
+        return int(round(self.duration / self.dt)) // self.record_every
+
+    @property
+    def n_steps(self) -> int:
+        return self.n_records * self.record_every
+
+
+class Params(NamedTuple):
+    gains: Gains
+    settings: ControllerSettings
+
+
+class Draw(NamedTuple):
+    truth: KinematicTruth
+    est0: InitialEstimates
+    key: jax.Array  # uint32[2] sensor-noise key
+
+
+class LoopState(NamedTuple):
+    plant: plant.KinematicPlantState
+    ctrl: controller.ControllerState
+    k: jax.Array  # step index
+    acc: metrics.Accumulators
+
+
+def init(config: LoopConfig, params: Params, draw: Draw) -> LoopState:
+    ps = plant.init(draw.truth)
+    meas0, _ = plant.observe(draw.truth, ps, ps.theta)
+    cs = controller.init(params.settings, draw.est0, meas0)
+    return LoopState(ps, cs, jnp.zeros((), jnp.int32), metrics.init_accumulators(ps.theta.dtype))
+
+
+def _field(config, params, draw, ps, cs):
+    def field(X, t):
+        theta, ode = X
+        meas, contact = plant.observe(draw.truth, ps, theta)
+        d_ode, out = controller.rates(config.controller, params.gains, params.settings,
+                                      cs._replace(ode=ode), meas, t)
+        return (out.u, d_ode), (meas, contact, out)
+    return field
+
+
+def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> LoopState:
+    dtype = state.plant.theta.dtype
+    t = state.k.astype(dtype) * config.dt
+    ps = state.plant
+    if config.sensor_noise:
+        noise = draw.truth.noise_std * jax.random.normal(jax.random.fold_in(draw.key, state.k), (3,), dtype)
+        ps = ps._replace(noise=noise)
+    meas0, _ = plant.observe(draw.truth, ps, ps.theta)
+    cs, switched = controller.detect_contact(config.controller, params.settings, state.ctrl, meas0)
+
+    field = _field(config, params, draw, ps, cs)
+    X = (ps.theta, cs.ode)
+    if config.integrator == "rk4":
+        X_new, aux = integrators.rk4(field, X, t, config.dt)
+    else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
+        X_new, aux = integrators.euler(field, X, t, config.dt)
+    theta_new, ode_new = X_new
+    ode_new = controller.project(params.settings, ode_new)
+    meas, contact, out = aux
+
+    ok = metrics.all_finite((theta_new, ode_new)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
+    theta_new = jnp.where(ok, theta_new, ps.theta)
+    ode_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), ode_new, cs.ode)
+    v_tool = plant.tool_velocity(draw.truth, ps.theta, out.u)
+
+    acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok)
+    ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, v_tool, ps.v_tool))
+    return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
+
+
+class Record(NamedTuple):
+    """Signals stored every ``record_every`` steps (the paper's figures)."""
+
+    t: jax.Array
+    p: jax.Array
+    p_d: jax.Array
+    e_p: jax.Array
+    xi: jax.Array          # tangential position error in the TRUE surface frame [m]
+    f_n: jax.Array         # true normal force [N]
+    f_n_meas: jax.Array    # measured normal force along the estimated normal [N]
+    e_q: jax.Array
+    u: jax.Array
+    v_h: jax.Array
+    v_o: jax.Array
+    v_f: jax.Array
+    a_hat: jax.Array
+    k_hat_s: jax.Array
+    n_hat: jax.Array
+    n_true: jax.Array
+    sigma_min: jax.Array
+    in_contact: jax.Array
+
+
+def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:
+    dtype = state.plant.theta.dtype
+    t = state.k.astype(dtype) * config.dt
+    field = _field(config, params, draw, state.plant, state.ctrl)
+    _, (meas, contact, out) = field((state.plant.theta, state.ctrl.ode), t)
+    ode = state.ctrl.ode
+    return Record(t=t, p=meas.p, p_d=out.p_d, e_p=out.e_p, xi=metrics.tangential_error(contact, out),
+                  f_n=contact.f_n, f_n_meas=out.f_n, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
+                  v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
+                  n_true=contact.n_in, sigma_min=metrics.sigma_min(out.J_hat),
+                  in_contact=state.ctrl.in_contact)
+
+
+def rollout(config: LoopConfig, params: Params, draw: Draw):
+    """Run the whole horizon: returns (final LoopState, Record time series)."""
+    def segment(state, _):
+        rec = record(config, params, draw, state)
+        acc = metrics.observe_sigma(config, state.acc, rec.sigma_min)
+        state = state._replace(acc=acc)
+        state = jax.lax.fori_loop(0, config.record_every,
+                                  lambda i, s: step(config, params, draw, s), state)
+        return state, rec
+    return jax.lax.scan(segment, init(config, params, draw), None, length=config.n_records)

@@ -1,0 +1,258 @@
+"""Experiment configuration: defaults (the paper case), TOML overrides, validation.
+
+Every field is checked before anything is compiled; a bad value raises
+:class:`ConfigError` naming the field, the value and what is allowed.
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS, IK_MODES
+from .integrators import INTEGRATORS
+from .kinematics import LINKS_PAPER, THETA0_PAPER
+
+DTYPES = ("float32", "float64")
+
+
+class ConfigError(ValueError):
+    """A configuration field is unknown, of the wrong shape, or out of range."""
+
+
+INF = math.inf
+
+
+class Field:
+    """One setting: default, allowed shapes and range (or choices)."""
+
+    def __init__(self, default, doc, lo=None, hi=None, lo_open=False, hi_open=False,
+                 choices=None, shapes=((),), spd=False, kind="float"):
+        self.default, self.doc = default, doc
+        self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
+        self.choices, self.shapes, self.spd, self.kind = choices, shapes, spd, kind
+
+    def range_text(self):
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        lo = "-inf" if self.lo is None else repr(self.lo)
+        hi = "inf" if self.hi is None else repr(self.hi)
+        br = ("(" if self.lo_open or self.lo is None else "[") + lo + ", " + hi + \
+             (")" if self.hi_open or self.hi is None else "]")
+        shapes = " or ".join("scalar" if s == () else "x".join(map(str, s)) for s in self.shapes)
+        text = f"{shapes} with entries in {br}"
+        if self.spd:
+            text += " (3x3 must be symmetric positive definite)"
+        return text
+
+    def check(self, name, value):
+        def fail(why):
+            raise ConfigError(f"{name} = {value!r}: {why}; allowed: {self.range_text()}")
+        if self.choices is not None:
+            if value not in self.choices:
+                hint = difflib.get_close_matches(str(value), [str(c) for c in self.choices], 1)
+                fail("unknown option" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+            return value
+        if self.kind == "bool":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{name} = {value!r}: must be true or false")
+            return value
+        if isinstance(value, bool) or isinstance(value, str):
+            fail("not a number")
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            fail("not a number or list of numbers")
+        if arr.shape not in self.shapes:
+            fail(f"wrong shape {arr.shape}")
+        if self.kind == "int":
+            if not np.all(arr == np.round(arr)):
+                fail("not an integer")
+        if not np.all(np.isfinite(arr)):
+            fail("not finite")
+        if self.lo is not None and (np.any(arr <= self.lo) if self.lo_open else np.any(arr < self.lo)):
+            fail("out of range")
+        if self.hi is not None and (np.any(arr >= self.hi) if self.hi_open else np.any(arr > self.hi)):
+            fail("out of range")
+        if self.spd and arr.shape == (3, 3):
+            if not np.allclose(arr, arr.T, atol=1e-12) or np.min(np.linalg.eigvalsh(0.5 * (arr + arr.T))) <= 0:
+                fail("not symmetric positive definite")
+        if self.kind == "int":
+            return int(arr)
+        return arr.tolist() if arr.ndim else float(arr)
+
+
+VEC3 = ((3,),)
+SCALAR_OR_VEC3 = ((), (3,))
+GAIN_MATRIX = ((), (3,), (3, 3))
+
+SCHEMA: dict[str, dict[str, Field]] = {
+    "scenario": {
+        "links": Field(LINKS_PAPER.tolist(), "true link lengths l1, l2, l3 [m]", 0.0, 2.0, lo_open=True, shapes=VEC3),
+        "theta0": Field(THETA0_PAPER.tolist(), "initial joint angles [rad]", -10.0, 10.0, shapes=((6,),)),
+        "stiffness": Field(1e4, "true contact stiffness k_s [N/m]", 0.0, 1e8, lo_open=True),
+        "radius": Field(0.25, "true cylinder radius [m]", 0.0, 10.0, lo_open=True),
+        "gap": Field(0.020, "distance from p(0) to the true surface along +x [m]", -0.5, 0.5),
+        "axis_offset": Field([0.0, 0.0, 0.0], "shift of the true axis [m]", -1.0, 1.0, shapes=VEC3),
+        "axis_tilt_deg": Field([0.0, 0.0], "true axis tilt about base x then z [deg]", -90.0, 90.0, shapes=((2,),)),
+        "friction": Field(0.0, "Coulomb friction coefficient mu", 0.0, 5.0),
+        "friction_v_eps": Field(1e-3, "friction smoothing speed [m/s]", 0.0, 1.0, lo_open=True),
+        "force_noise_std": Field(0.0, "force-sensor noise, std per axis [N]", 0.0, 100.0),
+        "noise_seed": Field(0, "seed of the sensor noise", 0, 2**31 - 1, kind="int"),
+        "links_hat_scale": Field(0.8, "a_hat_k(0) = scale * links", 0.0, 10.0, lo_open=True),
+        "stiffness_hat_scale": Field(0.5, "k_hat_s(0) = scale * stiffness", 0.0, 100.0, lo_open=True),
+        "nominal_radius": Field(0.25, "controller's nominal cylinder radius [m]", 0.0, 10.0, lo_open=True),
+        "nominal_gap": Field(0.020, "controller's nominal gap [m]", -0.5, 0.5),
+        "nominal_axis_tilt_deg": Field([0.0, 0.0], "controller's nominal axis tilt [deg]", -90.0, 90.0, shapes=((2,),)),
+        "task_radius": Field(0.1, "Lissajous amplitude r [m]", 0.0, 1.0),
+        "task_omega": Field(math.pi / 5, "Lissajous rate w [rad/s]", 0.0, 100.0),
+        "f_d": Field(10.0, "desired normal force [N]", 0.0, 1e4, lo_open=True),
+    },
+    "gains": {
+        "K_p": Field(20.0, "position gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
+        "K_o": Field(10.0, "orientation gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
+        "K_f": Field(0.04, "fixed force law gain, eq. (22) [m/(s N)]", 0.0, 100.0, lo_open=True),
+        "Gamma_p": Field(20.0, "kinematic adaptation gain (0 disables)", 0.0, 1e6, shapes=GAIN_MATRIX, spd=False),
+        "gamma_f": Field(2e-3, "compliance adaptation gain [m/N^3] (0 disables)", 0.0, 1e3),
+        "Lambda": Field(2.0, "force reference model rate [1/s]", 0.0, 1e4, lo_open=True),
+    },
+    "controller": {
+        "hybrid_law": Field("orientation", "eqs. (30)-(32) or classical (19)-(20)", choices=HYBRID_LAWS),
+        "force_law": Field("mrac", "MRAC (23)-(28) or fixed (22)", choices=FORCE_LAWS),
+        "e_h": Field("decoupled", "error fed to the kinematic adaptation", choices=ERROR_FEEDS),
+        "estimator": Field("nominal", "constraint-frame estimator: nominal geometry (b) or force (a)", choices=ESTIMATORS),
+        "ik": Field("inverse", "inverse kinematics: exact inverse or damped least squares", choices=IK_MODES),
+        "dls_damping": Field(0.01, "DLS damping (used with ik = 'dls')", 0.0, 10.0, lo_open=True),
+        "k_hat_min": Field(2.5e3, "projection lower bound of k_hat_s [N/m]", 0.0, 1e9, lo_open=True),
+        "k_hat_max": Field(4e4, "projection upper bound of k_hat_s [N/m]", 0.0, 1e9, lo_open=True),
+        "contact_threshold": Field(0.05, "f_n that ends the approach phase [N]", 0.0, 1e3, lo_open=True),
+        "tau_v": Field(0.005, "velocity filter time constant [s]", 0.0, 1.0, lo_open=True),
+        "tau_n": Field(0.05, "normal filter time constant, estimator (a) [s]", 0.0, 10.0, lo_open=True),
+        "gate_speed": Field(0.01, "speed gate of estimator (a) [m/s]", 0.0, 10.0),
+        "sigma_mod": Field(0.0, "sigma-modification rate [1/s] (0: off)", 0.0, 1e4),
+        "dead_zone": Field(0.0, "dead zone on eps_f [N] (0: off)", 0.0, 1e3),
+    },
+    "integrator": {
+        "method": Field("rk4", "fixed-step integrator", choices=INTEGRATORS),
+        "dt": Field(1e-3, "time step [s]", 0.0, None, lo_open=True),
+        "duration": Field(30.0, "horizon T [s]", 0.0, 3600.0, lo_open=True),
+        "record_every": Field(10, "record one sample every this many steps", 1, 10**6, kind="int"),
+        "dtype": Field("float32", "floating-point precision", choices=DTYPES),
+    },
+    "metrics": {
+        "steady_start": Field(15.0, "start of the steady-state window [s]", 0.0, None),
+        "sigma_singular": Field(1e-3, "sigma_min(J_hat) that flags singular", 0.0, 10.0),
+        "contact_loss_s": Field(0.02, "time out of contact that flags contact_lost [s]", 0.0, None, lo_open=True),
+    },
+}
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    return {sec: {k: copy.deepcopy(f.default) for k, f in fields.items()} for sec, fields in SCHEMA.items()}
+
+
+def merge(base: dict, overrides: dict, where: str = "") -> dict:
+    """Overlay ``overrides`` on ``base``; unknown sections or keys are errors."""
+    out = copy.deepcopy(base)
+    for sec, body in overrides.items():
+        if sec not in SCHEMA:
+            hint = difflib.get_close_matches(sec, SCHEMA, 1)
+            raise ConfigError(f"{where}unknown section [{sec}]" + (f" (did you mean [{hint[0]}]?)" if hint else "")
+                              + f"; sections: {', '.join(SCHEMA)}")
+        if not isinstance(body, dict):
+            raise ConfigError(f"{where}[{sec}] must be a table of settings")
+        for k, v in body.items():
+            if k not in SCHEMA[sec]:
+                hint = difflib.get_close_matches(k, SCHEMA[sec], 1)
+                raise ConfigError(f"{where}unknown setting {sec}.{k}" + (f" (did you mean {sec}.{hint[0]}?)" if hint else "")
+                                  + f"; settings of [{sec}]: {', '.join(SCHEMA[sec])}")
+            out[sec][k] = v
+    return out
+
+
+def validate(cfg: dict) -> dict:
+    """Check every field and the cross-field rules; returns a normalised copy."""
+    out = {}
+    for sec, fields in SCHEMA.items():
+        out[sec] = {k: f.check(f"{sec}.{k}", cfg[sec][k]) for k, f in fields.items()}
+    g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
+    G = np.asarray(g["Gamma_p"], float)
+    if G.shape == (3, 3) and (not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(G)) < 0):
+        raise ConfigError(f"gains.Gamma_p = {g['Gamma_p']!r}: must be symmetric positive semi-definite")
+    if c["k_hat_min"] >= c["k_hat_max"]:
+        raise ConfigError(f"controller.k_hat_min = {c['k_hat_min']!r}: must be < controller.k_hat_max = {c['k_hat_max']!r}")
+    k0 = out["scenario"]["stiffness"] * out["scenario"]["stiffness_hat_scale"]
+    if not c["k_hat_min"] <= k0 <= c["k_hat_max"]:
+        raise ConfigError(f"scenario.stiffness_hat_scale = {out['scenario']['stiffness_hat_scale']!r}: "
+                          f"k_hat_s(0) = {k0:g} N/m must lie in [controller.k_hat_min, controller.k_hat_max] = "
+                          f"[{c['k_hat_min']:g}, {c['k_hat_max']:g}]")
+    if i["dt"] > i["duration"]:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
+    n_steps = int(round(i["duration"] / i["dt"]))
+    if i["record_every"] > n_steps:
+        raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must be in [1, {n_steps}] "
+                          f"(the number of steps)")
+    if m["steady_start"] >= i["duration"]:
+        raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
+                          f"{i['duration']!r})")
+    return out
+
+
+def load_toml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} not found")
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def resolve(*overrides: dict | str | Path | None) -> dict:
+    """Defaults, then each override (a dict or a TOML path) in order, then validation."""
+    cfg = defaults()
+    for ov in overrides:
+        if ov is None:
+            continue
+        where = ""
+        if isinstance(ov, (str, Path)):
+            where = f"{ov}: "
+            ov = load_toml(ov)
+        cfg = merge(cfg, ov, where)
+    return validate(cfg)
+
+
+def to_toml(cfg: dict) -> str:
+    """Write a resolved config as TOML (the run folder's snapshot)."""
+    def fmt(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace('\\', '\\\\').replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(v)
+        return str(v)
+    lines = []
+    for sec, body in cfg.items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {fmt(v)}" for k, v in body.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def describe() -> str:
+    """Every setting with its default and allowed range (for --help and the docs)."""
+    lines = []
+    for sec, fields in SCHEMA.items():
+        lines.append(f"[{sec}]")
+        for k, f in fields.items():
+            lines.append(f"  {k} = {f.default!r}  # {f.doc}; {f.range_text()}")
+    return "\n".join(lines)

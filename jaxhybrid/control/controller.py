@@ -1,0 +1,211 @@
+"""The adaptive hybrid pose/force controller of paper §4, composed from its laws.
+
+``init(settings, est0, meas0) -> ControllerState`` and
+``rates(options, gains, settings, state, meas, t) -> (ControllerODE rates, ControlOutput)``:
+the closed loop integrates the continuous part (``state.ode``) together with the
+plant, and applies the discrete contact switch with :func:`detect_contact`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .. import kinematics
+from ..linalg import normalize
+from ..signals import Measurement
+from ..surface import Cylinder, constraint_frame, inward_normal
+from . import adaptation, force, frame, hybrid, ik, pose, task
+
+HYBRID_LAWS = ("orientation", "classical")
+FORCE_LAWS = ("mrac", "fixed")
+ERROR_FEEDS = ("decoupled", "coupled")
+ESTIMATORS = ("nominal", "force")
+IK_MODES = ("inverse", "dls")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerOptions:
+    """Static structure of the controller (changing it recompiles)."""
+
+    hybrid_law: str = "orientation"  # eqs. (30)-(32); "classical": eqs. (19)-(20)
+    force_law: str = "mrac"          # eqs. (23)-(28); "fixed": eq. (22)
+    e_h: str = "decoupled"           # e_h = P_p e_p; "coupled": - phi_hat eps_f n_in too
+    estimator: str = "nominal"       # §4.5 (b); "force": §4.5 (a)
+    ik: str = "inverse"              # eq. (29); "dls": damped least squares
+
+
+class Gains(NamedTuple):
+    """Tunable gains (SI units, SPEC §1)."""
+
+    K_p: jax.Array      # (3,) position gain, diagonal in b [1/s]
+    K_o: jax.Array      # (3,) orientation gain, diagonal in e [1/s]
+    K_f: jax.Array      # () fixed force law gain (22) [m s^-1 N^-1]
+    Gamma_p: jax.Array  # (3, 3) kinematic adaptation gain (18), SPD
+    gamma_f: jax.Array  # () compliance adaptation gain (28) [m N^-3]
+    Lambda: jax.Array   # () force reference model rate (23) [1/s]
+
+
+class ControllerSettings(NamedTuple):
+    """Numeric settings the controller knows but nobody tunes."""
+
+    f_d: jax.Array                # desired normal force [N]
+    phi_min: jax.Array            # projection bounds of phi_hat [m/N]
+    phi_max: jax.Array
+    contact_threshold: jax.Array  # f_n that ends the approach phase [N]
+    tau_v: jax.Array              # velocity filter time constant [s]
+    tau_n: jax.Array              # normal filter time constant, estimator (a) [s]
+    gate_speed: jax.Array         # speed gate of estimator (a) [m/s]
+    sigma_mod: jax.Array          # sigma-modification rate [1/s] (0: off)
+    dead_zone: jax.Array          # dead zone on eps_f [N] (0: off)
+    dls_damping: jax.Array        # damping of the DLS inverse [-]
+    cylinder: Cylinder            # NOMINAL surface geometry
+    task_radius: jax.Array        # r [m]
+    task_omega: jax.Array         # w [rad/s]
+
+
+class InitialEstimates(NamedTuple):
+    a_hat: jax.Array    # (3,) a_hat_k(0) [m]
+    k_hat_s: jax.Array  # () k_hat_s(0) [N/m]; phi_hat(0) = 1 / k_hat_s(0)
+
+
+class ControllerODE(NamedTuple):
+    """The controller's continuous state."""
+
+    a_hat: jax.Array  # (3,) kinematic estimate
+    phi_hat: jax.Array  # () compliance estimate 1/k_hat_s
+    f_m: jax.Array    # () force reference model (23)
+    z_v: jax.Array    # (3,) filtered-derivative state of the measured p
+    n_f: jax.Array    # (3,) normal filter state, estimator (a)
+
+
+class ControllerState(NamedTuple):
+    ode: ControllerODE
+    in_contact: jax.Array  # () bool, latched at first contact
+    p0: jax.Array          # (3,) measured p(0)
+    R0: jax.Array          # (3, 3) measured R_be(0), held during the approach
+    R_bs0: jax.Array       # (3, 3) nominal approach frame
+    R_se: jax.Array        # (3, 3) desired tool attitude in the constraint frame
+    phi_0: jax.Array       # () phi_hat(0), the sigma-modification's anchor
+
+
+class ControlOutput(NamedTuple):
+    u: jax.Array       # (6,) joint-velocity command
+    v_h: jax.Array     # (3,) hybrid translational command in b
+    v_o: jax.Array     # (3,) orientation command in e
+    v_f: jax.Array     # () force command along n_in
+    e_p: jax.Array     # (3,) position error p_d - p
+    e_q: jax.Array     # (4,) orientation error quaternion
+    p_d: jax.Array     # (3,)
+    R_bs: jax.Array    # (3, 3) constraint frame in use
+    f_n: jax.Array     # () measured normal force along n_in
+    eps_f: jax.Array   # () f_n - f_m
+    J_hat: jax.Array   # (6, 6)
+
+
+def desired_attitude_in_frame(R_bs0, R0):
+    """R_se with the tool z axis on n_in and the tool x/y axes as at t = 0 (turning with s)."""
+    M = R_bs0.T @ R0
+    e3 = jnp.array([0.0, 0.0, 1.0], R0.dtype)
+    x = normalize(M[:, 0] - M[2, 0] * e3)
+    return jnp.stack([x, jnp.cross(e3, x), e3], axis=1)
+
+
+def init(settings: ControllerSettings, est0: InitialEstimates, meas0: Measurement) -> ControllerState:
+    dtype = meas0.p.dtype
+    cyl = settings.cylinder
+    R_bs0 = constraint_frame(inward_normal(cyl, meas0.p), cyl.axis)
+    phi0 = 1.0 / jnp.asarray(est0.k_hat_s, dtype)
+    ode = ControllerODE(a_hat=jnp.asarray(est0.a_hat, dtype), phi_hat=phi0,
+                        f_m=jnp.zeros((), dtype), z_v=meas0.p, n_f=R_bs0[:, 2])
+    return ControllerState(ode, jnp.zeros((), bool), meas0.p, meas0.R_be, R_bs0,
+                           desired_attitude_in_frame(R_bs0, meas0.R_be), phi0)
+
+
+def estimated_jacobian(theta, a_hat):
+    """J_hat = [J_p(theta, a_hat); J_o(theta)]."""
+    return kinematics.geometric_jacobian(theta, a_hat)[0]
+
+
+def detect_contact(options: ControllerOptions, settings: ControllerSettings,
+                   state: ControllerState, meas: Measurement):
+    """The discrete switch at first contact (SPEC §3): f_n > threshold latches the mode,
+    the reference model starts from f_m = f_n, both adaptations switch on."""
+    f_n = jnp.dot(state.R_bs0[:, 2], meas.f)
+    switch = (~state.in_contact) & (f_n > settings.contact_threshold)
+    ode = state.ode._replace(f_m=jnp.where(switch, f_n, state.ode.f_m))
+    return state._replace(ode=ode, in_contact=state.in_contact | switch), switch
+
+
+def constraint_frame_estimate(options, settings, state, meas, p_dot):
+    """(R_bs, omega_s, n_f_dot): approach frame before contact, the estimator after."""
+    ode = state.ode
+    if options.estimator == "nominal":
+        R_c, w_c = frame.nominal_frame(settings.cylinder, meas.p, p_dot)
+        n_f_dot = jnp.zeros_like(ode.n_f)
+    else:
+        n_f_dot = frame.force_normal_rate(ode.n_f, meas.f, p_dot, settings.tau_n,
+                                          settings.gate_speed, settings.contact_threshold)
+        n_f_dot = jnp.where(state.in_contact, n_f_dot, 0.0)
+        R_c, w_c = frame.force_frame(ode.n_f, n_f_dot, settings.cylinder.axis)
+    R_bs = jnp.where(state.in_contact, R_c, state.R_bs0)
+    omega_s = jnp.where(state.in_contact, w_c, 0.0)
+    return R_bs, omega_s, n_f_dot
+
+
+def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings,
+          state: ControllerState, meas: Measurement, t):
+    """The controller's vector field and its commands at (state, meas, t)."""
+    ode = state.ode
+    contact = state.in_contact
+    p_dot = (meas.p - ode.z_v) / settings.tau_v  # lagged measured velocity (breaks the c_p loop)
+
+    R_bs, omega_s, n_f_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
+    n_in = R_bs[:, 2]
+    f_n = jnp.dot(n_in, meas.f)
+
+    # Force (§4.2): adaptation and reference model run after contact only.
+    eps_f = f_n - ode.f_m
+    if options.force_law == "mrac":
+        v_f, Omega = force.mrac_velocity(gains.Lambda, ode.phi_hat, f_n, settings.f_d)
+        phi_dot = force.compliance_rate(gains.gamma_f, Omega, eps_f, ode.phi_hat, settings.phi_min,
+                                        settings.phi_max, settings.sigma_mod, state.phi_0,
+                                        settings.dead_zone)
+    else:
+        v_f = force.fixed_velocity(gains.K_f, ode.phi_hat, f_n, settings.f_d)
+        phi_dot = jnp.zeros_like(ode.phi_hat)
+    phi_dot = jnp.where(contact, phi_dot, 0.0)
+    f_m_dot = jnp.where(contact, force.reference_model_rate(gains.Lambda, ode.f_m, settings.f_d), 0.0)
+
+    # Pose (§4.1) and hybrid law (§4.3).
+    p_d, p_d_dot = task.lissajous(state.p0, t, settings.task_radius, settings.task_omega)
+    v_p, e_p = pose.position_law(gains.K_p, p_d, p_d_dot, meas.p)
+    e_f = ode.f_m * n_in - meas.f
+    v_h = hybrid.hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, ode.phi_hat,
+                                 orientation_terms=options.hybrid_law == "orientation")
+    R_d = jnp.where(contact, R_bs @ state.R_se, state.R0)
+    v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, R_bs @ omega_s)
+
+    # Inverse kinematics (29) with the estimated Jacobian.
+    J_hat = estimated_jacobian(meas.theta, ode.a_hat)
+    damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), meas.p.dtype)
+    u = ik.joint_velocity(J_hat, jnp.concatenate([v_h, meas.R_be @ v_o]), damping)
+
+    # Adaptive kinematics (18); theta_dot = u in the kinematic scheme.
+    e_h = adaptation.decoupled_error(R_bs, e_p)
+    if options.e_h == "coupled":
+        e_h = e_h - ode.phi_hat * eps_f * n_in
+    a_dot = adaptation.kinematic_rate(gains.Gamma_p, kinematics.Y_p(meas.theta, u), e_h)
+    a_dot = jnp.where(contact, a_dot, 0.0)
+
+    d_ode = ControllerODE(a_hat=a_dot, phi_hat=phi_dot, f_m=f_m_dot, z_v=p_dot, n_f=n_f_dot)
+    out = ControlOutput(u=u, v_h=v_h, v_o=v_o, v_f=v_f, e_p=e_p, e_q=e_q, p_d=p_d, R_bs=R_bs,
+                        f_n=f_n, eps_f=eps_f, J_hat=J_hat)
+    return d_ode, out
+
+
+def project(settings: ControllerSettings, ode: ControllerODE) -> ControllerODE:
+    """Keep phi_hat inside [phi_min, phi_max] after a discrete step (the projection's state part)."""
+    return ode._replace(phi_hat=jnp.clip(ode.phi_hat, settings.phi_min, settings.phi_max))

@@ -1,0 +1,108 @@
+"""Small dense linear algebra and SO(3)/quaternion helpers, written for one draw.
+
+Everything here acts on tiny fixed-size arrays (3-vectors, 3x3, 6x6). XLA on CPU
+runs batched LAPACK calls one matrix at a time, so the solves are unrolled
+element-wise programs that vectorise over a ``vmap`` batch instead.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def skew(w):
+    """Q(w): the skew-symmetric matrix with Q(w) v = w x v."""
+    z = jnp.zeros_like(w[0])
+    return jnp.stack([
+        jnp.stack([z, -w[2], w[1]]),
+        jnp.stack([w[2], z, -w[0]]),
+        jnp.stack([-w[1], w[0], z]),
+    ])
+
+
+def vee(S):
+    """Inverse of :func:`skew` (takes the skew part of a nearly skew matrix)."""
+    return 0.5 * jnp.stack([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+
+
+def normalize(v, eps=1e-12):
+    return v / jnp.sqrt(jnp.sum(v * v) + eps)
+
+
+def quat_from_rot(R):
+    """Unit quaternion [w, x, y, z] of a rotation matrix, with w >= 0 (shortest arc).
+
+    Shepperd's method: pick the best-conditioned of the four formulas, so it is
+    accurate for every rotation (the trace formula alone fails near 180 deg).
+    """
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    cands_sq = jnp.stack([1.0 + tr, 1.0 + 2 * R[0, 0] - tr, 1.0 + 2 * R[1, 1] - tr,
+                          1.0 + 2 * R[2, 2] - tr])
+    i = jnp.argmax(cands_sq)
+    r = 0.5 * jnp.sqrt(jnp.maximum(cands_sq[i], 1e-30))
+    s = 0.25 / r
+    q0 = jnp.stack([r, (R[2, 1] - R[1, 2]) * s, (R[0, 2] - R[2, 0]) * s, (R[1, 0] - R[0, 1]) * s])
+    q1 = jnp.stack([(R[2, 1] - R[1, 2]) * s, r, (R[0, 1] + R[1, 0]) * s, (R[0, 2] + R[2, 0]) * s])
+    q2 = jnp.stack([(R[0, 2] - R[2, 0]) * s, (R[0, 1] + R[1, 0]) * s, r, (R[1, 2] + R[2, 1]) * s])
+    q3 = jnp.stack([(R[1, 0] - R[0, 1]) * s, (R[0, 2] + R[2, 0]) * s, (R[1, 2] + R[2, 1]) * s, r])
+    q = jnp.select([i == 0, i == 1, i == 2], [q0, q1, q2], q3)
+    return jnp.where(q[0] < 0, -q, q)
+
+
+def rot_from_quat(q):
+    w, x, y, z = q
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+    ])
+
+
+def quat_mul(a, b):
+    """Hamilton product a (x) b, scalar first."""
+    aw, av = a[0], a[1:]
+    bw, bv = b[0], b[1:]
+    return jnp.concatenate([(aw * bw - av @ bv)[None], aw * bv + bw * av + jnp.cross(av, bv)])
+
+
+def quat_conj(q):
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def cholesky_solve(A, b):
+    """Solve A x = b for a small symmetric positive-definite A by unrolled Cholesky.
+
+    Unrolled over the (static) size: under ``vmap`` every operation is an
+    element-wise op over the batch, ~2x faster on CPU than ``jnp.linalg.solve``.
+    Returns ``(x, min_pivot)``; the smallest pivot of L (squared) bounds the
+    smallest eigenvalue of A from above and flags near-singularity.
+    """
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        s = jnp.maximum(s, 1e-30)
+        L[j][j] = jnp.sqrt(s)
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t * inv
+    y = [None] * n
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t = t - L[i][k] * y[k]
+        y[i] = t / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        t = y[i]
+        for k in range(i + 1, n):
+            t = t - L[k][i] * x[k]
+        x[i] = t / L[i][i]
+    min_pivot = L[0][0]
+    for j in range(1, n):
+        min_pivot = jnp.minimum(min_pivot, L[j][j])
+    return jnp.stack(x), min_pivot

@@ -1,0 +1,151 @@
+"""SPEC §6 metrics, accumulated inside the scan (no full time series needed).
+
+Status is a bit set per draw, never an exception: a draw that fails is frozen and
+flagged while the rest of the batch runs on.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NON_FINITE = 1
+SINGULAR = 2
+CONTACT_LOST = 4
+NO_CONTACT = 8
+# Reported kind, in order of precedence.
+STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"),
+                (CONTACT_LOST, "contact_lost"), (NO_CONTACT, "no_contact"))
+
+
+class Accumulators(NamedTuple):
+    peak_xi: jax.Array
+    sum_xi2: jax.Array
+    peak_ferr: jax.Array
+    sum_ferr2: jax.Array
+    peak_eqv: jax.Array
+    sum_eqv2: jax.Array
+    n_ss: jax.Array        # samples in the steady-state window
+    t_contact: jax.Array   # first contact time (NaN: none yet)
+    lost_time: jax.Array   # time out of contact after first contact [s]
+    min_sigma: jax.Array   # min sigma_min(J_hat) over the records
+    flags: jax.Array       # int32 status bits
+
+
+def init_accumulators(dtype) -> Accumulators:
+    z = jnp.zeros((), dtype)
+    return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
+                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32))
+
+
+def all_finite(tree) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def failed(acc: Accumulators, bit: int) -> jax.Array:
+    return (acc.flags & bit) != 0
+
+
+def tangential_error(contact, out):
+    """xi: the position error projected on the TRUE tangent plane (|xi| = |S_p R_bs^T e_p|)."""
+    n = contact.n_in
+    return out.e_p - jnp.dot(out.e_p, n) * n
+
+
+def sigma_min(J):
+    return jnp.linalg.svd(J, compute_uv=False)[-1]
+
+
+def observe_sigma(config, acc: Accumulators, s) -> Accumulators:
+    flags = jnp.where(s < config.sigma_singular, acc.flags | SINGULAR, acc.flags)
+    return acc._replace(min_sigma=jnp.minimum(acc.min_sigma, jnp.nan_to_num(s, nan=0.0)), flags=flags)
+
+
+def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok) -> Accumulators:
+    """Fold the signals at the start of one step into the accumulators."""
+    ss = t >= config.steady_start
+    xi = jnp.sqrt(jnp.sum(tangential_error(contact, out) ** 2))
+    ferr = jnp.abs(contact.f_n - settings.f_d)
+    eqv = jnp.sqrt(jnp.sum(out.e_q[1:] ** 2))
+    w = jnp.where(ss, 1.0, 0.0).astype(xi.dtype)
+    lost = ctrl_state.in_contact & (contact.f_n <= 0.0)
+    lost_time = acc.lost_time + jnp.where(lost, config.dt, 0.0)
+    flags = acc.flags
+    flags = jnp.where(ok, flags, flags | NON_FINITE)
+    flags = jnp.where(lost_time > config.contact_loss_s, flags | CONTACT_LOST, flags)
+    return Accumulators(
+        peak_xi=jnp.where(ss, jnp.maximum(acc.peak_xi, xi), acc.peak_xi),
+        sum_xi2=acc.sum_xi2 + w * xi * xi,
+        peak_ferr=jnp.where(ss, jnp.maximum(acc.peak_ferr, ferr), acc.peak_ferr),
+        sum_ferr2=acc.sum_ferr2 + w * ferr * ferr,
+        peak_eqv=jnp.where(ss, jnp.maximum(acc.peak_eqv, eqv), acc.peak_eqv),
+        sum_eqv2=acc.sum_eqv2 + w * eqv * eqv,
+        n_ss=acc.n_ss + w,
+        t_contact=jnp.where(switched, t, acc.t_contact),
+        lost_time=lost_time,
+        min_sigma=acc.min_sigma,
+        flags=flags,
+    )
+
+
+def settle_time(t, x, tol=0.02):
+    """Time after which x(t) stays within tol (relative) of its final value; x: (T,) or (T, n)."""
+    x = x.reshape(x.shape[0], -1)
+    outside = jnp.abs(x - x[-1]) > tol * jnp.abs(x[-1])
+    idx = jnp.arange(x.shape[0])
+    last = jnp.max(jnp.where(outside, idx[:, None], -1), axis=0)  # last index outside, per column
+    return t[jnp.clip(last + 1, 0, x.shape[0] - 1)]
+
+
+class Summary(NamedTuple):
+    peak_xi_m: jax.Array
+    rms_xi_m: jax.Array
+    peak_force_err_N: jax.Array
+    rms_force_err_N: jax.Array
+    peak_eqv: jax.Array
+    rms_eqv: jax.Array
+    t_contact_s: jax.Array
+    settle_time_s: jax.Array
+    a_hat_final: jax.Array
+    k_hat_s_final: jax.Array
+    min_sigma_jhat: jax.Array
+    lost_contact_s: jax.Array
+    flags: jax.Array
+
+
+def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat) -> Summary:
+    """Per-draw SPEC §6 metrics from the accumulators and the recorded estimates."""
+    n = jnp.maximum(acc.n_ss, 1.0)
+    params = jnp.concatenate([rec_a_hat, rec_k_hat[:, None]], axis=1)
+    flags = jnp.where(jnp.isnan(acc.t_contact), acc.flags | NO_CONTACT, acc.flags)
+    return Summary(
+        peak_xi_m=acc.peak_xi, rms_xi_m=jnp.sqrt(acc.sum_xi2 / n),
+        peak_force_err_N=acc.peak_ferr, rms_force_err_N=jnp.sqrt(acc.sum_ferr2 / n),
+        peak_eqv=acc.peak_eqv, rms_eqv=jnp.sqrt(acc.sum_eqv2 / n),
+        t_contact_s=acc.t_contact,
+        settle_time_s=jnp.max(settle_time(rec_t, params)),
+        a_hat_final=final_ode.a_hat, k_hat_s_final=1.0 / final_ode.phi_hat,
+        min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time, flags=flags)
+
+
+def status_name(flags: int) -> str:
+    flags = int(flags)
+    for bit, name in STATUS_KINDS:
+        if flags & bit:
+            return name
+    return "ok"
+
+
+def summary_to_dict(s: Summary) -> dict:
+    """One draw's Summary as plain JSON-ready Python values (metrics.json schema)."""
+    d = {}
+    for k, v in s._asdict().items():
+        if k == "flags":
+            continue
+        v = np.asarray(v)
+        d[k] = v.tolist() if v.ndim else (None if not np.isfinite(v) else float(v))
+    d["status"] = status_name(np.asarray(s.flags))
+    return d

@@ -1,0 +1,1 @@
+"""Plants: the simulated truth. Only the closed loop imports this package."""

@@ -1,0 +1,38 @@
+"""Spring contact along the surface normal with smoothed Coulomb friction (SPEC §3, eq. 21)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..surface import Cylinder, inward_normal, penetration
+
+
+class ContactTruth(NamedTuple):
+    cylinder: Cylinder  # TRUE surface
+    k_s: jax.Array      # stiffness [N/m]
+    mu: jax.Array       # Coulomb friction coefficient
+    v_eps: jax.Array    # friction smoothing speed [m/s]
+
+
+class ContactState(NamedTuple):
+    f: jax.Array      # (3,) force the tool exerts on the surface [N]
+    f_n: jax.Array    # () normal force k_s max(d, 0) [N]
+    n_in: jax.Array   # (3,) true inward normal
+    depth: jax.Array  # () penetration d [m]
+
+
+def contact_force(c: ContactTruth, p, p_dot) -> ContactState:
+    """f = f_n n_in + mu f_n v_t / sqrt(|v_t|^2 + v_eps^2).
+
+    Friction on the tool opposes its sliding velocity v_t (SPEC's -mu f_n v_t/|v_t|);
+    by reaction, the force the tool exerts on the surface (what the sensor reads)
+    carries it with the opposite sign. The smoothing keeps f differentiable at v_t = 0.
+    """
+    n = inward_normal(c.cylinder, p)
+    d = penetration(c.cylinder, p)
+    f_n = c.k_s * jnp.maximum(d, 0.0)
+    v_t = p_dot - jnp.dot(p_dot, n) * n
+    slip = v_t / jnp.sqrt(jnp.sum(v_t * v_t) + c.v_eps * c.v_eps)
+    return ContactState(f_n * n + c.mu * f_n * slip, f_n, n, d)

@@ -1,0 +1,48 @@
+"""The kinematic plant of the paper's simulations (eq. 5): theta_dot = u.
+
+The plant holds the truth (link lengths, surface, stiffness, friction, sensor noise)
+and produces the controller's measurements.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .. import kinematics
+from ..signals import Measurement
+from .contact import ContactState, ContactTruth, contact_force
+
+
+class KinematicTruth(NamedTuple):
+    a_k: jax.Array        # (3,) true link lengths [m]
+    contact: ContactTruth
+    noise_std: jax.Array  # () force-sensor noise standard deviation per axis [N]
+    theta0: jax.Array     # (6,) initial joint angles [rad]
+
+
+class KinematicPlantState(NamedTuple):
+    theta: jax.Array   # (6,) the integrated state
+    v_tool: jax.Array  # (3,) tool velocity of the last control sample (friction direction)
+    noise: jax.Array   # (3,) force-sensor noise held over the step
+
+
+def init(truth: KinematicTruth) -> KinematicPlantState:
+    z = jnp.zeros(3, truth.theta0.dtype)
+    return KinematicPlantState(truth.theta0, z, z)
+
+
+def observe(truth: KinematicTruth, state: KinematicPlantState, theta):
+    """Measurements at joint angles theta, and the contact truth for the metrics."""
+    fr = kinematics.frames(theta, truth.a_k)
+    p = fr.origins[-1]
+    c: ContactState = contact_force(truth.contact, p, state.v_tool)
+    meas = Measurement(theta=theta, theta_dot=jnp.zeros_like(theta), p=p, R_be=fr.R_be,
+                       f=c.f + state.noise)
+    return meas, c
+
+
+def tool_velocity(truth: KinematicTruth, theta, u):
+    """True p_dot = J_p(theta, a_k) u (for the next sample's friction direction)."""
+    return jax.jvp(lambda q: kinematics.tool_position(q, truth.a_k), (theta,), (u,))[1]

@@ -1,0 +1,118 @@
+"""From a validated config to the loop's pytrees: ``LoopConfig``, ``Params`` and ``Draw``.
+
+:func:`make_draw` is written in jax.numpy so that a batch of scenario numbers can be
+``vmap``-ed into a batch of draws (Monte-Carlo).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import kinematics
+from .closed_loop import Draw, LoopConfig, Params
+from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
+from .plants.contact import ContactTruth
+from .plants.kinematic import KinematicTruth
+from .surface import Cylinder
+
+
+def set_precision(dtype: str):
+    """float32 (default, fast) or float64: the one switch. Call before building arrays."""
+    jax.config.update("jax_enable_x64", dtype == "float64")
+    return jnp.float64 if dtype == "float64" else jnp.float32
+
+
+def _tilted_axis(tilt_deg):
+    tx, tz = jnp.deg2rad(tilt_deg[0]), jnp.deg2rad(tilt_deg[1])
+    y = jnp.stack([-jnp.sin(tz) * jnp.cos(tx), jnp.cos(tz) * jnp.cos(tx), jnp.sin(tx)])
+    return y  # Rz(tz) Rx(tx) e_y
+
+
+def cylinder_ahead_of(p0, radius, gap, offset, tilt_deg):
+    """Axis through p0 + [gap + radius, 0, 0] + offset, direction Rz Rx e_y."""
+    z = jnp.zeros_like(radius)
+    center = p0 + jnp.stack([gap + radius, z, z]) + offset
+    return Cylinder(center, _tilted_axis(tilt_deg), radius)
+
+
+class ScenarioNumbers(NamedTuple):
+    """The drawable numbers of [scenario] (what a Monte-Carlo draw changes)."""
+
+    links: jax.Array
+    theta0: jax.Array
+    stiffness: jax.Array
+    radius: jax.Array
+    gap: jax.Array
+    axis_offset: jax.Array
+    axis_tilt_deg: jax.Array
+    friction: jax.Array
+    friction_v_eps: jax.Array
+    force_noise_std: jax.Array
+    links_hat_scale: jax.Array
+    stiffness_hat_scale: jax.Array
+
+
+def scenario_numbers(cfg: dict, dtype) -> ScenarioNumbers:
+    s = cfg["scenario"]
+    return ScenarioNumbers(*[jnp.asarray(s[k], dtype) for k in ScenarioNumbers._fields])
+
+
+def make_draw(n: ScenarioNumbers, noise_seed) -> Draw:
+    """The truth the plant simulates and the controller's initial estimates, for one draw."""
+    p0 = kinematics.tool_position(n.theta0, n.links)
+    cyl = cylinder_ahead_of(p0, n.radius, n.gap, n.axis_offset, n.axis_tilt_deg)
+    truth = KinematicTruth(a_k=n.links, contact=ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps),
+                           noise_std=n.force_noise_std, theta0=n.theta0)
+    est0 = InitialEstimates(a_hat=n.links_hat_scale * n.links, k_hat_s=n.stiffness_hat_scale * n.stiffness)
+    return Draw(truth, est0, jax.random.PRNGKey(noise_seed))
+
+
+def _gain_vec(v, dtype):
+    return jnp.broadcast_to(jnp.asarray(v, dtype), (3,))
+
+
+def _gain_mat(v, dtype):
+    a = np.asarray(v, float)
+    if a.ndim == 0:
+        a = a * np.eye(3)
+    elif a.ndim == 1:
+        a = np.diag(a)
+    return jnp.asarray(a, dtype)
+
+
+def make_params(cfg: dict, dtype) -> Params:
+    g, c, s = cfg["gains"], cfg["controller"], cfg["scenario"]
+    f = lambda v: jnp.asarray(v, dtype)
+    gains = Gains(K_p=_gain_vec(g["K_p"], dtype), K_o=_gain_vec(g["K_o"], dtype), K_f=f(g["K_f"]),
+                  Gamma_p=_gain_mat(g["Gamma_p"], dtype), gamma_f=f(g["gamma_f"]), Lambda=f(g["Lambda"]))
+    # The nominal surface is placed from the MEASURED p(0) (the position sensor), not the truth.
+    p0 = kinematics.tool_position(jnp.asarray(s["theta0"], dtype), jnp.asarray(s["links"], dtype))
+    nominal = cylinder_ahead_of(p0, f(s["nominal_radius"]), f(s["nominal_gap"]), jnp.zeros(3, dtype),
+                                jnp.asarray(s["nominal_axis_tilt_deg"], dtype))
+    settings = ControllerSettings(
+        f_d=f(s["f_d"]), phi_min=f(1.0 / c["k_hat_max"]), phi_max=f(1.0 / c["k_hat_min"]),
+        contact_threshold=f(c["contact_threshold"]), tau_v=f(c["tau_v"]), tau_n=f(c["tau_n"]),
+        gate_speed=f(c["gate_speed"]), sigma_mod=f(c["sigma_mod"]), dead_zone=f(c["dead_zone"]),
+        dls_damping=f(c["dls_damping"]), cylinder=nominal, task_radius=f(s["task_radius"]),
+        task_omega=f(s["task_omega"]))
+    return Params(gains, settings)
+
+
+def make_config(cfg: dict) -> LoopConfig:
+    c, i, m, s = cfg["controller"], cfg["integrator"], cfg["metrics"], cfg["scenario"]
+    opts = ControllerOptions(hybrid_law=c["hybrid_law"], force_law=c["force_law"], e_h=c["e_h"],
+                             estimator=c["estimator"], ik=c["ik"])
+    return LoopConfig(controller=opts, integrator=i["method"], dt=i["dt"], duration=i["duration"],
+                      record_every=i["record_every"], steady_start=m["steady_start"],
+                      sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],
+                      contact_loss_s=m["contact_loss_s"])
+
+
+def build(cfg: dict):
+    """(LoopConfig, Params, Draw) for a resolved config (see :func:`jaxhybrid.config.resolve`)."""
+    dtype = set_precision(cfg["integrator"]["dtype"])
+    return make_config(cfg), make_params(cfg, dtype), make_draw(scenario_numbers(cfg, dtype),
+                                                                cfg["scenario"]["noise_seed"])
