@@ -58,6 +58,8 @@ class Field:
                 hint = difflib.get_close_matches(str(value), [str(c) for c in self.choices], 1)
                 fail("unknown option" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
             return value
+        if value is None and self.default is None:
+            return None
         if self.kind == "bool":
             if not isinstance(value, bool):
                 raise ConfigError(f"{name} = {value!r}: must be true or false")
@@ -145,7 +147,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "dtype": Field("float32", "floating-point precision", choices=DTYPES),
     },
     "metrics": {
-        "steady_start": Field(15.0, "start of the steady-state window [s]", 0.0, None),
+        "steady_start": Field(None, "start of the steady-state window [s] (unset: half the duration, 15 s for the paper)", 0.0, None),
         "sigma_singular": Field(1e-3, "sigma_min(J_hat) that flags singular", 0.0, 10.0),
         "contact_loss_s": Field(0.02, "time out of contact that flags contact_lost [s]", 0.0, None, lo_open=True),
     },
@@ -197,6 +199,8 @@ def validate(cfg: dict) -> dict:
     if i["record_every"] > n_steps:
         raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must be in [1, {n_steps}] "
                           f"(the number of steps)")
+    if m["steady_start"] is None:
+        m["steady_start"] = 0.5 * i["duration"]
     if m["steady_start"] >= i["duration"]:
         raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
                           f"{i['duration']!r})")
@@ -243,7 +247,7 @@ def to_toml(cfg: dict) -> str:
     lines = []
     for sec, body in cfg.items():
         lines.append(f"[{sec}]")
-        lines += [f"{k} = {fmt(v)}" for k, v in body.items()]
+        lines += [f"{k} = {fmt(v)}" for k, v in body.items() if v is not None]
         lines.append("")
     return "\n".join(lines)
 

@@ -93,6 +93,9 @@ def Y_h(theta):
 def Y_p(theta, theta_dot):
     """Velocity regressor, J_p(theta, a_k) theta_dot = Y_p(theta, theta_dot) a_k (eq. 14).
 
-    The time derivative of Y_h along theta_dot, by forward-mode autodiff.
+    Forward-mode autodiff in a_k of J_p(theta, a_k) theta_dot. The rotations do not
+    depend on a_k, so their tangents are symbolic zeros and only the (linear)
+    translation part is differentiated: much cheaper than d/dt Y_h along theta_dot.
     """
-    return jax.jvp(Y_h, (theta,), (theta_dot,))[1]
+    ones = jnp.ones(N_K, theta.dtype)
+    return jax.jacfwd(lambda a: geometric_jacobian(theta, a)[0][:3] @ theta_dot)(ones)

@@ -1,0 +1,94 @@
+"""The ``jaxhybrid`` command line."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .config import ConfigError
+
+
+def _add_reproduce(sub):
+    p = sub.add_parser("reproduce", help="run the paper case and its ablations, write metrics and figures",
+                       description="Run the paper case (or the case a TOML config describes) and three "
+                                   "ablations: classical hybrid law, Gamma_p = 0, gamma_f = 0. Writes "
+                                   "metrics.json, metrics.csv, timeseries.npz, config.toml and Fig. 1-3 "
+                                   "PNGs to --out.")
+    p.add_argument("--out", default="runs/reproduce", help="run folder (default: runs/reproduce)")
+    p.add_argument("--config", help="TOML file overriding any [scenario], [gains], [controller], "
+                                    "[integrator] or [metrics] setting (see `jaxhybrid config`)")
+    p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
+                   help="subset of: paper classical no_kinematic_adaptation no_force_adaptation")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def _add_bench(sub):
+    p = sub.add_parser("bench", help="measure closed-loop env-steps/s, write bench.json",
+                       description="Time the closed loop (RK4) after warm-up: median of repeats, "
+                                   "compile time apart, machine recorded.")
+    p.add_argument("--out", default="runs/bench", help="output folder (default: runs/bench)")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024], help="batch sizes")
+    p.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats per point (>= 3)")
+    p.add_argument("--seconds", type=float, default=1.0, help="target wall time of one repeat")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="jaxhybrid", description="Adaptive hybrid pose/force control "
+                                 "(Leite, Cruz, Lizarralde) as a batched, differentiable JAX simulator.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_reproduce(sub)
+    _add_bench(sub)
+    p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true link lengths) for MuJoCo's viewer",
+                       description="Write the MJCF generated from the DH table with the config's true "
+                                   "link lengths, with the true cylinder as a static geom.")
+    p.add_argument("path", help="output .xml path")
+    p.add_argument("--config", help="TOML config (for the link lengths and the cylinder)")
+    p = sub.add_parser("config", help="print every setting with its default and allowed range",
+                       description="Print all settings, or with --config the resolved configuration.")
+    p.add_argument("--config", help="resolve and print this TOML config (validates it)")
+    args = ap.parse_args(argv)
+    try:
+        return _dispatch(args)
+    except ConfigError as e:
+        print(f"jaxhybrid {args.command}: configuration error: {e}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args) -> int:
+    if args.command == "reproduce":
+        from .reproduce import ABLATIONS, reproduce
+        runs = args.runs or list(ABLATIONS)
+        bad = [r for r in runs if r not in ABLATIONS]
+        if bad:
+            raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ABLATIONS)}")
+        reproduce(args.out, args.config, runs=runs, figures=not args.no_figures)
+        return 0
+    if args.command == "bench":
+        from .bench import bench
+        if args.repeats < 3:
+            raise ConfigError(f"--repeats {args.repeats}: must be >= 3")
+        if any(b < 1 for b in args.batches):
+            raise ConfigError(f"--batches {args.batches}: every batch size must be >= 1")
+        bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds)
+        return 0
+    if args.command == "export-mjcf":
+        from . import config as cm
+        from .mjcf import write_mjcf
+        from .scenario import build
+        import numpy as np
+        cfg = cm.resolve(args.config)
+        _, _, draw = build(cfg)
+        cyl = draw.truth.contact.cylinder
+        path = write_mjcf(args.path, np.asarray(cfg["scenario"]["links"]),
+                          cylinder=(np.asarray(cyl.center), np.asarray(cyl.axis), float(cyl.radius)))
+        print(f"wrote {path} (open it with: python -m mujoco.viewer --mjcf={path})")
+        return 0
+    if args.command == "config":
+        from . import config as cm
+        print(cm.to_toml(cm.resolve(args.config)) if args.config else cm.describe())
+        return 0
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""``jaxhybrid reproduce``: the paper case and its three ablations, metrics, series, figures."""
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from . import config as config_mod
+from . import metrics, scenario
+from .simulate import simulate
+
+# Each ablation is an override of the base config (the paper case, or the user's).
+ABLATIONS = {
+    "paper": {},
+    "classical": {"controller": {"hybrid_law": "classical"}},
+    "no_kinematic_adaptation": {"gains": {"Gamma_p": 0.0}},
+    "no_force_adaptation": {"gains": {"gamma_f": 0.0}},
+}
+
+TABLE_COLUMNS = [("status", "status", "{}"), ("t_contact_s", "t_contact [s]", "{:.3f}"),
+                 ("peak_xi_m", "peak xi [mm]", "{:.3f}", 1e3), ("rms_xi_m", "rms xi [mm]", "{:.3f}", 1e3),
+                 ("peak_force_err_N", "peak df [N]", "{:.3f}"), ("rms_force_err_N", "rms df [N]", "{:.3f}"),
+                 ("peak_eqv", "peak eqv", "{:.2e}"), ("rms_eqv", "rms eqv", "{:.2e}"),
+                 ("settle_time_s", "settle [s]", "{:.2f}"), ("k_hat_s_final", "k_hat_s [N/m]", "{:.0f}"),
+                 ("min_sigma_jhat", "min sigma(J_hat)", "{:.3f}")]
+
+
+def run_case(cfg: dict):
+    """Simulate one resolved config: (metrics dict, dict of numpy time series)."""
+    lc, params, draw = scenario.build(cfg)
+    summ, rec = simulate(lc, params, draw)
+    jax.block_until_ready(summ)
+    m = metrics.summary_to_dict(summ)
+    m["robust_modification"] = robust_modification(cfg)
+    m["ik"] = cfg["controller"]["ik"] if cfg["controller"]["ik"] == "inverse" else \
+        f"dls(damping={cfg['controller']['dls_damping']:g})"
+    series = {k: np.asarray(v) for k, v in rec._asdict().items()}
+    return m, series
+
+
+def robust_modification(cfg: dict) -> str:
+    c = cfg["controller"]
+    mods = ["projection"]
+    if c["sigma_mod"] > 0:
+        mods.append(f"sigma_mod({c['sigma_mod']:g})")
+    if c["dead_zone"] > 0:
+        mods.append(f"dead_zone({c['dead_zone']:g} N)")
+    return "+".join(mods)
+
+
+def format_table(results: dict) -> str:
+    head = ["run"] + [c[1] for c in TABLE_COLUMNS]
+    rows = []
+    for name, m in results.items():
+        row = [name]
+        for col in TABLE_COLUMNS:
+            v = m.get(col[0])
+            if v is None:
+                row.append("-")
+                continue
+            v = v * col[3] if len(col) > 3 else v
+            row.append(col[2].format(v))
+        rows.append(row)
+    w = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    fmt = lambda r: "  ".join(x.rjust(w[i]) if i else x.ljust(w[i]) for i, x in enumerate(r))
+    return "\n".join([fmt(head), fmt(["-" * x for x in w])] + [fmt(r) for r in rows])
+
+
+def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | None = None,
+              overrides: dict | None = None, runs=tuple(ABLATIONS), figures: bool = True,
+              log=print) -> dict:
+    """Run the paper case (or the config file's case) and the ablations; write the run folder."""
+    base = config_mod.resolve(config_file, overrides)  # validation before any compilation
+    cfgs = {name: config_mod.resolve(base, ABLATIONS[name]) for name in runs}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(config_mod.to_toml(base))
+    results, series = {}, {}
+    t_all = time.perf_counter()
+    for i, (name, cfg) in enumerate(cfgs.items()):
+        t0 = time.perf_counter()
+        results[name], series[name] = run_case(cfg)
+        log(f"[{i + 1}/{len(cfgs)}] {name}: {results[name]['status']} ({time.perf_counter() - t0:.1f} s)")
+    (out / "metrics.json").write_text(json.dumps(results, indent=2))
+    _write_csv(out / "metrics.csv", results)
+    np.savez_compressed(out / "timeseries.npz",
+                        **{f"{run}/{k}": v for run, s in series.items() for k, v in s.items()})
+    if figures:
+        from . import figures as fig
+        sc = base["scenario"]
+        lc, _, draw = scenario.build(base)
+        cyl = jax.tree_util.tree_map(np.asarray, draw.truth.contact.cylinder)
+        fig.write_paper_figures(series, out, f_d=sc["f_d"], links_true=np.asarray(sc["links"]),
+                                k_s_true=sc["stiffness"], cylinder=(cyl.center, cyl.axis, float(cyl.radius)),
+                                t_contact=results[next(iter(results))].get("t_contact_s"))
+    log(format_table(results))
+    log(f"wrote {out}/ (metrics.json, metrics.csv, timeseries.npz, config.toml, figures) "
+        f"in {time.perf_counter() - t_all:.1f} s")
+    return results
+
+
+def _write_csv(path: Path, results: dict):
+    keys = [k for k in next(iter(results.values())) if k != "a_hat_final"]
+    lines = ["run," + ",".join(keys) + ",a_hat_final_1,a_hat_final_2,a_hat_final_3"]
+    for name, m in results.items():
+        vals = ["" if m[k] is None else str(m[k]) for k in keys] + [str(x) for x in m["a_hat_final"]]
+        lines.append(name + "," + ",".join(vals))
+    path.write_text("\n".join(lines) + "\n")
