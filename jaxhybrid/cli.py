@@ -56,7 +56,7 @@ def main(argv=None) -> int:
 
 def _dispatch(args) -> int:
     if args.command == "reproduce":
-        from .reproduce import ABLATIONS, reproduce
+        from .reproduction import ABLATIONS, reproduce
         runs = args.runs or list(ABLATIONS)
         bad = [r for r in runs if r not in ABLATIONS]
         if bad:
@@ -64,7 +64,7 @@ def _dispatch(args) -> int:
         reproduce(args.out, args.config, runs=runs, figures=not args.no_figures)
         return 0
     if args.command == "bench":
-        from .bench import bench
+        from .benchmark import bench
         if args.repeats < 3:
             raise ConfigError(f"--repeats {args.repeats}: must be >= 3")
         if any(b < 1 for b in args.batches):

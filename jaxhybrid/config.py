@@ -193,6 +193,11 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"scenario.stiffness_hat_scale = {out['scenario']['stiffness_hat_scale']!r}: "
                           f"k_hat_s(0) = {k0:g} N/m must lie in [controller.k_hat_min, controller.k_hat_max] = "
                           f"[{c['k_hat_min']:g}, {c['k_hat_max']:g}]")
+    noise = out["scenario"]["force_noise_std"]
+    if c["contact_threshold"] < 3.0 * noise:
+        raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be >= 3 x "
+                          f"scenario.force_noise_std = {3.0 * noise:g} N, or sensor noise alone ends the "
+                          f"approach phase (a false contact)")
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
     n_steps = int(round(i["duration"] / i["dt"]))

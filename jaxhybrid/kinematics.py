@@ -28,7 +28,8 @@ N_K = 3
 def dh_table(a_k):
     """(d_i, a_i, alpha_i) for the six joints at link lengths a_k."""
     a_k = jnp.asarray(a_k)
-    return DH_D @ a_k, DH_A @ a_k, jnp.asarray(DH_ALPHA, a_k.dtype)
+    dt = a_k.dtype
+    return jnp.asarray(DH_D, dt) @ a_k, jnp.asarray(DH_A, dt) @ a_k, jnp.asarray(DH_ALPHA, dt)
 
 
 class Frames(NamedTuple):

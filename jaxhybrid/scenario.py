@@ -20,8 +20,14 @@ from .surface import Cylinder
 
 
 def set_precision(dtype: str):
-    """float32 (default, fast) or float64: the one switch. Call before building arrays."""
-    jax.config.update("jax_enable_x64", dtype == "float64")
+    """float32 (default, fast) or float64: the one switch (``[integrator] dtype``).
+
+    float64 turns on ``jax_enable_x64`` for the process and leaves it on: every array
+    the library builds carries an explicit dtype, so float32 runs stay float32 with
+    x64 enabled, and JAX does not support switching x64 back off between computations.
+    """
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
     return jnp.float64 if dtype == "float64" else jnp.float32
 
 

@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-jax.config.update("jax_enable_x64", True)
+# float64 via the `x64` fixture (conftest.py): MuJoCo C is double precision.
 
 from jaxhybrid import kinematics  # noqa: E402
 from jaxhybrid.mjcf import arm_mjcf, write_mjcf  # noqa: E402
@@ -67,7 +67,7 @@ def test_write_mjcf(tmp_path):
     assert model.nu == 6
 
 
-def test_pose_and_jacobian_match_mujoco():
+def test_pose_and_jacobian_match_mujoco(x64):
     rng = np.random.default_rng(1234)
     links = rng.uniform(0.05, 0.5, size=(N_LINKS, 3))
     thetas = rng.uniform(-np.pi, np.pi, size=(N_LINKS, N_CONF, 6))

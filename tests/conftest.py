@@ -1,0 +1,49 @@
+"""Shared fixtures. Compiled programs are cached per static config so the suite compiles
+each distinct closed loop once (JAX compiles take seconds each on a 2-core machine)."""
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+from jaxhybrid import config, metrics, scenario, simulate
+
+# Short horizon shared by the closed-loop tests: contact at ~4.45 s, 3.5 s in contact.
+SHORT = {"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}}
+
+
+@pytest.fixture
+def x64():
+    """Tests that need float64 say so. x64 stays on afterwards (JAX does not support turning
+    it off between computations); float32 code builds explicit float32 arrays regardless."""
+    jax.config.update("jax_enable_x64", True)
+    yield
+
+
+def deep_merge(*dicts):
+    out = {}
+    for d in dicts:
+        for sec, body in d.items():
+            out.setdefault(sec, {}).update(body)
+    return out
+
+
+def run(*overrides):
+    """Resolve, build and simulate one case: (metrics dict, Summary, Record)."""
+    cfg = config.resolve(deep_merge(*overrides))
+    lc, params, draw = scenario.build(cfg)
+    summ, rec = simulate.simulate(lc, params, draw)
+    return metrics.summary_to_dict(summ), summ, jax.tree_util.tree_map(np.asarray, rec)
+
+
+@functools.lru_cache(maxsize=None)
+def _cached(key):
+    import json
+    return run(json.loads(key))
+
+
+def run_cached(*overrides):
+    import json
+    return _cached(json.dumps(deep_merge(*overrides), sort_keys=True))

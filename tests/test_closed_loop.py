@@ -1,0 +1,153 @@
+"""Closed-loop rollouts on a short horizon (8 s, contact at ~4.45 s, window [6, 8] s).
+
+Each distinct static configuration compiles once for the whole suite (``run_cached``).
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import SHORT, deep_merge, run_cached
+
+from jaxhybrid import closed_loop, config, metrics, scenario, simulate
+
+EXACT = {"scenario": {"links_hat_scale": 1.0}, "gains": {"Gamma_p": 0.0}}
+METRIC_KEYS = ["peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N", "peak_eqv", "rms_eqv"]
+
+
+def test_paper_case_short_horizon_makes_contact_and_stays_ok():
+    m, _, rec = run_cached(SHORT)
+    assert m["status"] == "ok"
+    assert 4.0 < m["t_contact_s"] < 5.5  # SPEC §3: ~4.4-5 s at ~4 mm/s
+    # approach speed Lambda f_d phi_hat(0) = 2 * 10 / 5000 = 4 mm/s along +x before contact
+    before = (rec.t > 1.0) & (rec.t < 4.0)
+    np.testing.assert_allclose(rec.v_f[before], 4e-3, rtol=1e-5)
+    # the reorientation starts at contact: R_d held before, tool z then follows n_hat
+    assert m["peak_xi_m"] < 2.5e-3 and m["peak_force_err_N"] < 1.0 and m["peak_eqv"] < 2e-2
+
+
+def test_orientation_term_cuts_tangential_error_with_exact_kinematics():
+    """SPEC §4.3: exact kinematics and geometry: xi_dot = -K_p xi with c_p, so the steady
+    tangential error nearly vanishes (measured 1.3 um); the classical law leaves ~0.25 mm."""
+    m_new, _, _ = run_cached(SHORT, EXACT)
+    m_cls, _, _ = run_cached(SHORT, EXACT, {"controller": {"hybrid_law": "classical"}})
+    assert m_new["status"] == m_cls["status"] == "ok"
+    assert m_new["peak_xi_m"] < 1e-5
+    assert m_cls["peak_xi_m"] > 1e-4
+
+
+def test_xi_decays_at_rate_Kp_after_contact_with_exact_kinematics():
+    """Integrated form of xi_dot = -K_p xi: after the contact transient |xi| shrinks like
+    exp(-K_p t) down to the floor set by the lagged velocity (tau_v) in omega_s."""
+    _, _, rec = run_cached(SHORT, EXACT)
+    xi = np.linalg.norm(rec.xi, axis=1)
+    t_c = rec.t[np.argmax(rec.in_contact)]
+    i0 = np.searchsorted(rec.t, t_c + 0.05)
+    i1 = np.searchsorted(rec.t, t_c + 0.20)
+    rate = -np.log(xi[i1] / xi[i0]) / (rec.t[i1] - rec.t[i0])
+    assert 15.0 < rate < 25.0  # K_p = 20 /s
+
+
+def test_float32_matches_float64():
+    m32, s32, _ = run_cached(SHORT)
+    m64, s64, _ = run_cached(SHORT, {"integrator": {"dtype": "float64"}})
+    assert s32.peak_xi_m.dtype == jnp.float32 and s64.peak_xi_m.dtype == jnp.float64
+    for k in METRIC_KEYS:
+        np.testing.assert_allclose(m32[k], m64[k], rtol=2e-2, err_msg=k)
+    assert abs(m32["t_contact_s"] - m64["t_contact_s"]) < 2e-3
+
+
+def test_rk4_1ms_agrees_with_0p1ms():
+    """Stated tolerance: position metrics within 1 %, force/orientation within 10 % (the MRAC
+    rings against its projection bounds after contact), contact time within 2 ms."""
+    m1, _, _ = run_cached(SHORT)
+    m01, _, _ = run_cached(SHORT, {"integrator": {"dt": 1e-4, "record_every": 100}})
+    for k, tol in [("peak_xi_m", 0.01), ("rms_xi_m", 0.01), ("peak_force_err_N", 0.1),
+                   ("rms_force_err_N", 0.1), ("peak_eqv", 0.1), ("rms_eqv", 0.1)]:
+        np.testing.assert_allclose(m1[k], m01[k], rtol=tol, err_msg=k)
+    assert abs(m1["t_contact_s"] - m01["t_contact_s"]) < 2e-3
+
+
+def _draw_batch(overrides_list):
+    draws, cfg0 = [], None
+    for ov in overrides_list:
+        cfg = config.resolve(deep_merge(SHORT, ov))
+        lc, params, draw = scenario.build(cfg)
+        draws.append(draw)
+    return lc, params, draws
+
+
+def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
+    """float64: batched and unbatched programs round differently, and the MRAC ringing
+    amplifies float32 rounding to ~1e-3 over seconds; in float64 they agree to ~1e-9."""
+    F64 = {"integrator": {"dtype": "float64"}}
+    ovs = [F64, deep_merge(F64, {"scenario": {"links_hat_scale": 0.9, "stiffness": 1.5e4, "stiffness_hat_scale": 1 / 3}}),
+           deep_merge(F64, {"scenario": {"radius": 0.3, "friction": 0.1}})]
+    lc, params, draws = _draw_batch(ovs)
+    bad = draws[0]._replace(truth=draws[0].truth._replace(theta0=draws[0].truth.theta0.at[1].set(jnp.nan)))
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *draws, bad)
+    summ_b, rec_b = simulate.simulate_batch(lc, params, batch)
+    for i, d in enumerate(draws):
+        s, _ = simulate.simulate(lc, params, d)
+        for k in ["peak_xi_m", "peak_force_err_N", "peak_eqv", "t_contact_s", "k_hat_s_final"]:
+            np.testing.assert_allclose(getattr(summ_b, k)[i], getattr(s, k), rtol=1e-8, atol=1e-12, err_msg=k)
+        assert metrics.status_name(summ_b.flags[i]) == "ok"
+    assert metrics.status_name(summ_b.flags[3]) == "non_finite"
+    assert np.all(np.isfinite(np.asarray(summ_b.peak_xi_m[:3])))
+
+
+def test_jitted_rollout_does_not_recompile_for_new_values():
+    cfg = config.resolve(SHORT)
+    lc, params, draw = scenario.build(cfg)
+    simulate.simulate(lc, params, draw)
+    n = simulate.simulate._cache_size()
+    params2 = params._replace(gains=params.gains._replace(K_p=params.gains.K_p * 1.1))
+    draw2 = draw._replace(est0=draw.est0._replace(k_hat_s=draw.est0.k_hat_s * 1.2))
+    jax.block_until_ready(simulate.simulate(lc, params2, draw2))
+    assert simulate.simulate._cache_size() == n
+
+
+def test_force_estimator_with_friction_and_noisy_sensor():
+    """Estimator (a) with friction (mu = 0.2) and sensor noise stays in contact and tracks."""
+    m, _, rec = run_cached(SHORT, {"controller": {"estimator": "force", "contact_threshold": 0.5},
+                                   "scenario": {"friction": 0.2, "force_noise_std": 0.05}})
+    assert m["status"] == "ok" and 4.0 < m["t_contact_s"] < 5.5
+    assert m["peak_force_err_N"] < 3.0 and m["peak_xi_m"] < 5e-3
+    # After the contact transient the estimated normal follows the true one (friction tilts
+    # the raw force by 11 deg); it lags by a few degrees where the Lissajous turns slowly
+    # (t ~ 7.5 s), the limitation of the velocity-direction friction removal (SPEC §4.5).
+    c = rec.in_contact & (rec.t > rec.t[np.argmax(rec.in_contact)] + 1.0)
+    ang = np.degrees(np.arccos(np.clip(np.sum(rec.n_hat[c] * rec.n_true[c], axis=1), -1, 1)))
+    assert np.median(ang) < 2.0 and ang.max() < 8.0
+
+
+def test_gradient_with_respect_to_gains_matches_finite_differences(x64):
+    """jax.grad through the scanned closed loop, unchanged, against central differences
+    (float64, 0.6 s, surface 0.5 mm away and a 20 mm Lissajous, so contact and both
+    adaptations happen inside the horizon)."""
+    cfg = config.resolve({"integrator": {"duration": 0.6, "dtype": "float64"},
+                          "scenario": {"gap": 5e-4, "nominal_gap": 5e-4, "task_radius": 0.02},
+                          "metrics": {"steady_start": 0.0}})
+    lc, params, draw = scenario.build(cfg)
+
+    def loss(gains):
+        final, _ = closed_loop.rollout(lc, params._replace(gains=gains), draw)
+        a = final.acc
+        return a.sum_xi2 * 1e4 + a.sum_ferr2 * 1e-2 + a.sum_eqv2 * 1e2
+
+    g = jax.jit(jax.grad(loss))(params.gains)
+    f = jax.jit(loss)
+    final, _ = jax.jit(lambda: closed_loop.rollout(lc, params, draw))()
+    assert not np.isnan(final.acc.t_contact)  # contact happened, so adaptation is active
+    for name in ["K_p", "K_o", "Lambda", "gamma_f"]:
+        x = getattr(params.gains, name)
+        h = 1e-6 * jnp.maximum(jnp.abs(x), 1e-3)
+        up = f(params.gains._replace(**{name: x + h}))
+        dn = f(params.gains._replace(**{name: x - h}))
+        fd = (up - dn) / (2 * h) if x.ndim == 0 else None
+        if fd is None:  # vector gain: directional derivative along all components
+            fd = (up - dn) / 2e-6
+            ad = jnp.sum(getattr(g, name) * h / 1e-6)
+        else:
+            ad = getattr(g, name)
+        assert np.isfinite(ad)
+        np.testing.assert_allclose(ad, fd, rtol=1e-3, err_msg=name)

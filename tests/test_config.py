@@ -1,0 +1,77 @@
+"""Every validation error fires, names the field and the allowed range, before compiling."""
+import pytest
+
+from jaxhybrid import config
+from jaxhybrid.config import ConfigError
+
+
+@pytest.mark.parametrize("override, field, allowed", [
+    ({"gains": {"K_p": -1.0}}, "gains.K_p", "(0.0"),
+    ({"gains": {"K_p": 0.0}}, "gains.K_p", "(0.0"),
+    ({"gains": {"K_o": [1.0, 2.0]}}, "gains.K_o", "scalar or 3"),
+    ({"gains": {"Lambda": 0.0}}, "gains.Lambda", "(0.0"),
+    ({"gains": {"gamma_f": -1e-3}}, "gains.gamma_f", "[0.0"),
+    ({"gains": {"Gamma_p": [[1, 2, 0], [0, 1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "symmetric"),
+    ({"gains": {"Gamma_p": [[1, 0, 0], [0, -1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "[0.0"),
+    ({"gains": {"Gamma_p": [[1, 2, 0], [2, 1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "positive semi-definite"),
+    ({"gains": {"K_p": "fast"}}, "gains.K_p", "not a number"),
+    ({"integrator": {"dt": 0.0}}, "integrator.dt", "(0.0"),
+    ({"integrator": {"dt": -1e-3}}, "integrator.dt", "(0.0"),
+    ({"integrator": {"dt": 40.0}}, "integrator.dt", "integrator.duration"),
+    ({"integrator": {"method": "rk45"}}, "integrator.method", "'rk4'"),
+    ({"integrator": {"dtype": "float16"}}, "integrator.dtype", "'float32'"),
+    ({"integrator": {"record_every": 0}}, "integrator.record_every", "[1"),
+    ({"integrator": {"record_every": 2.5}}, "integrator.record_every", "integer"),
+    ({"controller": {"hybrid_law": "clasical"}}, "controller.hybrid_law", "did you mean 'classical'"),
+    ({"controller": {"estimator": "vision"}}, "controller.estimator", "'nominal'"),
+    ({"controller": {"k_hat_min": 5e4}}, "controller.k_hat_min", "controller.k_hat_max"),
+    ({"controller": {"contact_threshold": 0.05}, "scenario": {"force_noise_std": 0.1}},
+     "controller.contact_threshold", "force_noise_std"),
+    ({"scenario": {"links": [0.3, 0.2]}}, "scenario.links", "3"),
+    ({"scenario": {"links": [0.3, -0.2, 0.1]}}, "scenario.links", "(0.0"),
+    ({"scenario": {"theta0": [0.0] * 5}}, "scenario.theta0", "6"),
+    ({"scenario": {"stiffness_hat_scale": 10.0}}, "scenario.stiffness_hat_scale", "k_hat_min"),
+    ({"scenario": {"friction": float("nan")}}, "scenario.friction", "not finite"),
+    ({"metrics": {"steady_start": 31.0}}, "metrics.steady_start", "integrator.duration"),
+])
+def test_bad_value_names_field_value_and_range(override, field, allowed):
+    with pytest.raises(ConfigError) as e:
+        config.resolve(override)
+    msg = str(e.value)
+    assert msg.startswith(field), msg
+    assert allowed in msg, msg
+
+
+@pytest.mark.parametrize("override, text", [
+    ({"gain": {"K_p": 1.0}}, "did you mean [gains]"),
+    ({"gains": {"Kp": 1.0}}, "did you mean gains.K_p"),
+    ({"controller": {"estimator_kind": "force"}}, "unknown setting controller.estimator_kind"),
+])
+def test_unknown_names_are_errors_with_suggestions(override, text):
+    with pytest.raises(ConfigError, match=text.replace("[", r"\[").replace("]", r"\]")):
+        config.resolve(override)
+
+
+def test_toml_round_trip_and_file_errors(tmp_path):
+    cfg = config.resolve({"scenario": {"radius": 0.3}, "controller": {"estimator": "force"}})
+    p = tmp_path / "c.toml"
+    p.write_text(config.to_toml(cfg))
+    assert config.resolve(p) == cfg
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[gains]\nK_p = -3\n")
+    with pytest.raises(ConfigError, match=r"bad.toml.*|gains.K_p"):
+        config.resolve(bad)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[gains\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.resolve(broken)
+    with pytest.raises(ConfigError, match="not found"):
+        config.resolve(tmp_path / "missing.toml")
+
+
+def test_defaults_are_the_paper_case():
+    cfg = config.resolve()
+    assert cfg["gains"] == {"K_p": 20.0, "K_o": 10.0, "K_f": 0.04, "Gamma_p": 20.0, "gamma_f": 2e-3, "Lambda": 2.0}
+    assert cfg["scenario"]["stiffness"] == 1e4 and cfg["scenario"]["links_hat_scale"] == 0.8
+    assert cfg["integrator"]["dt"] == 1e-3 and cfg["integrator"]["duration"] == 30.0
+    assert cfg["metrics"]["steady_start"] == 15.0

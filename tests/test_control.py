@@ -1,0 +1,144 @@
+"""The controller's laws against the paper's identities (float64, algebraic, no rollout)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhybrid.control import force, frame, hybrid, ik, pose
+from jaxhybrid.linalg import cholesky_solve, skew
+from jaxhybrid.surface import Cylinder, constraint_frame, inward_normal
+
+
+def _rot(rng):
+    A = rng.normal(size=(3, 3))
+    Q, R = np.linalg.qr(A)
+    return Q * np.sign(np.diag(R)) * (1 if np.linalg.det(Q * np.sign(np.diag(R))) > 0 else -1)
+
+
+def _random_case(seed):
+    rng = np.random.default_rng(seed)
+    R = _rot(rng)
+    assert np.linalg.det(R) > 0
+    return (jnp.asarray(R), jnp.asarray(rng.normal(size=3)), rng)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_orientation_term_gives_xi_dot_equal_minus_Kp_xi(x64, seed):
+    """Exact kinematics (p_dot = v_h), exact frame: xi = S_p R_bs^T e_p obeys xi_dot = -K_p xi
+    with c_p (eq. 31), and the classical law (19)-(20) does not."""
+    R, w, rng = _random_case(seed)
+    p, p_d, p_d_dot = (jnp.asarray(rng.normal(size=3)) for _ in range(3))
+    Kp = 20.0 * jnp.ones(3)
+    Sp = hybrid.S_P.astype(R.dtype)
+    xi = lambda R_, p_, pd_: Sp * (R_.T @ (pd_ - p_))
+    for terms, should_hold in ((True, True), (False, False)):
+        v_p, e_p = pose.position_law(Kp, p_d, p_d_dot, p)
+        v_h = hybrid.hybrid_velocity(R, w, v_p, 0.3, e_p, jnp.zeros(3), 1e-4, orientation_terms=terms)
+        _, xi_dot = jax.jvp(xi, (R, p, p_d), (R @ skew(w), v_h, p_d_dot))
+        err = np.abs(xi_dot + Kp * xi(R, p, p_d)).max()
+        if should_hold:
+            assert err < 1e-12
+        else:
+            assert err > 1e-3
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_force_term_cancels_frame_rotation_in_force_error(x64, seed):
+    """Isotropic spring f = k_s (p - p_s) (eq. 21) and exact compliance: the s-frame force error
+    eps = e3^T R_bs^T f - f_m obeys eps_dot = -Lambda eps with c_f (eq. 32); not without it."""
+    R, w, rng = _random_case(seed)
+    k_s, Lam, f_d = 1e4, 2.0, 10.0
+    p_s = jnp.asarray(rng.normal(size=3))
+    p = p_s + jnp.asarray(rng.normal(size=3)) * 2e-3
+    f_m = 8.0
+    eps = lambda R_, p_, fm: (R_.T @ (k_s * (p_ - p_s)))[2] - fm
+    for terms, should_hold in ((True, True), (False, False)):
+        f = k_s * (p - p_s)
+        f_n = (R.T @ f)[2]
+        v_f, _ = force.mrac_velocity(Lam, 1 / k_s, f_n, f_d)
+        v_h = hybrid.hybrid_velocity(R, w, jnp.zeros(3), v_f, jnp.zeros(3), f_m * R[:, 2] - f, 1 / k_s,
+                                     orientation_terms=terms)
+        fm_dot = force.reference_model_rate(Lam, f_m, f_d)
+        _, eps_dot = jax.jvp(eps, (R, p, f_m), (R @ skew(w), v_h, fm_dot))
+        err = abs(float(eps_dot + Lam * eps(R, p, f_m)))
+        assert (err < 1e-9) if should_hold else (err > 1e-3)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_force_lyapunov_identity(x64, seed):
+    """V = eps_f^2 + (k_s/gamma_f) phi_tilde^2 has V_dot = -2 Lambda eps_f^2 (SPEC §4.2), with
+    f_n = k_s d, d_dot = v_f, inside the projection bounds."""
+    rng = np.random.default_rng(seed)
+    k_s, Lam, gam, f_d = 1e4, 2.0, 2e-3, 10.0
+    f_n, f_m = rng.uniform(0, 20, 2)
+    phi_hat = rng.uniform(0.5, 2.0) / k_s
+    v_f, Omega = force.mrac_velocity(Lam, phi_hat, f_n, f_d)
+    eps_f = f_n - f_m
+    phi_dot = force.compliance_rate(gam, Omega, eps_f, phi_hat, 1e-6, 1.0, 0.0, 0.0, 0.0)
+    eps_dot = k_s * v_f - force.reference_model_rate(Lam, f_m, f_d)
+    phi_tilde = 1 / k_s - phi_hat
+    V_dot = 2 * eps_f * eps_dot + 2 * (k_s / gam) * phi_tilde * (-phi_dot)
+    np.testing.assert_allclose(V_dot, -2 * Lam * eps_f ** 2, rtol=1e-9)
+
+
+def test_projection_blocks_only_outward_rates():
+    kw = dict(gamma_f=2e-3, Omega=-2.0, phi_min=1.0, phi_max=2.0, sigma_mod=0.0, phi_0=1.5, dead_zone=0.0)
+    # Omega < 0, eps > 0 gives a positive rate: blocked at the upper bound, free inside.
+    assert force.compliance_rate(eps_f=1.0, phi_hat=2.0, **kw) == 0.0
+    assert force.compliance_rate(eps_f=1.0, phi_hat=1.5, **kw) > 0.0
+    assert force.compliance_rate(eps_f=-1.0, phi_hat=1.0, **kw) == 0.0
+    assert force.compliance_rate(eps_f=-1.0, phi_hat=2.0, **kw) < 0.0
+    # Dead zone removes small errors; sigma-modification pulls towards phi_0.
+    assert force.compliance_rate(eps_f=0.05, phi_hat=1.5, **{**kw, "dead_zone": 0.1}) == 0.0
+    assert force.compliance_rate(eps_f=0.0, phi_hat=1.8, **{**kw, "sigma_mod": 1.0}) < 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_orientation_error_dynamics(x64, seed):
+    """With the tool's body rate equal to v_o (eq. 10): d/dt e_qv = -1/2 e_qs K_o e_qv."""
+    rng = np.random.default_rng(seed)
+    R_be, R_d = jnp.asarray(_rot(rng)), jnp.asarray(_rot(rng))
+    w_d = jnp.asarray(rng.normal(size=3))
+    K_o = 10.0 * jnp.ones(3)
+    v_o, e_q = pose.orientation_law(K_o, R_be, R_d, w_d)
+    # Body rate v_o: R_be_dot = R_be Q(v_o); desired: R_d_dot = Q(w_d) R_d.
+    _, e_q_dot = jax.jvp(pose.orientation_error, (R_be, R_d), (R_be @ skew(v_o), skew(w_d) @ R_d))
+    np.testing.assert_allclose(e_q_dot[1:], -0.5 * e_q[0] * K_o * e_q[1:], atol=1e-10)
+
+
+def test_inverse_kinematics_and_dls(x64):
+    rng = np.random.default_rng(0)
+    J = jnp.asarray(rng.normal(size=(6, 6)))
+    v = jnp.asarray(rng.normal(size=6))
+    np.testing.assert_allclose(J @ ik.joint_velocity(J, v, 0.0), v, atol=1e-9)
+    lam = 0.3
+    ref = J.T @ np.linalg.solve(J @ J.T + lam ** 2 * np.eye(6), v)
+    np.testing.assert_allclose(ik.joint_velocity(J, v, lam), ref, atol=1e-10)
+    A = J.T @ J + np.eye(6)
+    x, _ = cholesky_solve(A, v)
+    np.testing.assert_allclose(x, np.linalg.solve(A, v), atol=1e-10)
+
+
+def test_nominal_frame_rate_matches_finite_differences(x64):
+    cyl = Cylinder(jnp.array([0.6, 0.0, 0.04]), jnp.array([0.0, 1.0, 0.0]), jnp.asarray(0.25))
+    p = jnp.array([0.36, 0.05, 0.09])
+    v = jnp.array([0.01, -0.08, 0.05])
+    R, w = frame.nominal_frame(cyl, p, v)
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0
+    np.testing.assert_allclose(R[:, 2], inward_normal(cyl, p), atol=1e-12)
+    eps = 1e-6
+    Rf = lambda q: constraint_frame(inward_normal(cyl, q), cyl.axis)
+    Rdot = (Rf(p + eps * v) - Rf(p - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(Rdot, R @ skew(w), atol=1e-8)
+    np.testing.assert_allclose(w[1:], 0.0, atol=1e-12)  # rotation about t1 (the axis) only
+
+
+def test_force_estimator_removes_friction_along_velocity(x64):
+    n = jnp.array([1.0, 0.0, 0.0])
+    v = jnp.array([0.0, 0.05, 0.0])
+    f = 10.0 * n + 3.0 * v / 0.05  # normal plus a friction component along the velocity
+    rate = frame.force_normal_rate(jnp.array([0.9, 0.1, 0.0]), f, v, 0.05, 0.01, 0.05)
+    np.testing.assert_allclose(rate, (n - jnp.array([0.9, 0.1, 0.0])) / 0.05, atol=1e-9)
+    # Held (zero rate) below the speed gate.
+    slow = frame.force_normal_rate(jnp.array([0.9, 0.1, 0.0]), f, v * 0.1, 0.05, 0.01, 0.05)
+    np.testing.assert_allclose(slow, 0.0)

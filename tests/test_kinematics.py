@@ -1,0 +1,66 @@
+"""Kinematics against SPEC §2's numbers and against finite differences (float64)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhybrid import kinematics as K
+from jaxhybrid.linalg import quat_from_rot, rot_from_quat
+
+
+def test_initial_pose_matches_spec(x64):
+    fr = K.frames(jnp.asarray(K.THETA0_PAPER), jnp.asarray(K.LINKS_PAPER))
+    np.testing.assert_allclose(fr.origins[-1], [0.3463, 0.0, 0.0440], atol=1e-4)
+    np.testing.assert_allclose(fr.R_be, [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], atol=1e-12)
+
+
+def _random_states(n=8, seed=0):
+    rng = np.random.default_rng(seed)
+    th = rng.uniform(-np.pi, np.pi, (n, 6))
+    td = rng.normal(size=(n, 6))
+    a = rng.uniform(0.05, 0.5, (n, 3))
+    return th, td, a
+
+
+def test_regressors_against_finite_differences(x64):
+    th, td, a = _random_states()
+    eps = 1e-6
+    h = jax.jit(K.tool_position)
+    Yh, Yp = jax.jit(K.Y_h), jax.jit(K.Y_p)
+    for q, qd, ak in zip(th, td, a):
+        q, qd, ak = map(jnp.asarray, (q, qd, ak))
+        # h = Y_h a_k, and each column of Y_h is dh/da_i by central differences.
+        np.testing.assert_allclose(Yh(q) @ ak, h(q, ak), atol=1e-12)
+        fd_cols = [(h(q, ak + eps * e) - h(q, ak - eps * e)) / (2 * eps) for e in jnp.eye(3)]
+        np.testing.assert_allclose(Yh(q), jnp.stack(fd_cols, axis=1), atol=1e-8)
+        # J_p theta_dot = Y_p a_k = d/dt h along theta_dot, by central differences.
+        fd_v = (h(q + eps * qd, ak) - h(q - eps * qd, ak)) / (2 * eps)
+        np.testing.assert_allclose(Yp(q, qd) @ ak, fd_v, atol=1e-8)
+        J, _ = K.geometric_jacobian(q, ak)
+        np.testing.assert_allclose(J[:3] @ qd, fd_v, atol=1e-8)
+
+
+def test_orientation_jacobian_is_independent_of_links_and_matches_rotation_rate(x64):
+    th, td, a = _random_states(4, seed=1)
+    eps = 1e-6
+    for q, qd, ak in zip(th, td, a):
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+        J1, _ = K.geometric_jacobian(q, jnp.asarray(ak))
+        J2, _ = K.geometric_jacobian(q, jnp.asarray(ak) * 1.7)
+        np.testing.assert_allclose(J1[3:], J2[3:], atol=1e-14)  # Remark 1
+        R = K.tool_rotation
+        Rdot = (R(q + eps * qd) - R(q - eps * qd)) / (2 * eps)
+        W = Rdot @ R(q).T  # = Q(omega) in the base frame
+        np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], J1[3:] @ qd, atol=1e-8)
+
+
+@pytest.mark.parametrize("angle", [0.1, 1.5, 3.1, np.pi - 1e-7])
+def test_quaternion_round_trip_including_near_half_turn(x64, angle):
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    q = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+    R = rot_from_quat(jnp.asarray(q))
+    q2 = quat_from_rot(R)
+    np.testing.assert_allclose(rot_from_quat(q2), R, atol=1e-9)
+    assert q2[0] >= 0
