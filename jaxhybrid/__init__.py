@@ -14,8 +14,9 @@ from .config import ConfigError, describe as describe_config, resolve as resolve
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from .metrics import Summary, status_name, summary_to_dict
 from .scenario import build, make_draw, make_params, set_precision
-from .simulate import simulate, simulate_batch
+from .runner import simulate, simulate_batch
 from .benchmark import bench
+from .devices import use_cpu_cores
 from .mjcf import arm_mjcf, write_mjcf
 from .reproduction import reproduce
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from . import closed_loop, config, scenario
+from . import closed_loop, config, devices, scenario
 
 
 def machine() -> dict:
@@ -45,6 +45,7 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     # Spread the draws a little so no two lanes are identical.
     scale = 1.0 + 0.05 * jnp.linspace(-1.0, 1.0, batch, dtype=draws.est0.k_hat_s.dtype)
     draws = draws._replace(est0=draws.est0._replace(k_hat_s=draws.est0.k_hat_s * scale))
+    draws, _ = devices.shard_batch(draws, batch) if batch % len(jax.devices()) == 0 else (draws, batch)
     init = jax.jit(jax.vmap(lambda d: closed_loop.init(lc, params, d)))
     vstep = jax.vmap(lambda d, s: closed_loop.step(lc, params, d, s))
 
@@ -67,7 +68,8 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
         jax.block_until_ready(run(draws, state, n))
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    return {"scheme": "kinematic", "integrator": lc.integrator, "dtype": dtype, "batch": batch,
+    n_dev = len(jax.devices()) if batch % len(jax.devices()) == 0 else 1
+    return {"scheme": "kinematic", "integrator": lc.integrator, "dtype": dtype, "batch": batch, "devices": n_dev,
             "env_steps_per_s": batch * n / med, "compile_s": compile_s, "steps_per_repeat": n,
             "repeats": repeats, "median_s": med, "times_s": times}
 

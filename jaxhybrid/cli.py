@@ -47,6 +47,8 @@ def main(argv=None) -> int:
                        description="Print all settings, or with --config the resolved configuration.")
     p.add_argument("--config", help="resolve and print this TOML config (validates it)")
     args = ap.parse_args(argv)
+    from .devices import use_cpu_cores
+    use_cpu_cores()  # one JAX CPU device per core, before any computation
     try:
         return _dispatch(args)
     except ConfigError as e:

@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .linalg import cross, mv
+
 PI = np.pi
 
 # Standard DH, zero joint offsets (SPEC §2). Columns: coefficient of (l1, l2, l3).
@@ -40,31 +42,57 @@ class Frames(NamedTuple):
     R_be: jax.Array     # (3, 3)
 
 
-def _dh_step(R, o, theta, d, a, ca, sa):
-    # A_i = Rz(theta) Tz(d) Tx(a) Rx(alpha), composed on (R, o) without 4x4 products.
-    c, s = jnp.cos(theta), jnp.sin(theta)
+def _dh_step(R, o, c, s, d, a, ca: float, sa: float):
+    """A_i = Rz(theta) Tz(d) Tx(a) Rx(alpha) composed on (R, o), without 4x4 products.
+
+    ca, sa (cos/sin alpha) are static; d, a are None where the DH table has a structural
+    zero. Static zeros and unit factors are resolved here rather than left to XLA (which
+    cannot drop 0 * x), halving the chain's arithmetic.
+    """
     x = c * R[:, 0] + s * R[:, 1]
-    y0 = -s * R[:, 0] + c * R[:, 1]
+    y0 = c * R[:, 1] - s * R[:, 0]
     z0 = R[:, 2]
-    o_new = o + d * z0 + a * x
-    y = ca * y0 + sa * z0
-    z = -sa * y0 + ca * z0
+    o_new = o
+    if d is not None:
+        o_new = o_new + d * z0
+    if a is not None:
+        o_new = o_new + a * x
+    scale = lambda k, v: v if k == 1.0 else (-v if k == -1.0 else k * v)
+    if sa == 0.0:
+        y, z = scale(ca, y0), scale(ca, z0)
+    elif ca == 0.0:
+        y, z = scale(sa, z0), scale(-sa, y0)
+    else:
+        y, z = ca * y0 + sa * z0, ca * z0 - sa * y0
     return jnp.stack([x, y, z], axis=1), o_new
+
+
+def _linear(coef, a_k):
+    """coef . a_k with static coefficients (None when structurally zero)."""
+    terms = [a_k[k] if c == 1.0 else c * a_k[k] for k, c in enumerate(coef) if c != 0.0]
+    return None if not terms else sum(terms[1:], terms[0])
+
+
+def _static_unit(v):
+    v = float(np.round(v, 12))
+    return 0.0 if v == 0.0 else v
 
 
 def frames(theta, a_k):
     """All DH frames at joint angles theta for link lengths a_k."""
-    d, a, _ = dh_table(a_k)
-    ca, sa = np.cos(DH_ALPHA), np.sin(DH_ALPHA)
-    ca = np.where(np.abs(ca) < 1e-12, 0.0, ca)
+    # Materialise cos/sin once: XLA on CPU otherwise duplicates the trig into every
+    # fused consumer of the chain (measured: ~18x more sine/cosine ops than joints).
+    cth, sth = jax.lax.optimization_barrier((jnp.cos(theta), jnp.sin(theta)))
     R = jnp.eye(3, dtype=theta.dtype)
     o = jnp.zeros(3, theta.dtype)
     origins, zs = [o], [R[:, 2]]
     for i in range(N_JOINTS):
-        R, o = _dh_step(R, o, theta[i], d[i], a[i], float(ca[i]), float(sa[i]))
+        R, o = _dh_step(R, o, cth[i], sth[i],
+                        _linear(DH_D[i], a_k), _linear(DH_A[i], a_k),
+                        _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i])))
         origins.append(o)
         zs.append(R[:, 2])
-    return Frames(jnp.stack(origins), jnp.stack(zs), R)
+    return Frames(*jax.lax.optimization_barrier((jnp.stack(origins), jnp.stack(zs), R)))
 
 
 def tool_position(theta, a_k):
@@ -81,7 +109,7 @@ def geometric_jacobian(theta, a_k):
     """J(theta, a_k) = [J_p; J_o] mapping theta_dot to [p_dot; omega] in the base frame (eq. 2)."""
     fr = frames(theta, a_k)
     z = fr.z_axes[:N_JOINTS]
-    Jp = jnp.cross(z, fr.origins[-1] - fr.origins[:N_JOINTS]).T
+    Jp = cross(z.T, (fr.origins[-1] - fr.origins[:N_JOINTS]).T)  # (3, 6): z_j x (p - o_j)
     return jnp.concatenate([Jp, z.T], axis=0), fr
 
 
@@ -99,4 +127,4 @@ def Y_p(theta, theta_dot):
     translation part is differentiated: much cheaper than d/dt Y_h along theta_dot.
     """
     ones = jnp.ones(N_K, theta.dtype)
-    return jax.jacfwd(lambda a: geometric_jacobian(theta, a)[0][:3] @ theta_dot)(ones)
+    return jax.jacfwd(lambda a: mv(geometric_jacobian(theta, a)[0][:3], theta_dot))(ones)

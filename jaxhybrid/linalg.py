@@ -9,6 +9,50 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def dot(a, b):
+    """a . b for small vectors, unrolled (a batched dot_general is an Eigen call per op on CPU)."""
+    out = a[0] * b[0]
+    for k in range(1, a.shape[0]):
+        out = out + a[k] * b[k]
+    return out
+
+
+def mv(A, x):
+    """A x, unrolled over the (static) columns."""
+    out = A[:, 0] * x[0]
+    for k in range(1, A.shape[1]):
+        out = out + A[:, k] * x[k]
+    return out
+
+
+def mtv(A, x):
+    """A^T x, unrolled over the (static) rows."""
+    out = A[0] * x[0]
+    for k in range(1, A.shape[0]):
+        out = out + A[k] * x[k]
+    return out
+
+
+def mm(A, B):
+    """A B, unrolled over the inner dimension."""
+    out = A[:, 0:1] * B[0:1, :]
+    for k in range(1, A.shape[1]):
+        out = out + A[:, k:k + 1] * B[k:k + 1, :]
+    return out
+
+
+def mtm(A, B):
+    """A^T B, unrolled over the inner dimension."""
+    out = A[0][:, None] * B[0][None, :]
+    for k in range(1, A.shape[0]):
+        out = out + A[k][:, None] * B[k][None, :]
+    return out
+
+
+def cross(a, b):
+    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def skew(w):
     """Q(w): the skew-symmetric matrix with Q(w) v = w x v."""
     z = jnp.zeros_like(w[0])
@@ -25,7 +69,7 @@ def vee(S):
 
 
 def normalize(v, eps=1e-12):
-    return v / jnp.sqrt(jnp.sum(v * v) + eps)
+    return v / jnp.sqrt(dot(v, v) + eps)
 
 
 def quat_from_rot(R):
@@ -61,7 +105,7 @@ def quat_mul(a, b):
     """Hamilton product a (x) b, scalar first."""
     aw, av = a[0], a[1:]
     bw, bv = b[0], b[1:]
-    return jnp.concatenate([(aw * bw - av @ bv)[None], aw * bv + bw * av + jnp.cross(av, bv)])
+    return jnp.concatenate([(aw * bw - dot(av, bv))[None], aw * bv + bw * av + cross(av, bv)])
 
 
 def quat_conj(q):

@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .linalg import dot
+
 NON_FINITE = 1
 SINGULAR = 2
 CONTACT_LOST = 4
@@ -52,7 +54,7 @@ def failed(acc: Accumulators, bit: int) -> jax.Array:
 def tangential_error(contact, out):
     """xi: the position error projected on the TRUE tangent plane (|xi| = |S_p R_bs^T e_p|)."""
     n = contact.n_in
-    return out.e_p - jnp.dot(out.e_p, n) * n
+    return out.e_p - dot(out.e_p, n) * n
 
 
 def sigma_min(J):

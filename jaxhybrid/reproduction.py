@@ -12,7 +12,7 @@ import numpy as np
 
 from . import config as config_mod
 from . import metrics, scenario
-from .simulate import simulate
+from .runner import simulate
 
 # Each ablation is an override of the base config (the paper case, or the user's).
 ABLATIONS = {

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .linalg import normalize
+from .linalg import cross, dot, normalize
 
 
 class Cylinder(NamedTuple):
@@ -22,13 +22,13 @@ class Cylinder(NamedTuple):
 def radial(cyl: Cylinder, p):
     """Vector from the axis to p, orthogonal to the axis."""
     r = p - cyl.center
-    return r - jnp.dot(r, cyl.axis) * cyl.axis
+    return r - dot(r, cyl.axis) * cyl.axis
 
 
 def penetration(cyl: Cylinder, p):
     """d = rho - dist(p, axis): positive when the tool is inside the cylinder."""
     r = radial(cyl, p)
-    return cyl.radius - jnp.sqrt(jnp.sum(r * r) + 1e-18)
+    return cyl.radius - jnp.sqrt(dot(r, r) + 1e-18)
 
 
 def inward_normal(cyl: Cylinder, p):
@@ -38,8 +38,8 @@ def inward_normal(cyl: Cylinder, p):
 
 def constraint_frame(n_in, axis_hint):
     """R_bs = [t1, t2, n_in] (SPEC §4): t1 along the axis hint projected off n_in, t2 = n_in x t1."""
-    t1 = normalize(axis_hint - jnp.dot(axis_hint, n_in) * n_in)
-    t2 = jnp.cross(n_in, t1)
+    t1 = normalize(axis_hint - dot(axis_hint, n_in) * n_in)
+    t2 = cross(n_in, t1)
     return jnp.stack([t1, t2, n_in], axis=1)
 
 

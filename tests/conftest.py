@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxhybrid import config, metrics, scenario, simulate
+from jaxhybrid import config, metrics, runner, scenario
 
 # Short horizon shared by the closed-loop tests: contact at ~4.45 s, 3.5 s in contact.
 SHORT = {"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}}
@@ -34,7 +34,7 @@ def run(*overrides):
     """Resolve, build and simulate one case: (metrics dict, Summary, Record)."""
     cfg = config.resolve(deep_merge(*overrides))
     lc, params, draw = scenario.build(cfg)
-    summ, rec = simulate.simulate(lc, params, draw)
+    summ, rec = runner.simulate(lc, params, draw)
     return metrics.summary_to_dict(summ), summ, jax.tree_util.tree_map(np.asarray, rec)
 
 

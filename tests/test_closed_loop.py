@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import SHORT, deep_merge, run_cached
 
-from jaxhybrid import closed_loop, config, metrics, scenario, simulate
+from jaxhybrid import closed_loop, config, metrics, runner, scenario
 
 EXACT = {"scenario": {"links_hat_scale": 1.0}, "gains": {"Gamma_p": 0.0}}
 METRIC_KEYS = ["peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N", "peak_eqv", "rms_eqv"]
@@ -41,10 +41,12 @@ def test_xi_decays_at_rate_Kp_after_contact_with_exact_kinematics():
     _, _, rec = run_cached(SHORT, EXACT)
     xi = np.linalg.norm(rec.xi, axis=1)
     t_c = rec.t[np.argmax(rec.in_contact)]
-    i0 = np.searchsorted(rec.t, t_c + 0.05)
-    i1 = np.searchsorted(rec.t, t_c + 0.20)
+    # first 0.1 s after contact (7 um -> 0.9 um), well above the ~0.3 um floor
+    i0 = np.searchsorted(rec.t, t_c)
+    i1 = np.searchsorted(rec.t, t_c + 0.10)
+    assert xi[i0] > 5 * xi[i1]
     rate = -np.log(xi[i1] / xi[i0]) / (rec.t[i1] - rec.t[i0])
-    assert 15.0 < rate < 25.0  # K_p = 20 /s
+    assert 18.0 < rate < 22.0  # K_p = 20 /s
 
 
 def test_float32_matches_float64():
@@ -85,9 +87,9 @@ def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
     lc, params, draws = _draw_batch(ovs)
     bad = draws[0]._replace(truth=draws[0].truth._replace(theta0=draws[0].truth.theta0.at[1].set(jnp.nan)))
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *draws, bad)
-    summ_b, rec_b = simulate.simulate_batch(lc, params, batch)
+    summ_b, rec_b = runner.simulate_batch(lc, params, batch)
     for i, d in enumerate(draws):
-        s, _ = simulate.simulate(lc, params, d)
+        s, _ = runner.simulate(lc, params, d)
         for k in ["peak_xi_m", "peak_force_err_N", "peak_eqv", "t_contact_s", "k_hat_s_final"]:
             np.testing.assert_allclose(getattr(summ_b, k)[i], getattr(s, k), rtol=1e-8, atol=1e-12, err_msg=k)
         assert metrics.status_name(summ_b.flags[i]) == "ok"
@@ -98,12 +100,12 @@ def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
 def test_jitted_rollout_does_not_recompile_for_new_values():
     cfg = config.resolve(SHORT)
     lc, params, draw = scenario.build(cfg)
-    simulate.simulate(lc, params, draw)
-    n = simulate.simulate._cache_size()
+    runner.simulate(lc, params, draw)
+    n = runner.simulate._cache_size()
     params2 = params._replace(gains=params.gains._replace(K_p=params.gains.K_p * 1.1))
     draw2 = draw._replace(est0=draw.est0._replace(k_hat_s=draw.est0.k_hat_s * 1.2))
-    jax.block_until_ready(simulate.simulate(lc, params2, draw2))
-    assert simulate.simulate._cache_size() == n
+    jax.block_until_ready(runner.simulate(lc, params2, draw2))
+    assert runner.simulate._cache_size() == n
 
 
 def test_force_estimator_with_friction_and_noisy_sensor():
@@ -151,3 +153,38 @@ def test_gradient_with_respect_to_gains_matches_finite_differences(x64):
             ad = getattr(g, name)
         assert np.isfinite(ad)
         np.testing.assert_allclose(ad, fd, rtol=1e-3, err_msg=name)
+
+
+_SHARD_SCRIPT = r'''
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import jaxhybrid as jh
+jh.use_cpu_cores(int(sys.argv[1]))
+cfg = jh.resolve_config({"integrator": {"duration": 5.0, "dtype": "float64"}, "metrics": {"steady_start": 4.5}})
+loop, params, draw = jh.build(cfg)
+scales = jnp.array([0.8, 0.85, 0.9])  # batch 3: padded to 4 on two devices
+draws = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), draw)
+draws = draws._replace(est0=draws.est0._replace(a_hat=draws.est0.a_hat * (scales / 0.8)[:, None]))
+summ, _ = jh.simulate_batch(loop, params, draws)
+print(json.dumps({"devices": len(jax.devices()),
+                  "summary": {k: np.asarray(v).tolist() for k, v in summ._asdict().items()}}))
+'''
+
+
+def test_sharded_batch_equals_single_device():
+    """Draws sharded over two CPU devices (with padding) give the one-device results.
+    float64: the per-device batch shape differs (2 vs 3), so XLA's vector loops and their
+    scalar tails round differently, and the ringing MRAC amplifies float32 rounding
+    (0.7 % on k_hat_s over 5 s); in float64 the runs agree to ~1e-10."""
+    import json
+    import subprocess
+    import sys
+    outs = []
+    for n in (1, 2):
+        r = subprocess.run([sys.executable, "-c", _SHARD_SCRIPT, str(n)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        outs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert [o["devices"] for o in outs] == [1, 2]
+    for k, v in outs[0]["summary"].items():
+        np.testing.assert_allclose(np.asarray(outs[1]["summary"][k], float), np.asarray(v, float),
+                                   rtol=1e-8, atol=1e-12, err_msg=k)

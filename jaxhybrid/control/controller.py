@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import kinematics
-from ..linalg import normalize
+from ..linalg import cross, dot, mm, mtm, mv, normalize
 from ..signals import Measurement
 from ..surface import Cylinder, constraint_frame, inward_normal
 from . import adaptation, force, frame, hybrid, ik, pose, task
@@ -107,10 +107,10 @@ class ControlOutput(NamedTuple):
 
 def desired_attitude_in_frame(R_bs0, R0):
     """R_se with the tool z axis on n_in and the tool x/y axes as at t = 0 (turning with s)."""
-    M = R_bs0.T @ R0
+    M = mtm(R_bs0, R0)
     e3 = jnp.array([0.0, 0.0, 1.0], R0.dtype)
     x = normalize(M[:, 0] - M[2, 0] * e3)
-    return jnp.stack([x, jnp.cross(e3, x), e3], axis=1)
+    return jnp.stack([x, cross(e3, x), e3], axis=1)
 
 
 def init(settings: ControllerSettings, est0: InitialEstimates, meas0: Measurement) -> ControllerState:
@@ -133,7 +133,7 @@ def detect_contact(options: ControllerOptions, settings: ControllerSettings,
                    state: ControllerState, meas: Measurement):
     """The discrete switch at first contact (SPEC §3): f_n > threshold latches the mode,
     the reference model starts from f_m = f_n, both adaptations switch on."""
-    f_n = jnp.dot(state.R_bs0[:, 2], meas.f)
+    f_n = dot(state.R_bs0[:, 2], meas.f)
     switch = (~state.in_contact) & (f_n > settings.contact_threshold)
     ode = state.ode._replace(f_m=jnp.where(switch, f_n, state.ode.f_m))
     return state._replace(ode=ode, in_contact=state.in_contact | switch), switch
@@ -164,7 +164,7 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
 
     R_bs, omega_s, n_f_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
     n_in = R_bs[:, 2]
-    f_n = jnp.dot(n_in, meas.f)
+    f_n = dot(n_in, meas.f)
 
     # Force (§4.2): adaptation and reference model run after contact only.
     eps_f = f_n - ode.f_m
@@ -185,13 +185,13 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
     e_f = ode.f_m * n_in - meas.f
     v_h = hybrid.hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, ode.phi_hat,
                                  orientation_terms=options.hybrid_law == "orientation")
-    R_d = jnp.where(contact, R_bs @ state.R_se, state.R0)
-    v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, R_bs @ omega_s)
+    R_d = jnp.where(contact, mm(R_bs, state.R_se), state.R0)
+    v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, mv(R_bs, omega_s))
 
     # Inverse kinematics (29) with the estimated Jacobian.
     J_hat = estimated_jacobian(meas.theta, ode.a_hat)
     damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), meas.p.dtype)
-    u = ik.joint_velocity(J_hat, jnp.concatenate([v_h, meas.R_be @ v_o]), damping)
+    u = ik.joint_velocity(J_hat, jnp.concatenate([v_h, mv(meas.R_be, v_o)]), damping)
 
     # Adaptive kinematics (18); theta_dot = u in the kinematic scheme.
     e_h = adaptation.decoupled_error(R_bs, e_p)

@@ -13,13 +13,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..linalg import normalize, vee
+from ..linalg import dot, mtm, normalize, vee
 from ..surface import Cylinder, constraint_frame, inward_normal
 
 
 def _frame_and_rate(R_of, x, x_dot):
     R, R_dot = jax.jvp(R_of, (x,), (x_dot,))
-    return R, vee(R.T @ R_dot)
+    return R, vee(mtm(R, R_dot))
 
 
 def nominal_frame(cyl: Cylinder, p, p_dot):
@@ -32,10 +32,10 @@ def force_normal_rate(n_f, f, p_dot, tau_n, gate_speed, min_force):
 
     Held (zero rate) while |p_dot| < gate_speed or |f| < min_force.
     """
-    speed = jnp.sqrt(jnp.sum(p_dot * p_dot) + 1e-18)
+    speed = jnp.sqrt(dot(p_dot, p_dot) + 1e-18)
     t = p_dot / speed
-    n_raw = normalize(f - jnp.dot(f, t) * t)
-    active = (speed > gate_speed) & (jnp.sqrt(jnp.sum(f * f)) > min_force)
+    n_raw = normalize(f - dot(f, t) * t)
+    active = (speed > gate_speed) & (jnp.sqrt(dot(f, f)) > min_force)
     return jnp.where(active, (n_raw - n_f) / tau_n, 0.0)
 
 

@@ -5,11 +5,12 @@ Written in the base frame (SPEC §4.3) with R_bs = [t1, t2, n_in], S_f = diag(0,
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
-from ..linalg import skew
+from ..linalg import cross, mtv, mv
 
-S_P = jnp.array([1.0, 1.0, 0.0])
-S_F = jnp.array([0.0, 0.0, 1.0])
+S_P = np.array([1.0, 1.0, 0.0])  # numpy: no JAX backend at import time
+S_F = np.array([0.0, 0.0, 1.0])
 
 
 def hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, phi_hat, orientation_terms: bool):
@@ -23,11 +24,9 @@ def hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, phi_hat, orientation_term
     rate (R_bs_dot = R_bs Q(omega_s)).
     """
     Sp, Sf = S_P.astype(v_p.dtype), S_F.astype(v_p.dtype)
-    v_s = R_bs.T @ v_p
-    v_h = R_bs @ (Sp * v_s) + v_f * R_bs[:, 2]
+    v_h = mv(R_bs, Sp * mtv(R_bs, v_p)) + v_f * R_bs[:, 2]
     if orientation_terms:
-        Q = skew(omega_s)
-        c_p = -R_bs @ (Sp * (Q @ (R_bs.T @ e_p)))
-        c_f = -R_bs @ (Sf * (Q @ (R_bs.T @ (phi_hat * e_f))))
+        c_p = -mv(R_bs, Sp * cross(omega_s, mtv(R_bs, e_p)))
+        c_f = -mv(R_bs, Sf * cross(omega_s, mtv(R_bs, phi_hat * e_f)))
         v_h = v_h + c_p + c_f
     return v_h

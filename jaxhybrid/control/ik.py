@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..linalg import cholesky_solve
+from ..linalg import cholesky_solve, mtm, mtv
 
 
 def joint_velocity(J_hat, v_k, damping):
@@ -12,6 +12,6 @@ def joint_velocity(J_hat, v_k, damping):
 
     Both go through one unrolled Cholesky of the 6x6 normal matrix.
     """
-    A = J_hat.T @ J_hat + (damping * damping) * jnp.eye(J_hat.shape[1], dtype=J_hat.dtype)
-    u, _ = cholesky_solve(A, J_hat.T @ v_k)
+    A = mtm(J_hat, J_hat) + (damping * damping) * jnp.eye(J_hat.shape[1], dtype=J_hat.dtype)
+    u, _ = cholesky_solve(A, mtv(J_hat, v_k))
     return u

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..linalg import quat_from_rot
+from ..linalg import mtm, mtv, quat_from_rot
 
 
 def position_law(K_p, p_d, p_d_dot, p):
@@ -14,7 +14,7 @@ def position_law(K_p, p_d, p_d_dot, p):
 
 def orientation_error(R_be, R_d):
     """e_q = q^{-1} (x) q_d, the quaternion of R_q = R_be^T R_d (tool frame), e_qs >= 0."""
-    return quat_from_rot(R_be.T @ R_d)
+    return quat_from_rot(mtm(R_be, R_d))
 
 
 def orientation_law(K_o, R_be, R_d, omega_d):
@@ -24,4 +24,4 @@ def orientation_law(K_o, R_be, R_d, omega_d):
     rate equal to v_o the error obeys d/dt e_qv = -1/2 e_qs K_o e_qv.
     """
     e_q = orientation_error(R_be, R_d)
-    return R_be.T @ omega_d + K_o * e_q[1:], e_q
+    return mtv(R_be, omega_d) + K_o * e_q[1:], e_q

@@ -6,6 +6,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..linalg import dot
 from ..surface import Cylinder, inward_normal, penetration
 
 
@@ -33,6 +34,6 @@ def contact_force(c: ContactTruth, p, p_dot) -> ContactState:
     n = inward_normal(c.cylinder, p)
     d = penetration(c.cylinder, p)
     f_n = c.k_s * jnp.maximum(d, 0.0)
-    v_t = p_dot - jnp.dot(p_dot, n) * n
-    slip = v_t / jnp.sqrt(jnp.sum(v_t * v_t) + c.v_eps * c.v_eps)
+    v_t = p_dot - dot(p_dot, n) * n
+    slip = v_t / jnp.sqrt(dot(v_t, v_t) + c.v_eps * c.v_eps)
     return ContactState(f_n * n + c.mu * f_n * slip, f_n, n, d)

@@ -5,7 +5,7 @@ import functools
 
 import jax
 
-from . import closed_loop, metrics
+from . import closed_loop, devices, metrics
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -17,6 +17,16 @@ def simulate(config: closed_loop.LoopConfig, params: closed_loop.Params, draw: c
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def simulate_batch(config, params, draws):
-    """vmap of :func:`simulate` over a batch of draws (leading axis on every Draw leaf)."""
+def _simulate_vmapped(config, params, draws):
     return jax.vmap(lambda d: simulate.__wrapped__(config, params, d))(draws)
+
+
+def simulate_batch(config: closed_loop.LoopConfig, params: closed_loop.Params, draws: closed_loop.Draw):
+    """vmap of :func:`simulate` over a batch of draws (leading axis on every Draw leaf),
+    sharded over all JAX devices (see :func:`jaxhybrid.devices.use_cpu_cores`)."""
+    batch = jax.tree_util.tree_leaves(draws)[0].shape[0]
+    draws, padded = devices.shard_batch(draws, batch)
+    out = _simulate_vmapped(config, params, draws)
+    if padded != batch:
+        out = jax.tree_util.tree_map(lambda x: x[:batch], out)
+    return out
