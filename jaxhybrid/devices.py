@@ -13,13 +13,23 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
-def use_cpu_cores(n: int | None = None) -> int:
-    """Ask JAX for ``n`` CPU devices (default: the core count). Call before the first JAX
-    computation; afterwards (or if the user chose via XLA_FLAGS) it changes nothing.
-    Returns the number of devices JAX will use."""
+# XLA's newer CPU fusion emitters run this program's many small fused loops ~1.4x slower
+# than the classic elemental emitter (measured, docs/performance.md).
+CPU_CODEGEN_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
+    """Ask JAX for ``n`` CPU devices (default: the core count) and, unless XLA_FLAGS already
+    says otherwise, the faster CPU code generator. Call before the first JAX computation;
+    afterwards it changes nothing. Returns the number of devices JAX will use."""
     from jax._src import xla_bridge
 
-    if xla_bridge.backends_are_initialized() or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+    if xla_bridge.backends_are_initialized():
+        return len(jax.devices())
+    flags = os.environ.get("XLA_FLAGS", "")
+    if codegen_flags and "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + CPU_CODEGEN_FLAGS).strip()
+    if "xla_force_host_platform_device_count" in flags:
         return len(jax.devices())
     n = n or os.cpu_count() or 1
     jax.config.update("jax_num_cpu_devices", int(n))

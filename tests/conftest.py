@@ -8,7 +8,12 @@ import jax
 import numpy as np
 import pytest
 
+import jaxhybrid
 from jaxhybrid import config, metrics, runner, scenario
+
+# The production setup (one CPU device per core, the faster codegen), as the CLI uses,
+# fixed here so no test depends on which test first touched JAX.
+jaxhybrid.use_cpu_cores()
 
 # Short horizon shared by the closed-loop tests: contact at ~4.45 s, 3.5 s in contact.
 SHORT = {"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}}
