@@ -188,3 +188,23 @@ def test_sharded_batch_equals_single_device():
     for k, v in outs[0]["summary"].items():
         np.testing.assert_allclose(np.asarray(outs[1]["summary"][k], float), np.asarray(v, float),
                                    rtol=1e-8, atol=1e-12, err_msg=k)
+
+
+def test_fixed_force_law_approaches_at_Kf_fd_and_does_not_adapt():
+    """Law (22): v_f = -K_f (f_n - f_d), so the approach runs at K_f f_d = 0.4 m/s and the
+    20 mm gap closes in ~50 ms; k_hat_s is not adapted."""
+    m, _, _ = run_cached(SHORT, {"controller": {"force_law": "fixed"}})
+    assert m["status"] == "ok"
+    assert 0.03 < m["t_contact_s"] < 0.07
+    assert m["k_hat_s_final"] == pytest.approx(5000.0, rel=1e-6)
+    assert m["peak_force_err_N"] < 0.5
+
+
+def test_coupled_error_feed_runs_like_the_decoupled_one():
+    """e_h = P_p e_p - phi_hat eps_f n_in adds the force error, scaled to a position
+    (~0.05 mm), to the adaptation: a small change from the decoupled default."""
+    m_c, _, _ = run_cached(SHORT, {"controller": {"e_h": "coupled"}})
+    m_d, _, _ = run_cached(SHORT)
+    assert m_c["status"] == "ok"
+    assert m_c["a_hat_final"] != m_d["a_hat_final"]
+    np.testing.assert_allclose(m_c["peak_xi_m"], m_d["peak_xi_m"], rtol=0.05)
