@@ -9,44 +9,38 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def dot(a, b):
-    """a . b for small vectors, unrolled (a batched dot_general is an Eigen call per op on CPU)."""
-    out = a[0] * b[0]
-    for k in range(1, a.shape[0]):
-        out = out + a[k] * b[k]
+def _unrolled_sum(term, n):
+    """term(0) + ... + term(n-1) for a static n (a batched dot_general is an Eigen call per
+    op on CPU; unrolled, the products fuse into the surrounding element-wise code)."""
+    out = term(0)
+    for k in range(1, n):
+        out = out + term(k)
     return out
+
+
+def dot(a, b):
+    """a . b for small vectors."""
+    return _unrolled_sum(lambda k: a[k] * b[k], a.shape[0])
 
 
 def mv(A, x):
-    """A x, unrolled over the (static) columns."""
-    out = A[:, 0] * x[0]
-    for k in range(1, A.shape[1]):
-        out = out + A[:, k] * x[k]
-    return out
+    """A x."""
+    return _unrolled_sum(lambda k: A[:, k] * x[k], A.shape[1])
 
 
 def mtv(A, x):
-    """A^T x, unrolled over the (static) rows."""
-    out = A[0] * x[0]
-    for k in range(1, A.shape[0]):
-        out = out + A[k] * x[k]
-    return out
+    """A^T x."""
+    return _unrolled_sum(lambda k: A[k] * x[k], A.shape[0])
 
 
 def mm(A, B):
-    """A B, unrolled over the inner dimension."""
-    out = A[:, 0:1] * B[0:1, :]
-    for k in range(1, A.shape[1]):
-        out = out + A[:, k:k + 1] * B[k:k + 1, :]
-    return out
+    """A B."""
+    return _unrolled_sum(lambda k: A[:, k:k + 1] * B[k:k + 1, :], A.shape[1])
 
 
 def mtm(A, B):
-    """A^T B, unrolled over the inner dimension."""
-    out = A[0][:, None] * B[0][None, :]
-    for k in range(1, A.shape[0]):
-        out = out + A[k][:, None] * B[k][None, :]
-    return out
+    """A^T B."""
+    return _unrolled_sum(lambda k: A[k][:, None] * B[k][None, :], A.shape[0])
 
 
 def cross(a, b):
