@@ -44,7 +44,8 @@ class Field:
         hi = "inf" if self.hi is None else repr(self.hi)
         br = ("(" if self.lo_open or self.lo is None else "[") + lo + ", " + hi + \
              (")" if self.hi_open or self.hi is None else "]")
-        shapes = " or ".join("scalar" if s == () else "x".join(map(str, s)) for s in self.shapes)
+        shapes = " or ".join("scalar" if s == () else (f"{s[0]}-vector" if len(s) == 1 else
+                             "x".join(map(str, s)) + " matrix") for s in self.shapes)
         text = f"{shapes} with entries in {br}"
         if self.spd:
             text += " (3x3 must be symmetric positive definite)"
