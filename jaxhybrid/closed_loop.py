@@ -131,6 +131,7 @@ class Record(NamedTuple):
     k_hat_s: jax.Array
     n_hat: jax.Array
     n_true: jax.Array
+    tool_z: jax.Array      # tool z axis R_be[:, 2] (the approach axis) in b
     sigma_min: jax.Array
     in_contact: jax.Array
 
@@ -144,7 +145,7 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
     return Record(t=t, p=meas.p, p_d=out.p_d, e_p=out.e_p, xi=metrics.tangential_error(contact, out),
                   f_n=contact.f_n, f_n_meas=out.f_n, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
                   v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
-                  n_true=contact.n_in, sigma_min=metrics.sigma_min(out.J_hat),
+                  n_true=contact.n_in, tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(out.J_hat),
                   in_contact=state.ctrl.in_contact)
 
 

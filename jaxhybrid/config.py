@@ -102,7 +102,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "radius": Field(0.25, "true cylinder radius [m]", 0.0, 10.0, lo_open=True),
         "gap": Field(0.020, "distance from p(0) to the true surface along +x [m]", -0.5, 0.5),
         "axis_offset": Field([0.0, 0.0, 0.0], "shift of the true axis [m]", -1.0, 1.0, shapes=VEC3),
-        "axis_tilt_deg": Field([0.0, 0.0], "true axis tilt about base x then z [deg]", -90.0, 90.0, shapes=((2,),)),
+        "axis_tilt_deg": Field([0.0, 0.0], "true axis tilt about base x then z [deg]", -60.0, 60.0, shapes=((2,),)),
         "friction": Field(0.0, "Coulomb friction coefficient mu", 0.0, 5.0),
         "friction_v_eps": Field(1e-3, "friction smoothing speed [m/s]", 0.0, 1.0, lo_open=True),
         "force_noise_std": Field(0.0, "force-sensor noise, std per axis [N]", 0.0, 100.0),
@@ -111,7 +111,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "stiffness_hat_scale": Field(0.5, "k_hat_s(0) = scale * stiffness", 0.0, 100.0, lo_open=True),
         "nominal_radius": Field(0.25, "controller's nominal cylinder radius [m]", 0.0, 10.0, lo_open=True),
         "nominal_gap": Field(0.020, "controller's nominal gap [m]", -0.5, 0.5),
-        "nominal_axis_tilt_deg": Field([0.0, 0.0], "controller's nominal axis tilt [deg]", -90.0, 90.0, shapes=((2,),)),
+        "nominal_axis_tilt_deg": Field([0.0, 0.0], "controller's nominal axis tilt [deg]", -60.0, 60.0, shapes=((2,),)),
         "task_radius": Field(0.1, "Lissajous amplitude r [m]", 0.0, 1.0),
         "task_omega": Field(math.pi / 5, "Lissajous rate w [rad/s]", 0.0, 100.0),
         "f_d": Field(10.0, "desired normal force [N]", 0.0, 1e4, lo_open=True),
@@ -120,7 +120,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "K_p": Field(20.0, "position gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
         "K_o": Field(10.0, "orientation gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
         "K_f": Field(0.04, "fixed force law gain, eq. (22) [m/(s N)]", 0.0, 100.0, lo_open=True),
-        "Gamma_p": Field(20.0, "kinematic adaptation gain (0 disables)", 0.0, 1e6, shapes=GAIN_MATRIX, spd=False),
+        "Gamma_p": Field(20.0, "kinematic adaptation gain (0 disables); a 3x3 must be symmetric PSD", None, 1e6,
+                         shapes=GAIN_MATRIX),
         "gamma_f": Field(2e-3, "compliance adaptation gain [m/N^3] (0 disables)", 0.0, 1e3),
         "Lambda": Field(2.0, "force reference model rate [1/s]", 0.0, 1e4, lo_open=True),
     },
@@ -185,8 +186,13 @@ def validate(cfg: dict) -> dict:
         out[sec] = {k: f.check(f"{sec}.{k}", cfg[sec][k]) for k, f in fields.items()}
     g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
     G = np.asarray(g["Gamma_p"], float)
-    if G.shape == (3, 3) and (not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(G)) < 0):
-        raise ConfigError(f"gains.Gamma_p = {g['Gamma_p']!r}: must be symmetric positive semi-definite")
+    G = G * np.eye(3) if G.ndim == 0 else (np.diag(G) if G.ndim == 1 else G)
+    if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
+        raise ConfigError(f"gains.Gamma_p = {g['Gamma_p']!r}: must be symmetric positive semi-definite "
+                          f"(a scalar or diagonal entries >= 0)")
+    if c["contact_threshold"] >= out["scenario"]["f_d"]:
+        raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be < scenario.f_d = "
+                          f"{out['scenario']['f_d']!r} (the approach would stall before contact)")
     if c["k_hat_min"] >= c["k_hat_max"]:
         raise ConfigError(f"controller.k_hat_min = {c['k_hat_min']!r}: must be < controller.k_hat_max = {c['k_hat_max']!r}")
     k0 = out["scenario"]["stiffness"] * out["scenario"]["stiffness_hat_scale"]
@@ -201,10 +207,18 @@ def validate(cfg: dict) -> dict:
                           f"approach phase (a false contact)")
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
+    tau = min(c["tau_v"], c["tau_n"])
+    if i["dt"] > 0.5 * tau:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
+                          f"min(controller.tau_v, controller.tau_n) / 2 = {0.5 * tau:g} s (else the filters "
+                          f"are inaccurate, and unstable for dt > ~2 tau)")
     n_steps = int(round(i["duration"] / i["dt"]))
-    if i["record_every"] > n_steps:
-        raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must be in [1, {n_steps}] "
-                          f"(the number of steps)")
+    if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
+        raise ConfigError(f"integrator.duration = {i['duration']!r}: must be a whole number of steps of "
+                          f"integrator.dt = {i['dt']!r}")
+    if i["record_every"] > n_steps or n_steps % i["record_every"]:
+        raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must divide the number of steps "
+                          f"{n_steps} (duration / dt)")
     if m["steady_start"] is None:
         m["steady_start"] = 0.5 * i["duration"]
     if m["steady_start"] >= i["duration"]:

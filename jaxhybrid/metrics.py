@@ -110,26 +110,36 @@ class Summary(NamedTuple):
     peak_eqv: jax.Array
     rms_eqv: jax.Array
     t_contact_s: jax.Array
-    settle_time_s: jax.Array
+    settle_time_s: jax.Array            # max over the estimates
+    settle_time_per_param_s: jax.Array  # (4,) l1, l2, l3, k_s
     a_hat_final: jax.Array
     k_hat_s_final: jax.Array
+    a_true: jax.Array
+    k_s_true: jax.Array
+    a_hat_rel_err: jax.Array            # (3,) (a_hat - a) / a at the end
+    k_hat_s_rel_err: jax.Array
     min_sigma_jhat: jax.Array
     lost_contact_s: jax.Array
     flags: jax.Array
 
 
-def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat) -> Summary:
-    """Per-draw SPEC §6 metrics from the accumulators and the recorded estimates."""
-    n = jnp.maximum(acc.n_ss, 1.0)
+def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true, k_s_true) -> Summary:
+    """Per-draw SPEC §6 metrics from the accumulators, the recorded estimates and the truth
+    (the truth is only used here, to score the estimates)."""
+    # An empty steady-state window reports NaN, never a perfect 0.
+    n = jnp.where(acc.n_ss > 0, acc.n_ss, jnp.nan)
+    ss = lambda x: jnp.where(acc.n_ss > 0, x, jnp.nan)
     params = jnp.concatenate([rec_a_hat, rec_k_hat[:, None]], axis=1)
+    settle = settle_time(rec_t, params)
     flags = jnp.where(jnp.isnan(acc.t_contact), acc.flags | NO_CONTACT, acc.flags)
+    k_hat = 1.0 / final_ode.phi_hat
     return Summary(
-        peak_xi_m=acc.peak_xi, rms_xi_m=jnp.sqrt(acc.sum_xi2 / n),
-        peak_force_err_N=acc.peak_ferr, rms_force_err_N=jnp.sqrt(acc.sum_ferr2 / n),
-        peak_eqv=acc.peak_eqv, rms_eqv=jnp.sqrt(acc.sum_eqv2 / n),
-        t_contact_s=acc.t_contact,
-        settle_time_s=jnp.max(settle_time(rec_t, params)),
-        a_hat_final=final_ode.a_hat, k_hat_s_final=1.0 / final_ode.phi_hat,
+        peak_xi_m=ss(acc.peak_xi), rms_xi_m=jnp.sqrt(acc.sum_xi2 / n),
+        peak_force_err_N=ss(acc.peak_ferr), rms_force_err_N=jnp.sqrt(acc.sum_ferr2 / n),
+        peak_eqv=ss(acc.peak_eqv), rms_eqv=jnp.sqrt(acc.sum_eqv2 / n),
+        t_contact_s=acc.t_contact, settle_time_s=jnp.max(settle), settle_time_per_param_s=settle,
+        a_hat_final=final_ode.a_hat, k_hat_s_final=k_hat, a_true=a_true, k_s_true=k_s_true,
+        a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
         min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time, flags=flags)
 
 
@@ -148,6 +158,7 @@ def summary_to_dict(s: Summary) -> dict:
         if k == "flags":
             continue
         v = np.asarray(v)
-        d[k] = v.tolist() if v.ndim else (None if not np.isfinite(v) else float(v))
+        clean = lambda x: None if not np.isfinite(x) else float(x)  # JSON has no NaN
+        d[k] = [clean(x) for x in v.ravel()] if v.ndim else clean(v)
     d["status"] = status_name(np.asarray(s.flags))
     return d

@@ -105,9 +105,15 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
 
 
 def _write_csv(path: Path, results: dict):
-    keys = [k for k in next(iter(results.values())) if k != "a_hat_final"]
-    lines = ["run," + ",".join(keys) + ",a_hat_final_1,a_hat_final_2,a_hat_final_3"]
+    """One row per run; a vector metric becomes columns name_1, name_2, ... (pandas-ready)."""
+    first = next(iter(results.values()))
+    cols = []
+    for k, v in first.items():
+        cols += [f"{k}_{i + 1}" for i in range(len(v))] if isinstance(v, list) else [k]
+    lines = ["run," + ",".join(cols)]
     for name, m in results.items():
-        vals = ["" if m[k] is None else str(m[k]) for k in keys] + [str(x) for x in m["a_hat_final"]]
+        vals = []
+        for k, v in m.items():
+            vals += ["" if x is None else str(x) for x in (v if isinstance(v, list) else [v])]
         lines.append(name + "," + ",".join(vals))
     path.write_text("\n".join(lines) + "\n")

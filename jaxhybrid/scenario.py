@@ -16,7 +16,7 @@ from .closed_loop import Draw, LoopConfig, Params
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from .plants.contact import ContactTruth
 from .plants.kinematic import KinematicTruth
-from .surface import Cylinder
+from .surface import cylinder_ahead_of
 
 
 def set_precision(dtype: str):
@@ -29,19 +29,6 @@ def set_precision(dtype: str):
     if dtype == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
     return jnp.float64 if dtype == "float64" else jnp.float32
-
-
-def _tilted_axis(tilt_deg):
-    tx, tz = jnp.deg2rad(tilt_deg[0]), jnp.deg2rad(tilt_deg[1])
-    y = jnp.stack([-jnp.sin(tz) * jnp.cos(tx), jnp.cos(tz) * jnp.cos(tx), jnp.sin(tx)])
-    return y  # Rz(tz) Rx(tx) e_y
-
-
-def cylinder_ahead_of(p0, radius, gap, offset, tilt_deg):
-    """Axis through p0 + [gap + radius, 0, 0] + offset, direction Rz Rx e_y."""
-    z = jnp.zeros_like(radius)
-    center = p0 + jnp.stack([gap + radius, z, z]) + offset
-    return Cylinder(center, _tilted_axis(tilt_deg), radius)
 
 
 class ScenarioNumbers(NamedTuple):
@@ -94,15 +81,13 @@ def make_params(cfg: dict, dtype) -> Params:
     f = lambda v: jnp.asarray(v, dtype)
     gains = Gains(K_p=_gain_vec(g["K_p"], dtype), K_o=_gain_vec(g["K_o"], dtype), K_f=f(g["K_f"]),
                   Gamma_p=_gain_mat(g["Gamma_p"], dtype), gamma_f=f(g["gamma_f"]), Lambda=f(g["Lambda"]))
-    # The nominal surface is placed from the MEASURED p(0) (the position sensor), not the truth.
-    p0 = kinematics.tool_position(jnp.asarray(s["theta0"], dtype), jnp.asarray(s["links"], dtype))
-    nominal = cylinder_ahead_of(p0, f(s["nominal_radius"]), f(s["nominal_gap"]), jnp.zeros(3, dtype),
-                                jnp.asarray(s["nominal_axis_tilt_deg"], dtype))
     settings = ControllerSettings(
         f_d=f(s["f_d"]), phi_min=f(1.0 / c["k_hat_max"]), phi_max=f(1.0 / c["k_hat_min"]),
         contact_threshold=f(c["contact_threshold"]), tau_v=f(c["tau_v"]), tau_n=f(c["tau_n"]),
         gate_speed=f(c["gate_speed"]), sigma_mod=f(c["sigma_mod"]), dead_zone=f(c["dead_zone"]),
-        dls_damping=f(c["dls_damping"]), cylinder=nominal, task_radius=f(s["task_radius"]),
+        dls_damping=f(c["dls_damping"]), nominal_radius=f(s["nominal_radius"]),
+        nominal_gap=f(s["nominal_gap"]), nominal_axis_tilt_deg=jnp.asarray(s["nominal_axis_tilt_deg"], dtype),
+        task_radius=f(s["task_radius"]),
         task_omega=f(s["task_omega"]))
     return Params(gains, settings)
 

@@ -43,8 +43,19 @@ def constraint_frame(n_in, axis_hint):
     return jnp.stack([t1, t2, n_in], axis=1)
 
 
-def paper_cylinder(p0, radius=0.25, gap=0.020, dtype=jnp.float32):
-    """The paper's cylinder: axis along base y at the height of p(0), surface `gap` ahead of p(0) in +x."""
-    p0 = jnp.asarray(p0, dtype)
-    center = p0 + jnp.array([gap + radius, 0.0, 0.0], dtype)
-    return Cylinder(center, jnp.array([0.0, 1.0, 0.0], dtype), jnp.asarray(radius, dtype))
+def tilted_axis(tilt_deg):
+    """Rz(tilt_z) Rx(tilt_x) e_y: the axis, tilted about base x then base z [deg]."""
+    tx, tz = jnp.deg2rad(tilt_deg[0]), jnp.deg2rad(tilt_deg[1])
+    return jnp.stack([-jnp.sin(tz) * jnp.cos(tx), jnp.cos(tz) * jnp.cos(tx), jnp.sin(tx)])
+
+
+def cylinder_ahead_of(p0, radius, gap, offset, tilt_deg):
+    """Cylinder whose surface is `gap` ahead of p0, along the direction from p0 to the axis
+    that is closest to +x (so tilting the axis keeps the gap), shifted by `offset`.
+
+    The paper's cylinder (SPEC §3): no tilt, axis through p0 + [gap + radius, 0, 0].
+    """
+    axis = tilted_axis(tilt_deg)
+    ex = jnp.zeros_like(axis).at[0].set(1.0)
+    towards = normalize(ex - dot(ex, axis) * axis)
+    return Cylinder(p0 + (gap + radius) * towards + offset, axis, radius)

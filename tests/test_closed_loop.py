@@ -21,7 +21,15 @@ def test_paper_case_short_horizon_makes_contact_and_stays_ok():
     # approach speed Lambda f_d phi_hat(0) = 2 * 10 / 5000 = 4 mm/s along +x before contact
     before = (rec.t > 1.0) & (rec.t < 4.0)
     np.testing.assert_allclose(rec.v_f[before], 4e-3, rtol=1e-5)
-    # the reorientation starts at contact: R_d held before, tool z then follows n_hat
+    # R_d is held during the approach (tool z stays on base +x); the reorientation starts at
+    # contact, after which the tool z axis follows the estimated normal.
+    np.testing.assert_allclose(rec.tool_z[rec.t < 4.0], np.array([1.0, 0.0, 0.0]) + 0 * rec.tool_z[rec.t < 4.0],
+                               atol=1e-5)
+    after = rec.t > m["t_contact_s"] + 1.0
+    ang = np.arccos(np.clip(np.sum(rec.tool_z[after] * rec.n_hat[after], axis=1), -1, 1))
+    assert ang.max() < 1e-3
+    tilt_at_contact = np.arccos(rec.n_hat[np.searchsorted(rec.t, m["t_contact_s"] + 0.02)][0])
+    assert np.degrees(tilt_at_contact) > 3.0  # the normal there is not +x: a real reorientation
     assert m["peak_xi_m"] < 2.5e-3 and m["peak_force_err_N"] < 1.0 and m["peak_eqv"] < 2e-2
 
 
@@ -49,9 +57,11 @@ def test_xi_decays_at_rate_Kp_after_contact_with_exact_kinematics():
     assert 18.0 < rate < 22.0  # K_p = 20 /s
 
 
-def test_float32_matches_float64():
-    m32, s32, _ = run_cached(SHORT)
+def test_float32_matches_float64(x64):
+    """float32 built and run with x64 enabled (as after any float64 run) stays float32."""
     m64, s64, _ = run_cached(SHORT, {"integrator": {"dtype": "float64"}})
+    m32, s32, rec32 = run_cached(SHORT, {"integrator": {"dtype": "float32"}})
+    assert all(np.asarray(v).dtype in (np.float32, np.bool_) for v in rec32)
     assert s32.peak_xi_m.dtype == jnp.float32 and s64.peak_xi_m.dtype == jnp.float64
     for k in METRIC_KEYS:
         np.testing.assert_allclose(m32[k], m64[k], rtol=2e-2, err_msg=k)
@@ -83,29 +93,37 @@ def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
     amplifies float32 rounding to ~1e-3 over seconds; in float64 they agree to ~1e-9."""
     F64 = {"integrator": {"dtype": "float64"}}
     ovs = [F64, deep_merge(F64, {"scenario": {"links_hat_scale": 0.9, "stiffness": 1.5e4, "stiffness_hat_scale": 1 / 3}}),
-           deep_merge(F64, {"scenario": {"radius": 0.3, "friction": 0.1}})]
+           deep_merge(F64, {"scenario": {"radius": 0.3, "friction": 0.1}}),
+           deep_merge(F64, {"scenario": {"links": [0.29, 0.22, 0.1]}})]  # another robot
     lc, params, draws = _draw_batch(ovs)
     bad = draws[0]._replace(truth=draws[0].truth._replace(theta0=draws[0].truth.theta0.at[1].set(jnp.nan)))
-    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *draws, bad)
+    # a draw that fails mid-run: l_hat2 ~ 0 makes J_hat singular, the commands blow up
+    late = draws[0]._replace(est0=draws[0].est0._replace(a_hat=draws[0].est0.a_hat.at[1].set(1e-9)))
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *draws, bad, late)
     summ_b, rec_b = runner.simulate_batch(lc, params, batch)
     for i, d in enumerate(draws):
         s, _ = runner.simulate(lc, params, d)
         for k in ["peak_xi_m", "peak_force_err_N", "peak_eqv", "t_contact_s", "k_hat_s_final"]:
             np.testing.assert_allclose(getattr(summ_b, k)[i], getattr(s, k), rtol=1e-8, atol=1e-12, err_msg=k)
         assert metrics.status_name(summ_b.flags[i]) == "ok"
-    assert metrics.status_name(summ_b.flags[3]) == "non_finite"
-    assert np.all(np.isfinite(np.asarray(summ_b.peak_xi_m[:3])))
+    nb, nl = len(draws), len(draws) + 1
+    assert metrics.status_name(summ_b.flags[nb]) == "non_finite"
+    assert np.all(np.isfinite(np.asarray(summ_b.peak_xi_m[:nb])))
+    # the mid-run failure is flagged, frozen at its last finite state, and stays finite
+    assert summ_b.flags[nl] & (metrics.NON_FINITE | metrics.SINGULAR)
+    assert np.all(np.isfinite(np.asarray(summ_b.a_hat_final[nl])))
+    assert np.all(np.isfinite(np.asarray(rec_b.a_hat[nl]))) and np.all(np.isfinite(np.asarray(rec_b.p[nl])))
 
 
 def test_jitted_rollout_does_not_recompile_for_new_values():
     cfg = config.resolve(SHORT)
     lc, params, draw = scenario.build(cfg)
     runner.simulate(lc, params, draw)
-    n = runner.simulate._cache_size()
+    n = runner._simulate._cache_size()
     params2 = params._replace(gains=params.gains._replace(K_p=params.gains.K_p * 1.1))
     draw2 = draw._replace(est0=draw.est0._replace(k_hat_s=draw.est0.k_hat_s * 1.2))
     jax.block_until_ready(runner.simulate(lc, params2, draw2))
-    assert runner.simulate._cache_size() == n
+    assert runner._simulate._cache_size() == n
 
 
 def test_force_estimator_with_friction_and_noisy_sensor():
@@ -206,5 +224,38 @@ def test_coupled_error_feed_runs_like_the_decoupled_one():
     m_c, _, _ = run_cached(SHORT, {"controller": {"e_h": "coupled"}})
     m_d, _, _ = run_cached(SHORT)
     assert m_c["status"] == "ok"
-    assert m_c["a_hat_final"] != m_d["a_hat_final"]
+    diff = np.abs(np.subtract(m_c["a_hat_final"], m_d["a_hat_final"]))
+    assert 1e-7 < diff.max() < 5e-3  # a small, real change to the estimates [m]
     np.testing.assert_allclose(m_c["peak_xi_m"], m_d["peak_xi_m"], rtol=0.05)
+
+
+def test_nominal_surface_is_placed_from_each_draws_measured_p0():
+    """The controller builds its nominal cylinder from the measured p(0) of its own draw, so a
+    Monte-Carlo draw with other link lengths keeps the nominal gap (SPEC §3)."""
+    from jaxhybrid import kinematics
+    from jaxhybrid.control import controller
+    from jaxhybrid.surface import penetration
+    cfg = config.resolve({"scenario": {"links": [0.31, 0.2, 0.11], "nominal_gap": 0.015}})
+    lc, params, draw = scenario.build(cfg)
+    st = closed_loop.init(lc, params, draw)
+    p0 = kinematics.tool_position(draw.truth.theta0, draw.truth.a_k)
+    np.testing.assert_allclose(st.ctrl.p0, p0, atol=1e-7)
+    np.testing.assert_allclose(penetration(st.ctrl.cylinder, p0), -0.015, atol=1e-6)
+    np.testing.assert_allclose(penetration(draw.truth.contact.cylinder, p0), -0.020, atol=1e-6)
+
+
+def test_empty_steady_state_window_reports_nan_not_zero():
+    acc = metrics.init_accumulators(jnp.float32)
+    ode = closed_loop.controller.ControllerODE(jnp.ones(3), jnp.asarray(1e-4), jnp.asarray(0.0),
+                                               jnp.zeros(3), jnp.zeros(3))
+    t = jnp.linspace(0.0, 1.0, 5)
+    s = metrics.summarize(acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
+    assert np.isnan(s.peak_xi_m) and np.isnan(s.rms_force_err_N)
+
+
+def test_noise_draw_under_a_noiseless_config_is_an_error():
+    cfg = config.resolve(SHORT)
+    lc, params, draw = scenario.build(cfg)
+    noisy = draw._replace(truth=draw.truth._replace(noise_std=jnp.asarray(0.1, jnp.float32)))
+    with pytest.raises(ValueError, match="sensor_noise"):
+        runner.simulate(lc, params, noisy)

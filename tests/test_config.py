@@ -12,7 +12,13 @@ from jaxhybrid.config import ConfigError
     ({"gains": {"Lambda": 0.0}}, "gains.Lambda", "(0.0"),
     ({"gains": {"gamma_f": -1e-3}}, "gains.gamma_f", "[0.0"),
     ({"gains": {"Gamma_p": [[1, 2, 0], [0, 1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "symmetric"),
-    ({"gains": {"Gamma_p": [[1, 0, 0], [0, -1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "[0.0"),
+    ({"gains": {"Gamma_p": [[1, 0, 0], [0, -1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "positive semi-definite"),
+    ({"gains": {"Gamma_p": -1.0}}, "gains.Gamma_p", "positive semi-definite"),
+    ({"controller": {"tau_v": 1e-4}}, "integrator.dt", "tau_v"),
+    ({"controller": {"contact_threshold": 10.0}}, "controller.contact_threshold", "scenario.f_d"),
+    ({"integrator": {"record_every": 7}}, "integrator.record_every", "divide"),
+    ({"integrator": {"duration": 1.0005}}, "integrator.duration", "whole number"),
+    ({"scenario": {"axis_tilt_deg": [0.0, 75.0]}}, "scenario.axis_tilt_deg", "[-60.0, 60.0]"),
     ({"gains": {"Gamma_p": [[1, 2, 0], [2, 1, 0], [0, 0, 1]]}}, "gains.Gamma_p", "positive semi-definite"),
     ({"gains": {"K_p": "fast"}}, "gains.K_p", "not a number"),
     ({"integrator": {"dt": 0.0}}, "integrator.dt", "(0.0"),
@@ -75,3 +81,8 @@ def test_defaults_are_the_paper_case():
     assert cfg["scenario"]["stiffness"] == 1e4 and cfg["scenario"]["links_hat_scale"] == 0.8
     assert cfg["integrator"]["dt"] == 1e-3 and cfg["integrator"]["duration"] == 30.0
     assert cfg["metrics"]["steady_start"] == 15.0
+
+
+def test_non_diagonal_spd_adaptation_gain_is_accepted():
+    cfg = config.resolve({"gains": {"Gamma_p": [[2.0, -1.0, 0.0], [-1.0, 2.0, 0.0], [0.0, 0.0, 1.0]]}})
+    assert cfg["gains"]["Gamma_p"][0][1] == -1.0

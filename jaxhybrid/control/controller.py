@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from .. import kinematics
 from ..linalg import cross, dot, mm, mtm, mv, normalize
 from ..signals import Measurement
-from ..surface import Cylinder, constraint_frame, inward_normal
+from ..surface import Cylinder, constraint_frame, cylinder_ahead_of, inward_normal
 from . import adaptation, force, frame, hybrid, ik, pose, task
 
 HYBRID_LAWS = ("orientation", "classical")
@@ -61,7 +61,9 @@ class ControllerSettings(NamedTuple):
     sigma_mod: jax.Array          # sigma-modification rate [1/s] (0: off)
     dead_zone: jax.Array          # dead zone on eps_f [N] (0: off)
     dls_damping: jax.Array        # damping of the DLS inverse [-]
-    cylinder: Cylinder            # NOMINAL surface geometry
+    nominal_radius: jax.Array     # NOMINAL surface: radius [m],
+    nominal_gap: jax.Array        # gap ahead of the measured p(0) [m],
+    nominal_axis_tilt_deg: jax.Array  # (2,) axis tilt about base x then z [deg]
     task_radius: jax.Array        # r [m]
     task_omega: jax.Array         # w [rad/s]
 
@@ -89,6 +91,7 @@ class ControllerState(NamedTuple):
     R_bs0: jax.Array       # (3, 3) nominal approach frame
     R_se: jax.Array        # (3, 3) desired tool attitude in the constraint frame
     phi_0: jax.Array       # () phi_hat(0), the sigma-modification's anchor
+    cylinder: Cylinder     # the NOMINAL surface, placed from the measured p(0)
 
 
 class ControlOutput(NamedTuple):
@@ -109,19 +112,24 @@ def desired_attitude_in_frame(R_bs0, R0):
     """R_se with the tool z axis on n_in and the tool x/y axes as at t = 0 (turning with s)."""
     M = mtm(R_bs0, R0)
     e3 = jnp.array([0.0, 0.0, 1.0], R0.dtype)
-    x = normalize(M[:, 0] - M[2, 0] * e3)
+    # Tool x projected on the tangent plane; if it lies along n_in, use tool y turned by -90 deg.
+    x_from_x = M[:, 0] - M[2, 0] * e3
+    x_from_y = cross(M[:, 1] - M[2, 1] * e3, e3)
+    x = normalize(jnp.where(dot(x_from_x, x_from_x) > 1e-6, x_from_x, x_from_y))
     return jnp.stack([x, cross(e3, x), e3], axis=1)
 
 
 def init(settings: ControllerSettings, est0: InitialEstimates, meas0: Measurement) -> ControllerState:
     dtype = meas0.p.dtype
-    cyl = settings.cylinder
+    # The nominal surface is placed from the MEASURED p(0) (the position sensor), per draw.
+    cyl = cylinder_ahead_of(meas0.p, settings.nominal_radius, settings.nominal_gap,
+                            jnp.zeros(3, dtype), settings.nominal_axis_tilt_deg)
     R_bs0 = constraint_frame(inward_normal(cyl, meas0.p), cyl.axis)
     phi0 = 1.0 / jnp.asarray(est0.k_hat_s, dtype)
     ode = ControllerODE(a_hat=jnp.asarray(est0.a_hat, dtype), phi_hat=phi0,
                         f_m=jnp.zeros((), dtype), z_v=meas0.p, n_f=R_bs0[:, 2])
     return ControllerState(ode, jnp.zeros((), bool), meas0.p, meas0.R_be, R_bs0,
-                           desired_attitude_in_frame(R_bs0, meas0.R_be), phi0)
+                           desired_attitude_in_frame(R_bs0, meas0.R_be), phi0, cyl)
 
 
 def estimated_jacobian(theta, a_hat):
@@ -143,13 +151,13 @@ def constraint_frame_estimate(options, settings, state, meas, p_dot):
     """(R_bs, omega_s, n_f_dot): approach frame before contact, the estimator after."""
     ode = state.ode
     if options.estimator == "nominal":
-        R_c, w_c = frame.nominal_frame(settings.cylinder, meas.p, p_dot)
+        R_c, w_c = frame.nominal_frame(state.cylinder, meas.p, p_dot)
         n_f_dot = jnp.zeros_like(ode.n_f)
     else:
         n_f_dot = frame.force_normal_rate(ode.n_f, meas.f, p_dot, settings.tau_n,
                                           settings.gate_speed, settings.contact_threshold)
         n_f_dot = jnp.where(state.in_contact, n_f_dot, 0.0)
-        R_c, w_c = frame.force_frame(ode.n_f, n_f_dot, settings.cylinder.axis)
+        R_c, w_c = frame.force_frame(ode.n_f, n_f_dot, state.cylinder.axis)
     R_bs = jnp.where(state.in_contact, R_c, state.R_bs0)
     omega_s = jnp.where(state.in_contact, w_c, 0.0)
     return R_bs, omega_s, n_f_dot
