@@ -32,10 +32,10 @@ class Field:
     """One setting: default, allowed shapes and range (or choices)."""
 
     def __init__(self, default, doc, lo=None, hi=None, lo_open=False, hi_open=False,
-                 choices=None, shapes=((),), spd=False, kind="float"):
+                 choices=None, shapes=((),), kind="float"):
         self.default, self.doc = default, doc
         self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
-        self.choices, self.shapes, self.spd, self.kind = choices, shapes, spd, kind
+        self.choices, self.shapes, self.kind = choices, shapes, kind
 
     def range_text(self):
         if self.choices:
@@ -47,8 +47,6 @@ class Field:
         shapes = " or ".join("scalar" if s == () else (f"{s[0]}-vector" if len(s) == 1 else
                              "x".join(map(str, s)) + " matrix") for s in self.shapes)
         text = f"{shapes} with entries in {br}"
-        if self.spd:
-            text += " (3x3 must be symmetric positive definite)"
         return text
 
     def check(self, name, value):
@@ -82,9 +80,6 @@ class Field:
             fail("out of range")
         if self.hi is not None and (np.any(arr >= self.hi) if self.hi_open else np.any(arr > self.hi)):
             fail("out of range")
-        if self.spd and arr.shape == (3, 3):
-            if not np.allclose(arr, arr.T, atol=1e-12) or np.min(np.linalg.eigvalsh(0.5 * (arr + arr.T))) <= 0:
-                fail("not symmetric positive definite")
         if self.kind == "int":
             return int(arr)
         return arr.tolist() if arr.ndim else float(arr)

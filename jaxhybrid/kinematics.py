@@ -27,13 +27,6 @@ N_JOINTS = 6
 N_K = 3
 
 
-def dh_table(a_k):
-    """(d_i, a_i, alpha_i) for the six joints at link lengths a_k."""
-    a_k = jnp.asarray(a_k)
-    dt = a_k.dtype
-    return jnp.asarray(DH_D, dt) @ a_k, jnp.asarray(DH_A, dt) @ a_k, jnp.asarray(DH_ALPHA, dt)
-
-
 class Frames(NamedTuple):
     """Origins o_i and z axes z_i of DH frames 0..6 in the base frame, and R_be."""
 

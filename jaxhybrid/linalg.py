@@ -95,17 +95,6 @@ def rot_from_quat(q):
     ])
 
 
-def quat_mul(a, b):
-    """Hamilton product a (x) b, scalar first."""
-    aw, av = a[0], a[1:]
-    bw, bv = b[0], b[1:]
-    return jnp.concatenate([(aw * bw - dot(av, bv))[None], aw * bv + bw * av + cross(av, bv)])
-
-
-def quat_conj(q):
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
-
-
 def cholesky_solve(A, b):
     """Solve A x = b for a small symmetric positive-definite A by unrolled Cholesky.
 
