@@ -68,14 +68,17 @@ def test_float32_matches_float64(x64):
     assert abs(m32["t_contact_s"] - m64["t_contact_s"]) < 2e-3
 
 
-def test_rk4_1ms_agrees_with_0p1ms():
-    """Stated tolerance: position metrics within 1 %, force/orientation within 10 % (the MRAC
-    rings against its projection bounds after contact), contact time within 2 ms."""
-    m1, _, _ = run_cached(SHORT)
-    m01, _, _ = run_cached(SHORT, {"integrator": {"dt": 1e-4, "record_every": 100}})
-    for k, tol in [("peak_xi_m", 0.01), ("rms_xi_m", 0.01), ("peak_force_err_N", 0.1),
-                   ("rms_force_err_N", 0.1), ("peak_eqv", 0.1), ("rms_eqv", 0.1)]:
-        np.testing.assert_allclose(m1[k], m01[k], rtol=tol, err_msg=k)
+def test_rk4_1ms_agrees_with_0p1ms(x64):
+    """SPEC §7, in float64: at 0.1 ms float32 rounding of theta (~1e-7 rad per step, i.e. a
+    ~1e-3 rad/s disturbance at 10 kHz) alone moves e_qv by ~2e-5, so the reference is float64.
+    On this short window ([6, 8] s, near the contact switch, whose time is quantised by dt)
+    the force peak differs by 2e-3; stated tolerance 1 % on every metric, contact within 2 ms.
+    The full 30-s horizon agrees to 3e-5 (the slow test below)."""
+    F64 = {"integrator": {"dtype": "float64"}}
+    m1, _, _ = run_cached(SHORT, F64)
+    m01, _, _ = run_cached(SHORT, {"integrator": {"dtype": "float64", "dt": 1e-4, "record_every": 100}})
+    for k in METRIC_KEYS:
+        np.testing.assert_allclose(m1[k], m01[k], rtol=1e-2, err_msg=k)
     assert abs(m1["t_contact_s"] - m01["t_contact_s"]) < 2e-3
 
 
@@ -259,3 +262,16 @@ def test_noise_draw_under_a_noiseless_config_is_an_error():
     noisy = draw._replace(truth=draw.truth._replace(noise_std=jnp.asarray(0.1, jnp.float32)))
     with pytest.raises(ValueError, match="sensor_noise"):
         runner.simulate(lc, params, noisy)
+
+
+@pytest.mark.slow
+def test_rk4_1ms_agrees_with_0p1ms_on_the_full_paper_horizon(x64):
+    """SPEC §7 on the paper's horizon and window (t in [15, 30] s), float64: measured
+    agreement 2e-5 (xi), 3e-5 (force), 4e-8 (e_qv); stated tolerance 1e-3."""
+    F64 = {"integrator": {"dtype": "float64"}}
+    m1, _, _ = run_cached(F64)
+    m01, _, _ = run_cached({"integrator": {"dtype": "float64", "dt": 1e-4, "record_every": 100}})
+    assert m1["status"] == m01["status"] == "ok"
+    for k in METRIC_KEYS:
+        np.testing.assert_allclose(m1[k], m01[k], rtol=1e-3, err_msg=k)
+    assert abs(m1["t_contact_s"] - m01["t_contact_s"]) < 2e-3
