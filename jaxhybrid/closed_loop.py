@@ -100,7 +100,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
         X_new, aux = integrators.euler(field, X, t, config.dt)
     theta_new, ode_new = X_new
     ode_new = controller.project(params.settings, ode_new)
-    meas, contact, out = aux
+    _, contact, out = aux
 
     ok = metrics.all_finite((theta_new, ode_new)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
     theta_new = jnp.where(ok, theta_new, ps.theta)

@@ -141,6 +141,7 @@ def detect_contact(options: ControllerOptions, settings: ControllerSettings,
                    state: ControllerState, meas: Measurement):
     """The discrete switch at first contact (SPEC §3): f_n > threshold latches the mode,
     the reference model starts from f_m = f_n, both adaptations switch on."""
+    del options  # Unused: the switch is the same for every law; kept for a uniform stage signature.
     f_n = dot(state.R_bs0[:, 2], meas.f)
     switch = (~state.in_contact) & (f_n > settings.contact_threshold)
     ode = state.ode._replace(f_m=jnp.where(switch, f_n, state.ode.f_m))
