@@ -1,8 +1,14 @@
 """``jaxhybrid bench``: closed-loop env-steps/s after warm-up (median of repeats).
 
-An env-step is one closed-loop time step of one draw (RK4: four evaluations of plant
-plus controller). The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip
-count is a runtime value, so one compile serves the pilot and every repeat.
+An env-step is one time step of one draw. Schemes:
+
+* ``kinematic``: the kinematic scheme (RK4: four evaluations of plant plus controller);
+* ``cascade-chain`` / ``cascade-mjx``: the §5 cascade (kinematic law + its jvp, Slotine–Li with
+  its regressor, adaptation) on the chain or the MJX plant, one sampled ``mj_step`` per step;
+* ``plant-chain`` / ``plant-mjx``: the dynamic plant alone under a fixed PD torque law.
+
+The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
+value, so one compile serves the pilot and every repeat.
 """
 from __future__ import annotations
 
@@ -16,7 +22,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from . import closed_loop, config, devices, scenario
+from . import closed_loop, config, devices, runner, scenario
+from .plants import dynamic
+
+SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx")
 
 
 def machine() -> dict:
@@ -38,16 +47,40 @@ def _batched(tree, batch):
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tree)
 
 
-def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None) -> dict:
-    cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}})
+def _plant_only(lc, params):
+    """init/step of the dynamic plant alone under tau = 20 (theta0 - q) - 2 qd (no contact)."""
+    from .cascade_loop import plant_model
+
+    def init(d):
+        return dynamic.init(lc.plant, d.truth, plant_model(lc, d.truth.theta0.dtype))
+
+    def step(d, s):
+        tau = 20.0 * (d.truth.theta0 - s.q) - 2.0 * s.qd
+        return dynamic.step(lc.plant, lc.plant_integrator, lc.dt, d.truth, s, tau, jnp.zeros(3, s.q.dtype),
+                            plant_model(lc, s.q.dtype))
+    return init, step
+
+
+def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
+                scheme: str = "kinematic") -> dict:
+    plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
+    cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})
     lc, params, draw = scenario.build(cfg)
     draws = _batched(draw, batch)
     # Spread the draws a little so no two lanes are identical.
     scale = 1.0 + 0.05 * jnp.linspace(-1.0, 1.0, batch, dtype=draws.est0.k_hat_s.dtype)
     draws = draws._replace(est0=draws.est0._replace(k_hat_s=draws.est0.k_hat_s * scale))
+    if plant != "kinematic":  # and the masses, so per-draw dynamics are exercised
+        draws = draws._replace(truth=draws.truth._replace(masses=draws.truth.masses * scale[:, None]))
     draws, _ = devices.shard_batch(draws, batch) if batch % len(jax.devices()) == 0 else (draws, batch)
-    init = jax.jit(jax.vmap(lambda d: closed_loop.init(lc, params, d)))
-    vstep = jax.vmap(lambda d, s: closed_loop.step(lc, params, d, s))
+    if scheme.startswith("plant-"):
+        init_one, step_one = _plant_only(lc, params)
+    else:
+        loop = runner.loop_module(lc)
+        init_one = lambda d: loop.init(lc, params, d)
+        step_one = lambda d, s: loop.step(lc, params, d, s)
+    init = jax.jit(jax.vmap(init_one))
+    vstep = jax.vmap(step_one)
 
     @jax.jit
     def run(draws, state, n):
@@ -57,11 +90,13 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     t0 = time.perf_counter()
     jax.block_until_ready(run(draws, state, 1))  # compile + one step
     compile_s = time.perf_counter() - t0
-    pilot = 20
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(draws, state, 2))
+    pilot = max(2, min(20, int(2.0 * seconds / max(time.perf_counter() - t0, 1e-9))))  # slow MJX: few
     t0 = time.perf_counter()
     jax.block_until_ready(run(draws, state, pilot))
     per_step = (time.perf_counter() - t0) / pilot
-    n = max(10, min(lc.n_steps, int(seconds / max(per_step, 1e-9))))
+    n = max(5, min(lc.n_steps, int(seconds / max(per_step, 1e-9))))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -69,24 +104,28 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
     n_dev = len(jax.devices()) if batch % len(jax.devices()) == 0 else 1
-    return {"scheme": "kinematic", "integrator": lc.integrator, "dtype": dtype, "batch": batch, "devices": n_dev,
+    integ = lc.integrator if plant == "kinematic" else f"sampled+mj_step({lc.plant_integrator})"
+    return {"scheme": scheme, "integrator": integ, "dt": lc.dt, "dtype": dtype, "batch": batch, "devices": n_dev,
             "env_steps_per_s": batch * n / med, "compile_s": compile_s, "steps_per_repeat": n,
             "repeats": repeats, "median_s": med, "times_s": times}
 
 
 def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float64"), repeats=3,
-          seconds=1.0, log=print) -> list[dict]:
+          seconds=1.0, schemes=SCHEMES, log=print) -> list[dict]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     info = machine()
     records = []
-    for dtype in dtypes:
-        for b in batches:
-            r = bench_point(dtype, b, repeats, seconds)
-            r["machine"] = info
-            records.append(r)
-            log(f"kinematic  {dtype}  batch {b:5d}: {r['env_steps_per_s']:12,.0f} env-steps/s  "
-                f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps)")
+    for scheme in schemes:
+        for dtype in dtypes:
+            for b in batches:
+                r = bench_point(dtype, b, repeats, seconds, scheme=scheme)
+                r["machine"] = info
+                records.append(r)
+                log(f"{scheme:13s}  {dtype}  batch {b:5d}: {r['env_steps_per_s']:12,.0f} env-steps/s  "
+                    f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps)")
+                # bench.json is rewritten after every point: an interrupted bench keeps what it measured
+                (out / "bench.json").write_text(json.dumps(records, indent=2))
     (out / "bench.json").write_text(json.dumps(records, indent=2))
     log(f"wrote {out / 'bench.json'}  ({info['cpu']}, {info['cores']} cores, jax {info['jax']})")
     return records

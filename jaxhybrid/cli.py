@@ -17,7 +17,14 @@ def _add_reproduce(sub):
     p.add_argument("--config", help="TOML file overriding any [scenario], [gains], [controller], "
                                     "[integrator] or [metrics] setting (see `jaxhybrid config`)")
     p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
-                   help="subset of: paper classical no_kinematic_adaptation no_force_adaptation")
+                   help="subset of: paper classical no_kinematic_adaptation no_force_adaptation "
+                        "no_dynamic_adaptation (the last needs a dynamic plant; default: all that apply)")
+    p.add_argument("--plant", choices=["kinematic", "chain", "mjx"], default=None,
+                   help="plant.kind: the kinematic scheme (eq. 5, default) or the dynamic cascade (§5) "
+                        "on the pure-JAX chain or on MuJoCo MJX")
+    p.add_argument("--duration", type=float, default=None,
+                   help="integrator.duration [s] (a shorter horizon, e.g. for --plant mjx on a CPU; "
+                        "metrics.json records horizon_s)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -30,6 +37,8 @@ def _add_bench(sub):
     p.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per point (>= 3)")
     p.add_argument("--seconds", type=float, default=1.0, help="target wall time of one repeat")
+    p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
+                   help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx (default: all)")
 
 
 def main(argv=None) -> int:
@@ -58,12 +67,16 @@ def main(argv=None) -> int:
 
 def _dispatch(args) -> int:
     if args.command == "reproduce":
-        from .reproduction import ABLATIONS, reproduce
-        runs = args.runs or list(ABLATIONS)
-        bad = [r for r in runs if r not in ABLATIONS]
+        from .reproduction import ALL_RUNS, reproduce
+        bad = [r for r in (args.runs or []) if r not in ALL_RUNS]
         if bad:
-            raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ABLATIONS)}")
-        reproduce(args.out, args.config, runs=runs, figures=not args.no_figures)
+            raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ALL_RUNS)}")
+        over = {}
+        if args.plant is not None:
+            over["plant"] = {"kind": args.plant}
+        if args.duration is not None:
+            over["integrator"] = {"duration": args.duration}
+        reproduce(args.out, args.config, overrides=over or None, runs=args.runs, figures=not args.no_figures)
         return 0
     if args.command == "bench":
         from .benchmark import bench
@@ -71,7 +84,12 @@ def _dispatch(args) -> int:
             raise ConfigError(f"--repeats {args.repeats}: must be >= 3")
         if any(b < 1 for b in args.batches):
             raise ConfigError(f"--batches {args.batches}: every batch size must be >= 1")
-        bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds)
+        from .benchmark import SCHEMES
+        bad = [x for x in (args.schemes or []) if x not in SCHEMES]
+        if bad:
+            raise ConfigError(f"--schemes {bad[0]!r}: unknown scheme; allowed: {', '.join(SCHEMES)}")
+        bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
+              schemes=args.schemes or SCHEMES)
         return 0
     if args.command == "export-mjcf":
         from . import config as cm
@@ -82,7 +100,8 @@ def _dispatch(args) -> int:
         _, _, draw = build(cfg)
         cyl = draw.truth.contact.cylinder
         path = write_mjcf(args.path, np.asarray(cfg["scenario"]["links"]),
-                          cylinder=(np.asarray(cyl.center), np.asarray(cyl.axis), float(cyl.radius)))
+                          cylinder=(np.asarray(cyl.center), np.asarray(cyl.axis), float(cyl.radius)),
+                          masses=np.asarray(cfg["scenario"]["masses"]))
         print(f"wrote {path} (open it with: python -m mujoco.viewer --mjcf={path})")
         return 0
     if args.command == "config":

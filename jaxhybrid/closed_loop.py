@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from . import integrators, metrics
 from .control import controller
+from .control.cascade import DynamicGains, DynamicSettings
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from .plants import kinematic as plant
 from .plants.kinematic import KinematicTruth
@@ -37,6 +38,10 @@ class LoopConfig:
     sensor_noise: bool = False    # draw force-sensor noise each step
     sigma_singular: float = 1e-3  # sigma_min(J_hat) below this flags "singular"
     contact_loss_s: float = 0.02  # time out of contact after first contact that flags "contact_lost"
+    plant: str = "kinematic"      # "kinematic" (eq. 5, this module) or the cascade's "chain" / "mjx"
+    plant_integrator: str = "euler"  # MuJoCo integrator of the dynamic plant's step
+    reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
+    torque_limit: bool = False    # cascade: clip the joint torques
 
     @property
     def n_records(self) -> int:
@@ -50,6 +55,8 @@ class LoopConfig:
 class Params(NamedTuple):
     gains: Gains
     settings: ControllerSettings
+    dgains: DynamicGains | None = None        # the cascade's Slotine–Li gains (§5)
+    dsettings: DynamicSettings | None = None
 
 
 class Draw(NamedTuple):
@@ -107,7 +114,8 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     ode_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), ode_new, cs.ode)
     v_tool = plant.tool_velocity(draw.truth, ps.theta, out.u)
 
-    acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok)
+    acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
+                         sigma_norm=jnp.full((), jnp.nan, dtype))
     ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, v_tool, ps.v_tool))
     return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
 
@@ -134,6 +142,8 @@ class Record(NamedTuple):
     tool_z: jax.Array      # tool z axis R_be[:, 2] (the approach axis) in b
     sigma_min: jax.Array
     in_contact: jax.Array
+    sigma: jax.Array       # (6,) Slotine–Li virtual velocity error (41); 0 for the kinematic plant
+    tau: jax.Array         # (6,) joint torque (42); 0 for the kinematic plant
 
 
 def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:
@@ -146,7 +156,7 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
                   f_n=contact.f_n, f_n_meas=out.f_n, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
                   v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
                   n_true=contact.n_in, tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(out.J_hat),
-                  in_contact=state.ctrl.in_contact)
+                  in_contact=state.ctrl.in_contact, sigma=jnp.zeros_like(out.u), tau=jnp.zeros_like(out.u))
 
 
 def rollout(config: LoopConfig, params: Params, draw: Draw):

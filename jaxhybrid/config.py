@@ -14,9 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from .control.cascade import REFERENCE_ACCELS
 from .control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS, IK_MODES
 from .integrators import INTEGRATORS
 from .kinematics import LINKS_PAPER, THETA0_PAPER
+from .mjcf import LINK_MASSES
+
+PLANTS = ("kinematic", "chain", "mjx")
+PLANT_INTEGRATORS = ("euler", "rk4")
 
 DTYPES = ("float32", "float64")
 
@@ -52,6 +57,8 @@ class Field:
     def check(self, name, value):
         def fail(why):
             raise ConfigError(f"{name} = {value!r}: {why}; allowed: {self.range_text()}")
+        if value is None and self.default is None:
+            return None
         if self.choices is not None:
             if value not in self.choices:
                 hint = difflib.get_close_matches(str(value), [str(c) for c in self.choices], 1)
@@ -110,6 +117,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "task_radius": Field(0.1, "Lissajous amplitude r [m]", 0.0, 1.0),
         "task_omega": Field(math.pi / 5, "Lissajous rate w [rad/s]", 0.0, 100.0),
         "f_d": Field(10.0, "desired normal force [N]", 0.0, 1e4, lo_open=True),
+        "masses": Field(LINK_MASSES.tolist(), "true link masses [kg] (dynamic plants; inertias follow, "
+                        "solid cylinders)", 0.0, 1e3, lo_open=True, shapes=((6,),)),
+        "masses_hat_scale": Field(0.8, "the cascade's a_hat_d(0): the arm's parameters at masses_hat_scale * "
+                                  "masses and the link lengths a_hat_k(0)", 0.0, 10.0, lo_open=True),
+    },
+    "plant": {
+        "kind": Field("kinematic", "the plant: the kinematic scheme (eq. 5) or the dynamic cascade (§5) on "
+                      "the pure-JAX chain or on MuJoCo MJX", choices=PLANTS),
+        "integrator": Field("euler", "MuJoCo integrator of the dynamic plant's step", choices=PLANT_INTEGRATORS),
     },
     "gains": {
         "K_p": Field(20.0, "position gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
@@ -119,6 +135,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
                          shapes=GAIN_MATRIX),
         "gamma_f": Field(2e-3, "compliance adaptation gain [m/N^3] (0 disables)", 0.0, 1e3),
         "Lambda": Field(2.0, "force reference model rate [1/s]", 0.0, 1e4, lo_open=True),
+        "K_d": Field([20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "Slotine-Li damping gain K_d, eq. (42) [N m s/rad]",
+                     0.0, 1e6, lo_open=True, shapes=((), (6,))),
+        "Lambda_d": Field(20.0, "Slotine-Li reference rate Lambda, eq. (41) [1/s]", 0.0, 1e4, lo_open=True,
+                          shapes=((), (6,))),
+        "Gamma_s": Field(0.0, "gain of the static term -Gamma_s Y_s^T sigma of eq. (43) (0 disables); a 3x3 "
+                         "must be symmetric PSD", None, 1e6, shapes=GAIN_MATRIX),
+        "Gamma_d": Field(20.0, "dynamic adaptation gain, eq. (44), relative: Gamma_d,i = Gamma_d * s_i^2 with "
+                         "s_i the nominal size of parameter i (0 disables)", 0.0, 1e6),
     },
     "controller": {
         "hybrid_law": Field("orientation", "eqs. (30)-(32) or classical (19)-(20)", choices=HYBRID_LAWS),
@@ -135,9 +159,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "gate_speed": Field(0.01, "speed gate of estimator (a) [m/s]", 0.0, 10.0),
         "sigma_mod": Field(0.0, "sigma-modification rate [1/s] (0: off)", 0.0, 1e4),
         "dead_zone": Field(0.0, "dead zone on eps_f [N] (0: off)", 0.0, 1e3),
+        "reference_accel": Field("jvp", "cascade: theta_r_ddot by jax.jvp of the kinematic law, or a "
+                                 "filtered derivative of u", choices=REFERENCE_ACCELS),
+        "tau_u": Field(0.005, "cascade: time constant of the filtered u derivative [s]", 0.0, 1.0, lo_open=True),
+        "torque_limit": Field(0.0, "cascade: |tau_i| bound [N m] (0: no limit)", 0.0, 1e6, shapes=((), (6,))),
     },
     "integrator": {
-        "method": Field("rk4", "fixed-step integrator", choices=INTEGRATORS),
+        "method": Field(None, "fixed-step integrator (unset: rk4 for the kinematic plant, sampled for "
+                        "the dynamic ones, which step like mj_step)", choices=INTEGRATORS),
         "dt": Field(1e-3, "time step [s]", 0.0, None, lo_open=True),
         "duration": Field(30.0, "horizon T [s]", 0.0, 3600.0, lo_open=True),
         "record_every": Field(10, "record one sample every this many steps", 1, 10**6, kind="int"),
@@ -180,11 +209,19 @@ def validate(cfg: dict) -> dict:
     for sec, fields in SCHEMA.items():
         out[sec] = {k: f.check(f"{sec}.{k}", cfg[sec][k]) for k, f in fields.items()}
     g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
-    G = np.asarray(g["Gamma_p"], float)
-    G = G * np.eye(3) if G.ndim == 0 else (np.diag(G) if G.ndim == 1 else G)
-    if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
-        raise ConfigError(f"gains.Gamma_p = {g['Gamma_p']!r}: must be symmetric positive semi-definite "
-                          f"(a scalar or diagonal entries >= 0)")
+    plant = out["plant"]["kind"]
+    if i["method"] is None:
+        i["method"] = "rk4" if plant == "kinematic" else "sampled"
+    if plant != "kinematic" and i["method"] != "sampled":
+        raise ConfigError(f"integrator.method = {i['method']!r}: the dynamic plant {plant!r} steps like "
+                          f"mj_step with the torque held (set its integrator with plant.integrator); "
+                          f"allowed: 'sampled'")
+    for name in ("Gamma_p", "Gamma_s"):
+        G = np.asarray(g[name], float)
+        G = G * np.eye(3) if G.ndim == 0 else (np.diag(G) if G.ndim == 1 else G)
+        if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
+            raise ConfigError(f"gains.{name} = {g[name]!r}: must be symmetric positive semi-definite "
+                              f"(a scalar or diagonal entries >= 0)")
     if c["contact_threshold"] >= out["scenario"]["f_d"]:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be < scenario.f_d = "
                           f"{out['scenario']['f_d']!r} (the approach would stall before contact)")
@@ -202,11 +239,11 @@ def validate(cfg: dict) -> dict:
                           f"approach phase (a false contact)")
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
-    tau = min(c["tau_v"], c["tau_n"])
+    tau = min(c["tau_v"], c["tau_n"], c["tau_u"])
     if i["dt"] > 0.5 * tau:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
-                          f"min(controller.tau_v, controller.tau_n) / 2 = {0.5 * tau:g} s (else the filters "
-                          f"are inaccurate, and unstable for dt > ~2 tau)")
+                          f"min(controller.tau_v, controller.tau_n, controller.tau_u) / 2 = {0.5 * tau:g} s "
+                          f"(else the filters are inaccurate, and unstable for dt > ~2 tau)")
     n_steps = int(round(i["duration"] / i["dt"]))
     if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
         raise ConfigError(f"integrator.duration = {i['duration']!r}: must be a whole number of steps of "

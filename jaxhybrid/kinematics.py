@@ -35,6 +35,11 @@ class Frames(NamedTuple):
     R_be: jax.Array     # (3, 3)
 
 
+def _rz_step(R, c, s):
+    """Columns of R Rz(theta): the frame after the joint rotation, before the fixed link."""
+    return c * R[:, 0] + s * R[:, 1], c * R[:, 1] - s * R[:, 0], R[:, 2]
+
+
 def _dh_step(R, o, c, s, d, a, ca: float, sa: float):
     """A_i = Rz(theta) Tz(d) Tx(a) Rx(alpha) composed on (R, o), without 4x4 products.
 
@@ -42,9 +47,11 @@ def _dh_step(R, o, c, s, d, a, ca: float, sa: float):
     zero. Static zeros and unit factors are resolved here rather than left to XLA (which
     cannot drop 0 * x), halving the chain's arithmetic.
     """
-    x = c * R[:, 0] + s * R[:, 1]
-    y0 = c * R[:, 1] - s * R[:, 0]
-    z0 = R[:, 2]
+    return _link_step(*_rz_step(R, c, s), o, d, a, ca, sa)
+
+
+def _link_step(x, y0, z0, o, d, a, ca: float, sa: float):
+    """The fixed part Tz(d) Tx(a) Rx(alpha) of :func:`_dh_step` on the rotated frame (x, y0, z0)."""
     o_new = o
     if d is not None:
         o_new = o_new + d * z0
@@ -71,6 +78,13 @@ def _static_unit(v):
     return 0.0 if v == 0.0 else v
 
 
+def dh_row(i: int, a_k):
+    """(d_i, a_i, cos alpha_i, sin alpha_i) of joint i (0-based) with the table's structure kept:
+    d_i, a_i are None where structurally zero, cos/sin alpha are static Python floats."""
+    return (_linear(DH_D[i], a_k), _linear(DH_A[i], a_k),
+            _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i])))
+
+
 def frames(theta, a_k):
     """All DH frames at joint angles theta for link lengths a_k."""
     # Materialise cos/sin once: XLA on CPU otherwise duplicates the trig into every
@@ -80,12 +94,30 @@ def frames(theta, a_k):
     o = jnp.zeros(3, theta.dtype)
     origins, zs = [o], [R[:, 2]]
     for i in range(N_JOINTS):
-        R, o = _dh_step(R, o, cth[i], sth[i],
-                        _linear(DH_D[i], a_k), _linear(DH_A[i], a_k),
-                        _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i])))
+        R, o = _dh_step(R, o, cth[i], sth[i], *dh_row(i, a_k))
         origins.append(o)
         zs.append(R[:, 2])
     return Frames(*jax.lax.optimization_barrier((jnp.stack(origins), jnp.stack(zs), R)))
+
+
+def link_frames(theta, a_k):
+    """World rotations R (6, 3, 3) and origins o (6, 3) of the MuJoCo bodies link1..link6.
+
+    Body link{i} (1-based) is DH frame i-1 turned by its joint, Rz(theta_i), about the joint
+    axis through DH origin i-1 (:mod:`jaxhybrid.mjcf`): these are the frames in which the
+    dynamic parameters are constant (SPEC §5) and MuJoCo's ``xmat``/``xpos``.
+    """
+    cth, sth = jax.lax.optimization_barrier((jnp.cos(theta), jnp.sin(theta)))
+    R = jnp.eye(3, dtype=theta.dtype)
+    o = jnp.zeros(3, theta.dtype)
+    Rs, origins = [], []
+    for i in range(N_JOINTS):
+        x, y0, z0 = _rz_step(R, cth[i], sth[i])
+        Rs.append(jnp.stack([x, y0, z0], axis=1))
+        origins.append(o)
+        if i < N_JOINTS - 1:
+            R, o = _link_step(x, y0, z0, o, *dh_row(i, a_k))
+    return jax.lax.optimization_barrier((jnp.stack(Rs), jnp.stack(origins)))
 
 
 def tool_position(theta, a_k):

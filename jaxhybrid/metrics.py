@@ -34,12 +34,15 @@ class Accumulators(NamedTuple):
     lost_time: jax.Array   # time out of contact after first contact [s]
     min_sigma: jax.Array   # min sigma_min(J_hat) over the records
     flags: jax.Array       # int32 status bits
+    peak_sigma: jax.Array  # steady-state peak of |sigma| (cascade, Theorem 2; NaN: kinematic plant)
+    sum_sigma2: jax.Array
+    peak_tau: jax.Array    # peak |tau_i| over the whole run [N m] (NaN: kinematic plant)
 
 
 def init_accumulators(dtype) -> Accumulators:
     z = jnp.zeros((), dtype)
     return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
-                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32))
+                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z)
 
 
 def all_finite(tree) -> jax.Array:
@@ -66,8 +69,12 @@ def observe_sigma(config, acc: Accumulators, s) -> Accumulators:
     return acc._replace(min_sigma=jnp.minimum(acc.min_sigma, jnp.nan_to_num(s, nan=0.0)), flags=flags)
 
 
-def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok) -> Accumulators:
-    """Fold the signals at the start of one step into the accumulators."""
+def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok,
+           sigma_norm, tau_abs_max=None) -> Accumulators:
+    """Fold the signals at the start of one step into the accumulators.
+
+    ``sigma_norm`` = |sigma| of the cascade, NaN for the kinematic plant (which has none: its
+    NaN peak is reported as null, "not applicable")."""
     ss = t >= config.steady_start
     xi = jnp.sqrt(jnp.sum(tangential_error(contact, out) ** 2))
     ferr = jnp.abs(contact.f_n - settings.f_d)
@@ -90,6 +97,10 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         lost_time=lost_time,
         min_sigma=acc.min_sigma,
         flags=flags,
+        peak_sigma=jnp.where(ss, jnp.maximum(acc.peak_sigma, sigma_norm), acc.peak_sigma),
+        sum_sigma2=acc.sum_sigma2 + w * sigma_norm * sigma_norm,
+        peak_tau=(jnp.full((), jnp.nan, xi.dtype) if tau_abs_max is None
+                  else jnp.maximum(acc.peak_tau, tau_abs_max)),
     )
 
 
@@ -120,6 +131,9 @@ class Summary(NamedTuple):
     k_hat_s_rel_err: jax.Array
     min_sigma_jhat: jax.Array
     lost_contact_s: jax.Array
+    peak_sigma: jax.Array               # steady-state peak |sigma| [rad/s] (cascade only)
+    rms_sigma: jax.Array
+    peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
     flags: jax.Array
 
 
@@ -140,7 +154,9 @@ def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true,
         t_contact_s=acc.t_contact, settle_time_s=jnp.max(settle), settle_time_per_param_s=settle,
         a_hat_final=final_ode.a_hat, k_hat_s_final=k_hat, a_true=a_true, k_s_true=k_s_true,
         a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
-        min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time, flags=flags)
+        min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
+        peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
+        flags=flags)
 
 
 def status_name(flags: int) -> str:

@@ -84,9 +84,10 @@ def dh_table_np(links):
     return DH_D @ links, DH_A @ links, np.asarray(DH_ALPHA, float)
 
 
-def link_inertial(i: int, d: float, a: float) -> dict:
-    """Mass properties of link i (0-based) in its body frame: pos, quat, mass, diaginertia."""
-    m, r = float(LINK_MASSES[i]), float(LINK_RADII[i])
+def link_inertial(i: int, d: float, a: float, mass: float | None = None) -> dict:
+    """Mass properties of link i (0-based) in its body frame: pos, quat, mass, diaginertia
+    (``mass`` defaults to ``LINK_MASSES[i]``)."""
+    m, r = float(LINK_MASSES[i] if mass is None else mass), float(LINK_RADII[i])
     offset = np.array([a, 0.0, d])
     L = float(np.linalg.norm(offset))
     if L > _LINK_EPS:
@@ -105,13 +106,15 @@ def _rx_quat(alpha: float) -> np.ndarray:
     return np.array([np.cos(alpha / 2.0), np.sin(alpha / 2.0), 0.0, 0.0])
 
 
-def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01) -> str:
+def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01, masses=None) -> str:
     """MJCF string of the arm with link lengths ``links`` = [l1, l2, l3] [m].
 
     ``cylinder``: optional (center (3,), axis (3,), radius) of a static world cylinder
-    ``surface`` (viewing / contact with the ``tool_tip`` sphere).
+    ``surface`` (viewing / contact with the ``tool_tip`` sphere). ``masses``: the six link
+    masses [kg] (default ``LINK_MASSES``); the inertias follow from them.
     """
     d, a, alpha = dh_table_np(links)
+    masses = LINK_MASSES if masses is None else np.asarray(masses, float).reshape(N_JOINTS)
     lines = [
         f'<mujoco model="{MODEL_NAME}">',
         '  <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>',
@@ -154,7 +157,7 @@ def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01) -> str:
                 f' quat="{_fmt(_rx_quat(alpha[j]))}">'
             )
         ind = indent + "  "
-        inert = link_inertial(i, d[i], a[i])
+        inert = link_inertial(i, d[i], a[i], masses[i])
         lines.append(
             f'{ind}<inertial pos="{_fmt(inert["pos"])}" quat="{_fmt(inert["quat"])}"'
             f' mass="{_fmt(inert["mass"])}" diaginertia="{_fmt(inert["diaginertia"])}"/>'
@@ -194,9 +197,9 @@ def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_mjcf(path, links, cylinder=None) -> Path:
+def write_mjcf(path, links, cylinder=None, masses=None) -> Path:
     """Write :func:`arm_mjcf` to ``path`` (parent folders created) and return the Path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(arm_mjcf(links, cylinder=cylinder))
+    path.write_text(arm_mjcf(links, cylinder=cylinder, masses=masses))
     return path

@@ -21,13 +21,17 @@ ABLATIONS = {
     "no_kinematic_adaptation": {"gains": {"Gamma_p": 0.0}},
     "no_force_adaptation": {"gains": {"gamma_f": 0.0}},
 }
+# With a dynamic plant (the cascade, §5) the Slotine–Li adaptation can be switched off too.
+DYNAMIC_ABLATIONS = {"no_dynamic_adaptation": {"gains": {"Gamma_d": 0.0}}}
+ALL_RUNS = {**ABLATIONS, **DYNAMIC_ABLATIONS}
 
 TABLE_COLUMNS = [("status", "status", "{}"), ("t_contact_s", "t_contact [s]", "{:.3f}"),
                  ("peak_xi_m", "peak xi [mm]", "{:.3f}", 1e3), ("rms_xi_m", "rms xi [mm]", "{:.3f}", 1e3),
                  ("peak_force_err_N", "peak df [N]", "{:.3f}"), ("rms_force_err_N", "rms df [N]", "{:.3f}"),
                  ("peak_eqv", "peak eqv", "{:.2e}"), ("rms_eqv", "rms eqv", "{:.2e}"),
                  ("settle_time_s", "settle [s]", "{:.2f}"), ("k_hat_s_final", "k_hat_s [N/m]", "{:.0f}"),
-                 ("min_sigma_jhat", "min sigma(J_hat)", "{:.3f}")]
+                 ("min_sigma_jhat", "min sigma(J_hat)", "{:.3f}"), ("peak_sigma", "peak |sigma|", "{:.2e}"),
+                 ("peak_tau_Nm", "peak |tau| [Nm]", "{:.1f}")]
 
 
 def run_case(cfg: dict):
@@ -39,6 +43,11 @@ def run_case(cfg: dict):
     m["robust_modification"] = robust_modification(cfg)
     m["ik"] = cfg["controller"]["ik"] if cfg["controller"]["ik"] == "inverse" else \
         f"dls(damping={cfg['controller']['dls_damping']:g})"
+    m["plant"] = cfg["plant"]["kind"]
+    m["horizon_s"] = cfg["integrator"]["duration"]
+    m["dt_s"] = cfg["integrator"]["dt"]
+    m["integrator"] = cfg["integrator"]["method"] if cfg["plant"]["kind"] == "kinematic" else \
+        f"sampled+mj_step({cfg['plant']['integrator']})"
     series = {k: np.asarray(v) for k, v in rec._asdict().items()}
     return m, series
 
@@ -71,12 +80,25 @@ def format_table(results: dict) -> str:
     return "\n".join([fmt(head), fmt(["-" * x for x in w])] + [fmt(r) for r in rows])
 
 
+def default_runs(plant: str) -> list[str]:
+    return list(ABLATIONS) + ([] if plant == "kinematic" else list(DYNAMIC_ABLATIONS))
+
+
 def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | None = None,
-              overrides: dict | None = None, runs=tuple(ABLATIONS), figures: bool = True,
+              overrides: dict | None = None, runs=None, figures: bool = True,
               log=print) -> dict:
-    """Run the paper case (or the config file's case) and the ablations; write the run folder."""
+    """Run the paper case (or the config file's case) and the ablations; write the run folder.
+
+    ``runs=None``: the four ablations of the kinematic scheme, plus ``no_dynamic_adaptation``
+    when ``plant.kind`` is a dynamic plant."""
     base = config_mod.resolve(config_file, overrides)  # validation before any compilation
-    cfgs = {name: config_mod.resolve(base, ABLATIONS[name]) for name in runs}
+    runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)
+    bad = [r for r in runs if r not in ALL_RUNS]
+    if bad:
+        raise config_mod.ConfigError(f"run {bad[0]!r}: unknown; allowed: {', '.join(ALL_RUNS)}")
+    if base["plant"]["kind"] == "kinematic" and any(r in DYNAMIC_ABLATIONS for r in runs):
+        raise config_mod.ConfigError("run 'no_dynamic_adaptation' needs a dynamic plant (--plant chain or mjx)")
+    cfgs = {name: config_mod.resolve(base, ALL_RUNS[name]) for name in runs}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(config_mod.to_toml(base))

@@ -6,7 +6,17 @@ import functools
 import jax
 import numpy as np
 
-from . import closed_loop, devices, metrics
+from . import cascade_loop, closed_loop, devices, metrics
+
+
+def loop_module(config: closed_loop.LoopConfig):
+    """The loop that composes this config's plant: the kinematic scheme or the cascade."""
+    return closed_loop if config.plant == "kinematic" else cascade_loop
+
+
+def kinematic_ode(ctrl_state):
+    """The kinematic controller's ODE state (a_hat_k, phi_hat, ...) of either loop."""
+    return ctrl_state.kin.ode if hasattr(ctrl_state, "kin") else ctrl_state.ode
 
 
 def check_draws(config: closed_loop.LoopConfig, draws: closed_loop.Draw):
@@ -24,8 +34,8 @@ def simulate(config: closed_loop.LoopConfig, params: closed_loop.Params, draw: c
 
 @functools.partial(jax.jit, static_argnums=0)
 def _simulate(config, params, draw):
-    final, rec = closed_loop.rollout(config, params, draw)
-    summ = metrics.summarize(final.acc, final.ctrl.ode, rec.t, rec.a_hat, rec.k_hat_s,
+    final, rec = loop_module(config).rollout(config, params, draw)
+    summ = metrics.summarize(final.acc, kinematic_ode(final.ctrl), rec.t, rec.a_hat, rec.k_hat_s,
                              draw.truth.a_k, draw.truth.contact.k_s)
     return summ, rec
 

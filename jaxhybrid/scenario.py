@@ -11,10 +11,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kinematics
+from . import kinematics, mjcf
 from .closed_loop import Draw, LoopConfig, Params
+from .control.cascade import DynamicGains, DynamicSettings
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
+from .plants import arm
 from .plants.contact import ContactTruth
+from .plants.dynamic import DynamicTruth
 from .plants.kinematic import KinematicTruth
 from .surface import cylinder_ahead_of
 
@@ -46,6 +49,8 @@ class ScenarioNumbers(NamedTuple):
     force_noise_std: jax.Array
     links_hat_scale: jax.Array
     stiffness_hat_scale: jax.Array
+    masses: jax.Array
+    masses_hat_scale: jax.Array
 
 
 def scenario_numbers(cfg: dict, dtype) -> ScenarioNumbers:
@@ -53,13 +58,23 @@ def scenario_numbers(cfg: dict, dtype) -> ScenarioNumbers:
     return ScenarioNumbers(*[jnp.asarray(s[k], dtype) for k in ScenarioNumbers._fields])
 
 
-def make_draw(n: ScenarioNumbers, noise_seed) -> Draw:
-    """The truth the plant simulates and the controller's initial estimates, for one draw."""
+def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic") -> Draw:
+    """The truth the plant simulates and the controller's initial estimates, for one draw.
+
+    For a dynamic plant the controller's a_hat_d(0) is the arm's parameter vector at its
+    own initial beliefs: link lengths a_hat_k(0) and masses masses_hat_scale * masses."""
     p0 = kinematics.tool_position(n.theta0, n.links)
     cyl = cylinder_ahead_of(p0, n.radius, n.gap, n.axis_offset, n.axis_tilt_deg)
-    truth = KinematicTruth(a_k=n.links, contact=ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps),
-                           noise_std=n.force_noise_std, theta0=n.theta0)
-    est0 = InitialEstimates(a_hat=n.links_hat_scale * n.links, k_hat_s=n.stiffness_hat_scale * n.stiffness)
+    contact = ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps)
+    a_hat = n.links_hat_scale * n.links
+    if plant == "kinematic":
+        truth = KinematicTruth(a_k=n.links, contact=contact, noise_std=n.force_noise_std, theta0=n.theta0)
+        a_hat_d = None
+    else:
+        truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
+                             theta0=n.theta0)
+        a_hat_d = arm.dynamic_parameters(a_hat, n.masses_hat_scale * n.masses)
+    est0 = InitialEstimates(a_hat=a_hat, k_hat_s=n.stiffness_hat_scale * n.stiffness, a_hat_d=a_hat_d)
     return Draw(truth, est0, jax.random.PRNGKey(noise_seed))
 
 
@@ -89,7 +104,31 @@ def make_params(cfg: dict, dtype) -> Params:
         nominal_gap=f(s["nominal_gap"]), nominal_axis_tilt_deg=jnp.asarray(s["nominal_axis_tilt_deg"], dtype),
         task_radius=f(s["task_radius"]),
         task_omega=f(s["task_omega"]))
-    return Params(gains, settings)
+    if cfg["plant"]["kind"] == "kinematic":
+        return Params(gains, settings)
+    six = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (6,))
+    size = parameter_sizes(np.asarray(s["links"]) * s["links_hat_scale"],
+                           np.asarray(s["masses"]) * s["masses_hat_scale"])
+    dgains = DynamicGains(K_d=six(g["K_d"]), Lambda_d=six(g["Lambda_d"]),
+                          Gamma_d=jnp.asarray(g["Gamma_d"] * size**2, dtype),
+                          Gamma_s=_gain_mat(g["Gamma_s"], dtype))
+    limit = np.broadcast_to(np.asarray(c["torque_limit"], float), (6,))
+    dsettings = DynamicSettings(gravity=jnp.asarray([0.0, 0.0, -mjcf.GRAVITY], dtype),
+                                torque_limit=six(np.where(limit > 0, limit, np.inf)),
+                                tau_u=f(c["tau_u"]))
+    return Params(gains, settings, dgains, dsettings)
+
+
+# Smallest size of each kind of parameter in a_d (m, m c, I_o, armature) for the Gamma_d scaling.
+_SIZE_FLOOR = np.array([0.1, 0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+
+
+def parameter_sizes(links, masses) -> np.ndarray:
+    """s_i of Gamma_d = Gamma_d s_i^2: the nominal magnitude of each dynamic parameter, floored
+    per kind, so the relative adaptation rate is the same for kilograms and kg m^2."""
+    a = np.abs(np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float32),
+                                                 jnp.asarray(masses, jnp.float32)), float))
+    return np.maximum(a, np.tile(_SIZE_FLOOR, len(a) // len(_SIZE_FLOOR)))
 
 
 def make_config(cfg: dict) -> LoopConfig:
@@ -99,11 +138,14 @@ def make_config(cfg: dict) -> LoopConfig:
     return LoopConfig(controller=opts, integrator=i["method"], dt=i["dt"], duration=i["duration"],
                       record_every=i["record_every"], steady_start=m["steady_start"],
                       sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],
-                      contact_loss_s=m["contact_loss_s"])
+                      contact_loss_s=m["contact_loss_s"], plant=cfg["plant"]["kind"],
+                      plant_integrator=cfg["plant"]["integrator"], reference_accel=c["reference_accel"],
+                      torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)))
 
 
 def build(cfg: dict):
     """(LoopConfig, Params, Draw) for a resolved config (see :func:`jaxhybrid.config.resolve`)."""
     dtype = set_precision(cfg["integrator"]["dtype"])
     return make_config(cfg), make_params(cfg, dtype), make_draw(scenario_numbers(cfg, dtype),
-                                                                cfg["scenario"]["noise_seed"])
+                                                                cfg["scenario"]["noise_seed"],
+                                                                cfg["plant"]["kind"])

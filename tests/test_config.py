@@ -77,10 +77,28 @@ def test_toml_round_trip_and_file_errors(tmp_path):
 
 def test_defaults_are_the_paper_case():
     cfg = config.resolve()
-    assert cfg["gains"] == {"K_p": 20.0, "K_o": 10.0, "K_f": 0.04, "Gamma_p": 20.0, "gamma_f": 2e-3, "Lambda": 2.0}
+    paper = {"K_p": 20.0, "K_o": 10.0, "K_f": 0.04, "Gamma_p": 20.0, "gamma_f": 2e-3, "Lambda": 2.0}
+    assert {k: cfg["gains"][k] for k in paper} == paper
     assert cfg["scenario"]["stiffness"] == 1e4 and cfg["scenario"]["links_hat_scale"] == 0.8
     assert cfg["integrator"]["dt"] == 1e-3 and cfg["integrator"]["duration"] == 30.0
     assert cfg["metrics"]["steady_start"] == 15.0
+    assert cfg["plant"]["kind"] == "kinematic" and cfg["integrator"]["method"] == "rk4"
+
+
+def test_dynamic_plant_settings():
+    """The cascade defaults to sampled data; another method is refused with the allowed one."""
+    cfg = config.resolve({"plant": {"kind": "chain"}})
+    assert cfg["integrator"]["method"] == "sampled" and cfg["plant"]["integrator"] == "euler"
+    with pytest.raises(ConfigError, match=r"integrator.method = 'rk4'.*allowed: 'sampled'"):
+        config.resolve({"plant": {"kind": "mjx"}, "integrator": {"method": "rk4"}})
+    with pytest.raises(ConfigError, match=r"plant.kind = 'chian': unknown option \(did you mean 'chain'\?\)"):
+        config.resolve({"plant": {"kind": "chian"}})
+    with pytest.raises(ConfigError, match=r"gains.K_d = .*wrong shape"):
+        config.resolve({"gains": {"K_d": [1.0, 2.0]}})
+    with pytest.raises(ConfigError, match=r"gains.Gamma_s = .*positive semi-definite"):
+        config.resolve({"gains": {"Gamma_s": [[1.0, 2.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}})
+    with pytest.raises(ConfigError, match=r"scenario.masses = .*out of range"):
+        config.resolve({"scenario": {"masses": [1.0, 1.0, 1.0, 1.0, 1.0, -1.0]}})
 
 
 def test_non_diagonal_spd_adaptation_gain_is_accepted():

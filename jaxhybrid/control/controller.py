@@ -71,6 +71,7 @@ class ControllerSettings(NamedTuple):
 class InitialEstimates(NamedTuple):
     a_hat: jax.Array    # (3,) a_hat_k(0) [m]
     k_hat_s: jax.Array  # () k_hat_s(0) [N/m]; phi_hat(0) = 1 / k_hat_s(0)
+    a_hat_d: jax.Array | None = None  # (66,) a_hat_d(0), the cascade's dynamic estimate (§5)
 
 
 class ControllerODE(NamedTuple):

@@ -1,0 +1,120 @@
+"""The closed loop of the dynamic cascade (paper §5): dynamic plant + kinematic hybrid controller
++ adaptive Slotine–Li, as pure functions with the API of :mod:`jaxhybrid.closed_loop`.
+
+Sampled data with MuJoCo's semantics (SPEC §7: "for the MJX plant use MuJoCo's
+integrators"): at the start of each step the controller reads the measurement, sets the
+torque (held over the step, like ``ctrl``) and advances its own state by explicit Euler; the
+plant takes one ``mj_step`` (``LoopConfig.plant_integrator``: MuJoCo's semi-implicit Euler or
+RK4) with the torque and the contact force of the state being stepped. The ``chain`` and
+``mjx`` backends therefore run the same discrete loop and agree to round-off.
+"""
+from __future__ import annotations
+
+import functools
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics
+from .closed_loop import Draw, LoopConfig, Params, Record
+from .control import cascade
+from .plants import dynamic as plant
+
+
+class LoopState(NamedTuple):
+    plant: plant.DynamicPlantState
+    ctrl: cascade.CascadeState
+    k: jax.Array
+    acc: metrics.Accumulators
+
+
+def options(config: LoopConfig) -> cascade.CascadeOptions:
+    return cascade.CascadeOptions(kinematic=config.controller, reference_accel=config.reference_accel,
+                                  torque_limit=config.torque_limit)
+
+
+@functools.lru_cache(maxsize=8)
+def mjx_base(dtype_name: str, integrator: str, dt: float):
+    """The shared MJX model (paper link lengths; each draw swaps in its own, plants.arm)."""
+    import mujoco
+    from . import mjcf
+    from .kinematics import LINKS_PAPER
+    from .plants import mjx_plant
+    m = mujoco.MjModel.from_xml_string(mjcf.arm_mjcf(LINKS_PAPER))
+    m.opt.timestep = dt
+    m.opt.integrator = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
+                        "rk4": mujoco.mjtIntegrator.mjINT_RK4}[integrator]
+    return mjx_plant.model(m, dtype=np.dtype(dtype_name))
+
+
+def plant_model(config: LoopConfig, dtype):
+    """The shared MJX model for the mjx plant (None for the chain, whose model is per draw)."""
+    if config.plant != "mjx":
+        return None
+    return mjx_base(np.dtype(dtype).name, config.plant_integrator, float(config.dt))
+
+
+def init(config: LoopConfig, params: Params, draw: Draw) -> LoopState:
+    dtype = draw.truth.theta0.dtype
+    ps = plant.init(config.plant, draw.truth, plant_model(config, dtype))
+    meas0, _ = plant.observe(draw.truth, ps)
+    cs = cascade.init(params.settings, draw.est0, meas0)
+    return LoopState(ps, cs, jnp.zeros((), jnp.int32), metrics.init_accumulators(dtype))
+
+
+def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> LoopState:
+    dtype = state.plant.q.dtype
+    t = state.k.astype(dtype) * config.dt
+    ps = state.plant
+    if config.sensor_noise:
+        noise = draw.truth.noise_std * jax.random.normal(jax.random.fold_in(draw.key, state.k), (3,), dtype)
+        ps = ps._replace(noise=noise)
+    meas, contact = plant.observe(draw.truth, ps)
+    opts = options(config)
+    cs, switched = cascade.detect_contact(opts, params.settings, state.ctrl, meas)
+    (d_kin, d_dyn), out = cascade.rates(opts, params.gains, params.dgains, params.settings, params.dsettings,
+                                        cs, meas, t)
+    axpy = lambda x, dx: jax.tree_util.tree_map(lambda a, b: a + config.dt * b, x, dx)
+    cs_new = cs._replace(kin=cs.kin._replace(ode=axpy(cs.kin.ode, d_kin)), dyn=axpy(cs.dyn, d_dyn))
+    cs_new = cascade.project(params.settings, cs_new)
+    ps_new = plant.step(config.plant, config.plant_integrator, config.dt, draw.truth, ps, out.tau,
+                        contact.f, plant_model(config, dtype))
+
+    ok = metrics.all_finite((ps_new.q, ps_new.qd, cs_new.kin.ode, cs_new.dyn)) \
+        & ~metrics.failed(state.acc, metrics.NON_FINITE)
+    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+    ps_new = keep(ps_new, ps)
+    cs_new = cs_new._replace(kin=cs_new.kin._replace(ode=keep(cs_new.kin.ode, cs.kin.ode)),
+                             dyn=keep(cs_new.dyn, cs.dyn))
+    sigma_norm = jnp.sqrt(jnp.sum(out.sigma * out.sigma))
+    acc = metrics.update(config, params.settings, state.acc, t, cs.kin, switched, contact, out.kin, ok,
+                         sigma_norm=sigma_norm, tau_abs_max=jnp.max(jnp.abs(out.tau)))
+    return LoopState(ps_new, cs_new, state.k + 1, acc)
+
+
+def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:
+    dtype = state.plant.q.dtype
+    t = state.k.astype(dtype) * config.dt
+    meas, contact = plant.observe(draw.truth, state.plant)
+    (_, _), out = cascade.rates(options(config), params.gains, params.dgains, params.settings,
+                                params.dsettings, state.ctrl, meas, t)
+    k, ode = out.kin, state.ctrl.kin.ode
+    return Record(t=t, p=meas.p, p_d=k.p_d, e_p=k.e_p, xi=metrics.tangential_error(contact, k),
+                  f_n=contact.f_n, f_n_meas=k.f_n, e_q=k.e_q, u=k.u, v_h=k.v_h, v_o=k.v_o, v_f=k.v_f,
+                  a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=k.R_bs[:, 2], n_true=contact.n_in,
+                  tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(k.J_hat),
+                  in_contact=state.ctrl.kin.in_contact, sigma=out.sigma, tau=out.tau)
+
+
+def rollout(config: LoopConfig, params: Params, draw: Draw):
+    """Run the whole horizon: returns (final LoopState, Record time series)."""
+    def segment(state, _):
+        rec = record(config, params, draw, state)
+        state = state._replace(acc=metrics.observe_sigma(config, state.acc, rec.sigma_min))
+        state = jax.lax.fori_loop(0, config.record_every,
+                                  lambda i, s: step(config, params, draw, s), state)
+        return state, rec
+    return jax.lax.scan(segment, init(config, params, draw), None, length=config.n_records)

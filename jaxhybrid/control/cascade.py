@@ -1,0 +1,150 @@
+"""The cascade of paper §5: the kinematic hybrid controller (§4) feeding a modified Slotine–Li
+adaptive dynamic controller (eqs. 41–47), with the signs of SPEC §5.
+
+The kinematic law's joint-velocity command u is the desired joint velocity,
+theta_d_dot = u, integrated into theta_d (a controller state). Then (41)
+
+    theta_tilde = theta - theta_d,  theta_r_dot = u - Lambda_d theta_tilde,
+    sigma = theta_dot - theta_r_dot,
+
+and the torque is (42) tau = Y_d a_hat_d - K_d sigma + Y_s a_hat_k, with the adaptation
+(43) a_hat_k_dot = (18) - Gamma_s Y_s^T sigma and (44) a_hat_d_dot = -Gamma_d Y_d^T sigma.
+(43) has one gain Gamma_k for both terms; in SI units Y_s^T sigma (N x rad/s) is ~10^3 times
+Y_p^T e_p (m/s x m), so the paper's Gamma_p = 20 on the static term drives a_hat_k off by
+metres within 0.5 s of contact. The static term has its own gain Gamma_s here.
+
+theta_r_ddot = u_dot - Lambda_d (theta_dot - u) needs u_dot, the time derivative of the
+kinematic law along the closed loop. ``reference_accel = "jvp"`` takes it with ``jax.jvp``
+of the kinematic law along the derivative of everything it reads, each from what the
+controller knows: theta -> measured theta_dot, p -> its filtered derivative (the one the law
+already uses), R_be -> [J_o theta_dot]x R_be, f -> a filtered derivative of the measured
+force (time constant tau_v), its own state -> its own rates, t -> 1. ``"filtered"`` instead
+differentiates u with a first-order filter (one more state, no jvp).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..linalg import mm, mv, skew
+from ..signals import Measurement
+from . import controller, dynamic
+from .controller import ControllerOptions, ControllerSettings, ControllerState, Gains
+
+REFERENCE_ACCELS = ("jvp", "filtered")
+
+
+@dataclasses.dataclass(frozen=True)
+class CascadeOptions:
+    """Static structure of the cascade (changing it recompiles)."""
+
+    kinematic: ControllerOptions = ControllerOptions()
+    reference_accel: str = "jvp"
+    torque_limit: bool = False  # clip |tau_i| <= DynamicSettings.torque_limit
+
+
+class DynamicGains(NamedTuple):
+    """Tunable gains of the Slotine–Li loop."""
+
+    K_d: jax.Array       # (6,) diagonal damping gain (42) [N m s/rad]
+    Lambda_d: jax.Array  # (6,) diagonal reference rate (41) [1/s]
+    Gamma_d: jax.Array   # (66,) diagonal dynamic adaptation gain (44)
+    Gamma_s: jax.Array   # (3, 3) gain of the static term of (43), -Gamma_s Y_s^T sigma
+
+
+class DynamicSettings(NamedTuple):
+    gravity: jax.Array       # (3,) gravity in the base frame, known to the controller [m/s^2]
+    torque_limit: jax.Array  # (6,) |tau_i| bound [N m] (used with CascadeOptions.torque_limit)
+    tau_u: jax.Array         # () time constant of the "filtered" u derivative [s]
+
+
+class CascadeODE(NamedTuple):
+    theta_d: jax.Array  # (6,) desired joint trajectory, theta_d_dot = u
+    a_hat_d: jax.Array  # (66,) dynamic parameter estimate (44)
+    z_f: jax.Array      # (3,) filtered-derivative state of the measured force
+    z_u: jax.Array      # (6,) filtered-derivative state of u ("filtered" reference_accel)
+
+
+class CascadeState(NamedTuple):
+    kin: ControllerState
+    dyn: CascadeODE
+
+
+class CascadeOutput(NamedTuple):
+    kin: controller.ControlOutput
+    tau: jax.Array          # (6,) joint torque (42)
+    sigma: jax.Array        # (6,) virtual velocity error (41)
+    theta_r_dot: jax.Array  # (6,)
+    theta_r_ddot: jax.Array  # (6,)
+
+
+def init(settings: ControllerSettings, est0: controller.InitialEstimates, meas0: Measurement) -> CascadeState:
+    kin = controller.init(settings, est0, meas0)
+    dtype = meas0.p.dtype
+    u0 = jnp.zeros(6, dtype)
+    dyn = CascadeODE(theta_d=meas0.theta, a_hat_d=jnp.asarray(est0.a_hat_d, dtype), z_f=meas0.f, z_u=u0)
+    return CascadeState(kin, dyn)
+
+
+def detect_contact(options: CascadeOptions, settings: ControllerSettings, state: CascadeState,
+                   meas: Measurement):
+    kin, switched = controller.detect_contact(options.kinematic, settings, state.kin, meas)
+    return state._replace(kin=kin), switched
+
+
+def _kinematic_law(options, gains, settings, kin_state, meas, t):
+    return controller.rates(options.kinematic, gains, settings, kin_state, meas, t)
+
+
+def rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings: ControllerSettings,
+          dsettings: DynamicSettings, state: CascadeState, meas: Measurement, t):
+    """The cascade's vector field and its torque at (state, meas, t)."""
+    kin, dyn = state.kin, state.dyn
+    tau_v = settings.tau_v
+    f_dot = (meas.f - dyn.z_f) / tau_v
+    d_kin, out = _kinematic_law(options, gains, settings, kin, meas, t)
+    u = out.u
+    if options.reference_accel == "jvp":
+        omega = mv(out.J_hat[3:], meas.theta_dot)
+        p_dot = (meas.p - kin.ode.z_v) / tau_v
+
+        def law(theta, p, R_be, f, ode, tt):
+            m = meas._replace(theta=theta, p=p, R_be=R_be, f=f)
+            return _kinematic_law(options, gains, settings, kin._replace(ode=ode), m, tt)[1].u
+
+        primals = (meas.theta, meas.p, meas.R_be, meas.f, kin.ode, t)
+        tangents = (meas.theta_dot, p_dot, mm(skew(omega), meas.R_be), f_dot, d_kin, jnp.ones_like(t))
+        u_dot = jax.jvp(law, primals, tangents)[1]
+        z_u_dot = jnp.zeros_like(dyn.z_u)
+    else:
+        u_dot = (u - dyn.z_u) / dsettings.tau_u
+        z_u_dot = u_dot
+
+    # (41) and its derivative.
+    theta_tilde = meas.theta - dyn.theta_d
+    theta_r_dot = u - dgains.Lambda_d * theta_tilde
+    theta_r_ddot = u_dot - dgains.Lambda_d * (meas.theta_dot - u)
+    sigma = meas.theta_dot - theta_r_dot
+
+    # (42) with the regressors (37), (38) at the controller's own link-length estimate.
+    a_hat_k = kin.ode.a_hat
+    Y_d = dynamic.regressor(meas.theta, meas.theta_dot, theta_r_dot, theta_r_ddot, a_hat_k,
+                            dsettings.gravity)
+    Y_s = dynamic.static_regressor(meas.theta, meas.f)
+    tau = dynamic.torque(Y_d, dyn.a_hat_d, dgains.K_d, sigma, Y_s, a_hat_k)
+    if options.torque_limit:
+        tau = jnp.clip(tau, -dsettings.torque_limit, dsettings.torque_limit)
+
+    # (43): the kinematic law's (18) plus the static term (zero before contact: f = 0); (44).
+    a_k_dot = d_kin.a_hat + jnp.where(kin.in_contact, dynamic.static_rate(dgains.Gamma_s, Y_s, sigma), 0.0)
+    d_kin = d_kin._replace(a_hat=a_k_dot)
+    d_dyn = CascadeODE(theta_d=u, a_hat_d=dynamic.dynamic_rate(dgains.Gamma_d, Y_d, sigma),
+                       z_f=f_dot, z_u=z_u_dot)
+    return (d_kin, d_dyn), CascadeOutput(out, tau, sigma, theta_r_dot, theta_r_ddot)
+
+
+def project(settings: ControllerSettings, state: CascadeState) -> CascadeState:
+    return state._replace(kin=state.kin._replace(ode=controller.project(settings, state.kin.ode)))

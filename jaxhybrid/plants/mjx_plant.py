@@ -1,0 +1,504 @@
+"""The arm as a MuJoCo MJX plant: one state stepped by ``mjx``, ``jax.vmap`` outside (SPEC §5).
+
+The closed loop is sampled-data: at each sample it computes the measurement and the contact
+force from the current (q, qd) with its own kinematics, then holds the joint torque ``tau``
+and the tool force ``f_tool`` over one MuJoCo step. This module gives it that step:
+
+* :func:`model` -> ``mjx.Model``; :func:`init` -> ``mjx.Data``; :func:`step`, :func:`forward`.
+* ``contact="spring"`` (default): constraints are disabled (``mjDSBL_CONSTRAINT``), so only the
+  smooth dynamics run; the SPEC §3 spring force enters as ``f_tool``.
+* ``contact="native"``: MuJoCo's own soft contact between the geoms ``tool_tip`` and
+  ``surface`` with a solref derived from a stiffness k_s [N/m] (see :func:`configure`);
+  :func:`native_contact_force` reads it back, :func:`measure_stiffness` measures it.
+* :func:`with_parameters` / :func:`batch_parameters`: per-draw masses, inertias, COMs, link
+  lengths, with the derived constants that a plain ``mx.replace`` would leave stale.
+
+Frames and units: SI; world frame = base frame b. ``f_tool`` (3,) is the force ON THE ROBOT at
+the tool site (the negative of the force the tool exerts on the surface, contact.py's ``f``).
+
+How inputs are applied. ``tau`` goes to ``ctrl`` of the model's gear-1 joint motors (validated
+in :func:`model`: one unclamped motor per joint, gain 1, no bias, no activation), so
+``qfrc_actuator = tau`` exactly, ``actuator_force`` logs it, and ``qfrc_applied`` stays free
+for other disturbances. ``f_tool`` becomes the tool body's ``xfrc_applied`` = [f, (p_site -
+x_com) x f]: MuJoCo applies xfrc at the body COM ``xipos``. At the start of a step the
+kinematics in ``data`` belong to the previous state (mjx.step advances qpos after its last
+forward pass), so the wrench is written inside :func:`forward`, after ``fwd_position`` has
+computed ``site_xpos`` and ``xipos`` of the state being evaluated. With Euler this is exactly
+``mj_step`` with that xfrc; with RK4 every stage re-evaluates the wrench, i.e. the force stays
+at the moving tool site, as in ``chain.step(..., integrator="rk4")`` (C's RK4 would hold the
+COM wrench of the first stage instead: an O(h^2) difference, measured in the tests).
+
+Integrators (MJX 3.17 implements EULER, RK4 and IMPLICITFAST; not IMPLICIT): ``"euler"`` uses
+``mjx.euler`` after this forward pass, ``"rk4"`` is the classical RK4 of mjx / MuJoCo C
+written over :func:`forward` (four forward passes). With zero joint damping the Euler step
+sets ``mjDSBL_EULERDAMP``: MuJoCo C then skips the implicit-damping refactorisation, MJX would
+redo it for nothing; the numbers are the same. Derived fields of the returned Data (qacc,
+xpos, site_xpos, efc_force, ...) describe the state at the START of the step.
+
+Not supported (ValueError): sensors (not evaluated here), actuator activation, ctrl/force
+clamping, anything ``jaxhybrid.plants.chain`` rejects (non-serial chains, springs, ...).
+"""
+from __future__ import annotations
+
+import copy
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from . import chain
+
+__all__ = [
+    "model", "configure", "init", "forward", "step", "qpos", "qvel", "native_contact_force",
+    "with_parameters", "batch_parameters", "with_contact", "contact_solref",
+    "measure_stiffness", "StiffnessMeasurement", "PARAMETER_FIELDS", "DERIVED_FIELDS",
+]
+
+SITE, TIP, SURFACE = "tool", "tool_tip", "surface"
+INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtIntegrator.mjINT_RK4}
+PARAMETER_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_pos", "site_pos")
+# fields :func:`with_parameters` recomputes (what mj_setConst would) or moves along
+DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "geom_pos",
+                  "geom_solref")
+IMPEDANCE = 0.01  # default solimp d of the native contact (see configure)
+
+_DSBL = mujoco.mjtDisableBit
+
+
+# --------------------------------------------------------------------------------------------
+# building the model (host side)
+
+
+def _name2id(m, obj, name: str) -> int:
+    try:
+        return int(mujoco.mj_name2id(m, obj, name))
+    except Exception:  # pragma: no cover - older bindings raise instead of returning -1
+        return -1
+
+
+def _validate(m: mujoco.MjModel, site: str) -> None:
+    """ValueError unless m is a serial hinge chain with `site` on its last body, driven by one
+    plain gear-1 torque motor per joint and without sensors."""
+    chain.chain_from_mujoco(m, site=site)  # kinematic/inertial structure and smooth forces
+    n = int(m.nv)
+    if m.nu != n:
+        raise ValueError(f"expected one motor per joint ({n}), got nu={m.nu}")
+    if m.na:
+        raise ValueError("actuators with activation states are not supported")
+    if m.nsensor:
+        raise ValueError("sensors are not evaluated by this plant; remove them")
+    gear = np.zeros(6)
+    gear[0] = 1.0
+    for i in range(n):
+        checks = {
+            "transmission is not joint": m.actuator_trntype[i] != mujoco.mjtTrn.mjTRN_JOINT,
+            f"does not drive joint {i}": m.actuator_trnid[i, 0] != i,
+            "gear is not 1": not np.array_equal(m.actuator_gear[i], gear),
+            "gain is not fixed 1": (m.actuator_gaintype[i] != mujoco.mjtGain.mjGAIN_FIXED
+                                    or m.actuator_gainprm[i, 0] != 1.0),
+            "has a bias": m.actuator_biastype[i] != mujoco.mjtBias.mjBIAS_NONE,
+            "has dynamics": m.actuator_dyntype[i] != mujoco.mjtDyn.mjDYN_NONE,
+            "clamps ctrl or force (tau would be clipped)": bool(
+                m.actuator_ctrllimited[i] or m.actuator_forcelimited[i]
+                or m.jnt_actfrclimited[i]),
+        }
+        bad = [k for k, v in checks.items() if v]
+        if bad:
+            raise ValueError(f"actuator {i}: {', '.join(bad)}")
+
+
+def contact_solref(k_s, c_s, invweight, impedance):
+    """Direct-form solref (-stiffness, -damping) giving a normal force k_s * depth + c_s * speed.
+
+    MuJoCo's contact row has, with solimp (d, d, ...) (constant impedance d), K = stiffness/d^2,
+    B = damping/d, R = invweight (1 - d)/d (invweight = body_invweight0 of the two bodies) and
+    force f = (aref - a1)/R with aref = -B v - K d r (r = dist < 0, v = normal speed). At rest in
+    equilibrium (a1 = 0, v = 0): f = K d (-r)/R = stiffness (-r)/((1 - d) invweight); likewise
+    the velocity term is damping v/((1 - d) invweight). Hence stiffness = k_s (1 - d) invweight.
+    Works with numpy or traced values.
+    """
+    s = (1.0 - impedance) * invweight
+    return -k_s * s, -c_s * s
+
+
+def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: str | None = None,
+              k_s: float = 1e4, c_s: float = 0.0, mu: float = 0.0,
+              impedance: float = IMPEDANCE, surface_as_capsule: bool = True,
+              site: str = SITE, tip: str = TIP, surface: str = SURFACE) -> mujoco.MjModel:
+    """Validated copy of ``mj_model`` set up for :func:`model` (also the MuJoCo C reference).
+
+    ``integrator``: "euler" | "rk4" | None (keep the model's, which must be one of those).
+    ``contact="spring"``: mjDSBL_CONSTRAINT, nothing but the smooth dynamics.
+    ``contact="native"``: only the pair (``tip``, ``surface``) collides; frictionless (condim 1)
+    when mu == 0, else condim 3 with an elliptic cone (its normal row has the same R as the
+    frictionless one, so the stiffness below holds for any mu); solimp (d, d, 0.001, 0.5, 2)
+    with d = ``impedance`` makes the force linear in the depth; solref from
+    :func:`contact_solref`. ``mj_model`` must carry current derived constants (compiled, or
+    ``mj_setConst`` after edits). MJX's sphere-cylinder collision is an SDF gradient search
+    (measured: a spurious axial normal component up to 2 %, depth errors ~1e-6 m, and at some
+    poses a normal along the cylinder axis), so by default the surface cylinder becomes a
+    capsule of the same radius and half-length: the same surface away from its ends, with
+    MJX's analytic sphere-capsule test.
+
+    Small native ``impedance`` d keeps MuJoCo's soft contact close to a spring: with a single
+    active contact its force is f = f_spring - a_n / (A + R), a_n the normal acceleration the
+    spring alone would give and A the true inverse inertia; 1/(A + R) < d/((1 - d) invweight)
+    acts as an added normal mass (0.03 kg for the arm at d = 0.01; exact in statics).
+    """
+    if contact not in ("spring", "native"):
+        raise ValueError(f"contact must be 'spring' or 'native', got {contact!r}")
+    m = copy.deepcopy(mj_model)
+    if integrator is not None:
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {integrator!r}")
+        m.opt.integrator = INTEGRATORS[integrator]
+    if m.opt.integrator not in INTEGRATORS.values():
+        raise ValueError(f"unsupported integrator {mujoco.mjtIntegrator(m.opt.integrator).name};"
+                         " pass integrator='euler' or 'rk4'")
+    _validate(m, site)
+    if m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and not np.any(m.dof_damping):
+        m.opt.disableflags |= int(_DSBL.mjDSBL_EULERDAMP)  # same numbers, one factorisation less
+
+    if contact == "spring":
+        m.opt.disableflags |= int(_DSBL.mjDSBL_CONSTRAINT)
+        return m
+
+    g_tip = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    g_srf = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
+    if g_tip < 0 or g_srf < 0:
+        raise ValueError(f"native contact needs geoms {tip!r} and {surface!r}")
+    if m.geom_bodyid[g_tip] != m.nbody - 1:
+        raise ValueError(f"geom {tip!r} must be on the last body")
+    if m.body_weldid[m.geom_bodyid[g_srf]] != 0:
+        raise ValueError(f"geom {surface!r} must be static (welded to the world)")
+    if m.geom_type[g_tip] != mujoco.mjtGeom.mjGEOM_SPHERE:
+        raise ValueError(f"geom {tip!r} must be a sphere")
+    if m.geom_type[g_srf] != mujoco.mjtGeom.mjGEOM_CYLINDER:
+        raise ValueError(f"geom {surface!r} must be a cylinder")
+    if not (0.0 < impedance < 1.0) or k_s <= 0 or c_s < 0 or mu < 0:
+        raise ValueError("need 0 < impedance < 1, k_s > 0, c_s >= 0, mu >= 0")
+    m.opt.disableflags &= ~int(_DSBL.mjDSBL_CONSTRAINT | _DSBL.mjDSBL_CONTACT)
+    m.geom_contype[:] = 0
+    m.geom_conaffinity[:] = 0
+    m.geom_contype[g_tip] = m.geom_conaffinity[g_srf] = 1
+    if surface_as_capsule:
+        r, h = m.geom_size[g_srf, :2]
+        m.geom_type[g_srf] = mujoco.mjtGeom.mjGEOM_CAPSULE
+        m.geom_rbound[g_srf] = r + h
+        m.geom_aabb[g_srf] = [0.0, 0.0, 0.0, r, r, r + h]
+    condim = 1 if mu == 0 else 3
+    if condim == 3:
+        m.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    w = float(m.body_invweight0[m.geom_bodyid[g_tip], 0] + m.body_invweight0[m.geom_bodyid[g_srf], 0])
+    for g in (g_tip, g_srf):  # identical parameters: nothing depends on MuJoCo's mixing rules
+        m.geom_condim[g] = condim
+        m.geom_friction[g] = [mu, 0.005, 0.0001]
+        m.geom_solimp[g] = [impedance, impedance, 0.001, 0.5, 2.0]
+        m.geom_solref[g] = contact_solref(k_s, c_s, w, impedance)
+        m.geom_solmix[g] = 1.0
+        m.geom_margin[g] = m.geom_gap[g] = 0.0
+        m.geom_priority[g] = 0
+    return m
+
+
+def model(mj_model: mujoco.MjModel, *, contact: str = "spring", **kwargs) -> mjx.Model:
+    """``mjx.Model`` of :func:`configure` (same keywords); leaves in JAX's default float dtype.
+
+    put_model commits the leaves to one device; they are returned uncommitted so that jitted
+    code may combine the model with batches sharded over several devices.
+    """
+    mx = mjx.put_model(configure(mj_model, contact=contact, **kwargs), impl="jax")
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), mx)
+
+
+# --------------------------------------------------------------------------------------------
+# stepping (one state; vmap outside)
+
+
+def init(mx: mjx.Model, qpos, qvel) -> mjx.Data:
+    """Data at (qpos, qvel); its derived fields are filled by the first forward/step."""
+    d = mjx.make_data(mx)
+    return d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
+
+
+def qpos(data: mjx.Data) -> jax.Array:
+    return data.qpos
+
+
+def qvel(data: mjx.Data) -> jax.Array:
+    return data.qvel
+
+
+def _ids(mx: mjx.Model, site: str):
+    sid = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_SITE, site)
+    if sid < 0:
+        raise ValueError(f"no site named {site!r}")
+    return sid, int(mx.site_bodyid[sid])
+
+
+def _tool_wrench(mx: mjx.Model, d: mjx.Data, f_tool, site: str) -> jax.Array:
+    """xfrc_applied carrying only f_tool at the tool site, from d's current kinematics."""
+    sid, b = _ids(mx, site)
+    f = jnp.asarray(f_tool, d.xipos.dtype)
+    torque = jnp.cross(d.site_xpos[sid] - d.xipos[b], f)
+    return jnp.zeros_like(d.xfrc_applied).at[b].set(jnp.concatenate([f, torque]))
+
+
+def forward(mx: mjx.Model, data: mjx.Data, tau=None, f_tool=None, *, site: str = SITE) -> mjx.Data:
+    """mjx.forward with ctrl = tau and the tool force written after the position stage.
+
+    The stages are mjx.forward's (position, velocity, actuation, acceleration, constraint
+    solver when the model has constraint rows), less sensors. ``tau=None`` keeps data.ctrl;
+    ``f_tool=None`` applies no tool force (xfrc_applied zero).
+    """
+    d = data if tau is None else data.replace(ctrl=jnp.asarray(tau, data.ctrl.dtype))
+    d = mjx.fwd_position(mx, d)
+    if f_tool is None:
+        d = d.replace(xfrc_applied=jnp.zeros_like(d.xfrc_applied))
+    else:
+        d = d.replace(xfrc_applied=_tool_wrench(mx, d, f_tool, site))
+    d = mjx.fwd_velocity(mx, d)
+    d = mjx.fwd_actuation(mx, d)
+    d = mjx.fwd_acceleration(mx, d)
+    if d._impl.efc_J.size == 0:
+        return d.replace(qacc=d.qacc_smooth)
+    return mjx.solve(mx, d)
+
+
+def step(mx: mjx.Model, data: mjx.Data, tau, f_tool, *, site: str = SITE) -> mjx.Data:
+    """One MuJoCo step of ``mx.opt.timestep`` with tau (6,) [N m] and f_tool (3,) [N, world
+    frame, on the robot at the tool site] held over it; the model's integrator (euler | rk4)."""
+    integ = mx.opt.integrator
+    if integ == mjx.IntegratorType.EULER:
+        return mjx.euler(mx, forward(mx, data, tau, f_tool, site=site))
+    if integ != mjx.IntegratorType.RK4:
+        raise ValueError(f"unsupported integrator {integ!r} (model() accepts euler and rk4)")
+    h = mx.opt.timestep
+    q0, v0 = data.qpos, data.qvel  # hinge chain (validated): qpos integrates linearly
+    d1 = forward(mx, data, tau, f_tool, site=site)
+
+    def stage(carry, cw):  # a scan, so the three later forward passes compile once
+        kv, ka, dq, dv = carry
+        c, w = cw[0], cw[1]
+        kv = v0 + c * h * ka
+        ka = forward(mx, d1.replace(qpos=q0 + c * h * carry[0], qvel=kv), site=site,
+                     f_tool=f_tool).qacc
+        return (kv, ka, dq + w * kv, dv + w * ka), None
+
+    cw = jnp.array([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], v0.dtype)
+    (_, _, dq, dv), _ = jax.lax.scan(stage, (v0, d1.qacc, v0, d1.qacc), cw)
+    return d1.replace(qpos=q0 + (h / 6.0) * dq, qvel=v0 + (h / 6.0) * dv,
+                      time=data.time + h, qacc_warmstart=d1.qacc)
+
+
+def native_contact_force(mx: mjx.Model, data: mjx.Data, *, tip: str = TIP) -> jax.Array:
+    """Force (3,) the tool exerts on the surface [N, world frame] in ``data``'s last forward
+    pass (after :func:`step`: the state at the start of that step). Zero without contact rows.
+
+    MuJoCo's contact frame has the normal (row 0) pointing from geom1 to geom2 and the contact
+    force acts on geom2 along it; efc_force of a frictionless or elliptic contact is that force
+    in the contact frame. The force on the surface is +frame^T f when the tip is geom1.
+    """
+    con = data._impl.contact
+    g_tip = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    if con.dist.shape[0] == 0 or data._impl.efc_force.shape[0] == 0:
+        return jnp.zeros(3, data.qpos.dtype)
+    if mx.opt.cone != mjx.ConeType.ELLIPTIC and np.any(con.dim > 1):
+        raise ValueError("pyramidal frictional contacts are not decoded; use configure()")
+    total = jnp.zeros(3, data.qpos.dtype)
+    for i in range(con.dist.shape[0]):
+        adr, dim = int(con.efc_address[i]), int(con.dim[i])
+        if adr < 0:
+            continue
+        f_local = data._impl.efc_force[adr:adr + dim]
+        f_world = con.frame[i, :dim].T @ f_local
+        sign = jnp.where(con.geom[i, 0] == g_tip, 1.0, -1.0)
+        total = total + sign * f_world
+    return total
+
+
+# --------------------------------------------------------------------------------------------
+# per-draw physical parameters
+
+
+def _subtreemass(mx: mjx.Model) -> jax.Array:
+    parent = np.asarray(mx.body_parentid)
+    mass = [mx.body_mass[b] for b in range(mx.nbody)]
+    for b in reversed(range(1, mx.nbody)):
+        mass[parent[b]] = mass[parent[b]] + mass[b]
+    return jnp.stack(mass)
+
+
+def _invweight0(mx: mjx.Model):
+    """body_invweight0 and dof_invweight0 as mj_setConst computes them (at qpos0): the mean
+    translational / rotational diagonal of J M^-1 J^T at each body COM, and diag(M^-1)."""
+    d = mjx.make_data(mx).replace(qpos=mx.qpos0)
+    d = mjx.kinematics(mx, d)
+    d = mjx.com_pos(mx, d)
+    d = mjx.crb(mx, d)
+    minv = jnp.linalg.inv(mjx.full_m(mx, d))
+
+    def body(b):
+        jacp, jacr = mjx.jac(mx, d, d.xipos[b], b)
+        J = jnp.concatenate([jacp.T, jacr.T])
+        A = J @ minv @ J.T
+        return jnp.stack([jnp.trace(A[:3, :3]), jnp.trace(A[3:, 3:])]) / 3.0
+
+    iw = jax.vmap(body)(jnp.arange(mx.nbody))
+    static = np.asarray(mx.body_weldid) == 0
+    iw = jnp.where(static[:, None], 0.0, iw)
+    return iw, jnp.diagonal(minv)
+
+
+def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=None,
+                    body_pos=None, site_pos=None, *, tip: str = TIP,
+                    surface: str = SURFACE) -> mjx.Model:
+    """mx with new physical parameters (MuJoCo layouts: (nbody,), (nbody, 3), (nsite, 3)) and the
+    constants mj_setConst derives from them recomputed. Jit/vmap-able.
+
+    Recomputed: body_subtreemass, body_invweight0 and dof_invweight0 (at qpos0; they scale the
+    constraint regularisation R, see contact_solref). Geoms centred on a moved site move with
+    it (the ``tool_tip`` sphere sits on the tool site). A native contact keeps its stiffness:
+    the direct-form solref of ``tip``/``surface`` is rescaled by the new/old invweight of the
+    pair, as configure() would derive it for a model compiled with these parameters.
+    """
+    given = dict(body_mass=body_mass, body_inertia=body_inertia, body_ipos=body_ipos,
+                 body_pos=body_pos, site_pos=site_pos)
+    new = {}
+    for k, v in given.items():
+        if v is None:
+            continue
+        old = getattr(mx, k)
+        v = jnp.asarray(v, old.dtype)
+        if v.shape != old.shape:
+            raise ValueError(f"{k}: expected shape {old.shape}, got {v.shape}")
+        new[k] = v
+    if site_pos is not None:
+        gpos = mx.geom_pos
+        for s in range(mx.nsite):
+            on = np.asarray(mx.geom_bodyid) == int(mx.site_bodyid[s])
+            centred = jnp.all(mx.geom_pos == mx.site_pos[s], axis=-1) & on
+            gpos = jnp.where(centred[:, None], new["site_pos"][s], gpos)
+        new["geom_pos"] = gpos
+    out = mx.replace(**new)
+    iw, dof_iw = _invweight0(out)
+    out = out.replace(body_subtreemass=_subtreemass(out), body_invweight0=iw, dof_invweight0=dof_iw)
+
+    g_tip = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    g_srf = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, surface)
+    if g_tip >= 0 and g_srf >= 0:
+        bodies = np.asarray(mx.geom_bodyid)[[g_tip, g_srf]]
+        w_old = mx.body_invweight0[bodies, 0].sum()
+        w_new = iw[bodies, 0].sum()
+        rows = jnp.array([g_tip, g_srf])
+        ref = out.geom_solref[rows]
+        scaled = jnp.where(ref < 0, ref * (w_new / w_old), ref)
+        out = out.replace(geom_solref=out.geom_solref.at[rows].set(scaled))
+    return out
+
+
+def with_contact(mx: mjx.Model, k_s, c_s=0.0, *, tip: str = TIP, surface: str = SURFACE) -> mjx.Model:
+    """mx (native contact, :func:`configure`) with contact stiffness k_s [N/m] and damping c_s
+    [N s/m] from the model's current invweight and impedance. Jit/vmap-able (per-draw k_s)."""
+    g_tip = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    g_srf = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, surface)
+    if g_tip < 0 or g_srf < 0:
+        raise ValueError(f"native contact needs geoms {tip!r} and {surface!r}")
+    bodies = np.asarray(mx.geom_bodyid)[[g_tip, g_srf]]
+    w = mx.body_invweight0[bodies, 0].sum()
+    d = mx.geom_solimp[g_tip, 1]
+    ref = jnp.stack(contact_solref(jnp.asarray(k_s, w.dtype), jnp.asarray(c_s, w.dtype), w, d))
+    rows = jnp.array([g_tip, g_srf])
+    return mx.replace(geom_solref=mx.geom_solref.at[rows].set(ref))
+
+
+def batch_parameters(mx: mjx.Model, **params):
+    """vmap :func:`with_parameters` over the leading (draw) axis of each given array.
+
+    Returns (models, in_axes): only the changed fields carry the batch axis, so
+    ``jax.vmap(step, in_axes=(in_axes, 0, 0, 0))(models, data, tau, f)`` batches just those.
+    """
+    unknown = set(params) - set(PARAMETER_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown parameters {sorted(unknown)}; expected {PARAMETER_FIELDS}")
+    changed = [k for k in PARAMETER_FIELDS if params.get(k) is not None]
+    changed += ["body_subtreemass", "body_invweight0", "dof_invweight0", "geom_solref"]
+    if params.get("site_pos") is not None:
+        changed.append("geom_pos")
+    axes = jax.tree_util.tree_map(lambda _: None, mx).replace(**{k: 0 for k in changed})
+    build = jax.jit(jax.vmap(lambda p: with_parameters(mx, **p), out_axes=axes))
+    models = build({k: v for k, v in params.items() if v is not None})
+    return models, axes
+
+
+# --------------------------------------------------------------------------------------------
+# measuring the native contact stiffness (MuJoCo C)
+
+
+class StiffnessMeasurement(NamedTuple):
+    k_s: float            # slope of force against depth (least squares) [N/m]
+    applied: np.ndarray   # pushing forces [N]
+    force: np.ndarray     # settled normal contact forces [N]
+    depth: np.ndarray     # settled penetration depths -dist [m]
+
+
+def measure_stiffness(mj_native: mujoco.MjModel, qpos0, forces=(5.0, 10.0, 20.0), *,
+                      ramp_s: float = 0.3, hold_s: float = 0.3, max_hold_s: float = 5.0,
+                      speed_tol: float = 1e-6, joint_damping: float = 2.0, site: str = SITE,
+                      tip: str = TIP, surface: str = SURFACE) -> StiffnessMeasurement:
+    """Press the tool quasi-statically into the surface in MuJoCo C and fit k_s = df/d(depth).
+
+    ``mj_native`` comes from ``configure(..., contact="native")``; ``qpos0`` puts the tip near
+    the surface (it may start a few mm away). Gravity is switched off and joint damping added
+    (neither enters the contact parameters), and each push (ramped over ``ramp_s``) acts at
+    the tool site along the current inward normal, so the only other force is the contact's.
+    Each level is held for at least ``hold_s`` and until the joints move slower than
+    ``speed_tol`` [rad/s] (RuntimeError after ``max_hold_s``); the contact force and depth are
+    then read from the settled state.
+    """
+    m = copy.deepcopy(mj_native)
+    m.opt.disableflags |= int(_DSBL.mjDSBL_GRAVITY)
+    m.opt.disableflags &= ~int(_DSBL.mjDSBL_EULERDAMP)
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    m.dof_damping[:] = joint_damping
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos0
+    sid = _name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+    b = int(m.site_bodyid[sid])
+    g_tip = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    g_srf = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
+    dt = m.opt.timestep
+    n_ramp, n_hold, n_max = (int(round(t / dt)) for t in (ramp_s, hold_s, max_hold_s))
+    f6 = np.zeros(6)
+    out_f, out_d = [], []
+    f_prev = 0.0
+    for F in forces:
+        for k in range(n_ramp + n_max):
+            mujoco.mj_kinematics(m, d)
+            axis = d.geom_xmat[g_srf].reshape(3, 3)[:, 2]
+            rel = d.geom_xpos[g_srf] - d.geom_xpos[g_tip]
+            n_in = rel - (rel @ axis) * axis
+            n_in /= np.linalg.norm(n_in)
+            f = (f_prev + (F - f_prev) * min(1.0, (k + 1) / n_ramp)) * n_in
+            d.xfrc_applied[:] = 0.0
+            d.xfrc_applied[b, :3] = f
+            d.xfrc_applied[b, 3:] = np.cross(d.site_xpos[sid] - d.xipos[b], f)
+            mujoco.mj_step(m, d)
+            if k >= n_ramp + n_hold and np.abs(d.qvel).max() < speed_tol:
+                break
+        else:
+            raise RuntimeError(f"no equilibrium within {max_hold_s} s at {F} N")
+        mujoco.mj_forward(m, d)  # contact of the settled state
+        if d.ncon != 1:
+            raise RuntimeError(f"expected one contact while pressing, got {d.ncon}")
+        mujoco.mj_contactForce(m, d, 0, f6)
+        out_f.append(f6[0])
+        out_d.append(-d.contact.dist[0])
+        f_prev = F
+    force, depth = np.array(out_f), np.array(out_d)
+    A = np.stack([depth, np.ones_like(depth)], axis=1)
+    k_fit = float(np.linalg.lstsq(A, force, rcond=None)[0][0])
+    return StiffnessMeasurement(k_fit, np.asarray(forces, float), force, depth)

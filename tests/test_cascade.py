@@ -1,0 +1,60 @@
+"""The dynamic cascade (paper §5) in the closed loop: the chain plant + kinematic controller +
+Slotine–Li, against the kinematic scheme, and batched against unbatched (float64)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import deep_merge, run_cached
+from jaxhybrid import config, metrics, runner, scenario
+
+# 2 s: the initial 100-mm task offset is absorbed by ~0.3 s; no contact yet.
+FREE = {"integrator": {"duration": 2.0, "dtype": "float64"}, "metrics": {"steady_start": 1.0}}
+EXACT = {"scenario": {"links_hat_scale": 1.0, "masses_hat_scale": 1.0}, "gains": {"Gamma_d": 0.0}}
+CHAIN = {"plant": {"kind": "chain"}}
+
+
+def test_exact_cascade_follows_the_kinematic_scheme(x64):
+    """With exact kinematics and dynamics, the cascade's tool path is the kinematic scheme's
+    (the plant is then theta_dot = u up to sigma), and sigma is small. Compared in the task's
+    yz plane: along the approach direction (base +x here) the motion is velocity-commanded
+    (f = 0), so the lag of the first 0.3 s stays there as a constant offset. with 20 % mass error
+    and no dynamic adaptation sigma is many times larger (the test can fail)."""
+    _, _, kin = run_cached(FREE, EXACT, {"integrator": {"method": "euler"}})
+    m, _, cas = run_cached(FREE, EXACT, CHAIN)
+    m_bad, _, _ = run_cached(FREE, EXACT, CHAIN, {"scenario": {"masses_hat_scale": 0.8}})
+    assert m["status"] == "no_contact" and m_bad["status"] == "no_contact"  # free space, by design
+    late = cas.t >= 0.5
+    dp_yz = np.linalg.norm(cas.p[late, 1:] - kin.p[late, 1:], axis=1)
+    assert dp_yz.max() < 2e-4, dp_yz.max()
+    sig = np.linalg.norm(cas.sigma[late], axis=1)
+    assert sig.max() < 3e-3, sig.max()
+    assert m_bad["peak_sigma"] > 10 * m["peak_sigma"], (m_bad["peak_sigma"], m["peak_sigma"])
+
+
+def test_dynamic_adaptation_reduces_sigma(x64):
+    """(44) learns the 20 % mass error: the steady |sigma| drops with Gamma_d > 0."""
+    base = (FREE, CHAIN, {"scenario": {"links_hat_scale": 1.0, "masses_hat_scale": 0.8}})
+    m0, _, _ = run_cached(*base, {"gains": {"Gamma_d": 0.0}})
+    m1, _, _ = run_cached(*base, {"gains": {"Gamma_d": 20.0}})
+    assert m1["peak_sigma"] < 0.2 * m0["peak_sigma"], (m1["peak_sigma"], m0["peak_sigma"])
+
+
+def test_batched_cascade_equals_single_runs_and_flags_a_bad_draw(x64):
+    """vmap over draws with other masses equals one-by-one runs; a NaN draw is flagged
+    non_finite and leaves its neighbour unchanged."""
+    cfg = config.resolve(deep_merge(FREE, CHAIN, {"integrator": {"duration": 0.5}, "metrics": {"steady_start": 0.25}}))
+    lc, params, draw = scenario.build(cfg)
+    scale = jnp.array([1.0, 1.3, np.nan])
+    draws = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), draw)
+    draws = draws._replace(truth=draws.truth._replace(masses=draws.truth.masses * scale[:, None]))
+    summ_b, rec_b = runner.simulate_batch(lc, params, draws)
+    flags = np.asarray(summ_b.flags)
+    assert not flags[0] & metrics.NON_FINITE and not flags[1] & metrics.NON_FINITE
+    assert flags[2] & metrics.NON_FINITE
+    for i in range(2):
+        d_i = jax.tree_util.tree_map(lambda x: x[i], draws)
+        summ, rec = runner.simulate(lc, params, d_i)
+        np.testing.assert_allclose(np.asarray(rec_b.p[i]), np.asarray(rec.p), atol=1e-10)
+        np.testing.assert_allclose(np.asarray(rec_b.tau[i]), np.asarray(rec.tau), rtol=1e-8, atol=1e-8)
+        assert float(summ_b.peak_sigma[i]) == pytest.approx(float(summ.peak_sigma), rel=1e-8)
