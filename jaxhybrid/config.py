@@ -125,7 +125,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "plant": {
         "kind": Field("kinematic", "the plant: the kinematic scheme (eq. 5) or the dynamic cascade (§5) on "
                       "the pure-JAX chain or on MuJoCo MJX", choices=PLANTS),
-        "integrator": Field("euler", "MuJoCo integrator of the dynamic plant's step", choices=PLANT_INTEGRATORS),
+        "integrator": Field("euler", "the dynamic plants' time stepping: sampled data, one mj_step per "
+                            "integrator.dt with this MuJoCo integrator", choices=PLANT_INTEGRATORS),
     },
     "gains": {
         "K_p": Field(20.0, "position gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
@@ -165,8 +166,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "torque_limit": Field(0.0, "cascade: |tau_i| bound [N m] (0: no limit)", 0.0, 1e6, shapes=((), (6,))),
     },
     "integrator": {
-        "method": Field(None, "fixed-step integrator (unset: rk4 for the kinematic plant, sampled for "
-                        "the dynamic ones, which step like mj_step)", choices=INTEGRATORS),
+        "method": Field("rk4", "fixed-step integrator of the kinematic scheme (the dynamic plants step "
+                        "like mj_step, see plant.integrator)", choices=INTEGRATORS),
         "dt": Field(1e-3, "time step [s]", 0.0, None, lo_open=True),
         "duration": Field(30.0, "horizon T [s]", 0.0, 3600.0, lo_open=True),
         "record_every": Field(10, "record one sample every this many steps", 1, 10**6, kind="int"),
@@ -209,13 +210,6 @@ def validate(cfg: dict) -> dict:
     for sec, fields in SCHEMA.items():
         out[sec] = {k: f.check(f"{sec}.{k}", cfg[sec][k]) for k, f in fields.items()}
     g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
-    plant = out["plant"]["kind"]
-    if i["method"] is None:
-        i["method"] = "rk4" if plant == "kinematic" else "sampled"
-    if plant != "kinematic" and i["method"] != "sampled":
-        raise ConfigError(f"integrator.method = {i['method']!r}: the dynamic plant {plant!r} steps like "
-                          f"mj_step with the torque held (set its integrator with plant.integrator); "
-                          f"allowed: 'sampled'")
     for name in ("Gamma_p", "Gamma_s"):
         G = np.asarray(g[name], float)
         G = G * np.eye(3) if G.ndim == 0 else (np.diag(G) if G.ndim == 1 else G)

@@ -41,6 +41,7 @@ def test_reproduce_writes_run_folder(tmp_path):
             "t_contact_s", "settle_time_s", "a_hat_final", "k_hat_s_final", "min_sigma_jhat", "status"}
     assert keys <= set(m["paper"])
     assert m["paper"]["status"] == "ok" and len(m["paper"]["a_hat_final"]) == 3
+    assert m["paper"]["peak_sigma"] is None and m["paper"]["plant"] == "kinematic"
     # gamma_f = 0 freezes k_hat_s at its initial value
     assert m["no_force_adaptation"]["k_hat_s_final"] == pytest.approx(5000.0, rel=1e-5)
     ts = np.load(out / "timeseries.npz")
@@ -61,10 +62,28 @@ def test_export_mjcf_loads_in_mujoco(tmp_path):
 
 def test_bench_writes_records(tmp_path):
     assert cli.main(["bench", "--out", str(tmp_path), "--batches", "2", "--dtypes", "float32",
-                     "--seconds", "0.05"]) == 0
+                     "--seconds", "0.05", "--schemes", "kinematic", "plant-chain"]) == 0
     recs = json.loads((tmp_path / "bench.json").read_text())
-    assert len(recs) == 1
-    r = recs[0]
-    assert {"scheme", "dtype", "batch", "env_steps_per_s", "compile_s"} <= set(r)
-    assert r["scheme"] == "kinematic" and r["batch"] == 2 and r["env_steps_per_s"] > 0
-    assert r["machine"]["cores"] >= 1
+    assert [r["scheme"] for r in recs] == ["kinematic", "plant-chain"]
+    for r in recs:
+        assert {"scheme", "dtype", "batch", "env_steps_per_s", "compile_s", "integrator", "dt"} <= set(r)
+        assert r["batch"] == 2 and r["env_steps_per_s"] > 0 and r["machine"]["cores"] >= 1
+    assert recs[1]["integrator"] == "sampled+mj_step(euler)"
+    assert cli.main(["bench", "--out", str(tmp_path), "--schemes", "cascade-gpu"]) == 2
+
+
+def test_reproduce_plant_chain_reports_sigma(tmp_path):
+    """--plant chain runs the cascade: the same metrics.json keys plus peak_sigma, and the
+    no_dynamic_adaptation ablation; the kinematic scheme reports peak_sigma as null."""
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(config.to_toml(config.resolve(SHORT)))
+    out = tmp_path / "run"
+    assert cli.main(["reproduce", "--config", str(cfg), "--out", str(out), "--plant", "chain",
+                     "--runs", "paper", "no_dynamic_adaptation", "--no-figures"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for run in ("paper", "no_dynamic_adaptation"):
+        assert m[run]["status"] == "ok" and m[run]["plant"] == "chain"
+        assert m[run]["peak_sigma"] > 0 and m[run]["integrator"] == "sampled+mj_step(euler)"
+    assert m["no_dynamic_adaptation"]["peak_sigma"] > 2 * m["paper"]["peak_sigma"]
+    assert config.resolve(out / "config.toml")["plant"]["kind"] == "chain"
+    assert cli.main(["reproduce", "--out", str(out), "--runs", "no_dynamic_adaptation"]) == 2  # kinematic

@@ -86,11 +86,10 @@ def test_defaults_are_the_paper_case():
 
 
 def test_dynamic_plant_settings():
-    """The cascade defaults to sampled data; another method is refused with the allowed one."""
     cfg = config.resolve({"plant": {"kind": "chain"}})
-    assert cfg["integrator"]["method"] == "sampled" and cfg["plant"]["integrator"] == "euler"
-    with pytest.raises(ConfigError, match=r"integrator.method = 'rk4'.*allowed: 'sampled'"):
-        config.resolve({"plant": {"kind": "mjx"}, "integrator": {"method": "rk4"}})
+    assert cfg["plant"]["integrator"] == "euler"
+    with pytest.raises(ConfigError, match=r"plant.integrator = 'implicit': unknown option"):
+        config.resolve({"plant": {"kind": "mjx", "integrator": "implicit"}})
     with pytest.raises(ConfigError, match=r"plant.kind = 'chian': unknown option \(did you mean 'chain'\?\)"):
         config.resolve({"plant": {"kind": "chian"}})
     with pytest.raises(ConfigError, match=r"gains.K_d = .*wrong shape"):
