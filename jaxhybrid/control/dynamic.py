@@ -28,7 +28,8 @@ scalars where a structural zero is a Python 0.0 that is dropped before XLA sees 
 fold 0 * x). Under ``vmap`` each scalar is one contiguous (batch,) array. The trig and the
 per-body results of the passes are materialised (:func:`_materialise`) before the ~200 small
 projections, each of which XLA:CPU would otherwise recompute them in (measured at batch 1024,
-float32: 8.7 ms without, 0.65 ms with, about 1.5x one forward dynamics of the chain plant).
+float32, one CPU device: 8.7 ms without, 0.55-0.6 ms with, i.e. 1.35-1.5x one
+forward dynamics of the chain plant).
 
 The geometry uses the caller's link lengths a_k (the controller's estimate): this module only
 knows the controller's own model and never imports :mod:`jaxhybrid.plants`.
@@ -194,7 +195,7 @@ def _to_array(rows, dtype):
 
 
 class _Geometry:
-    """The body-to-body transforms at theta for the controller's link lengths.
+    """The body-to-body transforms at theta for the controller's link lengths, and gravity.
 
     Body b+1 sits at r_b = (a_b, 0, d_b) in body b and is turned by Rx(alpha_b) Rz(theta_{b+1});
     a vector in body b's coordinates is expressed in body b+1's by Rz^T Rx^T.

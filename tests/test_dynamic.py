@@ -1,0 +1,337 @@
+"""The dynamic controller (paper §5) against MuJoCo C, the Christoffel identities and the
+Slotine-Li Lyapunov function on the pure-JAX plant (float64).
+
+Every comparison runs one jitted, vmapped program over a fixed batch (len(CASES) x N_STATES
+states), so each function compiles once. The MuJoCo models have random link lengths and
+randomly scaled masses; the "generic" ones also get random COMs, principal frames, inertias
+and armatures, so that every one of the 66 columns of Y_d is exercised (the mjcf arm's own
+inertias are diagonal in the body frames and its COMs lie on the link axes).
+"""
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jaxhybrid import kinematics as K
+from jaxhybrid.control import dynamic as D
+from jaxhybrid.mjcf import LINK_MASSES, arm_mjcf
+from jaxhybrid.plants import chain
+
+TOL = 1e-9
+N_STATES = 6
+# (link lengths, mass scale, generic inertials)
+CASES = [(np.array([0.2794, 0.2286, 0.0923]), 1.0, False),
+         (np.round(np.random.default_rng(11).uniform(0.1, 0.4, 3), 4), 1.7, False),
+         (np.round(np.random.default_rng(12).uniform(0.1, 0.4, 3), 4), 0.6, True)]
+
+
+@pytest.fixture(autouse=True)
+def _float64(x64):
+    yield
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+def _mujoco_model(links, mass_scale, generic, seed=0):
+    """The mjcf arm, recompiled through MjSpec with the masses (and inertias) scaled and, if
+    ``generic``, random COMs, principal frames, inertias and armatures (MjSpec, not edits of
+    the compiled model: MuJoCo skips the inertial offset of bodies it compiled as
+    ``body_sameframe``)."""
+    spec = mujoco.MjSpec.from_string(arm_mjcf(links))
+    scale = mass_scale * np.random.default_rng(seed).uniform(0.7, 1.3, 6)
+    rng = np.random.default_rng(seed + 1)
+    for i in range(6):
+        body, joint = spec.body(f"link{i + 1}"), spec.joint(f"joint{i + 1}")
+        body.mass = body.mass * scale[i]
+        body.inertia = np.asarray(body.inertia) * scale[i]
+        if generic:
+            body.ipos = np.asarray(body.ipos) + rng.uniform(-0.03, 0.03, 3)
+            body.iquat = _unit(rng.normal(size=4))
+            second_moments = body.mass * rng.uniform(2e-4, 5e-3, 3)  # any such is physical
+            body.inertia = second_moments.sum() - second_moments
+            joint.armature = rng.uniform(0.005, 0.02)
+    m = spec.compile()
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    return m
+
+
+def _model_parameters(m):
+    """a_d read from a compiled MuJoCo model (an independent path to the (66,) layout)."""
+    out = []
+    for b in range(1, 7):
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.body_iquat[b])
+        R = R.reshape(3, 3)
+        I_com = R @ np.diag(m.body_inertia[b]) @ R.T
+        out.append(np.r_[D.body_parameters(m.body_mass[b], m.body_ipos[b], I_com),
+                         m.dof_armature[b - 1]])
+    return np.concatenate(out)
+
+
+def _close(ours, ref, name, tol=TOL):
+    """max |ours - ref| <= tol max(|ref|, 1), per state (relative to the state's scale)."""
+    ours, ref = np.asarray(ours), np.asarray(ref)
+    assert ours.shape == ref.shape, (name, ours.shape, ref.shape)
+    axes = tuple(range(1, ref.ndim))
+    err = np.abs(ours - ref).max(axis=axes) / np.maximum(np.abs(ref).max(axis=axes), 1.0)
+    assert np.all(err <= tol), f"{name}: max scaled error {err.max():.3e}"
+
+
+@functools.lru_cache(maxsize=None)
+def _states():
+    """Random states on every case with MuJoCo's references; stacked over cases."""
+    rng = np.random.default_rng(5)
+    rows = {k: [] for k in ("q", "qd", "qdd", "links", "a_d", "gravity", "xmat", "xpos", "inverse",
+                            "bias", "gravity_bias", "M", "jacp")}
+    for c, (links, scale, generic) in enumerate(CASES):
+        m = _mujoco_model(links, scale, generic, seed=c)
+        d = mujoco.MjData(m)
+        a_d = _model_parameters(m)
+        for _ in range(N_STATES):
+            q = rng.uniform(-np.pi, np.pi, 6)
+            qd = rng.normal(size=6) * 2.0
+            qdd = rng.normal(size=6) * 5.0
+            d.qpos[:], d.qvel[:] = q, 0.0
+            mujoco.mj_forward(m, d)
+            rows["gravity_bias"].append(d.qfrc_bias.copy())
+            d.qvel[:] = qd
+            mujoco.mj_forward(m, d)
+            rows["bias"].append(d.qfrc_bias.copy())
+            M = np.zeros((6, 6))
+            mujoco.mj_fullM(m, d, M)
+            rows["M"].append(M)
+            jacp = np.zeros((3, 6))
+            mujoco.mj_jacSite(m, d, jacp, None, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool"))
+            rows["jacp"].append(jacp)
+            rows["xmat"].append(d.xmat[1:].reshape(6, 3, 3).copy())
+            rows["xpos"].append(d.xpos[1:].copy())
+            d.qacc[:] = qdd
+            mujoco.mj_inverse(m, d)
+            rows["inverse"].append(d.qfrc_inverse.copy())
+            for k, v in (("q", q), ("qd", qd), ("qdd", qdd), ("links", links), ("a_d", a_d),
+                         ("gravity", m.opt.gravity.copy())):
+                rows[k].append(v)
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
+# one compiled program per function, shared by the tests
+_link_frames = jax.jit(jax.vmap(K.link_frames))
+_regressor = jax.jit(jax.vmap(D.regressor))
+
+
+@jax.jit
+@jax.vmap
+def _inertia_and_coriolis(q, qd, a_k, a_d):
+    """M, C and M_dot (along qd) from Y_d a_d with gravity 0. Y_d is linear in (qd_r, qdd_r), so
+    column j of M is Y_d(q, qd, 0, e_j) a_d and of C is Y_d(q, qd, e_j, 0) a_d; a jvp in q along
+    qd gives M_dot. (Evaluating the 12 columns under one vmap compiles ~2x faster than
+    jacfwd in qdd_r, qd_r plus a jvp of that.)"""
+    eye, zero = jnp.eye(6, dtype=q.dtype), jnp.zeros((6, 6), q.dtype)
+    column = lambda v, A: jax.jvp(lambda q_: D.regressor(q_, qd, v, A, a_k, (0.0, 0.0, 0.0)) @ a_d,
+                                  (q,), (qd,))
+    cols, cols_dot = jax.vmap(column)(jnp.concatenate([zero, eye]), jnp.concatenate([eye, zero]))
+    return cols[:6].T, cols[6:].T, cols_dot[:6].T
+
+
+@jax.jit
+@jax.vmap
+def _static(q, f, a_k):
+    Jp = K.geometric_jacobian(q, a_k)[0][:3]
+    return D.static_regressor(q, f) @ a_k, D.static_regressor(q, f, a_k) @ a_k, Jp.T @ f
+
+
+def test_link_frames_match_mujoco_bodies():
+    s = _states()
+    R, o = _link_frames(jnp.asarray(s["q"]), jnp.asarray(s["links"]))
+    _close(R, s["xmat"], "xmat", 1e-12)
+    _close(o, s["xpos"], "xpos", 1e-12)
+
+
+def test_arm_parameters_match_the_compiled_mjcf_model():
+    for links, scale, _ in CASES[:2]:
+        m = _mujoco_model(links, scale, generic=False)
+        masses = m.body_mass[1:].copy()
+        ours = D.arm_parameters(links, masses=masses)
+        np.testing.assert_allclose(ours, _model_parameters(m), rtol=1e-12, atol=1e-15)
+        assert ours.shape == (D.N_D,)
+    # the unscaled arm: the mjcf masses and armature
+    np.testing.assert_allclose(D.arm_parameters(CASES[0][0])[::D.N_BODY], LINK_MASSES)
+
+
+def test_regressor_reproduces_mujoco_inverse_dynamics_and_bias():
+    """Y_d(q, qd, qd, qdd) a_d = qfrc_inverse, and Y_d(q, qd, qd, 0) a_d = qfrc_bias."""
+    s = _states()
+    args = [jnp.asarray(s[k]) for k in ("q", "qd", "qd", "qdd", "links", "gravity")]
+    a_d = s["a_d"]
+    Y = np.asarray(_regressor(*args))
+    assert Y.shape == (len(a_d), 6, D.N_D)
+    _close(np.einsum("bij,bj->bi", Y, a_d), s["inverse"], "qfrc_inverse")
+    args[3] = jnp.zeros_like(args[3])
+    Y0 = np.asarray(_regressor(*args))
+    _close(np.einsum("bij,bj->bi", Y0, a_d), s["bias"], "qfrc_bias")
+    # block structure: joint i feels no parameter of a body before it
+    for i in range(6):
+        assert not np.any(Y[:, i, :D.N_BODY * i])
+
+
+def test_regressor_in_float32_matches_float64():
+    s = _states()
+    args = [jnp.asarray(s[k]) for k in ("q", "qd", "qd", "qdd", "links", "gravity")]
+    Y64 = np.asarray(_regressor(*args))
+    Y32 = _regressor(*[a.astype(jnp.float32) for a in args])
+    assert Y32.dtype == jnp.float32
+    _close(np.einsum("bij,bj->bi", np.asarray(Y32, float), s["a_d"]),
+           np.einsum("bij,bj->bi", Y64, s["a_d"]), "float32", 1e-5)
+
+
+def test_regressor_gives_mujoco_inertia_and_christoffel_coriolis():
+    """M from Y_d equals mj_fullM; M_dot - 2C is skew; C(q, qd) qd is MuJoCo's bias without
+    gravity. C is the Christoffel matrix: its bilinear form C(q, x) y is symmetric in (x, y),
+    and a symmetric form is fixed by its quadratic form C(q, v) v = c(v), MuJoCo's."""
+    s = _states()
+    M, C, M_dot = map(np.asarray, _inertia_and_coriolis(
+        *(jnp.asarray(s[k]) for k in ("q", "qd", "links", "a_d"))))
+    _close(M, s["M"], "M")
+    N = M_dot - 2.0 * C
+    _close(N + np.swapaxes(N, 1, 2), np.zeros_like(N), "M_dot - 2C + (M_dot - 2C)^T")
+    x = np.random.default_rng(9).normal(size=(len(N), 6))
+    _close(np.einsum("bi,bij,bj->b", x, N, x)[:, None], np.zeros((len(N), 1)), "x^T (M_dot - 2C) x")
+    assert np.abs(N).max() > 1e-3  # the identity is not trivially satisfied
+    _close(np.einsum("bij,bj->bi", C, s["qd"]), s["bias"] - s["gravity_bias"], "C qd")
+    # symmetry of the Coriolis form, through the same compiled regressor (gravity 0)
+    y = np.random.default_rng(10).normal(size=(len(N), 6))
+    q, links, zero = jnp.asarray(s["q"]), jnp.asarray(s["links"]), jnp.zeros((len(N), 6))
+    no_g = jnp.zeros((len(N), 3))
+    B_xy = np.einsum("bij,bj->bi", _regressor(q, jnp.asarray(x), jnp.asarray(y), zero, links, no_g), s["a_d"])
+    B_yx = np.einsum("bij,bj->bi", _regressor(q, jnp.asarray(y), jnp.asarray(x), zero, links, no_g), s["a_d"])
+    _close(B_xy, B_yx, "C(q, x) y = C(q, y) x")
+    assert np.abs(B_xy).max() > 1e-2
+
+
+def test_static_regressor_matches_mujoco_site_jacobian():
+    s = _states()
+    f = np.random.default_rng(4).normal(size=(len(s["q"]), 3)) * 10.0
+    ys_ones, ys_at_ak, jtf = map(np.asarray, _static(jnp.asarray(s["q"]), jnp.asarray(f),
+                                                     jnp.asarray(s["links"])))
+    ref = np.einsum("bji,bj->bi", s["jacp"], f)
+    _close(ys_ones, ref, "Y_s a_k")
+    _close(ys_at_ak, ref, "Y_s(a_k) a_k")
+    _close(jtf, ref, "J_p^T f")
+
+
+# --------------------------------------------------------------------------------------------
+# Slotine-Li on the pure-JAX plant (true parameters), no contact
+
+LINKS = np.array([0.2794, 0.2286, 0.0923])
+PLANT = chain.chain_from_mujoco(mujoco.MjModel.from_xml_string(arm_mjcf(LINKS)), np.float64)
+A_TRUE = D.arm_parameters(LINKS)
+LAMBDA = 5.0
+K_D = np.full(6, 2.0)
+H = 5e-4       # RK4 step [s]
+N_STEPS = 3000  # 1.5 s
+TH0 = K.THETA0_PAPER
+AMP = np.array([0.3, 0.25, 0.3, 0.4, 0.3, 0.5])
+OMEGA = np.array([2.0, 1.5, 2.5, 3.0, 2.0, 3.5])
+PHASE = np.array([0.0, 1.0, 2.0, 0.5, 1.5, 2.5])
+
+
+def _desired(t):
+    arg = OMEGA * t + PHASE
+    return TH0 + AMP * jnp.sin(arg), AMP * OMEGA * jnp.cos(arg), -AMP * OMEGA**2 * jnp.sin(arg)
+
+
+def _reference(t, q, qd):
+    q_d, qd_d, qdd_d = _desired(t)
+    qr_dot = qd_d - LAMBDA * (q - q_d)
+    qr_ddot = qdd_d - LAMBDA * (qd - qd_d)
+    return qr_dot, qr_ddot, qd - qr_dot, q - q_d
+
+
+def _rates(t, x, Gamma):
+    q, qd, a_hat = x
+    qr_dot, qr_ddot, sigma, _ = _reference(t, q, qd)
+    Y = D.regressor(q, qd, qr_dot, qr_ddot, jnp.asarray(LINKS))
+    tau = D.torque(Y, a_hat, K_D, sigma, jnp.zeros((6, 3)), jnp.zeros(3))
+    qdd = chain.forward_dynamics(PLANT, q, qd, tau)
+    return (qd, qdd, D.dynamic_rate(Gamma, Y, sigma)), sigma @ (K_D * sigma)
+
+
+def _lyapunov(t, x, Gamma_inv):
+    q, qd, a_hat = x
+    sigma = _reference(t, q, qd)[2]
+    a_tilde = a_hat - A_TRUE
+    return 0.5 * sigma @ chain.mass_matrix(PLANT, q) @ sigma + 0.5 * a_tilde @ (Gamma_inv * a_tilde)
+
+
+@jax.jit
+def _simulate(x0, Gamma, Gamma_inv):
+    """RK4 of the continuous closed loop (q, qd, a_hat) plus the dissipation D = int s^T K_d s.
+    Per step: V, D, dV/dt along the vector field (jvp), sigma^T K_d sigma and |e|. The four
+    RK4 stages are an inner scan, so the vector field compiles once."""
+    axpy = lambda x, k, h: jax.tree_util.tree_map(lambda a, b: a + h * b, x, k)
+    nodes = jnp.array([0.0, 0.5, 0.5, 1.0])
+    weights = jnp.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+
+    def step(carry, t):
+        x, diss = carry
+
+        def stage(acc, cw):
+            dx, dd, k = acc
+            c, w = cw
+            k_new, p = _rates(t + c * H, axpy(x, k, c * H), Gamma)
+            return (axpy(dx, k_new, w), dd + w * p, k_new), k_new
+
+        zero = jax.tree_util.tree_map(jnp.zeros_like, x)
+        (dx, dd, _), ks = jax.lax.scan(stage, (zero, jnp.zeros(()), zero), (nodes, weights))
+        k1 = jax.tree_util.tree_map(lambda a: a[0], ks)
+        V, dV = jax.jvp(lambda tt, xx: _lyapunov(tt, xx, Gamma_inv), (t, x), (jnp.ones_like(t), k1))
+        _, _, sigma, e = _reference(t, x[0], x[1])
+        out = (V, diss, dV, sigma @ (K_D * sigma), jnp.linalg.norm(e), x[2])
+        return (axpy(x, dx, H), diss + H * dd), out
+
+    times = H * jnp.arange(N_STEPS + 1, dtype=jnp.float64)
+    return jax.lax.scan(step, (x0, jnp.zeros(())), times)[1]
+
+
+def _initial_state(a_hat0):
+    q_d0 = np.asarray(_desired(0.0)[0])
+    q0 = q_d0 + np.array([0.1, -0.08, 0.12, -0.1, 0.15, -0.2])
+    return (jnp.asarray(q0), jnp.zeros(6), jnp.asarray(a_hat0))
+
+
+def test_slotine_li_lyapunov_function_decreases_at_rate_sigma_K_sigma():
+    """Adaptive (44) from a wrong estimate: dV_d/dt = -sigma^T K_d sigma exactly along the vector
+    field (checked by jvp at every step, to 1e-9 of the largest sigma^T K_d sigma), so V_d is
+    non-increasing and V_d(t) + int_0^t sigma^T K_d sigma = V_d(0). Tolerances for RK4 at
+    0.5 ms: a step may raise V_d by at most 1e-10 V_d(0), the balance holds to 1e-6 V_d(0)
+    (measured: V_d strictly decreasing, balance 2e-9 here and 2e-7 with exact parameters)."""
+    rng = np.random.default_rng(2)
+    a_hat0 = A_TRUE * rng.uniform(0.5, 1.5, D.N_D) + 0.01 * rng.normal(size=D.N_D)
+    Gamma = 2.0 * np.maximum(np.abs(A_TRUE), 0.01) ** 2
+    V, diss, dV, power, err, a_hat = map(np.asarray, _simulate(
+        _initial_state(a_hat0), jnp.asarray(Gamma), jnp.asarray(1.0 / Gamma)))
+    assert np.all(np.isfinite(V))
+    _check_lyapunov(V, diss, dV, power)
+    assert err[-1] < 0.2 * err[0], (err[0], err[-1])
+    assert np.abs(a_hat[-1] - a_hat0).max() > 0.1  # the adaptation did act
+
+
+def test_exact_parameters_track_and_the_error_decays():
+    """Exact a_d and no adaptation (Gamma_d = 0): V_d = sigma^T M sigma / 2 decays as above,
+    sigma -> 0 exponentially, hence e = q - q_d -> 0."""
+    V, diss, dV, power, err, _ = map(np.asarray, _simulate(
+        _initial_state(A_TRUE), jnp.zeros(D.N_D), jnp.zeros(D.N_D)))
+    _check_lyapunov(V, diss, dV, power)
+    assert err[-1] < 0.01 * err[0], (err[0], err[-1])
+    assert V[-1] < 1e-5 * V[0]
+
+
+def _check_lyapunov(V, diss, dV, power):
+    assert np.abs(dV + power).max() <= 1e-9 * max(np.abs(power).max(), 1.0), np.abs(dV + power).max()
+    assert np.diff(V).max() <= 1e-10 * V[0], np.diff(V).max() / V[0]
+    assert np.abs(V + diss - V[0]).max() <= 1e-6 * V[0], np.abs(V + diss - V[0]).max() / V[0]
