@@ -58,3 +58,14 @@ def test_batched_cascade_equals_single_runs_and_flags_a_bad_draw(x64):
         np.testing.assert_allclose(np.asarray(rec_b.p[i]), np.asarray(rec.p), atol=1e-10)
         np.testing.assert_allclose(np.asarray(rec_b.tau[i]), np.asarray(rec.tau), rtol=1e-8, atol=1e-8)
         assert float(summ_b.peak_sigma[i]) == pytest.approx(float(summ.peak_sigma), rel=1e-8)
+
+
+def test_torque_limit_clips_the_initial_transient(x64):
+    """The task starts 100 mm off p(0), so the unlimited cascade asks for a large torque at
+    t = 0; controller.torque_limit bounds every joint, and the loop still settles."""
+    m_free, _, _ = run_cached(FREE, EXACT, CHAIN)
+    m_lim, _, rec = run_cached(FREE, EXACT, CHAIN, {"controller": {"torque_limit": 40.0}})
+    assert m_free["peak_tau_Nm"] > 100.0
+    assert m_lim["peak_tau_Nm"] <= 40.0 + 1e-9
+    assert np.abs(rec.tau).max() <= 40.0 + 1e-9
+    assert m_lim["peak_sigma"] < 3e-3  # settled within the first second
