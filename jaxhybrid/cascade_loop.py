@@ -61,7 +61,7 @@ def init(config: LoopConfig, params: Params, draw: Draw) -> LoopState:
     dtype = draw.truth.theta0.dtype
     ps = plant.init(config.plant, draw.truth, plant_model(config, dtype))
     meas0, _ = plant.observe(draw.truth, ps)
-    cs = cascade.init(params.settings, draw.est0, meas0)
+    cs = cascade.init(options(config), params.gains, params.settings, draw.est0, meas0)
     return LoopState(ps, cs, jnp.zeros((), jnp.int32), metrics.init_accumulators(dtype))
 
 

@@ -35,6 +35,11 @@ sets ``mjDSBL_EULERDAMP``: MuJoCo C then skips the implicit-damping refactorisat
 redo it for nothing; the numbers are the same. Derived fields of the returned Data (qacc,
 xpos, site_xpos, efc_force, ...) describe the state at the START of the step.
 
+Speed (2-core CPU, float32, Euler, lax.scan of 100 steps): ~0.9e5 env-steps/s at batch 1 and
+~1.6-1.8e5 at batch 16-64 with the project's CPU codegen flag (devices.CPU_CODEGEN_FLAGS);
+XLA's default fusion emitters run MJX 20-100x slower here (1-3e3 env-steps/s). The chain
+plant is 3-9x faster than MJX on CPU.
+
 Not supported (ValueError): sensors (not evaluated here), actuator activation, ctrl/force
 clamping, anything ``jaxhybrid.plants.chain`` rejects (non-serial chains, springs, ...).
 """
@@ -138,15 +143,17 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
     with d = ``impedance`` makes the force linear in the depth; solref from
     :func:`contact_solref`. ``mj_model`` must carry current derived constants (compiled, or
     ``mj_setConst`` after edits). MJX's sphere-cylinder collision is an SDF gradient search
-    (measured: a spurious axial normal component up to 2 %, depth errors ~1e-6 m, and at some
-    poses a normal along the cylinder axis), so by default the surface cylinder becomes a
-    capsule of the same radius and half-length: the same surface away from its ends, with
-    MJX's analytic sphere-capsule test.
+    (measured against C: a spurious axial normal component up to 2 %, depth errors up to 1e-5
+    m, and at some poses a normal along the cylinder axis), so by default the surface cylinder
+    becomes a capsule of the same radius and half-length: the same surface away from its ends,
+    with MJX's analytic sphere-capsule test.
 
     Small native ``impedance`` d keeps MuJoCo's soft contact close to a spring: with a single
     active contact its force is f = f_spring - a_n / (A + R), a_n the normal acceleration the
     spring alone would give and A the true inverse inertia; 1/(A + R) < d/((1 - d) invweight)
-    acts as an added normal mass (0.03 kg for the arm at d = 0.01; exact in statics).
+    acts as an added normal mass (0.03 kg for the arm at d = 0.01; exact in statics). Large d
+    also takes the contact mode out of reach of the arm's damping (a1 -> aref as d -> 1):
+    :func:`measure_stiffness` settles at d = 0.01 and 0.1, not within 5 s at d = 0.5.
     """
     if contact not in ("spring", "native"):
         raise ValueError(f"contact must be 'spring' or 'native', got {contact!r}")
@@ -192,7 +199,7 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
     condim = 1 if mu == 0 else 3
     if condim == 3:
         m.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-    w = float(m.body_invweight0[m.geom_bodyid[g_tip], 0] + m.body_invweight0[m.geom_bodyid[g_srf], 0])
+    w = float(m.body_invweight0[m.geom_bodyid[[g_tip, g_srf]], 0].sum())
     for g in (g_tip, g_srf):  # identical parameters: nothing depends on MuJoCo's mixing rules
         m.geom_condim[g] = condim
         m.geom_friction[g] = [mu, 0.005, 0.0001]
@@ -359,11 +366,14 @@ def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=
     """mx with new physical parameters (MuJoCo layouts: (nbody,), (nbody, 3), (nsite, 3)) and the
     constants mj_setConst derives from them recomputed. Jit/vmap-able.
 
-    Recomputed: body_subtreemass, body_invweight0 and dof_invweight0 (at qpos0; they scale the
-    constraint regularisation R, see contact_solref). Geoms centred on a moved site move with
-    it (the ``tool_tip`` sphere sits on the tool site). A native contact keeps its stiffness:
-    the direct-form solref of ``tip``/``surface`` is rescaled by the new/old invweight of the
-    pair, as configure() would derive it for a model compiled with these parameters.
+    Recomputed: body_subtreemass, body_invweight0 and dof_invweight0 (at qpos0). The smooth
+    (spring, no-constraint) path reads none of them (MJX sums subtree masses from body_mass
+    each step; the invweights only scale the constraint regularisation R, see contact_solref),
+    so a plain replace gives the same step there; the native contact reads body_invweight0.
+    Geoms centred on a moved site move with it (the ``tool_tip`` sphere sits on the tool site).
+    A native contact keeps its stiffness: the direct-form solref of ``tip``/``surface`` is
+    rescaled by the new/old invweight of the pair, as configure() would derive it for a model
+    compiled with these parameters.
     """
     given = dict(body_mass=body_mass, body_inertia=body_inertia, body_ipos=body_ipos,
                  body_pos=body_pos, site_pos=site_pos)
@@ -400,7 +410,8 @@ def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=
     return out
 
 
-def with_contact(mx: mjx.Model, k_s, c_s=0.0, *, tip: str = TIP, surface: str = SURFACE) -> mjx.Model:
+def with_contact(mx: mjx.Model, k_s, c_s=0.0, *, tip: str = TIP,
+                 surface: str = SURFACE) -> mjx.Model:
     """mx (native contact, :func:`configure`) with contact stiffness k_s [N/m] and damping c_s
     [N s/m] from the model's current invweight and impedance. Jit/vmap-able (per-draw k_s)."""
     g_tip = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, tip)
@@ -425,9 +436,7 @@ def batch_parameters(mx: mjx.Model, **params):
     if unknown:
         raise ValueError(f"unknown parameters {sorted(unknown)}; expected {PARAMETER_FIELDS}")
     changed = [k for k in PARAMETER_FIELDS if params.get(k) is not None]
-    changed += ["body_subtreemass", "body_invweight0", "dof_invweight0", "geom_solref"]
-    if params.get("site_pos") is not None:
-        changed.append("geom_pos")
+    changed += [k for k in DERIVED_FIELDS if k != "geom_pos" or params.get("site_pos") is not None]
     axes = jax.tree_util.tree_map(lambda _: None, mx).replace(**{k: 0 for k in changed})
     build = jax.jit(jax.vmap(lambda p: with_parameters(mx, **p), out_axes=axes))
     models = build({k: v for k, v in params.items() if v is not None})
