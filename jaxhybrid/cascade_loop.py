@@ -45,9 +45,11 @@ def mjx_base(dtype_name: str, integrator: str, dt: float):
     from .plants import mjx_plant
     m = mujoco.MjModel.from_xml_string(mjcf.arm_mjcf(LINKS_PAPER))
     m.opt.timestep = dt
-    m.opt.integrator = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
-                        "rk4": mujoco.mjtIntegrator.mjINT_RK4}[integrator]
-    return mjx_plant.model(m, dtype=np.dtype(dtype_name))
+    dtype = np.dtype(dtype_name)
+    with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
+        mx = mjx_plant.model(m, contact="spring", integrator=integrator)
+        return jax.tree_util.tree_map(
+            lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, mx)
 
 
 def plant_model(config: LoopConfig, dtype):

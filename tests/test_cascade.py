@@ -69,3 +69,17 @@ def test_torque_limit_clips_the_initial_transient(x64):
     assert m_lim["peak_tau_Nm"] <= 40.0 + 1e-9
     assert np.abs(rec.tau).max() <= 40.0 + 1e-9
     assert m_lim["peak_sigma"] < 3e-3  # settled within the first second
+
+
+def test_chain_and_mjx_cascades_agree(x64):
+    """The same sampled loop on both backends (one mj_step per 1 ms with tau and the tool force
+    held): the MJX plant and the pure-JAX chain give the same closed loop to round-off over
+    0.3 s, through the 100-mm initial transient and with the adaptation running."""
+    short = {"integrator": {"duration": 0.3, "dtype": "float64"}, "metrics": {"steady_start": 0.1}}
+    m_c, _, rc = run_cached(short, CHAIN)
+    m_x, _, rx = run_cached(short, {"plant": {"kind": "mjx"}})
+    assert m_c["status"] == m_x["status"] == "no_contact"
+    np.testing.assert_allclose(rx.p, rc.p, atol=1e-9)
+    np.testing.assert_allclose(rx.tau, rc.tau, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(rx.sigma, rc.sigma, rtol=1e-7, atol=1e-9)
+    assert m_x["peak_sigma"] == pytest.approx(m_c["peak_sigma"], rel=1e-7)

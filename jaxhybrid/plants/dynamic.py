@@ -60,11 +60,15 @@ def observe(truth: DynamicTruth, state: DynamicPlantState):
 
 
 def mjx_model(truth: DynamicTruth, mx):
-    """The draw's MJX model: the shared one with this draw's lengths and masses."""
-    from . import mjx_plant
+    """The draw's MJX model for the spring contact: the shared model with this draw's lengths
+    and masses swapped in. A plain replace is exact here: the smooth path (no constraint rows)
+    reads none of the constants mj_setConst derives (tests/test_mjx_plant.py), and it keeps
+    the per-step cost at zero (mjx_plant.with_parameters would redo them every step)."""
     cm = arm.chain_model(truth.a_k, truth.masses)
-    return mjx_plant.with_parameters(mx, body_mass=cm.mass, body_inertia=cm.body_inertia,
-                                     body_ipos=cm.body_ipos, body_pos=cm.body_pos, site_pos=cm.site_pos)
+    body = lambda old, new: old.at[1:].set(new.astype(old.dtype))  # row 0 is the world body
+    return mx.replace(body_mass=body(mx.body_mass, cm.mass), body_inertia=body(mx.body_inertia, cm.body_inertia),
+                      body_ipos=body(mx.body_ipos, cm.body_ipos), body_pos=body(mx.body_pos, cm.body_pos),
+                      site_pos=mx.site_pos.at[0].set(cm.site_pos.astype(mx.site_pos.dtype)))
 
 
 def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: DynamicPlantState,
