@@ -318,11 +318,41 @@ def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact
     return [_save(fig, out_dir, "fig3_trajectory.png")]
 
 
+# ----------------------------------------------------------------------------- Fig. 4 (cascade)
+def has_cascade(runs) -> bool:
+    """True when some run carries a non-zero Slotine–Li sigma (a dynamic plant)."""
+    return any((a := _get(r, "sigma")) is not None and np.nanmax(np.abs(a), initial=0.0) > 0
+               for r in runs.values())
+
+
+@_styled
+def fig_cascade(runs, out_dir, t_contact=None):
+    """Fig. 4 (§5, Theorem 2): |sigma| of every run (log scale) and the joint torques of the first."""
+    name0, run0 = _first(runs)
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, layout="constrained")
+    _overlay(axes[0], runs, _norm, "sigma")
+    axes[0].set_yscale("log")
+    axes[0].set(title=r"(a) Slotine–Li virtual velocity error $\|\sigma\|$", ylabel=r"$\|\sigma\|$ [rad/s]")
+    _legend(axes[0], loc="upper right")
+    t, tau = _t(run0, "tau")
+    if t is not None:
+        _components(axes[1], t, tau, [rf"$\tau_{j}$" for j in range(1, 7)])
+        _legend(axes[1], loc="upper left", bbox_to_anchor=(1.005, 1.0))
+    axes[1].set(title=f"(b) joint torques ({_label(name0)})", ylabel=r"$\tau$ [N m]", xlabel="t [s]")
+    for ax in axes:
+        _vline(ax, t_contact)
+    return [_save(fig, out_dir, "fig4_cascade.png")]
+
+
 # ----------------------------------------------------------------------------- all
 def write_paper_figures(runs, out_dir, f_d, links_true, k_s_true, cylinder=None, t_contact=None):
-    """Write Figs. 1-3 into out_dir; t_contact defaults to the first run's first in-contact sample."""
+    """Write Figs. 1-3 into out_dir (and Fig. 4 for the cascade); t_contact defaults to the
+    first run's first in-contact sample."""
     if t_contact is None:
         t_contact = contact_time(_first(runs)[1])
-    return (fig_errors(runs, out_dir, f_d, t_contact)
-            + fig_controls(runs, out_dir, t_contact)
-            + fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder, t_contact))
+    paths = (fig_errors(runs, out_dir, f_d, t_contact)
+             + fig_controls(runs, out_dir, t_contact)
+             + fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder, t_contact))
+    if has_cascade(runs):
+        paths += fig_cascade(runs, out_dir, t_contact)
+    return paths

@@ -93,3 +93,17 @@ def test_edge_cases(tmp_path, case):
 def test_contact_time():
     assert figures.contact_time(make_run()) == pytest.approx(5.0, abs=0.11)
     assert figures.contact_time({"t": np.arange(3.0)}) is None
+
+
+def test_cascade_figure_only_for_dynamic_runs(tmp_path):
+    """Fig. 4 (|sigma|, tau) is written when a run has a non-zero sigma, not for the kinematic
+    scheme (sigma = 0 by construction)."""
+    kin = make_run()
+    kin["sigma"] = np.zeros((len(kin["t"]), 6))
+    assert not figures.has_cascade({"paper": kin})
+    dyn = dict(kin, sigma=0.01 * np.exp(-kin["t"])[:, None] * np.ones(6),
+               tau=np.sin(np.outer(kin["t"], np.arange(1, 7))))
+    assert figures.has_cascade({"paper": dyn, "other": kin})
+    paths = figures.write_paper_figures({"paper": dyn}, tmp_path, F_D, LINKS, K_S, CYL)
+    assert [p.split("/")[-1] for p in paths][-1] == "fig4_cascade.png"
+    assert (tmp_path / "fig4_cascade.png").read_bytes()[:8] == PNG_SIG
