@@ -97,10 +97,11 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         lost_time=lost_time,
         min_sigma=acc.min_sigma,
         flags=flags,
-        peak_sigma=jnp.where(ss, jnp.maximum(acc.peak_sigma, sigma_norm), acc.peak_sigma),
-        sum_sigma2=acc.sum_sigma2 + w * sigma_norm * sigma_norm,
+        # A failed step's sigma and tau are not folded in: the draw keeps its pre-failure peaks.
+        peak_sigma=jnp.where(ss & ok, jnp.maximum(acc.peak_sigma, sigma_norm), acc.peak_sigma),
+        sum_sigma2=acc.sum_sigma2 + jnp.where(ok, w * sigma_norm * sigma_norm, 0.0),
         peak_tau=(jnp.full((), jnp.nan, xi.dtype) if tau_abs_max is None
-                  else jnp.maximum(acc.peak_tau, tau_abs_max)),
+                  else jnp.where(ok, jnp.maximum(acc.peak_tau, tau_abs_max), acc.peak_tau)),
     )
 
 

@@ -44,12 +44,3 @@ def test_traced_parameters_match_compiled_mjcf(x64):
         np.testing.assert_allclose(np.asarray(cm.body_inertia), m.body_inertia[1:], rtol=1e-12)
         np.testing.assert_allclose(np.asarray(cm.body_ipos), m.body_ipos[1:], atol=1e-15)
 
-
-def test_dynamic_parameters_match_the_controllers_parameterisation(x64):
-    """plants.arm.dynamic_parameters (traced, used for a_hat_d(0) per draw) equals
-    control.dynamic.arm_parameters (numpy, checked there against MuJoCo's inverse dynamics)."""
-    from jaxhybrid.control import dynamic
-    links, masses = _draws(2)
-    for l, m in zip(links, masses):
-        ours = np.asarray(arm.dynamic_parameters(jnp.asarray(l), jnp.asarray(m)))
-        np.testing.assert_allclose(ours, dynamic.arm_parameters(l, m), rtol=1e-12, atol=1e-15)

@@ -18,7 +18,7 @@ import pytest
 from jaxhybrid import kinematics as K
 from jaxhybrid.control import dynamic as D
 from jaxhybrid.mjcf import LINK_MASSES, arm_mjcf
-from jaxhybrid.plants import chain
+from jaxhybrid.plants import arm, chain
 
 TOL = 1e-9
 N_STATES = 6
@@ -152,15 +152,20 @@ def test_link_frames_match_mujoco_bodies():
     _close(o, s["xpos"], "xpos", 1e-12)
 
 
+def _arm_parameters(links, masses=LINK_MASSES):
+    """a_d of the mjcf arm (plants.arm.dynamic_parameters, the scenario's a_hat_d(0) builder)."""
+    return np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float64), jnp.asarray(masses, jnp.float64)))
+
+
 def test_arm_parameters_match_the_compiled_mjcf_model():
     for links, scale, _ in CASES[:2]:
         m = _mujoco_model(links, scale, generic=False)
         masses = m.body_mass[1:].copy()
-        ours = D.arm_parameters(links, masses=masses)
+        ours = _arm_parameters(links, masses)
         np.testing.assert_allclose(ours, _model_parameters(m), rtol=1e-12, atol=1e-15)
         assert ours.shape == (D.N_D,)
     # the unscaled arm: the mjcf masses and armature
-    np.testing.assert_allclose(D.arm_parameters(CASES[0][0])[::D.N_BODY], LINK_MASSES)
+    np.testing.assert_allclose(_arm_parameters(CASES[0][0])[::D.N_BODY], LINK_MASSES)
 
 
 def test_regressor_reproduces_mujoco_inverse_dynamics_and_bias():
@@ -229,7 +234,7 @@ def test_static_regressor_matches_mujoco_site_jacobian():
 
 LINKS = np.array([0.2794, 0.2286, 0.0923])
 PLANT = chain.chain_from_mujoco(mujoco.MjModel.from_xml_string(arm_mjcf(LINKS)), np.float64)
-A_TRUE = D.arm_parameters(LINKS)
+A_TRUE = _model_parameters(mujoco.MjModel.from_xml_string(arm_mjcf(LINKS)))  # read back from MuJoCo
 LAMBDA = 5.0
 K_D = np.full(6, 2.0)
 H = 5e-4       # RK4 step [s]

@@ -166,8 +166,11 @@ def constraint_frame_estimate(options, settings, state, meas, p_dot):
 
 
 def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings,
-          state: ControllerState, meas: Measurement, t):
-    """The controller's vector field and its commands at (state, meas, t)."""
+          state: ControllerState, meas: Measurement, t, joint_rate=None):
+    """The controller's vector field and its commands at (state, meas, t).
+
+    ``joint_rate``: the theta_dot in the regressor Y_p of (18)/(43). None: u, exact for the
+    kinematic plant (theta_dot = u); the cascade passes the measured theta_dot."""
     ode = state.ode
     contact = state.in_contact
     p_dot = (meas.p - ode.z_v) / settings.tau_v  # lagged measured velocity (breaks the c_p loop)
@@ -207,7 +210,8 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
     e_h = adaptation.decoupled_error(R_bs, e_p)
     if options.e_h == "coupled":
         e_h = e_h - ode.phi_hat * eps_f * n_in
-    a_dot = adaptation.kinematic_rate(gains.Gamma_p, kinematics.Y_p(meas.theta, u), e_h)
+    a_dot = adaptation.kinematic_rate(gains.Gamma_p, kinematics.Y_p(meas.theta, u if joint_rate is None else joint_rate),
+                                      e_h)
     a_dot = jnp.where(contact, a_dot, 0.0)
 
     d_ode = ControllerODE(a_hat=a_dot, phi_hat=phi_dot, f_m=f_m_dot, z_v=p_dot, n_f=n_f_dot)

@@ -42,10 +42,10 @@ import numpy as np
 
 from ..kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
 from ..linalg import mtv, mv
-from ..mjcf import ARMATURE, GRAVITY, LINK_MASSES, dh_table_np, link_inertial
+from ..mjcf import GRAVITY
 
 __all__ = [
-    "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "arm_parameters", "regressor",
+    "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "regressor",
     "static_regressor", "torque", "dynamic_rate", "static_rate",
 ]
 
@@ -70,34 +70,6 @@ def body_parameters(mass, com, inertia_com) -> np.ndarray:
     I_o = I + m * (c @ c * np.eye(3) - np.outer(c, c))
     return np.array([m, *(m * c), I_o[0, 0], I_o[0, 1], I_o[0, 2], I_o[1, 1], I_o[1, 2],
                      I_o[2, 2]])
-
-
-def _quat_to_mat(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def arm_parameters(links, masses=None, armature=ARMATURE) -> np.ndarray:
-    """(66,) a_d of the :mod:`jaxhybrid.mjcf` arm with link lengths ``links`` = [l1, l2, l3].
-
-    ``masses`` (6,) replaces the mjcf masses; the links stay homogeneous cylinders of the mjcf
-    radii, so each inertia scales with its mass. ``armature``: scalar or (6,) rotor inertias.
-    Used to form a controller's nominal estimate, and as the truth in tests.
-    """
-    d, a, _ = dh_table_np(links)
-    masses = LINK_MASSES if masses is None else np.asarray(masses, float).reshape(N_JOINTS)
-    arm = np.broadcast_to(np.asarray(armature, float), (N_JOINTS,))
-    out = []
-    for i in range(N_JOINTS):
-        inert = link_inertial(i, d[i], a[i])
-        R = _quat_to_mat(inert["quat"])
-        I_com = (masses[i] / inert["mass"]) * (R * inert["diaginertia"]) @ R.T
-        out.append(np.r_[body_parameters(masses[i], inert["pos"], I_com), arm[i]])
-    return np.concatenate(out)
 
 
 # --------------------------------------------------------------------------------------------
