@@ -14,7 +14,7 @@ def _add_reproduce(sub):
                                    "metrics.json, metrics.csv, timeseries.npz, config.toml and Fig. 1-3 "
                                    "PNGs to --out.")
     p.add_argument("--out", default="runs/reproduce", help="run folder (default: runs/reproduce)")
-    p.add_argument("--config", help="TOML file overriding any [scenario], [gains], [controller], "
+    p.add_argument("--config", help="TOML file overriding any [scenario], [plant], [gains], [controller], "
                                     "[integrator] or [metrics] setting (see `jaxhybrid config`)")
     p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
                    help="subset of: paper classical no_kinematic_adaptation no_force_adaptation "

@@ -48,6 +48,10 @@ def run_case(cfg: dict):
     m["dt_s"] = cfg["integrator"]["dt"]
     m["integrator"] = cfg["integrator"]["method"] if cfg["plant"]["kind"] == "kinematic" else \
         f"sampled+mj_step({cfg['plant']['integrator']})"
+    if cfg["plant"]["kind"] != "kinematic":
+        c = cfg["controller"]
+        m["reference_accel"] = c["reference_accel"]
+        m["torque_limit_Nm"] = c["torque_limit"] if np.any(np.asarray(c["torque_limit"]) > 0) else None
     series = {k: np.asarray(v) for k, v in rec._asdict().items()}
     return m, series
 

@@ -85,5 +85,9 @@ def test_reproduce_plant_chain_reports_sigma(tmp_path):
         assert m[run]["status"] == "ok" and m[run]["plant"] == "chain"
         assert m[run]["peak_sigma"] > 0 and m[run]["integrator"] == "sampled+mj_step(euler)"
     assert m["no_dynamic_adaptation"]["peak_sigma"] > 2 * m["paper"]["peak_sigma"]
+    # In contact, the static term Y_s a_hat_k carries the contact reaction: with its sign
+    # flipped or the term dropped, the steady |sigma| is ~0.1-0.2 rad/s (measured), not < 0.05.
+    assert m["paper"]["peak_sigma"] < 0.05 and m["paper"]["peak_force_err_N"] < 2.0
+    assert m["paper"]["reference_accel"] == "jvp" and m["paper"]["torque_limit_Nm"] is None
     assert config.resolve(out / "config.toml")["plant"]["kind"] == "chain"
     assert cli.main(["reproduce", "--out", str(out), "--runs", "no_dynamic_adaptation"]) == 2  # kinematic
