@@ -7,6 +7,10 @@ torque (held over the step, like ``ctrl``) and advances its own state by explici
 plant takes one ``mj_step`` (``LoopConfig.plant_integrator``: MuJoCo's semi-implicit Euler or
 RK4) with the torque and the contact force of the state being stepped. The ``chain`` and
 ``mjx`` backends therefore run the same discrete loop and agree to round-off.
+
+``LoopConfig.plant_contact = "native"`` (mjx only) replaces the spring by MuJoCo's own contact
+(plants.dynamic): the draw's model is built once in :func:`init` and carried in the plant
+state, and the sensor reads the contact force of the previous step's forward pass.
 """
 from __future__ import annotations
 
@@ -36,18 +40,40 @@ def options(config: LoopConfig) -> cascade.CascadeOptions:
                                   torque_limit=config.torque_limit)
 
 
-@functools.lru_cache(maxsize=8)
-def mjx_base(dtype_name: str, integrator: str, dt: float):
-    """The shared MJX model (paper link lengths; each draw swaps in its own, plants.arm)."""
+def mjx_base_mujoco(contact: str = "spring"):
+    """The MuJoCo C model the shared MJX model is built from (before mjx_plant.configure).
+
+    Native: with the ``surface`` geom at the paper's cylinder (each draw moves it, sets its
+    radius, k_s and mu: plants.dynamic.native_model) and a contact pair (tip, surface), whose
+    solreffriction gives MuJoCo's friction its slip damping (mjx_plant.configure). Built
+    frictional (condim 3, elliptic cone) so that one compiled program serves every mu, 0
+    included (MuJoCo's 1e-5 floor)."""
     import mujoco
-    from . import mjcf
-    from .kinematics import LINKS_PAPER
+    from . import kinematics, mjcf
+    from .kinematics import LINKS_PAPER, THETA0_PAPER
+    cylinder = None
+    if contact == "native":
+        with jax.ensure_compile_time_eval():  # may be called while tracing
+            p0 = np.asarray(kinematics.tool_position(jnp.asarray(THETA0_PAPER), jnp.asarray(LINKS_PAPER)))
+        radius = 0.25  # SPEC §3 placement; only a starting point, every draw sets its own
+        cylinder = (p0 + np.array([0.020 + radius, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), radius)
+    spec = mujoco.MjSpec.from_string(mjcf.arm_mjcf(LINKS_PAPER, cylinder=cylinder, tool_radius=plant.TOOL_RADIUS))
+    if contact == "native":  # a pair: the friction rows get their own damping (mjx_plant.configure)
+        spec.add_pair(geomname1="tool_tip", geomname2="surface")
+    return spec.compile()
+
+
+@functools.lru_cache(maxsize=8)
+def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring"):
+    """The shared MJX model (paper link lengths; each draw swaps in its own, plants.dynamic)."""
+    import mujoco
     from .plants import mjx_plant
-    m = mujoco.MjModel.from_xml_string(mjcf.arm_mjcf(LINKS_PAPER))
+    m = mjx_base_mujoco(contact)
     m.opt.timestep = dt
     dtype = np.dtype(dtype_name)
+    extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
     with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
-        mx = mjx_plant.model(m, contact="spring", integrator=integrator)
+        mx = mjx_plant.model(m, contact=contact, integrator=integrator, **extra)
         return jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, mx)
 
@@ -56,13 +82,14 @@ def plant_model(config: LoopConfig, dtype):
     """The shared MJX model for the mjx plant (None for the chain, whose model is per draw)."""
     if config.plant != "mjx":
         return None
-    return mjx_base(np.dtype(dtype).name, config.plant_integrator, float(config.dt))
+    return mjx_base(np.dtype(dtype).name, config.plant_integrator, float(config.dt), config.plant_contact)
 
 
 def init(config: LoopConfig, params: Params, draw: Draw) -> LoopState:
     dtype = draw.truth.theta0.dtype
-    ps = plant.init(config.plant, draw.truth, plant_model(config, dtype))
-    meas0, _ = plant.observe(draw.truth, ps)
+    mx = plant_model(config, dtype)
+    ps = plant.init(config.plant, draw.truth, mx)
+    meas0, _ = plant.observe(draw.truth, ps, mx)
     cs = cascade.init(options(config), params.gains, params.settings, draw.est0, meas0)
     return LoopState(ps, cs, jnp.zeros((), jnp.int32), metrics.init_accumulators(dtype))
 
@@ -74,7 +101,8 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     if config.sensor_noise:
         noise = draw.truth.noise_std * jax.random.normal(jax.random.fold_in(draw.key, state.k), (3,), dtype)
         ps = ps._replace(noise=noise)
-    meas, contact = plant.observe(draw.truth, ps)
+    mx = plant_model(config, dtype)
+    meas, contact = plant.observe(draw.truth, ps, mx)
     opts = options(config)
     cs, switched = cascade.detect_contact(opts, params.settings, state.ctrl, meas)
     (d_kin, d_dyn), out = cascade.rates(opts, params.gains, params.dgains, params.settings, params.dsettings,
@@ -83,7 +111,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     cs_new = cs._replace(kin=cs.kin._replace(ode=axpy(cs.kin.ode, d_kin)), dyn=axpy(cs.dyn, d_dyn))
     cs_new = cascade.project(params.settings, cs_new)
     ps_new = plant.step(config.plant, config.plant_integrator, config.dt, draw.truth, ps, out.tau,
-                        contact.f, plant_model(config, dtype))
+                        contact.f, mx)
 
     ok = metrics.all_finite((ps_new.q, ps_new.qd, cs_new.kin.ode, cs_new.dyn)) \
         & ~metrics.failed(state.acc, metrics.NON_FINITE)
@@ -100,7 +128,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
 def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:
     dtype = state.plant.q.dtype
     t = state.k.astype(dtype) * config.dt
-    meas, contact = plant.observe(draw.truth, state.plant)
+    meas, contact = plant.observe(draw.truth, state.plant, plant_model(config, dtype))
     (_, _), out = cascade.rates(options(config), params.gains, params.dgains, params.settings,
                                 params.dsettings, state.ctrl, meas, t)
     k, ode = out.kin, state.ctrl.kin.ode

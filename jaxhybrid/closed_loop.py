@@ -40,6 +40,7 @@ class LoopConfig:
     contact_loss_s: float = 0.02  # time out of contact after first contact that flags "contact_lost"
     plant: str = "kinematic"      # "kinematic" (eq. 5, this module) or the cascade's "chain" / "mjx"
     plant_integrator: str = "euler"  # MuJoCo integrator of the dynamic plant's step
+    plant_contact: str = "spring"    # mjx plant: SPEC §3 spring via xfrc_applied, or MuJoCo's "native"
     reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
     torque_limit: bool = False    # cascade: clip the joint torques
 

@@ -19,6 +19,7 @@ from .control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS
 from .integrators import INTEGRATORS
 from .kinematics import LINKS_PAPER, THETA0_PAPER
 from .mjcf import LINK_MASSES
+from .plants.dynamic import CONTACTS as PLANT_CONTACTS, TOOL_RADIUS
 
 PLANTS = ("kinematic", "chain", "mjx")
 PLANT_INTEGRATORS = ("euler", "rk4")
@@ -127,6 +128,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
                       "the pure-JAX chain or on MuJoCo MJX", choices=PLANTS),
         "integrator": Field("euler", "the dynamic plants' time stepping: sampled data, one mj_step per "
                             "integrator.dt with this MuJoCo integrator", choices=PLANT_INTEGRATORS),
+        "contact": Field("spring", "the dynamic plants' contact: the SPEC §3 spring + smoothed friction applied "
+                         "as a force at the tool, or (kind = 'mjx' only) MuJoCo's own soft contact (tip "
+                         "sphere on the true cylinder, k_s = scenario.stiffness; MuJoCo's Coulomb friction, "
+                         "condim-3 elliptic cone with mu = scenario.friction, sticking below it, so "
+                         "scenario.friction_v_eps is unused; the force sensor reads it one step late)",
+                         choices=PLANT_CONTACTS),
     },
     "gains": {
         "K_p": Field(20.0, "position gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
@@ -231,6 +238,7 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be >= 3 x "
                           f"scenario.force_noise_std = {3.0 * noise:g} N, or sensor noise alone ends the "
                           f"approach phase (a false contact)")
+    _check_plant(out)
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
     tau = min(c["tau_v"], c["tau_n"], c["tau_u"])
@@ -251,6 +259,23 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
                           f"{i['duration']!r})")
     return out
+
+
+def _check_plant(out: dict) -> None:
+    """What MuJoCo's native contact needs: the MJX plant (the chain and the kinematic plant have
+    no collision engine), and a cylinder wider than the tip sphere (the surface capsule has
+    radius scenario.radius - tip radius, so that MuJoCo's depth is the spring model's)."""
+    p, s = out["plant"], out["scenario"]
+    if p["contact"] != "native":
+        return
+    if p["kind"] != "mjx":
+        raise ConfigError(f"plant.contact = 'native' needs plant.kind = 'mjx' (MuJoCo's own contact), got "
+                          f"plant.kind = {p['kind']!r}; allowed: plant.contact = 'spring' with any plant.kind, "
+                          f"'native' with plant.kind = 'mjx'")
+    if s["radius"] <= TOOL_RADIUS:
+        raise ConfigError(f"scenario.radius = {s['radius']!r}: with plant.contact = 'native' it must exceed the "
+                          f"tool tip sphere's radius {TOOL_RADIUS} m (the surface capsule has radius "
+                          f"scenario.radius - {TOOL_RADIUS})")
 
 
 def load_toml(path: str | Path) -> dict:

@@ -139,7 +139,8 @@ def make_config(cfg: dict) -> LoopConfig:
                       record_every=i["record_every"], steady_start=m["steady_start"],
                       sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],
                       contact_loss_s=m["contact_loss_s"], plant=cfg["plant"]["kind"],
-                      plant_integrator=cfg["plant"]["integrator"], reference_accel=c["reference_accel"],
+                      plant_integrator=cfg["plant"]["integrator"], plant_contact=cfg["plant"]["contact"],
+                      reference_accel=c["reference_accel"],
                       torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)))
 
 

@@ -1,13 +1,23 @@
 """The dynamic plant of paper §5 (eq. 36): the arm's rigid-body dynamics under joint torques
-and the SPEC §3 contact force, with two backends behind one interface.
+and a contact force, with two backends behind one interface.
 
 * ``chain``: the pure-JAX serial chain of :mod:`jaxhybrid.plants.chain` (CPU-fast);
 * ``mjx``: MuJoCo XLA (:mod:`jaxhybrid.plants.mjx_plant`) on the same MJCF.
 
-Both step like ``mj_step`` (sampled data): the joint torque and the tool force are held over
-one step; the force is the spring + friction model at the state being stepped, applied at the
-tool (``xfrc_applied`` for MJX, J_p^T f for the chain). The measurement is exact forward
-kinematics of the true model plus force-sensor noise, as for the kinematic plant.
+Both step like ``mj_step`` (sampled data): the joint torque is held over one step. Two contact
+models (``CONTACTS``):
+
+* ``spring`` (both backends): the SPEC §3 spring + friction force at the state being stepped,
+  held over the step and applied at the tool (``xfrc_applied`` for MJX, J_p^T f for the chain);
+* ``native`` (mjx only, chosen by the model: :func:`mjx_plant.contact_mode`): MuJoCo's own soft
+  contact between the ``tool_tip`` sphere and the surface capsule, placed per draw on the TRUE
+  cylinder with the draw's k_s and mu (:func:`native_model`; friction is MuJoCo's Coulomb cone,
+  sticking below it, where the spring model has a smoothed Coulomb law). Its force is a
+  constraint force: it depends on the torque of the step, so the sensor reads it from the last
+  forward pass, one step (dt) late -- the same lag as reading MuJoCo's own sensordata after
+  mj_step.
+
+The measurement is exact forward kinematics of the true model plus force-sensor noise.
 """
 from __future__ import annotations
 
@@ -17,12 +27,16 @@ import jax
 import jax.numpy as jnp
 
 from .. import kinematics
+from ..linalg import dot
 from ..signals import Measurement
+from ..surface import inward_normal, penetration, radial
 from . import arm, chain
-from .contact import ContactTruth, contact_force
+from .contact import ContactState, ContactTruth, contact_force
 
 BACKENDS = ("chain", "mjx")
 PLANT_INTEGRATORS = ("euler", "rk4")
+CONTACTS = ("spring", "native")
+TOOL_RADIUS = 0.01  # [m] radius of the tool_tip sphere of the native contact (mjcf default)
 
 
 class DynamicTruth(NamedTuple):
@@ -38,23 +52,42 @@ class DynamicPlantState(NamedTuple):
     qd: jax.Array     # (6,) joint rates
     noise: jax.Array  # (3,) force-sensor noise held over the step
     mjx: Any = None   # mjx.Data for the mjx backend (q, qd above stay in sync with it)
+    native: Any = None  # native contact: the draw's mjx.Model fields {name: value} (native_model)
 
 
 def init(backend: str, truth: DynamicTruth, mx=None) -> DynamicPlantState:
+    """Plant state at theta0, at rest. With a native-contact ``mx`` the draw's model is built
+    here, once (it recomputes invweights, too costly per step), and carried in the state; a
+    forward pass at zero torque gives the first force reading (nonzero if it starts in contact)."""
     z = jnp.zeros(6, truth.theta0.dtype)
-    data = None
+    data = native = None
     if backend == "mjx":
         from . import mjx_plant
         data = mjx_plant.init(mx, truth.theta0, z)
-    return DynamicPlantState(truth.theta0, z, jnp.zeros(3, truth.theta0.dtype), data)
+        if mjx_plant.contact_mode(mx) == "native":
+            m = native_model(truth, mx)
+            native = {k: getattr(m, k) for k in mjx_plant.DRAW_FIELDS}
+            data = mjx_plant.forward(m, data, z)
+    return DynamicPlantState(truth.theta0, z, jnp.zeros(3, truth.theta0.dtype), data, native)
 
 
-def observe(truth: DynamicTruth, state: DynamicPlantState):
-    """Measurements at the plant state, and the contact truth (for the force and the metrics)."""
+def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None):
+    """Measurements at the plant state, and the contact truth (for the force and the metrics).
+
+    Native contact (needs ``mx``): f is MuJoCo's contact force of the last forward pass (one
+    step late, see the module doc); ContactState keeps the geometry of the TRUE cylinder at the
+    current state (n_in, depth) and f_n = f . n_in, so the metrics read it like the spring's."""
     fr = kinematics.frames(state.q, truth.a_k)
     p = fr.origins[-1]
-    p_dot = jax.jvp(lambda q: kinematics.tool_position(q, truth.a_k), (state.q,), (state.qd,))[1]
-    c = contact_force(truth.contact, p, p_dot)
+    if state.native is None:
+        p_dot = jax.jvp(lambda q: kinematics.tool_position(q, truth.a_k), (state.q,), (state.qd,))[1]
+        c = contact_force(truth.contact, p, p_dot)
+    else:
+        from . import mjx_plant
+        f = mjx_plant.native_contact_force(mx, state.mjx).astype(p.dtype)
+        cyl = truth.contact.cylinder
+        n = inward_normal(cyl, p)
+        c = ContactState(f, dot(f, n), n, penetration(cyl, p))
     meas = Measurement(theta=state.q, theta_dot=state.qd, p=p, R_be=fr.R_be, f=c.f + state.noise)
     return meas, c
 
@@ -71,13 +104,36 @@ def mjx_model(truth: DynamicTruth, mx):
                       site_pos=mx.site_pos.at[0].set(cm.site_pos.astype(mx.site_pos.dtype)))
 
 
+def native_model(truth: DynamicTruth, mx):
+    """The draw's MJX model for the native contact (``mx`` from mjx_plant.model(contact="native")).
+
+    Masses and lengths by with_parameters (invweights recomputed: they set the contact's R);
+    the surface on the TRUE cylinder as the tip's centre sees it (capsule radius rho - r_tip,
+    so MuJoCo's depth is the spring's rho - dist(p, axis)), centred on the axis point nearest
+    p(0) with half-length twice the arm's reach (l1 + l2 + l3), so no reachable tool position
+    is near a cap: capsule = cylinder; then k_s (solref from the new invweights) and mu."""
+    from . import mjx_plant
+    swapped = mjx_model(truth, mx)
+    m = mjx_plant.with_parameters(mx, **{k: getattr(swapped, k) for k in mjx_plant.PARAMETER_FIELDS})
+    c, cyl = truth.contact, truth.contact.cylinder
+    p0 = kinematics.tool_position(truth.theta0, truth.a_k)
+    center = p0 - radial(cyl, p0)
+    m = mjx_plant.with_surface(m, center, cyl.axis, cyl.radius, 2.0 * jnp.sum(truth.a_k))
+    return mjx_plant.with_contact(m, c.k_s, 0.0, c.mu)
+
+
+
 def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: DynamicPlantState,
          tau, f_on_surface, mx=None) -> DynamicPlantState:
-    """One mj_step with tau and the contact force held; the robot feels -f_on_surface."""
+    """One mj_step with tau held. Spring contact: f_on_surface held too, the robot feels
+    -f_on_surface. Native contact: f_on_surface is ignored (MuJoCo computes the contact)."""
     if backend == "chain":
         q, qd = chain.step(arm.chain_model(truth.a_k, truth.masses), state.q, state.qd, tau, dt,
                            f_ext_tool=-f_on_surface, integrator=integrator)
         return state._replace(q=q, qd=qd)
     from . import mjx_plant
-    data = mjx_plant.step(mjx_model(truth, mx), state.mjx, tau, -f_on_surface)
+    if state.native is None:
+        data = mjx_plant.step(mjx_model(truth, mx), state.mjx, tau, -f_on_surface)
+    else:
+        data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None)
     return state._replace(q=data.qpos, qd=data.qvel, mjx=data)

@@ -9,7 +9,8 @@ and the tool force ``f_tool`` over one MuJoCo step. This module gives it that st
   smooth dynamics run; the SPEC §3 spring force enters as ``f_tool``.
 * ``contact="native"``: MuJoCo's own soft contact between the geoms ``tool_tip`` and
   ``surface`` with a solref derived from a stiffness k_s [N/m] (see :func:`configure`);
-  :func:`native_contact_force` reads it back, :func:`measure_stiffness` measures it.
+  :func:`native_contact_force` reads it back, :func:`measure_stiffness` measures it;
+  :func:`with_surface` / :func:`with_contact` place the surface and set k_s, mu per draw.
 * :func:`with_parameters` / :func:`batch_parameters`: per-draw masses, inertias, COMs, link
   lengths, with the derived constants that a plain ``mx.replace`` would leave stale.
 
@@ -58,8 +59,9 @@ from . import chain
 
 __all__ = [
     "model", "configure", "init", "forward", "step", "qpos", "qvel", "native_contact_force",
-    "with_parameters", "batch_parameters", "with_contact", "contact_solref",
-    "measure_stiffness", "StiffnessMeasurement", "PARAMETER_FIELDS", "DERIVED_FIELDS",
+    "contact_mode", "with_parameters", "batch_parameters", "with_contact", "with_surface",
+    "contact_solref", "to_mujoco", "measure_stiffness", "StiffnessMeasurement",
+    "PARAMETER_FIELDS", "DERIVED_FIELDS", "SURFACE_FIELDS", "DRAW_FIELDS",
 ]
 
 SITE, TIP, SURFACE = "tool", "tool_tip", "surface"
@@ -67,8 +69,14 @@ INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtInteg
 PARAMETER_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_pos", "site_pos")
 # fields :func:`with_parameters` recomputes (what mj_setConst would) or moves along
 DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "geom_pos",
-                  "geom_solref")
+                  "geom_solref", "pair_solref")
+# fields :func:`with_surface` / :func:`with_contact` set
+SURFACE_FIELDS = ("geom_pos", "geom_quat", "geom_size", "geom_rbound", "geom_aabb", "geom_friction",
+                  "geom_solref", "pair_friction", "pair_solref")
+# every field a draw may change: what a per-draw native model differs in from its base
+DRAW_FIELDS = tuple(dict.fromkeys(PARAMETER_FIELDS + DERIVED_FIELDS + SURFACE_FIELDS))
 IMPEDANCE = 0.01  # default solimp d of the native contact (see configure)
+IMPRATIO = 1e4    # default friction-to-normal impedance ratio with a contact pair (see configure)
 
 _DSBL = mujoco.mjtDisableBit
 
@@ -130,8 +138,8 @@ def contact_solref(k_s, c_s, invweight, impedance):
 
 
 def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: str | None = None,
-              k_s: float = 1e4, c_s: float = 0.0, mu: float = 0.0,
-              impedance: float = IMPEDANCE, surface_as_capsule: bool = True,
+              k_s: float = 1e4, c_s: float = 0.0, mu: float = 0.0, slip_rate: float | None = None,
+              impratio: float = IMPRATIO, impedance: float = IMPEDANCE, surface_as_capsule: bool = True,
               site: str = SITE, tip: str = TIP, surface: str = SURFACE) -> mujoco.MjModel:
     """Validated copy of ``mj_model`` set up for :func:`model` (also the MuJoCo C reference).
 
@@ -142,11 +150,28 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
     frictionless one, so the stiffness below holds for any mu); solimp (d, d, 0.001, 0.5, 2)
     with d = ``impedance`` makes the force linear in the depth; solref from
     :func:`contact_solref`. ``mj_model`` must carry current derived constants (compiled, or
-    ``mj_setConst`` after edits). MJX's sphere-cylinder collision is an SDF gradient search
-    (measured against C: a spurious axial normal component up to 2 %, depth errors up to 1e-5
-    m, and at some poses a normal along the cylinder axis), so by default the surface cylinder
-    becomes a capsule of the same radius and half-length: the same surface away from its ends,
-    with MJX's analytic sphere-capsule test.
+    ``mj_setConst`` after edits).
+
+    Friction needs an explicit contact pair (tip, surface) in ``mj_model`` (e.g. MjSpec.add_pair):
+    only a pair has a ``solreffriction``. Without one the friction rows share the normal's
+    solref, whose damping c_s is 0 for a pure spring: they then resist tangential acceleration
+    only and let the tool slide on at its speed (measured in the closed loop: |f_t| ~ 1e-4 f_n
+    at mu = 0.3). With a pair (then only the pair collides) the friction rows are made hard,
+    opt.impratio = ``impratio`` (their R = the normal's R / impratio, far below the tool's
+    inverse mass), with reference acceleration -slip_rate * v_t (direct-form solreffriction
+    (0, -slip_rate d)): below the cone the contact sticks, removing the slip velocity at
+    ``slip_rate`` [1/s] (default 1/(2 timestep): half per step, inside the explicit limit
+    2/timestep whatever the pose), and it slides at mu f_n otherwise -- MuJoCo's Coulomb
+    friction (measured in C: slip < 2e-5 m/s under 0.25 mu f_n pushes, |f_t| = mu f_n to 1e-4
+    when sliding). A soft friction row (impratio 1) would be viscous instead, f_t ~ -c v_t, and the
+    c needed to saturate at mm/s slip is unstable at dt = 1 ms; its sliding also shifts the
+    normal force from k_s * depth by up to 20 % (hard rows: ~1 %).
+
+    MJX's sphere-cylinder collision is an SDF gradient search (measured against C: a spurious
+    axial normal component up to 2 %, depth errors up to 1e-5 m, and at some poses a normal
+    along the cylinder axis), so by default the surface cylinder becomes a capsule of the same
+    radius and half-length: the same surface away from its ends, with MJX's analytic
+    sphere-capsule test.
 
     Small native ``impedance`` d keeps MuJoCo's soft contact close to a spring: with a single
     active contact its force is f = f_spring - a_n / (A + R), a_n the normal acceleration the
@@ -185,12 +210,17 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
         raise ValueError(f"geom {tip!r} must be a sphere")
     if m.geom_type[g_srf] != mujoco.mjtGeom.mjGEOM_CYLINDER:
         raise ValueError(f"geom {surface!r} must be a cylinder")
-    if not (0.0 < impedance < 1.0) or k_s <= 0 or c_s < 0 or mu < 0:
-        raise ValueError("need 0 < impedance < 1, k_s > 0, c_s >= 0, mu >= 0")
+    slip_rate = 0.5 / m.opt.timestep if slip_rate is None else slip_rate
+    if not (0.0 < impedance < 1.0) or k_s <= 0 or c_s < 0 or mu < 0 or slip_rate < 0 or impratio < 1:
+        raise ValueError("need 0 < impedance < 1, k_s > 0, c_s >= 0, mu >= 0, slip_rate >= 0, impratio >= 1")
+    pair = _pair_id(m, g_tip, g_srf)
+    if m.npair != (pair >= 0):
+        raise ValueError(f"the only contact pair may be ({tip!r}, {surface!r}); got {m.npair} pairs")
     m.opt.disableflags &= ~int(_DSBL.mjDSBL_CONSTRAINT | _DSBL.mjDSBL_CONTACT)
     m.geom_contype[:] = 0
     m.geom_conaffinity[:] = 0
-    m.geom_contype[g_tip] = m.geom_conaffinity[g_srf] = 1
+    if pair < 0:  # else the pair alone collides (a geom-filter contact would duplicate it)
+        m.geom_contype[g_tip] = m.geom_conaffinity[g_srf] = 1
     if surface_as_capsule:
         r, h = m.geom_size[g_srf, :2]
         m.geom_type[g_srf] = mujoco.mjtGeom.mjGEOM_CAPSULE
@@ -208,7 +238,23 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
         m.geom_solmix[g] = 1.0
         m.geom_margin[g] = m.geom_gap[g] = 0.0
         m.geom_priority[g] = 0
+    if pair >= 0:
+        m.pair_dim[pair] = condim
+        m.pair_friction[pair] = [mu, mu, 0.005, 0.0001, 0.0001]
+        m.pair_solimp[pair] = m.geom_solimp[g_tip]
+        m.pair_solref[pair] = m.geom_solref[g_tip]
+        m.pair_solreffriction[pair] = [0.0, -slip_rate * impedance]
+        m.pair_margin[pair] = m.pair_gap[pair] = 0.0
+        m.opt.impratio = impratio
     return m
+
+
+def _pair_id(m, g_tip: int, g_srf: int) -> int:
+    """Index of the explicit contact pair (tip, surface) in either order, -1 if none."""
+    for i in range(int(m.npair)):
+        if {int(m.pair_geom1[i]), int(m.pair_geom2[i])} == {g_tip, g_srf}:
+            return i
+    return -1
 
 
 def model(mj_model: mujoco.MjModel, *, contact: str = "spring", **kwargs) -> mjx.Model:
@@ -219,6 +265,11 @@ def model(mj_model: mujoco.MjModel, *, contact: str = "spring", **kwargs) -> mjx
     """
     mx = mjx.put_model(configure(mj_model, contact=contact, **kwargs), impl="jax")
     return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), mx)
+
+
+def contact_mode(mx: mjx.Model) -> str:
+    """"spring" or "native": what :func:`model` built (static; constraints off = spring)."""
+    return "spring" if int(mx.opt.disableflags) & int(mjx.DisableBit.CONSTRAINT) else "native"
 
 
 # --------------------------------------------------------------------------------------------
@@ -371,9 +422,10 @@ def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=
     each step; the invweights only scale the constraint regularisation R, see contact_solref),
     so a plain replace gives the same step there; the native contact reads body_invweight0.
     Geoms centred on a moved site move with it (the ``tool_tip`` sphere sits on the tool site).
-    A native contact keeps its stiffness: the direct-form solref of ``tip``/``surface`` is
-    rescaled by the new/old invweight of the pair, as configure() would derive it for a model
-    compiled with these parameters.
+    A native contact keeps its stiffness: the direct-form solref of ``tip``/``surface`` (and of
+    their contact pair) is rescaled by the new/old invweight of the pair, as configure() would
+    derive it for a model compiled with these parameters (the pair's solreffriction is a rate,
+    independent of the invweight).
     """
     given = dict(body_mass=body_mass, body_inertia=body_inertia, body_ipos=body_ipos,
                  body_pos=body_pos, site_pos=site_pos)
@@ -395,7 +447,9 @@ def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=
         new["geom_pos"] = gpos
     out = mx.replace(**new)
     iw, dof_iw = _invweight0(out)
-    out = out.replace(body_subtreemass=_subtreemass(out), body_invweight0=iw, dof_invweight0=dof_iw)
+    iw = iw.astype(mx.body_invweight0.dtype)  # MJX's passes may promote a float32 model under x64
+    out = out.replace(body_subtreemass=_subtreemass(out).astype(mx.body_subtreemass.dtype),
+                      body_invweight0=iw, dof_invweight0=dof_iw.astype(mx.dof_invweight0.dtype))
 
     g_tip = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, tip)
     g_srf = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, surface)
@@ -404,26 +458,93 @@ def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=
         w_old = mx.body_invweight0[bodies, 0].sum()
         w_new = iw[bodies, 0].sum()
         rows = jnp.array([g_tip, g_srf])
-        ref = out.geom_solref[rows]
-        scaled = jnp.where(ref < 0, ref * (w_new / w_old), ref)
-        out = out.replace(geom_solref=out.geom_solref.at[rows].set(scaled))
+        scale = lambda ref: jnp.where(ref < 0, ref * (w_new / w_old), ref)
+        out = out.replace(geom_solref=out.geom_solref.at[rows].set(scale(out.geom_solref[rows])),
+                          pair_solref=scale(out.pair_solref))
     return out
 
 
-def with_contact(mx: mjx.Model, k_s, c_s=0.0, *, tip: str = TIP,
-                 surface: str = SURFACE) -> mjx.Model:
-    """mx (native contact, :func:`configure`) with contact stiffness k_s [N/m] and damping c_s
-    [N s/m] from the model's current invweight and impedance. Jit/vmap-able (per-draw k_s)."""
+def _pair_geoms(mx: mjx.Model, tip: str, surface: str):
     g_tip = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, tip)
     g_srf = mjx.name2id(mx, mujoco.mjtObj.mjOBJ_GEOM, surface)
     if g_tip < 0 or g_srf < 0:
         raise ValueError(f"native contact needs geoms {tip!r} and {surface!r}")
+    return g_tip, g_srf
+
+
+def with_contact(mx: mjx.Model, k_s, c_s=0.0, mu=None, *, tip: str = TIP,
+                 surface: str = SURFACE) -> mjx.Model:
+    """mx (native contact, :func:`configure`) with contact stiffness k_s [N/m] and damping c_s
+    [N s/m] from the model's current invweight and impedance, and (if given) the sliding
+    friction mu. Jit/vmap-able (per-draw values); sets the geoms' and, if any, the pair's.
+
+    mu needs a model built frictional (condim 3: configure with mu > 0); it is floored at
+    mujoco.mjMINMU as MuJoCo C does (MJX does not, and its elliptic rows divide by mu^2), so
+    mu = 0 gives MuJoCo's own "frictionless" 1e-5."""
+    g_tip, g_srf = _pair_geoms(mx, tip, surface)
+    pair = _pair_id(mx, g_tip, g_srf)
     bodies = np.asarray(mx.geom_bodyid)[[g_tip, g_srf]]
     w = mx.body_invweight0[bodies, 0].sum()
     d = mx.geom_solimp[g_tip, 1]
-    ref = jnp.stack(contact_solref(jnp.asarray(k_s, w.dtype), jnp.asarray(c_s, w.dtype), w, d))
+    f = lambda x: jnp.asarray(x, w.dtype)
+    ref = jnp.stack(contact_solref(f(k_s), f(c_s), w, d))
     rows = jnp.array([g_tip, g_srf])
-    return mx.replace(geom_solref=mx.geom_solref.at[rows].set(ref))
+    out = mx.replace(geom_solref=mx.geom_solref.at[rows].set(ref))
+    if pair >= 0:
+        out = out.replace(pair_solref=out.pair_solref.at[pair].set(ref))
+    if mu is None:
+        return out
+    if int(mx.geom_condim[g_tip]) != 3 or mx.opt.cone != mjx.ConeType.ELLIPTIC:
+        raise ValueError("mu needs a frictional native model (condim 3, elliptic cone): "
+                         "build it with configure(..., mu > 0)")
+    mu = jnp.maximum(jnp.asarray(mu, out.geom_friction.dtype), mujoco.mjMINMU)
+    out = out.replace(geom_friction=out.geom_friction.at[rows, 0].set(mu))
+    if pair >= 0:
+        out = out.replace(pair_friction=out.pair_friction.at[pair, :2].set(mu))
+    return out
+
+
+def _quat_z_to(u):
+    """Unit quaternion (scalar first) of a rotation taking e_z to +-u (a capsule's axis has no
+    sign: the flip keeps the half-angle formula away from its singularity at u = -e_z)."""
+    u = u * jnp.where(u[2] < 0, -1.0, 1.0)
+    q = jnp.concatenate([1.0 + u[2:3], jnp.stack([-u[1], u[0], jnp.zeros_like(u[0])])])
+    return q / jnp.sqrt(jnp.sum(q * q))
+
+
+def with_surface(mx: mjx.Model, center, axis, radius, half_length, *, tip: str = TIP,
+                 surface: str = SURFACE) -> mjx.Model:
+    """mx (native contact, surface made a capsule by :func:`configure`) with the surface on the
+    cylinder (center (3,), unit axis (3,), radius) AS SEEN BY THE TIP'S CENTRE: the capsule
+    radius is radius - r_tip, so the native penetration -dist (measured from the tip sphere's
+    surface) equals radius - dist(tip centre, axis), the spring model's depth of the tool site
+    (the ``tool_tip`` sphere is centred on it). The capsule spans center +- half_length along
+    the axis; it equals the cylinder wherever the closest axis point lies inside that span.
+    Jit/vmap-able (per-draw geometry)."""
+    g_tip, g_srf = _pair_geoms(mx, tip, surface)
+    if int(mx.geom_type[g_srf]) != int(mujoco.mjtGeom.mjGEOM_CAPSULE):
+        raise ValueError(f"geom {surface!r} must be a capsule (configure(surface_as_capsule=True))")
+    dt = mx.geom_size.dtype
+    center, axis = jnp.asarray(center, dt), jnp.asarray(axis, dt)
+    r = jnp.asarray(radius, dt) - mx.geom_size[g_tip, 0]
+    h = jnp.asarray(half_length, dt)
+    z = jnp.zeros((), dt)
+    return mx.replace(
+        geom_pos=mx.geom_pos.at[g_srf].set(center),
+        geom_quat=mx.geom_quat.at[g_srf].set(_quat_z_to(axis).astype(mx.geom_quat.dtype)),
+        geom_size=mx.geom_size.at[g_srf].set(jnp.stack([r, h, z])),
+        geom_rbound=mx.geom_rbound.at[g_srf].set(r + h),
+        geom_aabb=mx.geom_aabb.at[g_srf].set(jnp.stack([z, z, z, r, r, r + h])))
+
+
+def to_mujoco(mj_model: mujoco.MjModel, mx: mjx.Model) -> mujoco.MjModel:
+    """Copy of ``mj_model`` (e.g. the :func:`configure` output mx was built from) carrying one
+    (unbatched) mx's per-draw fields: parameters, derived constants and surface, so that
+    MuJoCo C (:func:`measure_stiffness`) can check the model MJX actually steps."""
+    m = copy.deepcopy(mj_model)
+    for k in DRAW_FIELDS:
+        getattr(m, k)[...] = np.asarray(getattr(mx, k), float).reshape(getattr(m, k).shape)
+    return m
 
 
 def batch_parameters(mx: mjx.Model, **params):
