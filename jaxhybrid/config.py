@@ -241,10 +241,15 @@ def validate(cfg: dict) -> dict:
     _check_plant(out)
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
-    tau = min(c["tau_v"], c["tau_n"], c["tau_u"])
+    # tau_u filters u only in the cascade with reference_accel = "filtered".
+    uses_tau_u = out["plant"]["kind"] != "kinematic" and c["reference_accel"] == "filtered"
+    taus = {"controller.tau_v": c["tau_v"], "controller.tau_n": c["tau_n"]}
+    if uses_tau_u:
+        taus["controller.tau_u"] = c["tau_u"]
+    tau = min(taus.values())
     if i["dt"] > 0.5 * tau:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
-                          f"min(controller.tau_v, controller.tau_n, controller.tau_u) / 2 = {0.5 * tau:g} s "
+                          f"min({', '.join(taus)}) / 2 = {0.5 * tau:g} s "
                           f"(else the filters are inaccurate, and unstable for dt > ~2 tau)")
     n_steps = int(round(i["duration"] / i["dt"]))
     if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
@@ -265,7 +270,15 @@ def _check_plant(out: dict) -> None:
     """What MuJoCo's native contact needs: the MJX plant (the chain and the kinematic plant have
     no collision engine), and a cylinder wider than the tip sphere (the surface capsule has
     radius scenario.radius - tip radius, so that MuJoCo's depth is the spring model's)."""
-    p, s = out["plant"], out["scenario"]
+    p, s, c = out["plant"], out["scenario"], out["controller"]
+    if p["kind"] != "kinematic":
+        if c["estimator"] == "force":
+            raise ConfigError(f"controller.estimator = 'force' with plant.kind = {p['kind']!r}: not supported "
+                              f"(in the cascade the contact spring rings against the arm's dynamics, the "
+                              f"force-based normal estimate chatters and the paper case diverges); allowed: "
+                              f"controller.estimator = 'nominal' with a dynamic plant, 'force' with "
+                              f"plant.kind = 'kinematic'")
+        _check_slotine_li_step(out)
     if p["contact"] != "native":
         return
     if p["kind"] != "mjx":
@@ -276,6 +289,40 @@ def _check_plant(out: dict) -> None:
         raise ConfigError(f"scenario.radius = {s['radius']!r}: with plant.contact = 'native' it must exceed the "
                           f"tool tip sphere's radius {TOOL_RADIUS} m (the surface capsule has radius "
                           f"scenario.radius - {TOOL_RADIUS})")
+
+
+def _check_slotine_li_step(out: dict) -> None:
+    """The controller acts once per dt (sampled data): per joint, the Slotine–Li loop
+    M sigma_dot = -K_d sigma with theta_tilde_dot = sigma - Lambda_d theta_tilde is stepped
+    stably only while dt (K_d,i / M_ii + Lambda_d,i) stays well under 2. Require <= 1, with M
+    the controller's own inertia M_hat(theta0) (its initial beliefs, MuJoCo C: no compile)."""
+    import mujoco
+    from .mjcf import arm_mjcf
+    s, g, dt = out["scenario"], out["gains"], out["integrator"]["dt"]
+    m = mujoco.MjModel.from_xml_string(arm_mjcf(np.asarray(s["links"]) * s["links_hat_scale"],
+                                                masses=np.asarray(s["masses"]) * s["masses_hat_scale"]))
+    d = mujoco.MjData(m)
+    d.qpos[:] = s["theta0"]
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    if hasattr(d, "qM"):  # MuJoCo 3.x: (m, dst, qM); 4.x: (m, d, dst)
+        mujoco.mj_fullM(m, M, d.qM)
+    else:
+        mujoco.mj_fullM(m, d, M)
+    M_ii = np.diag(M)
+    K = np.broadcast_to(np.asarray(g["K_d"], float), (6,))
+    L = np.broadcast_to(np.asarray(g["Lambda_d"], float), (6,))
+    rate = dt * (K / M_ii + L)
+    bad = np.flatnonzero(rate > 1.0)
+    if bad.size:
+        j = int(bad[0])
+        k_max = np.maximum((1.0 / dt - L) * M_ii, 0.0)
+        raise ConfigError(
+            f"gains.K_d = {g['K_d']!r}, gains.Lambda_d = {g['Lambda_d']!r}: joint {j + 1} has integrator.dt "
+            f"(K_d/M_hat + Lambda_d) = {rate[j]:.2f} > 1 with dt = {dt:g} s and the controller's inertia "
+            f"M_hat_{j + 1}{j + 1}(theta0) = {M_ii[j]:.4g} kg m^2 (a 1-ms sampled Slotine-Li loop diverges near 2); "
+            f"allowed: K_d_i <= (1/dt - Lambda_d_i) M_hat_ii = {np.array2string(k_max, precision=3)} N m s/rad "
+            f"for this dt and Lambda_d, or a smaller integrator.dt")
 
 
 def load_toml(path: str | Path) -> dict:

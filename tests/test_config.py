@@ -92,6 +92,17 @@ def test_dynamic_plant_settings():
         config.resolve({"plant": {"kind": "mjx", "integrator": "implicit"}})
     with pytest.raises(ConfigError, match=r"plant.kind = 'chian': unknown option \(did you mean 'chain'\?\)"):
         config.resolve({"plant": {"kind": "chian"}})
+    with pytest.raises(ConfigError, match=r"controller.estimator = 'force' with plant.kind = 'chain'.*allowed"):
+        config.resolve({"plant": {"kind": "chain"}, "controller": {"estimator": "force"}})
+    # A scalar K_d = 20 puts the light wrist past the sampled loop's stability (measured: NaN in 0.5 s).
+    with pytest.raises(ConfigError, match=r"gains.K_d = 20.0.*joint 4 .*> 1 .*allowed: K_d_i <="):
+        config.resolve({"plant": {"kind": "chain"}, "gains": {"K_d": 20.0}})
+    config.resolve({"plant": {"kind": "chain"}, "gains": {"K_d": 20.0}, "integrator": {"dt": 2e-4}})
+    config.resolve({"gains": {"K_d": 20.0}})  # the kinematic scheme has no Slotine–Li loop
+    # tau_u only matters for the filtered reference acceleration
+    config.resolve({"plant": {"kind": "chain"}, "controller": {"tau_u": 1e-3}})
+    with pytest.raises(ConfigError, match=r"integrator.dt = 0.001.*controller.tau_u"):
+        config.resolve({"plant": {"kind": "chain"}, "controller": {"tau_u": 1e-3, "reference_accel": "filtered"}})
     with pytest.raises(ConfigError, match=r"gains.K_d = .*wrong shape"):
         config.resolve({"gains": {"K_d": [1.0, 2.0]}})
     with pytest.raises(ConfigError, match=r"gains.Gamma_s = .*positive semi-definite"):
