@@ -26,6 +26,7 @@ from . import metrics
 from .closed_loop import Draw, LoopConfig, Params, Record
 from .control import cascade
 from .plants import dynamic as plant
+from .plants.contact import sensor_noise
 
 
 class LoopState(NamedTuple):
@@ -99,8 +100,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     t = state.k.astype(dtype) * config.dt
     ps = state.plant
     if config.sensor_noise:
-        noise = draw.truth.noise_std * jax.random.normal(jax.random.fold_in(draw.key, state.k), (3,), dtype)
-        ps = ps._replace(noise=noise)
+        ps = ps._replace(noise=sensor_noise(draw.key, draw.truth.noise_std, state.k, dtype))
     mx = plant_model(config, dtype)
     meas, contact = plant.observe(draw.truth, ps, mx)
     opts = options(config)

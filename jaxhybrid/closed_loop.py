@@ -22,6 +22,7 @@ from .control import controller
 from .control.cascade import DynamicGains, DynamicSettings
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from .plants import kinematic as plant
+from .plants.contact import sensor_noise
 from .plants.kinematic import KinematicTruth
 
 
@@ -95,8 +96,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     t = state.k.astype(dtype) * config.dt
     ps = state.plant
     if config.sensor_noise:
-        noise = draw.truth.noise_std * jax.random.normal(jax.random.fold_in(draw.key, state.k), (3,), dtype)
-        ps = ps._replace(noise=noise)
+        ps = ps._replace(noise=sensor_noise(draw.key, draw.truth.noise_std, state.k, dtype))
     meas0, _ = plant.observe(draw.truth, ps, ps.theta)
     cs, switched = controller.detect_contact(config.controller, params.settings, state.ctrl, meas0)
 

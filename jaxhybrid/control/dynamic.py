@@ -41,6 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
+from ..folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
+from ..folding import total, vadd as _vadd
 from ..linalg import mtv, mv
 from ..mjcf import GRAVITY
 
@@ -76,60 +78,8 @@ def body_parameters(mass, com, inertia_com) -> np.ndarray:
 # scalar algebra with structural zeros: a scalar is a Python float (static) or a 0-d array
 
 
-def _mul(a, b):
-    if isinstance(a, float):
-        a, b = b, a
-    if isinstance(b, float):
-        if isinstance(a, float):
-            return a * b
-        if b == 0.0:
-            return 0.0
-        if b == 1.0:
-            return a
-        if b == -1.0:
-            return -a
-    return a * b
-
-
-def _add(a, b):
-    if isinstance(a, float) and a == 0.0:
-        return b
-    if isinstance(b, float) and b == 0.0:
-        return a
-    return a + b
-
-
-def _neg(a):
-    return 0.0 if isinstance(a, float) and a == 0.0 else -a
-
-
-def _sub(a, b):
-    if isinstance(b, float) and b == 0.0:
-        return a
-    if isinstance(a, float) and a == 0.0:
-        return -b
-    return a - b
-
-
 def _sum(*terms):
-    out = 0.0
-    for t in terms:
-        out = _add(out, t)
-    return out
-
-
-def _dot(u, v):
-    return _sum(*(_mul(a, b) for a, b in zip(u, v)))
-
-
-def _vadd(u, v):
-    return [_add(a, b) for a, b in zip(u, v)]
-
-
-def _cross(a, b):
-    return [_sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
-            _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
-            _sub(_mul(a[0], b[1]), _mul(a[1], b[0]))]
+    return total(terms)
 
 
 def _quarter_diff(a, b):

@@ -68,6 +68,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..folding import add as _add, cross as _cross, dot as _dot, mm as _mm, mul as _mul, mv as _mv
+from ..folding import neg as _neg, sub as _sub, total as _sum, vadd as _vadd, vscale as _vscale, vsub as _vsub
 from ..linalg import cholesky_solve
 
 __all__ = [
@@ -218,86 +220,7 @@ def chain_from_mujoco(m, dtype=np.float64, site: str = "tool") -> ChainModel:
 
 
 # --------------------------------------------------------------------------------------------
-# scalar algebra with constant folding. A scalar is a Python float (a model constant, folded
-# here) or a 0-d JAX value.
-
-
-def _isc(a) -> bool:
-    return isinstance(a, float)
-
-
-def _mul(a, b):
-    if _isc(a):
-        if _isc(b):
-            return a * b
-        a, b = b, a
-    elif not _isc(b):
-        return a * b
-    # a traced, b constant
-    if b == 0.0:
-        return 0.0
-    if b == 1.0:
-        return a
-    if b == -1.0:
-        return -a
-    return a * b
-
-
-def _add(a, b):
-    if _isc(a) and a == 0.0:
-        return b
-    if _isc(b) and b == 0.0:
-        return a
-    return a + b
-
-
-def _neg(a):
-    return -a
-
-
-def _sub(a, b):
-    if _isc(b) and b == 0.0:
-        return a
-    if _isc(a) and a == 0.0:
-        return -b
-    return a - b
-
-
-def _sum(terms):
-    out = 0.0
-    for t in terms:
-        out = _add(out, t)
-    return out
-
-
-def _vadd(u, v):
-    return [_add(a, b) for a, b in zip(u, v)]
-
-
-def _vsub(u, v):
-    return [_sub(a, b) for a, b in zip(u, v)]
-
-
-def _vscale(s, v):
-    return [_mul(s, a) for a in v]
-
-
-def _dot(u, v):
-    return _sum(_mul(a, b) for a, b in zip(u, v))
-
-
-def _cross(a, b):
-    return [_sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
-            _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
-            _sub(_mul(a[0], b[1]), _mul(a[1], b[0]))]
-
-
-def _mv(A, v):
-    return [_dot(row, v) for row in A]
-
-
-def _mm(A, B):
-    return [[_sum(_mul(A[r][k], B[k][c]) for k in range(3)) for c in range(3)] for r in range(3)]
+# model leaves as scalars for the constant-folding algebra of jaxhybrid.folding
 
 
 def _const(x):

@@ -37,3 +37,9 @@ def contact_force(c: ContactTruth, p, p_dot) -> ContactState:
     v_t = p_dot - dot(p_dot, n) * n
     slip = v_t / jnp.sqrt(dot(v_t, v_t) + c.v_eps * c.v_eps)
     return ContactState(f_n * n + c.mu * f_n * slip, f_n, n, d)
+
+
+def sensor_noise(key, std, k, dtype):
+    """Force-sensor noise of step k: i.i.d. normal per axis, from fold_in(key, k), so a draw's
+    noise does not depend on the batch it runs in."""
+    return std * jax.random.normal(jax.random.fold_in(key, k), (3,), dtype)
