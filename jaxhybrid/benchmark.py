@@ -116,8 +116,9 @@ def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float
     out.mkdir(parents=True, exist_ok=True)
     info = machine()
     records = []
-    for scheme in schemes:
-        for dtype in dtypes:
+    # All float32 points first: the first float64 point turns x64 on for the process.
+    for dtype in sorted(dtypes, key=lambda d: d != "float32"):
+        for scheme in schemes:
             for b in batches:
                 r = bench_point(dtype, b, repeats, seconds, scheme=scheme)
                 r["machine"] = info

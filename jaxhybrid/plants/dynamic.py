@@ -136,4 +136,10 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
         data = mjx_plant.step(mjx_model(truth, mx), state.mjx, tau, -f_on_surface)
     else:
         data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None)
-    return state._replace(q=data.qpos, qd=data.qvel, mjx=data)
+    # MJX builds some constants in JAX's default float dtype: with x64 on (after a float64 run
+    # in the same process) a float32 step comes back partly float64. Keep the state's dtype.
+    dtype = state.q.dtype
+    data = jax.tree_util.tree_map(
+        lambda new, old: new.astype(old.dtype) if jnp.issubdtype(old.dtype, jnp.floating) else new,
+        data, state.mjx)
+    return state._replace(q=data.qpos.astype(dtype), qd=data.qvel.astype(dtype), mjx=data)

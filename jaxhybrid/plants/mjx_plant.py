@@ -277,9 +277,13 @@ def contact_mode(mx: mjx.Model) -> str:
 
 
 def init(mx: mjx.Model, qpos, qvel) -> mjx.Data:
-    """Data at (qpos, qvel); its derived fields are filled by the first forward/step."""
+    """Data at (qpos, qvel), in the float dtype of the model (make_data follows JAX's default,
+    float64 whenever x64 is on, even for a float32 model); derived fields are filled by the
+    first forward/step."""
     d = mjx.make_data(mx)
-    return d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
+    dtype = mx.body_mass.dtype
+    d = jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, d)
+    return d.replace(qpos=jnp.asarray(qpos, dtype), qvel=jnp.asarray(qvel, dtype))
 
 
 def qpos(data: mjx.Data) -> jax.Array:
