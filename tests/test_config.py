@@ -114,3 +114,11 @@ def test_dynamic_plant_settings():
 def test_non_diagonal_spd_adaptation_gain_is_accepted():
     cfg = config.resolve({"gains": {"Gamma_p": [[2.0, -1.0, 0.0], [-1.0, 2.0, 0.0], [0.0, 0.0, 1.0]]}})
     assert cfg["gains"]["Gamma_p"][0][1] == -1.0
+
+
+def test_every_experiment_config_validates():
+    from pathlib import Path
+    files = sorted((Path(__file__).parent.parent / "experiments").glob("*.toml"))
+    assert len(files) >= 4
+    for f in files:
+        config.resolve(f)
