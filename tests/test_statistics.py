@@ -1,0 +1,58 @@
+"""jaxhybrid.statistics against numpy on known samples and the Wilson interval's formula."""
+import math
+
+import numpy as np
+import pytest
+
+from jaxhybrid import metrics, statistics
+
+
+def test_metric_summary_matches_numpy_and_drops_nan():
+    rng = np.random.default_rng(0)
+    v = rng.lognormal(size=1001)
+    with_nan = np.r_[v, np.nan, np.inf]
+    s = statistics.metric_summary(with_nan)
+    assert s["n"] == v.size
+    assert s["mean"] == pytest.approx(v.mean(), rel=1e-12)
+    for q in (5, 50, 95, 99):
+        assert s[f"p{q}"] == pytest.approx(np.percentile(v, q), rel=1e-12)
+    assert s["p50"] == pytest.approx(np.median(v), rel=1e-12)
+    empty = statistics.metric_summary([np.nan])
+    assert empty["n"] == 0 and empty["mean"] is None and empty["p95"] is None
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (17, 4096), (1, 1)])
+def test_wilson_interval_formula(k, n):
+    """Against the textbook formula (p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)."""
+    z = 1.959963984540054
+    p = k / n
+    den = 1 + z * z / n
+    c = p + z * z / (2 * n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    lo, hi = statistics.wilson_interval(k, n)
+    assert lo == pytest.approx(max(0.0, (c - h) / den), abs=1e-15)
+    assert hi == pytest.approx(min(1.0, (c + h) / den), abs=1e-15)
+    assert 0.0 <= lo <= p <= hi <= 1.0
+    if k == 0:
+        assert lo == 0.0 and hi > 0.0  # never the degenerate [0, 0] of the Wald interval
+
+
+def test_wilson_interval_known_value_and_errors():
+    # 3 of 10 at 95 %: (0.1078, 0.6032), the standard worked example
+    lo, hi = statistics.wilson_interval(3, 10)
+    assert (round(lo, 4), round(hi, 4)) == (0.1078, 0.6032)
+    with pytest.raises(ValueError, match="n = 0"):
+        statistics.wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="k = 5"):
+        statistics.wilson_interval(5, 4)
+
+
+def test_failure_summary_counts_each_kind():
+    flags = np.array([0, 0, metrics.NON_FINITE, metrics.CONTACT_LOST,
+                      metrics.NON_FINITE | metrics.CONTACT_LOST, 0, metrics.NO_CONTACT, 0])
+    s = statistics.failure_summary(flags)
+    assert s["draws"] == 8
+    assert s["any"]["count"] == 4 and s["any"]["probability"] == 0.5
+    assert s["non_finite"]["count"] == 2 and s["contact_lost"]["count"] == 2
+    assert s["no_contact"]["count"] == 1 and s["singular"]["count"] == 0
+    assert s["any"]["ci95"] == list(statistics.wilson_interval(4, 8))
