@@ -74,9 +74,8 @@ def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring
     dtype = np.dtype(dtype_name)
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
     with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
-        mx = mjx_plant.model(m, contact=contact, integrator=integrator, **extra)
-        return jax.tree_util.tree_map(
-            lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, mx)
+        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator, **extra),
+                                       dtype)
 
 
 def plant_model(config: LoopConfig, dtype):

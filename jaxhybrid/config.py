@@ -19,10 +19,10 @@ from .control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS
 from .integrators import INTEGRATORS
 from .kinematics import LINKS_PAPER, THETA0_PAPER
 from .mjcf import LINK_MASSES
-from .plants.dynamic import CONTACTS as PLANT_CONTACTS, TOOL_RADIUS
+from .plants.dynamic import BACKENDS, PLANT_INTEGRATORS, TOOL_RADIUS
+from .plants.dynamic import CONTACTS as PLANT_CONTACTS
 
-PLANTS = ("kinematic", "chain", "mjx")
-PLANT_INTEGRATORS = ("euler", "rk4")
+PLANTS = ("kinematic", *BACKENDS)
 
 DTYPES = ("float32", "float64")
 

@@ -34,7 +34,7 @@ from . import arm, chain
 from .contact import ContactState, ContactTruth, contact_force
 
 BACKENDS = ("chain", "mjx")
-PLANT_INTEGRATORS = ("euler", "rk4")
+PLANT_INTEGRATORS = ("euler", "rk4")  # MuJoCo integrators of the step (mjx_plant.INTEGRATORS)
 CONTACTS = ("spring", "native")
 TOOL_RADIUS = 0.01  # [m] radius of the tool_tip sphere of the native contact (mjcf default)
 
@@ -77,11 +77,11 @@ def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None):
     Native contact (needs ``mx``): f is MuJoCo's contact force of the last forward pass (one
     step late, see the module doc); ContactState keeps the geometry of the TRUE cylinder at the
     current state (n_in, depth) and f_n = f . n_in, so the metrics read it like the spring's."""
-    fr = kinematics.frames(state.q, truth.a_k)
+    # One forward-mode pass: the frames and their rate along qd (p_dot = J_p qd, the true one).
+    fr, fr_dot = jax.jvp(lambda q: kinematics.frames(q, truth.a_k), (state.q,), (state.qd,))
     p = fr.origins[-1]
     if state.native is None:
-        p_dot = jax.jvp(lambda q: kinematics.tool_position(q, truth.a_k), (state.q,), (state.qd,))[1]
-        c = contact_force(truth.contact, p, p_dot)
+        c = contact_force(truth.contact, p, fr_dot.origins[-1])
     else:
         from . import mjx_plant
         f = mjx_plant.native_contact_force(mx, state.mjx).astype(p.dtype)
@@ -136,10 +136,5 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
         data = mjx_plant.step(mjx_model(truth, mx), state.mjx, tau, -f_on_surface)
     else:
         data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None)
-    # MJX builds some constants in JAX's default float dtype: with x64 on (after a float64 run
-    # in the same process) a float32 step comes back partly float64. Keep the state's dtype.
-    dtype = state.q.dtype
-    data = jax.tree_util.tree_map(
-        lambda new, old: new.astype(old.dtype) if jnp.issubdtype(old.dtype, jnp.floating) else new,
-        data, state.mjx)
-    return state._replace(q=data.qpos.astype(dtype), qd=data.qvel.astype(dtype), mjx=data)
+    data = mjx_plant.astype_floats(data, state.q.dtype)  # a float32 step stays float32 under x64
+    return state._replace(q=data.qpos, qd=data.qvel, mjx=data)

@@ -58,7 +58,7 @@ from mujoco import mjx
 from . import chain
 
 __all__ = [
-    "model", "configure", "init", "forward", "step", "qpos", "qvel", "native_contact_force",
+    "model", "configure", "init", "astype_floats", "forward", "step", "native_contact_force",
     "contact_mode", "with_parameters", "batch_parameters", "with_contact", "with_surface",
     "contact_solref", "to_mujoco", "measure_stiffness", "StiffnessMeasurement",
     "PARAMETER_FIELDS", "DERIVED_FIELDS", "SURFACE_FIELDS", "DRAW_FIELDS",
@@ -280,18 +280,20 @@ def init(mx: mjx.Model, qpos, qvel) -> mjx.Data:
     """Data at (qpos, qvel), in the float dtype of the model (make_data follows JAX's default,
     float64 whenever x64 is on, even for a float32 model); derived fields are filled by the
     first forward/step."""
-    d = mjx.make_data(mx)
     dtype = mx.body_mass.dtype
-    d = jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, d)
+    d = astype_floats(mjx.make_data(mx), dtype)
     return d.replace(qpos=jnp.asarray(qpos, dtype), qvel=jnp.asarray(qvel, dtype))
 
 
-def qpos(data: mjx.Data) -> jax.Array:
-    return data.qpos
+def astype_floats(tree, dtype):
+    """``tree`` (an mjx.Model or mjx.Data) with every floating leaf in ``dtype``, integers kept.
 
+    MJX creates some arrays in JAX's default float dtype, float64 whenever x64 is on (after a
+    float64 run in the same process), even for a float32 model: this keeps a float32 plant
+    float32."""
+    return jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                  tree)
 
-def qvel(data: mjx.Data) -> jax.Array:
-    return data.qvel
 
 
 def _ids(mx: mjx.Model, site: str):
