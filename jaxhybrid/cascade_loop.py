@@ -120,7 +120,9 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
                              dyn=keep(cs_new.dyn, cs.dyn))
     sigma_norm = jnp.sqrt(jnp.sum(out.sigma * out.sigma))
     acc = metrics.update(config, params.settings, state.acc, t, cs.kin, switched, contact, out.kin, ok,
-                         sigma_norm=sigma_norm, tau_abs_max=jnp.max(jnp.abs(out.tau)))
+                         sigma_norm=sigma_norm, tau_abs_max=jnp.max(jnp.abs(out.tau)),
+                         saturated=(jnp.any(jnp.abs(out.tau) >= params.dsettings.torque_limit)
+                                    if config.torque_limit else None))
     return LoopState(ps_new, cs_new, state.k + 1, acc)
 
 

@@ -41,12 +41,67 @@ def _add_bench(sub):
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx (default: all)")
 
 
+def _add_sweep(sub):
+    p = sub.add_parser("sweep", help="Monte-Carlo robustness sweep: per-draw table, summary, figures",
+                       description="Draw N robots and initial estimates from the config's [uncertainty] "
+                                   "model (default: the paper's levels, links +-20 %%, stiffness +-50 %%), "
+                                   "simulate them in vmapped, jitted blocks on every device, and write "
+                                   "DIR/draws.csv, DIR/summary.json, DIR/envelopes.csv and figures. "
+                                   "Interrupted (even kill -9), the same command resumes; the result is "
+                                   "bit-identical to an uninterrupted run.")
+    p.add_argument("--config", help="TOML: [sweep], [uncertainty.NAME] and any experiment section "
+                                    "(see `jaxhybrid config` and docs/sweeps.md)")
+    p.add_argument("--draws", type=int, default=None, help="sweep.draws (default 4096)")
+    p.add_argument("--out", default="runs/sweep", help="run folder (default: runs/sweep)")
+    p.add_argument("--seed", type=int, default=None, help="sweep.seed")
+    p.add_argument("--chunk", type=int, default=None, help="sweep.chunk: draws per checkpoint file")
+    p.add_argument("--block", type=int, default=None, help="sweep.block: draws per device per compiled call")
+    p.add_argument("--memory-budget", type=float, default=None, metavar="MIB",
+                   help="sweep.memory_budget_mb: device memory for the blocks in flight, per device")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service")
+    g.add_argument("--num-processes", type=int, default=None)
+    g.add_argument("--process-id", type=int, default=None)
+
+
+def _init_distributed(args) -> None:
+    if not (args.coordinator or args.num_processes or args.process_id is not None):
+        return
+    if not (args.coordinator and args.num_processes and args.process_id is not None):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    if not 0 <= args.process_id < args.num_processes:
+        raise ConfigError(f"--process-id {args.process_id}: must be in [0, --num-processes = {args.num_processes})")
+    import jax
+    jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+
+
+def _sweep(args) -> int:
+    from . import sweep
+    over = {}
+    for key, val in (("draws", args.draws), ("seed", args.seed), ("chunk", args.chunk), ("block", args.block),
+                     ("memory_budget_mb", args.memory_budget)):
+        if val is not None:
+            over[key] = val
+    sw = sweep.resolve(args.config, {"sweep": over} if over else None)
+    pid, count = 0, 1
+    if args.coordinator:
+        import jax
+        pid, count = jax.process_index(), jax.process_count()
+    sweep.run(args.out, sw, progress=not args.quiet, process_index=pid, process_count=count,
+              figures=not args.no_figures)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="jaxhybrid", description="Adaptive hybrid pose/force control "
                                  "(Leite, Cruz, Lizarralde) as a batched, differentiable JAX simulator.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_reproduce(sub)
     _add_bench(sub)
+    _add_sweep(sub)
     p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true link lengths) for MuJoCo's viewer",
                        description="Write the MJCF generated from the DH table with the config's true "
                                    "link lengths, with the true cylinder as a static geom.")
@@ -57,8 +112,10 @@ def main(argv=None) -> int:
     p.add_argument("--config", help="resolve and print this TOML config (validates it)")
     args = ap.parse_args(argv)
     from .devices import use_cpu_cores
-    use_cpu_cores()  # one JAX CPU device per core, before any computation
     try:
+        if args.command == "sweep":
+            _init_distributed(args)  # before anything touches the XLA backend
+        use_cpu_cores()  # one JAX CPU device per core, before any computation
         return _dispatch(args)
     except ConfigError as e:
         print(f"jaxhybrid {args.command}: configuration error: {e}", file=sys.stderr)
@@ -91,6 +148,8 @@ def _dispatch(args) -> int:
         bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
               schemes=args.schemes or SCHEMES)
         return 0
+    if args.command == "sweep":
+        return _sweep(args)
     if args.command == "export-mjcf":
         from . import config as cm
         from .mjcf import write_mjcf

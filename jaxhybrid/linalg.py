@@ -6,6 +6,7 @@ element-wise programs that vectorise over a ``vmap`` batch instead.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -133,3 +134,35 @@ def cholesky_solve(A, b):
     for j in range(1, n):
         min_pivot = jnp.minimum(min_pivot, L[j][j])
     return jnp.stack(x), min_pivot
+
+
+def min_singular_value(A, sweeps: int = 6):
+    """sigma_min(A) of a small square matrix by one-sided (Hestenes) Jacobi, unrolled.
+
+    ``jnp.linalg.svd`` is a LAPACK call per matrix on CPU: under ``vmap`` it dominated the
+    loop, and in a program sharded over several CPU devices it deadlocked at batch >= 256
+    (measured, docs/performance.md). Plane rotations orthogonalise the columns; the singular
+    values are then the column norms, with relative accuracy even near singularity. Six
+    sweeps converge a 6x6 to float32 round-off (quadratic convergence, tested against numpy).
+    A diagnostic, not differentiated: the input's gradient is stopped.
+    """
+    A = jax.lax.stop_gradient(A)
+    n = A.shape[1]
+    cols = [A[:, k] for k in range(n)]
+    for _ in range(sweeps):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                a, b = cols[p], cols[q]
+                alpha, beta, gamma = dot(a, a), dot(b, b), dot(a, b)
+                d = beta - alpha
+                sgn = jnp.where(d >= 0, 1.0, -1.0).astype(d.dtype)
+                den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * gamma * gamma)
+                t = jnp.where(den > 0, 2.0 * gamma * sgn / jnp.where(den > 0, den, 1.0), 0.0)
+                c = jax.lax.rsqrt(1.0 + t * t)
+                s = c * t
+                cols[p], cols[q] = c * a - s * b, s * a + c * b
+    norms = [dot(v, v) for v in cols]
+    smallest = norms[0]
+    for v in norms[1:]:
+        smallest = jnp.minimum(smallest, v)
+    return jnp.sqrt(smallest)

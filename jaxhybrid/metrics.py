@@ -11,15 +11,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import dot
+from .linalg import dot, min_singular_value
 
 NON_FINITE = 1
 SINGULAR = 2
 CONTACT_LOST = 4
+SWEEPS = 6
 NO_CONTACT = 8
+SATURATED = 16  # an actuator limit (the cascade's torque_limit) active in the steady-state window
 # Reported kind, in order of precedence.
 STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"),
-                (CONTACT_LOST, "contact_lost"), (NO_CONTACT, "no_contact"))
+                (CONTACT_LOST, "contact_lost"), (NO_CONTACT, "no_contact"), (SATURATED, "saturated"))
 
 
 class Accumulators(NamedTuple):
@@ -37,12 +39,13 @@ class Accumulators(NamedTuple):
     peak_sigma: jax.Array  # steady-state peak of |sigma| (cascade, Theorem 2; NaN: kinematic plant)
     sum_sigma2: jax.Array
     peak_tau: jax.Array    # peak |tau_i| over the whole run [N m] (NaN: kinematic plant)
+    saturated_s: jax.Array  # time with an actuator at its limit, whole run [s]
 
 
 def init_accumulators(dtype) -> Accumulators:
     z = jnp.zeros((), dtype)
     return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
-                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z)
+                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z, z)
 
 
 def all_finite(tree) -> jax.Array:
@@ -61,7 +64,7 @@ def tangential_error(contact, out):
 
 
 def sigma_min(J):
-    return jnp.linalg.svd(J, compute_uv=False)[-1]
+    return min_singular_value(J, SWEEPS)
 
 
 def observe_sigma(config, acc: Accumulators, s) -> Accumulators:
@@ -70,7 +73,7 @@ def observe_sigma(config, acc: Accumulators, s) -> Accumulators:
 
 
 def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok,
-           sigma_norm, tau_abs_max=None) -> Accumulators:
+           sigma_norm, tau_abs_max=None, saturated=None) -> Accumulators:
     """Fold the signals at the start of one step into the accumulators.
 
     ``sigma_norm`` = |sigma| of the cascade, NaN for the kinematic plant (which has none: its
@@ -85,6 +88,8 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
     flags = acc.flags
     flags = jnp.where(ok, flags, flags | NON_FINITE)
     flags = jnp.where(lost_time > config.contact_loss_s, flags | CONTACT_LOST, flags)
+    sat = jnp.zeros((), bool) if saturated is None else saturated & ok
+    flags = jnp.where(sat & ss, flags | SATURATED, flags)
     return Accumulators(
         peak_xi=jnp.where(ss, jnp.maximum(acc.peak_xi, xi), acc.peak_xi),
         sum_xi2=acc.sum_xi2 + w * xi * xi,
@@ -102,6 +107,7 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         sum_sigma2=acc.sum_sigma2 + jnp.where(ok, w * sigma_norm * sigma_norm, 0.0),
         peak_tau=(jnp.full((), jnp.nan, xi.dtype) if tau_abs_max is None
                   else jnp.where(ok, jnp.maximum(acc.peak_tau, tau_abs_max), acc.peak_tau)),
+        saturated_s=acc.saturated_s + jnp.where(sat, config.dt, 0.0),
     )
 
 
@@ -135,6 +141,7 @@ class Summary(NamedTuple):
     peak_sigma: jax.Array               # steady-state peak |sigma| [rad/s] (cascade only)
     rms_sigma: jax.Array
     peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
+    saturated_s: jax.Array              # time at an actuator limit over the run [s]
     flags: jax.Array
 
 
@@ -157,7 +164,7 @@ def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true,
         a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
         min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
-        flags=flags)
+        saturated_s=acc.saturated_s, flags=flags)
 
 
 def status_name(flags: int) -> str:

@@ -58,24 +58,29 @@ def scenario_numbers(cfg: dict, dtype) -> ScenarioNumbers:
     return ScenarioNumbers(*[jnp.asarray(s[k], dtype) for k in ScenarioNumbers._fields])
 
 
-def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic") -> Draw:
+def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
+              nominal: ScenarioNumbers | None = None, key=None) -> Draw:
     """The truth the plant simulates and the controller's initial estimates, for one draw.
 
-    For a dynamic plant the controller's a_hat_d(0) is the arm's parameter vector at its
-    own initial beliefs: link lengths a_hat_k(0) and masses masses_hat_scale * masses."""
+    The estimates are the hat scales times the truth, or, given ``nominal``, times the nominal
+    robot's links, stiffness and masses (a Monte-Carlo draw of the truth that the controller
+    does not know: jaxhybrid.uncertainty). For a dynamic plant the controller's a_hat_d(0) is
+    the arm's parameter vector at its own initial beliefs: link lengths a_hat_k(0) and masses
+    masses_hat_scale * masses. ``key`` (uint32[2]) replaces PRNGKey(noise_seed)."""
     p0 = kinematics.tool_position(n.theta0, n.links)
     cyl = cylinder_ahead_of(p0, n.radius, n.gap, n.axis_offset, n.axis_tilt_deg)
     contact = ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps)
-    a_hat = n.links_hat_scale * n.links
+    basis = n if nominal is None else nominal
+    a_hat = n.links_hat_scale * basis.links
     if plant == "kinematic":
         truth = KinematicTruth(a_k=n.links, contact=contact, noise_std=n.force_noise_std, theta0=n.theta0)
         a_hat_d = None
     else:
         truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
                              theta0=n.theta0)
-        a_hat_d = arm.dynamic_parameters(a_hat, n.masses_hat_scale * n.masses)
-    est0 = InitialEstimates(a_hat=a_hat, k_hat_s=n.stiffness_hat_scale * n.stiffness, a_hat_d=a_hat_d)
-    return Draw(truth, est0, jax.random.PRNGKey(noise_seed))
+        a_hat_d = arm.dynamic_parameters(a_hat, n.masses_hat_scale * basis.masses)
+    est0 = InitialEstimates(a_hat=a_hat, k_hat_s=n.stiffness_hat_scale * basis.stiffness, a_hat_d=a_hat_d)
+    return Draw(truth, est0, jax.random.PRNGKey(noise_seed) if key is None else key)
 
 
 def _gain_vec(v, dtype):

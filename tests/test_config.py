@@ -120,5 +120,6 @@ def test_every_experiment_config_validates():
     from pathlib import Path
     files = sorted((Path(__file__).parent.parent / "experiments").glob("*.toml"))
     assert len(files) >= 4
+    from jaxhybrid import sweep
     for f in files:
-        config.resolve(f)
+        sweep.resolve(f) if f.name.endswith("_sweep.toml") else config.resolve(f)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxhybrid.control import force, frame, hybrid, ik, pose
-from jaxhybrid.linalg import cholesky_solve, skew
+from jaxhybrid.linalg import cholesky_solve, min_singular_value, skew
 from jaxhybrid.surface import Cylinder, constraint_frame, inward_normal
 
 
@@ -142,3 +142,17 @@ def test_force_estimator_removes_friction_along_velocity(x64):
     # Held (zero rate) below the speed gate.
     slow = frame.force_normal_rate(jnp.array([0.9, 0.1, 0.0]), f, v * 0.1, 0.05, 0.01, 0.05)
     np.testing.assert_allclose(slow, 0.0)
+
+
+def test_min_singular_value_matches_numpy_including_near_singular(x64):
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(300, 6, 6))
+    U, s, Vt = np.linalg.svd(A[:200])
+    s[:, -1] = 10.0 ** rng.uniform(-7, -1, 200)  # near singular, as sigma_singular = 1e-3 must see
+    A[:200] = U @ (s[..., None] * Vt)
+    A[250:, :, 5] = A[250:, :, 2]  # exactly rank deficient
+    ref = np.linalg.svd(A, compute_uv=False)
+    got = np.asarray(jax.vmap(min_singular_value)(jnp.asarray(A)))
+    np.testing.assert_allclose(got, ref[:, -1], rtol=1e-9, atol=1e-13 * ref[:, 0].max())
+    got32 = np.asarray(jax.vmap(min_singular_value)(jnp.asarray(A, jnp.float32)))
+    np.testing.assert_allclose(got32, ref[:, -1], atol=5e-7 * ref[:, 0].max())

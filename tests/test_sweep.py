@@ -1,0 +1,237 @@
+"""Monte-Carlo sweeps: the uncertainty model, resumability (a real kill -9), chunk-size,
+device-count and process-count invariance, per-draw failure isolation, outputs, config errors.
+
+The exact-equality tests run in float64: the test process may have x64 on (other tests), and
+a float32 program traced with and without x64 need not round alike; the subprocesses here get
+the same x64 state from the config. (float32 across devices and processes is checked the same
+way by hand; docs/sweeps.md.)"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxhybrid import config, metrics, statistics, sweep, uncertainty
+from jaxhybrid.config import ConfigError
+
+# 4 s: long enough to kill mid-run; no contact yet, which is a status like any other here.
+TINY = {"integrator": {"duration": 4.0, "dtype": "float64"},
+        "sweep": {"draws": 14, "block": 4, "chunk": 4, "series_dt": 0.5},
+        "uncertainty": {"friction": {"dist": "uniform", "mode": "absolute", "low": 0.0, "high": 0.2}}}
+
+
+def _toml(tmp: Path, d: dict) -> Path:
+    lines = []
+    for sec, body in d.items():
+        if sec == "uncertainty":
+            for name, tab in body.items():
+                lines.append(f"[uncertainty.{name}]")
+                lines += [f"{k} = {json.dumps(v)}" for k, v in tab.items()]
+            continue
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in body.items()]
+    p = tmp / "tiny.toml"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def _same(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """One uninterrupted in-process run (all devices) and its results."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    sw = sweep.resolve(TINY)
+    summary = sweep.run(tmp / "ref", sw, progress=False)
+    return tmp, sw, summary, sweep.load_results(tmp / "ref", 14)
+
+
+def test_draw_depends_only_on_seed_and_index():
+    cfg = config.resolve()
+    m = uncertainty.parse(None, cfg["scenario"], "kinematic")
+    all_ = uncertainty.draw_values(m, cfg["scenario"], 7, np.arange(300))
+    some = uncertainty.draw_values(m, cfg["scenario"], 7, np.array([299, 5]))
+    for k in all_:
+        assert np.array_equal(some[k], all_[k][[299, 5]])
+    other = uncertainty.draw_values(m, cfg["scenario"], 8, np.arange(300))
+    assert not np.allclose(other["links"], all_["links"])
+    # Drawing one more setting leaves the others' numbers alone.
+    m2 = uncertainty.parse({"gap": {"dist": "normal", "mode": "absolute", "mean": 0.02, "std": 1e-3}},
+                           cfg["scenario"], "kinematic")
+    v2 = uncertainty.draw_values(m2, cfg["scenario"], 7, np.arange(300))
+    assert np.array_equal(v2["links"], all_["links"]) and "gap" in v2
+
+
+def test_default_is_the_papers_levels_and_distributions_have_their_moments():
+    cfg = config.resolve()
+    s = cfg["scenario"]
+    m = uncertainty.parse(None, s, "kinematic")
+    assert m.names == ("links", "stiffness") and m.estimates == "nominal"
+    v = uncertainty.draw_values(m, s, 0, np.arange(20000))
+    r = v["links"] / np.asarray(s["links"])
+    assert r.min() >= 0.8 and r.max() <= 1.2 and abs(r.mean() - 1.0) < 0.005
+    assert abs(np.std(r[:, 0]) - 0.4 / np.sqrt(12)) < 0.003
+    assert abs(np.corrcoef(r[:, 0], r[:, 1])[0, 1]) < 0.03  # independent per link
+    k = v["stiffness"] / s["stiffness"]
+    assert k.min() >= 0.5 and k.max() <= 1.5
+    spec = {"gap": {"dist": "normal", "mode": "absolute", "mean": 0.02, "std": 0.002},
+            "radius": {"dist": "lognormal", "mode": "relative", "median": 1.0, "sigma": 0.1},
+            "friction": {"dist": "truncnormal", "mode": "absolute", "mean": 0.1, "std": 0.1, "low": 0.0,
+                         "high": 0.3}}
+    v = uncertainty.draw_values(uncertainty.parse(spec, s, "kinematic"), s, 1, np.arange(20000))
+    assert abs(v["gap"].mean() - 0.02) < 1e-4 and abs(v["gap"].std() - 0.002) < 1e-4
+    assert abs(np.median(v["radius"]) / s["radius"] - 1.0) < 0.005
+    assert abs(np.std(np.log(v["radius"])) - 0.1) < 0.003
+    f = v["friction"]
+    assert f.min() >= 0.0 and f.max() <= 0.3
+    # The truncated normal's mean, against its closed form.
+    from statistics import NormalDist
+    N = NormalDist()
+    a, b = (0.0 - 0.1) / 0.1, (0.3 - 0.1) / 0.1
+    mean = 0.1 + 0.1 * (N.pdf(a) - N.pdf(b)) / (N.cdf(b) - N.cdf(a))
+    assert abs(f.mean() - mean) < 2e-3
+
+
+def test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes(reference, tmp_path):
+    tmp, sw, _, ref = reference
+    cfg = _toml(tmp_path, TINY)
+    out = tmp_path / "killed"
+    # A one-device process, killed with SIGKILL once its first chunk is on disk.
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    proc = subprocess.Popen([sys.executable, "-m", "jaxhybrid.cli", "sweep", "--config", str(cfg), "--out",
+                             str(out), "--quiet", "--no-figures"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    t0 = time.monotonic()
+    while not list((out / "chunks").glob("*.npz")) if (out / "chunks").exists() else True:
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert time.monotonic() - t0 < 300
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = [(a, b) for a, b, _ in sweep.existing_chunks(out)]
+    assert sweep.missing_ranges(done, 14), "the process finished before the kill: nothing was tested"
+    # Resume here (all devices) with another chunk size: the same draws, bit for bit.
+    sweep.run(out, sweep.resolve(TINY, {"sweep": {"chunk": 6}}), progress=False, figures=False)
+    _same(sweep.load_results(out, 14), ref)
+    # Run twice / another chunk size from scratch: identical.
+    sweep.run(tmp_path / "c3", sweep.resolve(TINY, {"sweep": {"chunk": 3}}), progress=False, figures=False)
+    _same(sweep.load_results(tmp_path / "c3", 14), ref)
+
+
+def test_two_processes_over_loopback_match_one(reference, tmp_path):
+    """jax.distributed over 127.0.0.1: each process takes every other chunk; process 0 gathers."""
+    tmp, sw, _, ref = reference
+    cfg = _toml(tmp_path, TINY)
+    out = tmp_path / "mp"
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxhybrid.cli", "sweep", "--config", str(cfg), "--out",
+                               str(out), "--quiet", "--no-figures", "--coordinator", f"127.0.0.1:{port}",
+                               "--num-processes", "2", "--process-id", str(i)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in range(2)]
+    for p in procs:
+        assert p.wait(timeout=400) == 0, p.stderr.read().decode()[-2000:]
+    _same(sweep.load_results(out, 14), ref)
+    assert (out / "draws.csv").exists() and (out / "summary.json").exists()
+
+
+def test_a_non_finite_draw_leaves_the_others_alone(reference):
+    _, sw, _, _ = reference
+    p = sweep.plan(sw)
+    nums, keys, _ = sweep.numbers_for(sw, p, np.arange(4))
+    bad = nums._replace(links=nums.links.copy())
+    bad.links[1] = np.nan
+    run = lambda n: jax.tree_util.tree_map(np.asarray, sweep.block_program(p.config, p.stride, p.params,
+                                                                           p.nominal, n, keys))
+    (s_ok, _), (s_bad, series_bad) = run(nums), run(bad)
+    assert s_bad.flags[1] & metrics.NON_FINITE and not s_ok.flags[1] & metrics.NON_FINITE
+    for k, v in s_ok._asdict().items():
+        w = getattr(s_bad, k)
+        assert np.array_equal(np.delete(v, 1, 0), np.delete(w, 1, 0), equal_nan=True), k
+
+
+def test_outputs_table_summary_and_figures(reference):
+    tmp, sw, summary, ref = reference
+    out = tmp / "ref"
+    with open(out / "draws.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 14 and [int(r["draw"]) for r in rows] == list(range(14))
+    for col in ("status", "flags", "peak_xi_m", "peak_force_err_N", "peak_eqv", "t_contact_s", "links_0",
+                "links_2", "stiffness", "friction", "settle_time_per_param_s_k_s"):
+        assert col in rows[0], col
+    # Exact round trip of the floats.
+    assert np.array_equal(np.array([float(r["rms_xi_m"]) for r in rows]), ref["m.rms_xi_m"], equal_nan=True)
+    assert np.array_equal(np.array([float(r["friction"]) for r in rows]), ref["p.friction"])
+    s = json.loads((out / "summary.json").read_text())
+    assert s == json.loads(json.dumps(summary))
+    flags = ref["m.flags"]
+    assert s["failure"] == statistics.failure_summary(flags)
+    assert s["metrics"]["rms_xi_m"] == statistics.metric_summary(ref["m.rms_xi_m"])
+    for name in ("envelopes.png", "histograms.png", "sensitivity.png", "envelopes.csv", "config.toml"):
+        assert (out / name).stat().st_size > 0, name
+    # The snapshot re-runs the same sweep.
+    assert sweep.fingerprint(sweep.resolve(out / "config.toml")) == sweep.fingerprint(
+        sw._replace(settings={**sw.settings, "block": 4}))
+
+
+def test_a_folder_of_another_sweep_is_refused(reference):
+    tmp, sw, _, _ = reference
+    with pytest.raises(ConfigError, match="another configuration"):
+        sweep.run(tmp / "ref", sweep.resolve(TINY, {"sweep": {"seed": 1}}), progress=False)
+
+
+@pytest.mark.parametrize("over, match", [
+    ({"uncertainty": {"linkz": {"dist": "uniform"}}}, r"uncertainty.linkz.*did you mean uncertainty.links"),
+    ({"uncertainty": {"links": {"dist": "unifrom"}}}, r"uncertainty.links.dist.*did you mean 'uniform'"),
+    ({"uncertainty": {"links": {"dist": "uniform", "low": 1.2, "high": 0.8}}}, r"uncertainty.links.low.*< "),
+    ({"uncertainty": {"links": {"dist": "uniform", "low": [0.8, 0.9], "high": 1.2}}}, r"links.low.*shape"),
+    ({"uncertainty": {"links": {"dist": "normal", "mean": 1.0}}}, r"needs 'std'"),
+    ({"uncertainty": {"links": {"dist": "normal", "mean": 1.0, "std": 0.1, "mode": "relativ"}}},
+     r"uncertainty.links.mode"),
+    ({"uncertainty": {"masses": {"dist": "uniform", "low": 0.9, "high": 1.1}}}, r"uncertainty.masses.*kinematic"),
+    ({"uncertainty": {"estimates": "truths"}}, r"uncertainty.estimates.*did you mean 'truth'"),
+    ({"sweep": {"drawz": 3}}, r"sweep.drawz.*did you mean sweep.draws"),
+    ({"sweep": {"draws": 0}}, r"sweep.draws = 0.*allowed"),
+    ({"sweep": {"series_dt": 0.015}}, r"sweep.series_dt.*multiple"),
+])
+def test_bad_sweep_config_names_the_field(over, match):
+    with pytest.raises(ConfigError, match=match):
+        sweep.resolve(over)
+
+
+def test_a_draw_outside_the_settings_range_is_refused_before_compiling():
+    sw = sweep.resolve({"sweep": {"draws": 500}, "uncertainty": {
+        "stiffness": {"dist": "normal", "mode": "relative", "mean": 1.0, "std": 0.5}}})
+    with pytest.raises(ConfigError, match=r"uncertainty.stiffness: draw \d+ gives scenario.stiffness"):
+        sweep.check(sw, np.arange(500))
+    sw = sweep.resolve({"uncertainty": {"estimates": "truth", "stiffness_hat_scale": {
+        "dist": "uniform", "low": 0.1, "high": 1.0}}})
+    with pytest.raises(ConfigError, match=r"k_hat_s\(0\).*k_hat_min"):
+        sweep.check(sw, np.arange(100))
+
+
+def test_cli_sweep_help_and_error_exit(tmp_path, capsys):
+    from jaxhybrid import cli
+    with pytest.raises(SystemExit):
+        cli.main(["sweep", "--help"])
+    assert "--draws" in capsys.readouterr().out
+    p = tmp_path / "bad.toml"
+    p.write_text("[uncertainty.stiffness]\ndist = 'uniform'\nlow = 2\nhigh = 1\n")
+    assert cli.main(["sweep", "--config", str(p), "--out", str(tmp_path / "o")]) == 2
+    assert "uncertainty.stiffness.low" in capsys.readouterr().err
