@@ -16,6 +16,7 @@ another model or seed into the same folder is refused.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import os
@@ -30,10 +31,10 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from . import config as config_mod
-from . import metrics, scenario, statistics, uncertainty
+from . import runner, scenario, uncertainty
 from .config import ConfigError, Field
 from .progress import Progress
-from .runner import kinematic_ode, loop_module
+from .runner import loop_module
 
 SWEEP_SCHEMA = {
     "seed": Field(0, "seed of the draws: draw i depends only on (seed, i)", 0, 2**31 - 1, kind="int"),
@@ -127,9 +128,7 @@ class Series(NamedTuple):
 
 def _evaluate(config, stride, params, nominal, numbers, key):
     draw = scenario.make_draw(numbers, 0, config.plant, nominal=nominal, key=key)
-    final, rec = loop_module(config).rollout(config, params, draw)
-    summ = metrics.summarize(final.acc, kinematic_ode(final.ctrl), rec.t, rec.a_hat, rec.k_hat_s,
-                             draw.truth.a_k, draw.truth.contact.k_s)
+    summ, rec = runner._simulate.__wrapped__(config, params, draw)
     norm = lambda x: jnp.sqrt(jnp.sum(x * x, axis=-1))
     series = Series(xi_m=norm(rec.xi[::stride]), force_err_N=jnp.abs(rec.f_n[::stride] - params.settings.f_d),
                     eqv=norm(rec.e_q[::stride, 1:]))
@@ -158,7 +157,6 @@ def plan(sw: Sweep) -> Plan:
     dtype = scenario.set_precision(cfg["integrator"]["dtype"])
     nominal = scenario.scenario_numbers(cfg, dtype)
     noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
-    import dataclasses
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
     stride = int(round(sw.settings["series_dt"] / (lc.dt * lc.record_every)))
     block = sw.settings["block"] or auto_block(lc, params, nominal, stride, sw.settings["memory_budget_mb"])

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import math
 from statistics import NormalDist
 
 import jax
@@ -269,13 +268,3 @@ def check_estimates(values: dict, scenario: dict, controller: dict, estimates: s
                           f"[controller.k_hat_min, controller.k_hat_max] = [{controller['k_hat_min']:g}, "
                           f"{controller['k_hat_max']:g}] (the projection's set); narrow uncertainty.stiffness "
                           f"or uncertainty.stiffness_hat_scale, or widen the bounds")
-
-
-def support_ok(d: Distribution) -> bool:
-    """Bounded distributions: whether the whole support is checked by the draws we make (for
-    docs/tests; unbounded ones are checked draw by draw)."""
-    return d.dist in ("uniform", "truncnormal")
-
-
-__all__ = ["DEFAULT", "DRAWABLE", "Distribution", "UncertaintyModel", "parse", "draw_values",
-           "noise_keys", "check_values", "check_estimates", "uniforms", "sample", "math"]
