@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
-from .closed_loop import Draw, LoopConfig, Params, Record
+from .closed_loop import Draw, LoopConfig, Params, Probe, Record, probe_from
 from .control import cascade
 from .plants import dynamic as plant
 from .plants.contact import sensor_noise
@@ -138,6 +138,11 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
                   a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=k.R_bs[:, 2], n_true=contact.n_in,
                   tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(k.J_hat),
                   in_contact=state.ctrl.kin.in_contact, sigma=out.sigma, tau=out.tau)
+
+
+def probe(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Probe:
+    del params, draw  # Unused: the probe reads the measurement and the estimates only.
+    return probe_from(config, state.k, state.plant.q, state.ctrl.kin.ode)
 
 
 def rollout(config: LoopConfig, params: Params, draw: Draw):

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import integrators, metrics
+from . import integrators, kinematics, metrics
 from .control import controller
 from .control.cascade import DynamicGains, DynamicSettings
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
@@ -158,6 +158,27 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
                   v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
                   n_true=contact.n_in, tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(out.J_hat),
                   in_contact=state.ctrl.in_contact, sigma=jnp.zeros_like(out.u), tau=jnp.zeros_like(out.u))
+
+
+class Probe(NamedTuple):
+    """The estimates and sigma_min(J_hat) at a record instant, without the controller's field
+    (what a sweep keeps at the record rate: the settle times need the estimates' history)."""
+
+    t: jax.Array
+    a_hat: jax.Array
+    k_hat_s: jax.Array
+    sigma_min: jax.Array
+
+
+def probe_from(config: LoopConfig, k, theta, ode) -> Probe:
+    """Probe at step k from the measured joint angles and the controller's ODE state."""
+    J_hat = kinematics.jacobian(kinematics.chain(theta), ode.a_hat, theta.dtype)
+    return Probe(k.astype(theta.dtype) * config.dt, ode.a_hat, 1.0 / ode.phi_hat, metrics.sigma_min(J_hat))
+
+
+def probe(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Probe:
+    del params, draw  # Unused: the probe reads the measurement and the estimates only.
+    return probe_from(config, state.k, state.plant.theta, state.ctrl.ode)
 
 
 def rollout(config: LoopConfig, params: Params, draw: Draw):

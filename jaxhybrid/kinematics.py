@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import cross, mv
+from . import folding as F
 
 PI = np.pi
 
@@ -35,38 +35,6 @@ class Frames(NamedTuple):
     R_be: jax.Array     # (3, 3)
 
 
-def _rz_step(R, c, s):
-    """Columns of R Rz(theta): the frame after the joint rotation, before the fixed link."""
-    return c * R[:, 0] + s * R[:, 1], c * R[:, 1] - s * R[:, 0], R[:, 2]
-
-
-def _dh_step(R, o, c, s, d, a, ca: float, sa: float):
-    """A_i = Rz(theta) Tz(d) Tx(a) Rx(alpha) composed on (R, o), without 4x4 products.
-
-    ca, sa (cos/sin alpha) are static; d, a are None where the DH table has a structural
-    zero. Static zeros and unit factors are resolved here rather than left to XLA (which
-    cannot drop 0 * x), halving the chain's arithmetic.
-    """
-    return _link_step(*_rz_step(R, c, s), o, d, a, ca, sa)
-
-
-def _link_step(x, y0, z0, o, d, a, ca: float, sa: float):
-    """The fixed part Tz(d) Tx(a) Rx(alpha) of :func:`_dh_step` on the rotated frame (x, y0, z0)."""
-    o_new = o
-    if d is not None:
-        o_new = o_new + d * z0
-    if a is not None:
-        o_new = o_new + a * x
-    scale = lambda k, v: v if k == 1.0 else (-v if k == -1.0 else k * v)
-    if sa == 0.0:
-        y, z = scale(ca, y0), scale(ca, z0)
-    elif ca == 0.0:
-        y, z = scale(sa, z0), scale(-sa, y0)
-    else:
-        y, z = ca * y0 + sa * z0, ca * z0 - sa * y0
-    return jnp.stack([x, y, z], axis=1), o_new
-
-
 def _linear(coef, a_k):
     """coef . a_k with static coefficients (None when structurally zero)."""
     terms = [a_k[k] if c == 1.0 else c * a_k[k] for k, c in enumerate(coef) if c != 0.0]
@@ -85,19 +53,106 @@ def dh_row(i: int, a_k):
             _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i])))
 
 
-def frames(theta, a_k):
-    """All DH frames at joint angles theta for link lengths a_k."""
-    # Materialise cos/sin once: XLA on CPU otherwise duplicates the trig into every
-    # fused consumer of the chain (measured: ~18x more sine/cosine ops than joints).
-    cth, sth = jax.lax.optimization_barrier((jnp.cos(theta), jnp.sin(theta)))
-    R = jnp.eye(3, dtype=theta.dtype)
-    o = jnp.zeros(3, theta.dtype)
-    origins, zs = [o], [R[:, 2]]
+class Chain(NamedTuple):
+    """The DH chain at theta as scalars (:mod:`jaxhybrid.folding`): per frame 0..6 its axes
+    (x, y, z), each a list of 3 scalars, and its origin as the coefficients of a_k
+    (``unit_origins[i][k]`` = o_i for a_k = e_k). Frames are linear in a_k (Property 2), so one
+    chain serves every link-length vector (the truth, the estimate, the regressor's e_k).
+
+    Scalars rather than stacked arrays because XLA:CPU fuses a stack of the chain into one
+    loop per output element and recomputes the chain in each (measured: the scalar form of
+    p, R_be, J_hat and Y_p is 9x faster at batch 256, float32).
+    """
+
+    axes: list           # [frame][column][row]
+    unit_origins: list   # [frame][k][row]
+    joint_axes: list     # [joint][column][row]: DH frame i-1 turned by Rz(theta_i) (link body i)
+
+
+def _trig(theta):
+    # cos/sin as ONE materialised array: XLA:CPU otherwise recomputes the trig in every fusion
+    # that reads it (measured ~18x more sine/cosine ops than joints).
+    flat = jax.lax.optimization_barrier(jnp.concatenate([jnp.cos(theta), jnp.sin(theta)]))
+    return [flat[i] for i in range(N_JOINTS)], [flat[N_JOINTS + i] for i in range(N_JOINTS)]
+
+
+def chain(theta) -> Chain:
+    """All DH frames at joint angles theta, A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i),
+    with the table's structural zeros and unit factors folded in Python."""
+    c, s = _trig(theta)
+    x, y, z = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]
+    O = [[0.0, 0.0, 0.0] for _ in range(N_K)]
+    axes, origins, joints = [(x, y, z)], [O], []
     for i in range(N_JOINTS):
-        R, o = _dh_step(R, o, cth[i], sth[i], *dh_row(i, a_k))
-        origins.append(o)
-        zs.append(R[:, 2])
-    return Frames(*jax.lax.optimization_barrier((jnp.stack(origins), jnp.stack(zs), R)))
+        xr = F.vadd(F.vscale(c[i], x), F.vscale(s[i], y))
+        y0 = F.vsub(F.vscale(c[i], y), F.vscale(s[i], x))
+        joints.append((xr, y0, z))
+        O = [F.vadd(F.vadd(O[k], F.vscale(float(DH_D[i, k]), z)), F.vscale(float(DH_A[i, k]), xr))
+             for k in range(N_K)]
+        ca, sa = _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i]))
+        x, y, z = xr, F.vadd(F.vscale(ca, y0), F.vscale(sa, z)), F.vsub(F.vscale(ca, z), F.vscale(sa, y0))
+        axes.append((x, y, z))
+        origins.append(O)
+    return Chain(axes, origins, joints)
+
+
+def _links(a_k):
+    """a_k as a list of scalars (a constant basis vector stays Python floats and folds)."""
+    if isinstance(a_k, (list, tuple)):
+        return [float(v) if not isinstance(v, jax.Array) else v for v in a_k]
+    return [a_k[k] for k in range(N_K)]
+
+
+def origin(ch: Chain, i: int, a_k):
+    """o_i = sum_k a_k o_i(e_k), a list of 3 scalars."""
+    a = _links(a_k)
+    return [F.total(F.mul(a[k], ch.unit_origins[i][k][m]) for k in range(N_K)) for m in range(3)]
+
+
+def _array(v, dtype):
+    if isinstance(v, (list, tuple)):
+        return jnp.stack([_array(w, dtype) for w in v])
+    return jnp.asarray(v, dtype)
+
+
+def rotation(ch: Chain, dtype):
+    """R_be (columns: the tool frame's axes in b)."""
+    return _array([[col[m] for col in ch.axes[-1]] for m in range(3)], dtype)
+
+
+def jacobian_p_columns(ch: Chain, a_k):
+    """Columns z_j x (o_6 - o_j) of J_p(theta, a_k) (eq. 2), each a list of 3 scalars."""
+    p = origin(ch, N_JOINTS, a_k)
+    return [F.cross(ch.axes[j][2], F.vsub(p, origin(ch, j, a_k))) for j in range(N_JOINTS)]
+
+
+def jacobian(ch: Chain, a_k, dtype):
+    """J(theta, a_k) = [J_p; J_o] (6, 6) from a chain."""
+    Jp = jacobian_p_columns(ch, a_k)
+    rows = [[Jp[j][m] for j in range(N_JOINTS)] for m in range(3)]
+    rows += [[ch.axes[j][2][m] for j in range(N_JOINTS)] for m in range(3)]
+    return _array(rows, dtype)
+
+
+def velocity_regressor(ch: Chain, theta_dot, dtype):
+    """Y_p(theta, theta_dot) (3, 3) from a chain: column k = J_p(theta, e_k) theta_dot, exact
+    because J_p is linear in a_k (Property 2, eq. 14)."""
+    qd = [theta_dot[j] for j in range(N_JOINTS)]
+    cols = []
+    for k in range(N_K):
+        e_k = [1.0 if m == k else 0.0 for m in range(N_K)]
+        Jp = jacobian_p_columns(ch, e_k)
+        cols.append([F.total(F.mul(Jp[j][m], qd[j]) for j in range(N_JOINTS)) for m in range(3)])
+    return _array([[cols[k][m] for k in range(N_K)] for m in range(3)], dtype)
+
+
+def frames(theta, a_k) -> Frames:
+    """All DH frames at joint angles theta for link lengths a_k."""
+    ch = chain(theta)
+    dt = theta.dtype
+    origins = _array([origin(ch, i, a_k) for i in range(N_JOINTS + 1)], dt)
+    z_axes = _array([ax[2] for ax in ch.axes], dt)
+    return Frames(origins, z_axes, rotation(ch, dt))
 
 
 def link_frames(theta, a_k):
@@ -107,35 +162,31 @@ def link_frames(theta, a_k):
     axis through DH origin i-1 (:mod:`jaxhybrid.mjcf`): these are the frames in which the
     dynamic parameters are constant (SPEC §5) and MuJoCo's ``xmat``/``xpos``.
     """
-    cth, sth = jax.lax.optimization_barrier((jnp.cos(theta), jnp.sin(theta)))
-    R = jnp.eye(3, dtype=theta.dtype)
-    o = jnp.zeros(3, theta.dtype)
-    Rs, origins = [], []
-    for i in range(N_JOINTS):
-        x, y0, z0 = _rz_step(R, cth[i], sth[i])
-        Rs.append(jnp.stack([x, y0, z0], axis=1))
-        origins.append(o)
-        if i < N_JOINTS - 1:
-            R, o = _link_step(x, y0, z0, o, *dh_row(i, a_k))
-    return jax.lax.optimization_barrier((jnp.stack(Rs), jnp.stack(origins)))
+    ch = chain(theta)
+    dt = theta.dtype
+    Rs = _array([[[col[m] for col in ch.joint_axes[i]] for m in range(3)] for i in range(N_JOINTS)], dt)
+    return Rs, _array([origin(ch, i, a_k) for i in range(N_JOINTS)], dt)
+
+
+def tool_pose(theta, a_k):
+    """(p, R_be): h(theta, a_k) (eq. 1) and the tool rotation, from one chain."""
+    ch = chain(theta)
+    return _array(origin(ch, N_JOINTS, a_k), theta.dtype), rotation(ch, theta.dtype)
 
 
 def tool_position(theta, a_k):
     """h(theta, a_k): tool position p in the base frame (eq. 1)."""
-    return frames(theta, a_k).origins[-1]
+    return _array(origin(chain(theta), N_JOINTS, a_k), theta.dtype)
 
 
 def tool_rotation(theta):
     """R_be(theta); it does not depend on a_k (Remark 1)."""
-    return frames(theta, jnp.ones(N_K, theta.dtype)).R_be
+    return rotation(chain(theta), theta.dtype)
 
 
 def geometric_jacobian(theta, a_k):
     """J(theta, a_k) = [J_p; J_o] mapping theta_dot to [p_dot; omega] in the base frame (eq. 2)."""
-    fr = frames(theta, a_k)
-    z = fr.z_axes[:N_JOINTS]
-    Jp = cross(z.T, (fr.origins[-1] - fr.origins[:N_JOINTS]).T)  # (3, 6): z_j x (p - o_j)
-    return jnp.concatenate([Jp, z.T], axis=0), fr
+    return jacobian(chain(theta), a_k, theta.dtype), frames(theta, a_k)
 
 
 def Y_h(theta):
@@ -145,11 +196,5 @@ def Y_h(theta):
 
 
 def Y_p(theta, theta_dot):
-    """Velocity regressor, J_p(theta, a_k) theta_dot = Y_p(theta, theta_dot) a_k (eq. 14).
-
-    Forward-mode autodiff in a_k of J_p(theta, a_k) theta_dot. The rotations do not
-    depend on a_k, so their tangents are symbolic zeros and only the (linear)
-    translation part is differentiated: much cheaper than d/dt Y_h along theta_dot.
-    """
-    ones = jnp.ones(N_K, theta.dtype)
-    return jax.jacfwd(lambda a: mv(geometric_jacobian(theta, a)[0][:3], theta_dot))(ones)
+    """Velocity regressor, J_p(theta, a_k) theta_dot = Y_p(theta, theta_dot) a_k (eq. 14)."""
+    return velocity_regressor(chain(theta), theta_dot, theta.dtype)

@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import functools
 
+from typing import NamedTuple
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import cascade_loop, closed_loop, devices, metrics
@@ -55,3 +58,52 @@ def simulate_batch(config: closed_loop.LoopConfig, params: closed_loop.Params, d
     if padded != batch:
         out = jax.tree_util.tree_map(lambda x: x[:batch], out)
     return out
+
+
+class Series(NamedTuple):
+    """Error magnitudes sampled every ``stride`` records: a sweep's envelope data."""
+
+    xi_m: jax.Array         # |xi|, tangential position error in the true surface frame [m]
+    force_err_N: jax.Array  # |f_n - f_d| [N]
+    eqv: jax.Array          # |e_qv|
+
+
+def rollout_metrics(config: closed_loop.LoopConfig, params: closed_loop.Params, draw: closed_loop.Draw,
+                    stride: int):
+    """One rollout that keeps no time series beyond what the metrics need: returns
+    (metrics.Summary, Series every ``stride`` records).
+
+    The steps are those of ``rollout``; the metrics accumulate inside the scan, the estimates
+    are probed at the record rate (the settle times need their history) and the controller's
+    full field is evaluated only at the Series instants. Memory per draw: ~16 bytes x records.
+    """
+    loop = loop_module(config)
+
+    def record_period(state, _):
+        pr = loop.probe(config, params, draw, state)
+        state = state._replace(acc=metrics.observe_sigma(config, state.acc, pr.sigma_min))
+        state = jax.lax.fori_loop(0, config.record_every, lambda i, s: loop.step(config, params, draw, s), state)
+        return state, (pr.t, pr.a_hat, pr.k_hat_s)
+
+    def sample(state):
+        rec = loop.record(config, params, draw, state)
+        norm = lambda x: jnp.sqrt(jnp.sum(x * x))
+        return Series(norm(rec.xi), jnp.abs(rec.f_n - params.settings.f_d), norm(rec.e_q[1:]))
+
+    def sample_period(state, _, n=stride):
+        series = sample(state)
+        state, est = jax.lax.scan(record_period, state, None, length=n)
+        return state, (series, est)
+
+    n_full, rem = divmod(config.n_records, stride)
+    state, (series, est) = jax.lax.scan(sample_period, loop.init(config, params, draw), None, length=n_full)
+    est = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), est)
+    if rem:  # the last, shorter sample period
+        state, (s_last, e_last) = sample_period(state, None, n=rem)
+        cat = lambda a, b: jnp.concatenate([a, b[None] if b.ndim < a.ndim else b])
+        series = jax.tree_util.tree_map(cat, series, s_last)
+        est = jax.tree_util.tree_map(cat, est, e_last)
+    t, a_hat, k_hat = est
+    summ = metrics.summarize(state.acc, kinematic_ode(state.ctrl), t, a_hat, k_hat,
+                             draw.truth.a_k, draw.truth.contact.k_s)
+    return summ, series

@@ -20,7 +20,10 @@ import dataclasses
 import hashlib
 import json
 import os
+import queue
 import re
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -40,7 +43,7 @@ SWEEP_SCHEMA = {
     "seed": Field(0, "seed of the draws: draw i depends only on (seed, i)", 0, 2**31 - 1, kind="int"),
     "draws": Field(4096, "number of draws", 1, 10**8, kind="int"),
     "block": Field(0, "draws vmapped per device in one compiled call (0: the largest power of two "
-               "<= 512 that fits memory_budget_mb); part of the float32 round-off, pinned per run folder",
+               "<= 1024 that fits memory_budget_mb and is not far above draws/2); part of the float32 round-off, pinned per run folder",
                0, 65536, kind="int"),
     "chunk": Field(0, "draws per checkpoint file (0: one block per device); does not change results",
                0, 10**8, kind="int"),
@@ -52,7 +55,7 @@ SWEEP_SCHEMA = {
 
 # Settings that change no result: they may differ between a run and its resume.
 RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb")
-IN_FLIGHT_PER_DEVICE = 2
+IN_FLIGHT_PER_DEVICE = 1
 
 
 class Sweep(NamedTuple):
@@ -118,21 +121,12 @@ def fingerprint(sw: Sweep) -> str:
 
 # ----------------------------------------------------------------------------- the block program
 
-class Series(NamedTuple):
-    """Error magnitudes sampled every series_dt: the envelope figure's data (not the full series)."""
-
-    xi_m: jax.Array
-    force_err_N: jax.Array
-    eqv: jax.Array
+Series = runner.Series
 
 
 def _evaluate(config, stride, params, nominal, numbers, key):
     draw = scenario.make_draw(numbers, 0, config.plant, nominal=nominal, key=key)
-    summ, rec = runner._simulate.__wrapped__(config, params, draw)
-    norm = lambda x: jnp.sqrt(jnp.sum(x * x, axis=-1))
-    series = Series(xi_m=norm(rec.xi[::stride]), force_err_N=jnp.abs(rec.f_n[::stride] - params.settings.f_d),
-                    eqv=norm(rec.e_q[::stride, 1:]))
-    return summ, series
+    return runner.rollout_metrics(config, params, draw, stride)
 
 
 def _block(config, stride, params, nominal, numbers, keys):
@@ -159,31 +153,44 @@ def plan(sw: Sweep) -> Plan:
     noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
     stride = int(round(sw.settings["series_dt"] / (lc.dt * lc.record_every)))
-    block = sw.settings["block"] or auto_block(lc, params, nominal, stride, sw.settings["memory_budget_mb"])
+    block = sw.settings["block"] or auto_block(lc, params, nominal, stride, sw.settings["memory_budget_mb"],
+                                                 sw.settings["draws"])
     return Plan(lc, params, nominal, stride, dtype, block)
 
 
+MAX_AUTO_BLOCK = 1024
+
+
 def bytes_per_draw(lc, params, nominal, stride) -> int:
-    """Memory of one lane: the rollout's recorded series (kept until the metrics are formed)
-    plus its outputs, from shapes only (nothing compiled)."""
+    """Memory of one lane, from shapes only (nothing compiled): the loop state, the probed
+    estimates at the record rate (twice: the scan's stacked output and its reshaped copy) and
+    the outputs."""
+    loop = loop_module(lc)
+
     def one(n):
         draw = scenario.make_draw(n, 0, lc.plant, nominal=nominal, key=jnp.zeros(2, jnp.uint32))
-        return loop_module(lc).rollout(lc, params, draw)
-    shapes = jax.eval_shape(one, nominal)
+        state = loop.init(lc, params, draw)
+        return state, loop.probe(lc, params, draw, state)
+    state, probe = jax.eval_shape(one, nominal)
     out = jax.eval_shape(lambda n: _evaluate(lc, stride, params, nominal, n, jnp.zeros(2, jnp.uint32)), nominal)
     size = lambda t: sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(t))
-    return size(shapes) + size(out)
+    return size(state) + 2 * lc.n_records * size(probe) + size(out)
 
 
-def auto_block(lc, params, nominal, stride, budget_mb) -> int:
+def auto_block(lc, params, nominal, stride, budget_mb, draws) -> int:
+    """The largest power of two <= MAX_AUTO_BLOCK that fits the memory budget and is not far
+    above half the draws (wider blocks vectorise better: 0.31 M env-steps/s per device at 256,
+    0.49 M at 1024, measured; a small sweep is not padded to a wide block). It does not depend on
+    the device count, so one-device and many-device runs share their round-off."""
     per = bytes_per_draw(lc, params, nominal, stride)
     fit = int(budget_mb * 2**20 // (IN_FLIGHT_PER_DEVICE * per))
     if fit < 1:
         raise ConfigError(f"sweep.memory_budget_mb = {budget_mb!r}: one draw needs ~{per / 2**20:.1f} MiB "
                           f"x {IN_FLIGHT_PER_DEVICE} in flight; allowed: >= "
                           f"{IN_FLIGHT_PER_DEVICE * per / 2**20:.1f}")
+    want = max(1, -(-int(draws) // 2))
     b = 1
-    while b * 2 <= min(fit, 512):
+    while b * 2 <= min(fit, MAX_AUTO_BLOCK) and b < want:
         b *= 2
     return b
 
@@ -311,17 +318,20 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
     params = {d: jax.device_put(p.params, SingleDeviceSharding(d)) for d in devs}
     nominal = {d: jax.device_put(p.nominal, SingleDeviceSharding(d)) for d in devs}
 
-    # Blocks of every chunk in order; at most IN_FLIGHT_PER_DEVICE per device dispatched ahead.
+    # Blocks of every chunk in order. One worker thread per device takes the next block, runs it
+    # and waits for it: one block in flight per device (the CPU client runs every dispatched
+    # program at once, so more in flight only time-shares the cores and leaves a lone tail).
     jobs = []
     for ci, (a, b) in enumerate(mine):
         for s in range(a, b, p.block):
             jobs.append((ci, s, min(s + p.block, b)))
-    pending, results, next_job, written = [], {}, 0, 0
+    results, written = {}, 0
     t_compute = time.perf_counter()
+    job_iter, lock, stop = iter(jobs), threading.Lock(), threading.Event()
+    done: queue.Queue = queue.Queue()
 
-    def dispatch(j):
-        ci, s, e = jobs[j]
-        dev = devs[j % len(devs)]
+    def run_block(dev, job):
+        ci, s, e = job
         nums, keys, values = numbers_for(sw, p, np.arange(s, e))
         pad = p.block - (e - s)
         if pad:  # repeat the last draw: lanes are independent, the padding is dropped
@@ -329,36 +339,55 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
             keys = np.concatenate([keys, np.repeat(keys[-1:], pad, 0)])
         put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
         res = block_program(p.config, p.stride, params[dev], nominal[dev], put(nums), put(keys))
-        return (ci, s, e, values, res)
-
-    # The first block on each device compiles its program: compile them side by side.
-    from concurrent.futures import ThreadPoolExecutor
-    first = list(range(min(len(devs), len(jobs))))
-    with ThreadPoolExecutor(max(len(first), 1)) as ex:
-        pending = list(ex.map(dispatch, first))
-    next_job = len(first)
-    while next_job < len(jobs) and len(pending) < IN_FLIGHT_PER_DEVICE * len(devs):
-        pending.append(dispatch(next_job))
-        next_job += 1
-    while pending:
-        ci, s, e, values, res = pending.pop(0)
         summ, series = jax.tree_util.tree_map(lambda x: np.asarray(x)[: e - s], res)
-        if next_job < len(jobs):
-            pending.append(dispatch(next_job))
-            next_job += 1
-        results.setdefault(ci, []).append((s, e, summ, series, values))
-        bar.update(e - s)
-        a, b = mine[ci]
-        if sum(e2 - s2 for s2, e2, *_ in results[ci]) == b - a:
-            parts = results.pop(ci)
-            cat = lambda xs: jax.tree_util.tree_map(lambda *v: np.concatenate(v), *xs)
-            arrays = _chunk_arrays(np.arange(a, b), cat([x[2] for x in parts]), cat([x[3] for x in parts]),
-                                   {k: np.concatenate([x[4][k] for x in parts]) for k in parts[0][4]})
-            write_atomic(chunk_path(out, a, b), lambda fh: np.savez(fh, **arrays))
-            written += 1
-            if stop_after_chunks is not None and written >= stop_after_chunks:
-                bar.close()
-                return None
+        return ci, s, e, summ, series, values
+
+    def worker(dev):
+        try:
+            while not stop.is_set():
+                with lock:
+                    job = next(job_iter, None)
+                if job is None:
+                    break
+                done.put(run_block(dev, job))
+        except BaseException as exc:  # reported by the main thread
+            done.put(exc)
+        finally:
+            done.put(None)
+
+    threads = [threading.Thread(target=worker, args=(d,), daemon=True) for d in devs[:max(1, len(jobs))]]
+    for t in threads:
+        t.start()
+    try:
+        alive = len(threads)
+        while alive:
+            item = done.get()
+            if item is None:
+                alive -= 1
+                continue
+            if isinstance(item, BaseException):
+                raise item
+            ci, s, e, summ, series, values = item
+            results.setdefault(ci, []).append((s, e, summ, series, values))
+            bar.update(e - s)
+            a, b = mine[ci]
+            if sum(e2 - s2 for s2, e2, *_ in results[ci]) == b - a:
+                parts = sorted(results.pop(ci), key=lambda x: x[0])
+                cat = lambda xs: jax.tree_util.tree_map(lambda *v: np.concatenate(v), *xs)
+                arrays = _chunk_arrays(np.arange(a, b), cat([x[2] for x in parts]), cat([x[3] for x in parts]),
+                                       {k: np.concatenate([x[4][k] for x in parts]) for k in parts[0][4]})
+                write_atomic(chunk_path(out, a, b), lambda fh: np.savez(fh, **arrays))
+                written += 1
+                if stop_after_chunks is not None and written >= stop_after_chunks:
+                    bar.close()
+                    return None
+    except KeyboardInterrupt:  # leave at once: the finished chunks are on disk, the rest reruns
+        stop.set()
+        raise
+    finally:
+        stop.set()
+        for t in threads:  # after an early stop, let the blocks in flight end (not written)
+            t.join(timeout=None if not sys.exc_info()[0] else 0)
     bar.close()
     compute_s = time.perf_counter() - t_compute
     if process_index != 0:

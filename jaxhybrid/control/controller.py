@@ -202,7 +202,8 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
     v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, mv(R_bs, omega_s))
 
     # Inverse kinematics (29) with the estimated Jacobian.
-    J_hat = estimated_jacobian(meas.theta, ode.a_hat)
+    chain = kinematics.chain(meas.theta)  # one DH chain for J_hat and Y_p
+    J_hat = kinematics.jacobian(chain, ode.a_hat, meas.p.dtype)
     damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), meas.p.dtype)
     u = ik.joint_velocity(J_hat, jnp.concatenate([v_h, mv(meas.R_be, v_o)]), damping)
 
@@ -210,8 +211,8 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
     e_h = adaptation.decoupled_error(R_bs, e_p)
     if options.e_h == "coupled":
         e_h = e_h - ode.phi_hat * eps_f * n_in
-    a_dot = adaptation.kinematic_rate(gains.Gamma_p, kinematics.Y_p(meas.theta, u if joint_rate is None else joint_rate),
-                                      e_h)
+    Y_p = kinematics.velocity_regressor(chain, u if joint_rate is None else joint_rate, meas.p.dtype)
+    a_dot = adaptation.kinematic_rate(gains.Gamma_p, Y_p, e_h)
     a_dot = jnp.where(contact, a_dot, 0.0)
 
     d_ode = ControllerODE(a_hat=a_dot, phi_hat=phi_dot, f_m=f_m_dot, z_v=p_dot, n_f=n_f_dot)

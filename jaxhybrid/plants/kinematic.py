@@ -35,10 +35,9 @@ def init(truth: KinematicTruth) -> KinematicPlantState:
 
 def observe(truth: KinematicTruth, state: KinematicPlantState, theta):
     """Measurements at joint angles theta, and the contact truth for the metrics."""
-    fr = kinematics.frames(theta, truth.a_k)
-    p = fr.origins[-1]
+    p, R_be = kinematics.tool_pose(theta, truth.a_k)
     c: ContactState = contact_force(truth.contact, p, state.v_tool)
-    meas = Measurement(theta=theta, theta_dot=jnp.zeros_like(theta), p=p, R_be=fr.R_be,
+    meas = Measurement(theta=theta, theta_dot=jnp.zeros_like(theta), p=p, R_be=R_be,
                        f=c.f + state.noise)
     return meas, c
 
