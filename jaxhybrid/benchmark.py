@@ -5,7 +5,10 @@ An env-step is one time step of one draw. Schemes:
 * ``kinematic``: the kinematic scheme (RK4: four evaluations of plant plus controller);
 * ``cascade-chain`` / ``cascade-mjx``: the §5 cascade (kinematic law + its jvp, Slotine–Li with
   its regressor, adaptation) on the chain or the MJX plant, one sampled ``mj_step`` per step;
-* ``plant-chain`` / ``plant-mjx``: the dynamic plant alone under a fixed PD torque law.
+* ``plant-chain`` / ``plant-mjx``: the dynamic plant alone under a fixed PD torque law;
+* ``sweep-block``: the Monte-Carlo sweep's block program (``jaxhybrid sweep``: the kinematic
+  scheme with in-scan metrics, distinct draws of the default uncertainty model) on ONE device,
+  batch = the block, over a 2-s horizon (a sweep runs one such block per device).
 
 The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
 value, so one compile serves the pilot and every repeat.
@@ -21,11 +24,13 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import closed_loop, config, devices, runner, scenario
 from .plants import dynamic
 
-SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx")
+SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block")
+SWEEP_BLOCK_HORIZON_S = 2.0
 
 
 def machine() -> dict:
@@ -61,8 +66,35 @@ def _plant_only(lc, params):
     return init, step
 
 
+def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
+    """The sweep's block program on one device: ``batch`` distinct draws, 2 s of simulated time."""
+    from . import sweep
+    sw = sweep.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                        "sweep": {"block": batch, "draws": batch}})
+    p = sweep.plan(sw)
+    nums, keys, _ = sweep.numbers_for(sw, p, np.arange(batch))
+    dev = jax.devices()[0]
+    nums, keys = jax.device_put((nums, keys), dev)
+    call = lambda: jax.block_until_ready(sweep.block_program(p.config, p.stride, p.params, p.nominal, nums, keys))
+    t0 = time.perf_counter()
+    call()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    n = p.config.n_steps
+    return {"scheme": "sweep-block", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+            "batch": batch, "devices": 1, "env_steps_per_s": batch * n / med, "compile_s": compile_s,
+            "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times}
+
+
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
                 scheme: str = "kinematic") -> dict:
+    if scheme == "sweep-block":
+        return bench_sweep_block(dtype, batch, repeats)
     plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
     cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})
     lc, params, draw = scenario.build(cfg)

@@ -40,6 +40,21 @@ def test_regressors_against_finite_differences(x64):
         np.testing.assert_allclose(J[:3] @ qd, fd_v, atol=1e-8)
 
 
+def test_velocity_regressor_equals_autodiff_of_the_jacobian_and_link_frames_match_the_chain(x64):
+    """Y_p (J_p evaluated at the basis vectors e_k) against jax.jacfwd of J_p(theta, a_k) theta_dot in
+    a_k; the link bodies' frames against the DH frames they are turned from."""
+    th, td, a = _random_states(4, seed=2)
+    for q, qd, ak in zip(th, td, a):
+        q, qd, ak = map(jnp.asarray, (q, qd, ak))
+        auto = jax.jacfwd(lambda x: K.geometric_jacobian(q, x)[0][:3] @ qd)(ak)
+        np.testing.assert_allclose(K.Y_p(q, qd), auto, atol=1e-13)
+        R, o = K.link_frames(q, ak)
+        fr = K.frames(q, ak)
+        np.testing.assert_allclose(o, fr.origins[:6], atol=1e-14)
+        np.testing.assert_allclose(R[:, :, 2], fr.z_axes[:6], atol=1e-14)  # the joint axis is the body z
+        np.testing.assert_allclose(R[5], fr.R_be, atol=1e-14)  # Rz(theta_6), then alpha_6 = 0
+
+
 def test_orientation_jacobian_is_independent_of_links_and_matches_rotation_rate(x64):
     th, td, a = _random_states(4, seed=1)
     eps = 1e-6

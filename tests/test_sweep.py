@@ -20,11 +20,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxhybrid import config, metrics, statistics, sweep, uncertainty
+from jaxhybrid import config, metrics, runner, scenario, statistics, sweep, uncertainty
 from jaxhybrid.config import ConfigError
 
 # 4 s: long enough to kill mid-run; no contact yet, which is a status like any other here.
-TINY = {"integrator": {"duration": 4.0, "dtype": "float64"},
+TINY = {"integrator": {"duration": 4.0, "dtype": "float64"}, "metrics": {"steady_start": 2.0},
         "sweep": {"draws": 14, "block": 4, "chunk": 4, "series_dt": 0.5},
         "uncertainty": {"friction": {"dist": "uniform", "mode": "absolute", "low": 0.0, "high": 0.2}}}
 
@@ -149,6 +149,23 @@ def test_two_processes_over_loopback_match_one(reference, tmp_path):
         assert p.wait(timeout=400) == 0, p.stderr.read().decode()[-2000:]
     _same(sweep.load_results(out, 14), ref)
     assert (out / "draws.csv").exists() and (out / "summary.json").exists()
+
+
+def test_the_sweep_program_equals_the_full_recorded_rollout(reference):
+    """The sweep's lean rollout (metrics in the scan, the field only at the series instants)
+    gives the metrics and series of the full recorded rollout that ``reproduce`` runs."""
+    _, sw, _, ref = reference
+    p = sweep.plan(sw)
+    nums, keys, _ = sweep.numbers_for(sw, p, np.arange(4))
+    draws = jax.vmap(lambda n, k: scenario.make_draw(n, 0, p.config.plant, nominal=p.nominal, key=k))(nums, keys)
+    summ, rec = jax.tree_util.tree_map(np.asarray, runner.simulate_batch(p.config, p.params, draws))
+    assert np.all(np.isfinite(summ.peak_xi_m))  # a non-empty steady window: the peaks are compared
+    for k, v in summ._asdict().items():
+        np.testing.assert_allclose(ref[f"m.{k}"][:4], v, rtol=1e-9, atol=1e-14, err_msg=k)
+    series = {"xi_m": np.linalg.norm(rec.xi, axis=-1), "force_err_N": np.abs(rec.f_n - float(p.params.settings.f_d)),
+              "eqv": np.linalg.norm(rec.e_q[..., 1:], axis=-1)}
+    for k, v in series.items():
+        np.testing.assert_allclose(ref[f"s.{k}"][:4], v[:, ::p.stride], rtol=1e-9, atol=1e-14, err_msg=k)
 
 
 def test_a_non_finite_draw_leaves_the_others_alone(reference):
