@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
-from .closed_loop import Draw, LoopConfig, Params, Probe, Record, probe_from
+from .closed_loop import Draw, LoopConfig, Params, Probe, Record, probe_from, record_period
 from .control import cascade
 from .plants import dynamic as plant
 from .plants.contact import sensor_noise
@@ -147,10 +147,5 @@ def probe(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> P
 
 def rollout(config: LoopConfig, params: Params, draw: Draw):
     """Run the whole horizon: returns (final LoopState, Record time series)."""
-    def segment(state, _):
-        rec = record(config, params, draw, state)
-        state = state._replace(acc=metrics.observe_sigma(config, state.acc, rec.sigma_min))
-        state = jax.lax.fori_loop(0, config.record_every,
-                                  lambda i, s: step(config, params, draw, s), state)
-        return state, rec
-    return jax.lax.scan(segment, init(config, params, draw), None, length=config.n_records)
+    return jax.lax.scan(record_period(config, params, draw, step, record), init(config, params, draw), None,
+                        length=config.n_records)

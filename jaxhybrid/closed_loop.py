@@ -181,13 +181,18 @@ def probe(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> P
     return probe_from(config, state.k, state.plant.theta, state.ctrl.ode)
 
 
+def record_period(config: LoopConfig, params: Params, draw: Draw, step_fn, observe_fn):
+    """The scan body of one record period of any loop: observe (a Record or a Probe, both with
+    sigma_min), fold sigma_min(J_hat) into the metrics, then ``record_every`` steps."""
+    def period(state, _):
+        obs = observe_fn(config, params, draw, state)
+        state = state._replace(acc=metrics.observe_sigma(config, state.acc, obs.sigma_min))
+        state = jax.lax.fori_loop(0, config.record_every, lambda i, s: step_fn(config, params, draw, s), state)
+        return state, obs
+    return period
+
+
 def rollout(config: LoopConfig, params: Params, draw: Draw):
     """Run the whole horizon: returns (final LoopState, Record time series)."""
-    def segment(state, _):
-        rec = record(config, params, draw, state)
-        acc = metrics.observe_sigma(config, state.acc, rec.sigma_min)
-        state = state._replace(acc=acc)
-        state = jax.lax.fori_loop(0, config.record_every,
-                                  lambda i, s: step(config, params, draw, s), state)
-        return state, rec
-    return jax.lax.scan(segment, init(config, params, draw), None, length=config.n_records)
+    return jax.lax.scan(record_period(config, params, draw, step, record), init(config, params, draw), None,
+                        length=config.n_records)

@@ -48,11 +48,14 @@ def _static_unit(v):
     return 0.0 if v == 0.0 else v
 
 
+# (cos alpha_i, sin alpha_i) as static Python floats, exact zeros and units.
+ALPHA_CS = tuple((_static_unit(np.cos(a)), _static_unit(np.sin(a))) for a in DH_ALPHA)
+
+
 def dh_row(i: int, a_k):
     """(d_i, a_i, cos alpha_i, sin alpha_i) of joint i (0-based) with the table's structure kept:
     d_i, a_i are None where structurally zero, cos/sin alpha are static Python floats."""
-    return (_linear(DH_D[i], a_k), _linear(DH_A[i], a_k),
-            _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i])))
+    return (_linear(DH_D[i], a_k), _linear(DH_A[i], a_k), *ALPHA_CS[i])
 
 
 class Chain(NamedTuple):
@@ -91,7 +94,7 @@ def chain(theta) -> Chain:
         joints.append((xr, y0, z))
         O = [F.vadd(F.vadd(O[k], F.vscale(float(DH_D[i, k]), z)), F.vscale(float(DH_A[i, k]), xr))
              for k in range(N_K)]
-        ca, sa = _static_unit(np.cos(DH_ALPHA[i])), _static_unit(np.sin(DH_ALPHA[i]))
+        ca, sa = ALPHA_CS[i]
         x, y, z = xr, F.vadd(F.vscale(ca, y0), F.vscale(sa, z)), F.vsub(F.vscale(ca, z), F.vscale(sa, y0))
         axes.append((x, y, z))
         origins.append(O)
@@ -148,13 +151,16 @@ def velocity_regressor(ch: Chain, theta_dot, dtype):
     return _array([[cols[k][m] for k in range(N_K)] for m in range(3)], dtype)
 
 
+def frames_of(ch: Chain, a_k, dtype) -> Frames:
+    """The stacked DH frames of a chain for link lengths a_k."""
+    origins = _array([origin(ch, i, a_k) for i in range(N_JOINTS + 1)], dtype)
+    z_axes = _array([ax[2] for ax in ch.axes], dtype)
+    return Frames(origins, z_axes, rotation(ch, dtype))
+
+
 def frames(theta, a_k) -> Frames:
     """All DH frames at joint angles theta for link lengths a_k."""
-    ch = chain(theta)
-    dt = theta.dtype
-    origins = _array([origin(ch, i, a_k) for i in range(N_JOINTS + 1)], dt)
-    z_axes = _array([ax[2] for ax in ch.axes], dt)
-    return Frames(origins, z_axes, rotation(ch, dt))
+    return frames_of(chain(theta), a_k, theta.dtype)
 
 
 def link_frames(theta, a_k):
@@ -178,7 +184,7 @@ def tool_pose(theta, a_k):
 
 def tool_position(theta, a_k):
     """h(theta, a_k): tool position p in the base frame (eq. 1)."""
-    return _array(origin(chain(theta), N_JOINTS, a_k), theta.dtype)
+    return tool_pose(theta, a_k)[0]
 
 
 def tool_rotation(theta):
@@ -188,7 +194,8 @@ def tool_rotation(theta):
 
 def geometric_jacobian(theta, a_k):
     """J(theta, a_k) = [J_p; J_o] mapping theta_dot to [p_dot; omega] in the base frame (eq. 2)."""
-    return jacobian(chain(theta), a_k, theta.dtype), frames(theta, a_k)
+    ch = chain(theta)
+    return jacobian(ch, a_k, theta.dtype), frames_of(ch, a_k, theta.dtype)
 
 
 def Y_h(theta):

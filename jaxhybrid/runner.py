@@ -78,12 +78,7 @@ def rollout_metrics(config: closed_loop.LoopConfig, params: closed_loop.Params, 
     full field is evaluated only at the Series instants. Memory per draw: ~16 bytes x records.
     """
     loop = loop_module(config)
-
-    def record_period(state, _):
-        pr = loop.probe(config, params, draw, state)
-        state = state._replace(acc=metrics.observe_sigma(config, state.acc, pr.sigma_min))
-        state = jax.lax.fori_loop(0, config.record_every, lambda i, s: loop.step(config, params, draw, s), state)
-        return state, (pr.t, pr.a_hat, pr.k_hat_s)
+    period = closed_loop.record_period(config, params, draw, loop.step, loop.probe)
 
     def sample(state):
         rec = loop.record(config, params, draw, state)
@@ -92,8 +87,8 @@ def rollout_metrics(config: closed_loop.LoopConfig, params: closed_loop.Params, 
 
     def sample_period(state, _, n=stride):
         series = sample(state)
-        state, est = jax.lax.scan(record_period, state, None, length=n)
-        return state, (series, est)
+        state, probes = jax.lax.scan(period, state, None, length=n)
+        return state, (series, (probes.t, probes.a_hat, probes.k_hat_s))
 
     n_full, rem = divmod(config.n_records, stride)
     state, (series, est) = jax.lax.scan(sample_period, loop.init(config, params, draw), None, length=n_full)

@@ -133,11 +133,6 @@ def init(settings: ControllerSettings, est0: InitialEstimates, meas0: Measuremen
                            desired_attitude_in_frame(R_bs0, meas0.R_be), phi0, cyl)
 
 
-def estimated_jacobian(theta, a_hat):
-    """J_hat = [J_p(theta, a_hat); J_o(theta)]."""
-    return kinematics.geometric_jacobian(theta, a_hat)[0]
-
-
 def detect_contact(options: ControllerOptions, settings: ControllerSettings,
                    state: ControllerState, meas: Measurement):
     """The discrete switch at first contact (SPEC §3): f_n > threshold latches the mode,
