@@ -75,7 +75,7 @@ def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
     nums, keys, _ = sweep.numbers_for(sw, p, np.arange(batch))
     dev = jax.devices()[0]
     nums, keys = jax.device_put((nums, keys), dev)
-    call = lambda: jax.block_until_ready(sweep.block_program(p.config, p.stride, p.params, p.nominal, nums, keys))
+    call = lambda: jax.block_until_ready(sweep.block_program(p.config, p.stride, p.params, p.basis, nums, keys))
     t0 = time.perf_counter()
     call()
     compile_s = time.perf_counter() - t0

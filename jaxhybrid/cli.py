@@ -68,9 +68,9 @@ def _add_sweep(sub):
 
 
 def _init_distributed(args) -> None:
-    if not (args.coordinator or args.num_processes or args.process_id is not None):
+    if not (args.coordinator or args.num_processes is not None or args.process_id is not None):
         return
-    if not (args.coordinator and args.num_processes and args.process_id is not None):
+    if not (args.coordinator and args.num_processes is not None and args.process_id is not None):
         raise ConfigError("--coordinator, --num-processes and --process-id go together")
     if not 0 <= args.process_id < args.num_processes:
         raise ConfigError(f"--process-id {args.process_id}: must be in [0, --num-processes = {args.num_processes})")

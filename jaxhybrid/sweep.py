@@ -124,13 +124,19 @@ def fingerprint(sw: Sweep) -> str:
 Series = runner.Series
 
 
-def _evaluate(config, stride, params, nominal, numbers, key):
-    draw = scenario.make_draw(numbers, 0, config.plant, nominal=nominal, key=key)
-    return runner.rollout_metrics(config, params, draw, stride)
+def make_draw(config, basis, numbers, key):
+    """Draw i's truth and initial estimates from its numbers. ``basis``: the nominal scenario
+    numbers the estimates scale (estimates = "nominal"), or None to scale the drawn truth
+    (estimates = "truth")."""
+    return scenario.make_draw(numbers, 0, config.plant, nominal=basis, key=key)
 
 
-def _block(config, stride, params, nominal, numbers, keys):
-    return jax.vmap(lambda n, k: _evaluate(config, stride, params, nominal, n, k))(numbers, keys)
+def _evaluate(config, stride, params, basis, numbers, key):
+    return runner.rollout_metrics(config, params, make_draw(config, basis, numbers, key), stride)
+
+
+def _block(config, stride, params, basis, numbers, keys):
+    return jax.vmap(lambda n, k: _evaluate(config, stride, params, basis, n, k))(numbers, keys)
 
 
 block_program = jax.jit(_block, static_argnums=(0, 1))
@@ -139,7 +145,8 @@ block_program = jax.jit(_block, static_argnums=(0, 1))
 class Plan(NamedTuple):
     config: object     # LoopConfig
     params: object     # Params
-    nominal: object    # ScenarioNumbers (unbatched)
+    nominal: object    # ScenarioNumbers (unbatched): the [scenario] values the draws vary
+    basis: object      # what the initial estimates scale: nominal, or None for the drawn truth
     stride: int
     dtype: object
     block: int
@@ -153,36 +160,37 @@ def plan(sw: Sweep) -> Plan:
     noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
     stride = int(round(sw.settings["series_dt"] / (lc.dt * lc.record_every)))
-    block = sw.settings["block"] or auto_block(lc, params, nominal, stride, sw.settings["memory_budget_mb"],
+    basis = nominal if sw.model.estimates == "nominal" else None
+    block = sw.settings["block"] or auto_block(lc, params, nominal, basis, stride, sw.settings["memory_budget_mb"],
                                                  sw.settings["draws"])
-    return Plan(lc, params, nominal, stride, dtype, block)
+    return Plan(lc, params, nominal, basis, stride, dtype, block)
 
 
 MAX_AUTO_BLOCK = 1024
 
 
-def bytes_per_draw(lc, params, nominal, stride) -> int:
+def bytes_per_draw(lc, params, nominal, basis, stride) -> int:
     """Memory of one lane, from shapes only (nothing compiled): the loop state, the probed
     estimates at the record rate (twice: the scan's stacked output and its reshaped copy) and
     the outputs."""
     loop = loop_module(lc)
 
     def one(n):
-        draw = scenario.make_draw(n, 0, lc.plant, nominal=nominal, key=jnp.zeros(2, jnp.uint32))
+        draw = make_draw(lc, basis, n, jnp.zeros(2, jnp.uint32))
         state = loop.init(lc, params, draw)
         return state, loop.probe(lc, params, draw, state)
     state, probe = jax.eval_shape(one, nominal)
-    out = jax.eval_shape(lambda n: _evaluate(lc, stride, params, nominal, n, jnp.zeros(2, jnp.uint32)), nominal)
+    out = jax.eval_shape(lambda n: _evaluate(lc, stride, params, basis, n, jnp.zeros(2, jnp.uint32)), nominal)
     size = lambda t: sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(t))
     return size(state) + 2 * lc.n_records * size(probe) + size(out)
 
 
-def auto_block(lc, params, nominal, stride, budget_mb, draws) -> int:
+def auto_block(lc, params, nominal, basis, stride, budget_mb, draws) -> int:
     """The largest power of two <= MAX_AUTO_BLOCK that fits the memory budget and is not far
     above half the draws (wider blocks vectorise better: 0.31 M env-steps/s per device at 256,
     0.49 M at 1024, measured; a small sweep is not padded to a wide block). It does not depend on
     the device count, so one-device and many-device runs share their round-off."""
-    per = bytes_per_draw(lc, params, nominal, stride)
+    per = bytes_per_draw(lc, params, nominal, basis, stride)
     fit = int(budget_mb * 2**20 // (IN_FLIGHT_PER_DEVICE * per))
     if fit < 1:
         raise ConfigError(f"sweep.memory_budget_mb = {budget_mb!r}: one draw needs ~{per / 2**20:.1f} MiB "
@@ -316,7 +324,7 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
                    label=f"sweep {out.name}" + (f" [process {process_index}/{process_count}]"
                                                  if process_count > 1 else ""))
     params = {d: jax.device_put(p.params, SingleDeviceSharding(d)) for d in devs}
-    nominal = {d: jax.device_put(p.nominal, SingleDeviceSharding(d)) for d in devs}
+    basis = {d: jax.device_put(p.basis, SingleDeviceSharding(d)) for d in devs}
 
     # Blocks of every chunk in order. One worker thread per device takes the next block, runs it
     # and waits for it: one block in flight per device (the CPU client runs every dispatched
@@ -338,7 +346,7 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
             nums = jax.tree_util.tree_map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), nums)
             keys = np.concatenate([keys, np.repeat(keys[-1:], pad, 0)])
         put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
-        res = block_program(p.config, p.stride, params[dev], nominal[dev], put(nums), put(keys))
+        res = block_program(p.config, p.stride, params[dev], basis[dev], put(nums), put(keys))
         summ, series = jax.tree_util.tree_map(lambda x: np.asarray(x)[: e - s], res)
         return ci, s, e, summ, series, values
 

@@ -157,7 +157,7 @@ def test_the_sweep_program_equals_the_full_recorded_rollout(reference):
     _, sw, _, ref = reference
     p = sweep.plan(sw)
     nums, keys, _ = sweep.numbers_for(sw, p, np.arange(4))
-    draws = jax.vmap(lambda n, k: scenario.make_draw(n, 0, p.config.plant, nominal=p.nominal, key=k))(nums, keys)
+    draws = jax.vmap(lambda n, k: sweep.make_draw(p.config, p.basis, n, k))(nums, keys)
     summ, rec = jax.tree_util.tree_map(np.asarray, runner.simulate_batch(p.config, p.params, draws))
     assert np.all(np.isfinite(summ.peak_xi_m))  # a non-empty steady window: the peaks are compared
     for k, v in summ._asdict().items():
@@ -175,7 +175,7 @@ def test_a_non_finite_draw_leaves_the_others_alone(reference):
     bad = nums._replace(links=nums.links.copy())
     bad.links[1] = np.nan
     run = lambda n: jax.tree_util.tree_map(np.asarray, sweep.block_program(p.config, p.stride, p.params,
-                                                                           p.nominal, n, keys))
+                                                                           p.basis, n, keys))
     (s_ok, _), (s_bad, series_bad) = run(nums), run(bad)
     assert s_bad.flags[1] & metrics.NON_FINITE and not s_ok.flags[1] & metrics.NON_FINITE
     for k, v in s_ok._asdict().items():
@@ -252,3 +252,22 @@ def test_cli_sweep_help_and_error_exit(tmp_path, capsys):
     p.write_text("[uncertainty.stiffness]\ndist = 'uniform'\nlow = 2\nhigh = 1\n")
     assert cli.main(["sweep", "--config", str(p), "--out", str(tmp_path / "o")]) == 2
     assert "uncertainty.stiffness.low" in capsys.readouterr().err
+    # --num-processes 0 is a range error, not silently ignored
+    assert cli.main(["sweep", "--out", str(tmp_path / "o"), "--coordinator", "127.0.0.1:1", "--num-processes", "0",
+                     "--process-id", "0"]) == 2
+    assert "must be in [0, --num-processes = 0)" in capsys.readouterr().err
+
+
+def test_initial_estimates_scale_the_nominal_robot_or_the_drawn_truth():
+    for estimates in ("nominal", "truth"):
+        sw = sweep.resolve({"sweep": {"draws": 3, "block": 4}, "uncertainty": {"estimates": estimates}})
+        p = sweep.plan(sw)
+        nums, keys, values = sweep.numbers_for(sw, p, np.arange(3))
+        d = jax.vmap(lambda n, k: sweep.make_draw(p.config, p.basis, n, k))(nums, keys)
+        s = sw.cfg["scenario"]
+        links = values["links"] if estimates == "truth" else np.broadcast_to(s["links"], (3, 3))
+        k_s = values["stiffness"] if estimates == "truth" else np.full(3, s["stiffness"])
+        assert not np.allclose(values["links"], np.broadcast_to(s["links"], (3, 3)))  # the truth is drawn
+        np.testing.assert_allclose(d.est0.a_hat, s["links_hat_scale"] * links, rtol=1e-6)
+        np.testing.assert_allclose(d.est0.k_hat_s, s["stiffness_hat_scale"] * k_s, rtol=1e-6)
+        np.testing.assert_allclose(d.truth.a_k, values["links"], rtol=1e-6)
