@@ -91,11 +91,16 @@ def resolve(*overrides) -> Sweep:
     settings = {k: f.check(f"sweep.{k}", sweep_tab.get(k, f.default)) for k, f in SWEEP_SCHEMA.items()}
     model = uncertainty.parse(unc_tab, cfg["scenario"], cfg["plant"]["kind"])
     series_steps = settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])
-    if abs(series_steps - round(series_steps)) > 1e-6 or round(series_steps) < 1:
+    if abs(series_steps - round(series_steps)) > 1e-6 or series_stride(cfg, settings) < 1:
         raise ConfigError(f"sweep.series_dt = {settings['series_dt']!r}: must be a whole multiple of the "
                           f"record period integrator.dt * integrator.record_every = "
                           f"{cfg['integrator']['dt'] * cfg['integrator']['record_every']:g} s")
     return Sweep(cfg, model, settings)
+
+
+def series_stride(cfg: dict, settings: dict) -> int:
+    """Records per sample of the stored error series (sweep.series_dt over the record period)."""
+    return int(round(settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])))
 
 
 def snapshot(sw: Sweep) -> str:
@@ -120,9 +125,6 @@ def fingerprint(sw: Sweep) -> str:
 
 
 # ----------------------------------------------------------------------------- the block program
-
-Series = runner.Series
-
 
 def make_draw(config, basis, numbers, key):
     """Draw i's truth and initial estimates from its numbers. ``basis``: the nominal scenario
@@ -154,12 +156,12 @@ class Plan(NamedTuple):
 
 def plan(sw: Sweep) -> Plan:
     cfg = sw.cfg
-    lc, params, _ = scenario.build(cfg)
     dtype = scenario.set_precision(cfg["integrator"]["dtype"])
+    lc, params = scenario.make_config(cfg), scenario.make_params(cfg, dtype)
     nominal = scenario.scenario_numbers(cfg, dtype)
     noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
-    stride = int(round(sw.settings["series_dt"] / (lc.dt * lc.record_every)))
+    stride = series_stride(cfg, sw.settings)
     basis = nominal if sw.model.estimates == "nominal" else None
     block = sw.settings["block"] or auto_block(lc, params, nominal, basis, stride, sw.settings["memory_budget_mb"],
                                                  sw.settings["draws"])
@@ -389,12 +391,11 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
                 if stop_after_chunks is not None and written >= stop_after_chunks:
                     bar.close()
                     return None
-    except KeyboardInterrupt:  # leave at once: the finished chunks are on disk, the rest reruns
-        stop.set()
-        raise
     finally:
         stop.set()
-        for t in threads:  # after an early stop, let the blocks in flight end (not written)
+        # After an early stop, let the blocks in flight end (not written); on an exception or
+        # Ctrl-C leave at once: the finished chunks are on disk, the rest reruns.
+        for t in threads:
             t.join(timeout=None if not sys.exc_info()[0] else 0)
     bar.close()
     compute_s = time.perf_counter() - t_compute

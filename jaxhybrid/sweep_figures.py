@@ -5,7 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .figures import DPI, _styled, plt
+from . import figures
+from .figures import _styled, plt
+from .metrics import NON_FINITE
 from .sweep_report import HEADLINE, SERIES
 
 LABELS = {"peak_xi_m": ("peak |xi| [mm]", 1e3), "rms_xi_m": ("rms |xi| [mm]", 1e3),
@@ -15,10 +17,7 @@ LABELS = {"peak_xi_m": ("peak |xi| [mm]", 1e3), "rms_xi_m": ("rms |xi| [mm]", 1e
 
 
 def _save(fig, out: Path, name: str) -> Path:
-    path = out / name
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return Path(figures._save(fig, out, name))
 
 
 @_styled
@@ -95,6 +94,6 @@ def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | No
 
 def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:
     flags = res["m.flags"].astype(np.int64)
-    paths = [fig_envelopes(out, env, summary.get("steady_start_s")), fig_histograms(out, res, (flags & 1) == 0),
+    paths = [fig_envelopes(out, env, summary.get("steady_start_s")), fig_histograms(out, res, (flags & NON_FINITE) == 0),
              fig_sensitivity(out, res, names, flags)]
     return [p for p in paths if p is not None]

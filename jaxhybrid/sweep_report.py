@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from . import statistics
-from .metrics import STATUS_KINDS, status_name
+from .metrics import NON_FINITE, STATUS_KINDS, status_name
 from .sweep import load_results, write_atomic
 
 # Scalar metrics of the summary (SPEC §6), in table order; vectors get one column per component.
@@ -78,17 +78,18 @@ def summarize(res: dict) -> dict:
     """Per metric mean/p5/p50/p95/p99 over the draws that stayed finite (a non-finite draw is
     frozen at its last finite state, so its errors mean nothing), and the failure probabilities."""
     flags = res["m.flags"].astype(np.int64)
-    finite = (flags & 1) == 0
+    finite = (flags & NON_FINITE) == 0
     cols = _columns(res, SUMMARY_METRICS)
+    status = [status_name(f) for f in flags]
     return {"failure": statistics.failure_summary(flags),
             "metrics": {k: statistics.metric_summary(v[finite]) for k, v in cols.items()},
-            "status_counts": {name: int(np.count_nonzero([status_name(f) == name for f in flags]))
+            "status_counts": {name: status.count(name)
                               for name in ("ok",) + tuple(n for _, n in STATUS_KINDS)}}
 
 
 def envelopes(res: dict, dt: float) -> dict[str, np.ndarray]:
     """Median and 5-95 % envelope over the finite draws at each sample time."""
-    finite = (res["m.flags"].astype(np.int64) & 1) == 0
+    finite = (res["m.flags"].astype(np.int64) & NON_FINITE) == 0
     n_t = res["s.xi_m"].shape[1]
     out = {"t_s": np.arange(n_t) * dt}
     for key, _, _ in SERIES:
