@@ -25,6 +25,8 @@ def _add_reproduce(sub):
     p.add_argument("--duration", type=float, default=None,
                    help="integrator.duration [s] (a shorter horizon, e.g. for --plant mjx on a CPU; "
                         "metrics.json records horizon_s)")
+    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
+                                                 "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -58,6 +60,8 @@ def _add_sweep(sub):
     p.add_argument("--block", type=int, default=None, help="sweep.block: draws per device per compiled call")
     p.add_argument("--memory-budget", type=float, default=None, metavar="MIB",
                    help="sweep.memory_budget_mb: device memory for the blocks in flight, per device")
+    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
+                                                 "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
@@ -65,6 +69,36 @@ def _add_sweep(sub):
                    help="address of process 0's coordination service")
     g.add_argument("--num-processes", type=int, default=None)
     g.add_argument("--process-id", type=int, default=None)
+
+
+def _add_tune(sub):
+    p = sub.add_parser("tune", help="tune gains by gradient descent over uncertain robots; write gains.toml",
+                       description="Tune the [tune] gains with optax on the gradient of the cost J through "
+                                   "the whole rollout, over a training batch of draws from [uncertainty] "
+                                   "(mean or CVaR of J), then evaluate the initial and the tuned gains on "
+                                   "held-out draws with the sweep. Writes DIR/gains.toml (for --gains), "
+                                   "history.csv, loss.png, tune.json, evaluation.csv and heldout/. "
+                                   "Interrupted, the same command resumes from DIR/checkpoint.npz on the "
+                                   "same trajectory.")
+    p.add_argument("--config", help="TOML: [tune], [tune.cost], [uncertainty.NAME], [sweep] and any experiment "
+                                    "section (see docs/tuning.md)")
+    p.add_argument("--out", default="runs/tune", help="run folder (default: runs/tune)")
+    p.add_argument("--iterations", type=int, default=None, help="tune.iterations")
+    p.add_argument("--batch", type=int, default=None, help="tune.batch: training draws per iteration")
+    p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _tune(args) -> int:
+    from . import tune
+    over = {}
+    for key, val in (("iterations", args.iterations), ("batch", args.batch), ("heldout_draws", args.heldout_draws)):
+        if val is not None:
+            over[key] = val
+    tn = tune.resolve(args.config, {"tune": over} if over else None)
+    tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures)
+    return 0
 
 
 def _init_distributed(args) -> None:
@@ -79,13 +113,15 @@ def _init_distributed(args) -> None:
 
 
 def _sweep(args) -> int:
+    from . import config as config_mod
     from . import sweep
     over = {}
     for key, val in (("draws", args.draws), ("seed", args.seed), ("chunk", args.chunk), ("block", args.block),
                      ("memory_budget_mb", args.memory_budget)):
         if val is not None:
             over[key] = val
-    sw = sweep.resolve(args.config, {"sweep": over} if over else None)
+    gains = config_mod.load_gains(args.gains) if args.gains else None
+    sw = sweep.resolve(args.config, gains, {"sweep": over} if over else None)
     pid, count = 0, 1
     if args.coordinator:
         import jax
@@ -102,6 +138,7 @@ def main(argv=None) -> int:
     _add_reproduce(sub)
     _add_bench(sub)
     _add_sweep(sub)
+    _add_tune(sub)
     p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true link lengths) for MuJoCo's viewer",
                        description="Write the MJCF generated from the DH table with the config's true "
                                    "link lengths, with the true cylinder as a static geom.")
@@ -133,7 +170,8 @@ def _dispatch(args) -> int:
             over["plant"] = {"kind": args.plant}
         if args.duration is not None:
             over["integrator"] = {"duration": args.duration}
-        reproduce(args.out, args.config, overrides=over or None, runs=args.runs, figures=not args.no_figures)
+        reproduce(args.out, args.config, overrides=over or None, runs=args.runs, figures=not args.no_figures,
+                  gains_file=args.gains)
         return 0
     if args.command == "bench":
         from .benchmark import bench
@@ -150,6 +188,8 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "sweep":
         return _sweep(args)
+    if args.command == "tune":
+        return _tune(args)
     if args.command == "export-mjcf":
         from . import config as cm
         from .mjcf import write_mjcf

@@ -38,12 +38,15 @@ class LoopConfig:
     steady_start: float = 15.0    # start of the steady-state window of the metrics [s]
     sensor_noise: bool = False    # draw force-sensor noise each step
     sigma_singular: float = 1e-3  # sigma_min(J_hat) below this flags "singular"
+    sigma_margin: float = 1e-2    # sigma_min(J_hat) below this is penalised by the tuning objective
+    cost_start: float = 0.5       # the tuning objective's integrals start here [s]
     contact_loss_s: float = 0.02  # time out of contact after first contact that flags "contact_lost"
     plant: str = "kinematic"      # "kinematic" (eq. 5, this module) or the cascade's "chain" / "mjx"
     plant_integrator: str = "euler"  # MuJoCo integrator of the dynamic plant's step
     plant_contact: str = "spring"    # mjx plant: SPEC §3 spring via xfrc_applied, or MuJoCo's "native"
     reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
     torque_limit: bool = False    # cascade: clip the joint torques
+    rk4_rolled: bool = False      # RK4 stages as a scan (integrators.rk4_rolled): the tuner's gradients
 
     @property
     def n_records(self) -> int:
@@ -103,7 +106,8 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     field = _field(config, params, draw, ps, cs)
     X = (ps.theta, cs.ode)
     if config.integrator == "rk4":
-        X_new, aux = integrators.rk4(field, X, t, config.dt)
+        rk4 = integrators.rk4_rolled if config.rk4_rolled else integrators.rk4
+        X_new, aux = rk4(field, X, t, config.dt)
     else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
         X_new, aux = integrators.euler(field, X, t, config.dt)
     theta_new, ode_new = X_new
@@ -186,7 +190,7 @@ def record_period(config: LoopConfig, params: Params, draw: Draw, step_fn, obser
     sigma_min), fold sigma_min(J_hat) into the metrics, then ``record_every`` steps."""
     def period(state, _):
         obs = observe_fn(config, params, draw, state)
-        state = state._replace(acc=metrics.observe_sigma(config, state.acc, obs.sigma_min))
+        state = state._replace(acc=metrics.observe_sigma(config, state.acc, obs.sigma_min, obs.t))
         state = jax.lax.fori_loop(0, config.record_every, lambda i, s: step_fn(config, params, draw, s), state)
         return state, obs
     return period

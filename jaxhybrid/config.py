@@ -183,6 +183,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "metrics": {
         "steady_start": Field(None, "start of the steady-state window [s] (unset: half the duration, 15 s for the paper)", 0.0, None),
         "sigma_singular": Field(1e-3, "sigma_min(J_hat) that flags singular", 0.0, 10.0),
+        "sigma_margin": Field(1e-2, "sigma_min(J_hat) below which the tuning objective's singular-J_hat "
+                              "penalty (1 - sigma/sigma_margin)^2 acts", 0.0, 10.0, lo_open=True),
+        "cost_start": Field(None, "start of the tuning objective's integrals [s] (unset: 0.5 s, or half the "
+                            "horizon if shorter; skips the transient of the task's start offset "
+                            "|p_d(0) - p(0)| = task_radius)", 0.0, None),
         "contact_loss_s": Field(0.02, "time out of contact that flags contact_lost [s]", 0.0, None, lo_open=True),
     },
 }
@@ -260,6 +265,11 @@ def validate(cfg: dict) -> dict:
                           f"{n_steps} (duration / dt)")
     if m["steady_start"] is None:
         m["steady_start"] = 0.5 * i["duration"]
+    if m["cost_start"] is None:
+        m["cost_start"] = min(0.5, 0.5 * i["duration"])
+    if m["cost_start"] >= i["duration"]:
+        raise ConfigError(f"metrics.cost_start = {m['cost_start']!r}: must be in [0, integrator.duration = "
+                          f"{i['duration']!r})")
     if m["steady_start"] >= i["duration"]:
         raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
                           f"{i['duration']!r})")
@@ -296,20 +306,8 @@ def _check_slotine_li_step(out: dict) -> None:
     M sigma_dot = -K_d sigma with theta_tilde_dot = sigma - Lambda_d theta_tilde is stepped
     stably only while dt (K_d,i / M_ii + Lambda_d,i) stays well under 2. Require <= 1, with M
     the controller's own inertia M_hat(theta0) (its initial beliefs, MuJoCo C: no compile)."""
-    import mujoco
-    from .mjcf import arm_mjcf
-    s, g, dt = out["scenario"], out["gains"], out["integrator"]["dt"]
-    m = mujoco.MjModel.from_xml_string(arm_mjcf(np.asarray(s["links"]) * s["links_hat_scale"],
-                                                masses=np.asarray(s["masses"]) * s["masses_hat_scale"]))
-    d = mujoco.MjData(m)
-    d.qpos[:] = s["theta0"]
-    mujoco.mj_forward(m, d)
-    M = np.zeros((m.nv, m.nv))
-    if hasattr(d, "qM"):  # MuJoCo 3.x: (m, dst, qM); 4.x: (m, d, dst)
-        mujoco.mj_fullM(m, M, d.qM)
-    else:
-        mujoco.mj_fullM(m, d, M)
-    M_ii = np.diag(M)
+    g, dt = out["gains"], out["integrator"]["dt"]
+    M_ii = slotine_li_inertia(out)
     K = np.broadcast_to(np.asarray(g["K_d"], float), (6,))
     L = np.broadcast_to(np.asarray(g["Lambda_d"], float), (6,))
     rate = dt * (K / M_ii + L)
@@ -325,6 +323,24 @@ def _check_slotine_li_step(out: dict) -> None:
             f"for this dt and Lambda_d, or a smaller integrator.dt")
 
 
+def slotine_li_inertia(cfg: dict) -> np.ndarray:
+    """diag M_hat(theta0): the controller's own joint inertias at its initial beliefs (MuJoCo C)."""
+    import mujoco
+    from .mjcf import arm_mjcf
+    s = cfg["scenario"]
+    m = mujoco.MjModel.from_xml_string(arm_mjcf(np.asarray(s["links"]) * s["links_hat_scale"],
+                                                masses=np.asarray(s["masses"]) * s["masses_hat_scale"]))
+    d = mujoco.MjData(m)
+    d.qpos[:] = s["theta0"]
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    if hasattr(d, "qM"):  # MuJoCo 3.x: (m, dst, qM); 4.x: (m, d, dst)
+        mujoco.mj_fullM(m, M, d.qM)
+    else:
+        mujoco.mj_fullM(m, d, M)
+    return np.diag(M)
+
+
 def load_toml(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -334,6 +350,22 @@ def load_toml(path: str | Path) -> dict:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def load_gains(path: str | Path) -> dict:
+    """A gains file (``jaxhybrid tune``'s DIR/gains.toml, or any TOML with only a [gains] table) as
+    an override: {"gains": {...}}; the values are checked with the rest of the config."""
+    d = load_toml(path)
+    other = [k for k in d if k != "gains"]
+    if other or not isinstance(d.get("gains"), dict):
+        raise ConfigError(f"{path}: a gains file holds one [gains] table and nothing else"
+                          + (f" (found [{other[0]}])" if other else ""))
+    for k in d["gains"]:
+        if k not in SCHEMA["gains"]:
+            hint = difflib.get_close_matches(k, SCHEMA["gains"], 1)
+            raise ConfigError(f"{path}: unknown setting gains.{k}" + (f" (did you mean gains.{hint[0]}?)" if hint
+                              else "") + f"; settings of [gains]: {', '.join(SCHEMA['gains'])}")
+    return {"gains": d["gains"]}
 
 
 def resolve(*overrides: dict | str | Path | None) -> dict:

@@ -136,19 +136,13 @@ def cholesky_solve(A, b):
     return jnp.stack(x), min_pivot
 
 
-def min_singular_value(A, sweeps: int = 6):
-    """sigma_min(A) of a small square matrix by one-sided (Hestenes) Jacobi, unrolled.
-
-    ``jnp.linalg.svd`` is a LAPACK call per matrix on CPU: under ``vmap`` it dominated the
-    loop, and in a program sharded over several CPU devices it deadlocked at batch >= 256
-    (measured, docs/performance.md). Plane rotations orthogonalise the columns; the singular
-    values are then the column norms, with relative accuracy even near singularity. Six
-    sweeps converge a 6x6 to float32 round-off (quadratic convergence, tested against numpy).
-    A diagnostic, not differentiated: the input's gradient is stopped.
-    """
-    A = jax.lax.stop_gradient(A)
+def _jacobi_columns(A, sweeps: int, vectors: bool):
+    """One-sided (Hestenes) Jacobi on the columns of A, unrolled: returns (the rotated columns
+    A V, and V's columns when ``vectors``, else None)."""
     n = A.shape[1]
     cols = [A[:, k] for k in range(n)]
+    eye = jnp.eye(n, dtype=A.dtype)
+    V = [eye[:, k] for k in range(n)] if vectors else None
     for _ in range(sweeps):
         for p in range(n - 1):
             for q in range(p + 1, n):
@@ -161,8 +155,42 @@ def min_singular_value(A, sweeps: int = 6):
                 c = jax.lax.rsqrt(1.0 + t * t)
                 s = c * t
                 cols[p], cols[q] = c * a - s * b, s * a + c * b
+                if vectors:
+                    V[p], V[q] = c * V[p] - s * V[q], s * V[p] + c * V[q]
+    return cols, V
+
+
+def min_singular_value(A, sweeps: int = 6):
+    """sigma_min(A) of a small square matrix by one-sided (Hestenes) Jacobi, unrolled.
+
+    ``jnp.linalg.svd`` is a LAPACK call per matrix on CPU: under ``vmap`` it dominated the
+    loop, and in a program sharded over several CPU devices it deadlocked at batch >= 256
+    (measured, docs/performance.md). Plane rotations orthogonalise the columns; the singular
+    values are then the column norms, with relative accuracy even near singularity. Six
+    sweeps converge a 6x6 to float32 round-off (quadratic convergence, tested against numpy).
+    A diagnostic, not differentiated: the input's gradient is stopped (see
+    :func:`min_singular_value_smooth`).
+    """
+    cols, _ = _jacobi_columns(jax.lax.stop_gradient(A), sweeps, vectors=False)
     norms = [dot(v, v) for v in cols]
     smallest = norms[0]
     for v in norms[1:]:
         smallest = jnp.minimum(smallest, v)
     return jnp.sqrt(smallest)
+
+
+def min_singular_value_smooth(A, sweeps: int = 6):
+    """sigma_min(A) with its derivative u^T dA v (u, v the singular vectors).
+
+    The value is :func:`min_singular_value`'s. The derivative is that of |A v| at the Jacobi
+    right singular vector v held fixed: v minimises |A v| over unit vectors, so its own
+    variation does not enter (first order), and differentiating the rotations, whose angles
+    are ill-conditioned at repeated singular values, is avoided."""
+    cols, V = _jacobi_columns(jax.lax.stop_gradient(A), sweeps, vectors=True)
+    norms = jnp.stack([dot(v, v) for v in cols])
+    i = jnp.argmin(norms)
+    v = jax.lax.stop_gradient(jnp.stack(V, axis=1)[:, i])
+    Av = mv(A, v)
+    smooth = jnp.sqrt(dot(Av, Av) + 1e-30)
+    sigma = jnp.sqrt(norms[i])
+    return sigma + (smooth - jax.lax.stop_gradient(smooth))

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import dot, min_singular_value
+from .linalg import dot, min_singular_value_smooth
 
 NON_FINITE = 1
 SINGULAR = 2
@@ -40,12 +40,29 @@ class Accumulators(NamedTuple):
     sum_sigma2: jax.Array
     peak_tau: jax.Array    # peak |tau_i| over the whole run [N m] (NaN: kinematic plant)
     saturated_s: jax.Array  # time with an actuator at its limit, whole run [s]
+    cost: "CostIntegrals"   # the terms of the tuning objective (jaxhybrid.objective)
+
+
+class CostIntegrals(NamedTuple):
+    """Time integrals over [cost_start, T] that the tuning objective weighs (jaxhybrid.objective).
+    Smooth in the gains wherever the run is: no max, no flag, no window that moves with the
+    gains. The force error counts during the approach too (f_d until contact), so a tuning that
+    delays contact pays for it; the separation only after the controller's contact switch
+    (before it the gap is the approach itself)."""
+
+    xi2: jax.Array          # int |xi|^2 dt [m^2 s]
+    force_err2: jax.Array   # int (f_n - f_d)^2 dt [N^2 s]
+    eqv2: jax.Array         # int |e_qv|^2 dt [s]
+    effort2: jax.Array      # int |u|^2 dt, u the kinematic law's joint-velocity command [rad^2/s]
+    separation2: jax.Array  # int_contact max(0, -d)^2 dt, d the true penetration [m^2 s]
+    singular: jax.Array     # int max(0, 1 - sigma_min(J_hat)/sigma_margin)^2 dt, at the record rate [s]
 
 
 def init_accumulators(dtype) -> Accumulators:
     z = jnp.zeros((), dtype)
     return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
-                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z, z)
+                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z, z,
+                        CostIntegrals(z, z, z, z, z, z))
 
 
 def all_finite(tree) -> jax.Array:
@@ -64,12 +81,18 @@ def tangential_error(contact, out):
 
 
 def sigma_min(J):
-    return min_singular_value(J, SWEEPS)
+    """sigma_min(J_hat), differentiable (the singular-J_hat penalty of the tuning objective)."""
+    return min_singular_value_smooth(J, SWEEPS)
 
 
-def observe_sigma(config, acc: Accumulators, s) -> Accumulators:
+def observe_sigma(config, acc: Accumulators, s, t) -> Accumulators:
+    """Fold the sigma_min(J_hat) of the record at time t in: the minimum, the flag, and the
+    penalty integral (each record stands for its record period)."""
     flags = jnp.where(s < config.sigma_singular, acc.flags | SINGULAR, acc.flags)
-    return acc._replace(min_sigma=jnp.minimum(acc.min_sigma, jnp.nan_to_num(s, nan=0.0)), flags=flags)
+    gap = jnp.maximum(1.0 - s / config.sigma_margin, 0.0)
+    period = jnp.where(t >= config.cost_start, config.dt * config.record_every, 0.0).astype(s.dtype)
+    cost = acc.cost._replace(singular=acc.cost.singular + period * gap * gap)
+    return acc._replace(min_sigma=jnp.minimum(acc.min_sigma, jnp.nan_to_num(s, nan=0.0)), flags=flags, cost=cost)
 
 
 def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok,
@@ -90,6 +113,16 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
     flags = jnp.where(lost_time > config.contact_loss_s, flags | CONTACT_LOST, flags)
     sat = jnp.zeros((), bool) if saturated is None else saturated & ok
     flags = jnp.where(sat & ss, flags | SATURATED, flags)
+    c = acc.cost
+    dt = jnp.where(t >= config.cost_start, config.dt, 0.0).astype(xi.dtype)
+    sep = jnp.maximum(-contact.depth, 0.0)
+    cost = CostIntegrals(
+        xi2=c.xi2 + dt * xi * xi,
+        force_err2=c.force_err2 + dt * ferr * ferr,
+        eqv2=c.eqv2 + dt * eqv * eqv,
+        effort2=c.effort2 + dt * jnp.sum(out.u * out.u),
+        separation2=c.separation2 + jnp.where(ctrl_state.in_contact, dt * sep * sep, 0.0),
+        singular=c.singular)
     return Accumulators(
         peak_xi=jnp.where(ss, jnp.maximum(acc.peak_xi, xi), acc.peak_xi),
         sum_xi2=acc.sum_xi2 + w * xi * xi,
@@ -108,6 +141,7 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         peak_tau=(jnp.full((), jnp.nan, xi.dtype) if tau_abs_max is None
                   else jnp.where(ok, jnp.maximum(acc.peak_tau, tau_abs_max), acc.peak_tau)),
         saturated_s=acc.saturated_s + jnp.where(sat, config.dt, 0.0),
+        cost=cost,
     )
 
 
@@ -142,7 +176,20 @@ class Summary(NamedTuple):
     rms_sigma: jax.Array
     peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
     saturated_s: jax.Array              # time at an actuator limit over the run [s]
+    # The tuning objective's integrals (CostIntegrals, flattened: jaxhybrid.objective).
+    cost_xi2: jax.Array
+    cost_force_err2: jax.Array
+    cost_eqv2: jax.Array
+    cost_effort2: jax.Array
+    cost_separation2: jax.Array
+    cost_singular: jax.Array
     flags: jax.Array
+
+
+def cost_integrals(s: Summary) -> CostIntegrals:
+    """The objective's integrals out of a Summary (or a table with the same cost_* names)."""
+    return CostIntegrals(*(s[f"cost_{k}"] if isinstance(s, dict) else getattr(s, f"cost_{k}")
+                           for k in CostIntegrals._fields))
 
 
 def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true, k_s_true) -> Summary:
@@ -164,7 +211,7 @@ def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true,
         a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
         min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
-        saturated_s=acc.saturated_s, flags=flags)
+        saturated_s=acc.saturated_s, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
 
 
 def status_name(flags: int) -> str:

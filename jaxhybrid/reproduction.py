@@ -90,12 +90,14 @@ def default_runs(plant: str) -> list[str]:
 
 def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | None = None,
               overrides: dict | None = None, runs=None, figures: bool = True,
-              log=print) -> dict:
+              log=print, gains_file: str | Path | None = None) -> dict:
     """Run the paper case (or the config file's case) and the ablations; write the run folder.
 
     ``runs=None``: the four ablations of the kinematic scheme, plus ``no_dynamic_adaptation``
-    when ``plant.kind`` is a dynamic plant."""
-    base = config_mod.resolve(config_file, overrides)  # validation before any compilation
+    when ``plant.kind`` is a dynamic plant. ``gains_file``: a [gains] table (e.g. ``jaxhybrid
+    tune``'s gains.toml) applied over the config file."""
+    gains = config_mod.load_gains(gains_file) if gains_file else None
+    base = config_mod.resolve(config_file, gains, overrides)  # validation before any compilation
     runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)
     bad = [r for r in runs if r not in ALL_RUNS]
     if bad:

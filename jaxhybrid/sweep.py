@@ -73,6 +73,7 @@ def resolve(*overrides) -> Sweep:
             continue
         where = f"{ov}: " if isinstance(ov, (str, Path)) else ""
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
+        d.pop("tune", None)  # a tuning config is a sweep config plus [tune] (jaxhybrid.tune)
         for k, v in (d.pop("sweep", None) or {}).items():
             if k not in SWEEP_SCHEMA:
                 import difflib

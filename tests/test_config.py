@@ -120,6 +120,9 @@ def test_every_experiment_config_validates():
     from pathlib import Path
     files = sorted((Path(__file__).parent.parent / "experiments").glob("*.toml"))
     assert len(files) >= 4
-    from jaxhybrid import sweep
+    from jaxhybrid import sweep, tune
     for f in files:
-        sweep.resolve(f) if f.name.endswith("_sweep.toml") else config.resolve(f)
+        if f.name.startswith("tune_"):
+            tune.resolve(f)
+        else:
+            sweep.resolve(f) if f.name.endswith("_sweep.toml") else config.resolve(f)

@@ -1,0 +1,262 @@
+"""Gain tuning (issue 5): the gradient through the rollout against central differences, the
+batch gradient against per-draw gradients, checkpointed against plain reverse mode, positive
+gains after any step, resume on the same trajectory, and the CLI's gains.toml.
+
+Every test shares one tiny float64 scenario (0.3 s, contact at ~0.08 s), so the suite compiles
+the per-draw gradient program once."""
+from __future__ import annotations
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhybrid import cli, config, gain_space, objective, sweep, tune
+from jaxhybrid.config import ConfigError
+
+TINY = {"integrator": {"duration": 0.3, "dtype": "float64"}, "scenario": {"gap": 0.0003},
+        "tune": {"iterations": 4, "batch": 2, "heldout_draws": 0, "checkpoint_every": 2, "learning_rate": 0.2}}
+EXPERIMENT_TOML = """
+[integrator]
+duration = 0.3
+dtype = "float64"
+[scenario]
+gap = 0.0003
+"""
+TINY_TOML = EXPERIMENT_TOML + """
+[tune]
+iterations = 4
+batch = 2
+heldout_draws = 0
+checkpoint_every = 2
+learning_rate = 0.2
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    jax.config.update("jax_enable_x64", True)
+    tn = tune.resolve(TINY)
+    return tn, tune.setup(tn)
+
+
+def _inputs(tn, st, indices=(0, 1)):
+    nums, keys, _ = sweep.numbers_for(st.train, st.plan, np.asarray(indices))
+    return nums, keys
+
+
+def _per_draw(tn, st, theta, segment=None):
+    """(J, G): per-draw costs and flat gradients from the batch program."""
+    p = st.plan
+    nums, keys = _inputs(tn, st)
+    seg = tn.settings["segment_records"] if segment is None else segment
+    J, _, g = objective.batch_value_and_grad(p.config, seg, tn.space, st.weights, theta, p.params, p.basis,
+                                             nums, keys)
+    G = np.concatenate([np.asarray(g[k]).reshape(len(J), -1) for k in tn.space.names], axis=1)
+    return np.asarray(J), G
+
+
+def test_gradient_matches_central_differences(tiny):
+    tn, st = tiny
+    p = st.plan
+    # At theta = 0 draw 1's contact switch sits within 1e-5 of a step boundary under Lambda
+    # (measured): the point is moved off it, 5 % up on every gain.
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
+    J, G = _per_draw(tn, st, theta)
+    assert np.all(np.isfinite(G)) and np.all(J > 0)
+    nums, keys = _inputs(tn, st)
+    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
+                                                        nums, keys)[0])
+    # h = 1e-5 in log-gain. Truncation is ~1e-10 relative; J's round-off (~1e-12 absolute,
+    # measured) makes the differences good to ~1e-7 absolute. The contact switch is an event: the
+    # gradient is the pathwise one with the switch step held (docs/tuning.md), and differences
+    # across a moved switch would not agree with it; small h keeps the switch where it is.
+    h = 1e-5
+    labels = tn.space.labels()
+    col = 0
+    for k in tn.space.names:
+        for i in range(int(np.prod(tn.space.shape(k)))):
+            def shifted(d):
+                th = dict(theta)
+                th[k] = theta[k].reshape(-1).at[i].add(d).reshape(tn.space.shape(k))
+                return th
+            fd = (value(shifted(h)) - value(shifted(-h))) / (2 * h)
+            # Relative error <= 1e-3; an entry whose derivative is at round-off level (K_p along
+            # the normal, which the hybrid law projects out, or K_o about an axis with no attitude
+            # error) is held to the differences' round-off instead.
+            tol = 1e-3 * np.abs(fd) + 1e-7 * J
+            assert np.all(np.abs(G[:, col] - fd) <= tol), (labels[col], G[:, col], fd)
+            col += 1
+    # The tuned force and adaptation gains do act on this horizon (the test is not vacuous).
+    for name in ("Lambda", "gamma_f", "Gamma_p_2", "K_p_2", "K_o_1"):
+        assert np.all(np.abs(G[:, labels.index(name)]) > 1e-6 * J), name
+
+
+def test_checkpointed_gradient_equals_plain(tiny):
+    tn, st = tiny
+    theta = {k: v + 0.1 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
+    J1, G1 = _per_draw(tn, st, theta, segment=1)
+    J0, G0 = _per_draw(tn, st, theta, segment=0)
+    np.testing.assert_allclose(J1, J0, rtol=1e-12)
+    np.testing.assert_allclose(G1, G0, rtol=1e-9, atol=1e-12 * np.abs(G0).max())
+
+
+@pytest.mark.slow
+def test_nested_segment_checkpointing_equals_plain(tiny):
+    tn, st = tiny
+    theta = gain_space.initial(tn.space, st.plan.dtype)
+    _, G1 = _per_draw(tn, st, theta, segment=1)
+    _, G7 = _per_draw(tn, st, theta, segment=7)  # 30 records: 4 segments of 7 and a rest of 2
+    np.testing.assert_allclose(G7, G1, rtol=1e-9, atol=1e-12 * np.abs(G1).max())
+
+
+def test_batch_gradient_is_the_mean_of_per_draw_gradients(tiny):
+    tn, st = tiny
+    p = st.plan
+    theta = gain_space.initial(tn.space, p.dtype)
+    J, G = _per_draw(tn, st, theta)
+    bg = objective.combine(J, np.zeros(len(J), np.int32), G, "mean", 0.9)
+    nums, keys = _inputs(tn, st)
+
+    def mean_loss(th):
+        J, _ = objective._batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis, nums, keys)
+        return jnp.mean(J)
+    direct = jax.jit(jax.grad(mean_loss))(theta)
+    flat = np.concatenate([np.ravel(direct[k]) for k in tn.space.names])
+    np.testing.assert_allclose(bg.grad, flat, rtol=1e-10, atol=1e-14 * np.abs(flat).max())
+    np.testing.assert_allclose(bg.grad, G.mean(axis=0), rtol=1e-12)
+    assert bg.loss == pytest.approx(J.mean(), rel=1e-12)
+
+
+def test_cvar_aggregate_and_its_weights():
+    rng = np.random.default_rng(0)
+    J = rng.exponential(size=100)
+    assert objective.aggregate(J, "cvar", 0.9) == pytest.approx(np.sort(J)[-10:].mean())
+    J20 = rng.normal(size=20)
+    top = np.sort(J20)[::-1]
+    assert objective.aggregate(J20, "cvar", 0.875) == pytest.approx((top[0] + top[1] + 0.5 * top[2]) / 2.5)
+    assert objective.aggregate(J20[:8], "cvar", 0.95) == pytest.approx(J20[:8].max())  # never under one draw
+    # The weights are the aggregate's derivative (piecewise linear: central differences are exact).
+    w = objective.aggregate_weights(J20, "cvar", 0.875)
+    for i in range(20):
+        e = np.zeros(20)
+        e[i] = 1e-7
+        fd = (objective.aggregate(J20 + e, "cvar", 0.875) - objective.aggregate(J20 - e, "cvar", 0.875)) / 2e-7
+        assert fd == pytest.approx(w[i], abs=1e-6)
+    # A non-finite draw is left out (and its gradient row dropped), never poisons the batch.
+    G = rng.normal(size=(4, 3))
+    G[2, 1] = np.nan
+    bg = objective.combine(np.array([1.0, 2.0, 3.0, np.nan]), np.zeros(4), G, "mean", 0.9)
+    assert bg.dropped == 2 and bg.loss == pytest.approx(1.5)
+    np.testing.assert_allclose(bg.grad, G[:2].mean(axis=0))
+
+
+def test_any_step_keeps_the_gains_positive_definite_and_valid(tiny):
+    tn, st = tiny
+    rng = np.random.default_rng(1)
+    p = st.plan
+    opt, _ = tune.make_optimizer({**tn.settings, "learning_rate": 10.0, "clip_norm": 0.0})
+    theta = gain_space.initial(tn.space, p.dtype)
+    state = opt.init(theta)
+    for _ in range(20):
+        grad = {k: jnp.asarray(rng.normal(scale=1e6, size=tn.space.shape(k)), p.dtype) for k in tn.space.names}
+        theta, state = tune.step(opt, theta, state, grad, st.lo, st.hi)
+        g = gain_space.from_unconstrained(tn.space, theta, p.params).gains
+        assert np.all(np.isfinite(np.asarray(g.K_p))) and np.all(np.asarray(g.K_p) > 0)
+        assert np.all(np.asarray(g.K_o) > 0) and float(g.Lambda) > 0 and float(g.gamma_f) > 0
+        assert np.min(np.linalg.eigvalsh(np.asarray(g.Gamma_p))) > 0
+        table = gain_space.to_config(tn.space, theta, tn.sweep.cfg)
+        config.resolve({"gains": table})  # a valid config: inside the [gains] ranges
+        ratio = np.asarray(table["K_p"]) / 20.0
+        assert np.all((ratio >= 0.1 - 1e-9) & (ratio <= 10.0 + 1e-9))  # tune.max_ratio = 10
+    # Unbounded theta still gives positive (if extreme) gains: exp never crosses zero.
+    wild = {k: jnp.full(tn.space.shape(k), -30.0, p.dtype) for k in tn.space.names}
+    assert np.min(np.linalg.eigvalsh(np.asarray(gain_space.from_unconstrained(tn.space, wild, p.params)
+                                                .gains.Gamma_p))) > 0
+
+
+def _rows(path):
+    with open(path) as fh:
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in csv.DictReader(fh)]
+
+
+def test_resume_follows_the_same_trajectory(tiny, tmp_path):
+    tn, _ = tiny
+    tune.run(tmp_path / "whole", tn, progress=False, evaluate=False, figures=False)
+    assert tune.run(tmp_path / "cut", tn, progress=False, stop_after=2, evaluate=False, figures=False) is None
+    assert not (tmp_path / "cut" / "gains.toml").exists()
+    assert len(_rows(tmp_path / "cut" / "history.csv")) == 2
+    tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False)
+    whole, cut = _rows(tmp_path / "whole" / "history.csv"), _rows(tmp_path / "cut" / "history.csv")
+    assert len(whole) == 4 and whole == cut
+    assert (tmp_path / "whole" / "gains.toml").read_text() == (tmp_path / "cut" / "gains.toml").read_text()
+    assert whole[0]["K_p_2"] != whole[-1]["K_p_2"]  # the gains did move
+    # Another tuning configuration into the same folder is refused.
+    other = tune.resolve(TINY, {"tune": {"learning_rate": 0.3}})
+    with pytest.raises(ConfigError, match="another tuning configuration"):
+        tune.run(tmp_path / "cut", other, progress=False, evaluate=False, figures=False)
+
+
+def test_cli_tune_gains_file_feeds_sweep_and_reproduce(tiny, tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "t"
+    assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--iterations", "2",
+                     "--heldout-draws", "4", "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert "[1/2] loss" in err and "|g|" in err and "held-out evaluation" in err
+    res = json.loads((out / "tune.json").read_text())
+    ev = res["heldout"]
+    assert set(ev) >= {"before", "after", "cvar_J_change", "failure_probability_change"}
+    assert (out / "evaluation.csv").exists() and (out / "heldout" / "after" / "draws.csv").exists()
+    gains = config.load_gains(out / "gains.toml")["gains"]
+    assert set(gains) == set(tn_names(tiny))
+    # The sweep with --gains on the same held-out draws reproduces the tuner's "after" evaluation
+    # (a tuning config is a sweep config plus [tune]).
+    sw_out = tmp_path / "s"
+    assert cli.main(["sweep", "--config", str(cfg), "--gains", str(out / "gains.toml"), "--draws", "4",
+                     "--seed", "1", "--out", str(sw_out), "--no-figures", "--quiet"]) == 0
+    a = (out / "heldout" / "after" / "draws.csv").read_text()
+    assert (sw_out / "draws.csv").read_text() == a
+    exp = tmp_path / "experiment.toml"  # reproduce takes the experiment sections only
+    exp.write_text(EXPERIMENT_TOML)
+    assert cli.main(["reproduce", "--config", str(exp), "--gains", str(out / "gains.toml"), "--runs", "paper",
+                     "--no-figures", "--out", str(tmp_path / "r")]) == 0
+    snap = config.load_toml(tmp_path / "r" / "config.toml")["gains"]
+    for k, v in gains.items():
+        np.testing.assert_allclose(snap[k], v)
+
+
+def tn_names(tiny):
+    return tiny[0].space.names
+
+
+@pytest.mark.parametrize("over, match", [
+    ({"tune": {"gains": ["K_q"]}}, r"unknown gain 'K_q' \(did you mean 'K_p'\?\)"),
+    ({"tune": {"gains": ["K_f"]}}, "used only by the fixed force law"),
+    ({"tune": {"gains": ["K_d"]}}, "gain of the dynamic cascade"),
+    ({"tune": {"heldout_seed": 0}}, "must differ from tune.seed"),
+    ({"tune": {"learnig_rate": 0.1}}, r"unknown setting tune.learnig_rate \(did you mean tune.learning_rate\?\)"),
+    ({"tune": {"cost": {"xi": -1.0}}}, r"tune.cost.xi = -1.0: out of range"),
+    ({"tune": {"cvar_alpha": 1.0}}, r"tune.cvar_alpha = 1.0: out of range"),
+    ({"gains": {"Gamma_p": 0.0}}, "a tuned gain must be > 0"),
+])
+def test_bad_tune_settings_are_refused_before_compiling(over, match):
+    with pytest.raises(ConfigError, match=match):
+        tune.resolve(over)
+
+
+def test_a_gains_file_holds_only_gains(tmp_path):
+    f = tmp_path / "g.toml"
+    f.write_text("[gains]\nK_p = 30.0\n[scenario]\ngap = 0.01\n")
+    with pytest.raises(ConfigError, match=r"one \[gains\] table and nothing else \(found \[scenario\]\)"):
+        config.load_gains(f)
+    f.write_text("[gains]\nK_pp = 30.0\n")
+    with pytest.raises(ConfigError, match="did you mean gains.K_p"):
+        config.load_gains(f)
+    f.write_text("[gains]\nK_p = -3.0\n")
+    with pytest.raises(ConfigError, match="gains.K_p = -3.0"):
+        config.resolve(config.load_gains(f))
