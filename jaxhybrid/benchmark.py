@@ -8,7 +8,11 @@ An env-step is one time step of one draw. Schemes:
 * ``plant-chain`` / ``plant-mjx``: the dynamic plant alone under a fixed PD torque law;
 * ``sweep-block``: the Monte-Carlo sweep's block program (``jaxhybrid sweep``: the kinematic
   scheme with in-scan metrics, distinct draws of the default uncertainty model) on ONE device,
-  batch = the block, over a 2-s horizon (a sweep runs one such block per device).
+  batch = the block, over a 2-s horizon (a sweep runs one such block per device);
+* ``tune-grad``: the tuner's per-draw gradient of J (``jaxhybrid tune``: the checkpointed
+  rollout, vmapped ``value_and_grad``) and the same rollout's forward pass alone, on every
+  device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's, ``grad_over_forward`` the
+  time ratio.
 
 The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
 value, so one compile serves the pilot and every repeat.
@@ -29,7 +33,7 @@ import numpy as np
 from . import closed_loop, config, devices, runner, scenario
 from .plants import dynamic
 
-SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block")
+SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad")
 SWEEP_BLOCK_HORIZON_S = 2.0
 
 
@@ -66,6 +70,18 @@ def _plant_only(lc, params):
     return init, step
 
 
+def _median_time(call, repeats):
+    t0 = time.perf_counter()
+    call()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times, compile_s
+
+
 def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
     """The sweep's block program on one device: ``batch`` distinct draws, 2 s of simulated time."""
     from . import sweep
@@ -76,25 +92,43 @@ def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
     dev = jax.devices()[0]
     nums, keys = jax.device_put((nums, keys), dev)
     call = lambda: jax.block_until_ready(sweep.block_program(p.config, p.stride, p.params, p.basis, nums, keys))
-    t0 = time.perf_counter()
-    call()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
+    med, times, compile_s = _median_time(call, repeats)
     n = p.config.n_steps
     return {"scheme": "sweep-block", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
             "batch": batch, "devices": 1, "env_steps_per_s": batch * n / med, "compile_s": compile_s,
             "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times}
 
 
+def bench_tune_grad(dtype: str, batch: int, repeats: int = 3) -> dict:
+    """The tuner's batch gradient and its forward pass: ``batch`` distinct draws, 2 s."""
+    from . import gain_space, objective, sweep, tune
+    tn = tune.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                       "tune": {"batch": batch}})
+    st = tune.setup(tn)
+    p = st.plan
+    nums, keys, _ = sweep.numbers_for(st.train, p, np.arange(batch))
+    (nums, keys), _ = devices.shard_batch((nums, keys), batch)
+    theta = gain_space.initial(tn.space, p.dtype)
+    seg = tn.settings["segment_records"]
+    args = (p.config, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
+    fwd, fwd_times, fwd_compile = _median_time(lambda: jax.block_until_ready(objective.batch_value(*args)), repeats)
+    grad, times, compile_s = _median_time(lambda: jax.block_until_ready(objective.batch_value_and_grad(*args)),
+                                          repeats)
+    n = p.config.n_steps
+    return {"scheme": "tune-grad", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+            "batch": batch, "devices": len(jax.devices()), "env_steps_per_s": batch * n / grad,
+            "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": grad / fwd,
+            "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
+            "median_s": grad, "times_s": times, "forward_median_s": fwd, "forward_times_s": fwd_times,
+            "gains": list(tn.space.names), "segment_records": seg}
+
+
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
                 scheme: str = "kinematic") -> dict:
     if scheme == "sweep-block":
         return bench_sweep_block(dtype, batch, repeats)
+    if scheme == "tune-grad":
+        return bench_tune_grad(dtype, batch, repeats)
     plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
     cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})
     lc, params, draw = scenario.build(cfg)
@@ -155,8 +189,9 @@ def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float
                 r = bench_point(dtype, b, repeats, seconds, scheme=scheme)
                 r["machine"] = info
                 records.append(r)
+                extra = (f", {r['grad_over_forward']:.1f}x the forward pass" if "grad_over_forward" in r else "")
                 log(f"{scheme:13s}  {dtype}  batch {b:5d}: {r['env_steps_per_s']:12,.0f} env-steps/s  "
-                    f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps)")
+                    f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps{extra})")
                 # bench.json is rewritten after every point: an interrupted bench keeps what it measured
                 (out / "bench.json").write_text(json.dumps(records, indent=2))
     (out / "bench.json").write_text(json.dumps(records, indent=2))

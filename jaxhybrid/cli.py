@@ -40,7 +40,8 @@ def _add_bench(sub):
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per point (>= 3)")
     p.add_argument("--seconds", type=float, default=1.0, help="target wall time of one repeat")
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
-                   help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block (default: all)")
+                   help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
+                        "(default: all)")
 
 
 def _add_sweep(sub):

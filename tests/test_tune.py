@@ -260,3 +260,25 @@ def test_a_gains_file_holds_only_gains(tmp_path):
     f.write_text("[gains]\nK_p = -3.0\n")
     with pytest.raises(ConfigError, match="gains.K_p = -3.0"):
         config.resolve(config.load_gains(f))
+
+
+@pytest.mark.slow
+def test_cascade_gains_gradient_matches_central_differences():
+    """K_d, Lambda_d and Gamma_d of the §5 cascade on the pure-JAX chain (float64, 0.1 s, one
+    factor per gain): the same checks as the kinematic gains, through the dynamics."""
+    jax.config.update("jax_enable_x64", True)
+    tn = tune.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 0.1, "dtype": "float64"},
+                       "scenario": {"gap": 0.0003},
+                       "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"], "per_axis": False, "batch": 2}})
+    st = tune.setup(tn)
+    p = st.plan
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
+    J, G = _per_draw(tn, st, theta)
+    nums, keys = _inputs(tn, st)
+    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
+                                                        nums, keys)[0])
+    h = 1e-5
+    for col, k in enumerate(tn.space.names):
+        fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
+        assert np.all(np.abs(G[:, col] - fd) <= 1e-3 * np.abs(fd) + 1e-7 * J), (k, G[:, col], fd)
+        assert np.all(np.abs(G[:, col]) > 1e-6 * J), k
