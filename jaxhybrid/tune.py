@@ -304,7 +304,7 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         gnorm = float(np.linalg.norm(bg.grad))
         usable = np.isfinite(bg.loss) and np.all(np.isfinite(bg.grad)) and bg.dropped < len(bg.J)
         gains_now = gain_space.to_config(tn.space, theta, cfg_gains)
-        row = {"iteration": it, "loss": bg.loss, "mean_J": float(np.nanmean(np.where(np.isfinite(bg.J), bg.J, np.nan)))
+        row = {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.nanmean(np.where(np.isfinite(bg.J), bg.J, np.nan)))
                if np.any(np.isfinite(bg.J)) else float("nan"), "grad_norm": gnorm,
                "clipped": bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]), "skipped": not usable,
                "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
@@ -333,7 +333,7 @@ def _line(row, n, labels) -> str:
     g = "  ".join(f"{k}={row[k]:.4g}" for k in labels)
     flags = "".join((" clipped" if row["clipped"] else "", " SKIPPED (non-finite)" if row["skipped"] else "",
                      f" dropped {row['dropped_draws']}" if row["dropped_draws"] else ""))
-    return (f"[{row['iteration'] + 1}/{n}] loss {row['loss']:.5g}  mean J {row['mean_J']:.5g}  "
+    return (f"[{row['iteration']}/{n}] loss {row['loss']:.5g}  mean J {row['mean_J']:.5g}  "
             f"|g| {row['grad_norm']:.3g}{flags}  ({row['seconds']:.1f} s)  {g}")
 
 
@@ -348,17 +348,17 @@ def write_history(path: Path, history: list) -> None:
 
 def chosen_theta(tn: Tune, history: list, theta_last: dict) -> tuple[dict, int]:
     """The gains to write: the last iterate, or the iterate with the lowest training loss (the
-    history holds each iterate's gains next to the loss measured at them). Returns (theta,
-    iteration; len(history) for the last)."""
+    history holds each iterate's gains next to the loss measured at them). Returns (theta, its
+    history iteration, 1-based; 0 for the gains after the last step, never evaluated)."""
     if tn.settings["select"] == "last":
-        return theta_last, len(history)
+        return theta_last, 0
     losses = np.array([r["loss"] if np.isfinite(r["loss"]) else np.inf for r in history])
     best = int(np.argmin(losses))
     labels = tn.space.labels()
     flat = np.array([history[best][lab] for lab in labels], float)
     zero = {k: np.zeros(tn.space.shape(k)) for k in tn.space.names}
     start = gain_space.flatten(tn.space, gain_space.to_config(tn.space, zero, tn.sweep.cfg))
-    return unflatten(tn.space, np.log(flat / start), theta_last), best
+    return unflatten(tn.space, np.log(flat / start), theta_last), best + 1
 
 
 def gains_toml(table: dict, note: str) -> str:
@@ -370,7 +370,8 @@ def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: 
            evaluate=True, figures=True) -> dict:
     th, it = chosen_theta(tn, history, theta)
     table = gain_space.to_config(tn.space, th, tn.sweep.cfg)
-    which = "last iterate" if it == len(history) else f"iterate {it} (lowest training loss)"
+    which = ("the gains after the last step" if it == 0 else
+             f"the gains of iteration {it} of {len(history)}, the lowest training loss")
     sweep.write_atomic(out / "gains.toml", lambda fh: fh.write(
         gains_toml(table, f"jaxhybrid tune: tuned gains ({which}); use with --gains").encode()))
     write_history(out / "history.csv", history)

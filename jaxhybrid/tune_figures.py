@@ -11,7 +11,7 @@ from .figures import _styled, plt
 
 @_styled
 def loss_curve(out: Path, history: list, labels: list[str]) -> Path:
-    it = np.array([r["iteration"] for r in history]) + 1
+    it = np.array([r["iteration"] for r in history])
     fig, (ax, bx) = plt.subplots(2, 1, figsize=(6.5, 5.5), sharex=True)
     ax.plot(it, [r["loss"] for r in history], marker="o", ms=3, label="aggregate (minimised)")
     ax.plot(it, [r["mean_J"] for r in history], ls="--", label="mean J")
