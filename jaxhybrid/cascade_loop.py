@@ -136,7 +136,7 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
     return Record(t=t, p=meas.p, p_d=k.p_d, e_p=k.e_p, xi=metrics.tangential_error(contact, k),
                   f_n=contact.f_n, f_n_meas=k.f_n, e_q=k.e_q, u=k.u, v_h=k.v_h, v_o=k.v_o, v_f=k.v_f,
                   a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=k.R_bs[:, 2], n_true=contact.n_in,
-                  tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(k.J_hat),
+                  tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(k.J_hat, config.differentiable),
                   in_contact=state.ctrl.kin.in_contact, sigma=out.sigma, tau=out.tau)
 
 

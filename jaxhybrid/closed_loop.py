@@ -46,7 +46,8 @@ class LoopConfig:
     plant_contact: str = "spring"    # mjx plant: SPEC §3 spring via xfrc_applied, or MuJoCo's "native"
     reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
     torque_limit: bool = False    # cascade: clip the joint torques
-    rk4_rolled: bool = False      # RK4 stages as a scan (integrators.rk4_rolled): the tuner's gradients
+    differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
+                                  # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
 
     @property
     def n_records(self) -> int:
@@ -106,7 +107,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     field = _field(config, params, draw, ps, cs)
     X = (ps.theta, cs.ode)
     if config.integrator == "rk4":
-        rk4 = integrators.rk4_rolled if config.rk4_rolled else integrators.rk4
+        rk4 = integrators.rk4_rolled if config.differentiable else integrators.rk4
         X_new, aux = rk4(field, X, t, config.dt)
     else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
         X_new, aux = integrators.euler(field, X, t, config.dt)
@@ -160,7 +161,8 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
     return Record(t=t, p=meas.p, p_d=out.p_d, e_p=out.e_p, xi=metrics.tangential_error(contact, out),
                   f_n=contact.f_n, f_n_meas=out.f_n, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
                   v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
-                  n_true=contact.n_in, tool_z=meas.R_be[:, 2], sigma_min=metrics.sigma_min(out.J_hat),
+                  n_true=contact.n_in, tool_z=meas.R_be[:, 2],
+                  sigma_min=metrics.sigma_min(out.J_hat, config.differentiable),
                   in_contact=state.ctrl.in_contact, sigma=jnp.zeros_like(out.u), tau=jnp.zeros_like(out.u))
 
 
@@ -177,7 +179,8 @@ class Probe(NamedTuple):
 def probe_from(config: LoopConfig, k, theta, ode) -> Probe:
     """Probe at step k from the measured joint angles and the controller's ODE state."""
     J_hat = kinematics.jacobian(kinematics.chain(theta), ode.a_hat, theta.dtype)
-    return Probe(k.astype(theta.dtype) * config.dt, ode.a_hat, 1.0 / ode.phi_hat, metrics.sigma_min(J_hat))
+    return Probe(k.astype(theta.dtype) * config.dt, ode.a_hat, 1.0 / ode.phi_hat,
+                 metrics.sigma_min(J_hat, config.differentiable))
 
 
 def probe(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Probe:

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import dot, min_singular_value_smooth
+from .linalg import dot, min_singular_value, min_singular_value_smooth
 
 NON_FINITE = 1
 SINGULAR = 2
@@ -80,9 +80,10 @@ def tangential_error(contact, out):
     return out.e_p - dot(out.e_p, n) * n
 
 
-def sigma_min(J):
-    """sigma_min(J_hat), differentiable (the singular-J_hat penalty of the tuning objective)."""
-    return min_singular_value_smooth(J, SWEEPS)
+def sigma_min(J, differentiable: bool = False):
+    """sigma_min(J_hat); ``differentiable``: with its derivative (the tuner's singular-J_hat
+    penalty; tracking the singular vector costs compile time, so only the tuner pays it)."""
+    return min_singular_value_smooth(J, SWEEPS) if differentiable else min_singular_value(J, SWEEPS)
 
 
 def observe_sigma(config, acc: Accumulators, s, t) -> Accumulators:

@@ -235,7 +235,7 @@ def setup(tn: Tune) -> Setup:
     train = training_sweep(tn, last)
     sweep.check(train, np.arange(last))  # every training draw in range, before compiling
     p = sweep.plan(train)
-    p = p._replace(config=dataclasses.replace(p.config, rk4_rolled=True))  # its gradient compiles 2x faster
+    p = p._replace(config=dataclasses.replace(p.config, differentiable=True))
     lo, hi = gain_space.bounds(tn.space, tn.sweep.cfg, s["max_ratio"])
     lo = {k: jnp.asarray(v, p.dtype) for k, v in lo.items()}
     hi = {k: jnp.asarray(v, p.dtype) for k, v in hi.items()}

@@ -156,3 +156,24 @@ def test_min_singular_value_matches_numpy_including_near_singular(x64):
     np.testing.assert_allclose(got, ref[:, -1], rtol=1e-9, atol=1e-13 * ref[:, 0].max())
     got32 = np.asarray(jax.vmap(min_singular_value)(jnp.asarray(A, jnp.float32)))
     np.testing.assert_allclose(got32, ref[:, -1], atol=5e-7 * ref[:, 0].max())
+
+
+def test_smooth_min_singular_value_has_the_singular_vector_derivative(x64):
+    """d sigma_min = u^T dA v (the tuner's singular-J_hat penalty), against central differences
+    of numpy's SVD; the value is min_singular_value's."""
+    from jaxhybrid.linalg import min_singular_value_smooth
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(6, 6))
+    U, s, Vt = np.linalg.svd(A)
+    s[-1] = 1e-2  # well separated from the next, as near a singularity
+    A = U @ np.diag(s) @ Vt
+    g = np.asarray(jax.jit(jax.grad(min_singular_value_smooth))(jnp.asarray(A)))
+    assert float(min_singular_value_smooth(jnp.asarray(A))) == float(min_singular_value(jnp.asarray(A)))
+    h, fd = 1e-6, np.zeros_like(A)
+    for i in range(6):
+        for j in range(6):
+            E = np.zeros_like(A)
+            E[i, j] = h
+            fd[i, j] = (np.linalg.svd(A + E, compute_uv=False)[-1] - np.linalg.svd(A - E, compute_uv=False)[-1]) / (2 * h)
+    np.testing.assert_allclose(g, fd, atol=1e-8)
+    np.testing.assert_allclose(g, np.outer(U[:, -1], Vt[-1]) * np.sign(fd[0, 0] / (U[0, -1] * Vt[-1, 0])), atol=1e-8)

@@ -95,6 +95,7 @@ def test_gradient_matches_central_differences(tiny):
         assert np.all(np.abs(G[:, labels.index(name)]) > 1e-6 * J), name
 
 
+@pytest.mark.slow  # a second gradient program: ~1 min of compile
 def test_checkpointed_gradient_equals_plain(tiny):
     tn, st = tiny
     theta = {k: v + 0.1 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
@@ -113,6 +114,7 @@ def test_nested_segment_checkpointing_equals_plain(tiny):
     np.testing.assert_allclose(G7, G1, rtol=1e-9, atol=1e-12 * np.abs(G1).max())
 
 
+@pytest.mark.slow  # a third gradient program: ~1 min of compile
 def test_batch_gradient_is_the_mean_of_per_draw_gradients(tiny):
     tn, st = tiny
     p = st.plan
