@@ -202,6 +202,7 @@ def test_resume_follows_the_same_trajectory(tiny, tmp_path):
         tune.run(tmp_path / "cut", other, progress=False, evaluate=False, figures=False)
 
 
+@pytest.mark.slow  # the sweep's and reproduce's programs on top: ~2 min, over CI's 20-min budget
 def test_cli_tune_gains_file_feeds_sweep_and_reproduce(tiny, tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
