@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhybrid import cli, config, gain_space, objective, sweep, tune
+from jaxhybrid import cli, config, devices, gain_space, objective, sweep, tune
 from jaxhybrid.config import ConfigError
 
 TINY = {"integrator": {"duration": 0.3, "dtype": "float64"}, "scenario": {"gap": 0.0003},
@@ -44,7 +44,11 @@ def tiny():
 
 
 def _inputs(tn, st, indices=(0, 1)):
+    """The batch as the tuner places it (sharded over the devices), so the tests and
+    ``tune.run`` share one compiled gradient program."""
     nums, keys, _ = sweep.numbers_for(st.train, st.plan, np.asarray(indices))
+    (nums, keys), padded = devices.shard_batch((nums, keys), len(indices))
+    assert padded == len(indices)
     return nums, keys
 
 
