@@ -72,6 +72,11 @@ def _add_sweep(sub):
     g.add_argument("--process-id", type=int, default=None)
 
 
+def _given(**flags) -> dict:
+    """The command-line overrides that were given (a flag left out keeps the config's value)."""
+    return {k: v for k, v in flags.items() if v is not None}
+
+
 def _add_tune(sub):
     p = sub.add_parser("tune", help="tune gains by gradient descent over uncertain robots; write gains.toml",
                        description="Tune the [tune] gains with optax on the gradient of the cost J through "
@@ -93,10 +98,7 @@ def _add_tune(sub):
 
 def _tune(args) -> int:
     from . import tune
-    over = {}
-    for key, val in (("iterations", args.iterations), ("batch", args.batch), ("heldout_draws", args.heldout_draws)):
-        if val is not None:
-            over[key] = val
+    over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws)
     tn = tune.resolve(args.config, {"tune": over} if over else None)
     tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures)
     return 0
@@ -116,11 +118,8 @@ def _init_distributed(args) -> None:
 def _sweep(args) -> int:
     from . import config as config_mod
     from . import sweep
-    over = {}
-    for key, val in (("draws", args.draws), ("seed", args.seed), ("chunk", args.chunk), ("block", args.block),
-                     ("memory_budget_mb", args.memory_budget)):
-        if val is not None:
-            over[key] = val
+    over = _given(draws=args.draws, seed=args.seed, chunk=args.chunk, block=args.block,
+                  memory_budget_mb=args.memory_budget)
     gains = config_mod.load_gains(args.gains) if args.gains else None
     sw = sweep.resolve(args.config, gains, {"sweep": over} if over else None)
     pid, count = 0, 1

@@ -352,6 +352,17 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
 
 
+def check_table(where: str, name: str, tab: dict, schema: dict) -> dict:
+    """A flat settings table ([sweep], [tune], ...) against its schema: unknown keys are errors
+    with a did-you-mean; returns every setting, defaults filled in, each checked."""
+    for k in tab:
+        if k not in schema:
+            hint = difflib.get_close_matches(k, schema, 1)
+            raise ConfigError(f"{where}unknown setting {name}.{k}" + (f" (did you mean {name}.{hint[0]}?)" if hint
+                              else "") + f"; settings of [{name}]: {', '.join(schema)}")
+    return {k: f.check(f"{name}.{k}", tab.get(k, f.default)) for k, f in schema.items()}
+
+
 def load_gains(path: str | Path) -> dict:
     """A gains file (``jaxhybrid tune``'s DIR/gains.toml, or any TOML with only a [gains] table) as
     an override: {"gains": {...}}; the values are checked with the rest of the config."""

@@ -72,7 +72,7 @@ def check(space: GainSpace, cfg: dict) -> None:
         if k == "K_f" and law != "fixed":
             raise ConfigError(f"tune.gains: 'K_f' is used only by the fixed force law (22), but "
                               f"controller.force_law = {law!r} (its gradient would be zero)")
-        if k in ("gamma_f",) and law != "mrac":
+        if k == "gamma_f" and law != "mrac":
             raise ConfigError(f"tune.gains: 'gamma_f' is used only by the MRAC force law, but "
                               f"controller.force_law = {law!r}")
         v = np.asarray(cfg["gains"][k], float)

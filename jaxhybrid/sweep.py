@@ -74,13 +74,9 @@ def resolve(*overrides) -> Sweep:
         where = f"{ov}: " if isinstance(ov, (str, Path)) else ""
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         d.pop("tune", None)  # a tuning config is a sweep config plus [tune] (jaxhybrid.tune)
-        for k, v in (d.pop("sweep", None) or {}).items():
-            if k not in SWEEP_SCHEMA:
-                import difflib
-                hint = difflib.get_close_matches(k, SWEEP_SCHEMA, 1)
-                raise ConfigError(f"{where}unknown setting sweep.{k}" + (f" (did you mean sweep.{hint[0]}?)"
-                                  if hint else "") + f"; settings of [sweep]: {', '.join(SWEEP_SCHEMA)}")
-            sweep_tab[k] = v
+        tab = d.pop("sweep", None) or {}
+        config_mod.check_table(where, "sweep", tab, SWEEP_SCHEMA)  # names the file of a bad setting
+        sweep_tab.update(tab)
         u = d.pop("uncertainty", None)
         if u is not None:
             if not isinstance(u, dict):
@@ -89,7 +85,7 @@ def resolve(*overrides) -> Sweep:
                 unc_tab[k] = v
         rest.append(d)
     cfg = config_mod.resolve(*rest)
-    settings = {k: f.check(f"sweep.{k}", sweep_tab.get(k, f.default)) for k, f in SWEEP_SCHEMA.items()}
+    settings = config_mod.check_table("", "sweep", sweep_tab, SWEEP_SCHEMA)
     model = uncertainty.parse(unc_tab, cfg["scenario"], cfg["plant"]["kind"])
     series_steps = settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])
     if abs(series_steps - round(series_steps)) > 1e-6 or series_stride(cfg, settings) < 1:

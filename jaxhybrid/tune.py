@@ -19,7 +19,6 @@ import dataclasses
 import hashlib
 import io
 import json
-import math
 import resource
 import sys
 import time
@@ -33,7 +32,7 @@ import numpy as np
 from . import config as config_mod
 from . import devices, gain_space, objective, sweep
 from .config import ConfigError, Field
-from .metrics import cost_integrals, status_name
+from .metrics import cost_integrals
 
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
@@ -91,16 +90,6 @@ class Tune(NamedTuple):
     overrides: tuple       # what was resolved (re-resolved with the tuned gains for the evaluation)
 
 
-def _check_table(where, name, tab, schema):
-    for k in tab:
-        if k not in schema:
-            import difflib
-            hint = difflib.get_close_matches(k, schema, 1)
-            raise ConfigError(f"{where}unknown setting {name}.{k}" + (f" (did you mean {name}.{hint[0]}?)" if hint
-                              else "") + f"; settings of [{name}]: {', '.join(schema)}")
-    return {k: f.check(f"{name}.{k}", tab.get(k, f.default)) for k, f in schema.items()}
-
-
 def resolve(*overrides) -> Tune:
     """Defaults, then each override (a dict or a TOML path with experiment sections, [sweep],
     [uncertainty], [tune] and [tune.cost]); every field checked before anything compiles."""
@@ -123,8 +112,8 @@ def resolve(*overrides) -> Tune:
     if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
         raise ConfigError(f"tune.gains = {names!r}: must be a list of gain names; allowed: "
                           f"{', '.join(gain_space.TUNABLE)}")
-    settings = _check_table(where, "tune", tune_tab, TUNE_SCHEMA)
-    weights = _check_table(where, "tune.cost", cost_tab, COST_SCHEMA)
+    settings = config_mod.check_table(where, "tune", tune_tab, TUNE_SCHEMA)
+    weights = config_mod.check_table(where, "tune.cost", cost_tab, COST_SCHEMA)
     sw = sweep.resolve(*rest)
     space = gain_space.GainSpace(tuple(names), settings["per_axis"])
     gain_space.check(space, sw.cfg)
@@ -297,13 +286,12 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
                        f"{s['aggregate']}" + (f" {s['cvar_alpha']}" if s["aggregate"] == "cvar" else "")
                        + f", {s['optimizer']}, gains {', '.join(tn.space.names)} (the first compiles: minutes)")
     labels = tn.space.labels()
-    cfg_gains = tn.sweep.cfg
     for it in range(start, s["iterations"]):
         t0 = time.perf_counter()
         bg = batch_gradient(tn, st, theta, batch_indices(tn, it))
         gnorm = float(np.linalg.norm(bg.grad))
         usable = np.isfinite(bg.loss) and np.all(np.isfinite(bg.grad)) and bg.dropped < len(bg.J)
-        gains_now = gain_space.to_config(tn.space, theta, cfg_gains)
+        gains_now = gain_space.to_config(tn.space, theta, tn.sweep.cfg)
         row = {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.nanmean(np.where(np.isfinite(bg.J), bg.J, np.nan)))
                if np.any(np.isfinite(bg.J)) else float("nan"), "grad_norm": gnorm,
                "clipped": bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]), "skipped": not usable,
