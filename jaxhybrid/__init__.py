@@ -8,16 +8,25 @@ The Python API mirrors the CLI::
     summary, records = jh.simulate(loop, params, draw)
     results = jh.reproduce("runs/reproduce")         # the paper case and its ablations
     jh.bench("runs/bench")
+
+The parts, arrows one way (docs/design.md): app -> tune -> sweep -> loop -> control, plants ->
+surface -> robot.
 """
-from .closed_loop import Draw, LoopConfig, LoopState, Params, Record, init, rollout, step
-from .config import ConfigError, describe as describe_config, resolve as resolve_config
+from .app.bench import bench
+from .app.config import describe as describe_config, resolve as resolve_config
+from .app.reproduce import reproduce
+from .app.sweep import resolve as resolve_sweep, run as run_sweep
+from .app.tune import resolve as resolve_tune, run as run_tune
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
-from .metrics import Summary, status_name, summary_to_dict
-from .scenario import build, make_draw, make_params, set_precision
-from .runner import simulate, simulate_batch
-from .benchmark import bench
-from .devices import use_cpu_cores
-from .mjcf import arm_mjcf, write_mjcf
-from .reproduction import reproduce
+from .errors import ConfigError
+from .loop.base import Draw, Loop, LoopConfig, Params, Record
+from .loop.devices import use_cpu_cores
+from .loop.kinematic import LoopState, init, step
+from .loop.metrics import Summary, status_name, summary_to_dict
+from .loop.rollout import rollout, simulate, simulate_batch
+from .loop.scenario import build, make_draw, make_params, set_precision
+from .plants.base import Plant
+from .robot.mjcf import arm_mjcf, write_mjcf
+from .sweep.store import load_results as load_sweep
 
 __version__ = "0.1.0"

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 import jaxhybrid
-from jaxhybrid import config, metrics, runner, scenario
+from jaxhybrid.app import config
+from jaxhybrid.loop import metrics, scenario
+from jaxhybrid.loop import rollout as runner
 
 # The production setup (one CPU device per core, the faster codegen), as the CLI uses,
 # fixed here so no test depends on which test first touched JAX.

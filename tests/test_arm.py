@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxhybrid.mjcf import LINK_MASSES, arm_mjcf
+from jaxhybrid.robot.mjcf import LINK_MASSES, arm_mjcf
 from jaxhybrid.plants import arm, chain
 
 RNG = np.random.default_rng(3)

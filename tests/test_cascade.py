@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from conftest import deep_merge, run_cached
-from jaxhybrid import config, metrics, runner, scenario
+from jaxhybrid.app import config
+from jaxhybrid.loop import metrics, scenario
+from jaxhybrid.loop import rollout as runner
 
 # 2 s: the initial 100-mm task offset is absorbed by ~0.3 s; no contact yet.
 FREE = {"integrator": {"duration": 2.0, "dtype": "float64"}, "metrics": {"steady_start": 1.0}}

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxhybrid.mjcf import arm_mjcf
+from jaxhybrid.robot.mjcf import arm_mjcf
 from jaxhybrid.plants import chain
 
 TOL = 1e-9

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import SHORT
 
-from jaxhybrid import cli, config
+from jaxhybrid.app import cli, config
 
 
 def test_help_lists_subcommands():
@@ -16,7 +16,7 @@ def test_help_lists_subcommands():
     assert out.returncode == 0
     for cmd in ["reproduce", "bench", "export-mjcf", "config"]:
         assert cmd in out.stdout
-    out = subprocess.run([sys.executable, "-m", "jaxhybrid.cli", "reproduce", "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "jaxhybrid", "reproduce", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--config" in out.stdout and "--out" in out.stdout
 
 

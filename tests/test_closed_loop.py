@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 from conftest import SHORT, deep_merge, run_cached
 
-from jaxhybrid import closed_loop, config, metrics, runner, scenario
+from jaxhybrid.app import config
+from jaxhybrid.loop import kinematic as closed_loop
+from jaxhybrid.loop import metrics, scenario
+from jaxhybrid.loop import rollout as runner
 
 EXACT = {"scenario": {"links_hat_scale": 1.0}, "gains": {"Gamma_p": 0.0}}
 METRIC_KEYS = ["peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N", "peak_eqv", "rms_eqv"]
@@ -153,13 +156,13 @@ def test_gradient_with_respect_to_gains_matches_finite_differences(x64):
     lc, params, draw = scenario.build(cfg)
 
     def loss(gains):
-        final, _ = closed_loop.rollout(lc, params._replace(gains=gains), draw)
+        final, _ = runner.rollout(lc, params._replace(gains=gains), draw)
         a = final.acc
         return a.sum_xi2 * 1e4 + a.sum_ferr2 * 1e-2 + a.sum_eqv2 * 1e2
 
     g = jax.jit(jax.grad(loss))(params.gains)
     f = jax.jit(loss)
-    final, _ = jax.jit(lambda: closed_loop.rollout(lc, params, draw))()
+    final, _ = jax.jit(lambda: runner.rollout(lc, params, draw))()
     assert not np.isnan(final.acc.t_contact)  # contact happened, so adaptation is active
     for name in ["K_p", "K_o", "Lambda", "gamma_f"]:
         x = getattr(params.gains, name)
@@ -235,7 +238,7 @@ def test_coupled_error_feed_runs_like_the_decoupled_one():
 def test_nominal_surface_is_placed_from_each_draws_measured_p0():
     """The controller builds its nominal cylinder from the measured p(0) of its own draw, so a
     Monte-Carlo draw with other link lengths keeps the nominal gap (SPEC §3)."""
-    from jaxhybrid import kinematics
+    from jaxhybrid.robot import kinematics
     from jaxhybrid.control import controller
     from jaxhybrid.surface import penetration
     cfg = config.resolve({"scenario": {"links": [0.31, 0.2, 0.11], "nominal_gap": 0.015}})

@@ -1,8 +1,8 @@
 """Every validation error fires, names the field and the allowed range, before compiling."""
 import pytest
 
-from jaxhybrid import config
-from jaxhybrid.config import ConfigError
+from jaxhybrid.app import config
+from jaxhybrid.errors import ConfigError
 
 
 @pytest.mark.parametrize("override, field, allowed", [
@@ -120,7 +120,7 @@ def test_every_experiment_config_validates():
     from pathlib import Path
     files = sorted((Path(__file__).parent.parent / "experiments").glob("*.toml"))
     assert len(files) >= 4
-    from jaxhybrid import sweep, tune
+    from jaxhybrid.app import sweep, tune
     for f in files:
         if f.name.startswith("tune_"):
             tune.resolve(f)

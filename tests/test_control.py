@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxhybrid.control import force, frame, hybrid, ik, pose
-from jaxhybrid.linalg import cholesky_solve, min_singular_value, skew
+from jaxhybrid.robot.linalg import cholesky_solve, min_singular_value, skew
 from jaxhybrid.surface import Cylinder, constraint_frame, inward_normal
 
 
@@ -161,7 +161,7 @@ def test_min_singular_value_matches_numpy_including_near_singular(x64):
 def test_smooth_min_singular_value_has_the_singular_vector_derivative(x64):
     """d sigma_min = u^T dA v (the tuner's singular-J_hat penalty), against central differences
     of numpy's SVD; the value is min_singular_value's."""
-    from jaxhybrid.linalg import min_singular_value_smooth
+    from jaxhybrid.robot.linalg import min_singular_value_smooth
     rng = np.random.default_rng(4)
     A = rng.normal(size=(6, 6))
     U, s, Vt = np.linalg.svd(A)

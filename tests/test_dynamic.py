@@ -15,9 +15,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxhybrid import kinematics as K
+from jaxhybrid.robot import kinematics as K
 from jaxhybrid.control import dynamic as D
-from jaxhybrid.mjcf import LINK_MASSES, arm_mjcf
+from jaxhybrid.robot.mjcf import LINK_MASSES, arm_mjcf
 from jaxhybrid.plants import arm, chain
 
 TOL = 1e-9

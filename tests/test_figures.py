@@ -1,10 +1,10 @@
-"""Smoke tests for jaxhybrid.figures on synthetic, analytic time series."""
+"""Smoke tests for jaxhybrid.app.figures on synthetic, analytic time series."""
 import types
 
 import numpy as np
 import pytest
 
-from jaxhybrid import figures
+from jaxhybrid.app import figures
 
 PNG_SIG = b"\x89PNG\r\n\x1a\n"
 LINKS = np.array([0.2794, 0.2286, 0.0923])

@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhybrid import kinematics as K
-from jaxhybrid.linalg import quat_from_rot, rot_from_quat
+from jaxhybrid.robot import kinematics as K
+from jaxhybrid.robot.linalg import quat_from_rot, rot_from_quat
 
 
 def test_initial_pose_matches_spec(x64):

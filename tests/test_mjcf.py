@@ -7,8 +7,8 @@ import pytest
 
 # float64 via the `x64` fixture (conftest.py): MuJoCo C is double precision.
 
-from jaxhybrid import kinematics  # noqa: E402
-from jaxhybrid.mjcf import arm_mjcf, write_mjcf  # noqa: E402
+from jaxhybrid.robot import kinematics  # noqa: E402
+from jaxhybrid.robot.mjcf import arm_mjcf, write_mjcf  # noqa: E402
 
 N_LINKS, N_CONF = 5, 20
 TOL = 1e-9

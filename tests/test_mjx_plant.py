@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from jaxhybrid.kinematics import LINKS_PAPER, THETA0_PAPER
-from jaxhybrid.mjcf import arm_mjcf
+from jaxhybrid.robot.kinematics import LINKS_PAPER, THETA0_PAPER
+from jaxhybrid.robot.mjcf import arm_mjcf
 from jaxhybrid.plants import chain
 from jaxhybrid.plants import mjx_plant as P
 

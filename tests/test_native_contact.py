@@ -14,8 +14,11 @@ import numpy as np
 import pytest
 
 from conftest import run_cached
-from jaxhybrid import cascade_loop, config, kinematics, scenario
-from jaxhybrid.config import ConfigError
+from jaxhybrid.app import config
+from jaxhybrid.loop import cascade as cascade_loop
+from jaxhybrid.loop import scenario
+from jaxhybrid.robot import kinematics
+from jaxhybrid.errors import ConfigError
 from jaxhybrid.plants import dynamic
 from jaxhybrid.plants import mjx_plant as P
 from jaxhybrid.surface import penetration
@@ -103,8 +106,8 @@ def test_draw_model_places_the_true_surface_with_its_stiffness(x64):
         "stiffness_hat_scale": 0.4, "radius": 0.3, "axis_tilt_deg": [10.0, 5.0], "friction": 0.3}})
     lc, _, draw = scenario.build(cfg)
     tr = draw.truth
-    mx = jax.jit(dynamic.native_model)(tr, cascade_loop.plant_model(lc, jnp.float64))
-    mc = P.configure(cascade_loop.mjx_base_mujoco("native"), contact="native", integrator="euler",
+    mx = jax.jit(dynamic.native_model)(tr, cascade_loop.plant(lc).model(jnp.float64))
+    mc = P.configure(dynamic.mjx_base_mujoco("native"), contact="native", integrator="euler",
                      mu=mujoco.mjMINMU)
     mc = P.to_mujoco(mc, mx)
     g = mc.geom("tool_tip").id

@@ -1,10 +1,11 @@
-"""jaxhybrid.statistics against numpy on known samples and the Wilson interval's formula."""
+"""jaxhybrid.sweep.statistics against numpy on known samples and the Wilson interval's formula."""
 import math
 
 import numpy as np
 import pytest
 
-from jaxhybrid import metrics, statistics
+from jaxhybrid.loop import metrics
+from jaxhybrid.sweep import statistics
 
 
 def test_metric_summary_matches_numpy_and_drops_nan():

@@ -20,8 +20,12 @@ import jax
 import numpy as np
 import pytest
 
-from jaxhybrid import config, metrics, runner, scenario, statistics, sweep, uncertainty
-from jaxhybrid.config import ConfigError
+from jaxhybrid.app import config, sweep
+from jaxhybrid.app import uncertainty as uncertainty_table
+from jaxhybrid.loop import metrics, scenario
+from jaxhybrid.loop import rollout as runner
+from jaxhybrid.sweep import block, statistics, store, uncertainty
+from jaxhybrid.errors import ConfigError
 
 # 4 s: long enough to kill mid-run; no contact yet, which is a status like any other here.
 TINY = {"integrator": {"duration": 4.0, "dtype": "float64"}, "metrics": {"steady_start": 2.0},
@@ -56,12 +60,12 @@ def reference(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep")
     sw = sweep.resolve(TINY)
     summary = sweep.run(tmp / "ref", sw, progress=False)
-    return tmp, sw, summary, sweep.load_results(tmp / "ref", 14)
+    return tmp, sw, summary, store.load_results(tmp / "ref", 14)
 
 
 def test_draw_depends_only_on_seed_and_index():
     cfg = config.resolve()
-    m = uncertainty.parse(None, cfg["scenario"], "kinematic")
+    m = uncertainty_table.parse(None, cfg["scenario"], "kinematic")
     all_ = uncertainty.draw_values(m, cfg["scenario"], 7, np.arange(300))
     some = uncertainty.draw_values(m, cfg["scenario"], 7, np.array([299, 5]))
     for k in all_:
@@ -69,7 +73,7 @@ def test_draw_depends_only_on_seed_and_index():
     other = uncertainty.draw_values(m, cfg["scenario"], 8, np.arange(300))
     assert not np.allclose(other["links"], all_["links"])
     # Drawing one more setting leaves the others' numbers alone.
-    m2 = uncertainty.parse({"gap": {"dist": "normal", "mode": "absolute", "mean": 0.02, "std": 1e-3}},
+    m2 = uncertainty_table.parse({"gap": {"dist": "normal", "mode": "absolute", "mean": 0.02, "std": 1e-3}},
                            cfg["scenario"], "kinematic")
     v2 = uncertainty.draw_values(m2, cfg["scenario"], 7, np.arange(300))
     assert np.array_equal(v2["links"], all_["links"]) and "gap" in v2
@@ -78,7 +82,7 @@ def test_draw_depends_only_on_seed_and_index():
 def test_default_is_the_papers_levels_and_distributions_have_their_moments():
     cfg = config.resolve()
     s = cfg["scenario"]
-    m = uncertainty.parse(None, s, "kinematic")
+    m = uncertainty_table.parse(None, s, "kinematic")
     assert m.names == ("links", "stiffness") and m.estimates == "nominal"
     v = uncertainty.draw_values(m, s, 0, np.arange(20000))
     r = v["links"] / np.asarray(s["links"])
@@ -91,7 +95,7 @@ def test_default_is_the_papers_levels_and_distributions_have_their_moments():
             "radius": {"dist": "lognormal", "mode": "relative", "median": 1.0, "sigma": 0.1},
             "friction": {"dist": "truncnormal", "mode": "absolute", "mean": 0.1, "std": 0.1, "low": 0.0,
                          "high": 0.3}}
-    v = uncertainty.draw_values(uncertainty.parse(spec, s, "kinematic"), s, 1, np.arange(20000))
+    v = uncertainty.draw_values(uncertainty_table.parse(spec, s, "kinematic"), s, 1, np.arange(20000))
     assert abs(v["gap"].mean() - 0.02) < 1e-4 and abs(v["gap"].std() - 0.002) < 1e-4
     assert abs(np.median(v["radius"]) / s["radius"] - 1.0) < 0.005
     assert abs(np.std(np.log(v["radius"])) - 0.1) < 0.003
@@ -121,14 +125,14 @@ def test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes(refer
         time.sleep(0.005)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done = [(a, b) for a, b, _ in sweep.existing_chunks(out)]
-    assert sweep.missing_ranges(done, 14), "the process finished before the kill: nothing was tested"
+    done = [(a, b) for a, b, _ in store.ChunkStore(out).existing()]
+    assert store.missing_ranges(done, 14), "the process finished before the kill: nothing was tested"
     # Resume here (all devices) with another chunk size: the same draws, bit for bit.
     sweep.run(out, sweep.resolve(TINY, {"sweep": {"chunk": 6}}), progress=False, figures=False)
-    _same(sweep.load_results(out, 14), ref)
+    _same(store.load_results(out, 14), ref)
     # Run twice / another chunk size from scratch: identical.
     sweep.run(tmp_path / "c3", sweep.resolve(TINY, {"sweep": {"chunk": 3}}), progress=False, figures=False)
-    _same(sweep.load_results(tmp_path / "c3", 14), ref)
+    _same(store.load_results(tmp_path / "c3", 14), ref)
 
 
 def test_two_processes_over_loopback_match_one(reference, tmp_path):
@@ -147,7 +151,7 @@ def test_two_processes_over_loopback_match_one(reference, tmp_path):
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in range(2)]
     for p in procs:
         assert p.wait(timeout=400) == 0, p.stderr.read().decode()[-2000:]
-    _same(sweep.load_results(out, 14), ref)
+    _same(store.load_results(out, 14), ref)
     assert (out / "draws.csv").exists() and (out / "summary.json").exists()
 
 
@@ -155,9 +159,9 @@ def test_the_sweep_program_equals_the_full_recorded_rollout(reference):
     """The sweep's lean rollout (metrics in the scan, the field only at the series instants)
     gives the metrics and series of the full recorded rollout that ``reproduce`` runs."""
     _, sw, _, ref = reference
-    p = sweep.plan(sw)
-    nums, keys, _ = sweep.numbers_for(sw, p, np.arange(4))
-    draws = jax.vmap(lambda n, k: sweep.make_draw(p.config, p.basis, n, k))(nums, keys)
+    p = block.plan(sw)
+    nums, keys, _ = block.numbers_for(sw, p, np.arange(4))
+    draws = jax.vmap(lambda n, k: block.make_draw(p.config, p.basis, n, k))(block.batched(p, nums, len(keys)), keys)
     summ, rec = jax.tree_util.tree_map(np.asarray, runner.simulate_batch(p.config, p.params, draws))
     assert np.all(np.isfinite(summ.peak_xi_m))  # a non-empty steady window: the peaks are compared
     for k, v in summ._asdict().items():
@@ -170,11 +174,11 @@ def test_the_sweep_program_equals_the_full_recorded_rollout(reference):
 
 def test_a_non_finite_draw_leaves_the_others_alone(reference):
     _, sw, _, _ = reference
-    p = sweep.plan(sw)
-    nums, keys, _ = sweep.numbers_for(sw, p, np.arange(4))
+    p = block.plan(sw)
+    nums, keys, _ = block.numbers_for(sw, p, np.arange(4))
     bad = nums._replace(links=nums.links.copy())
     bad.links[1] = np.nan
-    run = lambda n: jax.tree_util.tree_map(np.asarray, sweep.block_program(p.config, p.stride, p.params,
+    run = lambda n: jax.tree_util.tree_map(np.asarray, block.block_program(p.config, p.stride, p.drawn, p.params,
                                                                            p.basis, n, keys))
     (s_ok, _), (s_bad, series_bad) = run(nums), run(bad)
     assert s_bad.flags[1] & metrics.NON_FINITE and not s_ok.flags[1] & metrics.NON_FINITE
@@ -244,7 +248,7 @@ def test_a_draw_outside_the_settings_range_is_refused_before_compiling():
 
 
 def test_cli_sweep_help_and_error_exit(tmp_path, capsys):
-    from jaxhybrid import cli
+    from jaxhybrid.app import cli
     with pytest.raises(SystemExit):
         cli.main(["sweep", "--help"])
     assert "--draws" in capsys.readouterr().out
@@ -261,9 +265,9 @@ def test_cli_sweep_help_and_error_exit(tmp_path, capsys):
 def test_initial_estimates_scale_the_nominal_robot_or_the_drawn_truth():
     for estimates in ("nominal", "truth"):
         sw = sweep.resolve({"sweep": {"draws": 3, "block": 4}, "uncertainty": {"estimates": estimates}})
-        p = sweep.plan(sw)
-        nums, keys, values = sweep.numbers_for(sw, p, np.arange(3))
-        d = jax.vmap(lambda n, k: sweep.make_draw(p.config, p.basis, n, k))(nums, keys)
+        p = block.plan(sw)
+        nums, keys, values = block.numbers_for(sw, p, np.arange(3))
+        d = jax.vmap(lambda n, k: block.make_draw(p.config, p.basis, n, k))(block.batched(p, nums, len(keys)), keys)
         s = sw.cfg["scenario"]
         links = values["links"] if estimates == "truth" else np.broadcast_to(s["links"], (3, 3))
         k_s = values["stiffness"] if estimates == "truth" else np.full(3, s["stiffness"])

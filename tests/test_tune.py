@@ -14,8 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhybrid import cli, config, devices, gain_space, objective, sweep, tune
-from jaxhybrid.config import ConfigError
+from jaxhybrid.app import cli, config, tune
+from jaxhybrid.loop import devices
+from jaxhybrid.sweep import block
+from jaxhybrid.tune import gain_space, objective, optimizer
+from jaxhybrid.errors import ConfigError
 
 TINY = {"integrator": {"duration": 0.3, "dtype": "float64"}, "scenario": {"gap": 0.0003},
         "tune": {"iterations": 4, "batch": 2, "heldout_draws": 0, "checkpoint_every": 2, "learning_rate": 0.2}}
@@ -40,14 +43,14 @@ learning_rate = 0.2
 def tiny():
     jax.config.update("jax_enable_x64", True)
     tn = tune.resolve(TINY)
-    return tn, tune.setup(tn)
+    return tn, tune.setup_of(tn)
 
 
 def _inputs(tn, st, indices=(0, 1)):
     """The batch as the tuner places it (sharded over the devices), so the tests and
     ``tune.run`` share one compiled gradient program."""
-    nums, keys, _ = sweep.numbers_for(st.train, st.plan, np.asarray(indices))
-    (nums, keys), padded = devices.shard_batch((nums, keys), len(indices))
+    nums, keys, _ = block.numbers_for(st.train, st.plan, np.asarray(indices))
+    (nums, keys), padded = devices.shard_batch((block.batched(st.plan, nums, len(indices)), keys), len(indices))
     assert padded == len(indices)
     return nums, keys
 
@@ -164,17 +167,17 @@ def test_any_step_keeps_the_gains_positive_definite_and_valid(tiny):
     tn, st = tiny
     rng = np.random.default_rng(1)
     p = st.plan
-    opt, _ = tune.make_optimizer({**tn.settings, "learning_rate": 10.0, "clip_norm": 0.0})
+    opt, _ = optimizer.make_optimizer({**tn.settings, "learning_rate": 10.0, "clip_norm": 0.0})
     theta = gain_space.initial(tn.space, p.dtype)
     state = opt.init(theta)
     for _ in range(20):
         grad = {k: jnp.asarray(rng.normal(scale=1e6, size=tn.space.shape(k)), p.dtype) for k in tn.space.names}
-        theta, state = tune.step(opt, theta, state, grad, st.lo, st.hi)
+        theta, state = optimizer.step(opt, theta, state, grad, st.lo, st.hi)
         g = gain_space.from_unconstrained(tn.space, theta, p.params).gains
         assert np.all(np.isfinite(np.asarray(g.K_p))) and np.all(np.asarray(g.K_p) > 0)
         assert np.all(np.asarray(g.K_o) > 0) and float(g.Lambda) > 0 and float(g.gamma_f) > 0
         assert np.min(np.linalg.eigvalsh(np.asarray(g.Gamma_p))) > 0
-        table = gain_space.to_config(tn.space, theta, tn.sweep.cfg)
+        table = gain_space.to_config(tn.space, theta, tn.sweep.cfg["gains"])
         config.resolve({"gains": table})  # a valid config: inside the [gains] ranges
         ratio = np.asarray(table["K_p"]) / 20.0
         assert np.all((ratio >= 0.1 - 1e-9) & (ratio <= 10.0 + 1e-9))  # tune.max_ratio = 10
@@ -277,7 +280,7 @@ def test_cascade_gains_gradient_matches_central_differences():
     tn = tune.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 0.1, "dtype": "float64"},
                        "scenario": {"gap": 0.0003},
                        "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"], "per_axis": False, "batch": 2}})
-    st = tune.setup(tn)
+    st = tune.setup_of(tn)
     p = st.plan
     theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
     J, G = _per_draw(tn, st, theta)

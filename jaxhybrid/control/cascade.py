@@ -29,8 +29,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..linalg import mm, mv, skew
-from ..signals import Measurement
+from ..robot.linalg import mm, mv, skew
+from ..robot.signals import Measurement
 from . import controller, dynamic
 from .controller import ControllerOptions, ControllerSettings, ControllerState, Gains
 
@@ -103,52 +103,74 @@ def _kinematic_law(options, gains, settings, kin_state, meas, t):
     return controller.rates(options.kinematic, gains, settings, kin_state, meas, t, joint_rate=meas.theta_dot)
 
 
+def reference_velocity(u, Lambda_d, theta, theta_d):
+    """Eqs. (45)-(47) with (41): theta_r_dot = J_hat^+ v_k - Lambda_d e, with J_hat^+ v_k = u the
+    kinematic law's joint-velocity command (29), theta_d_dot = u and e = theta - theta_d."""
+    return u - Lambda_d * (theta - theta_d)
+
+
+def virtual_velocity_error(theta_dot, theta_r_dot):
+    """Eq. (41): sigma = theta_dot - theta_r_dot (= e_dot + Lambda_d e)."""
+    return theta_dot - theta_r_dot
+
+
+def reference_acceleration(u_dot, Lambda_d, theta_dot, u):
+    """The time derivative of (47): theta_r_ddot = u_dot - Lambda_d (theta_dot - u)."""
+    return u_dot - Lambda_d * (theta_dot - u)
+
+
 def rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings: ControllerSettings,
           dsettings: DynamicSettings, state: CascadeState, meas: Measurement, t):
-    """The cascade's vector field and its torque at (state, meas, t)."""
+    """The cascade's vector field and its torque at (state, meas, t): one call per law of §5,
+    each under a ``jax.named_scope`` with its equation numbers."""
     kin, dyn = state.kin, state.dyn
-    f_dot = (meas.f - dyn.z_f) / settings.tau_v
-    d_kin, out = _kinematic_law(options, gains, settings, kin, meas, t)
+    with jax.named_scope("force_rate_filter"):
+        f_dot = (meas.f - dyn.z_f) / settings.tau_v
+    d_kin, out = _kinematic_law(options, gains, settings, kin, meas, t)  # §4, with eq. (45)'s J_hat^+ v_k = u
     u = out.u
-    theta_tilde = meas.theta - dyn.theta_d
-    theta_r_dot = u - dgains.Lambda_d * theta_tilde          # (41)
-    sigma = meas.theta_dot - theta_r_dot
-    # (43): the kinematic law's (18) plus the static term, gated by contact like (18) (f = 0
-    # before contact anyway). Formed before the jvp: it is part of the state's derivative.
-    a_hat_k = kin.ode.a_hat
-    Y_s = dynamic.static_regressor(meas.theta, meas.f)
-    static = jnp.where(kin.in_contact, dynamic.static_rate(dgains.Gamma_s, Y_s, sigma), 0.0)
-    d_kin = d_kin._replace(a_hat=d_kin.a_hat + static)
+    with jax.named_scope("reference_velocity_eq41_47"):
+        theta_r_dot = reference_velocity(u, dgains.Lambda_d, meas.theta, dyn.theta_d)
+        sigma = virtual_velocity_error(meas.theta_dot, theta_r_dot)
+    with jax.named_scope("static_term_eq43"):
+        # (43): the kinematic law's (18) plus the static term, gated by contact like (18) (f = 0
+        # before contact anyway). Formed before the jvp: it is part of the state's derivative.
+        a_hat_k = kin.ode.a_hat
+        Y_s = dynamic.static_regressor(meas.theta, meas.f)
+        static = jnp.where(kin.in_contact, dynamic.static_rate(dgains.Gamma_s, Y_s, sigma), 0.0)
+        d_kin = d_kin._replace(a_hat=d_kin.a_hat + static)
 
-    if options.reference_accel == "jvp":
-        omega = mv(out.J_hat[3:], meas.theta_dot)
+    with jax.named_scope("reference_acceleration_eq47"):
+        if options.reference_accel == "jvp":
+            omega = mv(out.J_hat[3:], meas.theta_dot)
 
-        def law(theta, p, R_be, f, ode, tt):
-            m = meas._replace(theta=theta, p=p, R_be=R_be, f=f)
-            return _kinematic_law(options, gains, settings, kin._replace(ode=ode), m, tt)[1].u
+            def law(theta, p, R_be, f, ode, tt):
+                m = meas._replace(theta=theta, p=p, R_be=R_be, f=f)
+                return _kinematic_law(options, gains, settings, kin._replace(ode=ode), m, tt)[1].u
 
-        # d_kin.z_v is the filtered p_dot the law itself uses (controller.rates).
-        primals = (meas.theta, meas.p, meas.R_be, meas.f, kin.ode, t)
-        tangents = (meas.theta_dot, d_kin.z_v, mm(skew(omega), meas.R_be), f_dot, d_kin, jnp.ones_like(t))
-        u_dot = jax.jvp(law, primals, tangents)[1]
-        z_u_dot = jnp.zeros_like(dyn.z_u)
-    else:
-        u_dot = (u - dyn.z_u) / dsettings.tau_u
-        z_u_dot = u_dot
-    theta_r_ddot = u_dot - dgains.Lambda_d * (meas.theta_dot - u)
+            # d_kin.z_v is the filtered p_dot the law itself uses (controller.rates).
+            primals = (meas.theta, meas.p, meas.R_be, meas.f, kin.ode, t)
+            tangents = (meas.theta_dot, d_kin.z_v, mm(skew(omega), meas.R_be), f_dot, d_kin, jnp.ones_like(t))
+            u_dot = jax.jvp(law, primals, tangents)[1]
+            z_u_dot = jnp.zeros_like(dyn.z_u)
+        else:
+            u_dot = (u - dyn.z_u) / dsettings.tau_u
+            z_u_dot = u_dot
+        theta_r_ddot = reference_acceleration(u_dot, dgains.Lambda_d, meas.theta_dot, u)
 
-    # (42) with the regressor (37) at the controller's own link-length estimate; (44).
-    Y_d = dynamic.regressor(meas.theta, meas.theta_dot, theta_r_dot, theta_r_ddot, a_hat_k,
-                            dsettings.gravity)
-    tau = dynamic.torque(Y_d, dyn.a_hat_d, dgains.K_d, sigma, Y_s, a_hat_k)
-    a_d_dot = dynamic.dynamic_rate(dgains.Gamma_d, Y_d, sigma)
+    with jax.named_scope("slotine_li_eq37_42"):  # the regressor at the controller's own a_hat_k
+        Y_d = dynamic.regressor(meas.theta, meas.theta_dot, theta_r_dot, theta_r_ddot, a_hat_k,
+                                dsettings.gravity)
+        tau = dynamic.torque(Y_d, dyn.a_hat_d, dgains.K_d, sigma, Y_s, a_hat_k)
+    with jax.named_scope("dynamic_adaptation_eq44"):
+        a_d_dot = dynamic.dynamic_rate(dgains.Gamma_d, Y_d, sigma)
     if options.torque_limit:
-        # While a joint saturates the law is not what (42) says: hold both adaptations
-        # (no wind-up of a_hat on an error the torque could not act on).
-        clipped = jnp.any(jnp.abs(tau) > dsettings.torque_limit)
-        tau = jnp.clip(tau, -dsettings.torque_limit, dsettings.torque_limit)
-        a_d_dot = jnp.where(clipped, 0.0, a_d_dot)
-        d_kin = d_kin._replace(a_hat=jnp.where(clipped, d_kin.a_hat - static, d_kin.a_hat))
+        with jax.named_scope("torque_limit"):
+            # While a joint saturates the law is not what (42) says: hold both adaptations
+            # (no wind-up of a_hat on an error the torque could not act on).
+            clipped = jnp.any(jnp.abs(tau) > dsettings.torque_limit)
+            tau = jnp.clip(tau, -dsettings.torque_limit, dsettings.torque_limit)
+            a_d_dot = jnp.where(clipped, 0.0, a_d_dot)
+            d_kin = d_kin._replace(a_hat=jnp.where(clipped, d_kin.a_hat - static, d_kin.a_hat))
     d_dyn = CascadeODE(theta_d=u, a_hat_d=a_d_dot, z_f=f_dot, z_u=z_u_dot)
     return (d_kin, d_dyn), CascadeOutput(out, tau, sigma, theta_r_dot, theta_r_ddot)
 

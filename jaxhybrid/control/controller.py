@@ -13,9 +13,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .. import kinematics
-from ..linalg import cross, dot, mm, mtm, mv, normalize
-from ..signals import Measurement
+from ..robot import kinematics
+from ..robot.linalg import cross, dot, mm, mtm, mv, normalize
+from ..robot.signals import Measurement
 from ..surface import Cylinder, constraint_frame, cylinder_ahead_of, inward_normal
 from . import adaptation, force, frame, hybrid, ik, pose, task
 
@@ -162,53 +162,43 @@ def constraint_frame_estimate(options, settings, state, meas, p_dot):
 
 def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings,
           state: ControllerState, meas: Measurement, t, joint_rate=None):
-    """The controller's vector field and its commands at (state, meas, t).
+    """The controller's vector field and its commands at (state, meas, t): one call per law of
+    §4, each under a ``jax.named_scope`` with its equation numbers (profiles and HLO show them).
 
     ``joint_rate``: the theta_dot in the regressor Y_p of (18)/(43). None: u, exact for the
     kinematic plant (theta_dot = u); the cascade passes the measured theta_dot."""
     ode = state.ode
     contact = state.in_contact
-    p_dot = (meas.p - ode.z_v) / settings.tau_v  # lagged measured velocity (breaks the c_p loop)
-
-    R_bs, omega_s, n_f_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
-    n_in = R_bs[:, 2]
-    f_n = dot(n_in, meas.f)
-
-    # Force (§4.2): adaptation and reference model run after contact only.
-    eps_f = f_n - ode.f_m
-    if options.force_law == "mrac":
-        v_f, Omega = force.mrac_velocity(gains.Lambda, ode.phi_hat, f_n, settings.f_d)
-        phi_dot = force.compliance_rate(gains.gamma_f, Omega, eps_f, ode.phi_hat, settings.phi_min,
-                                        settings.phi_max, settings.sigma_mod, state.phi_0,
-                                        settings.dead_zone)
-    else:
-        v_f = force.fixed_velocity(gains.K_f, ode.phi_hat, f_n, settings.f_d)
-        phi_dot = jnp.zeros_like(ode.phi_hat)
-    phi_dot = jnp.where(contact, phi_dot, 0.0)
-    f_m_dot = jnp.where(contact, force.reference_model_rate(gains.Lambda, ode.f_m, settings.f_d), 0.0)
-
-    # Pose (§4.1) and hybrid law (§4.3).
-    p_d, p_d_dot = task.lissajous(state.p0, t, settings.task_radius, settings.task_omega)
-    v_p, e_p = pose.position_law(gains.K_p, p_d, p_d_dot, meas.p)
-    e_f = ode.f_m * n_in - meas.f
-    v_h = hybrid.hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, ode.phi_hat,
-                                 orientation_terms=options.hybrid_law == "orientation")
-    R_d = jnp.where(contact, mm(R_bs, state.R_se), state.R0)
-    v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, mv(R_bs, omega_s))
-
-    # Inverse kinematics (29) with the estimated Jacobian.
-    chain = kinematics.chain(meas.theta)  # one DH chain for J_hat and Y_p
-    J_hat = kinematics.jacobian(chain, ode.a_hat, meas.p.dtype)
-    damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), meas.p.dtype)
-    u = ik.joint_velocity(J_hat, jnp.concatenate([v_h, mv(meas.R_be, v_o)]), damping)
-
-    # Adaptive kinematics (18); theta_dot = u in the kinematic scheme.
-    e_h = adaptation.decoupled_error(R_bs, e_p)
-    if options.e_h == "coupled":
-        e_h = e_h - ode.phi_hat * eps_f * n_in
-    Y_p = kinematics.velocity_regressor(chain, u if joint_rate is None else joint_rate, meas.p.dtype)
-    a_dot = adaptation.kinematic_rate(gains.Gamma_p, Y_p, e_h)
-    a_dot = jnp.where(contact, a_dot, 0.0)
+    dtype = meas.p.dtype
+    with jax.named_scope("velocity_filter"):  # lagged measured velocity (breaks the c_p loop)
+        p_dot = (meas.p - ode.z_v) / settings.tau_v
+    with jax.named_scope("constraint_frame_sec4.5"):
+        R_bs, omega_s, n_f_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
+        n_in = R_bs[:, 2]
+        f_n = dot(n_in, meas.f)
+    with jax.named_scope("force_eq22-28"):
+        v_f, phi_dot, f_m_dot, eps_f = force.force_law(
+            options.force_law, gains.Lambda, gains.gamma_f, gains.K_f, ode.phi_hat, ode.f_m, f_n, settings.f_d,
+            settings.phi_min, settings.phi_max, settings.sigma_mod, state.phi_0, settings.dead_zone, contact)
+    with jax.named_scope("task_sec6"):
+        p_d, p_d_dot = task.lissajous(state.p0, t, settings.task_radius, settings.task_omega)
+    with jax.named_scope("position_eq9"):
+        v_p, e_p = pose.position_law(gains.K_p, p_d, p_d_dot, meas.p)
+    with jax.named_scope("hybrid_eq30-32"):
+        v_h = hybrid.hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, ode.f_m * n_in - meas.f, ode.phi_hat,
+                                     orientation_terms=options.hybrid_law == "orientation")
+    with jax.named_scope("orientation_eq10"):
+        R_d = jnp.where(contact, mm(R_bs, state.R_se), state.R0)
+        v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, mv(R_bs, omega_s))
+    with jax.named_scope("inverse_kinematics_eq29"):  # with the estimated Jacobian J(theta, a_hat_k)
+        chain = kinematics.chain(meas.theta)  # one DH chain for J_hat and Y_p
+        J_hat = kinematics.jacobian(chain, ode.a_hat, dtype)
+        damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), dtype)
+        u = ik.joint_velocity(J_hat, jnp.concatenate([v_h, mv(meas.R_be, v_o)]), damping)
+    with jax.named_scope("kinematic_adaptation_eq18"):
+        Y_p = kinematics.velocity_regressor(chain, u if joint_rate is None else joint_rate, dtype)
+        a_dot = adaptation.kinematic_adaptation(options.e_h, gains.Gamma_p, Y_p, R_bs, e_p, ode.phi_hat, eps_f,
+                                                contact)
 
     d_ode = ControllerODE(a_hat=a_dot, phi_hat=phi_dot, f_m=f_m_dot, z_v=p_dot, n_f=n_f_dot)
     out = ControlOutput(u=u, v_h=v_h, v_o=v_o, v_f=v_f, e_p=e_p, e_q=e_q, p_d=p_d, R_bs=R_bs,

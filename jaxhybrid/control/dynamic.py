@@ -6,7 +6,7 @@ Parameters. a_d stacks 11 numbers per body, bodies link1..link6 in order (N_D = 
     (m, m c_x, m c_y, m c_z, I_xx, I_xy, I_xz, I_yy, I_yz, I_zz, armature)
 
 c is the centre of mass and I the inertia about the BODY ORIGIN, both in the body frame of
-:func:`jaxhybrid.kinematics.link_frames` (the MuJoCo body, where they are constant). The first
+:func:`jaxhybrid.robot.kinematics.link_frames` (the MuJoCo body, where they are constant). The first
 ten are the standard inertial parameters, in which the rigid-body dynamics are linear; the
 eleventh is the joint's rotor inertia, which adds to M's diagonal, so that Y_d a_d is MuJoCo's
 inverse dynamics exactly and the true a_d is a point of the model class.
@@ -40,11 +40,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
-from ..folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
-from ..folding import total, vadd as _vadd
-from ..linalg import mtv, mv
-from ..mjcf import GRAVITY
+from ..robot.kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
+from ..robot.folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
+from ..robot.folding import total, vadd as _vadd
+from ..robot.linalg import mtv, mv
+from ..robot.mjcf import GRAVITY
 
 __all__ = [
     "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "regressor",
@@ -263,7 +263,7 @@ def static_regressor(theta, f, a_k=None):
 
     f (3,) is the force the tool exerts on the environment (the plant has M qdd + ... =
     tau - J_p^T f), so Y_s a_hat_k in (42) compensates it. Forward-mode autodiff in a_k, like
-    :func:`jaxhybrid.kinematics.Y_p`: J_p is linear in a_k, so the point ``a_k`` (default ones)
+    :func:`jaxhybrid.robot.kinematics.Y_p`: J_p is linear in a_k, so the point ``a_k`` (default ones)
     does not change the result, and the rotations' tangents are symbolic zeros.
     """
     a0 = jnp.ones(N_K, theta.dtype) if a_k is None else a_k

@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..linalg import dot, mtm, normalize, vee
+from ..robot.linalg import dot, mtm, normalize, vee
 from ..surface import Cylinder, constraint_frame, inward_normal
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..linalg import cross, mtv, mv
+from ..robot.linalg import cross, mtv, mv
 
 S_P = np.array([1.0, 1.0, 0.0])  # numpy: no JAX backend at import time
 S_F = np.array([0.0, 0.0, 1.0])

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..linalg import cholesky_solve, mtm, mtv
+from ..robot.linalg import cholesky_solve, mtm, mtv
 
 
 def joint_velocity(J_hat, v_k, damping):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..linalg import mtm, mtv, quat_from_rot
+from ..robot.linalg import mtm, mtv, quat_from_rot
 
 
 def position_law(K_p, p_d, p_d_dot, p):

@@ -1,10 +1,10 @@
-"""The arm's true rigid-body parameters per draw, in JAX (the MJCF of :mod:`jaxhybrid.mjcf`).
+"""The arm's true rigid-body parameters per draw, in JAX (the MJCF of :mod:`jaxhybrid.robot.mjcf`).
 
 A Monte-Carlo draw changes the link lengths and the link masses. The structure of the model
 (joint axes, body rotations, which offsets are zero) does not change with them, so it is read
 once from the MuJoCo model at the paper's lengths (numpy leaves: folded into the compiled
 program) and only the fields that vary are traced: ``body_pos``, ``site_pos``, ``mass``,
-``body_ipos`` and ``body_inertia`` -- the same formulas as :func:`jaxhybrid.mjcf.link_inertial`
+``body_ipos`` and ``body_inertia`` -- the same formulas as :func:`jaxhybrid.robot.mjcf.link_inertial`
 (solid cylinders; tests compare them with the compiled MJCF).
 """
 from __future__ import annotations
@@ -14,8 +14,8 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from .. import mjcf
-from ..kinematics import DH_A, DH_D, LINKS_PAPER, N_JOINTS
+from ..robot import mjcf
+from ..robot.kinematics import DH_A, DH_D, LINKS_PAPER, N_JOINTS
 from .chain import ChainModel, chain_from_mujoco
 
 # A link whose DH row has no length is a hub (structural, not a numeric test on the draw).

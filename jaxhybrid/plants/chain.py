@@ -1,7 +1,7 @@
 """Pure-JAX rigid-body dynamics of a serial chain of hinge joints, read from a ``mujoco.MjModel``.
 
 :func:`chain_from_mujoco` copies the kinematic and inertial parameters of a compiled MuJoCo
-model (the arm of :mod:`jaxhybrid.mjcf`, or any serial chain of hinges) into a
+model (the arm of :mod:`jaxhybrid.robot.mjcf`, or any serial chain of hinges) into a
 :class:`ChainModel`, so the functions below simulate the same robot as MuJoCo C / MJX:
 
 * :func:`forward_kinematics`  -- body frames, COMs, joint axes/anchors, tool-site pose
@@ -41,7 +41,7 @@ Implementation. Everything is written on Python lists of scalars (a 3-vector is 
 (batch,) array, so XLA's fused element-wise loops vectorise over the batch (no batched
 ``dot``, no strided [B,3,3] slices). M is the sum over bodies of the COM-Jacobian terms
 m Jv^T Jv + Jw^T I Jw; the bias is a world-frame recursive Newton-Euler pass; the solve is
-the unrolled :func:`jaxhybrid.linalg.cholesky_solve`.
+the unrolled :func:`jaxhybrid.robot.linalg.cholesky_solve`.
 
 Constants and speed. Model entries are folded in Python when they are compile-time constants:
 ``chain_from_mujoco`` returns numpy leaves, and when these are closed over (not passed as
@@ -68,9 +68,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..folding import add as _add, cross as _cross, dot as _dot, mm as _mm, mul as _mul, mv as _mv
-from ..folding import neg as _neg, sub as _sub, total as _sum, vadd as _vadd, vscale as _vscale, vsub as _vsub
-from ..linalg import cholesky_solve
+from ..robot.folding import add as _add, cross as _cross, dot as _dot, mm as _mm, mul as _mul, mv as _mv
+from ..robot.folding import neg as _neg, sub as _sub, total as _sum, vadd as _vadd, vscale as _vscale, vsub as _vsub
+from ..robot.linalg import cholesky_solve
 
 __all__ = [
     "ChainModel", "ChainKinematics", "chain_from_mujoco", "forward_kinematics", "mass_matrix",
@@ -220,7 +220,7 @@ def chain_from_mujoco(m, dtype=np.float64, site: str = "tool") -> ChainModel:
 
 
 # --------------------------------------------------------------------------------------------
-# model leaves as scalars for the constant-folding algebra of jaxhybrid.folding
+# model leaves as scalars for the constant-folding algebra of jaxhybrid.robot.folding
 
 
 def _const(x):

@@ -6,7 +6,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..linalg import dot
+from ..robot.linalg import dot
 from ..surface import Cylinder, inward_normal, penetration
 
 
@@ -43,3 +43,9 @@ def sensor_noise(key, std, k, dtype):
     """Force-sensor noise of step k: i.i.d. normal per axis, from fold_in(key, k), so a draw's
     noise does not depend on the batch it runs in."""
     return std * jax.random.normal(jax.random.fold_in(key, k), (3,), dtype)
+
+
+def no_contact(dtype) -> ContactState:
+    """Zero force, no surface (a plant stepped without contact, e.g. the plant-only benchmark)."""
+    z3, z = jnp.zeros(3, dtype), jnp.zeros((), dtype)
+    return ContactState(z3, z, z3, z)

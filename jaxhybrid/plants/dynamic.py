@@ -21,14 +21,17 @@ The measurement is exact forward kinematics of the true model plus force-sensor 
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .. import kinematics
-from ..linalg import dot
-from ..signals import Measurement
+from ..robot import kinematics, mjcf
+from ..robot.linalg import dot
+from ..robot.signals import Measurement
 from ..surface import inward_normal, penetration, radial
 from . import arm, chain
 from .contact import ContactState, ContactTruth, contact_force
@@ -138,3 +141,83 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
         data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None)
     data = mjx_plant.astype_floats(data, state.q.dtype)  # a float32 step stays float32 under x64
     return state._replace(q=data.qpos, qd=data.qvel, mjx=data)
+
+
+def mjx_base_mujoco(contact: str = "spring"):
+    """The MuJoCo C model the shared MJX model is built from (before mjx_plant.configure).
+
+    Native: with the ``surface`` geom at the paper's cylinder (each draw moves it, sets its
+    radius, k_s and mu: :func:`native_model`) and a contact pair (tip, surface), whose
+    solreffriction gives MuJoCo's friction its slip damping (mjx_plant.configure). Built
+    frictional (condim 3, elliptic cone) so that one compiled program serves every mu, 0
+    included (MuJoCo's 1e-5 floor)."""
+    import mujoco
+    from ..robot.kinematics import LINKS_PAPER, THETA0_PAPER
+    cylinder = None
+    if contact == "native":
+        with jax.ensure_compile_time_eval():  # may be called while tracing
+            p0 = np.asarray(kinematics.tool_position(jnp.asarray(THETA0_PAPER), jnp.asarray(LINKS_PAPER)))
+        radius = 0.25  # SPEC §3 placement; only a starting point, every draw sets its own
+        cylinder = (p0 + np.array([0.020 + radius, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), radius)
+    spec = mujoco.MjSpec.from_string(mjcf.arm_mjcf(LINKS_PAPER, cylinder=cylinder, tool_radius=TOOL_RADIUS))
+    if contact == "native":  # a pair: the friction rows get their own damping (mjx_plant.configure)
+        spec.add_pair(geomname1="tool_tip", geomname2="surface")
+    return spec.compile()
+
+
+@functools.lru_cache(maxsize=8)
+def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring"):
+    """The shared MJX model (paper link lengths; each draw swaps in its own, :func:`mjx_model`)."""
+    import mujoco
+    from . import mjx_plant
+    m = mjx_base_mujoco(contact)
+    m.opt.timestep = dt
+    dtype = np.dtype(dtype_name)
+    extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
+    with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
+        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator, **extra),
+                                       dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class ChainPlant:
+    """The pure-JAX serial chain (:mod:`jaxhybrid.plants.chain`), a :class:`~jaxhybrid.plants.base.Plant`;
+    the spring contact acts at the tool as J_p^T (-f)."""
+
+    integrator: str = "euler"  # MuJoCo's "euler" (semi-implicit) or "rk4"
+
+    def init(self, truth: DynamicTruth) -> DynamicPlantState:
+        return init("chain", truth)
+
+    def observe(self, truth: DynamicTruth, state: DynamicPlantState):
+        return observe(truth, state)
+
+    def step(self, truth: DynamicTruth, state: DynamicPlantState, command, contact: ContactState, dt: float):
+        """``command``: the joint torques tau, held over the step (one mj_step)."""
+        return step("chain", self.integrator, dt, truth, state, command, contact.f)
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxPlant:
+    """MuJoCo XLA on the same MJCF, a :class:`~jaxhybrid.plants.base.Plant`: the spring contact
+    as the tool body's ``xfrc_applied``, or MuJoCo's ``native`` contact. The shared model
+    (:func:`mjx_base`) is built for the state's dtype, with ``dt`` as its timestep."""
+
+    integrator: str = "euler"
+    dt: float = 1e-3
+    contact: str = "spring"
+
+    def model(self, dtype):
+        return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact)
+
+    def init(self, truth: DynamicTruth) -> DynamicPlantState:
+        return init("mjx", truth, self.model(truth.theta0.dtype))
+
+    def observe(self, truth: DynamicTruth, state: DynamicPlantState):
+        return observe(truth, state, self.model(state.q.dtype))
+
+    def step(self, truth: DynamicTruth, state: DynamicPlantState, command, contact: ContactState, dt: float):
+        """``command``: the joint torques tau, held over the step (one mj_step)."""
+        if dt != self.dt:
+            raise ValueError(f"MjxPlant.step: dt = {dt} differs from the model's timestep {self.dt}")
+        return step("mjx", self.integrator, dt, truth, state, command, contact.f, self.model(state.q.dtype))

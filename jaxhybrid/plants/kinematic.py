@@ -5,13 +5,14 @@ and produces the controller's measurements.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from .. import kinematics
-from ..signals import Measurement
+from ..robot import kinematics
+from ..robot.signals import Measurement
 from .contact import ContactState, ContactTruth, contact_force
 
 
@@ -28,20 +29,34 @@ class KinematicPlantState(NamedTuple):
     noise: jax.Array   # (3,) force-sensor noise held over the step
 
 
-def init(truth: KinematicTruth) -> KinematicPlantState:
-    z = jnp.zeros(3, truth.theta0.dtype)
-    return KinematicPlantState(truth.theta0, z, z)
-
-
-def observe(truth: KinematicTruth, state: KinematicPlantState, theta):
-    """Measurements at joint angles theta, and the contact truth for the metrics."""
-    p, R_be = kinematics.tool_pose(theta, truth.a_k)
-    c: ContactState = contact_force(truth.contact, p, state.v_tool)
-    meas = Measurement(theta=theta, theta_dot=jnp.zeros_like(theta), p=p, R_be=R_be,
-                       f=c.f + state.noise)
-    return meas, c
-
-
 def tool_velocity(truth: KinematicTruth, theta, u):
     """True p_dot = J_p(theta, a_k) u (for the next sample's friction direction)."""
     return jax.jvp(lambda q: kinematics.tool_position(q, truth.a_k), (theta,), (u,))[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class KinematicPlant:
+    """theta_dot = u (eq. 5), a :class:`jaxhybrid.plants.base.Plant`.
+
+    The kinematic loop integrates theta together with the controller's ODE (RK4 needs the rate
+    u at every stage) and observes the plant at each stage's theta; :meth:`step` is the sampled
+    update (exact for u held: theta + dt u) and the friction direction of the next sample."""
+
+    def init(self, truth: KinematicTruth) -> KinematicPlantState:
+        z = jnp.zeros(3, truth.theta0.dtype)
+        return KinematicPlantState(truth.theta0, z, z)
+
+    def observe(self, truth: KinematicTruth, state: KinematicPlantState):
+        """Measurements at the state's joint angles, and the contact truth for the metrics."""
+        theta = state.theta
+        p, R_be = kinematics.tool_pose(theta, truth.a_k)
+        c: ContactState = contact_force(truth.contact, p, state.v_tool)
+        meas = Measurement(theta=theta, theta_dot=jnp.zeros_like(theta), p=p, R_be=R_be,
+                           f=c.f + state.noise)
+        return meas, c
+
+    def step(self, truth: KinematicTruth, state: KinematicPlantState, command, contact: ContactState, dt: float):
+        """``command``: the joint rates u, held over the step."""
+        del contact  # Unused: the spring acts on the controller through the measurement only.
+        u = command
+        return state._replace(theta=state.theta + dt * u, v_tool=tool_velocity(truth, state.theta, u))

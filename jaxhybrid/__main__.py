@@ -1,0 +1,6 @@
+"""``python -m jaxhybrid``: the ``jaxhybrid`` command line (:mod:`jaxhybrid.app.cli`)."""
+import sys
+
+from .app.cli import main
+
+sys.exit(main())

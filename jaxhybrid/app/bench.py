@@ -1,0 +1,201 @@
+"""``jaxhybrid bench``: closed-loop env-steps/s after warm-up (median of repeats).
+
+An env-step is one time step of one draw. Schemes:
+
+* ``kinematic``: the kinematic scheme (RK4: four evaluations of plant plus controller);
+* ``cascade-chain`` / ``cascade-mjx``: the §5 cascade (kinematic law + its jvp, Slotine–Li with
+  its regressor, adaptation) on the chain or the MJX plant, one sampled ``mj_step`` per step;
+* ``plant-chain`` / ``plant-mjx``: the dynamic plant alone under a fixed PD torque law;
+* ``sweep-block``: the Monte-Carlo sweep's block program (``jaxhybrid sweep``: the kinematic
+  scheme with in-scan metrics, distinct draws of the default uncertainty model) on ONE device,
+  batch = the block, over a 2-s horizon (a sweep runs one such block per device);
+* ``tune-grad``: the tuner's per-draw gradient of J (``jaxhybrid tune``: the checkpointed
+  rollout, vmapped ``value_and_grad``) and the same rollout's forward pass alone, on every
+  device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's, ``grad_over_forward`` the
+  time ratio.
+
+The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
+value, so one compile serves the pilot and every repeat.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..loop import cascade, devices, rollout, scenario
+from ..plants.contact import no_contact
+from ..sweep import block
+from ..sweep.store import write_text
+from . import config
+
+SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad")
+SWEEP_BLOCK_HORIZON_S = 2.0
+
+
+def machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "jax": jax.__version__,
+            "devices": [str(d) for d in jax.devices()]}
+
+
+def _batched(tree, batch):
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tree)
+
+
+def _plant_only(lc, params):
+    """init/step of the dynamic plant alone under tau = 20 (theta0 - q) - 2 qd (no contact)."""
+    plant = cascade.plant(lc)
+
+    def step(d, s):
+        tau = 20.0 * (d.truth.theta0 - s.q) - 2.0 * s.qd
+        return plant.step(d.truth, s, tau, no_contact(s.q.dtype), lc.dt)
+    return (lambda d: plant.init(d.truth)), step
+
+
+def _median_time(call, repeats):
+    t0 = time.perf_counter()
+    call()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times, compile_s
+
+
+def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
+    """The sweep's block program on one device: ``batch`` distinct draws, 2 s of simulated time."""
+    from . import sweep
+    sw = sweep.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                        "sweep": {"block": batch, "draws": batch}})
+    p = block.plan(sw)
+    nums, keys, _ = block.numbers_for(sw, p, np.arange(batch))
+    dev = jax.devices()[0]
+    nums, keys = jax.device_put((nums, keys), dev)
+    call = lambda: jax.block_until_ready(block.block_program(p.config, p.stride, p.drawn, p.params, p.basis,
+                                                             nums, keys))
+    med, times, compile_s = _median_time(call, repeats)
+    n = p.config.n_steps
+    return {"scheme": "sweep-block", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+            "batch": batch, "devices": 1, "env_steps_per_s": batch * n / med, "compile_s": compile_s,
+            "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times}
+
+
+def bench_tune_grad(dtype: str, batch: int, repeats: int = 3) -> dict:
+    """The tuner's batch gradient and its forward pass: ``batch`` distinct draws, 2 s."""
+    from ..tune import gain_space, objective
+    from . import tune
+    tn = tune.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                       "tune": {"batch": batch}})
+    st = tune.setup_of(tn)
+    p = st.plan
+    nums, keys, _ = block.numbers_for(st.train, p, np.arange(batch))
+    (nums, keys), _ = devices.shard_batch((block.batched(p, nums, batch), keys), batch)
+    theta = gain_space.initial(tn.space, p.dtype)
+    seg = tn.settings["segment_records"]
+    args = (p.config, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
+    fwd, fwd_times, fwd_compile = _median_time(lambda: jax.block_until_ready(objective.batch_value(*args)), repeats)
+    grad, times, compile_s = _median_time(lambda: jax.block_until_ready(objective.batch_value_and_grad(*args)),
+                                          repeats)
+    n = p.config.n_steps
+    return {"scheme": "tune-grad", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+            "batch": batch, "devices": len(jax.devices()), "env_steps_per_s": batch * n / grad,
+            "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": grad / fwd,
+            "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
+            "median_s": grad, "times_s": times, "forward_median_s": fwd, "forward_times_s": fwd_times,
+            "gains": list(tn.space.names), "segment_records": seg}
+
+
+def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
+                scheme: str = "kinematic") -> dict:
+    if scheme == "sweep-block":
+        return bench_sweep_block(dtype, batch, repeats)
+    if scheme == "tune-grad":
+        return bench_tune_grad(dtype, batch, repeats)
+    plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
+    cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})
+    lc, params, draw = scenario.build(cfg)
+    draws = _batched(draw, batch)
+    # Spread the draws a little so no two lanes are identical.
+    scale = 1.0 + 0.05 * jnp.linspace(-1.0, 1.0, batch, dtype=draws.est0.k_hat_s.dtype)
+    draws = draws._replace(est0=draws.est0._replace(k_hat_s=draws.est0.k_hat_s * scale))
+    if plant != "kinematic":  # and the masses, so per-draw dynamics are exercised
+        draws = draws._replace(truth=draws.truth._replace(masses=draws.truth.masses * scale[:, None]))
+    draws, _ = devices.shard_batch(draws, batch) if batch % len(jax.devices()) == 0 else (draws, batch)
+    if scheme.startswith("plant-"):
+        init_one, step_one = _plant_only(lc, params)
+    else:
+        loop = rollout.select(lc)
+        init_one = lambda d: loop.init(lc, params, d)
+        step_one = lambda d, s: loop.step(lc, params, d, s)
+    init = jax.jit(jax.vmap(init_one))
+    vstep = jax.vmap(step_one)
+
+    @jax.jit
+    def run(draws, state, n):
+        return jax.lax.fori_loop(0, n, lambda i, s: vstep(draws, s), state)
+
+    state = jax.block_until_ready(init(draws))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(draws, state, 1))  # compile + one step
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(draws, state, 2))
+    pilot = max(2, min(20, int(2.0 * seconds / max(time.perf_counter() - t0, 1e-9))))  # slow MJX: few
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(draws, state, pilot))
+    per_step = (time.perf_counter() - t0) / pilot
+    n = max(5, min(lc.n_steps, int(seconds / max(per_step, 1e-9))))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(draws, state, n))
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    n_dev = len(jax.devices()) if batch % len(jax.devices()) == 0 else 1
+    integ = lc.integrator if plant == "kinematic" else f"sampled+mj_step({lc.plant_integrator})"
+    return {"scheme": scheme, "integrator": integ, "dt": lc.dt, "dtype": dtype, "batch": batch, "devices": n_dev,
+            "env_steps_per_s": batch * n / med, "compile_s": compile_s, "steps_per_repeat": n,
+            "repeats": repeats, "median_s": med, "times_s": times}
+
+
+def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float64"), repeats=3,
+          seconds=1.0, schemes=SCHEMES, log=print) -> list[dict]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    info = machine()
+    records = []
+    # All float32 points first: the first float64 point turns x64 on for the process.
+    for dtype in sorted(dtypes, key=lambda d: d != "float32"):
+        for scheme in schemes:
+            for b in batches:
+                r = bench_point(dtype, b, repeats, seconds, scheme=scheme)
+                r["machine"] = info
+                records.append(r)
+                extra = (f", {r['grad_over_forward']:.1f}x the forward pass" if "grad_over_forward" in r else "")
+                log(f"{scheme:13s}  {dtype}  batch {b:5d}: {r['env_steps_per_s']:12,.0f} env-steps/s  "
+                    f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps{extra})")
+                # bench.json is rewritten (atomically) after every point: an interrupted bench keeps
+                # what it measured
+                write_text(out / "bench.json", json.dumps(records, indent=2))
+    write_text(out / "bench.json", json.dumps(records, indent=2))
+    log(f"wrote {out / 'bench.json'}  ({info['cpu']}, {info['cores']} cores, jax {info['jax']})")
+    return records

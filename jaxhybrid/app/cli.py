@@ -1,0 +1,214 @@
+"""The ``jaxhybrid`` command line."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import ConfigError
+
+
+def _add_reproduce(sub):
+    p = sub.add_parser("reproduce", help="run the paper case and its ablations, write metrics and figures",
+                       description="Run the paper case (or the case a TOML config describes) and three "
+                                   "ablations: classical hybrid law, Gamma_p = 0, gamma_f = 0. Writes "
+                                   "metrics.json, metrics.csv, timeseries.npz, config.toml and Fig. 1-3 "
+                                   "PNGs to --out.")
+    p.add_argument("--out", default="runs/reproduce", help="run folder (default: runs/reproduce)")
+    p.add_argument("--config", help="TOML file overriding any [scenario], [plant], [gains], [controller], "
+                                    "[integrator] or [metrics] setting (see `jaxhybrid config`)")
+    p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
+                   help="subset of: paper classical no_kinematic_adaptation no_force_adaptation "
+                        "no_dynamic_adaptation (the last needs a dynamic plant; default: all that apply)")
+    p.add_argument("--plant", choices=["kinematic", "chain", "mjx"], default=None,
+                   help="plant.kind: the kinematic scheme (eq. 5, default) or the dynamic cascade (§5) "
+                        "on the pure-JAX chain or on MuJoCo MJX")
+    p.add_argument("--duration", type=float, default=None,
+                   help="integrator.duration [s] (a shorter horizon, e.g. for --plant mjx on a CPU; "
+                        "metrics.json records horizon_s)")
+    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
+                                                 "applied over --config")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def _add_bench(sub):
+    p = sub.add_parser("bench", help="measure closed-loop env-steps/s, write bench.json",
+                       description="Time the closed loop (RK4) after warm-up: median of repeats, "
+                                   "compile time apart, machine recorded.")
+    p.add_argument("--out", default="runs/bench", help="output folder (default: runs/bench)")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024], help="batch sizes")
+    p.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats per point (>= 3)")
+    p.add_argument("--seconds", type=float, default=1.0, help="target wall time of one repeat")
+    p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
+                   help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
+                        "(default: all)")
+
+
+def _add_sweep(sub):
+    p = sub.add_parser("sweep", help="Monte-Carlo robustness sweep: per-draw table, summary, figures",
+                       description="Draw N robots and initial estimates from the config's [uncertainty] "
+                                   "model (default: the paper's levels, links +-20 %%, stiffness +-50 %%), "
+                                   "simulate them in vmapped, jitted blocks on every device, and write "
+                                   "DIR/draws.csv, DIR/summary.json, DIR/envelopes.csv and figures. "
+                                   "Interrupted (even kill -9), the same command resumes; the result is "
+                                   "bit-identical to an uninterrupted run.")
+    p.add_argument("--config", help="TOML: [sweep], [uncertainty.NAME] and any experiment section "
+                                    "(see `jaxhybrid config` and docs/sweeps.md)")
+    p.add_argument("--draws", type=int, default=None, help="sweep.draws (default 4096)")
+    p.add_argument("--out", default="runs/sweep", help="run folder (default: runs/sweep)")
+    p.add_argument("--seed", type=int, default=None, help="sweep.seed")
+    p.add_argument("--chunk", type=int, default=None, help="sweep.chunk: draws per checkpoint file")
+    p.add_argument("--block", type=int, default=None, help="sweep.block: draws per device per compiled call")
+    p.add_argument("--memory-budget", type=float, default=None, metavar="MIB",
+                   help="sweep.memory_budget_mb: device memory for the blocks in flight, per device")
+    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
+                                                 "applied over --config")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service")
+    g.add_argument("--num-processes", type=int, default=None)
+    g.add_argument("--process-id", type=int, default=None)
+
+
+def _given(**flags) -> dict:
+    """The command-line overrides that were given (a flag left out keeps the config's value)."""
+    return {k: v for k, v in flags.items() if v is not None}
+
+
+def _add_tune(sub):
+    p = sub.add_parser("tune", help="tune gains by gradient descent over uncertain robots; write gains.toml",
+                       description="Tune the [tune] gains with optax on the gradient of the cost J through "
+                                   "the whole rollout, over a training batch of draws from [uncertainty] "
+                                   "(mean or CVaR of J), then evaluate the initial and the tuned gains on "
+                                   "held-out draws with the sweep. Writes DIR/gains.toml (for --gains), "
+                                   "history.csv, loss.png, tune.json, evaluation.csv and heldout/. "
+                                   "Interrupted, the same command resumes from DIR/checkpoint.npz on the "
+                                   "same trajectory.")
+    p.add_argument("--config", help="TOML: [tune], [tune.cost], [uncertainty.NAME], [sweep] and any experiment "
+                                    "section (see docs/tuning.md)")
+    p.add_argument("--out", default="runs/tune", help="run folder (default: runs/tune)")
+    p.add_argument("--iterations", type=int, default=None, help="tune.iterations")
+    p.add_argument("--batch", type=int, default=None, help="tune.batch: training draws per iteration")
+    p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _tune(args) -> int:
+    from . import tune
+    over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws)
+    tn = tune.resolve(args.config, {"tune": over} if over else None)
+    tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures)
+    return 0
+
+
+def _init_distributed(args) -> None:
+    if not (args.coordinator or args.num_processes is not None or args.process_id is not None):
+        return
+    if not (args.coordinator and args.num_processes is not None and args.process_id is not None):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    if not 0 <= args.process_id < args.num_processes:
+        raise ConfigError(f"--process-id {args.process_id}: must be in [0, --num-processes = {args.num_processes})")
+    import jax
+    jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+
+
+def _sweep(args) -> int:
+    from . import config as config_mod
+    from . import sweep
+    over = _given(draws=args.draws, seed=args.seed, chunk=args.chunk, block=args.block,
+                  memory_budget_mb=args.memory_budget)
+    gains = config_mod.load_gains(args.gains) if args.gains else None
+    sw = sweep.resolve(args.config, gains, {"sweep": over} if over else None)
+    pid, count = 0, 1
+    if args.coordinator:
+        import jax
+        pid, count = jax.process_index(), jax.process_count()
+    sweep.run(args.out, sw, progress=not args.quiet, process_index=pid, process_count=count,
+              figures=not args.no_figures)
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="jaxhybrid", description="Adaptive hybrid pose/force control "
+                                 "(Leite, Cruz, Lizarralde) as a batched, differentiable JAX simulator.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_reproduce(sub)
+    _add_bench(sub)
+    _add_sweep(sub)
+    _add_tune(sub)
+    p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true link lengths) for MuJoCo's viewer",
+                       description="Write the MJCF generated from the DH table with the config's true "
+                                   "link lengths, with the true cylinder as a static geom.")
+    p.add_argument("path", help="output .xml path")
+    p.add_argument("--config", help="TOML config (for the link lengths and the cylinder)")
+    p = sub.add_parser("config", help="print every setting with its default and allowed range",
+                       description="Print all settings, or with --config the resolved configuration.")
+    p.add_argument("--config", help="resolve and print this TOML config (validates it)")
+    args = ap.parse_args(argv)
+    from ..loop.devices import use_cpu_cores
+    try:
+        if args.command == "sweep":
+            _init_distributed(args)  # before anything touches the XLA backend
+        use_cpu_cores()  # one JAX CPU device per core, before any computation
+        return _dispatch(args)
+    except ConfigError as e:
+        print(f"jaxhybrid {args.command}: configuration error: {e}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args) -> int:
+    if args.command == "reproduce":
+        from .reproduce import ALL_RUNS, reproduce
+        bad = [r for r in (args.runs or []) if r not in ALL_RUNS]
+        if bad:
+            raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ALL_RUNS)}")
+        over = {}
+        if args.plant is not None:
+            over["plant"] = {"kind": args.plant}
+        if args.duration is not None:
+            over["integrator"] = {"duration": args.duration}
+        reproduce(args.out, args.config, overrides=over or None, runs=args.runs, figures=not args.no_figures,
+                  gains_file=args.gains)
+        return 0
+    if args.command == "bench":
+        from .bench import bench
+        if args.repeats < 3:
+            raise ConfigError(f"--repeats {args.repeats}: must be >= 3")
+        if any(b < 1 for b in args.batches):
+            raise ConfigError(f"--batches {args.batches}: every batch size must be >= 1")
+        from .bench import SCHEMES
+        bad = [x for x in (args.schemes or []) if x not in SCHEMES]
+        if bad:
+            raise ConfigError(f"--schemes {bad[0]!r}: unknown scheme; allowed: {', '.join(SCHEMES)}")
+        bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
+              schemes=args.schemes or SCHEMES)
+        return 0
+    if args.command == "sweep":
+        return _sweep(args)
+    if args.command == "tune":
+        return _tune(args)
+    if args.command == "export-mjcf":
+        from . import config as cm
+        from ..loop.scenario import build
+        from ..robot.mjcf import write_mjcf
+        import numpy as np
+        cfg = cm.resolve(args.config)
+        _, _, draw = build(cfg)
+        cyl = draw.truth.contact.cylinder
+        path = write_mjcf(args.path, np.asarray(cfg["scenario"]["links"]),
+                          cylinder=(np.asarray(cyl.center), np.asarray(cyl.axis), float(cyl.radius)),
+                          masses=np.asarray(cfg["scenario"]["masses"]))
+        print(f"wrote {path} (open it with: python -m mujoco.viewer --mjcf={path})")
+        return 0
+    if args.command == "config":
+        from . import config as cm
+        print(cm.to_toml(cm.resolve(args.config)) if args.config else cm.describe())
+        return 0
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,427 @@
+"""Experiment configuration: defaults (the paper case), TOML overrides, validation.
+
+Every field is checked before anything is compiled; a bad value raises
+:class:`ConfigError` naming the field, the value and what is allowed.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..control.cascade import REFERENCE_ACCELS
+from ..control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS, IK_MODES
+from ..errors import ConfigError, did_you_mean
+from ..loop.integrators import INTEGRATORS
+from ..loop.scenario import gain_matrix, gain_vector, initial_estimate, nominal_beliefs
+from ..plants.dynamic import BACKENDS, PLANT_INTEGRATORS, TOOL_RADIUS
+from ..plants.dynamic import CONTACTS as PLANT_CONTACTS
+from ..robot.kinematics import LINKS_PAPER, THETA0_PAPER
+from ..robot.mjcf import LINK_MASSES
+
+PLANTS = ("kinematic", *BACKENDS)
+
+DTYPES = ("float32", "float64")
+
+INF = math.inf
+
+
+class Field:
+    """One setting: default, allowed shapes and range (or choices)."""
+
+    def __init__(self, default, doc, lo=None, hi=None, lo_open=False, hi_open=False,
+                 choices=None, shapes=((),), kind="float"):
+        self.default, self.doc = default, doc
+        self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
+        self.choices, self.shapes, self.kind = choices, shapes, kind
+
+    def range_text(self):
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        lo = "-inf" if self.lo is None else repr(self.lo)
+        hi = "inf" if self.hi is None else repr(self.hi)
+        br = ("(" if self.lo_open or self.lo is None else "[") + lo + ", " + hi + \
+             (")" if self.hi_open or self.hi is None else "]")
+        shapes = " or ".join("scalar" if s == () else (f"{s[0]}-vector" if len(s) == 1 else
+                             "x".join(map(str, s)) + " matrix") for s in self.shapes)
+        text = f"{shapes} with entries in {br}"
+        return text
+
+    def outside(self, arr, axis=None):
+        """True where ``arr`` (numbers) lies outside [lo, hi] (open ends honoured); ``axis``: any
+        entry along it (a draw's vector setting)."""
+        arr = np.asarray(arr, float)
+        bad = np.zeros(arr.shape, bool)
+        if self.lo is not None:
+            bad |= arr <= self.lo if self.lo_open else arr < self.lo
+        if self.hi is not None:
+            bad |= arr >= self.hi if self.hi_open else arr > self.hi
+        return np.any(bad, axis=axis)
+
+    def check(self, name, value):
+        def fail(why):
+            raise ConfigError(f"{name} = {value!r}: {why}; allowed: {self.range_text()}", field=name)
+        if value is None and self.default is None:
+            return None
+        if self.choices is not None:
+            if value not in self.choices:
+                fail("unknown option" + did_you_mean(value, self.choices, "{!r}"))
+            return value
+        if value is None and self.default is None:
+            return None
+        if self.kind == "bool":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{name} = {value!r}: must be true or false", field=name)
+            return value
+        if isinstance(value, bool) or isinstance(value, str):
+            fail("not a number")
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            fail("not a number or list of numbers")
+        if arr.shape not in self.shapes:
+            fail(f"wrong shape {arr.shape}")
+        if self.kind == "int":
+            if not np.all(arr == np.round(arr)):
+                fail("not an integer")
+        if not np.all(np.isfinite(arr)):
+            fail("not finite")
+        if self.outside(arr):
+            fail("out of range")
+        if self.kind == "int":
+            return int(arr)
+        return arr.tolist() if arr.ndim else float(arr)
+
+
+VEC3 = ((3,),)
+SCALAR_OR_VEC3 = ((), (3,))
+GAIN_MATRIX = ((), (3,), (3, 3))
+
+SCHEMA: dict[str, dict[str, Field]] = {
+    "scenario": {
+        "links": Field(LINKS_PAPER.tolist(), "true link lengths l1, l2, l3 [m]", 0.0, 2.0, lo_open=True, shapes=VEC3),
+        "theta0": Field(THETA0_PAPER.tolist(), "initial joint angles [rad]", -10.0, 10.0, shapes=((6,),)),
+        "stiffness": Field(1e4, "true contact stiffness k_s [N/m]", 0.0, 1e8, lo_open=True),
+        "radius": Field(0.25, "true cylinder radius [m]", 0.0, 10.0, lo_open=True),
+        "gap": Field(0.020, "distance from p(0) to the true surface along +x [m]", -0.5, 0.5),
+        "axis_offset": Field([0.0, 0.0, 0.0], "shift of the true axis [m]", -1.0, 1.0, shapes=VEC3),
+        "axis_tilt_deg": Field([0.0, 0.0], "true axis tilt about base x then z [deg]", -60.0, 60.0, shapes=((2,),)),
+        "friction": Field(0.0, "Coulomb friction coefficient mu", 0.0, 5.0),
+        "friction_v_eps": Field(1e-3, "friction smoothing speed [m/s]", 0.0, 1.0, lo_open=True),
+        "force_noise_std": Field(0.0, "force-sensor noise, std per axis [N]", 0.0, 100.0),
+        "noise_seed": Field(0, "seed of the sensor noise", 0, 2**31 - 1, kind="int"),
+        "links_hat_scale": Field(0.8, "a_hat_k(0) = scale * links", 0.0, 10.0, lo_open=True),
+        "stiffness_hat_scale": Field(0.5, "k_hat_s(0) = scale * stiffness", 0.0, 100.0, lo_open=True),
+        "nominal_radius": Field(0.25, "controller's nominal cylinder radius [m]", 0.0, 10.0, lo_open=True),
+        "nominal_gap": Field(0.020, "controller's nominal gap [m]", -0.5, 0.5),
+        "nominal_axis_tilt_deg": Field([0.0, 0.0], "controller's nominal axis tilt [deg]", -60.0, 60.0, shapes=((2,),)),
+        "task_radius": Field(0.1, "Lissajous amplitude r [m]", 0.0, 1.0),
+        "task_omega": Field(math.pi / 5, "Lissajous rate w [rad/s]", 0.0, 100.0),
+        "f_d": Field(10.0, "desired normal force [N]", 0.0, 1e4, lo_open=True),
+        "masses": Field(LINK_MASSES.tolist(), "true link masses [kg] (dynamic plants; inertias follow, "
+                        "solid cylinders)", 0.0, 1e3, lo_open=True, shapes=((6,),)),
+        "masses_hat_scale": Field(0.8, "the cascade's a_hat_d(0): the arm's parameters at masses_hat_scale * "
+                                  "masses and the link lengths a_hat_k(0)", 0.0, 10.0, lo_open=True),
+    },
+    "plant": {
+        "kind": Field("kinematic", "the plant: the kinematic scheme (eq. 5) or the dynamic cascade (§5) on "
+                      "the pure-JAX chain or on MuJoCo MJX", choices=PLANTS),
+        "integrator": Field("euler", "the dynamic plants' time stepping: sampled data, one mj_step per "
+                            "integrator.dt with this MuJoCo integrator", choices=PLANT_INTEGRATORS),
+        "contact": Field("spring", "the dynamic plants' contact: the SPEC §3 spring + smoothed friction applied "
+                         "as a force at the tool, or (kind = 'mjx' only) MuJoCo's own soft contact (tip "
+                         "sphere on the true cylinder, k_s = scenario.stiffness; MuJoCo's Coulomb friction, "
+                         "condim-3 elliptic cone with mu = scenario.friction, sticking below it, so "
+                         "scenario.friction_v_eps is unused; the force sensor reads it one step late)",
+                         choices=PLANT_CONTACTS),
+    },
+    "gains": {
+        "K_p": Field(20.0, "position gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
+        "K_o": Field(10.0, "orientation gain [1/s]", 0.0, 1e4, lo_open=True, shapes=SCALAR_OR_VEC3),
+        "K_f": Field(0.04, "fixed force law gain, eq. (22) [m/(s N)]", 0.0, 100.0, lo_open=True),
+        "Gamma_p": Field(20.0, "kinematic adaptation gain (0 disables); a 3x3 must be symmetric PSD", None, 1e6,
+                         shapes=GAIN_MATRIX),
+        "gamma_f": Field(2e-3, "compliance adaptation gain [m/N^3] (0 disables)", 0.0, 1e3),
+        "Lambda": Field(2.0, "force reference model rate [1/s]", 0.0, 1e4, lo_open=True),
+        "K_d": Field([20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "Slotine-Li damping gain K_d, eq. (42) [N m s/rad]",
+                     0.0, 1e6, lo_open=True, shapes=((), (6,))),
+        "Lambda_d": Field(20.0, "Slotine-Li reference rate Lambda, eq. (41) [1/s]", 0.0, 1e4, lo_open=True,
+                          shapes=((), (6,))),
+        "Gamma_s": Field(0.0, "gain of the static term -Gamma_s Y_s^T sigma of eq. (43) (0 disables); a 3x3 "
+                         "must be symmetric PSD", None, 1e6, shapes=GAIN_MATRIX),
+        "Gamma_d": Field(20.0, "dynamic adaptation gain, eq. (44), relative: Gamma_d,i = Gamma_d * s_i^2 with "
+                         "s_i the nominal size of parameter i (0 disables)", 0.0, 1e6),
+    },
+    "controller": {
+        "hybrid_law": Field("orientation", "eqs. (30)-(32) or classical (19)-(20)", choices=HYBRID_LAWS),
+        "force_law": Field("mrac", "MRAC (23)-(28) or fixed (22)", choices=FORCE_LAWS),
+        "e_h": Field("decoupled", "error fed to the kinematic adaptation", choices=ERROR_FEEDS),
+        "estimator": Field("nominal", "constraint-frame estimator: nominal geometry (b) or force (a)", choices=ESTIMATORS),
+        "ik": Field("inverse", "inverse kinematics: exact inverse or damped least squares", choices=IK_MODES),
+        "dls_damping": Field(0.01, "DLS damping (used with ik = 'dls')", 0.0, 10.0, lo_open=True),
+        "k_hat_min": Field(2.5e3, "projection lower bound of k_hat_s [N/m]", 0.0, 1e9, lo_open=True),
+        "k_hat_max": Field(4e4, "projection upper bound of k_hat_s [N/m]", 0.0, 1e9, lo_open=True),
+        "contact_threshold": Field(0.05, "f_n that ends the approach phase [N]", 0.0, 1e3, lo_open=True),
+        "tau_v": Field(0.005, "velocity filter time constant [s]", 0.0, 1.0, lo_open=True),
+        "tau_n": Field(0.05, "normal filter time constant, estimator (a) [s]", 0.0, 10.0, lo_open=True),
+        "gate_speed": Field(0.01, "speed gate of estimator (a) [m/s]", 0.0, 10.0),
+        "sigma_mod": Field(0.0, "sigma-modification rate [1/s] (0: off)", 0.0, 1e4),
+        "dead_zone": Field(0.0, "dead zone on eps_f [N] (0: off)", 0.0, 1e3),
+        "reference_accel": Field("jvp", "cascade: theta_r_ddot by jax.jvp of the kinematic law, or a "
+                                 "filtered derivative of u", choices=REFERENCE_ACCELS),
+        "tau_u": Field(0.005, "cascade: time constant of the filtered u derivative [s]", 0.0, 1.0, lo_open=True),
+        "torque_limit": Field(0.0, "cascade: |tau_i| bound [N m] (0: no limit)", 0.0, 1e6, shapes=((), (6,))),
+    },
+    "integrator": {
+        "method": Field("rk4", "fixed-step integrator of the kinematic scheme (the dynamic plants step "
+                        "like mj_step, see plant.integrator)", choices=INTEGRATORS),
+        "dt": Field(1e-3, "time step [s]", 0.0, None, lo_open=True),
+        "duration": Field(30.0, "horizon T [s]", 0.0, 3600.0, lo_open=True),
+        "record_every": Field(10, "record one sample every this many steps", 1, 10**6, kind="int"),
+        "dtype": Field("float32", "floating-point precision", choices=DTYPES),
+    },
+    "metrics": {
+        "steady_start": Field(None, "start of the steady-state window [s] (unset: half the duration, 15 s for the paper)", 0.0, None),
+        "sigma_singular": Field(1e-3, "sigma_min(J_hat) that flags singular", 0.0, 10.0),
+        "sigma_margin": Field(1e-2, "sigma_min(J_hat) below which the tuning objective's singular-J_hat "
+                              "penalty (1 - sigma/sigma_margin)^2 acts", 0.0, 10.0, lo_open=True),
+        "cost_start": Field(None, "start of the tuning objective's integrals [s] (unset: 0.5 s, or half the "
+                            "horizon if shorter; skips the transient of the task's start offset "
+                            "|p_d(0) - p(0)| = task_radius)", 0.0, None),
+        "contact_loss_s": Field(0.02, "time out of contact that flags contact_lost [s]", 0.0, None, lo_open=True),
+    },
+}
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    return {sec: {k: copy.deepcopy(f.default) for k, f in fields.items()} for sec, fields in SCHEMA.items()}
+
+
+def merge(base: dict, overrides: dict, where: str = "") -> dict:
+    """Overlay ``overrides`` on ``base``; unknown sections or keys are errors."""
+    out = copy.deepcopy(base)
+    for sec, body in overrides.items():
+        if sec not in SCHEMA:
+            raise ConfigError(f"{where}unknown section [{sec}]" + did_you_mean(sec, SCHEMA, "[{}]")
+                              + f"; sections: {', '.join(SCHEMA)}", field=sec)
+        if not isinstance(body, dict):
+            raise ConfigError(f"{where}[{sec}] must be a table of settings")
+        check_names(where, sec, body, SCHEMA[sec])
+        out[sec].update(body)
+    return out
+
+
+def validate(cfg: dict) -> dict:
+    """Check every field and the cross-field rules; returns a normalised copy."""
+    out = {}
+    for sec, fields in SCHEMA.items():
+        out[sec] = {k: f.check(f"{sec}.{k}", cfg[sec][k]) for k, f in fields.items()}
+    g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
+    for name in ("Gamma_p", "Gamma_s"):
+        G = gain_matrix(g[name])
+        if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
+            raise ConfigError(f"gains.{name} = {g[name]!r}: must be symmetric positive semi-definite "
+                              f"(a scalar or diagonal entries >= 0)")
+    if c["contact_threshold"] >= out["scenario"]["f_d"]:
+        raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be < scenario.f_d = "
+                          f"{out['scenario']['f_d']!r} (the approach would stall before contact)")
+    if c["k_hat_min"] >= c["k_hat_max"]:
+        raise ConfigError(f"controller.k_hat_min = {c['k_hat_min']!r}: must be < controller.k_hat_max = {c['k_hat_max']!r}")
+    k0 = initial_estimate(out["scenario"]["stiffness_hat_scale"], out["scenario"]["stiffness"])
+    if not c["k_hat_min"] <= k0 <= c["k_hat_max"]:
+        raise ConfigError(f"scenario.stiffness_hat_scale = {out['scenario']['stiffness_hat_scale']!r}: "
+                          f"k_hat_s(0) = {k0:g} N/m must lie in [controller.k_hat_min, controller.k_hat_max] = "
+                          f"[{c['k_hat_min']:g}, {c['k_hat_max']:g}]")
+    noise = out["scenario"]["force_noise_std"]
+    if c["contact_threshold"] < 3.0 * noise:
+        raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be >= 3 x "
+                          f"scenario.force_noise_std = {3.0 * noise:g} N, or sensor noise alone ends the "
+                          f"approach phase (a false contact)")
+    _check_plant(out)
+    if i["dt"] > i["duration"]:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
+    # tau_u filters u only in the cascade with reference_accel = "filtered".
+    uses_tau_u = out["plant"]["kind"] != "kinematic" and c["reference_accel"] == "filtered"
+    taus = {"controller.tau_v": c["tau_v"], "controller.tau_n": c["tau_n"]}
+    if uses_tau_u:
+        taus["controller.tau_u"] = c["tau_u"]
+    tau = min(taus.values())
+    if i["dt"] > 0.5 * tau:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
+                          f"min({', '.join(taus)}) / 2 = {0.5 * tau:g} s "
+                          f"(else the filters are inaccurate, and unstable for dt > ~2 tau)")
+    n_steps = int(round(i["duration"] / i["dt"]))  # before the cut to whole record periods
+    if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
+        raise ConfigError(f"integrator.duration = {i['duration']!r}: must be a whole number of steps of "
+                          f"integrator.dt = {i['dt']!r}")
+    if i["record_every"] > n_steps or n_steps % i["record_every"]:
+        raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must divide the number of steps "
+                          f"{n_steps} (duration / dt)")
+    if m["steady_start"] is None:
+        m["steady_start"] = 0.5 * i["duration"]
+    if m["cost_start"] is None:
+        m["cost_start"] = min(0.5, 0.5 * i["duration"])
+    if m["cost_start"] >= i["duration"]:
+        raise ConfigError(f"metrics.cost_start = {m['cost_start']!r}: must be in [0, integrator.duration = "
+                          f"{i['duration']!r})")
+    if m["steady_start"] >= i["duration"]:
+        raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
+                          f"{i['duration']!r})")
+    return out
+
+
+def _check_plant(out: dict) -> None:
+    """What MuJoCo's native contact needs: the MJX plant (the chain and the kinematic plant have
+    no collision engine), and a cylinder wider than the tip sphere (the surface capsule has
+    radius scenario.radius - tip radius, so that MuJoCo's depth is the spring model's)."""
+    p, s, c = out["plant"], out["scenario"], out["controller"]
+    if p["kind"] != "kinematic":
+        if c["estimator"] == "force":
+            raise ConfigError(f"controller.estimator = 'force' with plant.kind = {p['kind']!r}: not supported "
+                              f"(in the cascade the contact spring rings against the arm's dynamics, the "
+                              f"force-based normal estimate chatters and the paper case diverges); allowed: "
+                              f"controller.estimator = 'nominal' with a dynamic plant, 'force' with "
+                              f"plant.kind = 'kinematic'")
+        _check_slotine_li_step(out)
+    if p["contact"] != "native":
+        return
+    if p["kind"] != "mjx":
+        raise ConfigError(f"plant.contact = 'native' needs plant.kind = 'mjx' (MuJoCo's own contact), got "
+                          f"plant.kind = {p['kind']!r}; allowed: plant.contact = 'spring' with any plant.kind, "
+                          f"'native' with plant.kind = 'mjx'")
+    if s["radius"] <= TOOL_RADIUS:
+        raise ConfigError(f"scenario.radius = {s['radius']!r}: with plant.contact = 'native' it must exceed the "
+                          f"tool tip sphere's radius {TOOL_RADIUS} m (the surface capsule has radius "
+                          f"scenario.radius - {TOOL_RADIUS})")
+
+
+def _check_slotine_li_step(out: dict) -> None:
+    """The controller acts once per dt (sampled data): per joint, the Slotine–Li loop
+    M sigma_dot = -K_d sigma with theta_tilde_dot = sigma - Lambda_d theta_tilde is stepped
+    stably only while dt (K_d,i / M_ii + Lambda_d,i) stays well under 2. Require <= 1, with M
+    the controller's own inertia M_hat(theta0) (its initial beliefs, MuJoCo C: no compile)."""
+    g, dt = out["gains"], out["integrator"]["dt"]
+    M_ii = slotine_li_inertia(out)
+    K = gain_vector(g["K_d"], 6)
+    L = gain_vector(g["Lambda_d"], 6)
+    rate = dt * (K / M_ii + L)
+    bad = np.flatnonzero(rate > 1.0)
+    if bad.size:
+        j = int(bad[0])
+        k_max = slotine_li_k_d_max(dt, L, M_ii)
+        raise ConfigError(
+            f"gains.K_d = {g['K_d']!r}, gains.Lambda_d = {g['Lambda_d']!r}: joint {j + 1} has integrator.dt "
+            f"(K_d/M_hat + Lambda_d) = {rate[j]:.2f} > 1 with dt = {dt:g} s and the controller's inertia "
+            f"M_hat_{j + 1}{j + 1}(theta0) = {M_ii[j]:.4g} kg m^2 (a 1-ms sampled Slotine-Li loop diverges near 2); "
+            f"allowed: K_d_i <= (1/dt - Lambda_d_i) M_hat_ii = {np.array2string(k_max, precision=3)} N m s/rad "
+            f"for this dt and Lambda_d, or a smaller integrator.dt")
+
+
+def slotine_li_k_d_max(dt: float, Lambda_d, M_ii) -> np.ndarray:
+    """The largest K_d per joint with dt (K_d / M_ii + Lambda_d) <= 1: the sampled Slotine–Li
+    step bound (validation, and the box of a tuned K_d)."""
+    return np.maximum((1.0 / dt - np.asarray(Lambda_d, float)) * M_ii, 0.0)
+
+
+def slotine_li_inertia(cfg: dict) -> np.ndarray:
+    """diag M_hat(theta0): the controller's own joint inertias at its initial beliefs (MuJoCo C)."""
+    import mujoco
+    from ..robot.mjcf import arm_mjcf
+    s = cfg["scenario"]
+    links_hat, masses_hat = nominal_beliefs(cfg)
+    m = mujoco.MjModel.from_xml_string(arm_mjcf(links_hat, masses=masses_hat))
+    d = mujoco.MjData(m)
+    d.qpos[:] = s["theta0"]
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    if hasattr(d, "qM"):  # MuJoCo 3.x: (m, dst, qM); 4.x: (m, d, dst)
+        mujoco.mj_fullM(m, M, d.qM)
+    else:
+        mujoco.mj_fullM(m, d, M)
+    return np.diag(M)
+
+
+def load_toml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} not found", field="--config")
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def check_names(where: str, name: str, tab: dict, schema: dict) -> None:
+    """Every key of the table [name] is a setting of ``schema``: else an error with a did-you-mean."""
+    for k in tab:
+        if k not in schema:
+            raise ConfigError(f"{where}unknown setting {name}.{k}" + did_you_mean(k, schema, name + ".{}")
+                              + f"; settings of [{name}]: {', '.join(schema)}", field=f"{name}.{k}")
+
+
+def check_table(where: str, name: str, tab: dict, schema: dict) -> dict:
+    """A flat settings table ([sweep], [tune], ...) against its schema: unknown keys are errors
+    with a did-you-mean; returns every setting, defaults filled in, each checked."""
+    check_names(where, name, tab, schema)
+    return {k: f.check(f"{name}.{k}", tab.get(k, f.default)) for k, f in schema.items()}
+
+
+def load_gains(path: str | Path) -> dict:
+    """A gains file (``jaxhybrid tune``'s DIR/gains.toml, or any TOML with only a [gains] table) as
+    an override: {"gains": {...}}; the values are checked with the rest of the config."""
+    d = load_toml(path)
+    other = [k for k in d if k != "gains"]
+    if other or not isinstance(d.get("gains"), dict):
+        raise ConfigError(f"{path}: a gains file holds one [gains] table and nothing else"
+                          + (f" (found [{other[0]}])" if other else ""))
+    check_names(f"{path}: ", "gains", d["gains"], SCHEMA["gains"])
+    return {"gains": d["gains"]}
+
+
+def resolve(*overrides: dict | str | Path | None) -> dict:
+    """Defaults, then each override (a dict or a TOML path) in order, then validation."""
+    cfg = defaults()
+    for ov in overrides:
+        if ov is None:
+            continue
+        where = ""
+        if isinstance(ov, (str, Path)):
+            where = f"{ov}: "
+            ov = load_toml(ov)
+        cfg = merge(cfg, ov, where)
+    return validate(cfg)
+
+
+def to_toml(cfg: dict) -> str:
+    """Write a resolved config as TOML (the run folder's snapshot)."""
+    def fmt(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace('\\', '\\\\').replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(v)
+        return str(v)
+    lines = []
+    for sec, body in cfg.items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {fmt(v)}" for k, v in body.items() if v is not None]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def describe() -> str:
+    """Every setting with its default and allowed range (for --help and the docs)."""
+    lines = []
+    for sec, fields in SCHEMA.items():
+        lines.append(f"[{sec}]")
+        for k, f in fields.items():
+            lines.append(f"  {k} = {f.default!r}  # {f.doc}; {f.range_text()}")
+    return "\n".join(lines)

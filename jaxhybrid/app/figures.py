@@ -1,0 +1,360 @@
+"""Paper-style figures (Figs. 1-3 of Leite, Cruz & Lizarralde) from recorded time series.
+
+numpy + matplotlib only (no jax), so it can run anywhere on saved ``.npz`` data.
+
+``runs`` maps a run name ("paper", "classical", ...) to a dict of arrays with a
+leading time axis (keys: t, p, p_d, e_p, xi, f_n, f_n_meas, e_q, u, v_h, v_o, v_f,
+a_hat, k_hat_s, n_hat, n_true, sigma_min, in_contact). The FIRST run is the
+reference case (single-run panels use it). Missing keys are skipped per panel;
+non-finite samples are plotted as gaps (NaN), so a run that blew up does not
+break the figure. Positions/errors are shown in mm, stiffness in N/mm.
+"""
+from __future__ import annotations
+
+import functools
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+DPI = 200
+ZOOM = (15.0, 30.0)  # steady-state window [s]
+RUN_STYLES = ["-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1))]
+XYZ = ["x", "y", "z"]
+
+_RC = {"font.size": 9, "axes.titlesize": 9, "axes.labelsize": 9, "legend.fontsize": 7.5,
+       "axes.grid": True, "grid.alpha": 0.3, "lines.linewidth": 1.1}
+
+
+def styled(fn):
+    """Apply the figure style locally (no global rcParams side effect)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with plt.rc_context(_RC):
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+# ----------------------------------------------------------------------------- helpers
+def _get(run, key):
+    """Float array (non-finite -> NaN) truncated to len(t), or None if absent/empty."""
+    if key not in run or run[key] is None:
+        return None
+    a = np.array(run[key], dtype=float, copy=True)
+    if a.size == 0:
+        return None
+    a[~np.isfinite(a)] = np.nan
+    t = run.get("t")
+    if t is not None and key != "t":
+        a = a[: len(t)]
+    return a
+
+
+def _t(run, key):
+    """Time axis matched to series `key` (both truncated to the common length)."""
+    t, a = _get(run, "t"), _get(run, key)
+    if t is None or a is None:
+        return None, None
+    n = min(len(t), len(a))
+    return t[:n], a[:n]
+
+
+def _label(name):
+    return name.replace("_", " ")
+
+
+def _norm(a):
+    return np.linalg.norm(a, axis=-1)  # NaN rows stay NaN
+
+
+def _first(runs):
+    if not runs:
+        raise ValueError("runs is empty")
+    return next(iter(runs.items()))
+
+
+def contact_time(run):
+    """First time with in_contact True (None if never / not recorded)."""
+    t, c = _get(run, "t"), run.get("in_contact")
+    if t is None or c is None:
+        return None
+    c = np.asarray(c, dtype=bool)[: len(t)]
+    idx = np.flatnonzero(c)
+    return float(t[idx[0]]) if idx.size else None
+
+
+def _zoom_window(runs):
+    """[15, 30] s if the runs reach 15 s, else the second half of the longest run."""
+    ends = [np.nanmax(t) for r in runs.values() if (t := _get(r, "t")) is not None and np.isfinite(t).any()]
+    if not ends:
+        return None
+    t_end = max(ends)
+    if t_end > ZOOM[0]:
+        return ZOOM[0], min(ZOOM[1], t_end)
+    return (0.5 * t_end, t_end) if t_end > 0 else None
+
+
+def _vline(ax, t_c):
+    if t_c is not None and np.isfinite(t_c):
+        ax.axvline(t_c, color="k", ls="--", lw=0.8, alpha=0.7)
+
+
+def save(fig, out_dir, name) -> str:
+    """Save and close a figure as ``out_dir/name`` (the one place figures are written); returns
+    the path as a string."""
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, name)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _overlay(ax, runs, fn, key, **kw):
+    """Plot fn(series) vs t for every run that has `key`; first run drawn thickest and on top."""
+    for i, (name, run) in enumerate(runs.items()):
+        t, a = _t(run, key)
+        if t is None:
+            continue
+        ax.plot(t, fn(a), color=f"C{i}", lw=1.5 if i == 0 else 1.0, zorder=3 if i == 0 else 2,
+                alpha=1.0 if i == 0 else 0.85, label=_label(name), **kw)
+
+
+def _components(ax, t, a, names, scale=1.0, colors=None):
+    for j in range(a.shape[1]):
+        ax.plot(t, scale * a[:, j], color=(colors or [f"C{k}" for k in range(10)])[j], label=names[j])
+
+
+def _legend(ax, **kw):
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
+# ----------------------------------------------------------------------------- Fig. 1
+@styled
+def fig_errors(runs, out_dir, f_d, t_contact=None):
+    """Fig. 1: tangential position error, force error, orientation error (all runs) + steady-state zoom."""
+    name0, run0 = _first(runs)
+    win = _zoom_window(runs)
+    rows = [
+        ("(a) tangential position error", "xi", lambda a: 1e3 * _norm(a), r"$\|\xi\|$ [mm]"),
+        ("(b) normal force error", "f_n", lambda a: a - f_d, r"$f_n - f_d$ [N]"),
+        ("(c) orientation error", "e_q", lambda a: _norm(a[:, 1:]), r"$\|e_{qv}\|$ [-]"),
+    ]
+    fig, axd = plt.subplot_mosaic([["a", "az"], ["b", "bz"], ["c", "cz"], ["d", "d"]], figsize=(10, 10),
+                                  layout="constrained", gridspec_kw={"width_ratios": [1.6, 1]})
+    for (title, key, fn, ylab), r in zip(rows, "abc"):
+        ax, az = axd[r], axd[r + "z"]
+        _overlay(ax, runs, fn, key)
+        _vline(ax, t_contact)
+        ax.set(title=title, ylabel=ylab, xlabel="t [s]")
+        if key == "f_n":
+            ax.axhline(0.0, color="k", lw=0.6)
+        if win is None:
+            az.set_visible(False)
+            continue
+        ax.axvspan(*win, color="0.85", alpha=0.5, lw=0, zorder=0)
+        for i, (name, run) in enumerate(runs.items()):
+            t, a = _t(run, key)
+            if t is None:
+                continue
+            m = (t >= win[0]) & (t <= win[1])
+            az.plot(t[m], fn(a)[m], color=f"C{i}", lw=1.3 if i == 0 else 0.9, zorder=3 if i == 0 else 2)
+        az.set(ylabel=ylab, xlabel="t [s]", xlim=win)
+        az.set_title(rf"{title[:3]} steady state, $t \in$ [{win[0]:.0f}, {win[1]:.0f}] s", loc="right")
+    _legend(axd["a"], loc="upper right")
+
+    # (d) orientation error components, reference run
+    ax = axd["d"]
+    t, eq = _t(run0, "e_q")
+    if t is not None:
+        _components(ax, t, eq[:, 1:], [rf"$e_{{q{c}}}$" for c in XYZ])
+        _vline(ax, t_contact)
+        _legend(ax, loc="upper right", ncol=3)
+    ax.set(title=f"(d) orientation error components ({_label(name0)})", ylabel=r"$e_{qv}$ [-]", xlabel="t [s]")
+    return [save(fig, out_dir, "fig1_errors.png")]
+
+
+# ----------------------------------------------------------------------------- Fig. 2
+@styled
+def fig_controls(runs, out_dir, t_contact=None):
+    """Fig. 2: control signals of the first (paper) run: v_h, v_f, v_o and joint rates u."""
+    name0, run0 = _first(runs)
+    panels = [
+        ("(a) hybrid translational velocity command", "v_h", 1e3, [rf"$v_{{h,{c}}}$" for c in XYZ], "[mm/s]"),
+        ("(b) force velocity command", "v_f", 1e3, [r"$v_f$"], "[mm/s]"),
+        ("(c) orientation command", "v_o", 1.0, [rf"$\omega_{{o,{c}}}$" for c in XYZ], "[rad/s]"),
+        ("(d) joint velocity command", "u", 1.0, [rf"$u_{j}$" for j in range(1, 7)], "[rad/s]"),
+    ]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 9), sharex=True, layout="constrained")
+    for ax, (title, key, scale, names, unit) in zip(axes, panels):
+        t, a = _t(run0, key)
+        if t is not None:
+            a = a.reshape(len(a), -1)
+            _components(ax, t, a, names[: a.shape[1]], scale)
+            _legend(ax, loc="upper left", bbox_to_anchor=(1.005, 1.0))
+        _vline(ax, t_contact)
+        sym = {"v_h": r"$v_h$", "v_f": r"$v_f$", "v_o": r"$\omega_o$", "u": r"$u$"}[key]
+        ax.set(title=f"{title} ({_label(name0)})", ylabel=f"{sym} {unit}")
+    axes[-1].set_xlabel("t [s]")
+    return [save(fig, out_dir, "fig2_controls.png")]
+
+
+# ----------------------------------------------------------------------------- Fig. 3
+def _cyl_parts(cylinder):
+    if hasattr(cylinder, "center"):
+        c, a, r = cylinder.center, cylinder.axis, cylinder.radius
+    else:
+        c, a, r = cylinder
+    a = np.asarray(a, float)
+    return np.asarray(c, float), a / np.linalg.norm(a), float(np.asarray(r))
+
+
+def _draw_cylinder(ax, cylinder, pts):
+    """Translucent cylinder patch covering the (finite) trajectory points `pts` (N,3) [m], drawn in mm."""
+    c, a, rad = _cyl_parts(cylinder)
+    pts = pts[np.isfinite(pts).all(axis=1)] if pts is not None else np.zeros((0, 3))
+    if len(pts) == 0:  # nothing finite to frame: show a patch around an arbitrary radial direction
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        pts = c[None] + rad * perp[None] / np.linalg.norm(perp)
+    rel = pts - c
+    s = rel @ a
+    radial = rel - np.outer(s, a)
+    e1 = radial.mean(0)
+    e1 = e1 - (e1 @ a) * a
+    e1 = e1 / np.linalg.norm(e1) if np.linalg.norm(e1) > 1e-12 else np.cross(a, [1.0, 0, 0])
+    e2 = np.cross(a, e1)
+    ang = np.arctan2(radial @ e2, radial @ e1)
+    ds, da = max(np.ptp(s), 0.05), max(np.ptp(ang), 0.2)
+    S, A = np.meshgrid(np.linspace(s.min() - 0.15 * ds, s.max() + 0.15 * ds, 30),
+                       np.linspace(ang.min() - 0.15 * da, ang.max() + 0.15 * da, 30))
+    P = c + S[..., None] * a + rad * (np.cos(A)[..., None] * e1 + np.sin(A)[..., None] * e2)
+    ax.plot_surface(*(1e3 * P[..., k] for k in range(3)), color="tab:gray", alpha=0.25,
+                    linewidth=0, antialiased=True, shade=True)
+    ax.plot([], [], color="tab:gray", alpha=0.5, lw=6, label="cylinder surface")
+    return P.reshape(-1, 3)
+
+
+@styled
+def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact=None):
+    """Fig. 3: (a) y-z Lissajous, (b) 3-D path on the cylinder, (c) link-length and (d) stiffness estimates."""
+    name0, run0 = _first(runs)
+    fig = plt.figure(figsize=(11, 8.5), layout="constrained")
+    gs = fig.add_gridspec(2, 2)
+
+    # (a) Lissajous in the y-z plane, mm relative to the mean of p_d
+    ax = fig.add_subplot(gs[0, 0])
+    p, pd = _get(run0, "p"), _get(run0, "p_d")
+    ref = np.nanmean(pd, axis=0) if pd is not None and np.isfinite(pd).any() else np.zeros(3)
+    if p is not None:
+        ax.plot(1e3 * (p[:, 1] - ref[1]), 1e3 * (p[:, 2] - ref[2]), color="C0", lw=1.6, label=r"measured $p$")
+        if np.isfinite(p[0]).all():
+            ax.plot(1e3 * (p[0, 1] - ref[1]), 1e3 * (p[0, 2] - ref[2]), "o", color="C0", ms=4, label="start")
+    if pd is not None:  # on top, so it stays visible where tracking is tight
+        ax.plot(1e3 * (pd[:, 1] - ref[1]), 1e3 * (pd[:, 2] - ref[2]), "k--", lw=0.9, label=r"desired $p_d$")
+    ax.set(title=f"(a) reference tracking in the y-z plane ({_label(name0)})",
+           xlabel=r"$y - \bar y_d$ [mm]", ylabel=r"$z - \bar z_d$ [mm]")
+    ax.set_aspect("equal", adjustable="datalim")
+    _legend(ax, loc="upper right")
+
+    # (b) 3-D path on the cylinder (mm, base frame)
+    ax = fig.add_subplot(gs[0, 1], projection="3d")
+    extent = []
+    if p is not None:
+        c = run0.get("in_contact")
+        c = np.asarray(c, bool)[: len(p)] if c is not None else np.ones(len(p), bool)
+        P = 1e3 * p
+        Pf = np.where(c[:, None], P, np.nan)
+        Pa = np.where(~c[:, None], P, np.nan)
+        ax.plot(*Pa.T, color="0.5", lw=0.9, label="free motion")
+        ax.plot(*Pf.T, color="C0", lw=1.2, label="in contact")
+        extent.append(p)
+    if cylinder is not None:
+        sel = p[np.asarray(run0.get("in_contact", np.ones(len(p))), bool)[: len(p)]] if p is not None else None
+        extent.append(_draw_cylinder(ax, cylinder, sel if sel is not None and len(sel) else p))
+    if extent:
+        E = 1e3 * np.concatenate(extent)
+        E = E[np.isfinite(E).all(axis=1)]
+        if len(E):
+            lo, hi = E.min(0), E.max(0)
+            ax.set(xlim=(lo[0], hi[0] + 1e-6), ylim=(lo[1], hi[1] + 1e-6), zlim=(lo[2], hi[2] + 1e-6))
+            ax.set_box_aspect(np.maximum(hi - lo, 0.35 * np.max(hi - lo) + 1e-9))
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(4))
+    ax.set(title=f"(b) end-effector path on the surface ({_label(name0)})",
+           xlabel="x [mm]", ylabel="y [mm]", zlabel="z [mm]")
+    ax.view_init(elev=18, azim=-145)  # from the robot side (-x) of the surface
+    _legend(ax, loc="upper left")
+
+    # (c) link-length estimates, (d) stiffness estimate: all runs, distinct line styles
+    axc, axd = fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[1, 1])
+    run_handles = []
+    for i, (name, run) in enumerate(runs.items()):
+        ls = RUN_STYLES[i % len(RUN_STYLES)]
+        t, a = _t(run, "a_hat")
+        if t is not None:
+            a = a.reshape(len(a), -1)
+            for j in range(a.shape[1]):
+                axc.plot(t, 1e3 * a[:, j], color=f"C{j}", ls=ls, lw=1.3 if i == 0 else 1.0)
+        t, k = _t(run, "k_hat_s")
+        if t is not None:
+            axd.plot(t, 1e-3 * k.reshape(-1), color="C3", ls=ls, lw=1.3 if i == 0 else 1.0)
+        run_handles.append(Line2D([], [], color="k", ls=ls, label=_label(name)))
+    lt = np.atleast_1d(np.asarray(links_true, float))
+    for j, l in enumerate(lt):
+        axc.axhline(1e3 * l, color=f"C{j}", ls=(0, (6, 3)), lw=0.8, alpha=0.8)
+    axd.axhline(1e-3 * float(k_s_true), color="k", ls=(0, (6, 3)), lw=0.9)
+    for ax in (axc, axd):
+        _vline(ax, t_contact)
+        ax.set_xlabel("t [s]")
+    comp = [Line2D([], [], color=f"C{j}", label=rf"$\hat l_{j + 1}$") for j in range(len(lt))]
+    true = [Line2D([], [], color="0.3", ls=(0, (6, 3)), lw=0.8, label="true value")]
+    axc.legend(handles=comp + true + run_handles, loc="best", ncol=2)
+    axd.legend(handles=[Line2D([], [], color="C3", label=r"$\hat k_s$")] + true + run_handles, loc="best")
+    axc.set(title="(c) link-length estimates", ylabel=r"$\hat a$ [mm]")
+    axd.set(title="(d) stiffness estimate", ylabel=r"$\hat k_s$ [N/mm]")
+    return [save(fig, out_dir, "fig3_trajectory.png")]
+
+
+# ----------------------------------------------------------------------------- Fig. 4 (cascade)
+def has_cascade(runs) -> bool:
+    """True when some run carries a non-zero Slotine–Li sigma (a dynamic plant)."""
+    return any((a := _get(r, "sigma")) is not None and np.nanmax(np.abs(a), initial=0.0) > 0
+               for r in runs.values())
+
+
+@styled
+def fig_cascade(runs, out_dir, t_contact=None):
+    """Fig. 4 (§5, Theorem 2): |sigma| of every run (log scale) and the joint torques of the first."""
+    name0, run0 = _first(runs)
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, layout="constrained")
+    _overlay(axes[0], runs, _norm, "sigma")
+    axes[0].set_yscale("log")
+    axes[0].set(title=r"(a) Slotine–Li virtual velocity error $\|\sigma\|$", ylabel=r"$\|\sigma\|$ [rad/s]")
+    _legend(axes[0], loc="upper right")
+    t, tau = _t(run0, "tau")
+    if t is not None:
+        _components(axes[1], t, tau, [rf"$\tau_{j}$" for j in range(1, 7)])
+        _legend(axes[1], loc="upper left", bbox_to_anchor=(1.005, 1.0))
+    axes[1].set(title=f"(b) joint torques ({_label(name0)})", ylabel=r"$\tau$ [N m]", xlabel="t [s]")
+    for ax in axes:
+        _vline(ax, t_contact)
+    return [save(fig, out_dir, "fig4_cascade.png")]
+
+
+# ----------------------------------------------------------------------------- all
+def write_paper_figures(runs, out_dir, f_d, links_true, k_s_true, cylinder=None, t_contact=None):
+    """Write Figs. 1-3 into out_dir (and Fig. 4 for the cascade); t_contact defaults to the
+    first run's first in-contact sample."""
+    if t_contact is None:
+        t_contact = contact_time(_first(runs)[1])
+    paths = (fig_errors(runs, out_dir, f_d, t_contact)
+             + fig_controls(runs, out_dir, t_contact)
+             + fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder, t_contact))
+    if has_cascade(runs):
+        paths += fig_cascade(runs, out_dir, t_contact)
+    return paths

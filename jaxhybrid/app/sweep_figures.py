@@ -1,0 +1,94 @@
+"""Sweep figures: error envelopes over time, metric histograms, metric-vs-parameter sensitivity."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .figures import plt, save, styled
+from ..loop.metrics import NON_FINITE
+from ..sweep.results import HEADLINE, SERIES
+
+LABELS = {"peak_xi_m": ("peak |xi| [mm]", 1e3), "rms_xi_m": ("rms |xi| [mm]", 1e3),
+          "peak_force_err_N": ("peak |f_n - f_d| [N]", 1.0), "rms_force_err_N": ("rms |f_n - f_d| [N]", 1.0),
+          "peak_eqv": ("peak |e_qv|", 1.0), "rms_eqv": ("rms |e_qv|", 1.0), "t_contact_s": ("contact time [s]", 1.0),
+          "settle_time_s": ("settle time [s]", 1.0)}
+
+
+@styled
+def fig_envelopes(out: Path, env: dict, steady_start: float | None = None) -> Path:
+    fig, axes = plt.subplots(3, 1, figsize=(6.5, 6.0), sharex=True)
+    t = env["t_s"]
+    for ax, (key, label, scale) in zip(axes, SERIES):
+        ax.fill_between(t, env[f"{key}_p5"] * scale, env[f"{key}_p95"] * scale, alpha=0.3, lw=0,
+                        label="5-95 %")
+        ax.plot(t, env[f"{key}_p50"] * scale, label="median")
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        if steady_start is not None:
+            ax.axvline(steady_start, color="0.5", lw=0.8, ls=":")
+    axes[0].legend(loc="upper right")
+    axes[-1].set_xlabel("t [s]")
+    return Path(save(fig, out, "envelopes.png"))
+
+
+@styled
+def fig_histograms(out: Path, res: dict, ok: np.ndarray) -> Path:
+    names = [k for k in LABELS if f"m.{k}" in res]
+    cols = 4
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.3 * cols, 1.9 * rows), squeeze=False)
+    for ax, k in zip(axes.ravel(), names):
+        label, scale = LABELS[k]
+        v = res[f"m.{k}"][ok] * scale
+        v = v[np.isfinite(v)]
+        if v.size:
+            ax.hist(v, bins=40)
+        ax.set_xlabel(label)
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    return Path(save(fig, out, "histograms.png"))
+
+
+def _param_columns(res: dict, names) -> list[tuple[str, np.ndarray]]:
+    out = []
+    for name in names:
+        v = res[f"p.{name}"]
+        flat = v.reshape(len(v), -1)
+        for i in range(flat.shape[1]):
+            out.append((name if flat.shape[1] == 1 else f"{name}[{i}]", flat[:, i]))
+    return out
+
+
+@styled
+def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | None:
+    params = _param_columns(res, names)
+    if not params:
+        return None
+    fail = flags != 0
+    fig, axes = plt.subplots(len(HEADLINE), len(params), figsize=(2.2 * len(params), 1.9 * len(HEADLINE)),
+                             squeeze=False, sharex="col", sharey="row")
+    for r, k in enumerate(HEADLINE):
+        label, scale = LABELS[k]
+        y = res[f"m.{k}"] * scale
+        for c, (pname, x) in enumerate(params):
+            ax = axes[r, c]
+            ax.scatter(x[~fail], y[~fail], s=2, alpha=0.4, lw=0, label="ok")
+            if fail.any():
+                ax.scatter(x[fail], y[fail], s=4, color="C3", lw=0, label="failed")
+            if c == 0:
+                ax.set_ylabel(label)
+            if r == len(HEADLINE) - 1:
+                ax.set_xlabel(pname)
+    if fail.any():
+        axes[0, 0].legend(loc="best", markerscale=3)
+    fig.tight_layout()
+    return Path(save(fig, out, "sensitivity.png"))
+
+
+def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:
+    flags = res["m.flags"].astype(np.int64)
+    paths = [fig_envelopes(out, env, summary.get("steady_start_s")), fig_histograms(out, res, (flags & NON_FINITE) == 0),
+             fig_sensitivity(out, res, names, flags)]
+    return [p for p in paths if p is not None]

@@ -1,0 +1,54 @@
+"""A finished sweep's run folder outputs: ``draws.csv`` (one row per draw), ``summary.json``,
+``envelopes.csv`` and the figures, all from the chunk files."""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+from ..sweep.results import HEADLINE, envelopes, summarize, table
+from ..sweep.store import load_results, write_text
+from .tables import write_columns
+
+
+def finish(out: Path, sw, p, devices: int, process_count: int, wall_s: float, computed: int, compute_s: float,
+           figures: bool = True) -> dict:
+    n = sw.settings["draws"]
+    t0 = time.perf_counter()
+    res = load_results(out, n)
+    write_columns(out / "draws.csv", table(res))
+    env = envelopes(res, sw.settings["series_dt"])
+    write_columns(out / "envelopes.csv", env)
+    summary = summarize(res)
+    cfg = sw.cfg
+    summary = {
+        "draws": n, "seed": sw.settings["seed"], "plant": cfg["plant"]["kind"],
+        "dtype": cfg["integrator"]["dtype"], "horizon_s": cfg["integrator"]["duration"],
+        "dt_s": cfg["integrator"]["dt"], "steady_start_s": cfg["metrics"]["steady_start"],
+        "uncertainty": sw.model.to_dict(), **summary,
+        "metric_draws": "the draws that stayed finite (status other than non_finite)",
+        "run": {"block": p.block, "devices_per_process": devices, "processes": process_count,
+                "draws_computed_now": computed, "compute_s": round(compute_s, 3),
+                "draws_per_s": round(computed / compute_s, 3) if computed and compute_s > 0 else None,
+                "wall_s": None, "machine": platform.processor() or platform.machine()},
+    }
+    if figures:
+        from . import sweep_figures
+        sweep_figures.write_all(out, res, env, summary, sw.model.names)
+    summary["run"]["wall_s"] = round(wall_s + time.perf_counter() - t0, 3)
+    write_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
+
+
+def headline(summary: dict, out) -> str:
+    f = summary["failure"]["any"]
+    lines = [f"wrote {out}/draws.csv, summary.json, envelopes.csv and figures "
+             f"({summary['draws']} draws, {summary['run']['wall_s']:.1f} s)",
+             f"failure probability {f['probability']:.4f} (95 % CI {f['ci95'][0]:.4f}-{f['ci95'][1]:.4f}, "
+             f"{f['count']} of {summary['failure']['draws']})"]
+    for k in HEADLINE:
+        m = summary["metrics"].get(k)
+        if m and m["p95"] is not None:
+            lines.append(f"  {k}: p50 {m['p50']:.4g}  p95 {m['p95']:.4g}  p99 {m['p99']:.4g}")
+    return "\n".join(lines)

@@ -1,0 +1,403 @@
+"""``jaxhybrid tune``: the command around the tuning library (:mod:`jaxhybrid.tune`): the
+``[tune]`` and ``[tune.cost]`` tables, the gain box, the run folder (``config.toml``,
+``checkpoint.npz`` every ``checkpoint_every`` iterations, ``history.csv``, ``gains.toml``,
+``tune.json``), the progress lines, and the before/after evaluation on held-out draws with the
+sweep. An interrupted run resumes where the checkpoint left it and follows the same trajectory.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import ConfigError, did_you_mean
+from ..loop.metrics import cost_integrals
+from ..loop.scenario import gain_vector, make_config
+from ..sweep.block import Sweep
+from ..sweep.store import load_results, write_atomic, write_text
+from ..tune import gain_space, objective
+from ..tune.optimizer import (OPTIMIZERS, SCHEDULES, Setup, TrainState, chosen_theta, make_optimizer, setup,
+                              start, train, training_draws)
+from . import config as config_mod
+from . import sweep
+from .config import SCHEMA, Field, slotine_li_inertia, slotine_li_k_d_max
+from .tables import write_rows
+
+DEFAULT_GAINS = ("K_p", "K_o", "Gamma_p", "gamma_f", "Lambda")
+
+TUNE_SCHEMA = {
+    "per_axis": Field(True, "tune each entry of a diagonal gain (K_p, K_o, Gamma_p, K_d, Lambda_d), or one "
+                      "factor per gain", kind="bool"),
+    "max_ratio": Field(10.0, "a tuned gain stays within [g0 / max_ratio, g0 * max_ratio] of its start (and "
+                       "inside the [gains] range)", 1.0, 1e6, lo_open=True),
+    "iterations": Field(30, "optimiser steps", 1, 10**6, kind="int"),
+    "batch": Field(32, "training draws per iteration", 1, 65536, kind="int"),
+    "resample": Field(False, "draw a fresh training batch every iteration (draws it*batch ...), or keep "
+                      "draws 0..batch-1", kind="bool"),
+    "seed": Field(0, "seed of the training draws", 0, 2**31 - 1, kind="int"),
+    "heldout_seed": Field(1, "seed of the held-out draws (must differ from tune.seed)", 0, 2**31 - 1, kind="int"),
+    "heldout_draws": Field(1024, "held-out draws of the before/after evaluation (0: skip it)", 0, 10**7, kind="int"),
+    "aggregate": Field("cvar", "what is minimised over the batch: the mean of J or its CVaR_alpha",
+                       choices=objective.AGGREGATES),
+    "cvar_alpha": Field(0.9, "alpha of CVaR_alpha (the mean of the worst 1 - alpha of the draws); also the "
+                        "evaluation's CVaR", 0.0, 1.0, hi_open=True),
+    "optimizer": Field("adam", "optax optimiser", choices=OPTIMIZERS),
+    "learning_rate": Field(0.05, "peak step size in log-gain (0.05: ~5 % per step)", 0.0, 10.0, lo_open=True),
+    "momentum": Field(0.0, "momentum of sgd", 0.0, 1.0, hi_open=True),
+    "schedule": Field("constant", "learning-rate schedule over the iterations", choices=SCHEDULES),
+    "final_lr_factor": Field(0.1, "cosine / exponential / warmup_cosine: final rate = factor x learning_rate",
+                             0.0, 1.0),
+    "warmup_iterations": Field(0, "warmup_cosine: linear warm-up iterations", 0, 10**6, kind="int"),
+    "clip_norm": Field(1.0, "clip the aggregate gradient to this global norm (0: no clipping)", 0.0, 1e12),
+    "checkpoint_every": Field(5, "write DIR/checkpoint.npz every this many iterations", 1, 10**6, kind="int"),
+    "segment_records": Field(1, "gradient memory: 1 checkpoints every record period of the scan; k > 1 also "
+                             "groups k periods per segment (less memory, one more recompute); 0 no "
+                             "checkpointing (every step's residuals kept)", 0, 10**6, kind="int"),
+    "select": Field("best", "the gains written: the iterate with the lowest training loss, or the last",
+                    choices=("best", "last")),
+}
+
+COST_SCHEMA = {
+    "xi": Field(1e6, "weight of int |xi|^2 [1/m^2] (1e6: 1 mm weighs as 1 N)", 0.0, None),
+    "force": Field(1.0, "weight of int (f_n - f_d)^2 [1/N^2]", 0.0, None),
+    "eqv": Field(1e4, "weight of int |e_qv|^2 (1e4: 0.01, ~1.1 deg of attitude error, weighs as 1 N; the "
+                 "attitude transient at the contact switch, |e_qv| ~ 0.07, dominates this term)", 0.0, None),
+    "effort": Field(0.1, "weight of int |u|^2 [s^2/rad^2]", 0.0, None),
+    "separation": Field(1e8, "weight of int max(0, -d)^2 after contact [1/m^2] (1e8: a 1-mm separation weighs "
+                        "as f_d = 10 N at k_s = 1e4 N/m)", 0.0, None),
+    "singular": Field(1.0, "weight of int max(0, 1 - sigma_min(J_hat) / metrics.sigma_margin)^2", 0.0, None),
+}
+
+
+class Tune(NamedTuple):
+    sweep: Sweep           # the experiment, the uncertainty model and the [sweep] settings (held-out runs)
+    settings: dict         # the resolved [tune] table
+    weights: dict          # the resolved [tune.cost] table
+    space: gain_space.GainSpace
+    overrides: tuple       # what was resolved (re-resolved with the tuned gains for the evaluation)
+
+
+def resolve(*overrides) -> Tune:
+    """Defaults, then each override (a dict or a TOML path with experiment sections, [sweep],
+    [uncertainty], [tune] and [tune.cost]); every field checked before anything compiles."""
+    tune_tab, cost_tab, rest, where = {}, {}, [], ""
+    for ov in overrides:
+        if ov is None:
+            continue
+        where = f"{ov}: " if isinstance(ov, (str, Path)) else ""
+        d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
+        t = d.pop("tune", None) or {}
+        if not isinstance(t, dict):
+            raise ConfigError(f"{where}[tune] must be a table", field="tune")
+        c = t.pop("cost", None) or {}
+        if not isinstance(c, dict):
+            raise ConfigError(f"{where}[tune.cost] must be a table", field="tune.cost")
+        tune_tab.update(t)
+        cost_tab.update(c)
+        rest.append(d)
+    names = tune_tab.pop("gains", list(DEFAULT_GAINS))
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+        raise ConfigError(f"tune.gains = {names!r}: must be a list of gain names; allowed: "
+                          f"{', '.join(gain_space.TUNABLE)}")
+    settings = config_mod.check_table(where, "tune", tune_tab, TUNE_SCHEMA)
+    weights = config_mod.check_table(where, "tune.cost", cost_tab, COST_SCHEMA)
+    sw = sweep.resolve(*rest)
+    space = gain_space.GainSpace(tuple(names), settings["per_axis"])
+    check(space, sw.cfg)
+    if settings["heldout_seed"] == settings["seed"]:
+        raise ConfigError(f"tune.heldout_seed = {settings['heldout_seed']}: must differ from tune.seed "
+                          f"(held-out draws are other draws)")
+    if settings["warmup_iterations"] >= settings["iterations"] and settings["schedule"] == "warmup_cosine":
+        raise ConfigError(f"tune.warmup_iterations = {settings['warmup_iterations']}: must be < tune.iterations "
+                          f"= {settings['iterations']}")
+    bounds(space, sw.cfg, settings["max_ratio"])
+    return Tune(sw, settings, weights, space, tuple(o for o in overrides if o is not None))
+
+
+def training_sweep(tn: Tune, draws: int) -> Sweep:
+    return tn.sweep._replace(settings={**tn.sweep.settings, "seed": tn.settings["seed"], "draws": draws})
+
+
+def check(space: gain_space.GainSpace, cfg: dict) -> None:
+    """Every tuned gain exists for this plant and law, and is positive (log space): before any
+    compilation."""
+    plant, law = cfg["plant"]["kind"], cfg["controller"]["force_law"]
+    if not space.names:
+        raise ConfigError("tune.gains = []: name at least one gain; allowed: " + ", ".join(gain_space.TUNABLE))
+    seen = set()
+    for k in space.names:
+        if k not in gain_space.TUNABLE:
+            raise ConfigError(f"tune.gains: unknown gain {k!r}" + did_you_mean(k, gain_space.TUNABLE, "{!r}")
+                              + f"; allowed: {', '.join(gain_space.TUNABLE)}", field="tune.gains")
+        if k in seen:
+            raise ConfigError(f"tune.gains: {k!r} is listed twice")
+        seen.add(k)
+        if k in gain_space.CASCADE and plant == "kinematic":
+            raise ConfigError(f"tune.gains: {k!r} is a gain of the dynamic cascade, but plant.kind = 'kinematic'; "
+                              f"allowed with the kinematic plant: {', '.join(gain_space.KINEMATIC)}")
+        if k == "K_f" and law != "fixed":
+            raise ConfigError(f"tune.gains: 'K_f' is used only by the fixed force law (22), but "
+                              f"controller.force_law = {law!r} (its gradient would be zero)")
+        if k == "gamma_f" and law != "mrac":
+            raise ConfigError(f"tune.gains: 'gamma_f' is used only by the MRAC force law, but "
+                              f"controller.force_law = {law!r}")
+        v = np.asarray(cfg["gains"][k], float)
+        if k == "Gamma_p" and v.ndim == 2 and not np.allclose(v, np.diag(np.diag(v))):
+            raise ConfigError(f"gains.Gamma_p = {cfg['gains'][k]!r}: tuning Gamma_p needs a diagonal start "
+                              f"(a scalar, 3 entries, or a diagonal 3x3); its diagonal is tuned")
+        if np.any(gain_space.config_form(k, v) <= 0):
+            raise ConfigError(f"gains.{k} = {cfg['gains'][k]!r}: a tuned gain must be > 0 (it is tuned in log "
+                              f"space; 0 disables the term, and stays 0)")
+
+
+def bounds(space: gain_space.GainSpace, cfg: dict, max_ratio: float) -> tuple[dict, dict]:
+    """(theta_lo, theta_hi): the schema's range of each gain and the ratio box around the start,
+    per entry. For the cascade, K_d also stays under the sampled Slotine–Li stability bound
+    that config validation enforces (checked with the largest Lambda_d the box allows)."""
+    lo, hi = {}, {}
+    for k in space.names:
+        f = SCHEMA["gains"][k]
+        g0 = _start(space, cfg, k)
+        top = np.full_like(g0, np.inf if f.hi is None else f.hi * (1 - 1e-9))
+        bottom = np.full_like(g0, 0.0 if f.lo is None else f.lo)
+        bottom = np.where(bottom > 0, bottom * (1 + 1e-9), bottom)
+        if k == "K_d":
+            top = np.minimum(top, _k_d_limit(space, cfg, max_ratio))
+        lo[k] = np.log(np.maximum(g0 / max_ratio, np.maximum(bottom, 1e-300)) / g0)
+        hi[k] = np.log(np.minimum(g0 * max_ratio, top) / g0)
+        if np.any(hi[k] < 0):
+            raise ConfigError(f"gains.{k} = {cfg['gains'][k]!r}: already above the largest value tuning allows")
+    return lo, hi
+
+
+def _start(space, cfg, k) -> np.ndarray:
+    """The start value in theta's shape: the per-axis entries, or the factor's reference (the
+    largest entry, so the box bounds the largest)."""
+    v = gain_space.config_form(k, cfg["gains"][k])
+    if space.shape(k):
+        return np.broadcast_to(v, space.shape(k)).astype(float).copy()
+    return np.asarray(np.max(v), float)
+
+
+def _k_d_limit(space, cfg, max_ratio):
+    M_ii = slotine_li_inertia(cfg)
+    L = gain_vector(cfg["gains"]["Lambda_d"], 6)
+    if "Lambda_d" in space.names:
+        L = L * max_ratio
+    k_max = slotine_li_k_d_max(cfg["integrator"]["dt"], L, M_ii) * (1 - 1e-6)
+    if space.shape("K_d"):
+        return k_max
+    K0 = gain_vector(cfg["gains"]["K_d"], 6)
+    return np.min(k_max / K0) * np.max(K0)  # one factor: the tightest joint binds
+
+
+# ----------------------------------------------------------------------------- run folder
+
+def snapshot(tn: Tune) -> str:
+    tab = {"gains": list(tn.space.names), **tn.settings}
+    return sweep.snapshot(tn.sweep) + sweep.extra_tables({"tune": tab, "tune.cost": tn.weights})
+
+
+def fingerprint(tn: Tune) -> str:
+    neutral = ("checkpoint_every", "heldout_draws", "heldout_seed")
+    s = {k: v for k, v in tn.settings.items() if k not in neutral}
+    text = json.dumps([tn.sweep.cfg, tn.sweep.model.to_dict(), s, tn.weights, tn.space.names], sort_keys=True,
+                      default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def save_checkpoint(path: Path, ck: TrainState, fp: str) -> None:
+    leaves = jax.tree_util.tree_leaves(ck.opt_state)
+    arrays = {f"theta.{k}": np.asarray(v) for k, v in ck.theta.items()}
+    arrays.update({f"opt.{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
+    arrays["meta"] = np.frombuffer(json.dumps({"iteration": ck.iteration, "fingerprint": fp,
+                                               "history": ck.history}).encode(), np.uint8)
+    write_atomic(path, lambda fh: np.savez(fh, **arrays))
+
+
+def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0) -> TrainState | None:
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        meta = json.loads(bytes(z["meta"]).decode())
+        if meta["fingerprint"] != fp:
+            raise ConfigError(f"{path}: a checkpoint of another tuning configuration (fingerprint "
+                              f"{meta['fingerprint']}, this one {fp}); use another --out", field="--out")
+        theta = {k: jnp.asarray(z[f"theta.{k}"], v.dtype) for k, v in theta0.items()}
+        leaves, treedef = jax.tree_util.tree_flatten(opt_state0)
+        restored = [jnp.asarray(z[f"opt.{i:04d}"], getattr(x, "dtype", None)) for i, x in enumerate(leaves)]
+    return TrainState(meta["iteration"], theta, jax.tree_util.tree_unflatten(treedef, restored), meta["history"])
+
+
+def setup_of(tn: Tune) -> Setup:
+    """The library's Setup: the training draws checked in range before compiling, the box."""
+    train_sw = training_sweep(tn, training_draws(tn.settings))
+    sweep.check(train_sw, np.arange(train_sw.settings["draws"]))
+    lo, hi = bounds(tn.space, tn.sweep.cfg, tn.settings["max_ratio"])
+    return setup(train_sw, tn.space, tn.settings, tn.weights, lo, hi)
+
+
+def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
+        evaluate: bool = True, figures: bool = True) -> dict | None:
+    """Tune (or resume tuning) into ``out_dir``; returns the result dict, or None when stopped
+    early by ``stop_after`` iterations (for tests: what an interruption leaves)."""
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fp = fingerprint(tn)
+    s = tn.settings
+    st = setup_of(tn)
+    write_text(out / "config.toml", snapshot(tn))
+    opt, sched = make_optimizer(s)
+    state = start(st, opt)
+    ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state)
+    if ck is not None:
+        state = ck
+        _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "
+                       f"from checkpoint.npz")
+    else:
+        _log(progress, f"tune {out.name}: {s['iterations']} iterations, {s['batch']} draws each, "
+                       f"{s['aggregate']}" + (f" {s['cvar_alpha']}" if s["aggregate"] == "cvar" else "")
+                       + f", {s['optimizer']}, gains {', '.join(tn.space.names)} (the first compiles: minutes)")
+    labels = tn.space.labels()
+
+    def on_iteration(state: TrainState) -> bool:
+        _log(progress, _line(state.history[-1], s["iterations"], labels))
+        done = state.iteration
+        if done % s["checkpoint_every"] == 0 or done == s["iterations"]:
+            save_checkpoint(out / "checkpoint.npz", state, fp)
+            write_history(out / "history.csv", state.history)
+        return stop_after is None or done < stop_after or done >= s["iterations"]
+
+    state = train(st, state, opt, sched, tn.sweep.cfg["gains"], on_iteration)
+    if state.iteration < s["iterations"]:
+        return None
+    return finish(out, tn, st, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
+                  figures=figures)
+
+
+def _log(enabled, text):
+    if enabled:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _line(row, n, labels) -> str:
+    g = "  ".join(f"{k}={row[k]:.4g}" for k in labels)
+    flags = "".join((" clipped" if row["clipped"] else "", " SKIPPED (non-finite)" if row["skipped"] else "",
+                     f" dropped {row['dropped_draws']}" if row["dropped_draws"] else ""))
+    return (f"[{row['iteration']}/{n}] loss {row['loss']:.5g}  mean J {row['mean_J']:.5g}  "
+            f"|g| {row['grad_norm']:.3g}{flags}  ({row['seconds']:.1f} s)  {g}")
+
+
+def write_history(path: Path, history: list) -> None:
+    write_rows(path, history)
+
+
+def gains_toml(table: dict, note: str) -> str:
+    body = config_mod.to_toml({"gains": table})
+    return f"# {note}\n" + body
+
+
+def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: float, progress=True,
+           evaluate=True, figures=True) -> dict:
+    th, it = chosen_theta(tn.space, tn.settings["select"], history, theta, tn.sweep.cfg["gains"])
+    table = gain_space.to_config(tn.space, th, tn.sweep.cfg["gains"])
+    which = ("the gains after the last step" if it == 0 else
+             f"the gains of iteration {it} of {len(history)}, the lowest training loss")
+    write_text(out / "gains.toml", gains_toml(table, f"jaxhybrid tune: tuned gains ({which}); use with --gains"))
+    write_history(out / "history.csv", history)
+    if figures:
+        from . import tune_figures
+        tune_figures.loss_curve(out, history, tn.space.labels())
+    result = {"gains": table, "initial_gains": {k: tn.sweep.cfg["gains"][k] for k in tn.space.names},
+              "selected_iteration": it, "iterations": len(history),
+              "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in history),
+              "initial_training_loss": history[0]["loss"]}
+    if evaluate and tn.settings["heldout_draws"] > 0:
+        result["heldout"] = evaluate_heldout(out, tn, table, progress=progress, figures=figures)
+    result["run"] = {"wall_s": round(time.perf_counter() - t_start, 3),
+                     "median_iteration_s": float(np.median([r["seconds"] for r in history])),
+                     "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                     "devices": len(jax.devices())}
+    write_text(out / "tune.json", json.dumps(result, indent=1))
+    _log(progress, f"wrote {out}/gains.toml, history.csv, tune.json" + (", loss.png" if figures else ""))
+    if "heldout" in result:
+        _log(progress, format_evaluation(result["heldout"]))
+    return result
+
+
+# ----------------------------------------------------------------------------- held-out evaluation
+
+def heldout_sweep(tn: Tune, gains: dict | None) -> Sweep:
+    """The sweep of the held-out draws with the initial gains (None) or the given [gains]."""
+    extra = [{"gains": gains}] if gains else []
+    sw = sweep.resolve(*[_strip_tune(o) for o in tn.overrides], *extra)
+    return sw._replace(settings={**sw.settings, "seed": tn.settings["heldout_seed"],
+                                 "draws": tn.settings["heldout_draws"]})
+
+
+def _strip_tune(ov):
+    d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
+    d.pop("tune", None)
+    return d
+
+
+def draw_costs(tn: Tune, res: dict) -> np.ndarray:
+    """J per held-out draw from the sweep's cost_* columns (the tuner's cost, its horizon T)."""
+    c = cost_integrals({k[2:]: v for k, v in res.items() if k.startswith("m.cost_")})
+    w = objective.CostWeights(**tn.weights)
+    return np.asarray(objective.draw_cost(w, jax.tree_util.tree_map(lambda x: np.asarray(x, float), c),
+                                          make_config(tn.sweep.cfg).horizon))
+
+
+def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=True) -> dict:
+    """Run the held-out sweep with the initial and the tuned gains; J, its CVaR and the sweep's
+    failure statistics for both."""
+    rows = {}
+    alpha = tn.settings["cvar_alpha"]
+    for name, gains in (("before", None), ("after", table)):
+        sw = heldout_sweep(tn, gains)
+        summ = sweep.run(out / "heldout" / name, sw, progress=progress, figures=figures)
+        res = load_results(out / "heldout" / name, sw.settings["draws"])
+        J = draw_costs(tn, res)
+        fin = np.isfinite(J)
+        rows[name] = {"cvar_J": objective.aggregate(J, "cvar", alpha), "mean_J": float(np.mean(J[fin])),
+                      "p50_J": float(np.percentile(J[fin], 50)), "p95_J": float(np.percentile(J[fin], 95)),
+                      "non_finite_J": int((~fin).sum()),
+                      "failure_probability": summ["failure"]["any"]["probability"],
+                      "failure_ci95": summ["failure"]["any"]["ci95"],
+                      "failures": summ["failure"]["any"]["count"],
+                      "status_counts": summ["status_counts"],
+                      "p95_peak_xi_m": summ["metrics"]["peak_xi_m"]["p95"],
+                      "p95_peak_force_err_N": summ["metrics"]["peak_force_err_N"]["p95"],
+                      "p95_peak_eqv": summ["metrics"]["peak_eqv"]["p95"]}
+    b, a = rows["before"], rows["after"]
+    ev = {"draws": tn.settings["heldout_draws"], "seed": tn.settings["heldout_seed"], "cvar_alpha": alpha,
+          **rows, "cvar_J_change": a["cvar_J"] / b["cvar_J"] - 1.0 if b["cvar_J"] else float("nan"),
+          "failure_probability_change": a["failure_probability"] - b["failure_probability"]}
+    cols = [k for k, v in b.items() if not isinstance(v, (dict, list))]
+    write_rows(out / "evaluation.csv", {name: {k: rows[name][k] for k in cols} for name in ("before", "after")},
+               index="gains")
+    return ev
+
+
+def format_evaluation(ev: dict) -> str:
+    a = ev["cvar_alpha"]
+    lines = [f"held-out evaluation, {ev['draws']} draws (seed {ev['seed']}):",
+             f"  {'':8s} {'CVaR_' + str(a) + ' J':>12s} {'mean J':>10s} {'failure p':>10s} {'95 % CI':>17s}"]
+    for name in ("before", "after"):
+        r = ev[name]
+        lines.append(f"  {name:8s} {r['cvar_J']:12.5g} {r['mean_J']:10.5g} {r['failure_probability']:10.4f} "
+                     f"  [{r['failure_ci95'][0]:.4f}, {r['failure_ci95'][1]:.4f}]")
+    lines.append(f"  CVaR change {100 * ev['cvar_J_change']:+.1f} %, failure probability change "
+                 f"{ev['failure_probability_change']:+.4f}")
+    return "\n".join(lines)

@@ -1,0 +1,159 @@
+"""What both closed loops share: the static ``LoopConfig``, the ``Params`` / ``Draw`` pytrees,
+the recorded ``Record`` and ``Probe``, and the ``Loop`` interface (init / step / record / probe).
+
+Pytrees kept apart (STYLE): ``LoopConfig`` (static, hashable), ``Params`` (gains + controller
+settings, tunable/differentiable), ``Draw`` (the drawn truth and initial estimates), and each
+loop's ``LoopState`` (dynamic). Everything is for ONE draw; batch with ``jax.vmap`` outside.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+
+from ..control.cascade import DynamicGains, DynamicSettings
+from ..control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
+from ..plants.contact import sensor_noise
+from ..plants.dynamic import DynamicTruth
+from ..plants.kinematic import KinematicTruth
+from ..robot import kinematics
+from . import metrics
+
+
+def step_counts(duration: float, dt: float, record_every: int) -> tuple[int, int]:
+    """(records, steps) of a horizon: round(duration / dt) steps, cut to whole record periods
+    (validation requires that record_every divides the steps, so nothing is cut then)."""
+    n_records = int(round(duration / dt)) // record_every
+    return n_records, n_records * record_every
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static configuration: anything here changes the compiled program."""
+
+    controller: ControllerOptions = ControllerOptions()
+    integrator: str = "rk4"
+    dt: float = 1e-3
+    duration: float = 30.0
+    record_every: int = 10        # one record (and one sigma_min(J_hat)) every this many steps
+    steady_start: float = 15.0    # start of the steady-state window of the metrics [s]
+    sensor_noise: bool = False    # draw force-sensor noise each step
+    sigma_singular: float = 1e-3  # sigma_min(J_hat) below this flags "singular"
+    sigma_margin: float = 1e-2    # sigma_min(J_hat) below this is penalised by the tuning objective
+    cost_start: float = 0.5       # the tuning objective's integrals start here [s]
+    contact_loss_s: float = 0.02  # time out of contact after first contact that flags "contact_lost"
+    plant: str = "kinematic"      # "kinematic" (eq. 5, loop.kinematic) or the cascade's "chain" / "mjx"
+    plant_integrator: str = "euler"  # MuJoCo integrator of the dynamic plant's step
+    plant_contact: str = "spring"    # mjx plant: SPEC §3 spring via xfrc_applied, or MuJoCo's "native"
+    reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
+    torque_limit: bool = False    # cascade: clip the joint torques
+    differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
+                                  # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
+
+    @property
+    def n_records(self) -> int:
+        return step_counts(self.duration, self.dt, self.record_every)[0]
+
+    @property
+    def n_steps(self) -> int:
+        return step_counts(self.duration, self.dt, self.record_every)[1]
+
+    @property
+    def horizon(self) -> float:
+        """The simulated time n_steps * dt [s] (the tuning cost's 1/T)."""
+        return self.n_steps * self.dt
+
+
+class Params(NamedTuple):
+    gains: Gains
+    settings: ControllerSettings
+    dgains: DynamicGains | None = None        # the cascade's Slotine–Li gains (§5)
+    dsettings: DynamicSettings | None = None
+
+
+class Draw(NamedTuple):
+    truth: KinematicTruth | DynamicTruth  # the kinematic plant's truth, or the dynamic plants' (+ masses)
+    est0: InitialEstimates
+    key: jax.Array  # uint32[2] sensor-noise key
+
+
+class Record(NamedTuple):
+    """Signals stored every ``record_every`` steps (the paper's figures)."""
+
+    t: jax.Array
+    p: jax.Array
+    p_d: jax.Array
+    e_p: jax.Array
+    xi: jax.Array          # tangential position error in the TRUE surface frame [m]
+    f_n: jax.Array         # true normal force [N]
+    f_n_meas: jax.Array    # measured normal force along the estimated normal [N]
+    e_q: jax.Array
+    u: jax.Array
+    v_h: jax.Array
+    v_o: jax.Array
+    v_f: jax.Array
+    a_hat: jax.Array
+    k_hat_s: jax.Array
+    n_hat: jax.Array
+    n_true: jax.Array
+    tool_z: jax.Array      # tool z axis R_be[:, 2] (the approach axis) in b
+    sigma_min: jax.Array
+    in_contact: jax.Array
+    sigma: jax.Array       # (6,) Slotine–Li virtual velocity error (41); 0 for the kinematic plant
+    tau: jax.Array         # (6,) joint torque (42); 0 for the kinematic plant
+
+
+def make_record(config: LoopConfig, t, meas, contact, out, ode, in_contact, sigma, tau) -> Record:
+    """The Record of either loop from its kinematic law's output ``out`` and ODE state ``ode``."""
+    return Record(t=t, p=meas.p, p_d=out.p_d, e_p=out.e_p, xi=metrics.tangential_error(contact, out),
+                  f_n=contact.f_n, f_n_meas=out.f_n, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
+                  v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
+                  n_true=contact.n_in, tool_z=meas.R_be[:, 2],
+                  sigma_min=metrics.sigma_min(out.J_hat, config.differentiable),
+                  in_contact=in_contact, sigma=sigma, tau=tau)
+
+
+class Probe(NamedTuple):
+    """The estimates and sigma_min(J_hat) at a record instant, without the controller's field
+    (what a sweep keeps at the record rate: the settle times need the estimates' history)."""
+
+    t: jax.Array
+    a_hat: jax.Array
+    k_hat_s: jax.Array
+    sigma_min: jax.Array
+
+
+def probe_from(config: LoopConfig, k, theta, ode) -> Probe:
+    """Probe at step k from the measured joint angles and the controller's ODE state."""
+    J_hat = kinematics.jacobian(kinematics.chain(theta), ode.a_hat, theta.dtype)
+    return Probe(k.astype(theta.dtype) * config.dt, ode.a_hat, 1.0 / ode.phi_hat,
+                 metrics.sigma_min(J_hat, config.differentiable))
+
+
+def step_start(config: LoopConfig, draw: Draw, state, dtype):
+    """(t = k dt, the plant state with this step's force-sensor noise, held over the step): what
+    every step of either loop starts from."""
+    t = state.k.astype(dtype) * config.dt
+    ps = state.plant
+    if config.sensor_noise:
+        ps = ps._replace(noise=sensor_noise(draw.key, draw.truth.noise_std, state.k, dtype))
+    return t, ps
+
+
+class Loop(NamedTuple):
+    """A closed loop as pure functions of (config, params, draw[, state]) (optax's pair style):
+
+    * ``init(config, params, draw) -> state``;
+    * ``step(config, params, draw, state) -> state``: one time step dt;
+    * ``record(config, params, draw, state) -> Record``: the signals at the state;
+    * ``probe(config, params, draw, state) -> Probe``: the estimates and sigma_min(J_hat) only;
+    * ``estimates(state) -> ControllerODE``: the kinematic controller's ODE state (a_hat_k, phi_hat).
+
+    Each state is a NamedTuple with ``acc`` (the metrics' accumulators) and ``k`` (the step)."""
+
+    init: Callable[..., Any]
+    step: Callable[..., Any]
+    record: Callable[..., Record]
+    probe: Callable[..., Probe]
+    estimates: Callable[[Any], Any]

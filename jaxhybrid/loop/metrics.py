@@ -1,0 +1,236 @@
+"""SPEC §6 metrics, accumulated inside the scan (no full time series needed).
+
+Status is a bit set per draw, never an exception: a draw that fails is frozen and
+flagged while the rest of the batch runs on.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..robot.linalg import dot, min_singular_value, min_singular_value_smooth
+
+NON_FINITE = 1
+SINGULAR = 2
+CONTACT_LOST = 4
+SWEEPS = 6
+NO_CONTACT = 8
+SATURATED = 16  # an actuator limit (the cascade's torque_limit) active in the steady-state window
+# Reported kind, in order of precedence.
+STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"),
+                (CONTACT_LOST, "contact_lost"), (NO_CONTACT, "no_contact"), (SATURATED, "saturated"))
+
+
+class Accumulators(NamedTuple):
+    peak_xi: jax.Array
+    sum_xi2: jax.Array
+    peak_ferr: jax.Array
+    sum_ferr2: jax.Array
+    peak_eqv: jax.Array
+    sum_eqv2: jax.Array
+    n_ss: jax.Array        # samples in the steady-state window
+    t_contact: jax.Array   # first contact time (NaN: none yet)
+    lost_time: jax.Array   # time out of contact after first contact [s]
+    min_sigma: jax.Array   # min sigma_min(J_hat) over the records
+    flags: jax.Array       # int32 status bits
+    peak_sigma: jax.Array  # steady-state peak of |sigma| (cascade, Theorem 2; NaN: kinematic plant)
+    sum_sigma2: jax.Array
+    peak_tau: jax.Array    # peak |tau_i| over the whole run [N m] (NaN: kinematic plant)
+    saturated_s: jax.Array  # time with an actuator at its limit, whole run [s]
+    cost: "CostIntegrals"   # the terms of the tuning objective (jaxhybrid.tune.objective)
+
+
+class CostIntegrals(NamedTuple):
+    """Time integrals over [cost_start, T] that the tuning objective weighs (jaxhybrid.tune.objective).
+    Smooth in the gains wherever the run is: no max, no flag, no window that moves with the
+    gains. The force error counts during the approach too (f_d until contact), so a tuning that
+    delays contact pays for it; the separation only after the controller's contact switch
+    (before it the gap is the approach itself)."""
+
+    xi2: jax.Array          # int |xi|^2 dt [m^2 s]
+    force_err2: jax.Array   # int (f_n - f_d)^2 dt [N^2 s]
+    eqv2: jax.Array         # int |e_qv|^2 dt [s]
+    effort2: jax.Array      # int |u|^2 dt, u the kinematic law's joint-velocity command [rad^2/s]
+    separation2: jax.Array  # int_contact max(0, -d)^2 dt, d the true penetration [m^2 s]
+    singular: jax.Array     # int max(0, 1 - sigma_min(J_hat)/sigma_margin)^2 dt, at the record rate [s]
+
+
+def init_accumulators(dtype) -> Accumulators:
+    z = jnp.zeros((), dtype)
+    return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
+                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z, z,
+                        CostIntegrals(z, z, z, z, z, z))
+
+
+def all_finite(tree) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def failed(acc: Accumulators, bit: int) -> jax.Array:
+    return (acc.flags & bit) != 0
+
+
+def tangential_error(contact, out):
+    """xi: the position error projected on the TRUE tangent plane (|xi| = |S_p R_bs^T e_p|)."""
+    n = contact.n_in
+    return out.e_p - dot(out.e_p, n) * n
+
+
+def sigma_min(J, differentiable: bool = False):
+    """sigma_min(J_hat); ``differentiable``: with its derivative (the tuner's singular-J_hat
+    penalty; tracking the singular vector costs compile time, so only the tuner pays it)."""
+    return min_singular_value_smooth(J, SWEEPS) if differentiable else min_singular_value(J, SWEEPS)
+
+
+def observe_sigma(config, acc: Accumulators, s, t) -> Accumulators:
+    """Fold the sigma_min(J_hat) of the record at time t in: the minimum, the flag, and the
+    penalty integral (each record stands for its record period)."""
+    flags = jnp.where(s < config.sigma_singular, acc.flags | SINGULAR, acc.flags)
+    gap = jnp.maximum(1.0 - s / config.sigma_margin, 0.0)
+    period = jnp.where(t >= config.cost_start, config.dt * config.record_every, 0.0).astype(s.dtype)
+    cost = acc.cost._replace(singular=acc.cost.singular + period * gap * gap)
+    return acc._replace(min_sigma=jnp.minimum(acc.min_sigma, jnp.nan_to_num(s, nan=0.0)), flags=flags, cost=cost)
+
+
+def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok,
+           sigma_norm, tau_abs_max=None, saturated=None) -> Accumulators:
+    """Fold the signals at the start of one step into the accumulators.
+
+    ``sigma_norm`` = |sigma| of the cascade, NaN for the kinematic plant (which has none: its
+    NaN peak is reported as null, "not applicable")."""
+    ss = t >= config.steady_start
+    xi = jnp.sqrt(jnp.sum(tangential_error(contact, out) ** 2))
+    ferr = jnp.abs(contact.f_n - settings.f_d)
+    eqv = jnp.sqrt(jnp.sum(out.e_q[1:] ** 2))
+    w = jnp.where(ss, 1.0, 0.0).astype(xi.dtype)
+    lost = ctrl_state.in_contact & (contact.f_n <= 0.0)
+    lost_time = acc.lost_time + jnp.where(lost, config.dt, 0.0)
+    flags = acc.flags
+    flags = jnp.where(ok, flags, flags | NON_FINITE)
+    flags = jnp.where(lost_time > config.contact_loss_s, flags | CONTACT_LOST, flags)
+    sat = jnp.zeros((), bool) if saturated is None else saturated & ok
+    flags = jnp.where(sat & ss, flags | SATURATED, flags)
+    c = acc.cost
+    dt = jnp.where(t >= config.cost_start, config.dt, 0.0).astype(xi.dtype)
+    sep = jnp.maximum(-contact.depth, 0.0)
+    cost = CostIntegrals(
+        xi2=c.xi2 + dt * xi * xi,
+        force_err2=c.force_err2 + dt * ferr * ferr,
+        eqv2=c.eqv2 + dt * eqv * eqv,
+        effort2=c.effort2 + dt * jnp.sum(out.u * out.u),
+        separation2=c.separation2 + jnp.where(ctrl_state.in_contact, dt * sep * sep, 0.0),
+        singular=c.singular)
+    return Accumulators(
+        peak_xi=jnp.where(ss, jnp.maximum(acc.peak_xi, xi), acc.peak_xi),
+        sum_xi2=acc.sum_xi2 + w * xi * xi,
+        peak_ferr=jnp.where(ss, jnp.maximum(acc.peak_ferr, ferr), acc.peak_ferr),
+        sum_ferr2=acc.sum_ferr2 + w * ferr * ferr,
+        peak_eqv=jnp.where(ss, jnp.maximum(acc.peak_eqv, eqv), acc.peak_eqv),
+        sum_eqv2=acc.sum_eqv2 + w * eqv * eqv,
+        n_ss=acc.n_ss + w,
+        t_contact=jnp.where(switched, t, acc.t_contact),
+        lost_time=lost_time,
+        min_sigma=acc.min_sigma,
+        flags=flags,
+        # A failed step's sigma and tau are not folded in: the draw keeps its pre-failure peaks.
+        peak_sigma=jnp.where(ss & ok, jnp.maximum(acc.peak_sigma, sigma_norm), acc.peak_sigma),
+        sum_sigma2=acc.sum_sigma2 + jnp.where(ok, w * sigma_norm * sigma_norm, 0.0),
+        peak_tau=(jnp.full((), jnp.nan, xi.dtype) if tau_abs_max is None
+                  else jnp.where(ok, jnp.maximum(acc.peak_tau, tau_abs_max), acc.peak_tau)),
+        saturated_s=acc.saturated_s + jnp.where(sat, config.dt, 0.0),
+        cost=cost,
+    )
+
+
+def settle_time(t, x, tol=0.02):
+    """Time after which x(t) stays within tol (relative) of its final value; x: (T,) or (T, n)."""
+    x = x.reshape(x.shape[0], -1)
+    outside = jnp.abs(x - x[-1]) > tol * jnp.abs(x[-1])
+    idx = jnp.arange(x.shape[0])
+    last = jnp.max(jnp.where(outside, idx[:, None], -1), axis=0)  # last index outside, per column
+    return t[jnp.clip(last + 1, 0, x.shape[0] - 1)]
+
+
+class Summary(NamedTuple):
+    peak_xi_m: jax.Array
+    rms_xi_m: jax.Array
+    peak_force_err_N: jax.Array
+    rms_force_err_N: jax.Array
+    peak_eqv: jax.Array
+    rms_eqv: jax.Array
+    t_contact_s: jax.Array
+    settle_time_s: jax.Array            # max over the estimates
+    settle_time_per_param_s: jax.Array  # (4,) l1, l2, l3, k_s
+    a_hat_final: jax.Array
+    k_hat_s_final: jax.Array
+    a_true: jax.Array
+    k_s_true: jax.Array
+    a_hat_rel_err: jax.Array            # (3,) (a_hat - a) / a at the end
+    k_hat_s_rel_err: jax.Array
+    min_sigma_jhat: jax.Array
+    lost_contact_s: jax.Array
+    peak_sigma: jax.Array               # steady-state peak |sigma| [rad/s] (cascade only)
+    rms_sigma: jax.Array
+    peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
+    saturated_s: jax.Array              # time at an actuator limit over the run [s]
+    # The tuning objective's integrals (CostIntegrals, flattened: jaxhybrid.tune.objective).
+    cost_xi2: jax.Array
+    cost_force_err2: jax.Array
+    cost_eqv2: jax.Array
+    cost_effort2: jax.Array
+    cost_separation2: jax.Array
+    cost_singular: jax.Array
+    flags: jax.Array
+
+
+def cost_integrals(s: Summary) -> CostIntegrals:
+    """The objective's integrals out of a Summary (or a table with the same cost_* names)."""
+    return CostIntegrals(*(s[f"cost_{k}"] if isinstance(s, dict) else getattr(s, f"cost_{k}")
+                           for k in CostIntegrals._fields))
+
+
+def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true, k_s_true) -> Summary:
+    """Per-draw SPEC §6 metrics from the accumulators, the recorded estimates and the truth
+    (the truth is only used here, to score the estimates)."""
+    # An empty steady-state window reports NaN, never a perfect 0.
+    n = jnp.where(acc.n_ss > 0, acc.n_ss, jnp.nan)
+    ss = lambda x: jnp.where(acc.n_ss > 0, x, jnp.nan)
+    params = jnp.concatenate([rec_a_hat, rec_k_hat[:, None]], axis=1)
+    settle = settle_time(rec_t, params)
+    flags = jnp.where(jnp.isnan(acc.t_contact), acc.flags | NO_CONTACT, acc.flags)
+    k_hat = 1.0 / final_ode.phi_hat
+    return Summary(
+        peak_xi_m=ss(acc.peak_xi), rms_xi_m=jnp.sqrt(acc.sum_xi2 / n),
+        peak_force_err_N=ss(acc.peak_ferr), rms_force_err_N=jnp.sqrt(acc.sum_ferr2 / n),
+        peak_eqv=ss(acc.peak_eqv), rms_eqv=jnp.sqrt(acc.sum_eqv2 / n),
+        t_contact_s=acc.t_contact, settle_time_s=jnp.max(settle), settle_time_per_param_s=settle,
+        a_hat_final=final_ode.a_hat, k_hat_s_final=k_hat, a_true=a_true, k_s_true=k_s_true,
+        a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
+        min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
+        peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
+        saturated_s=acc.saturated_s, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
+
+
+def status_name(flags: int) -> str:
+    flags = int(flags)
+    for bit, name in STATUS_KINDS:
+        if flags & bit:
+            return name
+    return "ok"
+
+
+def summary_to_dict(s: Summary) -> dict:
+    """One draw's Summary as plain JSON-ready Python values (metrics.json schema)."""
+    d = {}
+    for k, v in s._asdict().items():
+        if k == "flags":
+            continue
+        v = np.asarray(v)
+        clean = lambda x: None if not np.isfinite(x) else float(x)  # JSON has no NaN
+        d[k] = [clean(x) for x in v.ravel()] if v.ndim else clean(v)
+    d["status"] = status_name(np.asarray(s.flags))
+    return d

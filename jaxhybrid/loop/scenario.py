@@ -1,0 +1,186 @@
+"""From a validated config to the loop's pytrees: ``LoopConfig``, ``Params`` and ``Draw``.
+
+:func:`make_draw` is written in jax.numpy so that a batch of scenario numbers can be
+``vmap``-ed into a batch of draws (Monte-Carlo).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..control.cascade import DynamicGains, DynamicSettings
+from ..control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
+from ..plants import arm
+from ..plants.contact import ContactTruth
+from ..plants.dynamic import DynamicTruth
+from ..plants.kinematic import KinematicTruth
+from ..robot import kinematics, mjcf
+from ..surface import cylinder_ahead_of
+from .base import Draw, LoopConfig, Params
+
+
+def set_precision(dtype: str):
+    """float32 (default, fast) or float64: the one switch (``[integrator] dtype``).
+
+    float64 turns on ``jax_enable_x64`` for the process and leaves it on: every array
+    the library builds carries an explicit dtype, so float32 runs stay float32 with
+    x64 enabled, and JAX does not support switching x64 back off between computations.
+    """
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    return jnp.float64 if dtype == "float64" else jnp.float32
+
+
+class ScenarioNumbers(NamedTuple):
+    """The drawable numbers of [scenario] (what a Monte-Carlo draw changes)."""
+
+    links: jax.Array
+    theta0: jax.Array
+    stiffness: jax.Array
+    radius: jax.Array
+    gap: jax.Array
+    axis_offset: jax.Array
+    axis_tilt_deg: jax.Array
+    friction: jax.Array
+    friction_v_eps: jax.Array
+    force_noise_std: jax.Array
+    links_hat_scale: jax.Array
+    stiffness_hat_scale: jax.Array
+    masses: jax.Array
+    masses_hat_scale: jax.Array
+
+
+def scenario_numbers(cfg: dict, dtype) -> ScenarioNumbers:
+    s = cfg["scenario"]
+    return ScenarioNumbers(*[jnp.asarray(s[k], dtype) for k in ScenarioNumbers._fields])
+
+
+def initial_estimate(scale, drawn, nominal=None):
+    """The controller's initial estimate of a parameter: ``scale`` times the nominal value (its
+    prior, when the truth is drawn and unknown: estimates = "nominal"), or, with no nominal,
+    times the truth itself (the paper case's own relation, estimates = "truth"). Plain
+    arithmetic: numpy (validation) or jax (the draw)."""
+    return scale * (drawn if nominal is None else nominal)
+
+
+def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
+              nominal: ScenarioNumbers | None = None, key=None) -> Draw:
+    """The truth the plant simulates and the controller's initial estimates, for one draw.
+
+    The estimates are the hat scales times the truth, or, given ``nominal``, times the nominal
+    robot's links, stiffness and masses (a Monte-Carlo draw of the truth that the controller
+    does not know: jaxhybrid.sweep.uncertainty). For a dynamic plant the controller's a_hat_d(0) is
+    the arm's parameter vector at its own initial beliefs: link lengths a_hat_k(0) and masses
+    masses_hat_scale * masses. ``key`` (uint32[2]) replaces PRNGKey(noise_seed)."""
+    p0 = kinematics.tool_position(n.theta0, n.links)
+    cyl = cylinder_ahead_of(p0, n.radius, n.gap, n.axis_offset, n.axis_tilt_deg)
+    contact = ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps)
+    nom = (lambda name: None) if nominal is None else (lambda name: getattr(nominal, name))
+    a_hat = initial_estimate(n.links_hat_scale, n.links, nom("links"))
+    if plant == "kinematic":
+        truth = KinematicTruth(a_k=n.links, contact=contact, noise_std=n.force_noise_std, theta0=n.theta0)
+        a_hat_d = None
+    else:
+        truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
+                             theta0=n.theta0)
+        a_hat_d = arm.dynamic_parameters(a_hat, initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
+    est0 = InitialEstimates(a_hat=a_hat, k_hat_s=initial_estimate(n.stiffness_hat_scale, n.stiffness,
+                                                                  nom("stiffness")), a_hat_d=a_hat_d)
+    return Draw(truth, est0, jax.random.PRNGKey(noise_seed) if key is None else key)
+
+
+def gain_matrix(v) -> np.ndarray:
+    """The 3x3 form of a matrix gain (Gamma_p, Gamma_s): a scalar is g I, a 3-vector the
+    diagonal, a 3x3 itself (the config's one shape rule for matrix gains)."""
+    a = np.asarray(v, float)
+    if a.ndim == 0:
+        return a * np.eye(3)
+    if a.ndim == 1:
+        return np.diag(a)
+    return a
+
+
+def gain_vector(v, n: int) -> np.ndarray:
+    """The n-vector form of a diagonal gain (K_p, K_o: 3; K_d, Lambda_d, torque_limit: 6): a
+    scalar is broadcast (the config's one shape rule for diagonal gains)."""
+    return np.broadcast_to(np.asarray(v, float), (n,))
+
+
+def _gain_vec(v, dtype, n: int = 3):
+    return jnp.asarray(gain_vector(v, n), dtype)
+
+
+def _gain_mat(v, dtype):
+    return jnp.asarray(gain_matrix(v), dtype)
+
+
+def make_params(cfg: dict, dtype) -> Params:
+    g, c, s = cfg["gains"], cfg["controller"], cfg["scenario"]
+    f = lambda v: jnp.asarray(v, dtype)
+    gains = Gains(K_p=_gain_vec(g["K_p"], dtype), K_o=_gain_vec(g["K_o"], dtype), K_f=f(g["K_f"]),
+                  Gamma_p=_gain_mat(g["Gamma_p"], dtype), gamma_f=f(g["gamma_f"]), Lambda=f(g["Lambda"]))
+    settings = ControllerSettings(
+        f_d=f(s["f_d"]), phi_min=f(1.0 / c["k_hat_max"]), phi_max=f(1.0 / c["k_hat_min"]),
+        contact_threshold=f(c["contact_threshold"]), tau_v=f(c["tau_v"]), tau_n=f(c["tau_n"]),
+        gate_speed=f(c["gate_speed"]), sigma_mod=f(c["sigma_mod"]), dead_zone=f(c["dead_zone"]),
+        dls_damping=f(c["dls_damping"]), nominal_radius=f(s["nominal_radius"]),
+        nominal_gap=f(s["nominal_gap"]), nominal_axis_tilt_deg=jnp.asarray(s["nominal_axis_tilt_deg"], dtype),
+        task_radius=f(s["task_radius"]),
+        task_omega=f(s["task_omega"]))
+    if cfg["plant"]["kind"] == "kinematic":
+        return Params(gains, settings)
+    six = lambda v: _gain_vec(v, dtype, 6)
+    size = parameter_sizes(*nominal_beliefs(cfg))
+    dgains = DynamicGains(K_d=six(g["K_d"]), Lambda_d=six(g["Lambda_d"]),
+                          Gamma_d=jnp.asarray(g["Gamma_d"] * size**2, dtype),
+                          Gamma_s=_gain_mat(g["Gamma_s"], dtype))
+    limit = gain_vector(c["torque_limit"], 6)
+    dsettings = DynamicSettings(gravity=jnp.asarray([0.0, 0.0, -mjcf.GRAVITY], dtype),
+                                torque_limit=six(np.where(limit > 0, limit, np.inf)),
+                                tau_u=f(c["tau_u"]))
+    return Params(gains, settings, dgains, dsettings)
+
+
+def nominal_beliefs(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(a_hat_k(0), masses_hat(0)) of the [scenario] case: the controller's initial link
+    lengths and masses, by :func:`initial_estimate` (Gamma_d's sizes, the Slotine–Li bound)."""
+    s = cfg["scenario"]
+    return (initial_estimate(s["links_hat_scale"], np.asarray(s["links"], float)),
+            initial_estimate(s["masses_hat_scale"], np.asarray(s["masses"], float)))
+
+
+# Smallest size of each kind of parameter in a_d (m, m c, I_o, armature) for the Gamma_d scaling.
+_SIZE_FLOOR = np.array([0.1, 0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+
+
+def parameter_sizes(links, masses) -> np.ndarray:
+    """s_i of Gamma_d = Gamma_d s_i^2: the nominal magnitude of each dynamic parameter, floored
+    per kind, so the relative adaptation rate is the same for kilograms and kg m^2."""
+    a = np.abs(np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float32),
+                                                 jnp.asarray(masses, jnp.float32)), float))
+    return np.maximum(a, np.tile(_SIZE_FLOOR, len(a) // len(_SIZE_FLOOR)))
+
+
+def make_config(cfg: dict) -> LoopConfig:
+    c, i, m, s = cfg["controller"], cfg["integrator"], cfg["metrics"], cfg["scenario"]
+    opts = ControllerOptions(hybrid_law=c["hybrid_law"], force_law=c["force_law"], e_h=c["e_h"],
+                             estimator=c["estimator"], ik=c["ik"])
+    return LoopConfig(controller=opts, integrator=i["method"], dt=i["dt"], duration=i["duration"],
+                      record_every=i["record_every"], steady_start=m["steady_start"],
+                      sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],
+                      sigma_margin=m["sigma_margin"], cost_start=m["cost_start"],
+                      contact_loss_s=m["contact_loss_s"], plant=cfg["plant"]["kind"],
+                      plant_integrator=cfg["plant"]["integrator"], plant_contact=cfg["plant"]["contact"],
+                      reference_accel=c["reference_accel"],
+                      torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)))
+
+
+def build(cfg: dict):
+    """(LoopConfig, Params, Draw) for a resolved config (see :func:`jaxhybrid.app.config.resolve`)."""
+    dtype = set_precision(cfg["integrator"]["dtype"])
+    return make_config(cfg), make_params(cfg, dtype), make_draw(scenario_numbers(cfg, dtype),
+                                                                cfg["scenario"]["noise_seed"],
+                                                                cfg["plant"]["kind"])

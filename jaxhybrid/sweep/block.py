@@ -1,0 +1,155 @@
+"""The sweep's unit of computation: a *block* of draws vmapped in one jitted program on one
+device, and the plan that fixes it.
+
+Draw ``i`` is lane ``i mod block`` of some block; lanes never interact, and the block program
+is the same whichever device runs it, so a draw's result does not depend on the chunk size, the
+device count or the process count. (A program sharded by the SPMD partitioner over several CPU
+devices differs from the one-device program in float32 round-off, ~3e-5 relative, measured; so
+blocks are placed whole on each device: :mod:`jaxhybrid.sweep.executor`.)
+
+Only what is drawn is batched (brax's ``in_axes`` tree): the block program takes the drawn
+numbers with a leading axis and every other scenario number once, unbatched.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import ConfigError
+from ..loop import rollout, scenario
+from . import uncertainty
+
+
+class Sweep(NamedTuple):
+    """A resolved sweep: the experiment, the uncertainty model and the [sweep] settings."""
+
+    cfg: dict                            # the resolved experiment config ([scenario] ... [metrics])
+    model: uncertainty.UncertaintyModel
+    settings: dict                       # the resolved [sweep] table (seed, draws, block, ...)
+
+
+def series_stride(cfg: dict, settings: dict) -> int:
+    """Records per sample of the stored error series (sweep.series_dt over the record period)."""
+    return int(round(settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])))
+
+
+def make_draw(config, basis, numbers, key):
+    """Draw i's truth and initial estimates from its numbers. ``basis``: the nominal scenario
+    numbers the estimates scale (estimates = "nominal"), or None to scale the drawn truth
+    (estimates = "truth")."""
+    return scenario.make_draw(numbers, 0, config.plant, nominal=basis, key=key)
+
+
+def in_axes(drawn: tuple[str, ...]) -> scenario.ScenarioNumbers:
+    """The vmap axes of a block's numbers: 0 on the drawn fields, None on the rest."""
+    return scenario.ScenarioNumbers(*[0 if k in drawn else None for k in scenario.ScenarioNumbers._fields])
+
+
+def _evaluate(config, stride, params, basis, numbers, key):
+    return rollout.rollout_metrics(config, params, make_draw(config, basis, numbers, key), stride)
+
+
+def _block(config, stride, drawn, params, basis, numbers, keys):
+    one = lambda n, k: _evaluate(config, stride, params, basis, n, k)
+    return jax.vmap(one, in_axes=(in_axes(drawn), 0))(numbers, keys)
+
+
+# (config, stride, drawn names) are static: one compiled program per sweep.
+block_program = jax.jit(_block, static_argnums=(0, 1, 2))
+
+IN_FLIGHT_PER_DEVICE = 1  # blocks in flight per device (sweep.executor: one worker thread each)
+MAX_AUTO_BLOCK = 1024
+
+
+class Plan(NamedTuple):
+    config: object     # LoopConfig
+    params: object     # Params
+    nominal: object    # ScenarioNumbers (unbatched): the [scenario] values the draws vary
+    basis: object      # what the initial estimates scale: nominal, or None for the drawn truth
+    stride: int
+    dtype: object
+    block: int
+    drawn: tuple       # the drawn ScenarioNumbers fields (batched in a block)
+
+
+def plan(sw: Sweep) -> Plan:
+    """The compiled program's inputs of a sweep: LoopConfig, Params, the nominal numbers and the
+    block width (``sweep.block``, or the auto rule of :func:`auto_block`)."""
+    cfg = sw.cfg
+    dtype = scenario.set_precision(cfg["integrator"]["dtype"])
+    lc, params = scenario.make_config(cfg), scenario.make_params(cfg, dtype)
+    nominal = scenario.scenario_numbers(cfg, dtype)
+    noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
+    lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
+    stride = series_stride(cfg, sw.settings)
+    basis = nominal if sw.model.estimates == "nominal" else None
+    drawn = tuple(k for k in scenario.ScenarioNumbers._fields if k in sw.model.names)
+    block = sw.settings["block"] or auto_block(lc, params, nominal, basis, stride, sw.settings["memory_budget_mb"],
+                                                 sw.settings["draws"])
+    return Plan(lc, params, nominal, basis, stride, dtype, block, drawn)
+
+
+def bytes_per_draw(lc, params, nominal, basis, stride) -> int:
+    """Memory of one lane, from shapes only (nothing compiled): the loop state, the probed
+    estimates at the record rate (twice: the scan's stacked output and its reshaped copy) and
+    the outputs."""
+    loop = rollout.select(lc)
+
+    def one(n):
+        draw = make_draw(lc, basis, n, jnp.zeros(2, jnp.uint32))
+        state = loop.init(lc, params, draw)
+        return state, loop.probe(lc, params, draw, state)
+    state, probe = jax.eval_shape(one, nominal)
+    out = jax.eval_shape(lambda n: _evaluate(lc, stride, params, basis, n, jnp.zeros(2, jnp.uint32)), nominal)
+    size = lambda t: sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(t))
+    return size(state) + 2 * lc.n_records * size(probe) + size(out)
+
+
+def auto_block(lc, params, nominal, basis, stride, budget_mb, draws) -> int:
+    """The largest power of two <= MAX_AUTO_BLOCK that fits the memory budget and is not far
+    above half the draws (wider blocks vectorise better: 0.31 M env-steps/s per device at 256,
+    0.49 M at 1024, measured; a small sweep is not padded to a wide block). It does not depend on
+    the device count, so one-device and many-device runs share their round-off."""
+    per = bytes_per_draw(lc, params, nominal, basis, stride)
+    fit = int(budget_mb * 2**20 // (IN_FLIGHT_PER_DEVICE * per))
+    if fit < 1:
+        raise ConfigError(f"sweep.memory_budget_mb = {budget_mb!r}: one draw needs ~{per / 2**20:.1f} MiB "
+                          f"x {IN_FLIGHT_PER_DEVICE} in flight; allowed: >= "
+                          f"{IN_FLIGHT_PER_DEVICE * per / 2**20:.1f}", field="sweep.memory_budget_mb")
+    want = max(1, -(-int(draws) // 2))
+    b = 1
+    while b * 2 <= min(fit, MAX_AUTO_BLOCK) and b < want:
+        b *= 2
+    return b
+
+
+def numbers_for(sw: Sweep, p: Plan, indices) -> tuple[scenario.ScenarioNumbers, np.ndarray, dict]:
+    """The block program's inputs for draws ``indices``: (numbers, noise keys, drawn values).
+    The drawn fields have a leading draw axis; the others are the plan's nominal, unbatched."""
+    values = uncertainty.draw_values(sw.model, sw.cfg["scenario"], sw.settings["seed"], indices)
+    fields = {name: (values[name].astype(p.dtype) if name in p.drawn else getattr(p.nominal, name))
+              for name in scenario.ScenarioNumbers._fields}
+    return scenario.ScenarioNumbers(**fields), uncertainty.noise_keys(sw.settings["seed"], indices), values
+
+
+def batched(p: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.ScenarioNumbers:
+    """Every field with a leading axis of n (the nominal ones broadcast): for a program that
+    vmaps every leaf, such as the tuner's."""
+    return scenario.ScenarioNumbers(**{
+        k: (v if k in p.drawn else np.broadcast_to(np.asarray(v), (n,) + np.shape(v)))
+        for k, v in numbers._asdict().items()})
+
+
+def pad(p: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int):
+    """Pad the drawn fields and the keys to ``width`` lanes by repeating the last draw (lanes are
+    independent; the padding is dropped after the call)."""
+    extra = width - len(keys)
+    if not extra:
+        return numbers, keys
+    rep = lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], extra, 0)])
+    numbers = scenario.ScenarioNumbers(**{k: (rep(v) if k in p.drawn else v) for k, v in numbers._asdict().items()})
+    return numbers, rep(keys)

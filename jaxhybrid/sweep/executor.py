@@ -1,0 +1,133 @@
+"""Running a sweep's blocks on every device and storing them chunk by chunk.
+
+:func:`schedule` says which chunks this process still owes (the chunk grid is fixed by the run,
+and a rerun skips every draw a chunk file already holds); :func:`execute` computes them, one
+worker thread per device taking the next block, and hands each finished chunk to the
+:class:`~jaxhybrid.sweep.store.ChunkStore`. A ``kill -9`` loses at most the chunks in flight,
+and a resume is bit-identical to an uninterrupted run. Progress goes to ``progress_fn(done,
+total, metrics)`` (draws of this call; Brax's callback style), never to a stream.
+"""
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import numpy as np
+from jax.sharding import SingleDeviceSharding
+
+from . import block
+from .block import Plan, Sweep
+from .store import ChunkStore, chunk_arrays, chunk_grid
+
+ProgressFn = Callable[[int, int, dict], None]
+
+
+class Schedule(NamedTuple):
+    chunks: list       # (start, stop) of the chunks this process computes, in order
+    chunk: int         # the chunk size of the grid
+    done_before: int   # draws already stored when the run (re)started
+
+
+def schedule(sw: Sweep, p: Plan, store: ChunkStore, n_devices: int, process_index: int = 0,
+             process_count: int = 1) -> Schedule:
+    n = sw.settings["draws"]
+    chunk = sw.settings["chunk"] or p.block * n_devices * max(process_count, 1)
+    todo = chunk_grid(store.missing(n), chunk)
+    mine = [c for c in todo if (c[0] // chunk) % process_count == process_index]
+    return Schedule(mine, chunk, n - sum(b - a for a, b in todo))
+
+
+class Executed(NamedTuple):
+    computed: int      # draws computed by this call
+    compute_s: float
+    devices: int
+    complete: bool     # False when stopped early (stop_after_chunks)
+
+
+def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: ProgressFn | None = None,
+            devices=None, stop_after_chunks: int | None = None) -> Executed:
+    """Compute the draws of ``chunks`` and write each chunk to ``store`` once all its blocks are back."""
+    devs = list(devices or jax.local_devices())
+    total = sum(b - a for a, b in chunks)
+    params = {d: jax.device_put(p.params, SingleDeviceSharding(d)) for d in devs}
+    basis = {d: jax.device_put(p.basis, SingleDeviceSharding(d)) for d in devs}
+
+    # Blocks of every chunk in order. One worker thread per device takes the next block, runs it
+    # and waits for it: one block in flight per device (the CPU client runs every dispatched
+    # program at once, so more in flight only time-shares the cores and leaves a lone tail).
+    jobs = [(ci, s, min(s + p.block, b)) for ci, (a, b) in enumerate(chunks) for s in range(a, b, p.block)]
+    results, written, computed = {}, 0, 0
+    t_compute = time.perf_counter()
+    job_iter, lock, stop = iter(jobs), threading.Lock(), threading.Event()
+    done: queue.Queue = queue.Queue()
+
+    def run_block(dev, job):
+        ci, s, e = job
+        nums, keys, values = block.numbers_for(sw, p, np.arange(s, e))
+        nums, keys = block.pad(p, nums, keys, p.block)
+        put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
+        res = block.block_program(p.config, p.stride, p.drawn, params[dev], basis[dev], put(nums), put(keys))
+        summ, series = jax.tree_util.tree_map(lambda x: np.asarray(x)[: e - s], res)
+        return ci, s, e, summ, series, values
+
+    def worker(dev):
+        try:
+            while not stop.is_set():
+                with lock:
+                    job = next(job_iter, None)
+                if job is None:
+                    break
+                done.put(run_block(dev, job))
+        except BaseException as exc:  # reported by the main thread
+            done.put(exc)
+        finally:
+            done.put(None)
+
+    threads = [threading.Thread(target=worker, args=(d,), daemon=True) for d in devs[:max(1, len(jobs))]]
+    for t in threads:
+        t.start()
+    try:
+        alive = len(threads)
+        while alive:
+            item = done.get()
+            if item is None:
+                alive -= 1
+                continue
+            if isinstance(item, BaseException):
+                raise item
+            ci, s, e, summ, series, values = item
+            results.setdefault(ci, []).append((s, e, summ, series, values))
+            computed += e - s
+            if progress_fn is not None:
+                elapsed = time.perf_counter() - t_compute
+                progress_fn(computed, total, {"draws_per_s": computed / elapsed if elapsed > 0 else 0.0})
+            a, b = chunks[ci]
+            if sum(e2 - s2 for s2, e2, *_ in results[ci]) == b - a:
+                parts = sorted(results.pop(ci), key=lambda x: x[0])
+                cat = lambda xs: jax.tree_util.tree_map(lambda *v: np.concatenate(v), *xs)
+                store.write(a, b, chunk_arrays(np.arange(a, b), cat([x[2] for x in parts]),
+                                               cat([x[3] for x in parts]),
+                                               {k: np.concatenate([x[4][k] for x in parts]) for k in parts[0][4]}))
+                written += 1
+                if stop_after_chunks is not None and written >= stop_after_chunks:
+                    return Executed(computed, time.perf_counter() - t_compute, len(devs), False)
+    finally:
+        stop.set()
+        # After an early stop, let the blocks in flight end (not written); on an exception or
+        # Ctrl-C leave at once: the finished chunks are on disk, the rest reruns.
+        for t in threads:
+            t.join(timeout=None if not sys.exc_info()[0] else 0)
+    return Executed(computed, time.perf_counter() - t_compute, len(devs), True)
+
+
+def wait_for_all(store: ChunkStore, n: int, poll_s: float = 0.5, timeout_s: float = 7 * 24 * 3600) -> None:
+    """Process 0 of a multi-process sweep: wait until every draw's chunk is in the store."""
+    t0 = time.monotonic()
+    while store.missing(n):
+        if time.monotonic() - t0 > timeout_s:
+            raise TimeoutError(f"{store.folder}: the other processes' chunks did not arrive")
+        time.sleep(poll_s)

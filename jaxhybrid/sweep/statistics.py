@@ -1,0 +1,68 @@
+"""Sweep statistics (issue 4 groundwork): per-metric quantiles and failure probabilities with
+Wilson score intervals, on host numpy arrays of per-draw results.
+
+numpy only: it runs on results read back from disk as well as on fresh ones.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..loop.metrics import STATUS_KINDS
+
+QUANTILES = (5, 50, 95, 99)  # percent
+Z_95 = 1.959963984540054     # two-sided 95 % normal quantile
+
+
+def wilson_interval(k: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n.
+
+    Unlike the normal (Wald) interval it stays inside [0, 1] and is not degenerate at k = 0 or
+    k = n, which is the usual case for the failure count of a robust controller."""
+    if n <= 0:
+        raise ValueError(f"n = {n}: need at least one draw")
+    if not 0 <= k <= n:
+        raise ValueError(f"k = {k}: must be in [0, n = {n}]")
+    p = k / n
+    z2 = z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    # At k = 0 and k = n one end is exactly 0 or 1; rounding would put it just inside.
+    lo = 0.0 if k == 0 else max(0.0, centre - half)
+    hi = 1.0 if k == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def metric_summary(values) -> dict:
+    """mean, p5, p50, p95, p99 of one metric over the draws, NaN (undefined, e.g. an empty
+    window or a failed draw) excluded; ``n`` counts the finite values. JSON-ready (None when
+    there is no finite value)."""
+    v = np.asarray(values, float).ravel()
+    v = v[np.isfinite(v)]
+    out = {"n": int(v.size)}
+    if v.size == 0:
+        out.update({"mean": None, **{f"p{q}": None for q in QUANTILES}})
+        return out
+    out["mean"] = float(np.mean(v))
+    for q, x in zip(QUANTILES, np.percentile(v, QUANTILES)):
+        out[f"p{q}"] = float(x)
+    return out
+
+
+def failure_summary(flags) -> dict:
+    """Failure probability with its 95 % Wilson interval, overall (any status bit) and per kind.
+
+    A draw counts under every kind whose bit it carries (kinds overlap: a non-finite draw may
+    also have lost contact before), so the per-kind counts need not add up to the overall."""
+    f = np.asarray(flags, np.int64).ravel()
+    n = int(f.size)
+
+    def entry(k):
+        lo, hi = wilson_interval(k, n)
+        return {"count": k, "probability": k / n, "ci95": [lo, hi]}
+
+    out = {"draws": n, "any": entry(int(np.count_nonzero(f)))}
+    for bit, name in STATUS_KINDS:
+        out[name] = entry(int(np.count_nonzero(f & bit)))
+    return out

@@ -1,0 +1,89 @@
+"""The tunable gains in an unconstrained space: gain = gain_0 * exp(theta) (issue 5).
+
+Every theta gives positive gains, so every optimiser step keeps K_p, K_o, Gamma_p, ... positive
+definite (dynamax's ``to_unconstrained`` / ``from_unconstrained``). theta = 0 is the initial
+gains; theta is a log-ratio, so a gradient step of 0.1 changes a gain by ~10 % whatever its
+units. A diagonal gain is tuned per axis (``per_axis``) or by one common factor. A box
+[theta_lo, theta_hi] keeps the gains inside the config schema's ranges (so ``gains.toml`` is
+always a valid config) and within ``max_ratio`` of the start (:func:`jaxhybrid.app.tune.bounds`).
+
+Names are the [gains] settings of the config. Gamma_p is tuned through its diagonal, and so must
+start diagonal; Gamma_d (the cascade's relative dynamic adaptation gain) is one factor on every
+parameter's rate.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+# name -> (Params field, per-axis size of the unconstrained vector); () is one scalar.
+KINEMATIC = {"K_p": ("gains", 3), "K_o": ("gains", 3), "K_f": ("gains", None), "Gamma_p": ("gains", 3),
+             "gamma_f": ("gains", None), "Lambda": ("gains", None)}
+CASCADE = {"K_d": ("dgains", 6), "Lambda_d": ("dgains", 6), "Gamma_d": ("dgains", None)}
+TUNABLE = {**KINEMATIC, **CASCADE}
+
+
+@dataclasses.dataclass(frozen=True)
+class GainSpace:
+    """Static: which gains are tuned and how (part of the compiled program)."""
+
+    names: tuple[str, ...]
+    per_axis: bool = True
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        n = TUNABLE[name][1]
+        return (n,) if (self.per_axis and n) else ()
+
+    def size(self) -> int:
+        return sum(int(np.prod(self.shape(k))) for k in self.names)
+
+    def labels(self) -> list[str]:
+        """One name per entry of the flattened theta (for tables and progress lines)."""
+        out = []
+        for k in self.names:
+            n = int(np.prod(self.shape(k)))
+            out += [k] if not self.shape(k) else [f"{k}_{i + 1}" for i in range(n)]
+        return out
+
+
+def config_form(name, v):
+    """A gain as theta scales it: Gamma_p's diagonal when it is given as a 3x3, else itself."""
+    v = np.asarray(v, float)
+    return np.diag(v) if (name == "Gamma_p" and v.ndim == 2) else v
+
+
+def initial(space: GainSpace, dtype) -> dict:
+    """theta = 0: the config's gains."""
+    return {k: jnp.zeros(space.shape(k), dtype) for k in space.names}
+
+
+def from_unconstrained(space: GainSpace, theta: dict, params):
+    """Params with each tuned gain = its value in ``params`` times exp(theta)."""
+    gains, dgains = params.gains, params.dgains
+    for k in space.names:
+        s = jnp.exp(theta[k])
+        if TUNABLE[k][0] == "gains":
+            g = getattr(gains, k)
+            g = g * (s[:, None] * jnp.eye(3, dtype=g.dtype) if (k == "Gamma_p" and s.ndim) else s)
+            gains = gains._replace(**{k: g})
+        else:
+            dgains = dgains._replace(**{k: getattr(dgains, k) * s})
+    return params._replace(gains=gains, dgains=dgains)
+
+
+def to_config(space: GainSpace, theta: dict, start_gains: dict) -> dict:
+    """The [gains] table of the tuned gains (what gains.toml holds), in the config's units;
+    ``start_gains``: the config's [gains] (theta = 0)."""
+    out = {}
+    for k in space.names:
+        s = np.exp(np.asarray(theta[k], float))
+        v = config_form(k, start_gains[k])
+        g = (np.broadcast_to(v, space.shape(k)) if space.shape(k) else v) * s
+        out[k] = g.tolist() if np.ndim(g) else float(g)
+    return out
+
+
+def flatten(space: GainSpace, tree: dict) -> np.ndarray:
+    return np.concatenate([np.ravel(np.asarray(tree[k], float)) for k in space.names])

@@ -1,0 +1,164 @@
+"""Gradient-based gain tuning with optax over a distribution of uncertain robots (issue 5).
+
+Each iteration runs the closed loop on a training batch of draws (the sweep's draws of the
+training seed), takes the per-draw gradients of J through the whole rollout
+(:mod:`jaxhybrid.tune.objective`), aggregates them (mean or CVaR_alpha), and applies one optax
+step to the log-gains (:mod:`jaxhybrid.tune.gain_space`), then the box. :func:`train` runs the
+iterations and reports each to a callback (the command writes the checkpoint, the history and
+the progress line); it neither prints nor writes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..loop import devices
+from ..sweep.block import Plan, Sweep, batched, numbers_for, plan
+from . import gain_space, objective
+
+OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
+SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
+
+
+def make_optimizer(s: dict):
+    """(optax transformation, learning-rate schedule) of the [tune] settings ``s``."""
+    import optax
+    n, lr = s["iterations"], s["learning_rate"]
+    if s["schedule"] == "constant":
+        sched = optax.constant_schedule(lr)
+    elif s["schedule"] == "cosine":
+        sched = optax.cosine_decay_schedule(lr, n, alpha=s["final_lr_factor"])
+    elif s["schedule"] == "exponential":
+        sched = optax.exponential_decay(lr, transition_steps=n, decay_rate=max(s["final_lr_factor"], 1e-12))
+    else:
+        sched = optax.warmup_cosine_decay_schedule(0.0, lr, s["warmup_iterations"], n,
+                                                   end_value=lr * s["final_lr_factor"])
+    opt = {"adam": lambda: optax.adam(sched), "adamw": lambda: optax.adamw(sched),
+           "sgd": lambda: optax.sgd(sched, momentum=s["momentum"] or None),
+           "rmsprop": lambda: optax.rmsprop(sched), "adabelief": lambda: optax.adabelief(sched)}[s["optimizer"]]()
+    parts = [optax.clip_by_global_norm(s["clip_norm"])] if s["clip_norm"] > 0 else []
+    return optax.chain(*parts, opt), sched
+
+
+class Setup(NamedTuple):
+    """What the tuning loop needs: the training sweep and its plan (the tuner's differentiable
+    program), the space, the cost weights, the box and the [tune] settings."""
+
+    plan: Plan
+    train: Sweep
+    space: gain_space.GainSpace
+    weights: objective.CostWeights
+    lo: dict
+    hi: dict
+    settings: dict
+
+
+def training_draws(settings: dict) -> int:
+    """Draws the whole run trains on: one batch, or a fresh batch per iteration (resample)."""
+    return (settings["iterations"] if settings["resample"] else 1) * settings["batch"]
+
+
+def setup(train: Sweep, space: gain_space.GainSpace, settings: dict, weights: dict, lo: dict, hi: dict) -> Setup:
+    p = plan(train)
+    p = p._replace(config=dataclasses.replace(p.config, differentiable=True))
+    as_dtype = lambda d: {k: jnp.asarray(v, p.dtype) for k, v in d.items()}
+    w = objective.CostWeights(**{k: jnp.asarray(v, p.dtype) for k, v in weights.items()})
+    return Setup(p, train, space, w, as_dtype(lo), as_dtype(hi), settings)
+
+
+def batch_indices(settings: dict, iteration: int) -> np.ndarray:
+    b = settings["batch"]
+    start = iteration * b if settings["resample"] else 0
+    return np.arange(start, start + b)
+
+
+def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
+    """J, flags and the aggregate's gradient (flat theta order) on the draws ``indices``."""
+    p, n = st.plan, len(indices)
+    nums, keys, _ = numbers_for(st.train, p, indices)
+    (nums, keys), padded = devices.shard_batch((batched(p, nums, n), keys), n)
+    J, flags, g = objective.batch_value_and_grad(p.config, st.settings["segment_records"], st.space, st.weights,
+                                                 theta, p.params, p.basis, nums, keys)
+    G = np.concatenate([np.asarray(g[k], float).reshape(padded, -1)[:n] for k in st.space.names], axis=1)
+    return objective.combine(np.asarray(J)[:n], np.asarray(flags)[:n], G, st.settings["aggregate"],
+                             st.settings["cvar_alpha"])
+
+
+def step(opt, theta: dict, opt_state, grad: dict, lo: dict, hi: dict):
+    """One optax step on the log-gains, then the box (a projection: the gains stay valid)."""
+    import optax
+    updates, opt_state = opt.update(grad, opt_state, theta)
+    theta = optax.apply_updates(theta, updates)
+    return {k: jnp.clip(v, lo[k], hi[k]) for k, v in theta.items()}, opt_state
+
+
+class TrainState(NamedTuple):
+    iteration: int     # iterations done
+    theta: dict
+    opt_state: object
+    history: list      # one row (dict) per iteration done
+
+
+def start(st: Setup, opt) -> TrainState:
+    """Iteration 0: theta = 0 (the config's gains) and a fresh optimiser state."""
+    theta = gain_space.initial(st.space, st.plan.dtype)
+    return TrainState(0, theta, opt.init(theta), [])
+
+
+def train(st: Setup, state: TrainState, opt, sched, start_gains: dict,
+          on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
+    """Run the iterations from ``state`` to ``settings["iterations"]``. After each, the history
+    gets a row (loss, mean J, |g|, the gains it was measured at, ...) and ``on_iteration(state)``
+    is called; it returns False to stop early. ``start_gains``: the config's [gains] (theta = 0)."""
+    s = st.settings
+    theta, opt_state, history = state.theta, state.opt_state, list(state.history)
+    labels = st.space.labels()
+    for it in range(state.iteration, s["iterations"]):
+        t0 = time.perf_counter()
+        bg = batch_gradient(st, theta, batch_indices(s, it))
+        gnorm = float(np.linalg.norm(bg.grad))
+        usable = np.isfinite(bg.loss) and np.all(np.isfinite(bg.grad)) and bg.dropped < len(bg.J)
+        gains_now = gain_space.to_config(st.space, theta, start_gains)
+        row = {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.nanmean(np.where(np.isfinite(bg.J), bg.J, np.nan)))
+               if np.any(np.isfinite(bg.J)) else float("nan"), "grad_norm": gnorm,
+               "clipped": bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]), "skipped": not usable,
+               "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
+               "learning_rate": float(sched(it)), "seconds": 0.0,
+               **dict(zip(labels, gain_space.flatten(st.space, gains_now).tolist()))}
+        if usable:
+            theta, opt_state = step(opt, theta, opt_state, unflatten(st.space, bg.grad, theta), st.lo, st.hi)
+        row["seconds"] = round(time.perf_counter() - t0, 3)
+        history.append(row)
+        state = TrainState(it + 1, theta, opt_state, history)
+        if on_iteration is not None and not on_iteration(state):
+            break
+    return state
+
+
+def unflatten(space: gain_space.GainSpace, flat: np.ndarray, like: dict) -> dict:
+    out, at = {}, 0
+    for k in space.names:
+        n = int(np.prod(space.shape(k)))
+        out[k] = jnp.asarray(np.reshape(flat[at:at + n], space.shape(k)), like[k].dtype)
+        at += n
+    return out
+
+
+def chosen_theta(space: gain_space.GainSpace, select: str, history: list, theta_last: dict,
+                 start_gains: dict) -> tuple[dict, int]:
+    """The gains to write: the last iterate, or the iterate with the lowest training loss (the
+    history holds each iterate's gains next to the loss measured at them). Returns (theta, its
+    history iteration, 1-based; 0 for the gains after the last step, never evaluated)."""
+    if select == "last":
+        return theta_last, 0
+    losses = np.array([r["loss"] if np.isfinite(r["loss"]) else np.inf for r in history])
+    best = int(np.argmin(losses))
+    labels = space.labels()
+    flat = np.array([history[best][lab] for lab in labels], float)
+    zero = {k: np.zeros(space.shape(k)) for k in space.names}
+    start = gain_space.flatten(space, gain_space.to_config(space, zero, start_gains))
+    return unflatten(space, np.log(flat / start), theta_last), best + 1

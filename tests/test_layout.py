@@ -1,0 +1,84 @@
+"""The house rules (issue 12), checked without compiling anything: one Plant protocol with one
+signature for the three plants, one Loop interface for both loops, the library below ``app``
+never printing, the one did-you-mean hint and the one table writer."""
+from __future__ import annotations
+
+import csv
+import inspect
+import math
+from pathlib import Path
+
+import pytest
+
+import jaxhybrid
+from jaxhybrid.app import tables
+from jaxhybrid.errors import ConfigError, did_you_mean
+from jaxhybrid.loop import base, cascade, kinematic, rollout
+from jaxhybrid.plants.base import Plant
+from jaxhybrid.plants.dynamic import ChainPlant, MjxPlant
+from jaxhybrid.plants.kinematic import KinematicPlant
+
+PLANTS = [KinematicPlant(), ChainPlant("euler"), MjxPlant("euler", 1e-3, "spring")]
+
+
+@pytest.mark.parametrize("plant", PLANTS, ids=lambda p: type(p).__name__)
+def test_every_plant_satisfies_the_one_protocol_with_one_signature(plant):
+    assert isinstance(plant, Plant)
+    for name in ("init", "observe", "step"):
+        want = list(inspect.signature(getattr(Plant, name)).parameters)[1:]  # without self
+        assert list(inspect.signature(getattr(plant, name)).parameters) == want, (type(plant).__name__, name)
+    hash(plant)  # static: usable inside a jitted loop's static config
+
+
+def test_both_loops_are_one_interface_selected_by_the_config():
+    assert rollout.select(base.LoopConfig(plant="kinematic")) is kinematic.LOOP
+    for kind in ("chain", "mjx"):
+        assert rollout.select(base.LoopConfig(plant=kind)) is cascade.LOOP
+    for loop in (kinematic.LOOP, cascade.LOOP):
+        assert isinstance(loop, base.Loop) and all(callable(f) for f in loop)
+    assert isinstance(cascade.plant(base.LoopConfig(plant="chain")), ChainPlant)
+    assert isinstance(cascade.plant(base.LoopConfig(plant="mjx")), MjxPlant)
+
+
+def test_step_counts_are_whole_record_periods():
+    assert base.step_counts(30.0, 1e-3, 10) == (3000, 30000)
+    assert base.step_counts(0.3, 1e-3, 7) == (42, 294)  # cut to whole record periods
+    assert base.LoopConfig(duration=0.3, record_every=7).horizon == 294 * 1e-3
+
+
+def test_the_library_below_app_never_prints():
+    root = Path(jaxhybrid.__file__).parent
+    offenders = [str(f.relative_to(root)) for part in ("robot", "surface", "control", "plants", "loop", "sweep", "tune")
+                 for f in (root / part).glob("*.py") if "print(" in f.read_text()]
+    assert offenders == []
+
+
+def test_did_you_mean_is_the_closest_choice_or_nothing():
+    assert did_you_mean("sweps", ["sweep", "tune"], "[{}]") == " (did you mean [sweep]?)"
+    assert did_you_mean("rk5", ["rk4", "euler"], "{!r}") == " (did you mean 'rk4'?)"
+    assert did_you_mean("zzzz", ["rk4", "euler"]) == ""
+    e = ConfigError("gains.K_p = -1: out of range", field="gains.K_p")
+    assert isinstance(e, ValueError) and e.field == "gains.K_p"
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError) as info:
+        jaxhybrid.resolve_config({"gains": {"K_p": -1.0}})
+    assert info.value.field == "gains.K_p"
+    with pytest.raises(ConfigError) as info:
+        jaxhybrid.resolve_config({"integrator": {"methd": "rk4"}})
+    assert info.value.field == "integrator.methd" and "did you mean integrator.method?" in str(info.value)
+
+
+def test_the_table_writer_round_trips_exactly(tmp_path):
+    x = [0.1, 1 / 3, float("nan"), 1e-300, -2.5e17]
+    tables.write_columns(tmp_path / "t.csv", {"x": x, "n": [1, 2, 3, 4, 5], "s": list("abcde"),
+                                              "b": [True, False, True, False, True]})
+    with open(tmp_path / "t.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    back = [float(r["x"]) for r in rows]
+    assert all(a == b or (math.isnan(a) and math.isnan(b)) for a, b in zip(x, back))
+    assert [int(r["n"]) for r in rows] == [1, 2, 3, 4, 5] and [r["s"] for r in rows] == list("abcde")
+    assert [r["b"] for r in rows] == ["True", "False", "True", "False", "True"]
+    tables.write_rows(tmp_path / "r.csv", {"a": {"v": 1.5, "w": None}, "b": {"v": 2, "w": "x"}}, index="run")
+    assert (tmp_path / "r.csv").read_text() == "run,v,w\na,1.5,\nb,2,x\n"
