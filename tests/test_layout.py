@@ -82,3 +82,23 @@ def test_the_table_writer_round_trips_exactly(tmp_path):
     assert [r["b"] for r in rows] == ["True", "False", "True", "False", "True"]
     tables.write_rows(tmp_path / "r.csv", {"a": {"v": 1.5, "w": None}, "b": {"v": 2, "w": "x"}}, index="run")
     assert (tmp_path / "r.csv").read_text() == "run,v,w\na,1.5,\nb,2,x\n"
+
+
+def test_the_kinematic_plants_sampled_step_is_exact_for_u_held(x64):
+    """theta + dt u (eq. 5 with u held), and the next sample's friction direction is the true
+    tool velocity J_p(theta, a_k) u (against central differences of the forward kinematics)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxhybrid.robot import kinematics
+    cfg = jaxhybrid.resolve_config({"integrator": {"dtype": "float64"}})
+    _, _, draw = jaxhybrid.build(cfg)
+    plant = KinematicPlant()
+    state = plant.init(draw.truth)
+    _, contact = plant.observe(draw.truth, state)
+    u = jnp.asarray([0.1, -0.2, 0.3, -0.1, 0.2, 0.05])
+    new = plant.step(draw.truth, state, u, contact, 1e-3)
+    np.testing.assert_array_equal(new.theta, state.theta + 1e-3 * u)
+    h = 1e-6
+    p = lambda s: kinematics.tool_position(state.theta + s * u, draw.truth.a_k)
+    np.testing.assert_allclose(new.v_tool, (p(h) - p(-h)) / (2 * h), rtol=1e-8, atol=1e-12)
