@@ -30,10 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..files import write_text
 from ..loop import cascade, devices, rollout, scenario
 from ..plants.contact import no_contact
 from ..sweep import block
-from ..sweep.store import write_text
 from . import config
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad")

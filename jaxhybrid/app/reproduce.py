@@ -9,9 +9,9 @@ import jax
 import numpy as np
 
 from ..errors import ConfigError
+from ..files import write_atomic, write_text
 from ..loop import metrics, scenario
 from ..loop.rollout import simulate
-from ..sweep.store import write_atomic, write_text
 from . import config as config_mod
 from .tables import write_rows
 

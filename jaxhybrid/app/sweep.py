@@ -14,9 +14,10 @@ import jax
 import numpy as np
 
 from ..errors import ConfigError
+from ..files import write_text
 from ..sweep import executor
 from ..sweep.block import Sweep, plan, series_stride
-from ..sweep.store import ChunkStore, write_text
+from ..sweep.store import ChunkStore
 from ..sweep.uncertainty import draw_values
 from . import config as config_mod
 from . import uncertainty

@@ -7,8 +7,9 @@ import platform
 import time
 from pathlib import Path
 
+from ..files import write_text
 from ..sweep.results import HEADLINE, envelopes, summarize, table
-from ..sweep.store import load_results, write_text
+from ..sweep.store import load_results
 from .tables import write_columns
 
 

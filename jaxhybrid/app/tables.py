@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sweep.store import write_text
+from ..files import write_text
 
 
 def cell(x) -> str:

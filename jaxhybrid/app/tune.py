@@ -20,10 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ConfigError, did_you_mean
+from ..files import write_atomic, write_text
 from ..loop.metrics import cost_integrals
 from ..loop.scenario import gain_vector, make_config
 from ..sweep.block import Sweep
-from ..sweep.store import load_results, write_atomic, write_text
+from ..sweep.store import load_results
 from ..tune import gain_space, objective
 from ..tune.optimizer import (OPTIMIZERS, SCHEDULES, Setup, TrainState, chosen_theta, make_optimizer, setup,
                               start, train, training_draws)
