@@ -159,7 +159,20 @@ def main(argv=None) -> int:
         return 2
 
 
+def _check_paths(args) -> None:
+    """Where a command writes must be a folder (``--out``) or a file (export-mjcf's path): say so
+    before any work, never as a traceback from mkdir or open."""
+    from pathlib import Path
+    out = getattr(args, "out", None)
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise ConfigError(f"--out {out}: is a file; give a folder for the run (it is created if missing)",
+                          field="--out")
+    if args.command == "export-mjcf" and Path(args.path).is_dir():
+        raise ConfigError(f"{args.path}: is a directory; give the .xml file to write", field="path")
+
+
 def _dispatch(args) -> int:
+    _check_paths(args)
     if args.command == "reproduce":
         from .reproduce import ALL_RUNS, reproduce
         bad = [r for r in (args.runs or []) if r not in ALL_RUNS]

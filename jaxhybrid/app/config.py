@@ -201,13 +201,16 @@ def defaults() -> dict[str, dict[str, Any]]:
     return {sec: {k: copy.deepcopy(f.default) for k, f in fields.items()} for sec, fields in SCHEMA.items()}
 
 
-def merge(base: dict, overrides: dict, where: str = "") -> dict:
-    """Overlay ``overrides`` on ``base``; unknown sections or keys are errors."""
+def merge(base: dict, overrides: dict, where: str = "", other_sections: tuple = ()) -> dict:
+    """Overlay ``overrides`` on ``base``; unknown sections or keys are errors. ``other_sections``:
+    the tables the calling command reads itself (e.g. [sweep], [uncertainty], [tune]), named in
+    the hint and the list of sections."""
     out = copy.deepcopy(base)
+    known = (*SCHEMA, *other_sections)
     for sec, body in overrides.items():
         if sec not in SCHEMA:
-            raise ConfigError(f"{where}unknown section [{sec}]" + did_you_mean(sec, SCHEMA, "[{}]")
-                              + f"; sections: {', '.join(SCHEMA)}", field=sec)
+            raise ConfigError(f"{where}unknown section [{sec}]" + did_you_mean(sec, known, "[{}]")
+                              + f"; sections: {', '.join(known)}", field=sec)
         if not isinstance(body, dict):
             raise ConfigError(f"{where}[{sec}] must be a table of settings")
         check_names(where, sec, body, SCHEMA[sec])
@@ -225,25 +228,26 @@ def validate(cfg: dict) -> dict:
         G = gain_matrix(g[name])
         if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
             raise ConfigError(f"gains.{name} = {g[name]!r}: must be symmetric positive semi-definite "
-                              f"(a scalar or diagonal entries >= 0)")
+                              f"(a scalar or diagonal entries >= 0)", field=f"gains.{name}")
     if c["contact_threshold"] >= out["scenario"]["f_d"]:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be < scenario.f_d = "
-                          f"{out['scenario']['f_d']!r} (the approach would stall before contact)")
+                          f"{out['scenario']['f_d']!r} (the approach would stall before contact)", field="controller.contact_threshold")
     if c["k_hat_min"] >= c["k_hat_max"]:
-        raise ConfigError(f"controller.k_hat_min = {c['k_hat_min']!r}: must be < controller.k_hat_max = {c['k_hat_max']!r}")
+        raise ConfigError(f"controller.k_hat_min = {c['k_hat_min']!r}: must be < controller.k_hat_max = {c['k_hat_max']!r}", field="controller.k_hat_min")
     k0 = initial_estimate(out["scenario"]["stiffness_hat_scale"], out["scenario"]["stiffness"])
     if not c["k_hat_min"] <= k0 <= c["k_hat_max"]:
         raise ConfigError(f"scenario.stiffness_hat_scale = {out['scenario']['stiffness_hat_scale']!r}: "
                           f"k_hat_s(0) = {k0:g} N/m must lie in [controller.k_hat_min, controller.k_hat_max] = "
-                          f"[{c['k_hat_min']:g}, {c['k_hat_max']:g}]")
+                          f"[{c['k_hat_min']:g}, {c['k_hat_max']:g}]", field="scenario.stiffness_hat_scale")
     noise = out["scenario"]["force_noise_std"]
     if c["contact_threshold"] < 3.0 * noise:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be >= 3 x "
                           f"scenario.force_noise_std = {3.0 * noise:g} N, or sensor noise alone ends the "
-                          f"approach phase (a false contact)")
+                          f"approach phase (a false contact)", field="controller.contact_threshold")
     _check_plant(out)
     if i["dt"] > i["duration"]:
-        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]")
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]",
+                          field="integrator.dt")
     # tau_u filters u only in the cascade with reference_accel = "filtered".
     uses_tau_u = out["plant"]["kind"] != "kinematic" and c["reference_accel"] == "filtered"
     taus = {"controller.tau_v": c["tau_v"], "controller.tau_n": c["tau_n"]}
@@ -253,24 +257,24 @@ def validate(cfg: dict) -> dict:
     if i["dt"] > 0.5 * tau:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
                           f"min({', '.join(taus)}) / 2 = {0.5 * tau:g} s "
-                          f"(else the filters are inaccurate, and unstable for dt > ~2 tau)")
+                          f"(else the filters are inaccurate, and unstable for dt > ~2 tau)", field="integrator.dt")
     n_steps = int(round(i["duration"] / i["dt"]))  # before the cut to whole record periods
     if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
         raise ConfigError(f"integrator.duration = {i['duration']!r}: must be a whole number of steps of "
-                          f"integrator.dt = {i['dt']!r}")
+                          f"integrator.dt = {i['dt']!r}", field="integrator.duration")
     if i["record_every"] > n_steps or n_steps % i["record_every"]:
         raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must divide the number of steps "
-                          f"{n_steps} (duration / dt)")
+                          f"{n_steps} (duration / dt)", field="integrator.record_every")
     if m["steady_start"] is None:
         m["steady_start"] = 0.5 * i["duration"]
     if m["cost_start"] is None:
         m["cost_start"] = min(0.5, 0.5 * i["duration"])
     if m["cost_start"] >= i["duration"]:
         raise ConfigError(f"metrics.cost_start = {m['cost_start']!r}: must be in [0, integrator.duration = "
-                          f"{i['duration']!r})")
+                          f"{i['duration']!r})", field="metrics.cost_start")
     if m["steady_start"] >= i["duration"]:
         raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
-                          f"{i['duration']!r})")
+                          f"{i['duration']!r})", field="metrics.steady_start")
     return out
 
 
@@ -285,18 +289,18 @@ def _check_plant(out: dict) -> None:
                               f"(in the cascade the contact spring rings against the arm's dynamics, the "
                               f"force-based normal estimate chatters and the paper case diverges); allowed: "
                               f"controller.estimator = 'nominal' with a dynamic plant, 'force' with "
-                              f"plant.kind = 'kinematic'")
+                              f"plant.kind = 'kinematic'", field="controller.estimator")
         _check_slotine_li_step(out)
     if p["contact"] != "native":
         return
     if p["kind"] != "mjx":
         raise ConfigError(f"plant.contact = 'native' needs plant.kind = 'mjx' (MuJoCo's own contact), got "
                           f"plant.kind = {p['kind']!r}; allowed: plant.contact = 'spring' with any plant.kind, "
-                          f"'native' with plant.kind = 'mjx'")
+                          f"'native' with plant.kind = 'mjx'", field="plant.contact")
     if s["radius"] <= TOOL_RADIUS:
         raise ConfigError(f"scenario.radius = {s['radius']!r}: with plant.contact = 'native' it must exceed the "
                           f"tool tip sphere's radius {TOOL_RADIUS} m (the surface capsule has radius "
-                          f"scenario.radius - {TOOL_RADIUS})")
+                          f"scenario.radius - {TOOL_RADIUS})", field="scenario.radius")
 
 
 def _check_slotine_li_step(out: dict) -> None:
@@ -318,7 +322,7 @@ def _check_slotine_li_step(out: dict) -> None:
             f"(K_d/M_hat + Lambda_d) = {rate[j]:.2f} > 1 with dt = {dt:g} s and the controller's inertia "
             f"M_hat_{j + 1}{j + 1}(theta0) = {M_ii[j]:.4g} kg m^2 (a 1-ms sampled Slotine-Li loop diverges near 2); "
             f"allowed: K_d_i <= (1/dt - Lambda_d_i) M_hat_ii = {np.array2string(k_max, precision=3)} N m s/rad "
-            f"for this dt and Lambda_d, or a smaller integrator.dt")
+            f"for this dt and Lambda_d, or a smaller integrator.dt", field="gains.K_d")
 
 
 def slotine_li_k_d_max(dt: float, Lambda_d, M_ii) -> np.ndarray:
@@ -345,15 +349,33 @@ def slotine_li_inertia(cfg: dict) -> np.ndarray:
     return np.diag(M)
 
 
-def load_toml(path: str | Path) -> dict:
+class TomlDocument(dict):
+    """A parsed TOML file that remembers its ``path``, so that an error in a value it set names
+    the file (:func:`resolve`), however the document was split up on the way."""
+
+    path: str = ""
+
+
+def load_toml(path: str | Path) -> TomlDocument:
+    """A TOML file as a dict; a missing, unreadable, non-UTF-8 or malformed file is a
+    ConfigError naming it (never a traceback)."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {str(path)!r} is a directory; give a TOML file", field="--config")
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} not found", field="--config")
     try:
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            doc = TomlDocument(tomllib.load(fh))
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+        raise ConfigError(f"{path}: not valid TOML: {e}", field="--config") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); TOML "
+                          f"files are UTF-8", field="--config") from None
+    except OSError as e:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {e.strerror or e}", field="--config") from None
+    doc.path = str(path)
+    return doc
 
 
 def check_names(where: str, name: str, tab: dict, schema: dict) -> None:
@@ -383,18 +405,32 @@ def load_gains(path: str | Path) -> dict:
     return {"gains": d["gains"]}
 
 
-def resolve(*overrides: dict | str | Path | None) -> dict:
-    """Defaults, then each override (a dict or a TOML path) in order, then validation."""
-    cfg = defaults()
+def source(ov) -> str:
+    """'FILE: ' for an override read from a file (a path or a :class:`TomlDocument`), else ''."""
+    if isinstance(ov, (str, Path)):
+        return f"{ov}: "
+    return f"{ov.path}: " if isinstance(ov, TomlDocument) and ov.path else ""
+
+
+def resolve(*overrides: dict | str | Path | None, other_sections: tuple = ()) -> dict:
+    """Defaults, then each override (a dict or a TOML path) in order, then validation. An error
+    in a value names the file that set it."""
+    cfg, origin = defaults(), {}
     for ov in overrides:
         if ov is None:
             continue
-        where = ""
+        where = source(ov)
         if isinstance(ov, (str, Path)):
-            where = f"{ov}: "
             ov = load_toml(ov)
-        cfg = merge(cfg, ov, where)
-    return validate(cfg)
+        cfg = merge(cfg, ov, where, other_sections)
+        origin.update({f"{sec}.{k}": where for sec, body in ov.items() for k in body})
+    try:
+        return validate(cfg)
+    except ConfigError as e:
+        where = origin.get(e.field, "")
+        if where and not str(e).startswith(where):
+            raise ConfigError(where + str(e), field=e.field) from None
+        raise
 
 
 def to_toml(cfg: dict) -> str:

@@ -38,6 +38,9 @@ SWEEP_SCHEMA = {
                        0.0, 60.0, lo_open=True),
 }
 
+# The tables a sweep or tune config has beyond the experiment's (read here and by app.tune).
+OTHER_SECTIONS = ("sweep", "uncertainty", "tune")
+
 # Settings that change no result: they may differ between a run and its resume.
 RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb")
 
@@ -49,10 +52,12 @@ def resolve(*overrides) -> Sweep:
     for ov in overrides:
         if ov is None:
             continue
-        where = f"{ov}: " if isinstance(ov, (str, Path)) else ""
+        where = config_mod.source(ov)
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         d.pop("tune", None)  # a tuning config is a sweep config plus [tune] (jaxhybrid.app.tune)
         tab = d.pop("sweep", None) or {}
+        if not isinstance(tab, dict):
+            raise ConfigError(f"{where}[sweep] must be a table of settings, got {tab!r}", field="sweep")
         config_mod.check_table(where, "sweep", tab, SWEEP_SCHEMA)  # names the file of a bad setting
         sweep_tab.update(tab)
         u = d.pop("uncertainty", None)
@@ -62,7 +67,7 @@ def resolve(*overrides) -> Sweep:
             for k, v in u.items():
                 unc_tab[k] = v
         rest.append(d)
-    cfg = config_mod.resolve(*rest)
+    cfg = config_mod.resolve(*rest, other_sections=OTHER_SECTIONS)
     settings = config_mod.check_table("", "sweep", sweep_tab, SWEEP_SCHEMA)
     model = uncertainty.parse(unc_tab, cfg["scenario"], cfg["plant"]["kind"])
     series_steps = settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])

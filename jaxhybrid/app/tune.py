@@ -257,10 +257,10 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
     fp = fingerprint(tn)
     s = tn.settings
     st = setup_of(tn)
-    write_text(out / "config.toml", snapshot(tn))
     opt, sched = make_optimizer(s)
     state = start(st, opt)
-    ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state)
+    ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state)  # refuses another run's folder
+    write_text(out / "config.toml", snapshot(tn))  # only once the folder is known to be this run's
     if ck is not None:
         state = ck
         _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "

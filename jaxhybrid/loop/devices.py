@@ -1,4 +1,5 @@
-"""Use every CPU core: one JAX CPU device per core, and batches sharded across them.
+"""Use every CPU this process may run on: one JAX CPU device per usable core (its affinity and
+cgroup quota, :func:`available_cpus`), and batches sharded across them.
 
 XLA on CPU runs one program's small element-wise kernels on essentially one core; with
 one CPU device per core and the draws sharded over a mesh, each core runs its own share
@@ -7,6 +8,7 @@ one CPU device per core and the draws sharded over a mesh, each core runs its ow
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,8 +20,46 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 CPU_CODEGEN_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 
 
+def cgroup_cpu_quota(root: str | Path = "/sys/fs/cgroup", proc_cgroup: str | Path = "/proc/self/cgroup"):
+    """The CPU quota of this process's cgroup in CPUs (cgroup v2 ``cpu.max``, or v1
+    ``cpu.cfs_quota_us / cpu.cfs_period_us``), or None when there is none."""
+    root = Path(root)
+    own = []
+    try:  # cgroup v2: "0::/path/of/this/process"
+        own = [line.split("::", 1)[1].strip().lstrip("/") for line in Path(proc_cgroup).read_text().splitlines()
+               if line.startswith("0::")]
+    except OSError:
+        pass
+    for folder in [root / o for o in own if o] + [root]:
+        try:
+            quota, period = (folder / "cpu.max").read_text().split()[:2]
+            return None if quota == "max" else int(quota) / int(period)
+        except (OSError, ValueError):
+            continue
+    try:
+        quota = int((root / "cpu" / "cpu.cfs_quota_us").read_text())
+        period = int((root / "cpu" / "cpu.cfs_period_us").read_text())
+        return None if quota <= 0 or period <= 0 else quota / period
+    except (OSError, ValueError):
+        return None
+
+
+def available_cpus() -> int:
+    """The CPUs this process may actually run on: its affinity mask (a batch job or a container
+    pinned to 2 of 64 cores gets 2), capped by its cgroup's CPU quota (a quota of 1.5 CPUs gives
+    1), at least 1. Not ``os.cpu_count()``, which counts the whole machine."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    quota = cgroup_cpu_quota()
+    if quota is not None:
+        n = min(n, int(quota))
+    return max(1, n)
+
+
 def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
-    """Ask JAX for ``n`` CPU devices (default: the core count) and, unless XLA_FLAGS already
+    """Ask JAX for ``n`` CPU devices (default: :func:`available_cpus`) and, unless XLA_FLAGS already
     says otherwise, the faster CPU code generator. Call before the first JAX computation;
     afterwards it changes nothing. Returns the number of devices JAX will use."""
     from jax._src import xla_bridge
@@ -31,7 +71,7 @@ def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
         os.environ["XLA_FLAGS"] = (flags + " " + CPU_CODEGEN_FLAGS).strip()
     if "xla_force_host_platform_device_count" in flags:
         return len(jax.devices())
-    n = n or os.cpu_count() or 1
+    n = n or available_cpus()
     jax.config.update("jax_num_cpu_devices", int(n))
     return n
 
