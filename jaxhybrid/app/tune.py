@@ -94,7 +94,7 @@ def resolve(*overrides) -> Tune:
     for ov in overrides:
         if ov is None:
             continue
-        where = f"{ov}: " if isinstance(ov, (str, Path)) else ""
+        where = config_mod.source(ov)
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         t = d.pop("tune", None) or {}
         if not isinstance(t, dict):
