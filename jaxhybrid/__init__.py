@@ -17,10 +17,10 @@ from .app.config import describe as describe_config, resolve as resolve_config
 from .app.reproduce import reproduce
 from .app.sweep import resolve as resolve_sweep, run as run_sweep
 from .app.tune import resolve as resolve_tune, run as run_tune
+from .app.xla_flags import setup_devices as use_cpu_cores
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from .errors import ConfigError
 from .loop.base import Draw, Loop, LoopConfig, Params, Record
-from .loop.devices import use_cpu_cores
 from .loop.kinematic import LoopState, init, step
 from .loop.metrics import Summary, status_name, summary_to_dict
 from .loop.rollout import rollout, simulate, simulate_batch

@@ -18,6 +18,12 @@ class ConfigError(ValueError):
         self.field = field
 
 
+class RunError(ConfigError):
+    """A run folder or a run's peers are not what this run needs: the folder holds another run
+    (its fingerprint or provenance differs, a chunk file is not this run's), or a process of a
+    multi-process run never delivered its share. Reported like a bad setting (exit 2)."""
+
+
 def did_you_mean(word, choices, fmt: str = "{}") -> str:
     """' (did you mean X?)' for the closest of ``choices`` to ``word``, or '' (the one hint
     every unknown name gets). ``fmt`` shapes the suggestion, e.g. "[{}]" or "{!r}"."""

@@ -20,8 +20,6 @@ value, so one compile serves the pilot and every repeat.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -30,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import provenance
 from ..files import write_text
 from ..loop import cascade, devices, rollout, scenario
 from ..plants.contact import no_contact
@@ -41,18 +40,12 @@ SWEEP_BLOCK_HORIZON_S = 2.0
 
 
 def machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version(), "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()]}
+    """The machine and what changes the numbers (:func:`jaxhybrid.provenance.provenance`)."""
+    prov = provenance.provenance()
+    m = prov["machine"]
+    return {"cpu": m["cpu"], "cores": m["cores"], "usable_cores": m["usable_cores"], "platform": m["platform"],
+            "python": m["python"], "jax": prov["numeric"]["jax"], "devices": [str(d) for d in jax.devices()],
+            "provenance": prov["numeric"]}
 
 
 def _batched(tree, batch):

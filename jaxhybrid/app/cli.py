@@ -30,6 +30,9 @@ def _add_reproduce(sub):
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
+MAX_BENCH_BATCH = 65536  # the widest sweep block (sweep.block)
+
+
 def _add_bench(sub):
     p = sub.add_parser("bench", help="measure closed-loop env-steps/s, write bench.json",
                        description="Time the closed loop (RK4) after warm-up: median of repeats, "
@@ -65,6 +68,7 @@ def _add_sweep(sub):
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_ignore_provenance(p, "sweep.json")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="address of process 0's coordination service")
@@ -94,13 +98,22 @@ def _add_tune(sub):
     p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_ignore_provenance(p, "checkpoint.npz and tune.json")
+
+
+def _add_ignore_provenance(p, where):
+    p.add_argument("--ignore-provenance", action="store_true",
+                   help="resume a run folder although it was started with other library versions, XLA_FLAGS, "
+                        f"CPU instruction set or block width (refused by default: the numbers may differ in "
+                        f"round-off; {where} records both)")
 
 
 def _tune(args) -> int:
     from . import tune
     over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws)
     tn = tune.resolve(args.config, {"tune": over} if over else None)
-    tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures)
+    tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures,
+             ignore_provenance=args.ignore_provenance)
     return 0
 
 
@@ -127,7 +140,7 @@ def _sweep(args) -> int:
         import jax
         pid, count = jax.process_index(), jax.process_count()
     sweep.run(args.out, sw, progress=not args.quiet, process_index=pid, process_count=count,
-              figures=not args.no_figures)
+              figures=not args.no_figures, ignore_provenance=args.ignore_provenance)
     return 0
 
 
@@ -145,14 +158,18 @@ def main(argv=None) -> int:
     p.add_argument("path", help="output .xml path")
     p.add_argument("--config", help="TOML config (for the link lengths and the cylinder)")
     p = sub.add_parser("config", help="print every setting with its default and allowed range",
-                       description="Print all settings, or with --config the resolved configuration.")
-    p.add_argument("--config", help="resolve and print this TOML config (validates it)")
+                       description="Print all settings, or with --config the resolved configuration. A "
+                                   "sweep or tune file (one with [sweep], [uncertainty] or [tune]) is a dry "
+                                   "run: its resolved config and the planned work (draws, blocks, memory, "
+                                   "estimated time), nothing compiled.")
+    p.add_argument("--config", help="resolve and print this TOML config (validates it; a dry run for sweep and "
+                                    "tune files)")
     args = ap.parse_args(argv)
-    from ..loop.devices import use_cpu_cores
+    from .xla_flags import setup_devices
     try:
         if args.command == "sweep":
             _init_distributed(args)  # before anything touches the XLA backend
-        use_cpu_cores()  # one JAX CPU device per core, before any computation
+        setup_devices()  # one JAX CPU device per usable core, before any computation
         return _dispatch(args)
     except ConfigError as e:
         print(f"jaxhybrid {args.command}: configuration error: {e}", file=sys.stderr)
@@ -169,6 +186,32 @@ def _check_paths(args) -> None:
                           field="--out")
     if args.command == "export-mjcf" and Path(args.path).is_dir():
         raise ConfigError(f"{args.path}: is a directory; give the .xml file to write", field="path")
+
+
+def _config(args) -> int:
+    """``jaxhybrid config``: every setting, or the resolved --config; for a sweep or tune file a
+    dry run with the planned work."""
+    from . import config as cm
+    from . import sweep, tune
+    if not args.config:
+        print(cm.describe())
+        print(cm.describe({"sweep": sweep.SWEEP_SCHEMA, "tune": tune.TUNE_SCHEMA, "tune.cost": tune.COST_SCHEMA}))
+        print("# [uncertainty.NAME]: the drawn settings, see docs/sweeps.md; [tune] gains = [...]: "
+              "the tuned gains, see docs/tuning.md")
+        return 0
+    import jax
+    doc = cm.load_toml(args.config)
+    if "tune" in doc:
+        tn = tune.resolve(args.config)
+        print(tune.snapshot(tn))
+        print(sweep.format_work(tune.planned_work(tn, len(jax.devices())), "planned tuning work"))
+    elif "sweep" in doc or "uncertainty" in doc:
+        sw = sweep.resolve(args.config)
+        print(sweep.snapshot(sw))
+        print(sweep.format_work(sweep.planned_work(sw, len(jax.devices()))))
+    else:
+        print(cm.to_toml(cm.resolve(args.config)))
+    return 0
 
 
 def _dispatch(args) -> int:
@@ -188,10 +231,14 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "bench":
         from .bench import bench
-        if args.repeats < 3:
-            raise ConfigError(f"--repeats {args.repeats}: must be >= 3")
-        if any(b < 1 for b in args.batches):
-            raise ConfigError(f"--batches {args.batches}: every batch size must be >= 1")
+        if not 3 <= args.repeats <= 1000:
+            raise ConfigError(f"--repeats {args.repeats}: must be in [3, 1000]", field="--repeats")
+        if any(not 1 <= b <= MAX_BENCH_BATCH for b in args.batches):
+            raise ConfigError(f"--batches {args.batches}: every batch size must be in [1, {MAX_BENCH_BATCH}]",
+                              field="--batches")
+        if not 0.01 <= args.seconds <= 600:  # also refuses nan
+            raise ConfigError(f"--seconds {args.seconds!r}: the target time of one repeat must be in [0.01, 600] s",
+                              field="--seconds")
         from .bench import SCHEMES
         bad = [x for x in (args.schemes or []) if x not in SCHEMES]
         if bad:
@@ -217,9 +264,7 @@ def _dispatch(args) -> int:
         print(f"wrote {path} (open it with: python -m mujoco.viewer --mjcf={path})")
         return 0
     if args.command == "config":
-        from . import config as cm
-        print(cm.to_toml(cm.resolve(args.config)) if args.config else cm.describe())
-        return 0
+        return _config(args)
     raise AssertionError(args.command)
 
 

@@ -29,6 +29,12 @@ DTYPES = ("float32", "float64")
 
 INF = math.inf
 
+# Bounds on the work one run may ask for, checked before anything is built: 1e8 steps is ~2 min
+# of one draw at ~1 M env-steps/s (a sweep multiplies it by its draws); 1e6 records of ~60
+# numbers (loop.base.Record) are ~0.25 GB per run in float32, and reproduce keeps four runs.
+MAX_STEPS = 10**8
+MAX_RECORDS = 10**6
+
 
 class Field:
     """One setting: default, allowed shapes and range (or choices)."""
@@ -209,7 +215,10 @@ def merge(base: dict, overrides: dict, where: str = "", other_sections: tuple = 
     known = (*SCHEMA, *other_sections)
     for sec, body in overrides.items():
         if sec not in SCHEMA:
+            elsewhere = {"sweep": "jaxhybrid sweep and tune", "uncertainty": "jaxhybrid sweep and tune",
+                         "tune": "jaxhybrid tune"}.get(sec) if not other_sections else None
             raise ConfigError(f"{where}unknown section [{sec}]" + did_you_mean(sec, known, "[{}]")
+                              + (f" (a table of {elsewhere}, not of this command)" if elsewhere else "")
                               + f"; sections: {', '.join(known)}", field=sec)
         if not isinstance(body, dict):
             raise ConfigError(f"{where}[{sec}] must be a table of settings")
@@ -259,12 +268,21 @@ def validate(cfg: dict) -> dict:
                           f"min({', '.join(taus)}) / 2 = {0.5 * tau:g} s "
                           f"(else the filters are inaccurate, and unstable for dt > ~2 tau)", field="integrator.dt")
     n_steps = int(round(i["duration"] / i["dt"]))  # before the cut to whole record periods
+    if n_steps > MAX_STEPS:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: {n_steps:.3g} steps over integrator.duration = "
+                          f"{i['duration']!r} s; allowed: at most {MAX_STEPS:.0e} steps per run (dt >= "
+                          f"{i['duration'] / MAX_STEPS:.3g} s for this duration)", field="integrator.dt")
     if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
         raise ConfigError(f"integrator.duration = {i['duration']!r}: must be a whole number of steps of "
                           f"integrator.dt = {i['dt']!r}", field="integrator.duration")
     if i["record_every"] > n_steps or n_steps % i["record_every"]:
         raise ConfigError(f"integrator.record_every = {i['record_every']!r}: must divide the number of steps "
                           f"{n_steps} (duration / dt)", field="integrator.record_every")
+    if n_steps // i["record_every"] > MAX_RECORDS:
+        raise ConfigError(f"integrator.record_every = {i['record_every']!r}: {n_steps // i['record_every']:.3g} "
+                          f"records over the horizon; allowed: at most {MAX_RECORDS:.0e} (a record holds "
+                          f"~60 numbers; raise record_every to >= "
+                          f"{-(-n_steps // MAX_RECORDS)})", field="integrator.record_every")
     if m["steady_start"] is None:
         m["steady_start"] = 0.5 * i["duration"]
     if m["cost_start"] is None:
@@ -390,7 +408,15 @@ def check_table(where: str, name: str, tab: dict, schema: dict) -> dict:
     """A flat settings table ([sweep], [tune], ...) against its schema: unknown keys are errors
     with a did-you-mean; returns every setting, defaults filled in, each checked."""
     check_names(where, name, tab, schema)
-    return {k: f.check(f"{name}.{k}", tab.get(k, f.default)) for k, f in schema.items()}
+    out = {}
+    for k, f in schema.items():
+        try:
+            out[k] = f.check(f"{name}.{k}", tab.get(k, f.default))
+        except ConfigError as e:
+            if not where or k not in tab:
+                raise
+            raise ConfigError(where + str(e), field=e.field) from None
+    return out
 
 
 def load_gains(path: str | Path) -> dict:
@@ -453,10 +479,11 @@ def to_toml(cfg: dict) -> str:
     return "\n".join(lines)
 
 
-def describe() -> str:
-    """Every setting with its default and allowed range (for --help and the docs)."""
+def describe(schema: dict | None = None) -> str:
+    """Every setting of ``schema`` (section -> fields; default: the experiment's) with its default
+    and allowed range (for ``jaxhybrid config`` and the docs)."""
     lines = []
-    for sec, fields in SCHEMA.items():
+    for sec, fields in (SCHEMA if schema is None else schema).items():
         lines.append(f"[{sec}]")
         for k, f in fields.items():
             lines.append(f"  {k} = {f.default!r}  # {f.doc}; {f.range_text()}")

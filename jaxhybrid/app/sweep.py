@@ -13,10 +13,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ..errors import ConfigError
+from .. import provenance
+from ..errors import ConfigError, RunError
 from ..files import write_text
 from ..sweep import executor
-from ..sweep.block import Sweep, plan, series_stride
+from ..sweep.block import IN_FLIGHT_PER_DEVICE, RESULT_COPIES, Sweep, lane_bytes, plan, series_stride
 from ..sweep.store import ChunkStore
 from ..sweep.uncertainty import draw_values
 from . import config as config_mod
@@ -30,10 +31,14 @@ SWEEP_SCHEMA = {
     "block": Field(0, "draws vmapped per device in one compiled call (0: the largest power of two "
                "<= 1024 that fits memory_budget_mb and is not far above draws/2); part of the float32 round-off, pinned per run folder",
                0, 65536, kind="int"),
-    "chunk": Field(0, "draws per checkpoint file (0: one block per device); does not change results",
-               0, 10**8, kind="int"),
+    "chunk": Field(0, "draws per checkpoint file (0: one block); the grid every process of a run shares; "
+               "does not change results", 0, 10**8, kind="int"),
     "memory_budget_mb": Field(1024.0, "device memory for the blocks in flight, per device [MiB]",
                               1.0, 1e7),
+    "results_memory_mb": Field(8192.0, "host memory for the finished sweep's table of per-draw results [MiB]: "
+                               "draws x (results of a draw) x 3 must fit; checked before any work", 1.0, 1e9),
+    "peer_timeout_s": Field(3600.0, "multi-process runs: process 0 gives up when no peer delivered a new "
+                            "chunk for this long [s], naming the absent process", 0.0, 1e7, lo_open=True),
     "series_dt": Field(0.1, "sampling period of the stored error series (the envelope figure) [s]",
                        0.0, 60.0, lo_open=True),
 }
@@ -42,7 +47,11 @@ SWEEP_SCHEMA = {
 OTHER_SECTIONS = ("sweep", "uncertainty", "tune")
 
 # Settings that change no result: they may differ between a run and its resume.
-RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb")
+RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb", "results_memory_mb", "peer_timeout_s")
+
+# Draws whose values are checked at once before a run (a sweep of 1e8 draws is checked in
+# slices of this many, in bounded memory).
+CHECK_SLICE = 1 << 16
 
 
 def resolve(*overrides) -> Sweep:
@@ -54,7 +63,9 @@ def resolve(*overrides) -> Sweep:
             continue
         where = config_mod.source(ov)
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
-        d.pop("tune", None)  # a tuning config is a sweep config plus [tune] (jaxhybrid.app.tune)
+        if "tune" in d:  # a tuning config is a sweep config plus [tune]: checked, then left to the tuner
+            from .tune import check_tables
+            check_tables(where, d.pop("tune"))
         tab = d.pop("sweep", None) or {}
         if not isinstance(tab, dict):
             raise ConfigError(f"{where}[sweep] must be a table of settings, got {tab!r}", field="sweep")
@@ -78,6 +89,43 @@ def resolve(*overrides) -> Sweep:
     return Sweep(cfg, model, settings)
 
 
+# Rough env-steps/s of one CPU device running the sweep's block program in float32 (the 2-core
+# reference machine of docs/performance.md); float64 runs at ~0.75x. Only for the dry run's
+# estimate: `jaxhybrid bench --schemes sweep-block` measures a machine.
+REFERENCE_RATE = {"kinematic": 3.9e5, "chain": 2.8e5, "mjx": 1.1e5}
+FLOAT64_FACTOR = 0.75
+
+
+def planned_work(sw: Sweep, devices: int) -> dict:
+    """What a run of ``sw`` will do, from shapes only (nothing compiled): draws, block, blocks,
+    chunks, memory per device and for the results, steps, and a rough time on ``devices``."""
+    p = plan(sw)
+    lane, out = lane_bytes(p.config, p.params, p.nominal, p.basis, p.stride)
+    n = sw.settings["draws"]
+    chunk = sw.settings["chunk"] or p.block
+    rate = REFERENCE_RATE[sw.cfg["plant"]["kind"]] * (FLOAT64_FACTOR if p.dtype == np.float64 else 1.0)
+    env_steps = n * p.config.n_steps
+    return {"draws": n, "block": p.block, "blocks": -(-n // p.block), "chunk": chunk, "chunks": -(-n // chunk),
+            "devices": devices, "steps_per_draw": p.config.n_steps, "env_steps": env_steps,
+            "memory_per_device_mib": _sig(IN_FLIGHT_PER_DEVICE * p.block * lane / 2**20),
+            "memory_budget_mib": sw.settings["memory_budget_mb"],
+            "results_memory_mib": _sig(RESULT_COPIES * out * n / 2**20),
+            "estimated_s": _sig(env_steps / (rate * devices))}
+
+
+def _sig(x: float) -> float:
+    """x to 3 significant digits (the dry run's estimates)."""
+    return float(f"{x:.3g}")
+
+
+def format_work(work: dict, title: str = "planned work") -> str:
+    """The dry run's lines (``jaxhybrid config --config``), as TOML comments."""
+    lines = [f"# {title} (nothing compiled; time: a rough estimate from docs/performance.md's reference "
+             f"machine, `jaxhybrid bench --schemes sweep-block` measures yours):"]
+    lines += [f"#   {k} = {v}" for k, v in work.items()]
+    return "\n".join(lines)
+
+
 def snapshot(sw: Sweep) -> str:
     """The run folder's config.toml: everything that defines the results."""
     m = sw.model.to_dict()
@@ -98,26 +146,46 @@ def fingerprint(sw: Sweep) -> str:
 
 
 def check(sw: Sweep, indices) -> None:
-    """Every draw's values are in range, before anything compiles (cheap: host numpy)."""
-    values = draw_values(sw.model, sw.cfg["scenario"], sw.settings["seed"], indices)
-    uncertainty.check_values(values, sw.cfg["scenario"], sw.cfg["controller"], indices)
-    uncertainty.check_estimates(values, sw.cfg["scenario"], sw.cfg["controller"], sw.model.estimates, indices)
+    """Every draw's values are in range, before anything compiles (cheap: host numpy), in slices
+    of :data:`CHECK_SLICE` draws so that the memory does not grow with the draws."""
+    for at in range(0, len(indices), CHECK_SLICE):  # indices: an array or a range (never materialised)
+        part = np.asarray(indices[at:at + CHECK_SLICE])
+        values = draw_values(sw.model, sw.cfg["scenario"], sw.settings["seed"], part)
+        uncertainty.check_values(values, sw.cfg["scenario"], sw.cfg["controller"], part)
+        uncertainty.check_estimates(values, sw.cfg["scenario"], sw.cfg["controller"], sw.model.estimates, part)
 
 
-def pin(out: Path, sw: Sweep, process_index: int) -> None:
-    """config.toml + sweep.json pin what the folder holds; a different sweep is refused."""
+def provenance_digest(prov: dict) -> str:
+    return hashlib.sha256(json.dumps(prov["numeric"], sort_keys=True).encode()).hexdigest()[:12]
+
+
+def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = False) -> dict:
+    """config.toml + sweep.json pin what the folder holds: a different sweep is refused, and so
+    is a resume under other versions, flags or CPU (:mod:`jaxhybrid.provenance`) unless
+    ``ignore_provenance`` (``--ignore-provenance``; sweep.json then keeps the earlier ones).
+    Returns what sweep.json holds."""
     meta = out / "sweep.json"
     fp = fingerprint(sw)
+    prov = provenance.provenance(block=sw.settings["block"])
+    record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": []}
     if meta.exists():
         old = json.loads(meta.read_text())
         if old["fingerprint"] != fp:
-            raise ConfigError(f"{out}: holds a sweep of another configuration (fingerprint {old['fingerprint']}, "
-                              f"this one {fp}; see {out / 'config.toml'}); use another --out, or the same "
-                              f"config (only sweep.draws, sweep.chunk and sweep.memory_budget_mb may change)",
-                              field="--out")
+            raise RunError(f"{out}: holds a sweep of another configuration (fingerprint {old['fingerprint']}, "
+                           f"this one {fp}; see {out / 'config.toml'}); use another --out, or the same "
+                           f"config (only " + ", ".join(f"sweep.{k}" for k in RESULT_NEUTRAL) + " may change)",
+                           field="--out")
+        diff = provenance.differences(old.get("provenance", {}), prov)
+        if diff and not ignore_provenance:
+            raise RunError(f"{out}: its chunks were computed with other versions, flags or CPU ("
+                           + "; ".join(diff) + "); the numbers may differ in round-off. Use another --out, "
+                           "or --ignore-provenance to resume anyway (sweep.json records both)", field="--out")
+        earlier = old.get("earlier_provenance", [])
+        record["earlier_provenance"] = earlier + ([old["provenance"]] if diff and "provenance" in old else [])
     if process_index == 0:
         write_text(out / "config.toml", snapshot(sw))
-        write_text(meta, json.dumps({"fingerprint": fp, "block": sw.settings["block"]}, indent=1))
+        write_text(meta, json.dumps(record, indent=1))
+    return record
 
 
 def pinned_block(out_dir) -> int | None:
@@ -127,24 +195,25 @@ def pinned_block(out_dir) -> int | None:
 
 
 def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: int = 0,
-        process_count: int = 1, figures: bool = True, stop_after_chunks: int | None = None) -> dict | None:
+        process_count: int = 1, figures: bool = True, stop_after_chunks: int | None = None,
+        ignore_provenance: bool = False) -> dict | None:
     """Run (or resume) the sweep into ``out_dir``; returns the summary dict (process 0), or None
     from the other processes of a multi-process run and when stopped early."""
     from . import sweep_report
     t_start = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    store = ChunkStore(out).create()
     n = sw.settings["draws"]
-    check(sw, np.arange(n))
     if not sw.settings["block"] and pinned_block(out):  # a resume keeps the folder's block size
         sw = sw._replace(settings={**sw.settings, "block": pinned_block(out)})
-    p = plan(sw)
+    p = plan(sw)  # the bounds on memory first: they are instant, the draws' check is not
+    check(sw, range(n))
     sw = sw._replace(settings={**sw.settings, "block": p.block})
-    pin(out, sw, process_index)
+    out.mkdir(parents=True, exist_ok=True)  # only once the run is known to be valid
+    record = pin(out, sw, process_index, ignore_provenance)
+    store = ChunkStore(out, record["fingerprint"], provenance_digest(record["provenance"])).create()
 
     devs = list(devices or jax.local_devices())
-    sched = executor.schedule(sw, p, store, len(devs), process_index, process_count)
+    sched = executor.schedule(sw, p, store, process_index, process_count)
     total = sum(b - a for a, b in sched.chunks)
     bar = Progress(total, n_done=sched.done_before, n_all=n, enabled=progress,
                    label=f"sweep {out.name}" + (f" [process {process_index}/{process_count}]"
@@ -155,8 +224,8 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
     if not ex.complete or process_index != 0:
         return None
     if process_count > 1:
-        executor.wait_for_all(store, n)
-    summary = sweep_report.finish(out, sw, p, devices=len(devs), process_count=process_count,
+        executor.wait_for_all(store, n, sched.chunk, process_count, sw.settings["peer_timeout_s"])
+    summary = sweep_report.finish(out, sw, p, store, record, devices=len(devs), process_count=process_count,
                                   wall_s=time.perf_counter() - t_start, computed=total, compute_s=ex.compute_s,
                                   figures=figures)
     if progress:

@@ -3,21 +3,20 @@
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
 from ..files import write_text
 from ..sweep.results import HEADLINE, envelopes, summarize, table
-from ..sweep.store import load_results
 from .tables import write_columns
 
 
-def finish(out: Path, sw, p, devices: int, process_count: int, wall_s: float, computed: int, compute_s: float,
-           figures: bool = True) -> dict:
+def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: int, wall_s: float, computed: int,
+           compute_s: float, figures: bool = True) -> dict:
+    """``store``: the run's verified ChunkStore; ``record``: what sweep.json holds (the provenance)."""
     n = sw.settings["draws"]
     t0 = time.perf_counter()
-    res = load_results(out, n)
+    res = store.load(n)
     write_columns(out / "draws.csv", table(res))
     env = envelopes(res, sw.settings["series_dt"])
     write_columns(out / "envelopes.csv", env)
@@ -32,7 +31,10 @@ def finish(out: Path, sw, p, devices: int, process_count: int, wall_s: float, co
         "run": {"block": p.block, "devices_per_process": devices, "processes": process_count,
                 "draws_computed_now": computed, "compute_s": round(compute_s, 3),
                 "draws_per_s": round(computed / compute_s, 3) if computed and compute_s > 0 else None,
-                "wall_s": None, "machine": platform.processor() or platform.machine()},
+                "wall_s": None, "machine": record["provenance"]["machine"]["cpu"]},
+        "provenance": {**record["provenance"], "fingerprint": record["fingerprint"],
+                       "earlier": record["earlier_provenance"],
+                       "chunk_provenances": len(store.provenances())},
     }
     if figures:
         from . import sweep_figures

@@ -19,11 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ConfigError, did_you_mean
+from .. import provenance
+from ..errors import ConfigError, RunError, did_you_mean
 from ..files import write_atomic, write_text
 from ..loop.metrics import cost_integrals
 from ..loop.scenario import gain_vector, make_config
-from ..sweep.block import Sweep
+from ..sweep.block import Sweep, plan
 from ..sweep.store import load_results
 from ..tune import gain_space, objective
 from ..tune.optimizer import (OPTIMIZERS, SCHEDULES, Setup, TrainState, chosen_theta, make_optimizer, setup,
@@ -96,12 +97,7 @@ def resolve(*overrides) -> Tune:
             continue
         where = config_mod.source(ov)
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
-        t = d.pop("tune", None) or {}
-        if not isinstance(t, dict):
-            raise ConfigError(f"{where}[tune] must be a table", field="tune")
-        c = t.pop("cost", None) or {}
-        if not isinstance(c, dict):
-            raise ConfigError(f"{where}[tune.cost] must be a table", field="tune.cost")
+        t, c = check_tables(where, d.pop("tune", None))
         tune_tab.update(t)
         cost_tab.update(c)
         rest.append(d)
@@ -111,6 +107,9 @@ def resolve(*overrides) -> Tune:
                           f"{', '.join(gain_space.TUNABLE)}")
     settings = config_mod.check_table(where, "tune", tune_tab, TUNE_SCHEMA)
     weights = config_mod.check_table(where, "tune.cost", cost_tab, COST_SCHEMA)
+    if not any(weights.values()):
+        raise ConfigError(f"{where}[tune.cost]: every weight is 0, so J = 0 for all gains and there is nothing to "
+                          f"tune; allowed: at least one of {', '.join(COST_SCHEMA)} > 0", field="tune.cost")
     sw = sweep.resolve(*rest)
     space = gain_space.GainSpace(tuple(names), settings["per_axis"])
     check(space, sw.cfg)
@@ -122,6 +121,21 @@ def resolve(*overrides) -> Tune:
                           f"= {settings['iterations']}")
     bounds(space, sw.cfg, settings["max_ratio"])
     return Tune(sw, settings, weights, space, tuple(o for o in overrides if o is not None))
+
+
+def check_tables(where: str, t) -> tuple[dict, dict]:
+    """One file's [tune] and [tune.cost] tables, each setting checked (an error names the file):
+    (the [tune] entries, the [tune.cost] entries). Also run by ``jaxhybrid sweep`` on a tuning
+    file, so that a typo there is never silently ignored."""
+    t = copy.deepcopy(t) if t is not None else {}
+    if not isinstance(t, dict):
+        raise ConfigError(f"{where}[tune] must be a table", field="tune")
+    c = t.pop("cost", None) or {}
+    if not isinstance(c, dict):
+        raise ConfigError(f"{where}[tune.cost] must be a table", field="tune.cost")
+    config_mod.check_table(where, "tune", {k: v for k, v in t.items() if k != "gains"}, TUNE_SCHEMA)
+    config_mod.check_table(where, "tune.cost", c, COST_SCHEMA)
+    return t, c
 
 
 def training_sweep(tn: Tune, draws: int) -> Sweep:
@@ -201,6 +215,21 @@ def _k_d_limit(space, cfg, max_ratio):
     return np.min(k_max / K0) * np.max(K0)  # one factor: the tightest joint binds
 
 
+def planned_work(tn: Tune, devices: int) -> dict:
+    """What a tuning run will do (the dry run of ``jaxhybrid config --config``): the training and
+    the held-out sweeps' plans, from shapes only."""
+    s = tn.settings
+    train = sweep.planned_work(training_sweep(tn, training_draws(s)), devices)
+    work = {"iterations": s["iterations"], "batch": s["batch"], "training_draws": train["draws"],
+            "gains": list(tn.space.names), "forward_env_steps_per_iteration": s["batch"] * train["steps_per_draw"]}
+    if s["heldout_draws"] > 0:
+        held = sweep.planned_work(heldout_sweep(tn, None), devices)
+        work.update({"heldout_draws": held["draws"], "heldout_block": held["block"],
+                     "heldout_memory_per_device_mib": held["memory_per_device_mib"],
+                     "heldout_estimated_s": 2 * held["estimated_s"]})  # before and after
+    return work
+
+
 # ----------------------------------------------------------------------------- run folder
 
 def snapshot(tn: Tune) -> str:
@@ -216,27 +245,42 @@ def fingerprint(tn: Tune) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def save_checkpoint(path: Path, ck: TrainState, fp: str) -> None:
+def save_checkpoint(path: Path, ck: TrainState, fp: str, prov: dict | None = None, earlier: list = ()) -> None:
     leaves = jax.tree_util.tree_leaves(ck.opt_state)
     arrays = {f"theta.{k}": np.asarray(v) for k, v in ck.theta.items()}
     arrays.update({f"opt.{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
     arrays["meta"] = np.frombuffer(json.dumps({"iteration": ck.iteration, "fingerprint": fp,
-                                               "history": ck.history}).encode(), np.uint8)
+                                               "history": ck.history, "provenance": prov,
+                                               "earlier_provenance": list(earlier)}).encode(), np.uint8)
     write_atomic(path, lambda fh: np.savez(fh, **arrays))
 
 
-def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0) -> TrainState | None:
+def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | None = None,
+                    ignore_provenance: bool = False) -> tuple[TrainState, list] | None:
+    """(the checkpoint's TrainState, the earlier provenances), or None without a checkpoint.
+    Another run's checkpoint is refused; so is one written under other versions, flags, CPU or
+    device count (:mod:`jaxhybrid.provenance`), unless ``ignore_provenance``."""
     if not path.exists():
         return None
     with np.load(path) as z:
         meta = json.loads(bytes(z["meta"]).decode())
         if meta["fingerprint"] != fp:
-            raise ConfigError(f"{path}: a checkpoint of another tuning configuration (fingerprint "
-                              f"{meta['fingerprint']}, this one {fp}); use another --out", field="--out")
+            raise RunError(f"{path}: a checkpoint of another tuning configuration (fingerprint "
+                           f"{meta['fingerprint']}, this one {fp}); use another --out", field="--out")
+        earlier = meta.get("earlier_provenance", [])
+        if prov is not None:
+            diff = provenance.differences(meta.get("provenance") or {}, prov)
+            if diff and not ignore_provenance:
+                raise RunError(f"{path}: written with other versions, flags, CPU or devices (" + "; ".join(diff)
+                               + "); the trajectory may differ in round-off. Use another --out, or "
+                               "--ignore-provenance to resume anyway (tune.json records both)", field="--out")
+            if diff and meta.get("provenance"):
+                earlier = earlier + [meta["provenance"]]
         theta = {k: jnp.asarray(z[f"theta.{k}"], v.dtype) for k, v in theta0.items()}
         leaves, treedef = jax.tree_util.tree_flatten(opt_state0)
         restored = [jnp.asarray(z[f"opt.{i:04d}"], getattr(x, "dtype", None)) for i, x in enumerate(leaves)]
-    return TrainState(meta["iteration"], theta, jax.tree_util.tree_unflatten(treedef, restored), meta["history"])
+    state = TrainState(meta["iteration"], theta, jax.tree_util.tree_unflatten(treedef, restored), meta["history"])
+    return state, earlier
 
 
 def setup_of(tn: Tune) -> Setup:
@@ -248,21 +292,27 @@ def setup_of(tn: Tune) -> Setup:
 
 
 def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
-        evaluate: bool = True, figures: bool = True) -> dict | None:
+        evaluate: bool = True, figures: bool = True, ignore_provenance: bool = False) -> dict | None:
     """Tune (or resume tuning) into ``out_dir``; returns the result dict, or None when stopped
     early by ``stop_after`` iterations (for tests: what an interruption leaves)."""
     t_start = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     fp = fingerprint(tn)
     s = tn.settings
     st = setup_of(tn)
+    if evaluate and s["heldout_draws"] > 0:  # the held-out sweep's bounds, before hours of training
+        plan(heldout_sweep(tn, None))
+    out.mkdir(parents=True, exist_ok=True)
     opt, sched = make_optimizer(s)
     state = start(st, opt)
-    ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state)  # refuses another run's folder
+    # The gradient is sharded over the devices: their count is part of the round-off.
+    prov = provenance.provenance(devices=len(jax.devices()))
+    ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
+                         ignore_provenance)  # refuses another run's folder
     write_text(out / "config.toml", snapshot(tn))  # only once the folder is known to be this run's
+    earlier = []
     if ck is not None:
-        state = ck
+        state, earlier = ck
         _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "
                        f"from checkpoint.npz")
     else:
@@ -275,7 +325,7 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         _log(progress, _line(state.history[-1], s["iterations"], labels))
         done = state.iteration
         if done % s["checkpoint_every"] == 0 or done == s["iterations"]:
-            save_checkpoint(out / "checkpoint.npz", state, fp)
+            save_checkpoint(out / "checkpoint.npz", state, fp, prov, earlier)
             write_history(out / "history.csv", state.history)
         return stop_after is None or done < stop_after or done >= s["iterations"]
 
@@ -283,7 +333,8 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
     if state.iteration < s["iterations"]:
         return None
     return finish(out, tn, st, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
-                  figures=figures)
+                  figures=figures, provenance_record={**prov, "fingerprint": fp, "earlier": earlier},
+                  ignore_provenance=ignore_provenance)
 
 
 def _log(enabled, text):
@@ -309,7 +360,7 @@ def gains_toml(table: dict, note: str) -> str:
 
 
 def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: float, progress=True,
-           evaluate=True, figures=True) -> dict:
+           evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False) -> dict:
     th, it = chosen_theta(tn.space, tn.settings["select"], history, theta, tn.sweep.cfg["gains"])
     table = gain_space.to_config(tn.space, th, tn.sweep.cfg["gains"])
     which = ("the gains after the last step" if it == 0 else
@@ -324,11 +375,13 @@ def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: 
               "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in history),
               "initial_training_loss": history[0]["loss"]}
     if evaluate and tn.settings["heldout_draws"] > 0:
-        result["heldout"] = evaluate_heldout(out, tn, table, progress=progress, figures=figures)
+        result["heldout"] = evaluate_heldout(out, tn, table, progress=progress, figures=figures,
+                                             ignore_provenance=ignore_provenance)
     result["run"] = {"wall_s": round(time.perf_counter() - t_start, 3),
                      "median_iteration_s": float(np.median([r["seconds"] for r in history])),
                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
                      "devices": len(jax.devices())}
+    result["provenance"] = provenance_record or provenance.provenance(devices=len(jax.devices()))
     write_text(out / "tune.json", json.dumps(result, indent=1))
     _log(progress, f"wrote {out}/gains.toml, history.csv, tune.json" + (", loss.png" if figures else ""))
     if "heldout" in result:
@@ -360,14 +413,16 @@ def draw_costs(tn: Tune, res: dict) -> np.ndarray:
                                           make_config(tn.sweep.cfg).horizon))
 
 
-def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=True) -> dict:
+def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=True,
+                     ignore_provenance: bool = False) -> dict:
     """Run the held-out sweep with the initial and the tuned gains; J, its CVaR and the sweep's
     failure statistics for both."""
     rows = {}
     alpha = tn.settings["cvar_alpha"]
     for name, gains in (("before", None), ("after", table)):
         sw = heldout_sweep(tn, gains)
-        summ = sweep.run(out / "heldout" / name, sw, progress=progress, figures=figures)
+        summ = sweep.run(out / "heldout" / name, sw, progress=progress, figures=figures,
+                         ignore_provenance=ignore_provenance)
         res = load_results(out / "heldout" / name, sw.settings["draws"])
         J = draw_costs(tn, res)
         fin = np.isfinite(J)

@@ -58,10 +58,12 @@ def available_cpus() -> int:
     return max(1, n)
 
 
-def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
-    """Ask JAX for ``n`` CPU devices (default: :func:`available_cpus`) and, unless XLA_FLAGS already
-    says otherwise, the faster CPU code generator. Call before the first JAX computation;
-    afterwards it changes nothing. Returns the number of devices JAX will use."""
+def use_cpu_cores(n: int | None = None, codegen_flags: bool = False) -> int:
+    """Ask JAX for ``n`` CPU devices (default: :func:`available_cpus`) and, with ``codegen_flags``
+    and unless XLA_FLAGS already says otherwise, the faster CPU code generator (an XLA that no
+    longer knows the flag aborts at start-up: :func:`jaxhybrid.app.xla_flags.setup_devices`
+    checks first). Call before the first JAX computation; afterwards it changes nothing.
+    Returns the number of devices JAX will use."""
     from jax._src import xla_bridge
 
     if xla_bridge.backends_are_initialized():

@@ -63,6 +63,9 @@ block_program = jax.jit(_block, static_argnums=(0, 1, 2))
 
 IN_FLIGHT_PER_DEVICE = 1  # blocks in flight per device (sweep.executor: one worker thread each)
 MAX_AUTO_BLOCK = 1024
+# Copies of the per-draw results held at once while a finished sweep's report is built (the
+# chunks, their concatenation, the table's columns).
+RESULT_COPIES = 3
 
 
 class Plan(NamedTuple):
@@ -88,15 +91,29 @@ def plan(sw: Sweep) -> Plan:
     stride = series_stride(cfg, sw.settings)
     basis = nominal if sw.model.estimates == "nominal" else None
     drawn = tuple(k for k in scenario.ScenarioNumbers._fields if k in sw.model.names)
-    block = sw.settings["block"] or auto_block(lc, params, nominal, basis, stride, sw.settings["memory_budget_mb"],
-                                                 sw.settings["draws"])
+    lane, out = lane_bytes(lc, params, nominal, basis, stride)
+    budget = sw.settings["memory_budget_mb"]
+    block = sw.settings["block"] or auto_block(lane, budget, sw.settings["draws"])
+    if IN_FLIGHT_PER_DEVICE * block * lane > budget * 2**20:
+        raise ConfigError(f"sweep.block = {block}: {block} draws in flight need ~{block * lane / 2**20:.0f} MiB "
+                          f"per device, over sweep.memory_budget_mb = {budget:g}; allowed: block <= "
+                          f"{max(1, int(budget * 2**20 // (IN_FLIGHT_PER_DEVICE * lane)))} (or raise the budget)",
+                          field="sweep.block")
+    need = RESULT_COPIES * out * sw.settings["draws"]
+    limit = sw.settings["results_memory_mb"] * 2**20
+    if need > limit:
+        raise ConfigError(f"sweep.draws = {sw.settings['draws']}: the finished table of per-draw results needs "
+                          f"~{need / 2**20:.0f} MiB of host memory ({out} bytes a draw, x{RESULT_COPIES} while "
+                          f"the report is built), over sweep.results_memory_mb = {sw.settings['results_memory_mb']:g}; "
+                          f"allowed: draws <= {max(1, int(limit // (RESULT_COPIES * out)))} (or a larger "
+                          f"sweep.series_dt, or raise the limit)", field="sweep.draws")
     return Plan(lc, params, nominal, basis, stride, dtype, block, drawn)
 
 
-def bytes_per_draw(lc, params, nominal, basis, stride) -> int:
-    """Memory of one lane, from shapes only (nothing compiled): the loop state, the probed
-    estimates at the record rate (twice: the scan's stacked output and its reshaped copy) and
-    the outputs."""
+def lane_bytes(lc, params, nominal, basis, stride) -> tuple[int, int]:
+    """(memory of one lane in flight, bytes of its results), from shapes only (nothing compiled).
+    A lane holds the loop state, the probed estimates at the record rate (twice: the scan's
+    stacked output and its reshaped copy) and the outputs; its results are the outputs."""
     loop = rollout.select(lc)
 
     def one(n):
@@ -106,20 +123,20 @@ def bytes_per_draw(lc, params, nominal, basis, stride) -> int:
     state, probe = jax.eval_shape(one, nominal)
     out = jax.eval_shape(lambda n: _evaluate(lc, stride, params, basis, n, jnp.zeros(2, jnp.uint32)), nominal)
     size = lambda t: sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(t))
-    return size(state) + 2 * lc.n_records * size(probe) + size(out)
+    return size(state) + 2 * lc.n_records * size(probe) + size(out), size(out)
 
 
-def auto_block(lc, params, nominal, basis, stride, budget_mb, draws) -> int:
-    """The largest power of two <= MAX_AUTO_BLOCK that fits the memory budget and is not far
-    above half the draws (wider blocks vectorise better: 0.31 M env-steps/s per device at 256,
-    0.49 M at 1024, measured; a small sweep is not padded to a wide block). It does not depend on
-    the device count, so one-device and many-device runs share their round-off."""
-    per = bytes_per_draw(lc, params, nominal, basis, stride)
-    fit = int(budget_mb * 2**20 // (IN_FLIGHT_PER_DEVICE * per))
+def auto_block(lane: int, budget_mb: float, draws: int) -> int:
+    """The largest power of two <= MAX_AUTO_BLOCK that fits the memory budget (``lane`` bytes a
+    draw, :func:`lane_bytes`) and is not far above half the draws (wider blocks vectorise
+    better: 0.31 M env-steps/s per device at 256, 0.49 M at 1024, measured; a small sweep is not
+    padded to a wide block). It does not depend on the device count, so one-device and
+    many-device runs share their round-off."""
+    fit = int(budget_mb * 2**20 // (IN_FLIGHT_PER_DEVICE * lane))
     if fit < 1:
-        raise ConfigError(f"sweep.memory_budget_mb = {budget_mb!r}: one draw needs ~{per / 2**20:.1f} MiB "
+        raise ConfigError(f"sweep.memory_budget_mb = {budget_mb!r}: one draw needs ~{lane / 2**20:.1f} MiB "
                           f"x {IN_FLIGHT_PER_DEVICE} in flight; allowed: >= "
-                          f"{IN_FLIGHT_PER_DEVICE * per / 2**20:.1f}", field="sweep.memory_budget_mb")
+                          f"{IN_FLIGHT_PER_DEVICE * lane / 2**20:.1f}", field="sweep.memory_budget_mb")
     want = max(1, -(-int(draws) // 2))
     b = 1
     while b * 2 <= min(fit, MAX_AUTO_BLOCK) and b < want:

@@ -20,6 +20,7 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from . import block
+from ..errors import RunError
 from .block import Plan, Sweep
 from .store import ChunkStore, chunk_arrays, chunk_grid
 
@@ -32,13 +33,20 @@ class Schedule(NamedTuple):
     done_before: int   # draws already stored when the run (re)started
 
 
-def schedule(sw: Sweep, p: Plan, store: ChunkStore, n_devices: int, process_index: int = 0,
-             process_count: int = 1) -> Schedule:
+def schedule(sw: Sweep, p: Plan, store: ChunkStore, process_index: int = 0, process_count: int = 1) -> Schedule:
+    """The chunks this process owes: the grid is ``sweep.chunk`` draws (0: one block), fixed by
+    the run alone, never by a process's device count, so processes with different devices
+    agree on it; grid cell k belongs to process k mod process_count."""
     n = sw.settings["draws"]
-    chunk = sw.settings["chunk"] or p.block * n_devices * max(process_count, 1)
+    chunk = chunk_size(sw, p)
     todo = chunk_grid(store.missing(n), chunk)
     mine = [c for c in todo if (c[0] // chunk) % process_count == process_index]
     return Schedule(mine, chunk, n - sum(b - a for a, b in todo))
+
+
+def chunk_size(sw: Sweep, p: Plan) -> int:
+    """Draws per chunk file: ``sweep.chunk``, or one block."""
+    return sw.settings["chunk"] or p.block
 
 
 class Executed(NamedTuple):
@@ -124,10 +132,27 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
     return Executed(computed, time.perf_counter() - t_compute, len(devs), True)
 
 
-def wait_for_all(store: ChunkStore, n: int, poll_s: float = 0.5, timeout_s: float = 7 * 24 * 3600) -> None:
-    """Process 0 of a multi-process sweep: wait until every draw's chunk is in the store."""
-    t0 = time.monotonic()
-    while store.missing(n):
-        if time.monotonic() - t0 > timeout_s:
-            raise TimeoutError(f"{store.folder}: the other processes' chunks did not arrive")
+def wait_for_all(store: ChunkStore, n: int, chunk: int, process_count: int, timeout_s: float,
+                 poll_s: float = 0.5) -> None:
+    """Process 0 of a multi-process sweep: wait until every draw's chunk is in the store. When no
+    new chunk arrives for ``timeout_s`` (``sweep.peer_timeout_s``), raise
+    :class:`~jaxhybrid.errors.RunError` naming the processes whose chunks are missing."""
+    last, seen = time.monotonic(), -1
+    while True:
+        missing = store.missing(n)
+        if not missing:
+            return
+        have = n - sum(b - a for a, b in missing)
+        if have != seen:
+            last, seen = time.monotonic(), have
+        elif time.monotonic() - last > timeout_s:
+            cells = chunk_grid(missing, chunk)
+            owners = sorted({(a // chunk) % process_count for a, _ in cells})
+            a, b = cells[0]
+            raise RunError(f"{store.folder}: no new chunk for {timeout_s:g} s (sweep.peer_timeout_s); "
+                           f"process{'es' if len(owners) > 1 else ''} {', '.join(map(str, owners))} of "
+                           f"{process_count} did not deliver draws {a}..{b - 1}"
+                           + (f" and {len(cells) - 1} more chunks" if len(cells) > 1 else "")
+                           + "; check that process's log and rerun the same command (finished chunks are kept)",
+                           field="sweep.peer_timeout_s")
         time.sleep(poll_s)

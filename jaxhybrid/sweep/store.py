@@ -6,11 +6,13 @@ the run folder; the library writes through it and nowhere else.
 """
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import RunError
 from ..files import write_atomic
 
 CHUNK_RE = re.compile(r"^(\d{9})-(\d{9})\.npz$")
@@ -55,11 +57,23 @@ def chunk_arrays(indices, summ, series, values) -> dict:
 
 
 class ChunkStore:
-    """The chunk files of one run folder, ``DIR/chunks/START-STOP.npz``."""
+    """The chunk files of one run folder, ``DIR/chunks/START-STOP.npz``.
 
-    def __init__(self, folder):
+    Each chunk carries its manifest (``meta``: the run ``fingerprint``, ``start``, ``stop`` and
+    the ``provenance`` digest of the process that computed it). A chunk is used only when its
+    manifest names this run and the draw range its file name says; anything else in
+    ``chunks/`` (a hand-made file, another run's chunk, a damaged file) is refused with
+    :class:`~jaxhybrid.errors.RunError`, never silently mixed in. ``fingerprint=None`` (a reader
+    without the run's config) accepts the chunks when they all carry one and the same
+    fingerprint.
+    """
+
+    def __init__(self, folder, fingerprint: str | None = None, provenance: str | None = None):
         self.folder = Path(folder)
         self.chunks = self.folder / "chunks"
+        self.fingerprint = fingerprint
+        self.provenance = provenance
+        self._checked: dict[str, dict] = {}  # file name -> its manifest, once verified
 
     def create(self) -> "ChunkStore":
         self.chunks.mkdir(parents=True, exist_ok=True)
@@ -69,14 +83,45 @@ class ChunkStore:
         return self.chunks / f"{start:09d}-{stop:09d}.npz"
 
     def existing(self) -> list[tuple[int, int, Path]]:
+        """Every chunk file by name, each one's manifest verified (:meth:`manifest`)."""
         if not self.chunks.is_dir():
             return []
         found = []
         for f in self.chunks.iterdir():
             m = CHUNK_RE.match(f.name)
             if m:
-                found.append((int(m.group(1)), int(m.group(2)), f))
+                a, b = int(m.group(1)), int(m.group(2))
+                self.manifest(f, a, b)
+                found.append((a, b, f))
         return sorted(found)
+
+    def manifest(self, f: Path, start: int, stop: int) -> dict:
+        """The chunk's manifest, checked against this run's fingerprint and its file name."""
+        if f.name in self._checked:
+            return self._checked[f.name]
+        hint = "move it out of the folder (or delete it) to recompute those draws, or use another --out"
+        try:
+            with np.load(f) as z:
+                if "meta" not in z.files:
+                    raise RunError(f"{f}: a chunk file without this run's manifest (not written by jaxhybrid "
+                                   f"sweep for this folder); {hint}", field="--out")
+                meta = json.loads(bytes(z["meta"]).decode())
+        except RunError:
+            raise
+        except Exception as exc:  # a damaged or foreign file: zip, pickle or JSON errors
+            raise RunError(f"{f}: an unreadable chunk file ({type(exc).__name__}: {exc}); {hint}",
+                           field="--out") from None
+        want = self.fingerprint
+        if want is None:  # a reader without the config: every chunk must be of one run
+            want = next((m["fingerprint"] for m in self._checked.values()), meta.get("fingerprint"))
+        if meta.get("fingerprint") != want:
+            raise RunError(f"{f}: a chunk of another sweep (fingerprint {meta.get('fingerprint')}, this run "
+                           f"{want}); {hint}", field="--out")
+        if (meta.get("start"), meta.get("stop")) != (start, stop):
+            raise RunError(f"{f}: its manifest holds draws {meta.get('start')}..{meta.get('stop')}, its name "
+                           f"{start}..{stop}; {hint}", field="--out")
+        self._checked[f.name] = meta
+        return meta
 
     def covered(self) -> list[tuple[int, int]]:
         return [(a, b) for a, b, _ in self.existing()]
@@ -84,21 +129,36 @@ class ChunkStore:
     def missing(self, n: int) -> list[tuple[int, int]]:
         return missing_ranges(self.covered(), n)
 
+    def provenances(self) -> list[str]:
+        """The distinct provenance digests of the verified chunks (more than one: the run was
+        resumed under other versions, with the override)."""
+        return sorted({m.get("provenance") or "" for m in self._checked.values()})
+
     def write(self, start: int, stop: int, arrays: dict) -> None:
+        if self.fingerprint is None:
+            raise ValueError("ChunkStore.write needs the run's fingerprint")
+        meta = {"fingerprint": self.fingerprint, "start": int(start), "stop": int(stop),
+                "provenance": self.provenance}
+        arrays = {**arrays, "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
         write_atomic(self.path(start, stop), lambda fh: np.savez(fh, **arrays))
+        self._checked[self.path(start, stop).name] = meta
 
     def load(self, n: int) -> dict[str, np.ndarray]:
         """Every chunk file's arrays, concatenated in draw order, for draws 0..n-1."""
         files = self.existing()
         todo = missing_ranges([(a, b) for a, b, _ in files], n)
         if todo:
-            raise FileNotFoundError(f"{self.folder}: draws {todo[0][0]}..{todo[0][1] - 1} have no chunk file yet")
+            raise RunError(f"{self.folder}: draws {todo[0][0]}..{todo[0][1] - 1} have no chunk file yet",
+                           field="--out")
         parts, at = [], 0
         for a, b, f in files:
             if b <= at or a >= n:
                 continue
             with np.load(f) as z:
-                d = {k: z[k] for k in z.files}
+                d = {k: z[k] for k in z.files if k != "meta"}
+            if not np.array_equal(d.get("index"), np.arange(a, b)):
+                raise RunError(f"{f}: its draw indices are not {a}..{b - 1}; move it out of the folder to "
+                               f"recompute those draws", field="--out")
             lo = at - a  # overlap with what is already taken (only after a chunk-size change)
             hi = min(b, n) - a
             parts.append({k: v[lo:hi] for k, v in d.items()})
@@ -107,6 +167,7 @@ class ChunkStore:
         return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
-def load_results(out_dir, n: int) -> dict[str, np.ndarray]:
-    """The results of draws 0..n-1 of the run folder ``out_dir`` (:meth:`ChunkStore.load`)."""
-    return ChunkStore(out_dir).load(n)
+def load_results(out_dir, n: int, fingerprint: str | None = None) -> dict[str, np.ndarray]:
+    """The results of draws 0..n-1 of the run folder ``out_dir`` (:meth:`ChunkStore.load`);
+    ``fingerprint``: the run's (None: whichever one run all the chunks belong to)."""
+    return ChunkStore(out_dir, fingerprint).load(n)

@@ -1,0 +1,85 @@
+"""The CPU code-generation flag, set only where the installed XLA accepts it.
+
+``--xla_cpu_use_fusion_emitters=false`` runs this project's closed loop ~1.4x faster on CPU
+(docs/performance.md), but XLA is retiring it, and an unknown flag in ``XLA_FLAGS`` aborts the
+process at start-up. So before setting it the command asks a child process whether this jaxlib
+starts with it (~1.5 s, once per jaxlib version: the answer is cached in the user's cache
+folder, ``$JAXHYBRID_CACHE_DIR`` or ``$XDG_CACHE_HOME/jaxhybrid``, else ``~/.cache/jaxhybrid``),
+and runs without it, saying so once, where it does not.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from ..files import write_text
+from ..loop.devices import CPU_CODEGEN_FLAGS, use_cpu_cores
+
+_PROBE = "from jax._src.lib import xla_client as xc; xc.make_cpu_client()"
+
+
+def cache_dir() -> Path:
+    """The user's cache folder for jaxhybrid (``JAXHYBRID_CACHE_DIR`` moves it)."""
+    if os.environ.get("JAXHYBRID_CACHE_DIR"):
+        return Path(os.environ["JAXHYBRID_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "jaxhybrid"
+
+
+def _jaxlib_version() -> str:
+    import importlib.metadata
+    try:
+        return importlib.metadata.version("jaxlib")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def probe(flag: str, timeout_s: float = 120.0) -> bool:
+    """Whether a fresh process with ``XLA_FLAGS=flag`` starts XLA's CPU client (an unknown flag
+    aborts it)."""
+    env = {**os.environ, "XLA_FLAGS": flag}
+    try:
+        r = subprocess.run([sys.executable, "-c", _PROBE], env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
+
+
+def accepted(flag: str, probe_fn=None) -> bool:
+    """:func:`probe`, cached per (jaxlib version, flag) in :func:`cache_dir` (an unwritable cache
+    only means probing again next time)."""
+    key = f"jaxlib {_jaxlib_version()} {flag}"
+    path = cache_dir() / "xla_flags.json"
+    try:
+        known = json.loads(path.read_text())
+    except (OSError, ValueError):
+        known = {}
+    if isinstance(known, dict) and isinstance(known.get(key), bool):
+        return known[key]
+    ok = (probe_fn or probe)(flag)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text(path, json.dumps({**(known if isinstance(known, dict) else {}), key: ok}, indent=1))
+    except OSError:
+        pass
+    return ok
+
+
+def setup_devices(n: int | None = None, log=lambda text: print(text, file=sys.stderr)) -> int:
+    """:func:`~jaxhybrid.loop.devices.use_cpu_cores` (``n`` devices, default one per usable core)
+    with the codegen flag only where XLA takes it (left alone when ``XLA_FLAGS`` already names
+    it). Call before the first JAX computation. Returns the device count."""
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+        return use_cpu_cores(n)
+    flags = os.environ.get("XLA_FLAGS", "")
+    name = CPU_CODEGEN_FLAGS.split("=")[0]
+    use = name.lstrip("-") in flags or accepted(CPU_CODEGEN_FLAGS)
+    if not use:
+        log(f"jaxhybrid: this XLA (jaxlib {_jaxlib_version()}) does not accept {CPU_CODEGEN_FLAGS}; running "
+            f"without it (the closed loop may be ~1.4x slower, docs/performance.md)")
+    return use_cpu_cores(n, codegen_flags=use)
