@@ -15,9 +15,9 @@ surface -> robot.
 from .app.bench import bench
 from .app.config import describe as describe_config, resolve as resolve_config
 from .app.reproduce import reproduce
-from .app.sweep import resolve as resolve_sweep, run as run_sweep
+from .app.sweep import load as load_sweep, resolve as resolve_sweep, run as run_sweep
 from .app.tune import resolve as resolve_tune, run as run_tune
-from .app.xla_flags import setup_devices as use_cpu_cores
+from .app.xla_flags import use_cpu_cores
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from .errors import ConfigError
 from .loop.base import Draw, Loop, LoopConfig, Params, Record
@@ -27,6 +27,5 @@ from .loop.rollout import rollout, simulate, simulate_batch
 from .loop.scenario import build, make_draw, make_params, set_precision
 from .plants.base import Plant
 from .robot.mjcf import arm_mjcf, write_mjcf
-from .sweep.store import load_results as load_sweep
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -26,7 +26,8 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx
 NEUTRAL_XLA_FLAGS = ("--xla_force_host_platform_device_count",)
 
 
-def _version(dist: str) -> str | None:
+def version(dist: str) -> str | None:
+    """The installed version of a distribution, or None."""
     try:
         return importlib.metadata.version(dist)
     except importlib.metadata.PackageNotFoundError:
@@ -69,9 +70,10 @@ def provenance(**numeric_extra) -> dict:
     CPU model, usable cores, platform and Python, for the report."""
     import jax
 
-    numeric = {d.replace("-", "_"): _version(d) for d in DISTRIBUTIONS}
+    numeric = {d.replace("-", "_"): version(d) for d in DISTRIBUTIONS}
+    # x64 is process-wide: a float32 program traced with it on rounds differently.
     numeric.update(XLA_FLAGS=xla_flags(), jax_threefry_partitionable=bool(jax.config.jax_threefry_partitionable),
-                   cpu_isa=cpu_isa(), **numeric_extra)
+                   jax_enable_x64=bool(jax.config.jax_enable_x64), cpu_isa=cpu_isa(), **numeric_extra)
     model, _flags = _cpuinfo()
     try:
         usable = len(os.sched_getaffinity(0))
@@ -86,3 +88,21 @@ def differences(old: dict, new: dict) -> list[str]:
     """The ``numeric`` entries that differ, as 'name: old -> new' (keys missing on one side too)."""
     a, b = old.get("numeric", {}), new.get("numeric", {})
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def check(old: dict | None, new: dict, where: str, earlier: list, ignore: bool) -> list:
+    """The one resume rule of every run folder: ``old`` (the folder's provenance, None when it
+    was written before provenance was recorded) against ``new`` (this process's). A difference
+    is a :class:`~jaxhybrid.errors.RunError` saying what differs, unless ``ignore``
+    (``--ignore-provenance``); returns the earlier provenances to keep (``earlier`` plus ``old``
+    when it differed)."""
+    from .errors import RunError
+    if not old or "numeric" not in old:
+        diff = ["no provenance recorded (a folder of an earlier jaxhybrid)"]
+    else:
+        diff = differences(old, new)
+    if diff and not ignore:
+        raise RunError(f"{where}: written with other versions, flags or CPU (" + "; ".join(diff) + "); the "
+                       "numbers may differ in round-off. Use another --out, or --ignore-provenance to resume "
+                       "anyway (the run folder then records both)", field="--out")
+    return list(earlier) + ([old] if diff and old else [])

@@ -92,8 +92,10 @@ def test_dynamic_plant_settings():
         config.resolve({"plant": {"kind": "mjx", "integrator": "implicit"}})
     with pytest.raises(ConfigError, match=r"plant.kind = 'chian': unknown option \(did you mean 'chain'\?\)"):
         config.resolve({"plant": {"kind": "chian"}})
-    with pytest.raises(ConfigError, match=r"controller.estimator = 'force' with plant.kind = 'chain'.*allowed"):
-        config.resolve({"plant": {"kind": "chain"}, "controller": {"estimator": "force"}})
+    with pytest.raises(ConfigError, match=r"controller.normal_filter = 'first_order' with controller.estimator = "
+                                          r"'force' and plant.kind = 'chain'.*allowed: normal_filter = 'second_order'"):
+        config.resolve({"plant": {"kind": "chain"}, "controller": {"estimator": "force", "normal_filter": "first_order"}})
+    config.resolve({"plant": {"kind": "chain"}, "controller": {"estimator": "force"}})  # the second-order filter
     # A scalar K_d = 20 puts the light wrist past the sampled loop's stability (measured: NaN in 0.5 s).
     with pytest.raises(ConfigError, match=r"gains.K_d = 20.0.*joint 4 .*> 1 .*allowed: K_d_i <="):
         config.resolve({"plant": {"kind": "chain"}, "gains": {"K_d": 20.0}})

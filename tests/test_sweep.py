@@ -1,10 +1,10 @@
 """Monte-Carlo sweeps: the uncertainty model, resumability (a real kill -9), chunk-size,
 device-count and process-count invariance, per-draw failure isolation, outputs, config errors.
 
-The exact-equality tests run in float64: the test process may have x64 on (other tests), and
-a float32 program traced with and without x64 need not round alike; the subprocesses here get
-the same x64 state from the config. (float32 across devices and processes is checked the same
-way by hand; docs/sweeps.md.)"""
+The in-process exact-equality tests run in float64: the test process may have x64 on (other
+tests), and a float32 program traced with and without x64 need not round alike. The default
+precision as users get it (float32, x64 off) is checked in subprocesses: a kill -9 and resume
+against an uninterrupted run, bit for bit."""
 from __future__ import annotations
 
 import csv
@@ -27,10 +27,12 @@ from jaxhybrid.loop import rollout as runner
 from jaxhybrid.sweep import block, statistics, store, uncertainty
 from jaxhybrid.errors import ConfigError
 
-# 4 s: long enough to kill mid-run; no contact yet, which is a status like any other here.
-TINY = {"integrator": {"duration": 4.0, "dtype": "float64"}, "metrics": {"steady_start": 2.0},
+# 6 s: contact comes at ~4.4 s (the approach at f_d Lambda phi_hat(0) = 4 mm/s from an 18-mm
+# gap), so the draws reach contact and the force law and both adaptations run in every test.
+TINY = {"integrator": {"duration": 6.0, "dtype": "float64"}, "metrics": {"steady_start": 5.0},
         "sweep": {"draws": 14, "block": 4, "chunk": 4, "series_dt": 0.5},
         "uncertainty": {"friction": {"dist": "uniform", "mode": "absolute", "low": 0.0, "high": 0.2}}}
+TINY32 = {**TINY, "integrator": {**TINY["integrator"], "dtype": "float32"}}
 
 
 def _toml(tmp: Path, d: dict) -> Path:
@@ -60,7 +62,7 @@ def reference(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep")
     sw = sweep.resolve(TINY)
     summary = sweep.run(tmp / "ref", sw, progress=False)
-    return tmp, sw, summary, store.load_results(tmp / "ref", 14)
+    return tmp, sw, summary, sweep.load(tmp / "ref", 14)
 
 
 def test_draw_depends_only_on_seed_and_index():
@@ -109,15 +111,17 @@ def test_default_is_the_papers_levels_and_distributions_have_their_moments():
     assert abs(f.mean() - mean) < 2e-3
 
 
-def test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes(reference, tmp_path):
-    tmp, sw, _, ref = reference
-    cfg = _toml(tmp_path, TINY)
-    out = tmp_path / "killed"
-    # A one-device process, killed with SIGKILL once its first chunk is on disk.
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
-    proc = subprocess.Popen([sys.executable, "-m", "jaxhybrid.cli", "sweep", "--config", str(cfg), "--out",
-                             str(out), "--quiet", "--no-figures"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+def _sweep_cli(cfg, out, devices=None, *extra):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    if devices:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return [sys.executable, "-m", "jaxhybrid.cli", "sweep", "--config", str(cfg), "--out", str(out), "--quiet",
+            "--no-figures", *extra], env
+
+
+def _kill_after_first_chunk(argv, env, out):
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.monotonic()
     while not list((out / "chunks").glob("*.npz")) if (out / "chunks").exists() else True:
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
@@ -127,12 +131,46 @@ def test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes(refer
     proc.wait()
     done = [(a, b) for a, b, _ in store.ChunkStore(out).existing()]
     assert store.missing_ranges(done, 14), "the process finished before the kill: nothing was tested"
+
+
+def test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes(reference, tmp_path):
+    tmp, sw, _, ref = reference
+    cfg = _toml(tmp_path, TINY)
+    out = tmp_path / "killed"
+    # A one-device process, killed with SIGKILL once its first chunk is on disk.
+    _kill_after_first_chunk(*_sweep_cli(cfg, out, 1), out)
     # Resume here (all devices) with another chunk size: the same draws, bit for bit.
     sweep.run(out, sweep.resolve(TINY, {"sweep": {"chunk": 6}}), progress=False, figures=False)
-    _same(store.load_results(out, 14), ref)
+    _same(sweep.load(out, 14), ref)
     # Run twice / another chunk size from scratch: identical.
     sweep.run(tmp_path / "c3", sweep.resolve(TINY, {"sweep": {"chunk": 3}}), progress=False, figures=False)
-    _same(store.load_results(tmp_path / "c3", 14), ref)
+    _same(sweep.load(tmp_path / "c3", 14), ref)
+
+
+def test_float32_as_users_get_it_resumes_bit_identically(tmp_path):
+    """The default precision with x64 off, in fresh processes (the CLI, as users run it): a
+    one-device run killed after its first chunk and resumed on all devices with another chunk
+    size equals an uninterrupted run, bit for bit; the draws reach contact. The three processes
+    share JAX's persistent compilation cache (the same program, compiled once)."""
+    cfg = _toml(tmp_path, TINY32)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    cache = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
+             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    argv, env = _sweep_cli(cfg, cut, 1)
+    _kill_after_first_chunk(argv, {**env, **cache}, cut)
+    argv, env = _sweep_cli(cfg, whole)
+    r = subprocess.run(argv, env={**env, **cache}, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    argv, env = _sweep_cli(cfg, cut, None, "--chunk", "6")
+    r = subprocess.run(argv, env={**env, **cache}, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = sweep.load(whole, 14), sweep.load(cut, 14)
+    _same(a, b)
+    assert a["m.peak_xi_m"].dtype == np.float32
+    assert np.all(np.isfinite(a["m.t_contact_s"])), "every draw reaches contact"
+    assert (whole / "draws.csv").read_text() == (cut / "draws.csv").read_text()
+    prov = json.loads((whole / "summary.json").read_text())["provenance"]["numeric"]
+    assert prov["jax_enable_x64"] is False  # the subprocess ran as users do
 
 
 def test_two_processes_over_loopback_match_one(reference, tmp_path):
@@ -151,7 +189,7 @@ def test_two_processes_over_loopback_match_one(reference, tmp_path):
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in range(2)]
     for p in procs:
         assert p.wait(timeout=400) == 0, p.stderr.read().decode()[-2000:]
-    _same(store.load_results(out, 14), ref)
+    _same(sweep.load(out, 14), ref)
     assert (out / "draws.csv").exists() and (out / "summary.json").exists()
 
 
@@ -202,6 +240,7 @@ def test_outputs_table_summary_and_figures(reference):
     s = json.loads((out / "summary.json").read_text())
     assert s == json.loads(json.dumps(summary))
     flags = ref["m.flags"]
+    assert np.all(np.isfinite(ref["m.t_contact_s"])) and np.all(ref["m.t_contact_s"] < 6.0)  # contact reached
     assert s["failure"] == statistics.failure_summary(flags)
     assert s["metrics"]["rms_xi_m"] == statistics.metric_summary(ref["m.rms_xi_m"])
     for name in ("envelopes.png", "histograms.png", "sensitivity.png", "envelopes.csv", "config.toml"):

@@ -108,7 +108,7 @@ def test_a_chunk_without_the_runs_manifest_is_refused(tmp_path, capsys, no_compi
     (out / "chunks").mkdir(parents=True)
     np.savez(out / "chunks" / "000000000-000000004.npz", **_arrays(0, 4))  # hand-made, as in the issue
     _fails(capsys, ["sweep", "--config", str(cfg), "--out", str(out), "--quiet"],
-           "000000000-000000004.npz", "without this run's manifest")
+           "000000000-000000004.npz", "without a run manifest")
     assert not (out / "draws.csv").exists() and not (out / "summary.json").exists()
 
 
@@ -138,6 +138,15 @@ def test_a_damaged_chunk_is_refused_by_name(tmp_path):
     bad.write_bytes(b"PK\x03\x04 not a zip")
     with pytest.raises(RunError, match="unreadable chunk file"):
         store.ChunkStore(tmp_path, "x").covered()
+    # A whole manifest over a damaged data member: refused when the draws are read.
+    st = store.ChunkStore(tmp_path, "x")
+    st.write(0, 4, {"index": np.arange(4), "m.peak_xi_m": np.linspace(1.0, 2.0, 4)})
+    raw = bytearray(bad.read_bytes())
+    at = raw.find(np.linspace(1.0, 2.0, 4).tobytes())
+    raw[at + 3] ^= 0xFF  # one byte of the metric, under the zip's CRC
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(RunError, match=r"000000000-000000004.npz: an unreadable chunk file \(BadZipFile"):
+        store.ChunkStore(tmp_path, "x").load(4)
 
 
 # ----------------------------------------------------------------------------- provenance
@@ -179,6 +188,23 @@ def test_a_resume_under_other_versions_is_refused_unless_overridden(tmp_path, sm
     assert json.loads((out / "sweep.json").read_text())["earlier_provenance"] == rec["earlier_provenance"]
 
 
+def test_a_folder_without_provenance_and_a_damaged_sweep_json(tmp_path, small):
+    sw, _ = small
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / "sweep.json").write_text(json.dumps({"fingerprint": sweep.fingerprint(sw), "block": sw.settings["block"]}))
+    with pytest.raises(RunError, match="no provenance recorded"):
+        sweep.pin(out, sw, 0)
+    assert sweep.pin(out, sw, 0, ignore_provenance=True)["earlier_provenance"] == []
+    (out / "sweep.json").write_text('{"fingerprint": ')
+    with pytest.raises(RunError, match="sweep.json: unreadable"):
+        sweep.pinned_block(out)
+
+
+def test_the_x64_mode_is_part_of_the_provenance():
+    assert provenance.provenance()["numeric"]["jax_enable_x64"] == bool(jax.config.jax_enable_x64)
+
+
 def test_a_tuning_checkpoint_under_other_versions_is_refused(tmp_path):
     tn = tune.resolve(SMALL, {"tune": {"batch": 2, "iterations": 2}})
     st = tune.setup_of(tn)
@@ -207,6 +233,23 @@ def test_the_chunk_grid_depends_only_on_the_run(tmp_path, small):
         owed = [executor.schedule(s, p, st, i, 3).chunks for i in range(3)]
         draws = sorted(d for mine in owed for a, b in mine for d in range(a, b))
         assert draws == list(range(12)), chunk
+
+
+def test_a_failed_peer_stops_process_0_at_once(tmp_path, small):
+    """A process other than 0 that stops with an error leaves its message; process 0 reports it
+    without waiting for the timeout."""
+    sw, _ = small
+    out = tmp_path / "s"
+    out.mkdir()
+    quick = sw._replace(settings={**sw.settings, "peer_timeout_s": 0.3})
+    with pytest.raises(RunError, match="process 0 did not write sweep.json"):  # process 0 never started
+        sweep.run(out, quick, progress=False, process_index=1, process_count=2, figures=False)
+    st = store.ChunkStore(out, "fp").create()
+    t0 = __import__("time").monotonic()
+    with pytest.raises(RunError, match="process 1 stopped: RunError: .*did not write sweep.json"):
+        executor.wait_for_all(st, 12, 4, 2, timeout_s=600, poll_s=0.05,
+                              peer_failure=lambda: sweep._peer_failures(out, 2))
+    assert __import__("time").monotonic() - t0 < 60
 
 
 def test_an_absent_peer_is_named_after_the_timeout(tmp_path):

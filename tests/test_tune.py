@@ -209,28 +209,39 @@ def test_resume_follows_the_same_trajectory(tiny, tmp_path):
         tune.run(tmp_path / "cut", other, progress=False, evaluate=False, figures=False)
 
 
-@pytest.mark.slow  # the sweep's and reproduce's programs on top: ~2 min, over CI's 20-min budget
-def test_cli_tune_gains_file_feeds_sweep_and_reproduce(tiny, tmp_path, capsys):
+def _cli_tune(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
     out = tmp_path / "t"
     assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--iterations", "2",
                      "--heldout-draws", "4", "--no-figures"]) == 0
-    err = capsys.readouterr().err
+    return cfg, out, capsys.readouterr().err
+
+
+def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
+    """The CLI round trip: tune writes gains.toml, and the sweep with --gains on the same
+    held-out draws reproduces the tuner's "after" evaluation (a tuning config is a sweep config
+    plus [tune]); the held-out sweeps and this one share one compiled block program."""
+    cfg, out, err = _cli_tune(tmp_path, capsys)
     assert "[1/2] loss" in err and "|g|" in err and "held-out evaluation" in err
     res = json.loads((out / "tune.json").read_text())
     ev = res["heldout"]
     assert set(ev) >= {"before", "after", "cvar_J_change", "failure_probability_change"}
+    assert res["provenance"]["numeric"]["devices"] == len(jax.devices())
     assert (out / "evaluation.csv").exists() and (out / "heldout" / "after" / "draws.csv").exists()
     gains = config.load_gains(out / "gains.toml")["gains"]
     assert set(gains) == set(tn_names(tiny))
-    # The sweep with --gains on the same held-out draws reproduces the tuner's "after" evaluation
-    # (a tuning config is a sweep config plus [tune]).
     sw_out = tmp_path / "s"
     assert cli.main(["sweep", "--config", str(cfg), "--gains", str(out / "gains.toml"), "--draws", "4",
                      "--seed", "1", "--out", str(sw_out), "--no-figures", "--quiet"]) == 0
     a = (out / "heldout" / "after" / "draws.csv").read_text()
     assert (sw_out / "draws.csv").read_text() == a
+
+
+@pytest.mark.slow  # reproduce's program on top: over CI's 20-min budget
+def test_cli_tune_gains_file_feeds_reproduce(tiny, tmp_path, capsys):
+    _, out, _ = _cli_tune(tmp_path, capsys)
+    gains = config.load_gains(out / "gains.toml")["gains"]
     exp = tmp_path / "experiment.toml"  # reproduce takes the experiment sections only
     exp.write_text(EXPERIMENT_TOML)
     assert cli.main(["reproduce", "--config", str(exp), "--gains", str(out / "gains.toml"), "--runs", "paper",

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..errors import ConfigError
+from ..errors import ConfigError, RunError
 
 
 def _add_reproduce(sub):
@@ -28,9 +28,6 @@ def _add_reproduce(sub):
     p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-
-
-MAX_BENCH_BATCH = 65536  # the widest sweep block (sweep.block)
 
 
 def _add_bench(sub):
@@ -68,7 +65,7 @@ def _add_sweep(sub):
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_ignore_provenance(p, "sweep.json")
+    _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="address of process 0's coordination service")
@@ -98,14 +95,14 @@ def _add_tune(sub):
     p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    _add_ignore_provenance(p, "checkpoint.npz and tune.json")
+    _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
 
 
-def _add_ignore_provenance(p, where):
+def _add_ignore_provenance(p, where, what):
     p.add_argument("--ignore-provenance", action="store_true",
                    help="resume a run folder although it was started with other library versions, XLA_FLAGS, "
-                        f"CPU instruction set or block width (refused by default: the numbers may differ in "
-                        f"round-off; {where} records both)")
+                        f"x64 mode, {what} (refused by default: the numbers may differ in round-off; {where} "
+                        f"records both)")
 
 
 def _tune(args) -> int:
@@ -172,7 +169,8 @@ def main(argv=None) -> int:
         setup_devices()  # one JAX CPU device per usable core, before any computation
         return _dispatch(args)
     except ConfigError as e:
-        print(f"jaxhybrid {args.command}: configuration error: {e}", file=sys.stderr)
+        kind = "run folder error" if isinstance(e, RunError) else "configuration error"
+        print(f"jaxhybrid {args.command}: {kind}: {e}", file=sys.stderr)
         return 2
 
 
@@ -233,8 +231,10 @@ def _dispatch(args) -> int:
         from .bench import bench
         if not 3 <= args.repeats <= 1000:
             raise ConfigError(f"--repeats {args.repeats}: must be in [3, 1000]", field="--repeats")
-        if any(not 1 <= b <= MAX_BENCH_BATCH for b in args.batches):
-            raise ConfigError(f"--batches {args.batches}: every batch size must be in [1, {MAX_BENCH_BATCH}]",
+        from .sweep import SWEEP_SCHEMA
+        widest = SWEEP_SCHEMA["block"].hi  # a bench batch is a sweep block at most
+        if any(not 1 <= b <= widest for b in args.batches):
+            raise ConfigError(f"--batches {args.batches}: every batch size must be in [1, {widest}]",
                               field="--batches")
         if not 0.01 <= args.seconds <= 600:  # also refuses nan
             raise ConfigError(f"--seconds {args.seconds!r}: the target time of one repeat must be in [0.01, 600] s",

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..control.cascade import REFERENCE_ACCELS
 from ..control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS, IK_MODES
+from ..control.frame import NORMAL_FILTERS
 from ..errors import ConfigError, did_you_mean
 from ..loop.integrators import INTEGRATORS
 from ..loop.scenario import gain_matrix, gain_vector, initial_estimate, nominal_beliefs
@@ -167,6 +168,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "force_law": Field("mrac", "MRAC (23)-(28) or fixed (22)", choices=FORCE_LAWS),
         "e_h": Field("decoupled", "error fed to the kinematic adaptation", choices=ERROR_FEEDS),
         "estimator": Field("nominal", "constraint-frame estimator: nominal geometry (b) or force (a)", choices=ESTIMATORS),
+        "normal_filter": Field("second_order", "estimator (a)'s low-pass filter of the raw normal: critically "
+                               "damped second order with poles at sqrt(2)/tau_n (bandwidth ~1/tau_n; the frame "
+                               "rate comes from its smooth rate state), or SPEC §4.5's first order (its "
+                               "derivative whirls under friction, docs/design.md)", choices=NORMAL_FILTERS),
         "ik": Field("inverse", "inverse kinematics: exact inverse or damped least squares", choices=IK_MODES),
         "dls_damping": Field(0.01, "DLS damping (used with ik = 'dls')", 0.0, 10.0, lo_open=True),
         "k_hat_min": Field(2.5e3, "projection lower bound of k_hat_s [N/m]", 0.0, 1e9, lo_open=True),
@@ -174,7 +179,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "contact_threshold": Field(0.05, "f_n that ends the approach phase [N]", 0.0, 1e3, lo_open=True),
         "tau_v": Field(0.005, "velocity filter time constant [s]", 0.0, 1.0, lo_open=True),
         "tau_n": Field(0.05, "normal filter time constant, estimator (a) [s]", 0.0, 10.0, lo_open=True),
-        "gate_speed": Field(0.01, "speed gate of estimator (a) [m/s]", 0.0, 10.0),
+        "gate_speed": Field(0.02, "speed gate of estimator (a): its filter holds while |p_dot| is below it [m/s] (20 mm/s: with friction 0.3 the 10 mm/s of SPEC §4.5 lets the paper case ring at the turning points, docs/design.md)", 0.0, 10.0),
         "sigma_mod": Field(0.0, "sigma-modification rate [1/s] (0: off)", 0.0, 1e4),
         "dead_zone": Field(0.0, "dead zone on eps_f [N] (0: off)", 0.0, 1e3),
         "reference_accel": Field("jvp", "cascade: theta_r_ddot by jax.jvp of the kinematic law, or a "
@@ -259,7 +264,9 @@ def validate(cfg: dict) -> dict:
                           field="integrator.dt")
     # tau_u filters u only in the cascade with reference_accel = "filtered".
     uses_tau_u = out["plant"]["kind"] != "kinematic" and c["reference_accel"] == "filtered"
-    taus = {"controller.tau_v": c["tau_v"], "controller.tau_n": c["tau_n"]}
+    # The second-order normal filter's poles are at sqrt(2) / tau_n (control.frame).
+    taus = {"controller.tau_v": c["tau_v"],
+            "controller.tau_n": c["tau_n"] / (math.sqrt(2.0) if c["normal_filter"] == "second_order" else 1.0)}
     if uses_tau_u:
         taus["controller.tau_u"] = c["tau_u"]
     tau = min(taus.values())
@@ -302,12 +309,12 @@ def _check_plant(out: dict) -> None:
     radius scenario.radius - tip radius, so that MuJoCo's depth is the spring model's)."""
     p, s, c = out["plant"], out["scenario"], out["controller"]
     if p["kind"] != "kinematic":
-        if c["estimator"] == "force":
-            raise ConfigError(f"controller.estimator = 'force' with plant.kind = {p['kind']!r}: not supported "
-                              f"(in the cascade the contact spring rings against the arm's dynamics, the "
-                              f"force-based normal estimate chatters and the paper case diverges); allowed: "
-                              f"controller.estimator = 'nominal' with a dynamic plant, 'force' with "
-                              f"plant.kind = 'kinematic'", field="controller.estimator")
+        if c["estimator"] == "force" and c["normal_filter"] == "first_order":
+            raise ConfigError(f"controller.normal_filter = 'first_order' with controller.estimator = 'force' and "
+                              f"plant.kind = {p['kind']!r}: not supported (in the cascade the first-order "
+                              f"filter's derivative chatters through omega_s and the paper case diverges); "
+                              f"allowed: normal_filter = 'second_order' with a dynamic plant",
+                              field="controller.normal_filter")
         _check_slotine_li_step(out)
     if p["contact"] != "native":
         return

@@ -17,13 +17,15 @@ from .. import provenance
 from ..errors import ConfigError, RunError
 from ..files import write_text
 from ..sweep import executor
-from ..sweep.block import IN_FLIGHT_PER_DEVICE, RESULT_COPIES, Sweep, lane_bytes, plan, series_stride
+from ..sweep import block
+from ..sweep.block import Sweep, plan, series_stride
 from ..sweep.store import ChunkStore
 from ..sweep.uncertainty import draw_values
 from . import config as config_mod
 from . import uncertainty
 from .config import Field
 from .progress import Progress
+from .tune_schema import check_tables
 
 SWEEP_SCHEMA = {
     "seed": Field(0, "seed of the draws: draw i depends only on (seed, i)", 0, 2**31 - 1, kind="int"),
@@ -64,7 +66,6 @@ def resolve(*overrides) -> Sweep:
         where = config_mod.source(ov)
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         if "tune" in d:  # a tuning config is a sweep config plus [tune]: checked, then left to the tuner
-            from .tune import check_tables
             check_tables(where, d.pop("tune"))
         tab = d.pop("sweep", None) or {}
         if not isinstance(tab, dict):
@@ -100,16 +101,15 @@ def planned_work(sw: Sweep, devices: int) -> dict:
     """What a run of ``sw`` will do, from shapes only (nothing compiled): draws, block, blocks,
     chunks, memory per device and for the results, steps, and a rough time on ``devices``."""
     p = plan(sw)
-    lane, out = lane_bytes(p.config, p.params, p.nominal, p.basis, p.stride)
     n = sw.settings["draws"]
-    chunk = sw.settings["chunk"] or p.block
+    chunk = executor.chunk_size(sw, p)
     rate = REFERENCE_RATE[sw.cfg["plant"]["kind"]] * (FLOAT64_FACTOR if p.dtype == np.float64 else 1.0)
     env_steps = n * p.config.n_steps
     return {"draws": n, "block": p.block, "blocks": -(-n // p.block), "chunk": chunk, "chunks": -(-n // chunk),
             "devices": devices, "steps_per_draw": p.config.n_steps, "env_steps": env_steps,
-            "memory_per_device_mib": _sig(IN_FLIGHT_PER_DEVICE * p.block * lane / 2**20),
+            "memory_per_device_mib": _sig(block.memory_in_flight(p) / 2**20),
             "memory_budget_mib": sw.settings["memory_budget_mb"],
-            "results_memory_mib": _sig(RESULT_COPIES * out * n / 2**20),
+            "results_memory_mib": _sig(block.results_memory(p, n) / 2**20),
             "estimated_s": _sig(env_steps / (rate * devices))}
 
 
@@ -159,57 +159,123 @@ def provenance_digest(prov: dict) -> str:
     return hashlib.sha256(json.dumps(prov["numeric"], sort_keys=True).encode()).hexdigest()[:12]
 
 
-def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = False) -> dict:
+def read_record(out: Path) -> dict | None:
+    """The folder's sweep.json, or None; a damaged one is a RunError naming it."""
+    meta = Path(out) / "sweep.json"
+    if not meta.exists():
+        return None
+    try:
+        rec = json.loads(meta.read_text())
+        if not isinstance(rec, dict) or not isinstance(rec.get("fingerprint"), str):
+            raise ValueError("no fingerprint")
+        return rec
+    except (OSError, ValueError) as exc:
+        raise RunError(f"{meta}: unreadable ({exc}); it pins what the folder holds: use another --out",
+                       field="--out") from None
+
+
+def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0) -> dict:
     """config.toml + sweep.json pin what the folder holds: a different sweep is refused, and so
-    is a resume under other versions, flags or CPU (:mod:`jaxhybrid.provenance`) unless
+    is a resume under other versions, flags or CPU (:func:`jaxhybrid.provenance.check`) unless
     ``ignore_provenance`` (``--ignore-provenance``; sweep.json then keeps the earlier ones).
-    Returns what sweep.json holds."""
-    meta = out / "sweep.json"
+    Process 0 writes them; the other processes wait up to ``wait_s`` for process 0's and are
+    checked against it, so every process of a run is compared with the same record. Returns
+    what sweep.json holds."""
     fp = fingerprint(sw)
     prov = provenance.provenance(block=sw.settings["block"])
-    record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": []}
-    if meta.exists():
-        old = json.loads(meta.read_text())
+    old = read_record(out)
+    t0 = time.monotonic()
+    while process_index != 0 and (old is None or old.get("started_by") != "process 0"):
+        if time.monotonic() - t0 > wait_s:
+            raise RunError(f"{out}: process 0 did not write sweep.json within {wait_s:g} s "
+                           f"(sweep.peer_timeout_s); start it with the same command", field="sweep.peer_timeout_s")
+        time.sleep(0.2)
+        old = read_record(out)
+    record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": [],
+              "started_by": "process 0"}
+    if old is not None:
         if old["fingerprint"] != fp:
             raise RunError(f"{out}: holds a sweep of another configuration (fingerprint {old['fingerprint']}, "
                            f"this one {fp}; see {out / 'config.toml'}); use another --out, or the same "
                            f"config (only " + ", ".join(f"sweep.{k}" for k in RESULT_NEUTRAL) + " may change)",
                            field="--out")
-        diff = provenance.differences(old.get("provenance", {}), prov)
-        if diff and not ignore_provenance:
-            raise RunError(f"{out}: its chunks were computed with other versions, flags or CPU ("
-                           + "; ".join(diff) + "); the numbers may differ in round-off. Use another --out, "
-                           "or --ignore-provenance to resume anyway (sweep.json records both)", field="--out")
-        earlier = old.get("earlier_provenance", [])
-        record["earlier_provenance"] = earlier + ([old["provenance"]] if diff and "provenance" in old else [])
+        record["earlier_provenance"] = provenance.check(old.get("provenance"), prov, str(out / "sweep.json"),
+                                                        old.get("earlier_provenance", []), ignore_provenance)
     if process_index == 0:
         write_text(out / "config.toml", snapshot(sw))
-        write_text(meta, json.dumps(record, indent=1))
+        write_text(out / "sweep.json", json.dumps(record, indent=1))
     return record
 
 
 def pinned_block(out_dir) -> int | None:
     """The block size a run folder was started with (a resume must keep it)."""
-    meta = Path(out_dir) / "sweep.json"
-    return json.loads(meta.read_text())["block"] if meta.exists() else None
+    rec = read_record(Path(out_dir))
+    return rec.get("block") if rec else None
+
+
+def load(out_dir, n: int | None = None) -> dict[str, np.ndarray]:
+    """The per-draw results of a sweep's run folder (draws 0..n-1; default: all the folder's
+    ``sweep.draws``), checked against the run's fingerprint in sweep.json."""
+    out = Path(out_dir)
+    rec = read_record(out)
+    if rec is None:
+        raise RunError(f"{out}: no sweep.json; not a sweep's run folder", field="--out")
+    if n is None:
+        n = config_mod.load_toml(out / "config.toml")["sweep"]["draws"]
+    return ChunkStore(out, rec["fingerprint"]).load(n)
+
+
+def _failed_path(out: Path, process_index: int) -> Path:
+    return out / "chunks" / f".failed-process-{process_index}"
+
+
+def _peer_failures(out: Path, process_count: int) -> str | None:
+    """The message of a peer that stopped with an error (it leaves chunks/.failed-process-K)."""
+    for k in range(1, process_count):
+        f = _failed_path(out, k)
+        if f.exists():
+            return f"process {k} stopped: {f.read_text().strip()}"
+    return None
+
+
+def preflight(out: Path, sw: Sweep) -> tuple[Sweep, object]:
+    """What a run checks before it touches the folder: the block it keeps (a resume keeps the
+    folder's), the plan's bounds on memory (instant), every draw's values (in slices). Returns
+    (the sweep with its block, the plan)."""
+    if not sw.settings["block"] and pinned_block(out):
+        sw = sw._replace(settings={**sw.settings, "block": pinned_block(out)})
+    p = plan(sw)
+    check(sw, range(sw.settings["draws"]))
+    return sw._replace(settings={**sw.settings, "block": p.block}), p
 
 
 def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: int = 0,
         process_count: int = 1, figures: bool = True, stop_after_chunks: int | None = None,
         ignore_provenance: bool = False) -> dict | None:
     """Run (or resume) the sweep into ``out_dir``; returns the summary dict (process 0), or None
-    from the other processes of a multi-process run and when stopped early."""
+    from the other processes of a multi-process run and when stopped early. A process other
+    than 0 that stops with an error leaves its message for process 0, which then stops too."""
+    out = Path(out_dir)
+    try:
+        return _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks,
+                    ignore_provenance)
+    except BaseException as exc:
+        if process_index > 0 and out.is_dir():
+            (out / "chunks").mkdir(exist_ok=True)
+            write_text(_failed_path(out, process_index), f"{type(exc).__name__}: {exc}")
+        raise
+
+
+def _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks, ignore_provenance):
     from . import sweep_report
     t_start = time.perf_counter()
-    out = Path(out_dir)
     n = sw.settings["draws"]
-    if not sw.settings["block"] and pinned_block(out):  # a resume keeps the folder's block size
-        sw = sw._replace(settings={**sw.settings, "block": pinned_block(out)})
-    p = plan(sw)  # the bounds on memory first: they are instant, the draws' check is not
-    check(sw, range(n))
-    sw = sw._replace(settings={**sw.settings, "block": p.block})
+    sw, p = preflight(out, sw)
     out.mkdir(parents=True, exist_ok=True)  # only once the run is known to be valid
-    record = pin(out, sw, process_index, ignore_provenance)
+    if process_index == 0:
+        for k in range(1, process_count):  # a peer's failure note of an earlier attempt
+            _failed_path(out, k).unlink(missing_ok=True)
+    record = pin(out, sw, process_index, ignore_provenance, wait_s=sw.settings["peer_timeout_s"])
     store = ChunkStore(out, record["fingerprint"], provenance_digest(record["provenance"])).create()
 
     devs = list(devices or jax.local_devices())
@@ -224,7 +290,8 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
     if not ex.complete or process_index != 0:
         return None
     if process_count > 1:
-        executor.wait_for_all(store, n, sched.chunk, process_count, sw.settings["peer_timeout_s"])
+        executor.wait_for_all(store, n, sched.chunk, process_count, sw.settings["peer_timeout_s"],
+                              peer_failure=lambda: _peer_failures(out, process_count))
     summary = sweep_report.finish(out, sw, p, store, record, devices=len(devs), process_count=process_count,
                                   wall_s=time.perf_counter() - t_start, computed=total, compute_s=ex.compute_s,
                                   figures=figures)

@@ -24,61 +24,17 @@ from ..errors import ConfigError, RunError, did_you_mean
 from ..files import write_atomic, write_text
 from ..loop.metrics import cost_integrals
 from ..loop.scenario import gain_vector, make_config
-from ..sweep.block import Sweep, plan
-from ..sweep.store import load_results
+from ..sweep.block import Sweep
 from ..tune import gain_space, objective
-from ..tune.optimizer import (OPTIMIZERS, SCHEDULES, Setup, TrainState, chosen_theta, make_optimizer, setup,
+from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, setup,
                               start, train, training_draws)
 from . import config as config_mod
 from . import sweep
-from .config import SCHEMA, Field, slotine_li_inertia, slotine_li_k_d_max
+from .config import SCHEMA, slotine_li_inertia, slotine_li_k_d_max
+from .tune_schema import COST_SCHEMA, TUNE_SCHEMA, check_tables  # noqa: F401  (TUNE_SCHEMA: the CLI's)
 from .tables import write_rows
 
 DEFAULT_GAINS = ("K_p", "K_o", "Gamma_p", "gamma_f", "Lambda")
-
-TUNE_SCHEMA = {
-    "per_axis": Field(True, "tune each entry of a diagonal gain (K_p, K_o, Gamma_p, K_d, Lambda_d), or one "
-                      "factor per gain", kind="bool"),
-    "max_ratio": Field(10.0, "a tuned gain stays within [g0 / max_ratio, g0 * max_ratio] of its start (and "
-                       "inside the [gains] range)", 1.0, 1e6, lo_open=True),
-    "iterations": Field(30, "optimiser steps", 1, 10**6, kind="int"),
-    "batch": Field(32, "training draws per iteration", 1, 65536, kind="int"),
-    "resample": Field(False, "draw a fresh training batch every iteration (draws it*batch ...), or keep "
-                      "draws 0..batch-1", kind="bool"),
-    "seed": Field(0, "seed of the training draws", 0, 2**31 - 1, kind="int"),
-    "heldout_seed": Field(1, "seed of the held-out draws (must differ from tune.seed)", 0, 2**31 - 1, kind="int"),
-    "heldout_draws": Field(1024, "held-out draws of the before/after evaluation (0: skip it)", 0, 10**7, kind="int"),
-    "aggregate": Field("cvar", "what is minimised over the batch: the mean of J or its CVaR_alpha",
-                       choices=objective.AGGREGATES),
-    "cvar_alpha": Field(0.9, "alpha of CVaR_alpha (the mean of the worst 1 - alpha of the draws); also the "
-                        "evaluation's CVaR", 0.0, 1.0, hi_open=True),
-    "optimizer": Field("adam", "optax optimiser", choices=OPTIMIZERS),
-    "learning_rate": Field(0.05, "peak step size in log-gain (0.05: ~5 % per step)", 0.0, 10.0, lo_open=True),
-    "momentum": Field(0.0, "momentum of sgd", 0.0, 1.0, hi_open=True),
-    "schedule": Field("constant", "learning-rate schedule over the iterations", choices=SCHEDULES),
-    "final_lr_factor": Field(0.1, "cosine / exponential / warmup_cosine: final rate = factor x learning_rate",
-                             0.0, 1.0),
-    "warmup_iterations": Field(0, "warmup_cosine: linear warm-up iterations", 0, 10**6, kind="int"),
-    "clip_norm": Field(1.0, "clip the aggregate gradient to this global norm (0: no clipping)", 0.0, 1e12),
-    "checkpoint_every": Field(5, "write DIR/checkpoint.npz every this many iterations", 1, 10**6, kind="int"),
-    "segment_records": Field(1, "gradient memory: 1 checkpoints every record period of the scan; k > 1 also "
-                             "groups k periods per segment (less memory, one more recompute); 0 no "
-                             "checkpointing (every step's residuals kept)", 0, 10**6, kind="int"),
-    "select": Field("best", "the gains written: the iterate with the lowest training loss, or the last",
-                    choices=("best", "last")),
-}
-
-COST_SCHEMA = {
-    "xi": Field(1e6, "weight of int |xi|^2 [1/m^2] (1e6: 1 mm weighs as 1 N)", 0.0, None),
-    "force": Field(1.0, "weight of int (f_n - f_d)^2 [1/N^2]", 0.0, None),
-    "eqv": Field(1e4, "weight of int |e_qv|^2 (1e4: 0.01, ~1.1 deg of attitude error, weighs as 1 N; the "
-                 "attitude transient at the contact switch, |e_qv| ~ 0.07, dominates this term)", 0.0, None),
-    "effort": Field(0.1, "weight of int |u|^2 [s^2/rad^2]", 0.0, None),
-    "separation": Field(1e8, "weight of int max(0, -d)^2 after contact [1/m^2] (1e8: a 1-mm separation weighs "
-                        "as f_d = 10 N at k_s = 1e4 N/m)", 0.0, None),
-    "singular": Field(1.0, "weight of int max(0, 1 - sigma_min(J_hat) / metrics.sigma_margin)^2", 0.0, None),
-}
-
 
 class Tune(NamedTuple):
     sweep: Sweep           # the experiment, the uncertainty model and the [sweep] settings (held-out runs)
@@ -121,21 +77,6 @@ def resolve(*overrides) -> Tune:
                           f"= {settings['iterations']}")
     bounds(space, sw.cfg, settings["max_ratio"])
     return Tune(sw, settings, weights, space, tuple(o for o in overrides if o is not None))
-
-
-def check_tables(where: str, t) -> tuple[dict, dict]:
-    """One file's [tune] and [tune.cost] tables, each setting checked (an error names the file):
-    (the [tune] entries, the [tune.cost] entries). Also run by ``jaxhybrid sweep`` on a tuning
-    file, so that a typo there is never silently ignored."""
-    t = copy.deepcopy(t) if t is not None else {}
-    if not isinstance(t, dict):
-        raise ConfigError(f"{where}[tune] must be a table", field="tune")
-    c = t.pop("cost", None) or {}
-    if not isinstance(c, dict):
-        raise ConfigError(f"{where}[tune.cost] must be a table", field="tune.cost")
-    config_mod.check_table(where, "tune", {k: v for k, v in t.items() if k != "gains"}, TUNE_SCHEMA)
-    config_mod.check_table(where, "tune.cost", c, COST_SCHEMA)
-    return t, c
 
 
 def training_sweep(tn: Tune, draws: int) -> Sweep:
@@ -259,26 +200,27 @@ def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | 
                     ignore_provenance: bool = False) -> tuple[TrainState, list] | None:
     """(the checkpoint's TrainState, the earlier provenances), or None without a checkpoint.
     Another run's checkpoint is refused; so is one written under other versions, flags, CPU or
-    device count (:mod:`jaxhybrid.provenance`), unless ``ignore_provenance``."""
+    device count (:func:`jaxhybrid.provenance.check`), unless ``ignore_provenance``; a damaged
+    one is a RunError naming it."""
     if not path.exists():
         return None
-    with np.load(path) as z:
-        meta = json.loads(bytes(z["meta"]).decode())
-        if meta["fingerprint"] != fp:
-            raise RunError(f"{path}: a checkpoint of another tuning configuration (fingerprint "
-                           f"{meta['fingerprint']}, this one {fp}); use another --out", field="--out")
-        earlier = meta.get("earlier_provenance", [])
-        if prov is not None:
-            diff = provenance.differences(meta.get("provenance") or {}, prov)
-            if diff and not ignore_provenance:
-                raise RunError(f"{path}: written with other versions, flags, CPU or devices (" + "; ".join(diff)
-                               + "); the trajectory may differ in round-off. Use another --out, or "
-                               "--ignore-provenance to resume anyway (tune.json records both)", field="--out")
-            if diff and meta.get("provenance"):
-                earlier = earlier + [meta["provenance"]]
-        theta = {k: jnp.asarray(z[f"theta.{k}"], v.dtype) for k, v in theta0.items()}
-        leaves, treedef = jax.tree_util.tree_flatten(opt_state0)
-        restored = [jnp.asarray(z[f"opt.{i:04d}"], getattr(x, "dtype", None)) for i, x in enumerate(leaves)]
+    try:
+        with np.load(path) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            if meta["fingerprint"] != fp:
+                raise RunError(f"{path}: a checkpoint of another tuning configuration (fingerprint "
+                               f"{meta['fingerprint']}, this one {fp}); use another --out", field="--out")
+            earlier = meta.get("earlier_provenance", [])
+            if prov is not None:
+                earlier = provenance.check(meta.get("provenance"), prov, str(path), earlier, ignore_provenance)
+            theta = {k: jnp.asarray(z[f"theta.{k}"], v.dtype) for k, v in theta0.items()}
+            leaves, treedef = jax.tree_util.tree_flatten(opt_state0)
+            restored = [jnp.asarray(z[f"opt.{i:04d}"], getattr(x, "dtype", None)) for i, x in enumerate(leaves)]
+    except RunError:
+        raise
+    except Exception as exc:  # a damaged or foreign file: zip, JSON, missing members
+        raise RunError(f"{path}: an unreadable checkpoint ({type(exc).__name__}: {exc}); move it away to start "
+                       f"over, or use another --out", field="--out") from None
     state = TrainState(meta["iteration"], theta, jax.tree_util.tree_unflatten(treedef, restored), meta["history"])
     return state, earlier
 
@@ -300,8 +242,13 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
     fp = fingerprint(tn)
     s = tn.settings
     st = setup_of(tn)
-    if evaluate and s["heldout_draws"] > 0:  # the held-out sweep's bounds, before hours of training
-        plan(heldout_sweep(tn, None))
+    if evaluate and s["heldout_draws"] > 0:  # the held-out sweep's checks, before hours of training
+        before = out / "heldout" / "before"  # ("after" has the same draws and bounds, other gains)
+        held, _ = sweep.preflight(before, heldout_sweep(tn, None))
+        old = sweep.read_record(before)
+        if old is not None and old["fingerprint"] != sweep.fingerprint(held):
+            raise RunError(f"{before}: holds a held-out sweep of other settings (e.g. another tune.heldout_seed); "
+                           f"use another --out", field="--out")
     out.mkdir(parents=True, exist_ok=True)
     opt, sched = make_optimizer(s)
     state = start(st, opt)
@@ -423,7 +370,7 @@ def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=Tr
         sw = heldout_sweep(tn, gains)
         summ = sweep.run(out / "heldout" / name, sw, progress=progress, figures=figures,
                          ignore_provenance=ignore_provenance)
-        res = load_results(out / "heldout" / name, sw.settings["draws"])
+        res = sweep.load(out / "heldout" / name, sw.settings["draws"])
         J = draw_costs(tn, res)
         fin = np.isfinite(J)
         rows[name] = {"cvar_J": objective.aggregate(J, "cvar", alpha), "mean_J": float(np.mean(J[fin])),

@@ -15,8 +15,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .. import provenance
 from ..files import write_text
-from ..loop.devices import CPU_CODEGEN_FLAGS, use_cpu_cores
+from ..loop import devices
+from ..loop.devices import CPU_CODEGEN_FLAGS
 
 _PROBE = "from jax._src.lib import xla_client as xc; xc.make_cpu_client()"
 
@@ -30,28 +32,36 @@ def cache_dir() -> Path:
 
 
 def _jaxlib_version() -> str:
-    import importlib.metadata
-    try:
-        return importlib.metadata.version("jaxlib")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
+    return provenance.version("jaxlib") or "unknown"
 
 
-def probe(flag: str, timeout_s: float = 120.0) -> bool:
-    """Whether a fresh process with ``XLA_FLAGS=flag`` starts XLA's CPU client (an unknown flag
-    aborts it)."""
-    env = {**os.environ, "XLA_FLAGS": flag}
+def _starts(flags: str, timeout_s: float) -> bool | None:
+    """Whether a fresh process with ``XLA_FLAGS=flags`` starts XLA's CPU client; None when it
+    could not be told (no child process, a time-out)."""
+    env = {**os.environ, "XLA_FLAGS": flags}
     try:
         r = subprocess.run([sys.executable, "-c", _PROBE], env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, timeout=timeout_s)
     except (OSError, subprocess.TimeoutExpired):
-        return False
+        return None
     return r.returncode == 0
 
 
+def probe(flag: str, timeout_s: float = 120.0) -> bool | None:
+    """Whether XLA accepts ``flag`` (an unknown flag aborts start-up): True, False, or None when
+    the answer is not definite (the child failed without the flag too, or timed out), which is
+    never cached."""
+    with_flag = _starts(flag, timeout_s)
+    if with_flag:
+        return True
+    if with_flag is None or not _starts("", timeout_s):
+        return None
+    return False
+
+
 def accepted(flag: str, probe_fn=None) -> bool:
-    """:func:`probe`, cached per (jaxlib version, flag) in :func:`cache_dir` (an unwritable cache
-    only means probing again next time)."""
+    """:func:`probe`, cached per (jaxlib version, flag) in :func:`cache_dir` when definite (an
+    unwritable cache only means probing again next time); an indefinite answer counts as no."""
     key = f"jaxlib {_jaxlib_version()} {flag}"
     path = cache_dir() / "xla_flags.json"
     try:
@@ -61,6 +71,8 @@ def accepted(flag: str, probe_fn=None) -> bool:
     if isinstance(known, dict) and isinstance(known.get(key), bool):
         return known[key]
     ok = (probe_fn or probe)(flag)
+    if ok is None:
+        return False
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_text(path, json.dumps({**(known if isinstance(known, dict) else {}), key: ok}, indent=1))
@@ -75,11 +87,15 @@ def setup_devices(n: int | None = None, log=lambda text: print(text, file=sys.st
     it). Call before the first JAX computation. Returns the device count."""
     from jax._src import xla_bridge
     if xla_bridge.backends_are_initialized():
-        return use_cpu_cores(n)
-    flags = os.environ.get("XLA_FLAGS", "")
-    name = CPU_CODEGEN_FLAGS.split("=")[0]
-    use = name.lstrip("-") in flags or accepted(CPU_CODEGEN_FLAGS)
+        return devices.use_cpu_cores(n)
+    use = devices.codegen_flag_given() or accepted(CPU_CODEGEN_FLAGS)
     if not use:
         log(f"jaxhybrid: this XLA (jaxlib {_jaxlib_version()}) does not accept {CPU_CODEGEN_FLAGS}; running "
             f"without it (the closed loop may be ~1.4x slower, docs/performance.md)")
-    return use_cpu_cores(n, codegen_flags=use)
+    return devices.use_cpu_cores(n, codegen_flags=use)
+
+
+def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
+    """The public form (``jaxhybrid.use_cpu_cores``): ``n`` CPU devices (default: one per usable
+    core) and, with ``codegen_flags``, the codegen flag where XLA accepts it (:func:`setup_devices`)."""
+    return setup_devices(n) if codegen_flags else devices.use_cpu_cores(n)

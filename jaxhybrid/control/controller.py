@@ -34,6 +34,7 @@ class ControllerOptions:
     force_law: str = "mrac"          # eqs. (23)-(28); "fixed": eq. (22)
     e_h: str = "decoupled"           # e_h = P_p e_p; "coupled": - phi_hat eps_f n_in too
     estimator: str = "nominal"       # §4.5 (b); "force": §4.5 (a)
+    normal_filter: str = "second_order"  # estimator (a)'s filter: frame.NORMAL_FILTERS
     ik: str = "inverse"              # eq. (29); "dls": damped least squares
 
 
@@ -82,6 +83,7 @@ class ControllerODE(NamedTuple):
     f_m: jax.Array    # () force reference model (23)
     z_v: jax.Array    # (3,) filtered-derivative state of the measured p
     n_f: jax.Array    # (3,) normal filter state, estimator (a)
+    n_r: jax.Array    # (3,) its rate state n_f' (the second-order filter's), estimator (a); 0 otherwise
 
 
 class ControllerState(NamedTuple):
@@ -128,7 +130,8 @@ def init(settings: ControllerSettings, est0: InitialEstimates, meas0: Measuremen
     R_bs0 = constraint_frame(inward_normal(cyl, meas0.p), cyl.axis)
     phi0 = 1.0 / jnp.asarray(est0.k_hat_s, dtype)
     ode = ControllerODE(a_hat=jnp.asarray(est0.a_hat, dtype), phi_hat=phi0,
-                        f_m=jnp.zeros((), dtype), z_v=meas0.p, n_f=R_bs0[:, 2])
+                        f_m=jnp.zeros((), dtype), z_v=meas0.p, n_f=R_bs0[:, 2],
+                        n_r=jnp.zeros(3, dtype))
     return ControllerState(ode, jnp.zeros((), bool), meas0.p, meas0.R_be, R_bs0,
                            desired_attitude_in_frame(R_bs0, meas0.R_be), phi0, cyl)
 
@@ -145,19 +148,21 @@ def detect_contact(options: ControllerOptions, settings: ControllerSettings,
 
 
 def constraint_frame_estimate(options, settings, state, meas, p_dot):
-    """(R_bs, omega_s, n_f_dot): approach frame before contact, the estimator after."""
+    """(R_bs, omega_s, n_f_dot, n_r_dot): approach frame before contact, the estimator after."""
     ode = state.ode
     if options.estimator == "nominal":
         R_c, w_c = frame.nominal_frame(state.cylinder, meas.p, p_dot)
-        n_f_dot = jnp.zeros_like(ode.n_f)
+        n_f_dot, n_r_dot = jnp.zeros_like(ode.n_f), jnp.zeros_like(ode.n_r)
     else:
-        n_f_dot = frame.force_normal_rate(ode.n_f, meas.f, p_dot, settings.tau_n,
-                                          settings.gate_speed, settings.contact_threshold)
+        n_f_dot, n_r_dot = frame.force_normal_rate(ode.n_f, ode.n_r, meas.f, p_dot, settings.tau_n,
+                                                   settings.gate_speed, settings.contact_threshold,
+                                                   options.normal_filter)
         n_f_dot = jnp.where(state.in_contact, n_f_dot, 0.0)
+        n_r_dot = jnp.where(state.in_contact, n_r_dot, 0.0)
         R_c, w_c = frame.force_frame(ode.n_f, n_f_dot, state.cylinder.axis)
     R_bs = jnp.where(state.in_contact, R_c, state.R_bs0)
     omega_s = jnp.where(state.in_contact, w_c, 0.0)
-    return R_bs, omega_s, n_f_dot
+    return R_bs, omega_s, n_f_dot, n_r_dot
 
 
 def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings,
@@ -173,7 +178,7 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
     with jax.named_scope("velocity_filter"):  # lagged measured velocity (breaks the c_p loop)
         p_dot = (meas.p - ode.z_v) / settings.tau_v
     with jax.named_scope("constraint_frame_sec4.5"):
-        R_bs, omega_s, n_f_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
+        R_bs, omega_s, n_f_dot, n_r_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
         n_in = R_bs[:, 2]
         f_n = dot(n_in, meas.f)
     with jax.named_scope("force_eq22-28"):
@@ -200,7 +205,7 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
         a_dot = adaptation.kinematic_adaptation(options.e_h, gains.Gamma_p, Y_p, R_bs, e_p, ode.phi_hat, eps_f,
                                                 contact)
 
-    d_ode = ControllerODE(a_hat=a_dot, phi_hat=phi_dot, f_m=f_m_dot, z_v=p_dot, n_f=n_f_dot)
+    d_ode = ControllerODE(a_hat=a_dot, phi_hat=phi_dot, f_m=f_m_dot, z_v=p_dot, n_f=n_f_dot, n_r=n_r_dot)
     out = ControlOutput(u=u, v_h=v_h, v_o=v_o, v_f=v_f, e_p=e_p, e_q=e_q, p_d=p_d, R_bs=R_bs,
                         f_n=f_n, eps_f=eps_f, J_hat=J_hat)
     return d_ode, out

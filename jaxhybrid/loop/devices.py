@@ -69,13 +69,18 @@ def use_cpu_cores(n: int | None = None, codegen_flags: bool = False) -> int:
     if xla_bridge.backends_are_initialized():
         return len(jax.devices())
     flags = os.environ.get("XLA_FLAGS", "")
-    if codegen_flags and "xla_cpu_use_fusion_emitters" not in flags:
+    if codegen_flags and not codegen_flag_given():
         os.environ["XLA_FLAGS"] = (flags + " " + CPU_CODEGEN_FLAGS).strip()
     if "xla_force_host_platform_device_count" in flags:
         return len(jax.devices())
     n = n or available_cpus()
     jax.config.update("jax_num_cpu_devices", int(n))
     return n
+
+
+def codegen_flag_given() -> bool:
+    """Whether ``XLA_FLAGS`` already sets the fusion-emitter flag (a user's choice always wins)."""
+    return CPU_CODEGEN_FLAGS.split("=")[0].lstrip("-") in os.environ.get("XLA_FLAGS", "")
 
 
 def batch_sharding():

@@ -167,7 +167,7 @@ def parameter_sizes(links, masses) -> np.ndarray:
 def make_config(cfg: dict) -> LoopConfig:
     c, i, m, s = cfg["controller"], cfg["integrator"], cfg["metrics"], cfg["scenario"]
     opts = ControllerOptions(hybrid_law=c["hybrid_law"], force_law=c["force_law"], e_h=c["e_h"],
-                             estimator=c["estimator"], ik=c["ik"])
+                             estimator=c["estimator"], normal_filter=c["normal_filter"], ik=c["ik"])
     return LoopConfig(controller=opts, integrator=i["method"], dt=i["dt"], duration=i["duration"],
                       record_every=i["record_every"], steady_start=m["steady_start"],
                       sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],

@@ -77,6 +77,8 @@ class Plan(NamedTuple):
     dtype: object
     block: int
     drawn: tuple       # the drawn ScenarioNumbers fields (batched in a block)
+    lane_bytes: int    # memory of one draw in flight (lane_bytes)
+    result_bytes: int  # bytes of one draw's results
 
 
 def plan(sw: Sweep) -> Plan:
@@ -94,12 +96,13 @@ def plan(sw: Sweep) -> Plan:
     lane, out = lane_bytes(lc, params, nominal, basis, stride)
     budget = sw.settings["memory_budget_mb"]
     block = sw.settings["block"] or auto_block(lane, budget, sw.settings["draws"])
-    if IN_FLIGHT_PER_DEVICE * block * lane > budget * 2**20:
+    p = Plan(lc, params, nominal, basis, stride, dtype, block, drawn, lane, out)
+    if memory_in_flight(p) > budget * 2**20:
         raise ConfigError(f"sweep.block = {block}: {block} draws in flight need ~{block * lane / 2**20:.0f} MiB "
                           f"per device, over sweep.memory_budget_mb = {budget:g}; allowed: block <= "
                           f"{max(1, int(budget * 2**20 // (IN_FLIGHT_PER_DEVICE * lane)))} (or raise the budget)",
                           field="sweep.block")
-    need = RESULT_COPIES * out * sw.settings["draws"]
+    need = results_memory(p, sw.settings["draws"])
     limit = sw.settings["results_memory_mb"] * 2**20
     if need > limit:
         raise ConfigError(f"sweep.draws = {sw.settings['draws']}: the finished table of per-draw results needs "
@@ -107,7 +110,17 @@ def plan(sw: Sweep) -> Plan:
                           f"the report is built), over sweep.results_memory_mb = {sw.settings['results_memory_mb']:g}; "
                           f"allowed: draws <= {max(1, int(limit // (RESULT_COPIES * out)))} (or a larger "
                           f"sweep.series_dt, or raise the limit)", field="sweep.draws")
-    return Plan(lc, params, nominal, basis, stride, dtype, block, drawn)
+    return p
+
+
+def memory_in_flight(p: Plan) -> int:
+    """Device memory of the blocks in flight on one device [bytes]."""
+    return IN_FLIGHT_PER_DEVICE * p.block * p.lane_bytes
+
+
+def results_memory(p: Plan, draws: int) -> int:
+    """Host memory of a finished sweep's per-draw results while its report is built [bytes]."""
+    return RESULT_COPIES * p.result_bytes * draws
 
 
 def lane_bytes(lc, params, nominal, basis, stride) -> tuple[int, int]:

@@ -133,15 +133,20 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
 
 
 def wait_for_all(store: ChunkStore, n: int, chunk: int, process_count: int, timeout_s: float,
-                 poll_s: float = 0.5) -> None:
+                 poll_s: float = 0.5, peer_failure: Callable[[], str | None] | None = None) -> None:
     """Process 0 of a multi-process sweep: wait until every draw's chunk is in the store. When no
     new chunk arrives for ``timeout_s`` (``sweep.peer_timeout_s``), raise
-    :class:`~jaxhybrid.errors.RunError` naming the processes whose chunks are missing."""
+    :class:`~jaxhybrid.errors.RunError` naming the processes whose chunks are missing; at once
+    when ``peer_failure()`` reports a peer that stopped with an error."""
     last, seen = time.monotonic(), -1
     while True:
         missing = store.missing(n)
         if not missing:
             return
+        failed = peer_failure() if peer_failure else None
+        if failed:
+            raise RunError(f"{store.folder}: {failed}; fix that and rerun the same command (finished chunks "
+                           f"are kept)", field="--out")
         have = n - sum(b - a for a, b in missing)
         if have != seen:
             last, seen = time.monotonic(), have

@@ -73,7 +73,8 @@ class ChunkStore:
         self.chunks = self.folder / "chunks"
         self.fingerprint = fingerprint
         self.provenance = provenance
-        self._checked: dict[str, dict] = {}  # file name -> its manifest, once verified
+        self._checked: dict[tuple, dict] = {}  # (name, size, mtime) -> its manifest, once verified
+        self._listed: set = set()
 
     def create(self) -> "ChunkStore":
         self.chunks.mkdir(parents=True, exist_ok=True)
@@ -86,26 +87,36 @@ class ChunkStore:
         """Every chunk file by name, each one's manifest verified (:meth:`manifest`)."""
         if not self.chunks.is_dir():
             return []
-        found = []
+        found, listed = [], set()
         for f in self.chunks.iterdir():
             m = CHUNK_RE.match(f.name)
             if m:
                 a, b = int(m.group(1)), int(m.group(2))
+                listed.add(self._key(f))
                 self.manifest(f, a, b)
                 found.append((a, b, f))
+        self._listed = listed
         return sorted(found)
+
+    @staticmethod
+    def _key(f: Path) -> tuple:
+        st = f.stat()  # a file replaced under the same name is verified again
+        return f.name, st.st_size, st.st_mtime_ns
 
     def manifest(self, f: Path, start: int, stop: int) -> dict:
         """The chunk's manifest, checked against this run's fingerprint and its file name."""
-        if f.name in self._checked:
-            return self._checked[f.name]
+        key = self._key(f)
+        if key in self._checked:
+            return self._checked[key]
         hint = "move it out of the folder (or delete it) to recompute those draws, or use another --out"
         try:
             with np.load(f) as z:
                 if "meta" not in z.files:
-                    raise RunError(f"{f}: a chunk file without this run's manifest (not written by jaxhybrid "
-                                   f"sweep for this folder); {hint}", field="--out")
+                    raise RunError(f"{f}: a chunk file without a run manifest (hand-made, or written by a "
+                                   f"jaxhybrid before 0.2, whose folders cannot be resumed); {hint}", field="--out")
                 meta = json.loads(bytes(z["meta"]).decode())
+                if not isinstance(meta, dict):
+                    raise ValueError("the manifest is not a JSON object")
         except RunError:
             raise
         except Exception as exc:  # a damaged or foreign file: zip, pickle or JSON errors
@@ -113,14 +124,14 @@ class ChunkStore:
                            field="--out") from None
         want = self.fingerprint
         if want is None:  # a reader without the config: every chunk must be of one run
-            want = next((m["fingerprint"] for m in self._checked.values()), meta.get("fingerprint"))
+            want = next((m.get("fingerprint") for m in self._checked.values()), meta.get("fingerprint"))
         if meta.get("fingerprint") != want:
             raise RunError(f"{f}: a chunk of another sweep (fingerprint {meta.get('fingerprint')}, this run "
                            f"{want}); {hint}", field="--out")
         if (meta.get("start"), meta.get("stop")) != (start, stop):
             raise RunError(f"{f}: its manifest holds draws {meta.get('start')}..{meta.get('stop')}, its name "
                            f"{start}..{stop}; {hint}", field="--out")
-        self._checked[f.name] = meta
+        self._checked[key] = meta
         return meta
 
     def covered(self) -> list[tuple[int, int]]:
@@ -132,7 +143,7 @@ class ChunkStore:
     def provenances(self) -> list[str]:
         """The distinct provenance digests of the verified chunks (more than one: the run was
         resumed under other versions, with the override)."""
-        return sorted({m.get("provenance") or "" for m in self._checked.values()})
+        return sorted({m.get("provenance") or "" for k, m in self._checked.items() if k in self._listed})
 
     def write(self, start: int, stop: int, arrays: dict) -> None:
         if self.fingerprint is None:
@@ -140,8 +151,9 @@ class ChunkStore:
         meta = {"fingerprint": self.fingerprint, "start": int(start), "stop": int(stop),
                 "provenance": self.provenance}
         arrays = {**arrays, "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
-        write_atomic(self.path(start, stop), lambda fh: np.savez(fh, **arrays))
-        self._checked[self.path(start, stop).name] = meta
+        path = self.path(start, stop)
+        write_atomic(path, lambda fh: np.savez(fh, **arrays))
+        self._checked[self._key(path)] = meta
 
     def load(self, n: int) -> dict[str, np.ndarray]:
         """Every chunk file's arrays, concatenated in draw order, for draws 0..n-1."""
@@ -154,8 +166,12 @@ class ChunkStore:
         for a, b, f in files:
             if b <= at or a >= n:
                 continue
-            with np.load(f) as z:
-                d = {k: z[k] for k in z.files if k != "meta"}
+            try:
+                with np.load(f) as z:
+                    d = {k: z[k] for k in z.files if k != "meta"}
+            except Exception as exc:  # a damaged data member (zip CRC, truncated array)
+                raise RunError(f"{f}: an unreadable chunk file ({type(exc).__name__}: {exc}); move it out of the "
+                               f"folder to recompute those draws", field="--out") from None
             if not np.array_equal(d.get("index"), np.arange(a, b)):
                 raise RunError(f"{f}: its draw indices are not {a}..{b - 1}; move it out of the folder to "
                                f"recompute those draws", field="--out")
