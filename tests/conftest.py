@@ -3,6 +3,7 @@ each distinct closed loop once (JAX compiles take seconds each on a 2-core machi
 from __future__ import annotations
 
 import functools
+import logging
 
 import jax
 import numpy as np
@@ -54,3 +55,41 @@ def _cached(key):
 def run_cached(*overrides):
     import json
     return _cached(json.dumps(deep_merge(*overrides), sort_keys=True))
+
+
+def expect_exit_2(capsys, argv, *needles):
+    """The CLI ends with exit code 2 and ONE line on stderr holding every needle, no traceback."""
+    from jaxhybrid.app import cli
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, (n, err)
+    return err
+
+
+# Validation may run JAX's own eager helpers (the draws' random bits, dtype conversions of the
+# parameters); a program of the closed loop (the block, the rollout, the gradient) never.
+EAGER_HELPERS = {"_uniform_bits", "convert_element_type", "broadcast_in_dim", "concatenate", "reshape"}
+
+
+class CompileWatch(logging.Handler):
+    """Collects the names of the XLA programs compiled while installed (jax_log_compiles on)."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.names: list[str] = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.names.append(msg.split()[1].removeprefix("jit(").split(")")[0])
+
+    def __enter__(self):
+        logging.getLogger("jax").addHandler(self)
+        jax.config.update("jax_log_compiles", True)
+        return self.names
+
+    def __exit__(self, *exc):
+        jax.config.update("jax_log_compiles", False)
+        logging.getLogger("jax").removeHandler(self)

@@ -9,6 +9,9 @@ from jaxhybrid.robot.mjcf import LINK_MASSES, arm_mjcf
 from jaxhybrid.plants import arm, chain
 
 RNG = np.random.default_rng(3)
+EPS = float(np.finfo(np.float64).eps)
+# float64 through a 6-body recursion (~40 roundings): 64 eps relative, against the same model in C
+TOL = 64 * EPS
 
 
 def _draws(n=3):
@@ -36,11 +39,11 @@ def test_traced_parameters_match_compiled_mjcf(x64):
         mujoco.mj_forward(m, d)
         Mref = np.zeros((6, 6))
         mujoco.mj_fullM(m, d, Mref)
-        np.testing.assert_allclose(np.asarray(M[i]), Mref, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(b[i]), d.qfrc_bias, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(M[i]), Mref, rtol=TOL, atol=TOL * np.abs(Mref).max())
+        np.testing.assert_allclose(np.asarray(b[i]), d.qfrc_bias, rtol=TOL, atol=TOL * np.abs(d.qfrc_bias).max())
         # And the traced fields are exactly those MuJoCo compiled.
         cm = arm.chain_model(jnp.asarray(links[i]), jnp.asarray(masses[i]))
         np.testing.assert_allclose(np.asarray(cm.body_pos), m.body_pos[1:], atol=1e-15)
-        np.testing.assert_allclose(np.asarray(cm.body_inertia), m.body_inertia[1:], rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(cm.body_inertia), m.body_inertia[1:], rtol=4 * EPS)  # m r^2 products
         np.testing.assert_allclose(np.asarray(cm.body_ipos), m.body_ipos[1:], atol=1e-15)
 

@@ -2,6 +2,7 @@
 Slotine–Li, against the kinematic scheme, and batched against unbatched (float64)."""
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -9,6 +10,8 @@ from conftest import deep_merge, run_cached
 from jaxhybrid.app import config
 from jaxhybrid.loop import metrics, scenario
 from jaxhybrid.loop import rollout as runner
+from jaxhybrid.robot import kinematics
+from jaxhybrid.robot.mjcf import arm_mjcf
 
 # 2 s: the initial 100-mm task offset is absorbed by ~0.3 s; no contact yet.
 FREE = {"integrator": {"duration": 2.0, "dtype": "float64"}, "metrics": {"steady_start": 1.0}}
@@ -27,10 +30,24 @@ def test_exact_cascade_follows_the_kinematic_scheme(x64):
     m_bad, _, _ = run_cached(FREE, EXACT, CHAIN, {"scenario": {"masses_hat_scale": 0.8}})
     assert m["status"] == "no_contact" and m_bad["status"] == "no_contact"  # free space, by design
     late = cas.t >= 0.5
-    dp_yz = np.linalg.norm(cas.p[late, 1:] - kin.p[late, 1:], axis=1)
-    assert dp_yz.max() < 2e-4, dp_yz.max()
     sig = np.linalg.norm(cas.sigma[late], axis=1)
     assert sig.max() < 3e-3, sig.max()
+    # The joints move at u + theta_tilde_dot, theta_tilde_dot = sigma - Lambda theta_tilde with
+    # |theta_tilde| <= max|sigma| / Lambda: a tool-velocity error <= |J_p|_F 2 max|sigma|, which the
+    # position loop holds at that over K_p = 20; |J_p|_F <= sqrt(6) (l1 + l2 + l3) (each column
+    # z_j x (p - o_j)).
+    dp_yz = np.linalg.norm(cas.p[late, 1:] - kin.p[late, 1:], axis=1)
+    J_F = np.sqrt(6.0) * kinematics.LINKS_PAPER.sum()
+    assert dp_yz.max() <= J_F * 2 * sig.max() / 20.0, (dp_yz.max(), J_F * 2 * sig.max() / 20.0)
+    # 20 % light model, no adaptation: K_d sigma carries the unbalanced fifth of the torque,
+    # sigma ~ -0.2 K_d^-1 (M theta_r_ddot + g); g (MuJoCo C, at theta(0): the tool stays within
+    # 0.1 m of p(0)) dominates, M theta_r_ddot and g's change along the path are <~ 20 % of it
+    mj = mujoco.MjModel.from_xml_string(arm_mjcf(kinematics.LINKS_PAPER))
+    d = mujoco.MjData(mj)
+    d.qpos[:] = kinematics.THETA0_PAPER
+    mujoco.mj_forward(mj, d)
+    K_d = np.asarray(config.resolve(CHAIN)["gains"]["K_d"], float)
+    assert m_bad["peak_sigma"] == pytest.approx(np.linalg.norm(0.2 * d.qfrc_bias / K_d), rel=0.2)
     assert m_bad["peak_sigma"] > 10 * m["peak_sigma"], (m_bad["peak_sigma"], m["peak_sigma"])
 
 
@@ -81,7 +98,10 @@ def test_chain_and_mjx_cascades_agree(x64):
     m_c, _, rc = run_cached(short, CHAIN)
     m_x, _, rx = run_cached(short, {"plant": {"kind": "mjx"}})
     assert m_c["status"] == m_x["status"] == "no_contact"
-    np.testing.assert_allclose(rx.p, rc.p, atol=1e-9)
-    np.testing.assert_allclose(rx.tau, rc.tau, rtol=1e-7, atol=1e-7)
-    np.testing.assert_allclose(rx.sigma, rc.sigma, rtol=1e-7, atol=1e-9)
-    assert m_x["peak_sigma"] == pytest.approx(m_c["peak_sigma"], rel=1e-7)
+    # one step of either backend agrees with MuJoCo C to 1e-12 relative (tests/test_chain.py,
+    # tests/test_mjx_plant.py); the loop (K_p, K_d) contracts, so round-off does not grow: 1e-11
+    tol = 1e-11
+    np.testing.assert_allclose(rx.p, rc.p, rtol=tol, atol=tol)
+    np.testing.assert_allclose(rx.tau, rc.tau, rtol=tol, atol=tol * np.abs(rc.tau).max())
+    np.testing.assert_allclose(rx.sigma, rc.sigma, rtol=tol, atol=tol * np.abs(rc.sigma).max())
+    assert m_x["peak_sigma"] == pytest.approx(m_c["peak_sigma"], rel=tol)

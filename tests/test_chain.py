@@ -1,4 +1,4 @@
-"""jaxhybrid.plants.chain against MuJoCo C on the generated MJCF (float64, tolerance 1e-9).
+"""jaxhybrid.plants.chain against MuJoCo C on the generated MJCF (float64, tolerance 1e-12).
 
 Each model's functions are jitted once (the model closed over, so its constants fold) and
 vmapped over the random states. Contacts are disabled in the MuJoCo models (the tool tip
@@ -16,7 +16,10 @@ import pytest
 from jaxhybrid.robot.mjcf import arm_mjcf
 from jaxhybrid.plants import chain
 
-TOL = 1e-9
+# float64 eps (2.2e-16) x cond(M) (<= 120 on these states, mj_fullM) x ~40 roundings of a 6-body
+# recursion: qacc = M^-1 (...) to ~1e-12 relative; the kinematic and inverse-dynamics terms to ~1e-14.
+TOL = 1e-12
+EPS32 = float(np.finfo(np.float32).eps)
 N_STATES = 10
 N_STEPS = 10
 LINKS = [np.array([0.2794, 0.2286, 0.0923]),
@@ -25,7 +28,7 @@ DAMPING = np.array([0.3, 0.25, 0.2, 0.15, 0.1, 0.05])
 
 
 def _close(ours, ref, name=""):
-    """|ours - ref| <= 1e-9 max(|ref|, 1) elementwise (relative, absolute near zero)."""
+    """|ours - ref| <= TOL max(|ref|, 1) elementwise (relative, absolute near zero)."""
     ours, ref = np.asarray(ours), np.asarray(ref)
     assert ours.shape == ref.shape, (name, ours.shape, ref.shape)
     err = np.abs(ours - ref) / np.maximum(np.abs(ref), 1.0)
@@ -247,12 +250,16 @@ def test_float32():
     assert qacc.dtype == jnp.float32 and p.dtype == jnp.float32
     d = mujoco.MjData(m)
     sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
+    M = np.zeros((6, 6))
     for i in range(N_STATES):
         d.qpos[:], d.qvel[:], d.ctrl[:] = f32["q"][i], f32["qd"][i], f32["tau"][i]
         mujoco.mj_forward(m, d)
-        np.testing.assert_allclose(p[i], d.site_xpos[sid], atol=1e-6)
+        # the tool site through 6 float32 rotations: ~8 roundings of the reach (l1 + l2 + l3)
+        np.testing.assert_allclose(p[i], d.site_xpos[sid], atol=8 * EPS32 * LINKS[0].sum())
+        mujoco.mj_fullM(m, d, M)
         scale = max(1.0, np.abs(d.qacc).max())
-        np.testing.assert_allclose(qacc[i], d.qacc, atol=2e-4 * scale)
+        # the solve M qacc = tau - bias loses cond(M); x 4 for the bias and the factorisation
+        np.testing.assert_allclose(qacc[i], d.qacc, atol=4 * EPS32 * np.linalg.cond(M) * scale)
 
 
 def test_rejects_unsupported_models():
@@ -272,8 +279,18 @@ def test_rejects_unsupported_models():
         "no site": mjcf(f'<body>{hinge}</body>'),
         "spring": mjcf(f'<body><joint type="hinge" stiffness="1"/><geom size="0.1"/>{site}</body>'),
     }
+    message = {
+        "branched": r"not a serial chain: body 2 has parent 0",
+        "ball joint": r"expected 1 joints/dofs for 1 bodies, got njnt=1, nv=3, nq=4",
+        "two hinges": r"expected 1 joints/dofs for 1 bodies, got njnt=2, nv=2",
+        "no joint": r"expected 2 joints/dofs for 2 bodies, got njnt=1",
+        "site not on last body": r"site 'tool' must be on the last body of the chain",
+        "no site": r"no site named 'tool'",
+        "spring": r"unsupported non-zero model features: \['jnt_stiffness'\]",
+    }
+    assert set(message) == set(bad)
     for name, xml in bad.items():
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=message[name]):
             chain.chain_from_mujoco(mujoco.MjModel.from_xml_string(xml))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"unknown integrator 'midpoint' \(expected 'euler' or 'rk4'\)"):
         chain.step(cm, jnp.zeros(2), jnp.zeros(2), jnp.zeros(2), 1e-3, integrator="midpoint")

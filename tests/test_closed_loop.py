@@ -16,34 +16,99 @@ from jaxhybrid.loop import rollout as runner
 EXACT = {"scenario": {"links_hat_scale": 1.0}, "gains": {"Gamma_p": 0.0}}
 METRIC_KEYS = ["peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N", "peak_eqv", "rms_eqv"]
 
+# The paper case's constants (SPEC §1, §3), from which the bounds below are derived.
+DT, K_P, K_O, LAMBDA, K_S, F_D = 1e-3, 20.0, 10.0, 2.0, 1e4, 10.0
+R_TASK, W_TASK, RHO, GAP, TAU_V = 0.1, np.pi / 5, 0.25, 0.020, 5e-3
+EPS32 = float(np.finfo(np.float32).eps)
+# Orientation floor of the lagged velocity (tau_v) in omega_d: omega_s = v_t2 / dist(p, axis), so the
+# feedforward is late by tau_v a_t2 / dist with a_t2 <= r w^2 (p_d's z); e_qv settles at that / K_o.
+E_LAG = TAU_V * R_TASK * W_TASK ** 2 / ((RHO - F_D / K_S) * K_O)  # 7.9e-5
+# float32 rounding floor: every 1-ms step rounds theta (|theta| < 4 rad, ulp 2.4e-7) by a uniform
+# error of std D_THETA per joint; through |J_p|_F = 0.58 m and |J_o|_F = sqrt(6) at theta(0) a loop of
+# rate a holds that white disturbance d at a stationary std d / sqrt(2 a dt); a peak moves <= 4 std.
+D_THETA = float(np.spacing(np.float32(np.pi))) / np.sqrt(12.0)
+
+
+def _ou_std(d, rate):
+    return d / np.sqrt(2.0 * rate * DT)
+
+
+SIG_XI = _ou_std(0.58 * D_THETA, K_P)                    # 2.0e-7 m (position loop, rate K_p)
+SIG_EQV = _ou_std(np.sqrt(6.0) * D_THETA / 2, K_O / 2)   # 8.4e-7 (e_qv: half angle, rate K_o / 2)
+
+
+def _sig_force(k_hat):
+    """f = k_s d with d held by the force loop at rate Lambda k_s / k_hat_s."""
+    return K_S * _ou_std(0.58 * D_THETA, LAMBDA * K_S / k_hat)
+
+
+def _angle(a, b):
+    """Angle between unit-vector rows, in float64 (arccos of a float32 dot is quantised to 3e-4 rad)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1))
+
+
+def _frame_rotation_terms(rec, t_from):
+    """max over t >= t_from of the xi that the constraint frame's rotation omega_s = v_t2 / dist drives
+    through the normal offset e_n = e_p . n (xi_dot = -K_p xi + omega_s e_n without c_p), and of what
+    is left with c_p: omega_s computed from the velocity lagged by tau_v, late by tau_v a_t2 / dist.
+    Velocity and acceleration of the recorded p by central differences (10 ms: error ~ (w h)^2)."""
+    t, p = np.asarray(rec.t, float), np.asarray(rec.p, float)
+    n = np.asarray(rec.n_true, float)
+    t2 = np.cross(n, [0.0, 1.0, 0.0])  # n_in x t1, t1 = the axis (base y)
+    v = np.gradient(p, t, axis=0)
+    a = np.gradient(v, t, axis=0)
+    axis_pt = p[0] + np.array([GAP + RHO, 0.0, 0.0])
+    dist = np.linalg.norm((p - axis_pt) * [1.0, 0.0, 1.0], axis=1)
+    e_n = np.abs(np.sum(np.asarray(rec.e_p, float) * n, axis=1))
+    w = t >= t_from
+    classical = np.abs(np.sum(v * t2, axis=1)) * e_n / (dist * K_P)
+    lagged = TAU_V * np.abs(np.sum(a * t2, axis=1)) * e_n / (dist * K_P)
+    return classical[w].max(), lagged[w].max()
+
 
 def test_paper_case_short_horizon_makes_contact_and_stays_ok():
     m, _, rec = run_cached(SHORT)
     assert m["status"] == "ok"
-    assert 4.0 < m["t_contact_s"] < 5.5  # SPEC §3: ~4.4-5 s at ~4 mm/s
+    t_c = m["t_contact_s"]
+    assert 4.4 <= t_c <= 5.0  # SPEC §3: contact near t = 4.4-5 s, where the paper reports it
     # approach speed Lambda f_d phi_hat(0) = 2 * 10 / 5000 = 4 mm/s along +x before contact
     before = (rec.t > 1.0) & (rec.t < 4.0)
-    np.testing.assert_allclose(rec.v_f[before], 4e-3, rtol=1e-5)
-    # R_d is held during the approach (tool z stays on base +x); the reorientation starts at
-    # contact, after which the tool z axis follows the estimated normal.
+    np.testing.assert_allclose(rec.v_f[before], 4e-3, rtol=2 * EPS32)  # float32 1/k_hat and two products
+    # R_d is held during the approach (tool z stays on base +x): only the float32 floor, angle = 2 e_qv
     np.testing.assert_allclose(rec.tool_z[rec.t < 4.0], np.array([1.0, 0.0, 0.0]) + 0 * rec.tool_z[rec.t < 4.0],
-                               atol=1e-5)
-    after = rec.t > m["t_contact_s"] + 1.0
-    ang = np.arccos(np.clip(np.sum(rec.tool_z[after] * rec.n_hat[after], axis=1), -1, 1))
-    assert ang.max() < 1e-3
-    tilt_at_contact = np.arccos(rec.n_hat[np.searchsorted(rec.t, m["t_contact_s"] + 0.02)][0])
-    assert np.degrees(tilt_at_contact) > 3.0  # the normal there is not +x: a real reorientation
-    assert m["peak_xi_m"] < 2.5e-3 and m["peak_force_err_N"] < 1.0 and m["peak_eqv"] < 2e-2
+                               atol=2 * 4 * SIG_EQV)
+    # The reorientation starts at contact with a step of the normal's tilt there, the nominal
+    # cylinder's slope at the measured p (axis GAP + RHO ahead of p(0)), not +x:
+    i_c = np.searchsorted(rec.t, t_c)
+    p_c, axis_pt = np.asarray(rec.p[i_c], float), np.asarray(rec.p[0], float) + [GAP + RHO, 0.0, 0.0]
+    tilt_c = np.arctan2(p_c[2] - axis_pt[2], axis_pt[0] - p_c[0])
+    np.testing.assert_allclose(_angle(rec.n_hat[i_c:i_c + 1], [[1.0, 0.0, 0.0]])[0], abs(tilt_c), atol=1e-6)
+    assert np.degrees(abs(tilt_c)) > 5.0  # arcsin(r sin(w t_c) / rho) ~ 7 deg: a real reorientation
+    # ... which decays like e_qv_dot = -K_o/2 e_qv (eq. 10) to the E_LAG floor; the tool z axis
+    # follows the estimated normal within that (angle <= 2 arcsin |e_qv|, rotation about the axis).
+    after = rec.t > t_c + 1.0
+    ang = _angle(rec.tool_z[after], rec.n_hat[after])
+    bound = abs(tilt_c) * np.exp(-K_O / 2 * (rec.t[after] - t_c)) + 2 * (E_LAG + 4 * SIG_EQV)
+    assert np.all(ang <= bound), (ang / bound).max()
+    assert m["peak_eqv"] <= E_LAG + 4 * SIG_EQV  # 7.9e-5 (+3e-6 float32); the paper's 2e-2 is far above
+    assert m["peak_xi_m"] <= 2.5e-3 and m["peak_force_err_N"] <= 1.0  # SPEC §6: the paper's 2.5 mm, 1.0 N
 
 
 def test_orientation_term_cuts_tangential_error_with_exact_kinematics():
     """SPEC §4.3: exact kinematics and geometry: xi_dot = -K_p xi with c_p, so the steady
-    tangential error nearly vanishes (measured 1.3 um); the classical law leaves ~0.25 mm."""
-    m_new, _, _ = run_cached(SHORT, EXACT)
-    m_cls, _, _ = run_cached(SHORT, EXACT, {"controller": {"hybrid_law": "classical"}})
+    tangential error nearly vanishes; the classical law leaves ~0.25 mm. Both against the closed
+    form of the uncancelled frame rotation (_frame_rotation_terms), to the quasi-steady
+    solution's relative error |g'| / (K_p |g|) <= 2 w / K_p (e_n varies at 2 w)."""
+    m_new, _, rec_new = run_cached(SHORT, EXACT)
+    m_cls, _, rec_cls = run_cached(SHORT, EXACT, {"controller": {"hybrid_law": "classical"}})
     assert m_new["status"] == m_cls["status"] == "ok"
-    assert m_new["peak_xi_m"] < 1e-5
-    assert m_cls["peak_xi_m"] > 1e-4
+    steady = SHORT["metrics"]["steady_start"]
+    quasi = 2 * W_TASK / K_P
+    classical, _ = _frame_rotation_terms(rec_cls, steady)
+    assert m_cls["peak_xi_m"] == pytest.approx(classical, rel=quasi, abs=4 * SIG_XI)  # ~2.4e-4 m
+    _, lagged = _frame_rotation_terms(rec_new, steady)
+    assert m_new["peak_xi_m"] <= lagged * (1 + quasi) + 4 * SIG_XI  # ~1.3e-6 m: only tau_v's lag left
 
 
 def test_xi_decays_at_rate_Kp_after_contact_with_exact_kinematics():
@@ -66,9 +131,14 @@ def test_float32_matches_float64(x64):
     m32, s32, rec32 = run_cached(SHORT, {"integrator": {"dtype": "float32"}})
     assert all(np.asarray(v).dtype in (np.float32, np.bool_) for v in rec32)
     assert s32.peak_xi_m.dtype == jnp.float32 and s64.peak_xi_m.dtype == jnp.float64
+    # the float32 rounding floor (SIG_*): a peak moves by <= 4 std, an RMS by <= 1 std (Minkowski)
+    sig_f = _sig_force(m64["k_hat_s_final"])
+    atol = {"peak_xi_m": 4 * SIG_XI, "rms_xi_m": SIG_XI, "peak_force_err_N": 4 * sig_f,
+            "rms_force_err_N": sig_f, "peak_eqv": 4 * SIG_EQV, "rms_eqv": SIG_EQV}
     for k in METRIC_KEYS:
-        np.testing.assert_allclose(m32[k], m64[k], rtol=2e-2, err_msg=k)
-    assert abs(m32["t_contact_s"] - m64["t_contact_s"]) < 2e-3
+        np.testing.assert_allclose(m32[k], m64[k], rtol=0, atol=atol[k], err_msg=k)
+    # the switch is taken at a step start: the same step or the next one (plus float32's t ~ 8 s)
+    assert abs(m32["t_contact_s"] - m64["t_contact_s"]) <= DT + 8.0 * EPS32
 
 
 def test_rk4_1ms_agrees_with_0p1ms(x64):
@@ -82,7 +152,8 @@ def test_rk4_1ms_agrees_with_0p1ms(x64):
     m01, _, _ = run_cached(SHORT, {"integrator": {"dtype": "float64", "dt": 1e-4, "record_every": 100}})
     for k in METRIC_KEYS:
         np.testing.assert_allclose(m1[k], m01[k], rtol=1e-2, err_msg=k)
-    assert abs(m1["t_contact_s"] - m01["t_contact_s"]) < 2e-3
+    # each run switches at its first step start past the true contact: within dt = 1 ms of it
+    assert abs(m1["t_contact_s"] - m01["t_contact_s"]) <= DT + 1e-12
 
 
 def _draw_batch(overrides_list):
@@ -96,7 +167,8 @@ def _draw_batch(overrides_list):
 
 def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
     """float64: batched and unbatched programs round differently, and the MRAC ringing
-    amplifies float32 rounding to ~1e-3 over seconds; in float64 they agree to ~1e-9."""
+    amplifies rounding: in float32 (test_float32_matches_float64) eps32 = 1.2e-7 grows to <= 0.18 of
+    k_hat_s along the run (gain 1.5e6), so eps64 = 2.2e-16 grows to <= 3.4e-10: rtol 5e-10."""
     F64 = {"integrator": {"dtype": "float64"}}
     ovs = [F64, deep_merge(F64, {"scenario": {"links_hat_scale": 0.9, "stiffness": 1.5e4, "stiffness_hat_scale": 1 / 3}}),
            deep_merge(F64, {"scenario": {"radius": 0.3, "friction": 0.1}}),
@@ -110,7 +182,7 @@ def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
     for i, d in enumerate(draws):
         s, _ = runner.simulate(lc, params, d)
         for k in ["peak_xi_m", "peak_force_err_N", "peak_eqv", "t_contact_s", "k_hat_s_final"]:
-            np.testing.assert_allclose(getattr(summ_b, k)[i], getattr(s, k), rtol=1e-8, atol=1e-12, err_msg=k)
+            np.testing.assert_allclose(getattr(summ_b, k)[i], getattr(s, k), rtol=5e-10, atol=1e-12, err_msg=k)
         assert metrics.status_name(summ_b.flags[i]) == "ok"
     nb, nl = len(draws), len(draws) + 1
     assert metrics.status_name(summ_b.flags[nb]) == "non_finite"
@@ -136,14 +208,21 @@ def test_force_estimator_with_friction_and_noisy_sensor():
     """Estimator (a) with friction (mu = 0.2) and sensor noise stays in contact and tracks."""
     m, _, rec = run_cached(SHORT, {"controller": {"estimator": "force", "contact_threshold": 0.5},
                                    "scenario": {"friction": 0.2, "force_noise_std": 0.05}})
-    assert m["status"] == "ok" and 4.0 < m["t_contact_s"] < 5.5
-    assert m["peak_force_err_N"] < 3.0 and m["peak_xi_m"] < 5e-3
+    m0, _, _ = run_cached(SHORT)
+    assert m["status"] == "ok" and 4.4 <= m["t_contact_s"] <= 5.0  # SPEC §3
+    assert m["peak_force_err_N"] < 3.0
     # After the contact transient the estimated normal follows the true one (friction tilts
     # the raw force by 11 deg); it lags by a few degrees where the Lissajous turns slowly
     # (t ~ 7.5 s), the limitation of the velocity-direction friction removal (SPEC §4.5).
     c = rec.in_contact & (rec.t > rec.t[np.argmax(rec.in_contact)] + 1.0)
-    ang = np.degrees(np.arccos(np.clip(np.sum(rec.n_hat[c] * rec.n_true[c], axis=1), -1, 1)))
+    ang = np.degrees(_angle(rec.n_hat[c], rec.n_true[c]))
     assert np.median(ang) < 2.0 and ang.max() < 8.0
+    # The frame error leaks the normal offset e_n (20-40 mm) into the true tangent plane: the
+    # peak xi is at most the frictionless paper case's plus max |e_n| sin(angle) (triangle inequality).
+    w = rec.t >= SHORT["metrics"]["steady_start"]
+    e_n = np.abs(np.sum(np.asarray(rec.e_p, float) * np.asarray(rec.n_true, float), axis=1))
+    leak = (e_n * np.sin(_angle(rec.n_hat, rec.n_true)))[w].max()
+    assert m["peak_xi_m"] <= m0["peak_xi_m"] + leak, (m["peak_xi_m"], m0["peak_xi_m"], leak)
 
 
 def test_gradient_with_respect_to_gains_matches_finite_differences(x64):
@@ -199,7 +278,8 @@ def test_sharded_batch_equals_single_device():
     """Draws sharded over two CPU devices (with padding) give the one-device results.
     float64: the per-device batch shape differs (2 vs 3), so XLA's vector loops and their
     scalar tails round differently, and the ringing MRAC amplifies float32 rounding
-    (0.7 % on k_hat_s over 5 s); in float64 the runs agree to ~1e-10."""
+    (0.7 % on k_hat_s over 5 s); in float64 that gain (<= 1.5e6, see the vmap test) bounds the
+    differences by 1.5e6 eps64 = 3.4e-10: rtol 5e-10."""
     import json
     import subprocess
     import sys
@@ -211,7 +291,7 @@ def test_sharded_batch_equals_single_device():
     assert [o["devices"] for o in outs] == [1, 2]
     for k, v in outs[0]["summary"].items():
         np.testing.assert_allclose(np.asarray(outs[1]["summary"][k], float), np.asarray(v, float),
-                                   rtol=1e-8, atol=1e-12, err_msg=k)
+                                   rtol=5e-10, atol=1e-12, err_msg=k)
 
 
 def test_fixed_force_law_approaches_at_Kf_fd_and_does_not_adapt():
@@ -220,19 +300,37 @@ def test_fixed_force_law_approaches_at_Kf_fd_and_does_not_adapt():
     m, _, _ = run_cached(SHORT, {"controller": {"force_law": "fixed"}})
     assert m["status"] == "ok"
     assert 0.03 < m["t_contact_s"] < 0.07
-    assert m["k_hat_s_final"] == pytest.approx(5000.0, rel=1e-6)
+    assert m["k_hat_s_final"] == pytest.approx(5000.0, rel=EPS32)  # 1 / (1 / 5000) in float32: 2 roundings
     assert m["peak_force_err_N"] < 0.5
 
 
 def test_coupled_error_feed_runs_like_the_decoupled_one():
     """e_h = P_p e_p - phi_hat eps_f n_in adds the force error, scaled to a position
-    (~0.05 mm), to the adaptation: a small change from the decoupled default."""
-    m_c, _, _ = run_cached(SHORT, {"controller": {"e_h": "coupled"}})
-    m_d, _, _ = run_cached(SHORT)
+    (~0.05 mm), to the adaptation: a small change from the decoupled default.
+
+    To first order the extra rate is Gamma_p Y_p^T n phi_hat eps_f, so |Delta a_i| <= Gamma_p
+    int phi_hat |eps_f| |Y_p[:, i]| dt: column i of Y_p is the rate of a unit link vector, turned by
+    the joints before it (l1: joints 1-2, l2: 1-3, l3 along the tool z: 1-5), hence <= the sum of
+    their |u_j|. eps_f = f_n - f_m with f_m = f_d + (f_n(t_c) - f_d) exp(-Lambda (t - t_c)) (eq. 23)."""
+    m_c, _, rec = run_cached(SHORT, {"controller": {"e_h": "coupled"}})
+    m_d, _, rec_d = run_cached(SHORT)
     assert m_c["status"] == "ok"
     diff = np.abs(np.subtract(m_c["a_hat_final"], m_d["a_hat_final"]))
-    assert 1e-7 < diff.max() < 5e-3  # a small, real change to the estimates [m]
-    np.testing.assert_allclose(m_c["peak_xi_m"], m_d["peak_xi_m"], rtol=0.05)
+    t, u = np.asarray(rec.t, float), np.abs(np.asarray(rec.u, float))
+    t_c = m_c["t_contact_s"]
+    f_n = np.asarray(rec.f_n, float)
+    f_m = F_D + (f_n[np.searchsorted(t, t_c)] - F_D) * np.exp(-LAMBDA * (t - t_c))
+    gamma_p = 20.0  # the paper's Gamma_p
+    weight = np.where(t >= t_c, gamma_p * np.abs(f_n - f_m) / np.asarray(rec.k_hat_s, float), 0.0)
+    turn = [u[:, :2].sum(1), u[:, :3].sum(1), u[:, :5].sum(1)]
+    first_order = np.array([np.trapezoid(weight * s, t) for s in turn])
+    assert np.all(diff <= first_order), (diff, first_order)
+    # a real change: above 4 x float32's random walk of a_hat (ulp(0.2)/sqrt(12) per step in contact)
+    assert diff.max() > 4 * np.spacing(np.float32(0.2)) / np.sqrt(12) * np.sqrt((t[-1] - t_c) / DT)
+    # xi moves by the velocity error Y_p Delta a (|.| <= |u|_1 sum |Delta a_i|) over K_p, plus float32's floor
+    d_a = np.abs(np.asarray(rec.a_hat, float) - np.asarray(rec_d.a_hat, float)).sum(1).max()
+    w = t >= SHORT["metrics"]["steady_start"]
+    assert abs(m_c["peak_xi_m"] - m_d["peak_xi_m"]) <= u[w].sum(1).max() * d_a / K_P + 4 * SIG_XI
 
 
 def test_nominal_surface_is_placed_from_each_draws_measured_p0():
@@ -245,15 +343,17 @@ def test_nominal_surface_is_placed_from_each_draws_measured_p0():
     lc, params, draw = scenario.build(cfg)
     st = closed_loop.init(lc, params, draw)
     p0 = kinematics.tool_position(draw.truth.theta0, draw.truth.a_k)
-    np.testing.assert_allclose(st.ctrl.p0, p0, atol=1e-7)
-    np.testing.assert_allclose(penetration(st.ctrl.cylinder, p0), -0.015, atol=1e-6)
-    np.testing.assert_allclose(penetration(draw.truth.contact.cylinder, p0), -0.020, atol=1e-6)
+    ulp = float(np.spacing(np.float32(0.635)))  # float32 at the axis' distance |center| ~ 0.63 m
+    np.testing.assert_allclose(st.ctrl.p0, p0, atol=2 * ulp)  # the same function of theta(0)
+    # rho - |p - axis| from a 0.63 m center: a few roundings at that magnitude
+    np.testing.assert_allclose(penetration(st.ctrl.cylinder, p0), -0.015, atol=4 * ulp)
+    np.testing.assert_allclose(penetration(draw.truth.contact.cylinder, p0), -0.020, atol=4 * ulp)
 
 
 def test_empty_steady_state_window_reports_nan_not_zero():
     acc = metrics.init_accumulators(jnp.float32)
     ode = closed_loop.controller.ControllerODE(jnp.ones(3), jnp.asarray(1e-4), jnp.asarray(0.0),
-                                               jnp.zeros(3), jnp.zeros(3))
+                                               jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
     t = jnp.linspace(0.0, 1.0, 5)
     s = metrics.summarize(acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
     assert np.isnan(s.peak_xi_m) and np.isnan(s.rms_force_err_N)
@@ -277,4 +377,4 @@ def test_rk4_1ms_agrees_with_0p1ms_on_the_full_paper_horizon(x64):
     assert m1["status"] == m01["status"] == "ok"
     for k in METRIC_KEYS:
         np.testing.assert_allclose(m1[k], m01[k], rtol=1e-3, err_msg=k)
-    assert abs(m1["t_contact_s"] - m01["t_contact_s"]) < 2e-3
+    assert abs(m1["t_contact_s"] - m01["t_contact_s"]) <= DT + 1e-12  # each switches within one step

@@ -1,4 +1,6 @@
 """Every validation error fires, names the field and the allowed range, before compiling."""
+import re
+
 import pytest
 
 from jaxhybrid.app import config
@@ -41,7 +43,7 @@ from jaxhybrid.errors import ConfigError
     ({"metrics": {"steady_start": 31.0}}, "metrics.steady_start", "integrator.duration"),
 ])
 def test_bad_value_names_field_value_and_range(override, field, allowed):
-    with pytest.raises(ConfigError) as e:
+    with pytest.raises(ConfigError, match=f"^{re.escape(field)}.*{re.escape(allowed)}") as e:
         config.resolve(override)
     msg = str(e.value)
     assert msg.startswith(field), msg
@@ -65,7 +67,7 @@ def test_toml_round_trip_and_file_errors(tmp_path):
     assert config.resolve(p) == cfg
     bad = tmp_path / "bad.toml"
     bad.write_text("[gains]\nK_p = -3\n")
-    with pytest.raises(ConfigError, match=r"bad.toml.*|gains.K_p"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: gains\.K_p = -3: out of range; allowed"):
         config.resolve(bad)
     broken = tmp_path / "broken.toml"
     broken.write_text("[gains\n")

@@ -8,6 +8,8 @@ from jaxhybrid.control import force, frame, hybrid, ik, pose
 from jaxhybrid.robot.linalg import cholesky_solve, min_singular_value, skew
 from jaxhybrid.surface import Cylinder, constraint_frame, inward_normal
 
+EPS = float(np.finfo(np.float64).eps)  # 2.2e-16
+
 
 def _rot(rng):
     A = rng.normal(size=(3, 3))
@@ -25,34 +27,37 @@ def _random_case(seed):
 @pytest.mark.parametrize("seed", range(5))
 def test_orientation_term_gives_xi_dot_equal_minus_Kp_xi(x64, seed):
     """Exact kinematics (p_dot = v_h), exact frame: xi = S_p R_bs^T e_p obeys xi_dot = -K_p xi
-    with c_p (eq. 31), and the classical law (19)-(20) does not."""
+    with c_p (eq. 31); the classical law (19)-(20) leaves exactly the frame-rotation term
+    xi_dot + K_p xi = S_p (R Q(w))^T e_p = -S_p Q(w) R^T e_p."""
     R, w, rng = _random_case(seed)
     p, p_d, p_d_dot = (jnp.asarray(rng.normal(size=3)) for _ in range(3))
     Kp = 20.0 * jnp.ones(3)
     Sp = hybrid.S_P.astype(R.dtype)
     xi = lambda R_, p_, pd_: Sp * (R_.T @ (pd_ - p_))
-    for terms, should_hold in ((True, True), (False, False)):
+    for terms in (True, False):
         v_p, e_p = pose.position_law(Kp, p_d, p_d_dot, p)
         v_h = hybrid.hybrid_velocity(R, w, v_p, 0.3, e_p, jnp.zeros(3), 1e-4, orientation_terms=terms)
         _, xi_dot = jax.jvp(xi, (R, p, p_d), (R @ skew(w), v_h, p_d_dot))
-        err = np.abs(xi_dot + Kp * xi(R, p, p_d)).max()
-        if should_hold:
-            assert err < 1e-12
-        else:
-            assert err > 1e-3
+        left = 0.0 if terms else -Sp * (skew(w) @ (R.T @ e_p))
+        scale = max(np.abs(Kp * xi(R, p, p_d)).max(), np.abs(left).max(), 1.0)
+        # 16 ulp of the largest term (a few products and sums in float64)
+        assert np.abs(xi_dot + Kp * xi(R, p, p_d) - left).max() <= 16 * EPS * scale
+        if not terms:
+            assert np.abs(left).max() > 0.1  # the classical residual is O(|w| |e_p|), not round-off
 
 
 @pytest.mark.parametrize("seed", range(5))
 def test_force_term_cancels_frame_rotation_in_force_error(x64, seed):
     """Isotropic spring f = k_s (p - p_s) (eq. 21) and exact compliance: the s-frame force error
-    eps = e3^T R_bs^T f - f_m obeys eps_dot = -Lambda eps with c_f (eq. 32); not without it."""
+    eps = e3^T R_bs^T f - f_m obeys eps_dot = -Lambda eps with c_f (eq. 32); without it exactly the
+    frame-rotation term e3^T (R Q(w))^T f = -(Q(w) R^T f)_3 is left."""
     R, w, rng = _random_case(seed)
     k_s, Lam, f_d = 1e4, 2.0, 10.0
     p_s = jnp.asarray(rng.normal(size=3))
     p = p_s + jnp.asarray(rng.normal(size=3)) * 2e-3
     f_m = 8.0
     eps = lambda R_, p_, fm: (R_.T @ (k_s * (p_ - p_s)))[2] - fm
-    for terms, should_hold in ((True, True), (False, False)):
+    for terms in (True, False):
         f = k_s * (p - p_s)
         f_n = (R.T @ f)[2]
         v_f, _ = force.mrac_velocity(Lam, 1 / k_s, f_n, f_d)
@@ -60,8 +65,12 @@ def test_force_term_cancels_frame_rotation_in_force_error(x64, seed):
                                      orientation_terms=terms)
         fm_dot = force.reference_model_rate(Lam, f_m, f_d)
         _, eps_dot = jax.jvp(eps, (R, p, f_m), (R @ skew(w), v_h, fm_dot))
-        err = abs(float(eps_dot + Lam * eps(R, p, f_m)))
-        assert (err < 1e-9) if should_hold else (err > 1e-3)
+        left = 0.0 if terms else -float((skew(w) @ (R.T @ f))[2])
+        # 64 ulp of the force scale (k_s (p - p_s) then a frame product: |f| (1 + |w| + Lambda) terms)
+        tol = 64 * EPS * float(np.abs(f).max()) * (1 + float(np.abs(w).max()) + Lam)
+        assert abs(float(eps_dot + Lam * eps(R, p, f_m)) - left) <= tol
+        if not terms:
+            assert abs(left) > 1.0  # O(|w| |f|), not round-off
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -77,20 +86,23 @@ def test_force_lyapunov_identity(x64, seed):
     phi_dot = force.compliance_rate(gam, Omega, eps_f, phi_hat, 1e-6, 1.0, 0.0, 0.0, 0.0)
     eps_dot = k_s * v_f - force.reference_model_rate(Lam, f_m, f_d)
     phi_tilde = 1 / k_s - phi_hat
-    V_dot = 2 * eps_f * eps_dot + 2 * (k_s / gam) * phi_tilde * (-phi_dot)
-    np.testing.assert_allclose(V_dot, -2 * Lam * eps_f ** 2, rtol=1e-9)
+    a, b = 2 * eps_f * eps_dot, 2 * (k_s / gam) * phi_tilde * (-phi_dot)
+    # the two terms cancel in part: 16 ulp of their magnitudes, not of the result
+    np.testing.assert_allclose(a + b, -2 * Lam * eps_f ** 2, rtol=0, atol=16 * EPS * (abs(a) + abs(b)))
 
 
 def test_projection_blocks_only_outward_rates():
     kw = dict(gamma_f=2e-3, Omega=-2.0, phi_min=1.0, phi_max=2.0, sigma_mod=0.0, phi_0=1.5, dead_zone=0.0)
+    free = -2e-3 * -2.0 * 1.0  # SPEC §4.2: phi_hat_dot = -gamma_f Omega eps_f = 4e-3 for eps_f = 1
+    rate = lambda **k: float(force.compliance_rate(**{**kw, **k}))
     # Omega < 0, eps > 0 gives a positive rate: blocked at the upper bound, free inside.
-    assert force.compliance_rate(eps_f=1.0, phi_hat=2.0, **kw) == 0.0
-    assert force.compliance_rate(eps_f=1.0, phi_hat=1.5, **kw) > 0.0
-    assert force.compliance_rate(eps_f=-1.0, phi_hat=1.0, **kw) == 0.0
-    assert force.compliance_rate(eps_f=-1.0, phi_hat=2.0, **kw) < 0.0
-    # Dead zone removes small errors; sigma-modification pulls towards phi_0.
-    assert force.compliance_rate(eps_f=0.05, phi_hat=1.5, **{**kw, "dead_zone": 0.1}) == 0.0
-    assert force.compliance_rate(eps_f=0.0, phi_hat=1.8, **{**kw, "sigma_mod": 1.0}) < 0.0
+    assert rate(eps_f=1.0, phi_hat=2.0) == 0.0
+    assert rate(eps_f=1.0, phi_hat=1.5) == pytest.approx(free, rel=4 * EPS)
+    assert rate(eps_f=-1.0, phi_hat=1.0) == 0.0
+    assert rate(eps_f=-1.0, phi_hat=2.0) == pytest.approx(-free, rel=4 * EPS)
+    # Dead zone removes small errors; sigma-modification pulls towards phi_0 at -sigma (phi_hat - phi_0).
+    assert rate(eps_f=0.05, phi_hat=1.5, dead_zone=0.1) == 0.0
+    assert rate(eps_f=0.0, phi_hat=1.8, sigma_mod=1.0) == pytest.approx(-1.0 * (1.8 - 1.5), rel=4 * EPS)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -103,20 +115,26 @@ def test_orientation_error_dynamics(x64, seed):
     v_o, e_q = pose.orientation_law(K_o, R_be, R_d, w_d)
     # Body rate v_o: R_be_dot = R_be Q(v_o); desired: R_d_dot = Q(w_d) R_d.
     _, e_q_dot = jax.jvp(pose.orientation_error, (R_be, R_d), (R_be @ skew(v_o), skew(w_d) @ R_d))
-    np.testing.assert_allclose(e_q_dot[1:], -0.5 * e_q[0] * K_o * e_q[1:], atol=1e-10)
+    # 16 ulp of the rate's scale |v_o| (a quaternion product of float64 rotations)
+    np.testing.assert_allclose(e_q_dot[1:], -0.5 * e_q[0] * K_o * e_q[1:], rtol=0,
+                               atol=16 * EPS * max(float(np.abs(v_o).max()), 1.0))
 
 
 def test_inverse_kinematics_and_dls(x64):
     rng = np.random.default_rng(0)
     J = jnp.asarray(rng.normal(size=(6, 6)))
     v = jnp.asarray(rng.normal(size=6))
-    np.testing.assert_allclose(J @ ik.joint_velocity(J, v, 0.0), v, atol=1e-9)
+    # backward-stable solves: residual and forward errors <= n eps cond |.| (n = 6)
+    bound = lambda M, x: 6 * EPS * np.linalg.cond(np.asarray(M)) * np.linalg.norm(x)
+    np.testing.assert_allclose(J @ ik.joint_velocity(J, v, 0.0), v, atol=bound(J, v))
     lam = 0.3
-    ref = J.T @ np.linalg.solve(J @ J.T + lam ** 2 * np.eye(6), v)
-    np.testing.assert_allclose(ik.joint_velocity(J, v, lam), ref, atol=1e-10)
+    G = J @ J.T + lam ** 2 * np.eye(6)
+    ref = J.T @ np.linalg.solve(G, v)
+    np.testing.assert_allclose(ik.joint_velocity(J, v, lam), ref, atol=bound(G, ref))
     A = J.T @ J + np.eye(6)
     x, _ = cholesky_solve(A, v)
-    np.testing.assert_allclose(x, np.linalg.solve(A, v), atol=1e-10)
+    ref = np.linalg.solve(A, v)
+    np.testing.assert_allclose(x, ref, atol=bound(A, ref))
 
 
 def test_nominal_frame_rate_matches_finite_differences(x64):
@@ -124,24 +142,42 @@ def test_nominal_frame_rate_matches_finite_differences(x64):
     p = jnp.array([0.36, 0.05, 0.09])
     v = jnp.array([0.01, -0.08, 0.05])
     R, w = frame.nominal_frame(cyl, p, v)
-    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0
-    np.testing.assert_allclose(R[:, 2], inward_normal(cyl, p), atol=1e-12)
+    # normalize(v) = v / sqrt(|v|^2 + 1e-12): n_in is unit to 1e-12 / |radial|^2 (1.7e-11 here), t1 to
+    # 1e-12 (|axis| = 1), t2 = n_in x t1 to their sum; plus round-off
+    radial = np.asarray(p - cyl.center) * [1.0, 0.0, 1.0]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), rtol=0, atol=1e-12 * (1 / (radial @ radial) + 1) + 16 * EPS)
+    assert np.linalg.det(R) > 0
+    np.testing.assert_allclose(R[:, 2], inward_normal(cyl, p), rtol=0, atol=4 * EPS)
     eps = 1e-6
     Rf = lambda q: constraint_frame(inward_normal(cyl, q), cyl.axis)
     Rdot = (Rf(p + eps * v) - Rf(p - eps * v)) / (2 * eps)
-    np.testing.assert_allclose(Rdot, R @ skew(w), atol=1e-8)
-    np.testing.assert_allclose(w[1:], 0.0, atol=1e-12)  # rotation about t1 (the axis) only
+    # central differences: round-off ~4 ulp of |R| <= 1 over eps; truncation eps^2 |v|^3 / dist^3 ~ 1e-13
+    np.testing.assert_allclose(Rdot, R @ skew(w), rtol=0, atol=4 * EPS / eps)
+    np.testing.assert_allclose(w[1:], 0.0, atol=4 * EPS)  # rotation about t1 (the axis) only
+    # ... at the closed-form rate v . t2 / dist(p, axis) (the tool sliding round the cylinder)
+    np.testing.assert_allclose(w[0], (v @ R[:, 1]) / np.linalg.norm(radial),
+                               rtol=1e-12 / (radial @ radial) + 16 * EPS)  # normalize's 1e-12 again
 
 
 def test_force_estimator_removes_friction_along_velocity(x64):
     n = jnp.array([1.0, 0.0, 0.0])
     v = jnp.array([0.0, 0.05, 0.0])
     f = 10.0 * n + 3.0 * v / 0.05  # normal plus a friction component along the velocity
-    rate = frame.force_normal_rate(jnp.array([0.9, 0.1, 0.0]), f, v, 0.05, 0.01, 0.05)
-    np.testing.assert_allclose(rate, (n - jnp.array([0.9, 0.1, 0.0])) / 0.05, atol=1e-9)
-    # Held (zero rate) below the speed gate.
-    slow = frame.force_normal_rate(jnp.array([0.9, 0.1, 0.0]), f, v * 0.1, 0.05, 0.01, 0.05)
+    n_f, n_r = jnp.array([0.9, 0.1, 0.0]), jnp.array([0.01, -0.02, 0.03])
+    # First order (SPEC §4.5): n_f' = (n_raw - n_f) / tau_n with n_raw = n exactly.
+    rate, r_rate = frame.force_normal_rate(n_f, n_r, f, v, 0.05, 0.01, 0.05, "first_order")
+    np.testing.assert_allclose(rate, (n - n_f) / 0.05, atol=1e-9)
+    np.testing.assert_allclose(r_rate, 0.0)
+    # Second order: n_f' = n_r, n_r' = ((n_raw - n_f) - 2 tau n_r) / tau^2, tau = tau_n / sqrt(2).
+    tau = 0.05 / np.sqrt(2.0)
+    rate, r_rate = frame.force_normal_rate(n_f, n_r, f, v, 0.05, 0.01, 0.05)
+    np.testing.assert_allclose(rate, n_r, atol=0)
+    np.testing.assert_allclose(r_rate, ((n - n_f) - 2 * tau * n_r) / tau**2, rtol=1e-12, atol=1e-9)
+    # Held below the speed gate: zero rate (first order); the rate state decays (second order).
+    slow, _ = frame.force_normal_rate(n_f, n_r, f, v * 0.1, 0.05, 0.01, 0.05, "first_order")
     np.testing.assert_allclose(slow, 0.0)
+    _, r_slow = frame.force_normal_rate(n_f, n_r, f, v * 0.1, 0.05, 0.01, 0.05)
+    np.testing.assert_allclose(r_slow, -2 * n_r / tau, rtol=1e-12)
 
 
 def test_min_singular_value_matches_numpy_including_near_singular(x64):

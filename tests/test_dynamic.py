@@ -20,7 +20,9 @@ from jaxhybrid.control import dynamic as D
 from jaxhybrid.robot.mjcf import LINK_MASSES, arm_mjcf
 from jaxhybrid.plants import arm, chain
 
-TOL = 1e-9
+# float64 eps x cond(M) (<= 120 here) x the ~40 roundings of a 6-body recursion (as tests/test_chain.py)
+TOL = 1e-12
+EPS, EPS32 = float(np.finfo(np.float64).eps), float(np.finfo(np.float32).eps)
 N_STATES = 6
 # (link lengths, mass scale, generic inertials)
 CASES = [(np.array([0.2794, 0.2286, 0.0923]), 1.0, False),
@@ -191,7 +193,7 @@ def test_regressor_in_float32_matches_float64():
     Y32 = _regressor(*[a.astype(jnp.float32) for a in args])
     assert Y32.dtype == jnp.float32
     _close(np.einsum("bij,bj->bi", np.asarray(Y32, float), s["a_d"]),
-           np.einsum("bij,bj->bi", Y64, s["a_d"]), "float32", 1e-5)
+           np.einsum("bij,bj->bi", Y64, s["a_d"]), "float32", 16 * EPS32)  # a few ulp of a 6-body sum
 
 
 def test_regressor_gives_mujoco_inertia_and_christoffel_coriolis():
@@ -311,10 +313,9 @@ def _initial_state(a_hat0):
 
 def test_slotine_li_lyapunov_function_decreases_at_rate_sigma_K_sigma():
     """Adaptive (44) from a wrong estimate: dV_d/dt = -sigma^T K_d sigma exactly along the vector
-    field (checked by jvp at every step, to 1e-9 of the largest sigma^T K_d sigma), so V_d is
-    non-increasing and V_d(t) + int_0^t sigma^T K_d sigma = V_d(0). Tolerances for RK4 at
-    0.5 ms: a step may raise V_d by at most 1e-10 V_d(0), the balance holds to 1e-6 V_d(0)
-    (measured: V_d strictly decreasing, balance 2e-9 here and 2e-7 with exact parameters)."""
+    field (checked by jvp at every step, to round-off of sigma^T K_d sigma), so V_d is
+    decreasing and V_d(t) + int_0^t sigma^T K_d sigma = V_d(0) to RK4's global error
+    (_check_lyapunov); e = q - q_d then obeys e_dot = -Lambda e + sigma (_check_tracking)."""
     rng = np.random.default_rng(2)
     a_hat0 = A_TRUE * rng.uniform(0.5, 1.5, D.N_D) + 0.01 * rng.normal(size=D.N_D)
     Gamma = 2.0 * np.maximum(np.abs(A_TRUE), 0.01) ** 2
@@ -322,7 +323,8 @@ def test_slotine_li_lyapunov_function_decreases_at_rate_sigma_K_sigma():
         _initial_state(a_hat0), jnp.asarray(Gamma), jnp.asarray(1.0 / Gamma)))
     assert np.all(np.isfinite(V))
     _check_lyapunov(V, diss, dV, power)
-    assert err[-1] < 0.2 * err[0], (err[0], err[-1])
+    a_tilde = a_hat - A_TRUE
+    _check_tracking(V - 0.5 * np.sum(a_tilde * a_tilde / Gamma, axis=1), err)
     assert np.abs(a_hat[-1] - a_hat0).max() > 0.1  # the adaptation did act
 
 
@@ -332,11 +334,39 @@ def test_exact_parameters_track_and_the_error_decays():
     V, diss, dV, power, err, _ = map(np.asarray, _simulate(
         _initial_state(A_TRUE), jnp.zeros(D.N_D), jnp.zeros(D.N_D)))
     _check_lyapunov(V, diss, dV, power)
-    assert err[-1] < 0.01 * err[0], (err[0], err[-1])
-    assert V[-1] < 1e-5 * V[0]
+    _check_tracking(V, err)
+    # sigma^T K_d sigma >= (2 K_d / lambda_max(M)) V_d: V_d(T) <= V_d(0) exp(-2 K_d T / lambda_max),
+    # lambda_max(M) from MuJoCo C along the desired path (0.53 kg m^2: the bound is 1.3e-5)
+    m = mujoco.MjModel.from_xml_string(arm_mjcf(LINKS))
+    d, M, lam_max = mujoco.MjData(m), np.zeros((6, 6)), 0.0
+    for t in np.linspace(0.0, H * N_STEPS, 151):
+        d.qpos[:] = np.asarray(_desired(t)[0])
+        mujoco.mj_forward(m, d)
+        mujoco.mj_fullM(m, d, M)
+        lam_max = max(lam_max, np.linalg.eigvalsh(M)[-1])
+    assert V[-1] <= V[0] * np.exp(-2 * K_D.min() * H * N_STEPS / lam_max), (V[-1] / V[0], lam_max)
+
+
+# lambda_min(M) >= the joints' armature (M = rigid-body part, positive semi-definite, + armature I)
+ARMATURE = 0.01
 
 
 def _check_lyapunov(V, diss, dV, power):
-    assert np.abs(dV + power).max() <= 1e-9 * max(np.abs(power).max(), 1.0), np.abs(dV + power).max()
-    assert np.diff(V).max() <= 1e-10 * V[0], np.diff(V).max() / V[0]
-    assert np.abs(V + diss - V[0]).max() <= 1e-6 * V[0], np.abs(V + diss - V[0]).max() / V[0]
+    # the jvp identity to 64 ulp of its terms' scale
+    assert np.abs(dV + power).max() <= 64 * EPS * max(np.abs(power).max(), 1.0), np.abs(dV + power).max()
+    # strictly decreasing: a step removes h P >= h (2 K_d / lambda_max(M)) V_sigma ~ 4e-3 V_sigma, far
+    # more than RK4's local error (h lam)^5 / 120 V_sigma ~ 1e-7 V_sigma, lam = K_d / lambda_min(M) <= 200 /s
+    assert np.diff(V).max() < 0.0, np.diff(V).max() / V[0]
+    # RK4's global error on a mode decaying at lam: sum of (h lam)^5 / 60 V_k over ~1 / (2 h lam) steps
+    lam = K_D.max() / ARMATURE
+    assert np.abs(V + diss - V[0]).max() <= (H * lam) ** 4 / 120 * V[0], np.abs(V + diss - V[0]).max() / V[0]
+
+
+def _check_tracking(V_sigma, err):
+    """|e(T)| <= |e(0)| exp(-Lambda T) + int exp(-Lambda (T - s)) |sigma(s)| ds, |sigma| <= sqrt(2 V_sigma
+    / lambda_min(M)): the joint error is driven by sigma alone (theta_r_dot = theta_d_dot - Lambda e)."""
+    t = H * np.arange(len(err))
+    sigma_max = np.sqrt(np.maximum(2.0 * V_sigma / ARMATURE, 0.0))
+    bound = err[0] * np.exp(-LAMBDA * t[-1]) + np.trapezoid(np.exp(-LAMBDA * (t[-1] - t)) * sigma_max, t)
+    assert err[-1] <= bound, (err[-1], bound)
+    assert bound < 0.5 * err[0]  # the bound itself says the error decayed (0.32 and 0.013 of err(0) here)

@@ -91,7 +91,9 @@ def test_edge_cases(tmp_path, case):
 
 
 def test_contact_time():
-    assert figures.contact_time(make_run()) == pytest.approx(5.0, abs=0.11)
+    # the first sample at or after the 5-s contact: within one sample spacing 30 s / 299
+    run = make_run()
+    assert 5.0 <= figures.contact_time(run) < 5.0 + (run["t"][1] - run["t"][0])
     assert figures.contact_time({"t": np.arange(3.0)}) is None
 
 

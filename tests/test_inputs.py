@@ -3,19 +3,14 @@ and before any work (issue 13, part of §1 and §2); none of these compiles anyt
 from __future__ import annotations
 
 import pytest
+from conftest import expect_exit_2
 
-from jaxhybrid.app import cli, config, tune
+from jaxhybrid.app import config, tune
 from jaxhybrid.errors import ConfigError
 from jaxhybrid.tune import optimizer
 
 
-def _fails(capsys, argv, *needles):
-    assert cli.main(argv) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
+_fails = expect_exit_2
 
 
 def test_a_directory_as_config(tmp_path, capsys):

@@ -7,11 +7,18 @@ import pytest
 from jaxhybrid.robot import kinematics as K
 from jaxhybrid.robot.linalg import quat_from_rot, rot_from_quat
 
+EPS = float(np.finfo(np.float64).eps)  # 2.2e-16
+FD_STEP = 1e-6
+# Central differences of a float64 function with values |f| <= F: round-off <= ~4 ulp of F per
+# evaluation over the step (4 EPS F / h), truncation h^2 |f^(3)| / 6 ~ 1e-12 |theta_dot|^3 F (negligible).
+FD_TOL = 4 * EPS / FD_STEP  # 8.9e-10 per unit of |f|
+
 
 def test_initial_pose_matches_spec(x64):
     fr = K.frames(jnp.asarray(K.THETA0_PAPER), jnp.asarray(K.LINKS_PAPER))
-    np.testing.assert_allclose(fr.origins[-1], [0.3463, 0.0, 0.0440], atol=1e-4)
-    np.testing.assert_allclose(fr.R_be, [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], atol=1e-12)
+    np.testing.assert_allclose(fr.origins[-1], [0.3463, 0.0, 0.0440], atol=5e-5)  # SPEC's 4 decimals
+    # multiples of pi/6: sin(pi) = 1.2e-16 is pi's float64 rounding; a few of those per entry
+    np.testing.assert_allclose(fr.R_be, [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], atol=8 * EPS)
 
 
 def _random_states(n=8, seed=0):
@@ -24,20 +31,21 @@ def _random_states(n=8, seed=0):
 
 def test_regressors_against_finite_differences(x64):
     th, td, a = _random_states()
-    eps = 1e-6
+    eps = FD_STEP
     h = jax.jit(K.tool_position)
     Yh, Yp = jax.jit(K.Y_h), jax.jit(K.Y_p)
     for q, qd, ak in zip(th, td, a):
         q, qd, ak = map(jnp.asarray, (q, qd, ak))
+        reach = float(jnp.sum(ak))  # |h| <= l1 + l2 + l3
         # h = Y_h a_k, and each column of Y_h is dh/da_i by central differences.
-        np.testing.assert_allclose(Yh(q) @ ak, h(q, ak), atol=1e-12)
+        np.testing.assert_allclose(Yh(q) @ ak, h(q, ak), atol=8 * EPS * reach)
         fd_cols = [(h(q, ak + eps * e) - h(q, ak - eps * e)) / (2 * eps) for e in jnp.eye(3)]
-        np.testing.assert_allclose(Yh(q), jnp.stack(fd_cols, axis=1), atol=1e-8)
+        np.testing.assert_allclose(Yh(q), jnp.stack(fd_cols, axis=1), atol=FD_TOL * reach)  # h linear in a
         # J_p theta_dot = Y_p a_k = d/dt h along theta_dot, by central differences.
         fd_v = (h(q + eps * qd, ak) - h(q - eps * qd, ak)) / (2 * eps)
-        np.testing.assert_allclose(Yp(q, qd) @ ak, fd_v, atol=1e-8)
+        np.testing.assert_allclose(Yp(q, qd) @ ak, fd_v, atol=FD_TOL * reach)
         J, _ = K.geometric_jacobian(q, ak)
-        np.testing.assert_allclose(J[:3] @ qd, fd_v, atol=1e-8)
+        np.testing.assert_allclose(J[:3] @ qd, fd_v, atol=FD_TOL * reach)
 
 
 def test_velocity_regressor_equals_autodiff_of_the_jacobian_and_link_frames_match_the_chain(x64):
@@ -57,7 +65,7 @@ def test_velocity_regressor_equals_autodiff_of_the_jacobian_and_link_frames_matc
 
 def test_orientation_jacobian_is_independent_of_links_and_matches_rotation_rate(x64):
     th, td, a = _random_states(4, seed=1)
-    eps = 1e-6
+    eps = FD_STEP
     for q, qd, ak in zip(th, td, a):
         q, qd = jnp.asarray(q), jnp.asarray(qd)
         J1, _ = K.geometric_jacobian(q, jnp.asarray(ak))
@@ -66,7 +74,8 @@ def test_orientation_jacobian_is_independent_of_links_and_matches_rotation_rate(
         R = K.tool_rotation
         Rdot = (R(q + eps * qd) - R(q - eps * qd)) / (2 * eps)
         W = Rdot @ R(q).T  # = Q(omega) in the base frame
-        np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], J1[3:] @ qd, atol=1e-8)
+        # |R| <= 1; the 6-joint product rounds each entry by up to ~8 ulp per evaluation
+        np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], J1[3:] @ qd, atol=2 * FD_TOL)
 
 
 @pytest.mark.parametrize("angle", [0.1, 1.5, 3.1, np.pi - 1e-7])
@@ -77,5 +86,6 @@ def test_quaternion_round_trip_including_near_half_turn(x64, angle):
     q = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
     R = rot_from_quat(jnp.asarray(q))
     q2 = quat_from_rot(R)
-    np.testing.assert_allclose(rot_from_quat(q2), R, atol=1e-9)
+    np.testing.assert_allclose(rot_from_quat(q2), R, atol=8 * EPS)  # Shepperd's method: ulp-accurate
+    np.testing.assert_allclose(q2, q, atol=8 * EPS)  # the input, already w >= 0 (angle < pi)
     assert q2[0] >= 0

@@ -11,7 +11,8 @@ from jaxhybrid.robot import kinematics  # noqa: E402
 from jaxhybrid.robot.mjcf import arm_mjcf, write_mjcf  # noqa: E402
 
 N_LINKS, N_CONF = 5, 20
-TOL = 1e-9
+# float64: 6 chained rotations, ~8 roundings of values <= the reach (<= 1.5 m) each: 64 eps
+TOL = 64 * float(np.finfo(np.float64).eps)  # 1.4e-14
 R_BE0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 P0 = np.array([0.3463, 0.0, 0.0440])
 
@@ -45,8 +46,8 @@ def test_model_structure_and_paper_pose():
     assert model.opt.timestep == pytest.approx(1e-3)
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     p, R, _ = _mujoco(model, kinematics.THETA0_PAPER)
-    np.testing.assert_allclose(p, P0, atol=1e-4)
-    np.testing.assert_allclose(R, R_BE0, atol=1e-12)
+    np.testing.assert_allclose(p, P0, atol=5e-5)  # SPEC §2 gives p(0) to 4 decimals
+    np.testing.assert_allclose(R, R_BE0, atol=8 * np.finfo(np.float64).eps)  # sin(pi) = 1.2e-16 terms
 
 
 def test_surface_cylinder():

@@ -19,6 +19,11 @@ from jaxhybrid.plants import mjx_plant as P
 B = 8  # batch of every compiled call
 H = 1e-3
 RHO, R_TIP = 0.25, 0.01
+EPS = float(np.finfo(np.float64).eps)
+# float64, scaled by max(|ref|, 1): qacc = M^-1 (...) loses cond(M) <= 120 over ~40 roundings of the
+# recursion (1e-12, as tests/test_chain.py); one Euler step q + h v, v + h qacc: 16 ulp + h TOL_QACC.
+TOL_QACC = 1e-12
+TOL_STEP = 16 * EPS + H * TOL_QACC
 
 
 def _rel(ours, ref):
@@ -137,11 +142,11 @@ def test_qacc_and_inverse_match_mujoco(arm):
     for i in range(B):
         d = _c_data(mc, q[i], v[i], tau[i], f[i])
         mujoco.mj_forward(mc, d)
-        assert _rel(qacc[i], d.qacc) < 1e-10
+        assert _rel(qacc[i], d.qacc) < TOL_QACC
         # inverse dynamics of that qacc gives back the applied generalized force
-        assert _rel(qinv[i], tau[i] + np.asarray(chain.tool_force(cm, q[i], f[i]))) < 1e-10
+        assert _rel(qinv[i], tau[i] + np.asarray(chain.tool_force(cm, q[i], f[i]))) < TOL_QACC
         mujoco.mj_inverse(mc, d)
-        assert _rel(qinv[i], d.qfrc_inverse) < 1e-10
+        assert _rel(qinv[i], d.qfrc_inverse) < TOL_QACC
 
 
 def test_euler_step_matches_mj_step_and_chain(arm):
@@ -150,11 +155,11 @@ def test_euler_step_matches_mj_step_and_chain(arm):
     q1, v1 = STEP(_tile(mx), q, v, tau, f)
     cm = chain.chain_from_mujoco(mc)
     qc, vc = jax.vmap(lambda *a: chain.step(cm, *a[:3], H, f_ext_tool=a[3]))(q, v, tau, f)
-    assert _rel(q1, qc) < 1e-12 and _rel(v1, vc) < 1e-12
+    assert _rel(q1, qc) < TOL_STEP and _rel(v1, vc) < TOL_STEP
     for i in range(B):
         d = _c_data(mc, q[i], v[i], tau[i], f[i])
         mujoco.mj_step(mc, d)
-        assert _rel(q1[i], d.qpos) < 1e-12 and _rel(v1[i], d.qvel) < 1e-12
+        assert _rel(q1[i], d.qpos) < TOL_STEP and _rel(v1[i], d.qvel) < TOL_STEP
 
 
 @pytest.mark.slow
@@ -213,10 +218,10 @@ def test_with_parameters_matches_compiled_models(arm):
     full = jax.tree_util.tree_map(
         lambda a, x: x if a == 0 else jnp.broadcast_to(x, (B,) + x.shape), axes, models,
         is_leaf=lambda a: a is None)
-    for k in ("body_subtreemass", "body_invweight0", "dof_invweight0"):
-        assert _rel(getattr(full, k), np.stack([getattr(m, k) for m in refs])) < 1e-10, k
+    for k in ("body_subtreemass", "body_invweight0", "dof_invweight0"):  # invweight0: from M^-1
+        assert _rel(getattr(full, k), np.stack([getattr(m, k) for m in refs])) < TOL_QACC, k
     g = refs[0].geom("tool_tip").id  # moves with the site (visual geoms do not matter)
-    assert _rel(full.geom_pos[:, g], np.stack([m.geom_pos[g] for m in refs])) < 1e-12
+    assert _rel(full.geom_pos[:, g], np.stack([m.geom_pos[g] for m in refs])) < 16 * EPS
 
     q, v, tau, f = _states(3)
     qacc, _ = FWD(full, q, v, tau, f)
@@ -224,15 +229,15 @@ def test_with_parameters_matches_compiled_models(arm):
     for i, mc in enumerate(refs):
         d = _c_data(mc, q[i], v[i], tau[i], f[i])
         mujoco.mj_forward(mc, d)
-        assert _rel(qacc[i], d.qacc) < 1e-10
+        assert _rel(qacc[i], d.qacc) < TOL_QACC
         mujoco.mj_step(mc, d)
-        assert _rel(q1[i], d.qpos) < 1e-12 and _rel(v1[i], d.qvel) < 1e-12
+        assert _rel(q1[i], d.qpos) < TOL_STEP and _rel(v1[i], d.qvel) < TOL_STEP
 
     # A naive replace leaves the mj_setConst fields stale, yet the xfrc (no-constraint) path
     # never reads them: same qacc. The native contact does read body_invweight0 (R, solref).
     naive = _tile(mx).replace(**{k: jnp.asarray(v) for k, v in params.items()})
     qacc_naive, _ = FWD(naive, q, v, tau, f)
-    assert _rel(qacc_naive, qacc) < 1e-12
+    assert _rel(qacc_naive, qacc) < TOL_QACC
     stale = np.abs(np.asarray(naive.body_invweight0) - np.asarray(full.body_invweight0)).max()
     assert stale > 1e-3
 
@@ -267,7 +272,8 @@ def test_surface_capsule_equals_cylinder_in_c(surface_arm):
         if d1.ncon:
             hits += 1
             assert abs(d1.contact.dist[0] - d2.contact.dist[0]) < 1e-12
-            assert np.allclose(d1.qacc, d2.qacc, rtol=1e-12, atol=1e-9)
+            # the same contact up to round-off: qacc to TOL_QACC (relative, absolute near 0)
+            assert np.allclose(d1.qacc, d2.qacc, rtol=TOL_QACC, atol=TOL_QACC)
     assert hits > 20
 
 
@@ -302,8 +308,11 @@ def test_native_contact_mjx_matches_c(surface_arm):
         # the robot feels -f at the contact point
         jacp = np.zeros((3, 6))
         mujoco.mj_jac(mc, d, jacp, None, d.contact.pos[0], mc.nbody - 1)
-        assert np.allclose(d.qfrc_constraint, jacp.T @ -f_c, atol=1e-9)
-        assert abs(float(dist[i]) - d.contact.dist[0]) < 1e-9
+        # the same product in C: round-off of |J| |f| <= 1 m x 40 N
+        assert np.allclose(d.qfrc_constraint, jacp.T @ -f_c, rtol=0, atol=64 * EPS * max(1.0, np.abs(f_c).max()))
+        # the regularised axis tilts the closest point by theta ~ 1e-6 / |axis|^2 = 3e-6 rad: the
+        # depth moves by (rho + r_tip) theta^2 ~ 2e-12 m
+        assert abs(float(dist[i]) - d.contact.dist[0]) < 1e-11
         # MJX's sphere-capsule regularises |axis|^2 by 1e-6: normal tilted by ~3e-6 rad, a
         # tangential force ~3e-6 f_n, hence qacc differences ~1e-5 (light wrist inertias)
         assert np.max(np.abs(np.asarray(f[i]) - f_c)) < 1e-5 * max(1.0, np.abs(f_c).max())
@@ -336,7 +345,7 @@ def test_native_parameters_keep_stiffness(surface_arm):
 
     kept, set_k, invweight = build(params, k)
     for i, m in enumerate(refs):
-        assert _rel(invweight[i], m.body_invweight0) < 1e-10
+        assert _rel(invweight[i], m.body_invweight0) < TOL_QACC
         for ref, k_s in ((kept[i, g], 1e4), (set_k[i, g], k[i])):
             want = P.configure(m, contact="native", k_s=k_s).geom_solref[g]
-            assert _rel(np.asarray(ref) / want[0], want / want[0]) < 1e-10
+            assert _rel(np.asarray(ref) / want[0], want / want[0]) < TOL_QACC

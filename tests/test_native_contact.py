@@ -36,9 +36,10 @@ def test_native_closed_loop_presses_with_f_d(x64):
     assert m["peak_force_err_N"] < 0.6          # t in [2, 3] s, still converging (0.42 N)
     assert abs(rec.f_n[-1] - 10.0) < 0.3
     assert m["peak_xi_m"] < 5e-4
-    # the sensor reads MuJoCo's force (no noise): along the estimated normal it is f_n
+    # the sensor reads MuJoCo's force (no noise): along the estimated normal (nominal = true
+    # geometry here) it is f_n, up to the MJX normal's ~3e-6 rad tilt: cos = 1 - 5e-12
     after = rec.t > 1.0
-    np.testing.assert_allclose(rec.f_n_meas[after], rec.f_n[after], rtol=1e-3)
+    np.testing.assert_allclose(rec.f_n_meas[after], rec.f_n[after], rtol=1e-11)
 
 
 def test_native_and_spring_agree_on_the_normal_force(x64):

@@ -5,13 +5,12 @@ never a traceback, and nothing of the closed loop is compiled (issue 13, §2).""
 from __future__ import annotations
 
 import json
-import logging
 import math
 import string
 import tomllib
 
-import jax
 import pytest
+from conftest import EAGER_HELPERS, CompileWatch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -20,9 +19,6 @@ from jaxhybrid.app import cli, config, reproduce, sweep, tune
 SCHEMAS = {**config.SCHEMA, "sweep": sweep.SWEEP_SCHEMA, "tune": tune.TUNE_SCHEMA, "tune.cost": tune.COST_SCHEMA}
 FIELDS = [(sec, k, f) for sec, fields in SCHEMAS.items() for k, f in fields.items()]
 SECTIONS = set(config.SCHEMA) | set(sweep.OTHER_SECTIONS)
-# Field.check never compiles; the sweep and tune paths resolve the experiment first, whose draws'
-# random bits may run JAX's own eager helper (tests/test_trust.py: EAGER_HELPERS).
-EAGER_HELPERS = {"_uniform_bits", "convert_element_type", "broadcast_in_dim", "concatenate", "reshape"}
 
 
 def toml_value(v) -> str:
@@ -101,25 +97,10 @@ def _would_run(*a, **kw):
     raise AssertionError("a faulty document was accepted and would have started work")
 
 
-class _Compiles(logging.Handler):
-    def __init__(self):
-        super().__init__(logging.WARNING)
-        self.names: list[str] = []
-
-    def emit(self, record):
-        msg = record.getMessage()
-        if msg.startswith("Compiling "):
-            self.names.append(msg.split()[1].removeprefix("jit(").split(")")[0])
-
-
 @pytest.fixture(scope="module")
 def compiles():
-    h = _Compiles()
-    logging.getLogger("jax").addHandler(h)
-    jax.config.update("jax_log_compiles", True)
-    yield h.names
-    jax.config.update("jax_log_compiles", False)
-    logging.getLogger("jax").removeHandler(h)
+    with CompileWatch() as names:
+        yield names
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

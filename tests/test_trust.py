@@ -6,7 +6,6 @@ checks it where it is the claim)."""
 from __future__ import annotations
 
 import json
-import logging
 import os
 import subprocess
 import sys
@@ -16,6 +15,8 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+
+from conftest import EAGER_HELPERS, CompileWatch, expect_exit_2
 
 from jaxhybrid import files, provenance
 from jaxhybrid.app import bench, cli, sweep, tune, xla_flags
@@ -28,39 +29,16 @@ SMALL = {"integrator": {"duration": 2.0}, "metrics": {"steady_start": 1.0},
 
 # ----------------------------------------------------------------------------- compile events
 
-# Validation may run JAX's own eager helpers (the draws' random bits, dtype conversions of the
-# parameters); a program of the closed loop (the block, the rollout, the gradient) never.
-EAGER_HELPERS = {"_uniform_bits", "convert_element_type", "broadcast_in_dim", "concatenate", "reshape"}
-
-
-class _Compiles(logging.Handler):
-    def __init__(self):
-        super().__init__(logging.WARNING)
-        self.names: list[str] = []
-
-    def emit(self, record):
-        msg = record.getMessage()
-        if msg.startswith("Compiling "):
-            self.names.append(msg.split()[1].removeprefix("jit(").split(")")[0])
-
-
 @pytest.fixture
 def compiled():
     """The names of the XLA programs compiled in the test body."""
-    h = _Compiles()
-    log = logging.getLogger("jax")
-    log.addHandler(h)
-    jax.config.update("jax_log_compiles", True)
-    try:
-        yield h.names
-    finally:
-        jax.config.update("jax_log_compiles", False)
-        log.removeHandler(h)
+    with CompileWatch() as names:
+        yield names
 
 
 @pytest.fixture
 def no_compile(compiled):
-    """Nothing of the closed loop is compiled in the test body (only :data:`EAGER_HELPERS`)."""
+    """Nothing of the closed loop is compiled in the test body (only conftest.EAGER_HELPERS)."""
     yield
     assert set(compiled) <= EAGER_HELPERS, compiled
 
@@ -73,13 +51,7 @@ def test_the_compile_watch_sees_a_program(compiled):
     assert "fresh_program" in compiled
 
 
-def _fails(capsys, argv, *needles):
-    assert cli.main(argv) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
+_fails = expect_exit_2
 
 
 def _toml(path: Path, d: dict) -> Path:
