@@ -225,6 +225,7 @@ def test_force_estimator_with_friction_and_noisy_sensor():
     assert m["peak_xi_m"] <= m0["peak_xi_m"] + leak, (m["peak_xi_m"], m0["peak_xi_m"], leak)
 
 
+@pytest.mark.slow  # ~170 s; the tuner's gradient against central differences (test_tune) stays in CI
 def test_gradient_with_respect_to_gains_matches_finite_differences(x64):
     """jax.grad through the scanned closed loop, unchanged, against central differences
     (float64, 0.6 s, surface 0.5 mm away and a 20 mm Lissajous, so contact and both
