@@ -9,7 +9,9 @@ and an AVX2 machine round float32 differently). :func:`provenance` collects thes
 """
 from __future__ import annotations
 
+import hashlib
 import importlib.metadata
+import json
 import os
 import platform
 
@@ -82,6 +84,11 @@ def provenance(**numeric_extra) -> dict:
     machine = {"cpu": model, "cores": os.cpu_count(), "usable_cores": usable, "platform": platform.platform(),
                "python": platform.python_version(), "hostname": platform.node()}
     return {"numeric": numeric, "machine": machine}
+
+
+def digest(prov: dict) -> str:
+    """A short hash of the ``numeric`` entries (what a chunk file carries)."""
+    return hashlib.sha256(json.dumps(prov["numeric"], sort_keys=True).encode()).hexdigest()[:12]
 
 
 def differences(old: dict, new: dict) -> list[str]:

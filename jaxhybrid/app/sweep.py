@@ -155,10 +155,6 @@ def check(sw: Sweep, indices) -> None:
         uncertainty.check_estimates(values, sw.cfg["scenario"], sw.cfg["controller"], sw.model.estimates, part)
 
 
-def provenance_digest(prov: dict) -> str:
-    return hashlib.sha256(json.dumps(prov["numeric"], sort_keys=True).encode()).hexdigest()[:12]
-
-
 def read_record(out: Path) -> dict | None:
     """The folder's sweep.json, or None; a damaged one is a RunError naming it."""
     meta = Path(out) / "sweep.json"
@@ -185,14 +181,13 @@ def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = Fals
     prov = provenance.provenance(block=sw.settings["block"])
     old = read_record(out)
     t0 = time.monotonic()
-    while process_index != 0 and (old is None or old.get("started_by") != "process 0"):
+    while process_index != 0 and old is None:
         if time.monotonic() - t0 > wait_s:
             raise RunError(f"{out}: process 0 did not write sweep.json within {wait_s:g} s "
                            f"(sweep.peer_timeout_s); start it with the same command", field="sweep.peer_timeout_s")
         time.sleep(0.2)
         old = read_record(out)
-    record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": [],
-              "started_by": "process 0"}
+    record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": []}
     if old is not None:
         if old["fingerprint"] != fp:
             raise RunError(f"{out}: holds a sweep of another configuration (fingerprint {old['fingerprint']}, "
@@ -276,7 +271,7 @@ def _run(out, sw, progress, devices, process_index, process_count, figures, stop
         for k in range(1, process_count):  # a peer's failure note of an earlier attempt
             _failed_path(out, k).unlink(missing_ok=True)
     record = pin(out, sw, process_index, ignore_provenance, wait_s=sw.settings["peer_timeout_s"])
-    store = ChunkStore(out, record["fingerprint"], provenance_digest(record["provenance"])).create()
+    store = ChunkStore(out, record["fingerprint"], provenance.digest(record["provenance"])).create()
 
     devs = list(devices or jax.local_devices())
     sched = executor.schedule(sw, p, store, process_index, process_count)
