@@ -57,6 +57,15 @@ def run_cached(*overrides):
     return _cached(json.dumps(deep_merge(*overrides), sort_keys=True))
 
 
+def assert_same_loop(rx, rc, tol):
+    """Two records of the same sampled cascade (e.g. MJX and the chain plant) agree to ``tol``:
+    the tool path, the torques and sigma (relative to their peaks)."""
+    import numpy as np
+    np.testing.assert_allclose(rx.p, rc.p, rtol=tol, atol=tol)
+    np.testing.assert_allclose(rx.tau, rc.tau, rtol=tol, atol=tol * np.abs(rc.tau).max())
+    np.testing.assert_allclose(rx.sigma, rc.sigma, rtol=tol, atol=tol * np.abs(rc.sigma).max())
+
+
 def expect_exit_2(capsys, argv, *needles):
     """The CLI ends with exit code 2 and ONE line on stderr holding every needle, no traceback."""
     from jaxhybrid.app import cli

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import deep_merge, run_cached
+from conftest import assert_same_loop, deep_merge, run_cached
 from jaxhybrid.app import config
 from jaxhybrid.loop import metrics, scenario
 from jaxhybrid.loop import rollout as runner
@@ -101,7 +101,5 @@ def test_chain_and_mjx_cascades_agree(x64):
     # one step of either backend agrees with MuJoCo C to 1e-12 relative (tests/test_chain.py,
     # tests/test_mjx_plant.py); the loop (K_p, K_d) contracts, so round-off does not grow: 1e-11
     tol = 1e-11
-    np.testing.assert_allclose(rx.p, rc.p, rtol=tol, atol=tol)
-    np.testing.assert_allclose(rx.tau, rc.tau, rtol=tol, atol=tol * np.abs(rc.tau).max())
-    np.testing.assert_allclose(rx.sigma, rc.sigma, rtol=tol, atol=tol * np.abs(rc.sigma).max())
+    assert_same_loop(rx, rc, tol)
     assert m_x["peak_sigma"] == pytest.approx(m_c["peak_sigma"], rel=tol)

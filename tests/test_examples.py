@@ -60,3 +60,28 @@ def test_draws_of_more_than_six_components_extend_the_first_six():
     np.testing.assert_array_equal(u7[:, :6], u6)
     sw = sweep.resolve(str(EXPERIMENTS / "panda_table_sweep.toml"), {"sweep": {"draws": 8}})
     sweep.check(sw, range(8))  # every draw in range, the 7-vector included
+
+
+def test_ur5e_cascade_example_is_the_kinematic_case_through_the_cascade():
+    case, casc = (config.resolve(str(EXPERIMENTS / f"{n}.toml")) for n in ("ur5e_sphere", "ur5e_sphere_cascade"))
+    assert casc["plant"]["kind"] == "chain"
+    for sec in ("robot", "surface", "task"):
+        assert casc[sec] == case[sec]
+    assert {k for k in case["scenario"] if case["scenario"][k] != casc["scenario"][k]} == {"masses_hat_scale"} or \
+        case["scenario"]["masses_hat_scale"] == casc["scenario"]["masses_hat_scale"]
+
+
+def test_ur5e_sphere_cascade_sweep_draws_masses(tmp_path):
+    """The cascade on the UR5e's chain plant, swept over its kinematic parameters and link masses
+    (+-20 %), 6 s (contact at ~4 s), float32: every draw ok, and the masses column differs between
+    draws."""
+    sw = sweep.resolve(UR5E_SWEEP, {"plant": {"kind": "chain"}, "integrator": {"duration": 6.0},
+                                    "metrics": {"steady_start": 5.0},
+                                    "uncertainty": {"masses": {"dist": "uniform", "mode": "relative", "low": 0.8,
+                                                               "high": 1.2}},
+                                    "sweep": {"draws": 3, "chunk": 3}})
+    summary = sweep.run(tmp_path / "s", sw, progress=False, figures=False)
+    assert summary["status_counts"]["ok"] == 3, summary["status_counts"]
+    head, *rows = [r.split(",") for r in (tmp_path / "s" / "draws.csv").read_text().splitlines()]
+    col = [i for i, h in enumerate(head) if h.startswith("masses")]
+    assert col and len({r[col[0]] for r in rows}) == 3

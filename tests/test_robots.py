@@ -209,8 +209,8 @@ def test_config_sizes_follow_the_robot():
         config.resolve({"robot": {"model": "panda"}, "scenario": {"theta0": [0.0] * 6}})
     with pytest.raises(ConfigError, match=r"gains.Gamma_p = .*allowed: scalar or 7-vector or 7x7 matrix"):
         config.resolve({"robot": {"model": "panda"}, "gains": {"Gamma_p": [1.0, 1.0, 1.0]}})
-    with pytest.raises(ConfigError, match="plant.kind = 'chain' with robot.model = 'ur5e'"):
-        config.resolve({"robot": {"model": "ur5e"}, "plant": {"kind": "chain"}})
+    with pytest.raises(ConfigError, match=r"scenario.masses = .*allowed: 7-vector"):
+        config.resolve({"robot": {"model": "panda"}, "scenario": {"masses": [1.0] * 6}})
 
 
 def test_panda_closed_loop_with_exact_kinematics_decays_at_Kp():

@@ -18,7 +18,8 @@ from ..control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAW
 from ..control.frame import NORMAL_FILTERS
 from ..errors import ConfigError, did_you_mean
 from ..loop.integrators import INTEGRATORS
-from ..loop.scenario import gain_matrix, gain_vector, initial_estimate, nominal_beliefs, robot_of
+from ..loop.scenario import dynamics_of, gain_matrix, gain_vector, initial_estimate, nominal_beliefs, robot_of
+from ..plants.arm import mujoco_model_at
 from ..plants.dynamic import BACKENDS, PLANT_INTEGRATORS, TOOL_RADIUS
 from ..plants.dynamic import CONTACTS as PLANT_CONTACTS
 from ..robot import model as robot_model
@@ -146,6 +147,7 @@ SCALAR_OR_VEC3 = ((), (3,))
 GAIN_MATRIX = ((), (3,), (3, 3))
 
 N_VEC = (("n",),)
+K_D_PAPER = [20.0, 20.0, 10.0, 2.0, 2.0, 1.0]  # the paper case's Slotine-Li damping [N m s/rad]
 N_K_VEC = (("n_k",),)
 
 SCHEMA: dict[str, dict[str, Field]] = {
@@ -212,8 +214,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "task_radius": Field(0.1, "Lissajous amplitude r [m]", 0.0, 1.0),
         "task_omega": Field(math.pi / 5, "Lissajous rate w [rad/s]", 0.0, 100.0),
         "f_d": Field(10.0, "desired normal force [N]", 0.0, 1e4, lo_open=True),
-        "masses": Field(LINK_MASSES.tolist(), "true link masses [kg] (dynamic plants; inertias follow, "
-                        "solid cylinders)", 0.0, 1e3, lo_open=True, shapes=((6,),)),
+        "masses": Field(None, "true link masses [kg] (dynamic plants). The paper's arm: solid cylinders whose "
+                        "inertias follow the lengths; an arm from MJCF: each moving body with its welded parts, "
+                        "their masses and inertias scaled by masses / the model's (unset: the model's masses)",
+                        0.0, 1e3, lo_open=True, shapes=N_VEC),
         "masses_hat_scale": Field(0.8, "the cascade's a_hat_d(0): the arm's parameters at masses_hat_scale * "
                                   "masses and the link lengths a_hat_k(0)", 0.0, 10.0, lo_open=True),
     },
@@ -237,12 +241,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
                          "matrix, symmetric PSD", None, 1e6, shapes=((), ("n_k",), ("n_k", "n_k"))),
         "gamma_f": Field(2e-3, "compliance adaptation gain [m/N^3] (0 disables)", 0.0, 1e3),
         "Lambda": Field(2.0, "force reference model rate [1/s]", 0.0, 1e4, lo_open=True),
-        "K_d": Field([20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "Slotine-Li damping gain K_d, eq. (42) [N m s/rad]",
-                     0.0, 1e6, lo_open=True, shapes=((), (6,))),
+        "K_d": Field(None, "Slotine-Li damping gain K_d, eq. (42) [N m s/rad] (unset: the paper case's "
+                     f"{K_D_PAPER}, the last repeated for joints beyond the sixth)",
+                     0.0, 1e6, lo_open=True, shapes=((), ("n",))),
         "Lambda_d": Field(20.0, "Slotine-Li reference rate Lambda, eq. (41) [1/s]", 0.0, 1e4, lo_open=True,
-                          shapes=((), (6,))),
-        "Gamma_s": Field(0.0, "gain of the static term -Gamma_s Y_s^T sigma of eq. (43) (0 disables); a 3x3 "
-                         "must be symmetric PSD", None, 1e6, shapes=GAIN_MATRIX),
+                          shapes=((), ("n",))),
+        "Gamma_s": Field(0.0, "gain of the static term -Gamma_s Y_s^T sigma of eq. (43) (0 disables): a scalar, "
+                         "the diagonal or an n_k x n_k matrix, symmetric PSD", None, 1e6,
+                         shapes=((), ("n_k",), ("n_k", "n_k"))),
         "Gamma_d": Field(20.0, "dynamic adaptation gain, eq. (44), relative: Gamma_d,i = Gamma_d * s_i^2 with "
                          "s_i the nominal size of parameter i (0 disables)", 0.0, 1e6),
     },
@@ -272,7 +278,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "reference_accel": Field("jvp", "cascade: theta_r_ddot by jax.jvp of the kinematic law, or a "
                                  "filtered derivative of u", choices=REFERENCE_ACCELS),
         "tau_u": Field(0.005, "cascade: time constant of the filtered u derivative [s]", 0.0, 1.0, lo_open=True),
-        "torque_limit": Field(0.0, "cascade: |tau_i| bound [N m] (0: no limit)", 0.0, 1e6, shapes=((), (6,))),
+        "torque_limit": Field(0.0, "cascade: |tau_i| bound [N m] (0: no limit)", 0.0, 1e6, shapes=((), ("n",))),
     },
     "integrator": {
         "method": Field("rk4", "fixed-step integrator of the kinematic scheme (the dynamic plants step "
@@ -347,12 +353,14 @@ def approach_direction(approach, loaded: robot_model.Loaded, theta0) -> list:
 
 def robot_digest(cfg: dict) -> str:
     """A digest of what the run reads from the robot's model file (the chain's structure, the
-    model's parameter values and keyframe): part of a sweep's and a tuning run's fingerprint, so an
-    edited model file is another run, not a resume."""
+    model's parameter values and keyframe, and for a dynamic plant the rigid bodies): part of a
+    sweep's and a tuning run's fingerprint, so an edited model file is another run, not a resume."""
     import hashlib
     loaded = load_robot(cfg["robot"])
     home = None if loaded.theta0 is None else loaded.theta0.tolist()
     text = repr((loaded.robot, loaded.a_k.tolist(), home))
+    if cfg["plant"]["kind"] != "kinematic" and cfg["robot"]["model"] != "paper":
+        text += repr(dynamics_of(cfg))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -395,11 +403,15 @@ def validate(cfg: dict) -> dict:
     if out["controller"]["rest_posture"] is None:
         out["controller"]["rest_posture"] = list(robot["theta0"])
     _check_robot_plant(out)
+    if s["masses"] is None:
+        s["masses"] = default_masses(out)
+    if out["gains"]["K_d"] is None:
+        out["gains"]["K_d"] = (K_D_PAPER + K_D_PAPER[-1:] * dims["n"])[:dims["n"]]
     _check_surface(out)
     _check_task(out)
     g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
     for name in ("Gamma_p", "Gamma_s"):
-        G = gain_matrix(g[name], dims["n_k"] if name == "Gamma_p" else 3)
+        G = gain_matrix(g[name], dims["n_k"])
         if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
             raise ConfigError(f"gains.{name} = {g[name]!r}: must be symmetric positive semi-definite "
                               f"(a scalar or diagonal entries >= 0)", field=f"gains.{name}")
@@ -464,13 +476,24 @@ def validate(cfg: dict) -> dict:
 
 
 def _check_robot_plant(out: dict) -> None:
-    """The dynamic cascade (§5) runs on the paper's arm: its Slotine–Li regressor is written on
-    the DH table (control.dynamic)."""
+    """The dynamic cascade (§5) runs on any arm, chain or MJX plant: the model must then be the
+    arm alone (no joint off the chain, no smooth force the chain does not model:
+    plants.arm.dynamics_from_mjmodel names it). MuJoCo's native contact: the paper's arm."""
     kind = out["plant"]["kind"]
-    if kind != "kinematic" and out["robot"]["model"] != "paper":
-        raise ConfigError(f"plant.kind = {kind!r} with robot.model = {out['robot']['model']!r}: the dynamic cascade "
-                          f"runs on the paper's arm in this version; allowed: plant.kind = 'kinematic' for other "
-                          f"robots, or robot.model = 'paper'", field="plant.kind")
+    if kind == "kinematic" or out["robot"]["model"] == "paper":
+        return
+    if out["plant"]["contact"] == "native":
+        raise ConfigError(f"plant.contact = 'native' with robot.model = {out['robot']['model']!r}: MuJoCo's own "
+                          f"contact is set up on the paper's arm in this version; allowed: plant.contact = "
+                          f"'spring' (chain or mjx) for other robots", field="plant.contact")
+    dynamics_of(out)  # the strict reading: a ConfigError naming a joint off the chain
+
+
+def default_masses(out: dict) -> list:
+    """scenario.masses when unset: the paper's link masses, or the model's lumped moving bodies."""
+    if out["robot"]["model"] == "paper":
+        return LINK_MASSES.tolist()
+    return list(dynamics_of(out, strict=False).mass0)
 
 
 def _check_task(out: dict) -> None:
@@ -554,8 +577,8 @@ def _check_slotine_li_step(out: dict) -> None:
     the controller's own inertia M_hat(theta0) (its initial beliefs, MuJoCo C: no compile)."""
     g, dt = out["gains"], out["integrator"]["dt"]
     M_ii = slotine_li_inertia(out)
-    K = gain_vector(g["K_d"], 6)
-    L = gain_vector(g["Lambda_d"], 6)
+    K = gain_vector(g["K_d"], len(M_ii))
+    L = gain_vector(g["Lambda_d"], len(M_ii))
     rate = dt * (K / M_ii + L)
     bad = np.flatnonzero(rate > 1.0)
     if bad.size:
@@ -581,16 +604,25 @@ def slotine_li_inertia(cfg: dict) -> np.ndarray:
     from ..robot.mjcf import arm_mjcf
     s = cfg["scenario"]
     links_hat, masses_hat = nominal_beliefs(cfg)
-    m = mujoco.MjModel.from_xml_string(arm_mjcf(links_hat, masses=masses_hat))
+    dofs = None
+    if cfg["robot"]["model"] == "paper":
+        m = mujoco.MjModel.from_xml_string(arm_mjcf(links_hat, masses=masses_hat))
+        qpos = list(range(m.nq))
+    else:
+        loaded = robot_of(cfg)
+        m = mujoco_model_at(dynamics_of(cfg), loaded, robot_model.compile_model(cfg["robot"]["model"]),
+                            links_hat, masses_hat)
+        qpos = list(loaded.qpos_index)
+        dofs = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]
     d = mujoco.MjData(m)
-    d.qpos[:] = s["theta0"]
+    d.qpos[qpos] = s["theta0"]
     mujoco.mj_forward(m, d)
     M = np.zeros((m.nv, m.nv))
     if hasattr(d, "qM"):  # MuJoCo 3.x: (m, dst, qM); 4.x: (m, d, dst)
         mujoco.mj_fullM(m, M, d.qM)
     else:
         mujoco.mj_fullM(m, d, M)
-    return np.diag(M)
+    return np.diag(M) if dofs is None else np.diag(M)[dofs]
 
 
 class TomlDocument(dict):

@@ -67,8 +67,8 @@ def resolve(*overrides) -> Tune:
         raise ConfigError(f"{where}[tune.cost]: every weight is 0, so J = 0 for all gains and there is nothing to "
                           f"tune; allowed: at least one of {', '.join(COST_SCHEMA)} > 0", field="tune.cost")
     sw = sweep.resolve(*rest)
-    space = gain_space.GainSpace(tuple(names), settings["per_axis"], config_mod.robot_dims(
-        config_mod.load_robot(sw.cfg["robot"]))["n_k"])
+    dims = config_mod.robot_dims(config_mod.load_robot(sw.cfg["robot"]))
+    space = gain_space.GainSpace(tuple(names), settings["per_axis"], dims["n_k"], dims["n"])
     check(space, sw.cfg)
     if settings["heldout_seed"] == settings["seed"]:
         raise ConfigError(f"tune.heldout_seed = {settings['heldout_seed']}: must differ from tune.seed "
@@ -147,13 +147,13 @@ def _start(space, cfg, k) -> np.ndarray:
 
 def _k_d_limit(space, cfg, max_ratio):
     M_ii = slotine_li_inertia(cfg)
-    L = gain_vector(cfg["gains"]["Lambda_d"], 6)
+    L = gain_vector(cfg["gains"]["Lambda_d"], len(M_ii))
     if "Lambda_d" in space.names:
         L = L * max_ratio
     k_max = slotine_li_k_d_max(cfg["integrator"]["dt"], L, M_ii) * (1 - 1e-6)
     if space.shape("K_d"):
         return k_max
-    K0 = gain_vector(cfg["gains"]["K_d"], 6)
+    K0 = gain_vector(cfg["gains"]["K_d"], len(M_ii))
     return np.min(k_max / K0) * np.max(K0)  # one factor: the tightest joint binds
 
 

@@ -49,23 +49,23 @@ class CascadeOptions:
 class DynamicGains(NamedTuple):
     """Tunable gains of the Slotine–Li loop."""
 
-    K_d: jax.Array       # (6,) diagonal damping gain (42) [N m s/rad]
-    Lambda_d: jax.Array  # (6,) diagonal reference rate (41) [1/s]
-    Gamma_d: jax.Array   # (66,) diagonal dynamic adaptation gain (44)
-    Gamma_s: jax.Array   # (3, 3) gain of the static term of (43), -Gamma_s Y_s^T sigma
+    K_d: jax.Array       # (n,) diagonal damping gain (42) [N m s/rad]
+    Lambda_d: jax.Array  # (n,) diagonal reference rate (41) [1/s]
+    Gamma_d: jax.Array   # (11 n,) diagonal dynamic adaptation gain (44)
+    Gamma_s: jax.Array   # (n_k, n_k) gain of the static term of (43), -Gamma_s Y_s^T sigma
 
 
 class DynamicSettings(NamedTuple):
     gravity: jax.Array       # (3,) gravity in the base frame, known to the controller [m/s^2]
-    torque_limit: jax.Array  # (6,) |tau_i| bound [N m] (used with CascadeOptions.torque_limit)
+    torque_limit: jax.Array  # (n,) |tau_i| bound [N m] (used with CascadeOptions.torque_limit)
     tau_u: jax.Array         # () time constant of the "filtered" u derivative [s]
 
 
 class CascadeODE(NamedTuple):
-    theta_d: jax.Array  # (6,) desired joint trajectory, theta_d_dot = u
-    a_hat_d: jax.Array  # (66,) dynamic parameter estimate (44)
+    theta_d: jax.Array  # (n,) desired joint trajectory, theta_d_dot = u
+    a_hat_d: jax.Array  # (11 n,) dynamic parameter estimate (44)
     z_f: jax.Array      # (3,) filtered-derivative state of the measured force
-    z_u: jax.Array      # (6,) filtered-derivative state of u ("filtered" reference_accel)
+    z_u: jax.Array      # (n,) filtered-derivative state of u ("filtered" reference_accel)
 
 
 class CascadeState(NamedTuple):
@@ -135,7 +135,8 @@ def rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings:
         # (43): the kinematic law's (18) plus the static term, gated by contact like (18) (f = 0
         # before contact anyway). Formed before the jvp: it is part of the state's derivative.
         a_hat_k = kin.ode.a_hat
-        Y_s = dynamic.static_regressor(meas.theta, meas.f)
+        robot = options.kinematic.robot
+        Y_s = dynamic.static_regressor(meas.theta, meas.f, robot=robot)
         static = jnp.where(kin.in_contact, dynamic.static_rate(dgains.Gamma_s, Y_s, sigma), 0.0)
         d_kin = d_kin._replace(a_hat=d_kin.a_hat + static)
 
@@ -158,9 +159,10 @@ def rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings:
         theta_r_ddot = reference_acceleration(u_dot, dgains.Lambda_d, meas.theta_dot, u)
 
     with jax.named_scope("slotine_li_eq37_42"):  # the regressor at the controller's own a_hat_k
-        Y_d = dynamic.regressor(meas.theta, meas.theta_dot, theta_r_dot, theta_r_ddot, a_hat_k,
-                                dsettings.gravity)
-        tau = dynamic.torque(Y_d, dyn.a_hat_d, dgains.K_d, sigma, Y_s, a_hat_k)
+        Y_d = dynamic.slotine_li_regressor(robot, meas.theta, meas.theta_dot, theta_r_dot, theta_r_ddot,
+                                           a_hat_k, dsettings.gravity)
+        tau = dynamic.torque(Y_d, dyn.a_hat_d, dgains.K_d, sigma, Y_s, a_hat_k,
+                             dynamic.static_offset(robot, meas.theta, meas.f))
     with jax.named_scope("dynamic_adaptation_eq44"):
         a_d_dot = dynamic.dynamic_rate(dgains.Gamma_d, Y_d, sigma)
     if options.torque_limit:

@@ -43,13 +43,13 @@ import numpy as np
 from ..robot import model
 from ..robot.kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
-from ..robot.folding import total, vadd as _vadd
+from ..robot.folding import total, vadd as _vadd, vsub as _vsub
 from ..robot.linalg import mtv, mv
 from ..robot.mjcf import GRAVITY
 
 __all__ = [
-    "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "regressor",
-    "static_regressor", "torque", "dynamic_rate", "static_rate",
+    "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "regressor", "regressor_of",
+    "slotine_li_regressor", "static_regressor", "static_offset", "torque", "dynamic_rate", "static_rate",
 ]
 
 N_BODY = 11  # parameters per body
@@ -218,6 +218,30 @@ def _project(lin, ang, Phi):
     return [y_m, *y_mc, *y_I]
 
 
+def _assemble(plus, minus, jacobians, theta_r_ddot, n, dtype):
+    """Y_d from the two Newton-Euler passes (polarization: per body the motion moments of
+    1/4 [pass(+) - pass(-)]), each body's 6x10 wrench map projected through its Jacobian
+    ``jacobians()[b][i]`` onto joints i <= b, and the armature columns theta_r_ddot[b]."""
+    moments = []
+    for (ap, wdp, wp), (am, wdm, wm) in zip(plus, minus):
+        acc = [_quarter_diff(x, y) for x, y in zip(ap, am)]
+        wd = [_quarter_diff(x, y) for x, y in zip(wdp, wdm)]
+        P = [_quarter_diff(_mul(wp[i], wp[j]), _mul(wm[i], wm[j]))
+             for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+        moments.append((acc, wd, P))
+    moments, J = _materialise((moments, jacobians()))
+    qdd_r = [theta_r_ddot[i] for i in range(n)]
+    rows = [[] for _ in range(n)]
+    for b, (acc, wd, P) in enumerate(moments):
+        Phi = _wrench_map(acc, wd, P)
+        for i in range(n):
+            if i > b:
+                rows[i] += [0.0] * N_BODY
+            else:
+                rows[i] += _project(*J[b][i], Phi) + [qdd_r[b] if i == b else 0.0]
+    return _to_array(rows, dtype)
+
+
 def regressor(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
     """Slotine-Li dynamic regressor Y_d (6, 66) of eq. (37)/(42):
 
@@ -235,46 +259,124 @@ def regressor(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_
                    [_mul(gi, -2.0) for gi in g])
     minus = _motion(geo, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),
                     [_mul(gi, 2.0) for gi in g])
-    moments = []
-    for (ap, wdp, wp), (am, wdm, wm) in zip(plus, minus):
-        acc = [_quarter_diff(x, y) for x, y in zip(ap, am)]
-        wd = [_quarter_diff(x, y) for x, y in zip(wdp, wdm)]
-        P = [_quarter_diff(_mul(wp[i], wp[j]), _mul(wm[i], wm[j]))
-             for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-        moments.append((acc, wd, P))
-    moments, J = _materialise((moments, _body_jacobians(geo)))
-    qdd_r = split(theta_r_ddot)
-    rows = [[] for _ in range(N_JOINTS)]
-    for b, (acc, wd, P) in enumerate(moments):
-        Phi = _wrench_map(acc, wd, P)
-        for i in range(N_JOINTS):
-            if i > b:
-                rows[i] += [0.0] * N_BODY
-            else:
-                rows[i] += _project(*J[b][i], Phi) + [qdd_r[b] if i == b else 0.0]
-    return _to_array(rows, dtype)
+    return _assemble(plus, minus, lambda: _body_jacobians(geo), theta_r_ddot, N_JOINTS, dtype)
+
+
+def _to_body(axes, v):
+    """World vector v in the body frame whose world axes (columns) are ``axes``: R^T v."""
+    return [_dot(axes[c], v) for c in range(3)]
+
+
+def _chain_motion(robot, ch, pts, v, A, a0):
+    """Forward Newton-Euler pass of any arm in world coordinates, per body (a, omega_dot, omega)
+    in its body frame, a the acceleration of the body origin (base acceleration a0 included).
+    ``pts``: per joint (anchor, body origin) at the controller's a_k (None origin: on the anchor)."""
+    w, wd, acc, prev = [0.0] * 3, [0.0] * 3, list(a0), None
+    out = []
+    for j in range(robot.n):
+        anchor, origin = pts[j]
+        if prev is not None:  # the anchor is fixed on the previous body
+            r = _vsub(anchor, prev)
+            acc = _vadd(acc, _vadd(_cross(wd, r), _cross(w, _cross(w, r))))
+        z = ch.z[j]
+        zq = [_mul(v[j], zi) for zi in z]
+        wd = _vadd(_vadd(wd, _cross(w, zq)), [_mul(A[j], zi) for zi in z])
+        w = _vadd(w, zq)
+        a_o = acc
+        if origin is not None:
+            r = _vsub(origin, anchor)
+            a_o = _vadd(acc, _vadd(_cross(wd, r), _cross(w, _cross(w, r))))
+        axes = ch.body_axes[j]
+        out.append((_to_body(axes, a_o), _to_body(axes, wd), _to_body(axes, w)))
+        prev = anchor
+    return out
+
+
+def _chain_body_jacobians(robot, ch, pts):
+    """J_b[i] = (linear, angular) velocity of body b's origin per unit rate of joint i <= b, in
+    body b's frame: [R_b^T (z_i x (o_b - A_i)); R_b^T z_i]."""
+    J = []
+    for b in range(robot.n):
+        anchor, origin = pts[b]
+        o_b = anchor if origin is None else origin
+        axes = ch.body_axes[b]
+        J.append([(_to_body(axes, _cross(ch.z[i], _vsub(o_b, pts[i][0]))) if i < b or origin is not None
+                   else [0.0, 0.0, 0.0], _to_body(axes, ch.z[i])) for i in range(b + 1)])
+    return J
+
+
+def regressor_of(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
+    """Slotine-Li regressor Y_d (n, 11 n) of eq. (37)/(42) for any arm read from MJCF
+    (:class:`jaxhybrid.robot.model.Robot`): per moving body its ten lumped inertial parameters
+    about its origin in its frame and the joint's armature (jaxhybrid.plants.arm.parameters_of).
+
+    The method of :func:`regressor` (polarization of two Newton-Euler passes, one 6x10 wrench map
+    per body projected through the body Jacobian) on the folded chain of
+    :func:`jaxhybrid.robot.kinematics.chain` at the controller's a_k, in world coordinates
+    projected on each body frame: joint axes anywhere, anchors off the body origin, welded
+    bodies composed."""
+    from ..robot import kinematics as K
+    dtype = jnp.result_type(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k)
+    n = robot.n
+    ch = K.chain(robot, theta)
+    a = K._params(a_k, robot.n_k)
+    links = [lk for lk in robot.links if lk.joint is not None]
+    pts = [(K.point(ch.anchors[j], a), None if not any(links[j].anchor) else K.point(ch.body_origins[j], a))
+           for j in range(n)]
+    g = _constant_vector(gravity)
+    g = g if g is not None else [jnp.asarray(gravity, dtype).reshape(3)[i] for i in range(3)]
+    pts = _materialise(pts)
+    split = lambda x: [x[i] for i in range(n)]
+    plus = _chain_motion(robot, ch, pts, split(theta_dot + theta_r_dot), split(2.0 * theta_r_ddot),
+                         [_mul(gi, -2.0) for gi in g])
+    minus = _chain_motion(robot, ch, pts, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),
+                          [_mul(gi, 2.0) for gi in g])
+    return _assemble(plus, minus, lambda: _chain_body_jacobians(robot, ch, pts), theta_r_ddot, n, dtype)
 
 
 # --------------------------------------------------------------------------------------------
 # static regressor (38), control law (42), adaptation (43)-(44)
 
 
-def static_regressor(theta, f, a_k=None):
-    """Y_s (6, 3) with J_p(theta, a_k)^T f = Y_s(theta, f) a_k (eq. 38, Property 4).
+def static_regressor(theta, f, a_k=None, robot=None):
+    """Y_s (n, n_k) with J_p(theta, a_k)^T f = Y_s(theta, f) a_k + J_c^T f (eq. 38, Property 4;
+    J_c = 0 when every offset is a parameter, as for the paper's arm: :func:`static_offset`).
 
     f (3,) is the force the tool exerts on the environment (the plant has M qdd + ... =
     tau - J_p^T f), so Y_s a_hat_k in (42) compensates it. Forward-mode autodiff in a_k, like
-    :func:`jaxhybrid.robot.kinematics.Y_p`: J_p is linear in a_k, so the point ``a_k`` (default ones)
+    :func:`jaxhybrid.robot.kinematics.Y_p`: J_p is affine in a_k, so the point ``a_k`` (default ones)
     does not change the result, and the rotations' tangents are symbolic zeros.
     """
-    a0 = jnp.ones(N_K, theta.dtype) if a_k is None else a_k
-    return jax.jacfwd(lambda a: mtv(geometric_jacobian(model.paper(), theta, a)[0][:3], f))(a0)
+    robot = model.paper() if robot is None else robot
+    a0 = jnp.ones(robot.n_k, theta.dtype) if a_k is None else a_k
+    return jax.jacfwd(lambda a: mtv(geometric_jacobian(robot, theta, a)[0][:3], f))(a0)
 
 
-def torque(Y_d, a_hat_d, K_d, sigma, Y_s, a_hat_k):
-    """Eq. (42) with u_2 = 0: tau = Y_d a_hat_d - K_d sigma + Y_s a_hat_k (K_d (6,) diagonal)."""
+def static_offset(robot, theta, f):
+    """J_c(theta)^T f (n,), the part of J_p^T f no kinematic parameter carries (constant
+    offsets and joint anchors), or None where the model has none (then it folds away)."""
+    from ..robot import kinematics as K
+    ch = K.chain(robot, theta)
+    cols = K.jacobian_p_columns(ch, [0.0] * robot.n_k)
+    if all(isinstance(v, float) and v == 0.0 for col in cols for v in col):
+        return None
+    return jnp.stack([jnp.asarray(total(_mul(col[m], f[m]) for m in range(3)), f.dtype) for col in cols])
+
+
+def slotine_li_regressor(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
+    """Y_d of eq. (37)/(42) for the arm ``robot``: the paper's DH form (:func:`regressor`) for the
+    paper's arm, else :func:`regressor_of` (the two agree to round-off, tests/test_dynamic.py)."""
+    if robot is None or robot == model.paper():
+        return regressor(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity)
+    return regressor_of(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity)
+
+
+def torque(Y_d, a_hat_d, K_d, sigma, Y_s, a_hat_k, offset=None):
+    """Eq. (42) with u_2 = 0: tau = Y_d a_hat_d - K_d sigma + Y_s a_hat_k (+ J_c^T f, the
+    ``offset`` of :func:`static_offset`; K_d (n,) diagonal)."""
     # A batched dot: 4x faster than an unrolled sum over the 66 strided columns (measured).
-    return Y_d @ a_hat_d - K_d * sigma + mv(Y_s, a_hat_k)
+    tau = Y_d @ a_hat_d - K_d * sigma + mv(Y_s, a_hat_k)
+    return tau if offset is None else tau + offset
 
 
 def dynamic_rate(Gamma_d, Y_d, sigma):
@@ -283,5 +385,5 @@ def dynamic_rate(Gamma_d, Y_d, sigma):
 
 
 def static_rate(Gamma_k, Y_s, sigma):
-    """The term of eq. (43) that the cascade adds to (18): -Gamma_k Y_s^T sigma (Gamma_k (3, 3))."""
+    """The term of eq. (43) that the cascade adds to (18): -Gamma_k Y_s^T sigma (Gamma_k (n_k, n_k))."""
     return -mv(Gamma_k, mtv(Y_s, sigma))

@@ -48,6 +48,8 @@ class LoopConfig:
     plant_contact: str = "spring"    # mjx plant: SPEC §3 spring via xfrc_applied, or MuJoCo's "native"
     reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
     torque_limit: bool = False    # cascade: clip the joint torques
+    dynamics: Any = None          # dynamic plants: the arm's rigid bodies (plants.arm.Dynamics) when it is
+                                  # read from MJCF; None: the paper's arm (inertias follow its lengths)
     differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
                                   # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
 

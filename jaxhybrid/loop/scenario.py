@@ -69,7 +69,7 @@ def initial_estimate(scale, drawn, nominal=None):
 
 def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
               nominal: ScenarioNumbers | None = None, key=None, robot=None,
-              approach=(1.0, 0.0, 0.0), surface: str = "cylinder") -> Draw:
+              approach=(1.0, 0.0, 0.0), surface: str = "cylinder", dynamics=None) -> Draw:
     """The truth the plant simulates and the controller's initial estimates, for one draw.
 
     The estimates are the hat scales times the truth, or, given ``nominal``, times the nominal
@@ -77,7 +77,8 @@ def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
     does not know: jaxhybrid.sweep.uncertainty). For a dynamic plant the controller's a_hat_d(0) is
     the arm's parameter vector at its own initial beliefs: link lengths a_hat_k(0) and masses
     masses_hat_scale * masses. ``key`` (uint32[2]) replaces PRNGKey(noise_seed). ``robot``: the
-    arm's structure (None: the paper's); ``approach``: the static direction from p(0) to the surface."""
+    arm's structure (None: the paper's); ``approach``: the static direction from p(0) to the surface;
+    ``dynamics``: the rigid bodies of an arm read from MJCF (plants.arm.Dynamics; None: the paper's)."""
     p0 = kinematics.tool_position(model.paper() if robot is None else robot, n.theta0, n.links)
     cyl = surface_ahead_of(surface, p0, n.radius, n.gap, n.axis_offset, n.axis_tilt_deg, approach,
                            tangent_basis(approach)[0])
@@ -90,7 +91,8 @@ def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
     else:
         truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
                              theta0=n.theta0)
-        a_hat_d = arm.dynamic_parameters(a_hat, initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
+        a_hat_d = dynamic_parameters(dynamics, a_hat,
+                                     initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
     est0 = InitialEstimates(a_hat=a_hat, k_hat_s=initial_estimate(n.stiffness_hat_scale, n.stiffness,
                                                                   nom("stiffness")), a_hat_d=a_hat_d)
     return Draw(truth, est0, jax.random.PRNGKey(noise_seed) if key is None else key)
@@ -121,6 +123,26 @@ def _gain_mat(v, dtype, n: int = 3):
     return jnp.asarray(gain_matrix(v, n), dtype)
 
 
+def dynamic_parameters(dynamics, links, masses):
+    """a_d (11 n,) of an arm at kinematic parameters ``links`` and ``masses``: the paper's arm
+    (``dynamics`` None, its inertias follow its link lengths: plants.arm.dynamic_parameters), or
+    an arm read from MJCF (its lumped inertials scaled by the masses: plants.arm.parameters_of)."""
+    if dynamics is None:
+        return arm.dynamic_parameters(links, masses)
+    return arm.parameters_of(dynamics, links, masses)
+
+
+def dynamics_of(cfg: dict, strict: bool = True):
+    """The rigid bodies of the config's arm for the dynamic plants: None for the paper's arm,
+    else its plants.arm.Dynamics (welded parts lumped; read once per process). ``strict``: a
+    joint off the chain is a ConfigError (the dynamic plants), else its subtree is left out."""
+    r = cfg["robot"]
+    if r["model"] == "paper":
+        return None
+    params = r.get("parameters")
+    return arm.dynamics((r["model"], r["tool"], r.get("base"), None if params is None else tuple(params)), strict)
+
+
 def robot_of(cfg: dict) -> model.Loaded:
     """The resolved config's arm ([robot]; the model is compiled once per process)."""
     r = cfg["robot"]
@@ -148,12 +170,12 @@ def make_params(cfg: dict, dtype) -> Params:
         theta_rest=jnp.asarray(c["rest_posture"], dtype) if redundant else None)
     if cfg["plant"]["kind"] == "kinematic":
         return Params(gains, settings)
-    six = lambda v: _gain_vec(v, dtype, 6)
-    size = parameter_sizes(*nominal_beliefs(cfg))
+    six = lambda v: _gain_vec(v, dtype, robot.n)
+    size = parameter_sizes(*nominal_beliefs(cfg), dynamics=dynamics_of(cfg))
     dgains = DynamicGains(K_d=six(g["K_d"]), Lambda_d=six(g["Lambda_d"]),
                           Gamma_d=jnp.asarray(g["Gamma_d"] * size**2, dtype),
-                          Gamma_s=_gain_mat(g["Gamma_s"], dtype))
-    limit = gain_vector(c["torque_limit"], 6)
+                          Gamma_s=_gain_mat(g["Gamma_s"], dtype, robot.n_k))
+    limit = gain_vector(c["torque_limit"], robot.n)
     dsettings = DynamicSettings(gravity=jnp.asarray([0.0, 0.0, -mjcf.GRAVITY], dtype),
                                 torque_limit=six(np.where(limit > 0, limit, np.inf)),
                                 tau_u=f(c["tau_u"]))
@@ -172,11 +194,14 @@ def nominal_beliefs(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
 _SIZE_FLOOR = np.array([0.1, 0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
 
 
-def parameter_sizes(links, masses) -> np.ndarray:
+def parameter_sizes(links, masses, dynamics=None) -> np.ndarray:
     """s_i of Gamma_d = Gamma_d s_i^2: the nominal magnitude of each dynamic parameter, floored
     per kind, so the relative adaptation rate is the same for kilograms and kg m^2."""
-    a = np.abs(np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float32),
-                                                 jnp.asarray(masses, jnp.float32)), float))
+    if dynamics is None:
+        a = np.abs(np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float32),
+                                                     jnp.asarray(masses, jnp.float32)), float))
+    else:
+        a = np.abs(arm.parameters_of(dynamics, np.asarray(links, float), np.asarray(masses, float)))
     return np.maximum(a, np.tile(_SIZE_FLOOR, len(a) // len(_SIZE_FLOOR)))
 
 
@@ -193,7 +218,8 @@ def make_config(cfg: dict) -> LoopConfig:
                       contact_loss_s=m["contact_loss_s"], plant=cfg["plant"]["kind"],
                       plant_integrator=cfg["plant"]["integrator"], plant_contact=cfg["plant"]["contact"],
                       reference_accel=c["reference_accel"],
-                      torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)))
+                      torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)),
+                      dynamics=dynamics_of(cfg) if cfg["plant"]["kind"] != "kinematic" else None)
 
 
 def task_spec(t: dict) -> TaskSpec:
@@ -215,4 +241,4 @@ def build(cfg: dict):
     return lc, make_params(cfg, dtype), make_draw(scenario_numbers(cfg, dtype), cfg["scenario"]["noise_seed"],
                                                   cfg["plant"]["kind"], robot=lc.robot,
                                                   approach=lc.controller.approach,
-                                                  surface=lc.controller.surface)
+                                                  surface=lc.controller.surface, dynamics=lc.dynamics)

@@ -9,12 +9,18 @@ program) and only the fields that vary are traced: ``body_pos``, ``site_pos``, `
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import functools
 
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import ConfigError
+from ..robot import folding as F
 from ..robot import mjcf
+from ..robot import model as robot_model
+from ..robot.model import Loaded, Robot
 from ..robot.kinematics import DH_A, DH_D, LINKS_PAPER, N_JOINTS
 from .chain import ChainModel, chain_from_mujoco
 
@@ -66,3 +72,255 @@ def dynamic_parameters(links, masses):
     upper = jnp.stack([I_o[:, 0, 0], I_o[:, 0, 1], I_o[:, 0, 2], I_o[:, 1, 1], I_o[:, 1, 2], I_o[:, 2, 2]], axis=1)
     arm_ = jnp.broadcast_to(jnp.asarray(cm.dof_armature, links.dtype), m.shape)
     return jnp.concatenate([m[:, None], m[:, None] * c, upper, arm_[:, None]], axis=1).reshape(-1)
+
+
+# --------------------------------------------------------------------------------------------
+# any serial arm read from MJCF (robot.model): its moving bodies with their welded parts lumped
+
+
+@dataclasses.dataclass(frozen=True)
+class Part:
+    """One body rigidly attached to a moving body b (b itself, a welded body after it on the
+    chain, or a welded body off the chain), in b's frame: its origin ``const + sum_k a_k
+    unit[k]`` (the welded chain offsets are kinematic parameters) turned by ``rotation``, and
+    its inertial (mass, COM and inertia about the COM in its own frame), Python floats."""
+
+    rotation: tuple   # 3x3 rows, part frame -> b frame
+    const: tuple      # (3,)
+    unit: tuple       # (n_k, 3) coefficients of a_k
+    mass: float
+    com: tuple        # (3,)
+    inertia: tuple    # 3x3 rows, about the COM, part frame
+    body: int         # its body id in the MjModel
+
+
+@dataclasses.dataclass(frozen=True)
+class Dynamics:
+    """The static rigid-body data of an arm read from MJCF (hashable: part of the compiled
+    program). Per moving body its parts (lumped into one rigid body per joint), the joint's
+    armature and damping, and the nominal lumped mass that ``masses`` scale."""
+
+    robot: Robot
+    parts: tuple       # per moving body: tuple of Part
+    mass0: tuple       # (n,) lumped nominal masses [kg]
+    armature: tuple    # (n,)
+    damping: tuple     # (n,) joint damping (0 where mjDSBL_DAMPER)
+    gravity: tuple     # (3,)
+    eulerdamp: float   # 1.0, or 0.0 with mjDSBL_EULERDAMP
+    offsets: tuple = ()  # per kinematic parameter (body id, or -1 for the tool site; component 0-2)
+    site: int = -1     # the tool site's id
+    key: tuple = ()    # (model, tool, base, parameters) of robot.model.load, () for a model in memory
+
+
+def _rot(q) -> np.ndarray:
+    import mujoco
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q, float))
+    return R.reshape(3, 3)
+
+
+def _tuple(a):
+    a = np.asarray(a, float)
+    return tuple(_tuple(x) for x in a) if a.ndim > 1 else tuple(float(x) for x in a)
+
+
+def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool = True) -> Dynamics:
+    """The :class:`Dynamics` of ``loaded``'s chain in the compiled model ``m``.
+
+    A moving body's parts are itself, the welded bodies after it on the chain (their offsets
+    may be kinematic parameters) and every body welded to those off the chain (no joint on the
+    way). Bodies welded to the base carry no dynamics. A joint off the chain (a gripper's finger,
+    a free object) is a ConfigError naming it (``strict``: the dynamic plants simulate the arm
+    alone; else the subtree it moves is left out, for the default masses of a kinematic run)."""
+    import mujoco
+    robot = loaded.robot
+    BODY, JNT = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT
+    chain_ids = {int(m.site_bodyid[loaded.site_id])}
+    b = int(m.site_bodyid[loaded.site_id])
+    while b != 0:
+        chain_ids.add(b)
+        b = int(m.body_parentid[b])
+    chain_joints = set(int(m.body_jntadr[b]) for b in loaded.body_ids)
+    for j in range(m.njnt if strict else 0):
+        if j not in chain_joints:
+            name = mujoco.mj_id2name(m, JNT, j) or f"joint{j}"
+            body = mujoco.mj_id2name(m, BODY, int(m.jnt_bodyid[j])) or f"body{m.jnt_bodyid[j]}"
+            raise ConfigError(f"{where}.model: <joint name={name!r}> in <body name={body!r}> is not on the chain to "
+                              f"site {robot.tool.name!r}; the dynamic plants simulate the arm alone (remove the "
+                              f"joint, or use plant.kind = 'kinematic')", field=f"{where}.model")
+    n_k = robot.n_k
+    children = {}
+    for c in range(1, m.nbody):
+        children.setdefault(int(m.body_parentid[c]), []).append(c)
+    by_name = {mujoco.mj_id2name(m, BODY, i): i for i in range(m.nbody)}
+
+    def inertial(i):
+        return float(m.body_mass[i]), np.asarray(m.body_ipos[i], float), \
+            _rot(m.body_iquat[i]) @ np.diag(m.body_inertia[i]) @ _rot(m.body_iquat[i]).T
+
+    def off_chain(i, R, p):  # body i (welded, off the chain) and its welded subtree, fixed in b
+        R_i = R @ _rot(m.body_quat[i])
+        p_i = p + R @ np.asarray(m.body_pos[i], float)
+        if m.body_jntnum[i]:
+            return []  # a joint off the chain (refused when strict): not part of body b
+        out = [(R_i, p_i, np.zeros((n_k, 3)), i)]
+        for c in children.get(i, []):
+            out += off_chain(c, R_i, p_i)
+        return out
+
+    parts, j = [[] for _ in range(robot.n)], -1
+    R, const, unit = np.eye(3), np.zeros(3), np.zeros((n_k, 3))
+    for link in robot.links:
+        i = by_name[link.name]
+        if link.joint is not None:
+            j += 1
+            R, const, unit = np.eye(3), np.zeros(3), np.zeros((n_k, 3))
+        elif j >= 0:  # welded after body j: its placement in j's frame, linear in a_k
+            for c in range(3):
+                k = link.offset_index[c]
+                if k >= 0:
+                    unit[k] += R[:, c]
+                else:
+                    const = const + link.offset_const[c] * R[:, c]
+            R = R @ (np.eye(3) if link.rotation is None else np.asarray(link.rotation))
+        if j < 0:
+            continue
+        mass, com, I = inertial(i)
+        parts[j].append(Part(_tuple(R), _tuple(const), _tuple(unit), mass, _tuple(com), _tuple(I), i))
+        for c in children.get(i, []):
+            if c not in chain_ids:
+                for R_c, p_c, u_c, ic in off_chain(c, R, const):
+                    mass_c, com_c, I_c = inertial(ic)
+                    parts[j].append(Part(_tuple(R_c), _tuple(p_c), _tuple(unit + u_c), mass_c, _tuple(com_c),
+                                         _tuple(I_c), ic))
+    if strict:
+        from .chain import check_smooth_forces
+        try:
+            check_smooth_forces(m)
+        except ValueError as e:
+            raise ConfigError(f"{where}.model: {e} (the dynamic plants model rigid bodies, armature and joint "
+                              f"damping)", field=f"{where}.model") from None
+    dis = int(m.opt.disableflags)
+    flag = lambda name: bool(dis & int(getattr(mujoco.mjtDisableBit, name)))
+    dofs = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]
+    mass0 = tuple(float(sum(p.mass for p in ps)) for ps in parts)
+    bad = [robot.links[0].name for ps, m0 in zip(parts, mass0) if m0 <= 0.0]
+    if strict and any(m0 <= 0.0 for m0 in mass0):
+        raise ConfigError(f"{where}.model: a moving body has no mass (near {bad[0]!r}); the dynamic plants need "
+                          f"an <inertial> on every moving link", field=f"{where}.model")
+    offsets = tuple((-1 if owner == robot.tool.name else by_name[owner], "xyz".index(comp))
+                    for owner, comp in (p.rsplit(".", 1) for p in robot.parameters))
+    return Dynamics(robot, tuple(tuple(ps) for ps in parts), mass0,
+                    tuple(float(m.dof_armature[d]) for d in dofs),
+                    tuple(0.0 if flag("mjDSBL_DAMPER") else float(m.dof_damping[d]) for d in dofs),
+                    _tuple(np.zeros(3) if flag("mjDSBL_GRAVITY") else m.opt.gravity),
+                    0.0 if flag("mjDSBL_EULERDAMP") else 1.0, offsets, int(loaded.site_id))
+
+
+def dynamics(loaded_key, strict: bool = True) -> Dynamics:
+    """The :class:`Dynamics` of a loaded robot (cached like :func:`jaxhybrid.robot.model.load`,
+    on the file's size and modification time); ``loaded_key`` = (model, tool, base, parameters)
+    as ``load`` takes them."""
+    return _dynamics(tuple(loaded_key), robot_model.file_stamp(loaded_key[0]), strict)
+
+
+@functools.lru_cache(maxsize=16)
+def _dynamics(loaded_key, stamp, strict: bool) -> Dynamics:
+    del stamp  # Unused: part of the cache key only.
+    loaded = robot_model.load(*loaded_key)
+    dyn = dynamics_from_mjmodel(robot_model.compile_model(loaded.source), loaded, strict=strict)
+    return dataclasses.replace(dyn, key=loaded_key)
+
+
+def mujoco_model_at(dyn: Dynamics, loaded: Loaded, m, a_k, masses):
+    """A copy of the compiled model ``m`` with the kinematic parameters at ``a_k`` (body_pos,
+    site_pos) and each moving body's parts' masses and inertias scaled by masses / mass0: the
+    arm the chain plant simulates, for MuJoCo C (validation, references)."""
+    import mujoco
+    m = copy.copy(m)  # a deep copy of an MjModel
+    tool = loaded.robot.tool.name
+    for name, v in zip(loaded.robot.parameters, np.asarray(a_k, float)):
+        owner, comp = name.rsplit(".", 1)
+        c = "xyz".index(comp)
+        if owner == tool:
+            m.site_pos[loaded.site_id, c] = v
+        else:
+            m.body_pos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, owner), c] = v
+    for b, ps in enumerate(dyn.parts):
+        s = float(masses[b]) / dyn.mass0[b]
+        for p in ps:
+            m.body_mass[p.body] *= s
+            m.body_inertia[p.body] *= s
+    return m
+
+
+def _part_terms(p: Part, a_k, xp, dtype):
+    """(m, m r, I about b's origin) of one part, r its COM in b's frame at a_k."""
+    R = np.asarray(p.rotation)
+    r0 = np.asarray(p.const) + R @ np.asarray(p.com)
+    I = R @ np.asarray(p.inertia) @ R.T
+    if not np.any(p.unit):  # a constant placement: numpy, folded
+        return p.mass, p.mass * r0, I + p.mass * (r0 @ r0 * np.eye(3) - np.outer(r0, r0))
+    r = xp.asarray(r0, dtype) + xp.asarray(np.asarray(p.unit).T, dtype) @ a_k
+    return p.mass, p.mass * r, xp.asarray(I, dtype) + p.mass * (xp.dot(r, r) * xp.eye(3, dtype=dtype)
+                                                                 - xp.outer(r, r))
+
+
+def lumped(dyn: Dynamics, a_k, masses):
+    """(n, 10): per moving body (m, m c, I_o), the ten standard inertial parameters of its parts
+    lumped, about the body origin in the body frame (I_o as xx, xy, xz, yy, yz, zz), with the
+    parts placed at a_k and every part's mass and inertia scaled by masses_b / mass0_b (link b's
+    density scaled, its COM unchanged). numpy in, numpy out; else jax in ``masses``' dtype."""
+    xp = np if isinstance(a_k, np.ndarray) and isinstance(masses, np.ndarray) else jnp
+    dtype = np.float64 if xp is np else jnp.result_type(masses)
+    out = []
+    for b, ps in enumerate(dyn.parts):
+        terms = [_part_terms(p, a_k, xp, dtype) for p in ps]
+        m_tot = sum(t[0] for t in terms)
+        mc = sum(t[1] for t in terms[1:]) + terms[0][1] if len(terms) > 1 else terms[0][1]
+        I_o = sum(t[2] for t in terms[1:]) + terms[0][2] if len(terms) > 1 else terms[0][2]
+        s = masses[b] / dyn.mass0[b]
+        upper = [I_o[0, 0], I_o[0, 1], I_o[0, 2], I_o[1, 1], I_o[1, 2], I_o[2, 2]]
+        out.append(xp.concatenate([xp.reshape(s * m_tot, (1,)), s * xp.asarray(mc, dtype),
+                                   s * xp.stack([xp.asarray(v, dtype) for v in upper])]))
+    return xp.stack(out)
+
+
+def parameters_of(dyn: Dynamics, a_k, masses):
+    """(11 n,) a_d of :mod:`jaxhybrid.control.dynamic` for an arm read from MJCF: per moving body
+    the ten lumped inertial parameters (:func:`lumped`) and the joint's armature."""
+    xp = np if isinstance(a_k, np.ndarray) and isinstance(masses, np.ndarray) else jnp
+    P = lumped(dyn, a_k, masses)
+    arm_ = xp.asarray(np.asarray(dyn.armature, float)[:, None], P.dtype)
+    return xp.concatenate([P, arm_], axis=1).reshape(-1)
+
+
+def inertials(dyn: Dynamics, a_k, masses):
+    """Per moving body (mass, COM (3,), inertia about the COM (3x3)) in the body frame, for the
+    chain plant: Python floats where the lumped body does not depend on a_k (the COM then is
+    constant and the inertia scales with masses_b), so the plant's algebra folds them."""
+    out = []
+    for b, ps in enumerate(dyn.parts):
+        s = masses[b] / dyn.mass0[b]
+        if not any(np.any(p.unit) for p in ps):
+            P = lumped(Dynamics(dyn.robot, (ps,), (dyn.mass0[b],), (0.0,), (0.0,), dyn.gravity, 1.0),
+                       np.zeros(dyn.robot.n_k), np.array([dyn.mass0[b]]))[0]
+            c = P[1:4] / P[0]
+            I_o = _sym(P[4:])
+            I_c = I_o - P[0] * (c @ c * np.eye(3) - np.outer(c, c))
+            I_c = [[F.mul(s, float(v)) for v in row] for row in I_c]
+            out.append((masses[b], [float(v) for v in c], I_c))
+            continue
+        P = lumped(Dynamics(dyn.robot, (ps,), (dyn.mass0[b],), (0.0,), (0.0,), dyn.gravity, 1.0),
+                   a_k, jnp.reshape(masses[b], (1,)))[0]
+        c = P[1:4] / P[0]
+        I_o = _sym([P[4 + i] for i in range(6)])
+        I_c = [[I_o[r][q] - P[0] * ((c @ c if r == q else 0.0) - c[r] * c[q]) for q in range(3)] for r in range(3)]
+        out.append((P[0], [c[i] for i in range(3)], I_c))
+    return out
+
+
+def _sym(u):
+    xx, xy, xz, yy, yz, zz = u
+    M = [[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]
+    return np.asarray(M, float) if isinstance(xx, (float, np.floating)) else M

@@ -75,7 +75,7 @@ from ..robot.linalg import cholesky_solve
 __all__ = [
     "ChainModel", "ChainKinematics", "chain_from_mujoco", "forward_kinematics", "mass_matrix",
     "bias_forces", "passive_forces", "tool_jacobian", "tool_force", "inverse_dynamics",
-    "forward_dynamics", "step",
+    "forward_dynamics", "step", "Inertials", "robot_kinematics",
 ]
 
 _SNAP = 1e-14  # rotation-matrix / unit-vector entries this close to 0 or +-1 are snapped
@@ -141,6 +141,28 @@ def _snap(a) -> np.ndarray:
     return a
 
 
+def check_smooth_forces(m) -> None:
+    """ValueError for a smooth force this module does not model: joint springs, gravity
+    compensation, fluid forces, stiffness/damping polynomials, actuator armature/damping."""
+    import mujoco
+
+    dis = int(m.opt.disableflags)
+    flag = lambda name: bool(dis & int(getattr(mujoco.mjtDisableBit, name)))
+    unsupported = {
+        "jnt_stiffness": 0.0 if flag("mjDSBL_SPRING") else np.abs(m.jnt_stiffness).max(),
+        "body_gravcomp": np.abs(m.body_gravcomp).max(),
+        "opt.density/viscosity": abs(m.opt.density) + abs(m.opt.viscosity),
+    }
+    for name in ("jnt_stiffnesspoly", "dof_dampingpoly", "actuator_armature", "actuator_damping",
+                 "actuator_dampingpoly"):
+        arr = getattr(m, name, None)
+        if arr is not None and np.size(arr):
+            unsupported[name] = np.abs(arr).max()
+    bad = [k for k, v in unsupported.items() if v != 0.0]
+    if bad:
+        raise ValueError(f"unsupported non-zero model features: {bad}")
+
+
 def chain_from_mujoco(m, dtype=np.float64, site: str = "tool") -> ChainModel:
     """Read a serial chain of hinge joints and its tool site from a compiled ``mujoco.MjModel``.
 
@@ -168,21 +190,9 @@ def chain_from_mujoco(m, dtype=np.float64, site: str = "tool") -> ChainModel:
         if j != b - 1 or m.jnt_dofadr[j] != b - 1 or m.jnt_qposadr[j] != b - 1:
             raise ValueError("joints/dofs are not in body order")
 
+    check_smooth_forces(m)
     dis = int(m.opt.disableflags)
     flag = lambda name: bool(dis & int(getattr(mujoco.mjtDisableBit, name)))
-    unsupported = {
-        "jnt_stiffness": 0.0 if flag("mjDSBL_SPRING") else np.abs(m.jnt_stiffness).max(),
-        "body_gravcomp": np.abs(m.body_gravcomp).max(),
-        "opt.density/viscosity": abs(m.opt.density) + abs(m.opt.viscosity),
-    }
-    for name in ("jnt_stiffnesspoly", "dof_dampingpoly", "actuator_armature", "actuator_damping",
-                 "actuator_dampingpoly"):
-        arr = getattr(m, name, None)
-        if arr is not None and np.size(arr):
-            unsupported[name] = np.abs(arr).max()
-    bad = [k for k, v in unsupported.items() if v != 0.0]
-    if bad:
-        raise ValueError(f"unsupported non-zero model features: {bad}")
 
     try:
         sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
@@ -309,6 +319,43 @@ def forward_kinematics(model: ChainModel, q) -> ChainKinematics:
     return ChainKinematics(*(_to_array(v, dt) for v in (k.R, k.p, k.com, k.z, k.o, k.site_p, k.site_R)))
 
 
+class Inertials(NamedTuple):
+    """The dynamic numbers of a chain whose kinematics come from :func:`robot_kinematics` (an arm
+    read from MJCF, welded parts lumped: :mod:`jaxhybrid.plants.arm`); the fields
+    :func:`step` reads besides the kinematics, as in :class:`ChainModel`."""
+
+    mass: list          # (n,) lumped body masses
+    com: list           # per body (3,) COM in the body frame
+    inertia: list       # per body 3x3 inertia about the COM, body frame
+    dof_armature: np.ndarray
+    dof_damping: np.ndarray
+    gravity: np.ndarray
+    eulerdamp: np.ndarray
+
+
+def robot_kinematics(robot, inert: Inertials, q, a_k) -> _Kin:
+    """The world-frame kinematics of an arm (:class:`jaxhybrid.robot.model.Robot`) at q with
+    offsets a_k, from the folded chain of :func:`jaxhybrid.robot.kinematics.chain` (tested against
+    MuJoCo C): body frames, COMs and world inertias of the lumped bodies, joint axes and anchors."""
+    from ..robot import kinematics as K
+    ch = K.chain(robot, q)
+    a = K._params(a_k, robot.n_k)
+    out = {k: [] for k in _Kin._fields[:6]}
+    for j in range(robot.n):
+        R = [[ch.body_axes[j][c][r] for c in range(3)] for r in range(3)]
+        p = K.point(ch.body_origins[j], a)
+        com = _vadd(p, _mv(R, inert.com[j]))
+        RI = _mm(R, inert.inertia[j])
+        I = [[None] * 3 for _ in range(3)]
+        for r in range(3):
+            for c in range(r, 3):
+                I[r][c] = I[c][r] = _dot(RI[r], R[c])
+        for k, v in zip(_Kin._fields[:6], (R, p, com, ch.z[j], K.point(ch.anchors[j], a), I)):
+            out[k].append(v)
+    site_R = [[ch.tool_axes[c][r] for c in range(3)] for r in range(3)]
+    return _Kin(**out, site_p=K.point(ch.tool_origin, a), site_R=site_R)
+
+
 # --------------------------------------------------------------------------------------------
 # dynamics
 
@@ -390,14 +437,15 @@ def _vec(x):
     return [x[i] for i in range(x.shape[0])]
 
 
-def mass_matrix(model: ChainModel, q):
+def mass_matrix(model: ChainModel, q, kinematics=None):
     """Joint-space inertia M(q) (n, n), armature on the diagonal (MuJoCo's full qM)."""
-    return _to_array(_mass(model, _kin(model, q)), q.dtype)
+    return _to_array(_mass(model, _kin(model, q) if kinematics is None else kinematics(q)), q.dtype)
 
 
-def bias_forces(model: ChainModel, q, qd):
+def bias_forces(model: ChainModel, q, qd, kinematics=None):
     """C(q, qd) qd + g(q) (n,), MuJoCo's qfrc_bias (damping NOT included)."""
-    return _to_array(_rnea(model, _kin(model, q), _vec(qd)), _dtype(q, qd))
+    kin = _kin(model, q) if kinematics is None else kinematics(q)
+    return _to_array(_rnea(model, kin, _vec(qd)), _dtype(q, qd))
 
 
 def passive_forces(model: ChainModel, qd):
@@ -439,10 +487,10 @@ def inverse_dynamics(model: ChainModel, q, qd, qdd, discrete_dt=None):
     return _to_array(out, _dtype(q, qd, qdd))
 
 
-def _accel(model: ChainModel, q, qd, tau, f_ext, implicit_h=None):
+def _accel(model: ChainModel, q, qd, tau, f_ext, implicit_h=None, kinematics=None):
     """Solve (M + implicit_h D) qdd = tau - bias - D qd + J_tool^T f_ext."""
     dt = _dtype(q, qd, tau, f_ext)
-    kin = _kin(model, q)
+    kin = _kin(model, q) if kinematics is None else kinematics(q)
     qd_l, tau_l = _vec(qd), _vec(tau)
     M = _mass(model, kin)
     bias = _rnea(model, kin, qd_l)
@@ -463,29 +511,33 @@ def _accel(model: ChainModel, q, qd, tau, f_ext, implicit_h=None):
     return qdd
 
 
-def forward_dynamics(model: ChainModel, q, qd, tau, f_ext_tool=None):
+def forward_dynamics(model: ChainModel, q, qd, tau, f_ext_tool=None, kinematics=None):
     """qdd from M qdd = tau - bias - damping qd + J_tool^T f_ext_tool (MuJoCo's qacc with no
-    constraints; f_ext_tool is a world-frame force (3,) at the tool site)."""
-    return _accel(model, q, qd, tau, None if f_ext_tool is None else jnp.asarray(f_ext_tool))
+    constraints; f_ext_tool is a world-frame force (3,) at the tool site). ``kinematics``: q ->
+    the chain's kinematics (default: the model's own, :func:`forward_kinematics`), e.g.
+    :func:`robot_kinematics` with an :class:`Inertials` model."""
+    return _accel(model, q, qd, tau, None if f_ext_tool is None else jnp.asarray(f_ext_tool),
+                  kinematics=kinematics)
 
 
-def step(model: ChainModel, q, qd, tau, dt, f_ext_tool=None, integrator: str = "euler"):
+def step(model: ChainModel, q, qd, tau, dt, f_ext_tool=None, integrator: str = "euler", kinematics=None):
     """One mj_step: returns (q', qd').
 
     ``"euler"`` (mjINT_EULER): qdd = (M + dt eulerdamp D)^-1 (tau - bias - D qd + J^T f),
     qd' = qd + dt qdd, q' = q + dt qd'. ``"rk4"`` (mjINT_RK4): classical RK4 on (q, qd) with
-    tau and f_ext_tool held constant and explicit damping.
+    tau and f_ext_tool held constant and explicit damping. ``kinematics``: as for
+    :func:`forward_dynamics`.
     """
     if f_ext_tool is not None:
         f_ext_tool = jnp.asarray(f_ext_tool)
     if integrator == "euler":
         h = float(dt) if isinstance(dt, (int, float, np.number)) else dt
         h_imp = _mul(h, _const(model.eulerdamp))
-        qdd = _accel(model, q, qd, tau, f_ext_tool, implicit_h=h_imp)
+        qdd = _accel(model, q, qd, tau, f_ext_tool, implicit_h=h_imp, kinematics=kinematics)
         qd1 = qd + dt * qdd
         return q + dt * qd1, qd1
     if integrator == "rk4":
-        f = lambda qq, vv: _accel(model, qq, vv, tau, f_ext_tool)
+        f = lambda qq, vv: _accel(model, qq, vv, tau, f_ext_tool, kinematics=kinematics)
         a1 = f(q, qd)
         q2, v2 = q + 0.5 * dt * qd, qd + 0.5 * dt * a1
         a2 = f(q2, v2)

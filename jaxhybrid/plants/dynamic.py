@@ -43,16 +43,16 @@ TOOL_RADIUS = 0.01  # [m] radius of the tool_tip sphere of the native contact (m
 
 
 class DynamicTruth(NamedTuple):
-    a_k: jax.Array        # (3,) true link lengths [m]
-    masses: jax.Array     # (6,) true link masses [kg] (inertias follow, see plants.arm)
+    a_k: jax.Array        # (n_k,) true kinematic parameters [m] (the paper's arm: link lengths)
+    masses: jax.Array     # (n,) true link masses [kg] (inertias follow, see plants.arm)
     contact: ContactTruth
     noise_std: jax.Array  # () force-sensor noise std per axis [N]
-    theta0: jax.Array     # (6,) initial joint angles [rad]
+    theta0: jax.Array     # (n,) initial joint angles [rad]
 
 
 class DynamicPlantState(NamedTuple):
-    q: jax.Array      # (6,) joint angles
-    qd: jax.Array     # (6,) joint rates
+    q: jax.Array      # (n,) joint angles
+    qd: jax.Array     # (n,) joint rates
     noise: jax.Array  # (3,) force-sensor noise held over the step
     mjx: Any = None   # mjx.Data for the mjx backend (q, qd above stay in sync with it)
     native: Any = None  # native contact: the draw's mjx.Model fields {name: value} (native_model)
@@ -62,7 +62,7 @@ def init(backend: str, truth: DynamicTruth, mx=None) -> DynamicPlantState:
     """Plant state at theta0, at rest. With a native-contact ``mx`` the draw's model is built
     here, once (it recomputes invweights, too costly per step), and carried in the state; a
     forward pass at zero torque gives the first force reading (nonzero if it starts in contact)."""
-    z = jnp.zeros(6, truth.theta0.dtype)
+    z = jnp.zeros_like(truth.theta0)
     data = native = None
     if backend == "mjx":
         from . import mjx_plant
@@ -74,14 +74,16 @@ def init(backend: str, truth: DynamicTruth, mx=None) -> DynamicPlantState:
     return DynamicPlantState(truth.theta0, z, jnp.zeros(3, truth.theta0.dtype), data, native)
 
 
-def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None):
+def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None, dyn=None):
     """Measurements at the plant state, and the contact truth (for the force and the metrics).
 
     Native contact (needs ``mx``): f is MuJoCo's contact force of the last forward pass (one
     step late, see the module doc); ContactState keeps the geometry of the TRUE cylinder at the
-    current state (n_in, depth) and f_n = f . n_in, so the metrics read it like the spring's."""
+    current state (n_in, depth) and f_n = f . n_in, so the metrics read it like the spring's.
+    ``dyn``: the arm read from MJCF (plants.arm.Dynamics), None: the paper's."""
     # One forward-mode pass: the frames and their rate along qd (p_dot = J_p qd, the true one).
-    fr, fr_dot = jax.jvp(lambda q: kinematics.frames(model.paper(), q, truth.a_k), (state.q,), (state.qd,))
+    robot = model.paper() if dyn is None else dyn.robot
+    fr, fr_dot = jax.jvp(lambda q: kinematics.frames(robot, q, truth.a_k), (state.q,), (state.qd,))
     p = fr.origins[-1]
     if state.native is None:
         c = contact_force(truth.contact, p, fr_dot.origins[-1])
@@ -95,16 +97,61 @@ def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None):
     return meas, c
 
 
-def mjx_model(truth: DynamicTruth, mx):
+def mjx_model(truth: DynamicTruth, mx, dyn=None):
     """The draw's MJX model for the spring contact: the shared model with this draw's lengths
     and masses swapped in. A plain replace is exact here: the smooth path (no constraint rows)
     reads none of the constants mj_setConst derives (tests/test_mjx_plant.py), and it keeps
-    the per-step cost at zero (mjx_plant.with_parameters would redo them every step)."""
+    the per-step cost at zero (mjx_plant.with_parameters would redo them every step).
+
+    An arm read from MJCF (``dyn``): its kinematic parameters into body_pos / site_pos, and
+    every part of moving body b (the body and its welded parts) with its mass and inertia
+    scaled by masses_b / mass0_b (plants.arm.lumped's rule; the COMs stay)."""
+    if dyn is not None:
+        return _mjx_model_of(truth, mx, dyn)
     cm = arm.chain_model(truth.a_k, truth.masses)
     body = lambda old, new: old.at[1:].set(new.astype(old.dtype))  # row 0 is the world body
     return mx.replace(body_mass=body(mx.body_mass, cm.mass), body_inertia=body(mx.body_inertia, cm.body_inertia),
                       body_ipos=body(mx.body_ipos, cm.body_ipos), body_pos=body(mx.body_pos, cm.body_pos),
                       site_pos=mx.site_pos.at[0].set(cm.site_pos.astype(mx.site_pos.dtype)))
+
+
+def _mjx_model_of(truth: DynamicTruth, mx, dyn):
+    a = truth.a_k.astype(mx.body_pos.dtype)
+    bodies = [(k, b, c) for k, (b, c) in enumerate(dyn.offsets) if b >= 0]
+    sites = [(k, c) for k, (b, c) in enumerate(dyn.offsets) if b < 0]
+    body_pos, site_pos = mx.body_pos, mx.site_pos
+    if bodies:
+        k, b, c = map(np.asarray, zip(*bodies))
+        body_pos = body_pos.at[b, c].set(a[k])
+    if sites:
+        k, c = map(np.asarray, zip(*sites))
+        site_pos = site_pos.at[dyn.site, c].set(a[k])
+    ids = np.asarray([p.body for ps in dyn.parts for p in ps])
+    owner = np.asarray([j for j, ps in enumerate(dyn.parts) for _ in ps])
+    scale = (truth.masses / jnp.asarray(dyn.mass0, truth.masses.dtype)).astype(mx.body_mass.dtype)[owner]
+    return mx.replace(body_pos=body_pos, site_pos=site_pos,
+                      body_mass=mx.body_mass.at[ids].multiply(scale),
+                      body_inertia=mx.body_inertia.at[ids].multiply(scale[:, None]))
+
+
+def robot_mujoco(dyn):
+    """The MuJoCo C model of an arm read from MJCF for the MJX plant: its file through MjSpec
+    (includes, defaults and meshes as MuJoCo reads them) with the actuators, sensors and
+    keyframe controls replaced by one unclamped gear-1 motor per chain joint (tau in N m)."""
+    import mujoco
+    loaded = model.load(*dyn.key)
+    spec = mujoco.MjSpec.from_file(str(model.model_path(loaded.source)))
+    for el in list(spec.actuators) + list(spec.sensors):
+        spec.delete(el)
+    for key in spec.keys:
+        key.ctrl = []
+        key.act = []
+    for j in loaded.robot.joints:
+        spec.joint(j).actfrclimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        spec.add_actuator(name=f"jaxhybrid_{j}", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                          ctrllimited=mujoco.mjtLimited.mjLIMITED_FALSE,
+                          forcelimited=mujoco.mjtLimited.mjLIMITED_FALSE)
+    return spec.compile()
 
 
 def native_model(truth: DynamicTruth, mx):
@@ -126,16 +173,33 @@ def native_model(truth: DynamicTruth, mx):
 
 
 
+def chain_plant_model(truth: DynamicTruth, dyn=None):
+    """(model, kinematics) of the chain plant for a draw: the paper's arm as a ChainModel whose
+    inertias follow the drawn lengths (plants.arm.chain_model), or an arm read from MJCF
+    (``dyn``) as its lumped inertials with the kinematics of its folded chain at the true a_k."""
+    if dyn is None:
+        return arm.chain_model(truth.a_k, truth.masses), None
+    inert = arm.inertials(dyn, truth.a_k, truth.masses)
+    dtype = truth.a_k.dtype
+    I = chain.Inertials(truth.masses, [x[1] for x in inert], [x[2] for x in inert],
+                        np.asarray(dyn.armature, dtype), np.asarray(dyn.damping, dtype),
+                        np.asarray(dyn.gravity, dtype), np.asarray(dyn.eulerdamp, dtype))
+    return I, lambda q: chain.robot_kinematics(dyn.robot, I, q, truth.a_k)
+
+
 def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: DynamicPlantState,
-         tau, f_on_surface, mx=None) -> DynamicPlantState:
+         tau, f_on_surface, mx=None, dyn=None) -> DynamicPlantState:
     """One mj_step with tau held. Spring contact: f_on_surface held too, the robot feels
     -f_on_surface. Native contact: f_on_surface is ignored (MuJoCo computes the contact)."""
     if backend == "chain":
-        q, qd = chain.step(arm.chain_model(truth.a_k, truth.masses), state.q, state.qd, tau, dt,
-                           f_ext_tool=-f_on_surface, integrator=integrator)
+        cm, kin = chain_plant_model(truth, dyn)
+        q, qd = chain.step(cm, state.q, state.qd, tau, dt, f_ext_tool=-f_on_surface, integrator=integrator,
+                           kinematics=kin)
         return state._replace(q=q, qd=qd)
     from . import mjx_plant
-    if state.native is None:
+    if dyn is not None:
+        data = mjx_plant.step(mjx_model(truth, mx, dyn), state.mjx, tau, -f_on_surface, site=dyn.robot.tool.name)
+    elif state.native is None:
         data = mjx_plant.step(mjx_model(truth, mx), state.mjx, tau, -f_on_surface)
     else:
         data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None)
@@ -166,16 +230,18 @@ def mjx_base_mujoco(contact: str = "spring"):
 
 
 @functools.lru_cache(maxsize=8)
-def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring"):
-    """The shared MJX model (paper link lengths; each draw swaps in its own, :func:`mjx_model`)."""
+def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring", dyn=None):
+    """The shared MJX model (paper link lengths, or the model of ``dyn`` with its own numbers;
+    each draw swaps in its own, :func:`mjx_model`)."""
     import mujoco
     from . import mjx_plant
-    m = mjx_base_mujoco(contact)
+    m = mjx_base_mujoco(contact) if dyn is None else robot_mujoco(dyn)
     m.opt.timestep = dt
     dtype = np.dtype(dtype_name)
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
     with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
-        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator, **extra),
+        site = {} if dyn is None else {"site": dyn.robot.tool.name}
+        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator, **extra, **site),
                                        dtype)
 
 
@@ -185,16 +251,17 @@ class ChainPlant:
     the spring contact acts at the tool as J_p^T (-f)."""
 
     integrator: str = "euler"  # MuJoCo's "euler" (semi-implicit) or "rk4"
+    dynamics: Any = None       # plants.arm.Dynamics of an arm read from MJCF; None: the paper's arm
 
     def init(self, truth: DynamicTruth) -> DynamicPlantState:
         return init("chain", truth)
 
     def observe(self, truth: DynamicTruth, state: DynamicPlantState):
-        return observe(truth, state)
+        return observe(truth, state, dyn=self.dynamics)
 
     def step(self, truth: DynamicTruth, state: DynamicPlantState, command, contact: ContactState, dt: float):
         """``command``: the joint torques tau, held over the step (one mj_step)."""
-        return step("chain", self.integrator, dt, truth, state, command, contact.f)
+        return step("chain", self.integrator, dt, truth, state, command, contact.f, dyn=self.dynamics)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,18 +273,20 @@ class MjxPlant:
     integrator: str = "euler"
     dt: float = 1e-3
     contact: str = "spring"
+    dynamics: Any = None  # plants.arm.Dynamics of an arm read from MJCF (spring contact); None: the paper's arm
 
     def model(self, dtype):
-        return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact)
+        return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact, self.dynamics)
 
     def init(self, truth: DynamicTruth) -> DynamicPlantState:
         return init("mjx", truth, self.model(truth.theta0.dtype))
 
     def observe(self, truth: DynamicTruth, state: DynamicPlantState):
-        return observe(truth, state, self.model(state.q.dtype))
+        return observe(truth, state, self.model(state.q.dtype), dyn=self.dynamics)
 
     def step(self, truth: DynamicTruth, state: DynamicPlantState, command, contact: ContactState, dt: float):
         """``command``: the joint torques tau, held over the step (one mj_step)."""
         if dt != self.dt:
             raise ValueError(f"MjxPlant.step: dt = {dt} differs from the model's timestep {self.dt}")
-        return step("mjx", self.integrator, dt, truth, state, command, contact.f, self.model(state.q.dtype))
+        return step("mjx", self.integrator, dt, truth, state, command, contact.f, self.model(state.q.dtype),
+                    dyn=self.dynamics)

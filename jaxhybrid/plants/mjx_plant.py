@@ -92,10 +92,30 @@ def _name2id(m, obj, name: str) -> int:
         return -1
 
 
+def chain_joints(m: mujoco.MjModel, site: str) -> list:
+    """The joint ids from the world to the body of ``site``, base to tool (ValueError without
+    the site)."""
+    sid = _name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+    if sid < 0:
+        raise ValueError(f"no site named {site!r}")
+    out, b = [], int(m.site_bodyid[sid])
+    while b:
+        out += [int(m.body_jntadr[b]) + k for k in reversed(range(int(m.body_jntnum[b])))]
+        b = int(m.body_parentid[b])
+    return out[::-1]
+
+
 def _validate(m: mujoco.MjModel, site: str) -> None:
-    """ValueError unless m is a serial hinge chain with `site` on its last body, driven by one
-    plain gear-1 torque motor per joint and without sensors."""
-    chain.chain_from_mujoco(m, site=site)  # kinematic/inertial structure and smooth forces
+    """ValueError unless m's joints are hinges on the chain from the world to `site` (welded
+    bodies allowed), driven by one plain gear-1 torque motor per joint in chain order, without
+    sensors and without smooth forces the chain plant does not model."""
+    chain.check_smooth_forces(m)
+    joints = chain_joints(m, site)
+    if len(joints) != m.njnt or m.nv != m.njnt or m.nq != m.njnt:
+        raise ValueError(f"expected only the hinges of the chain to site {site!r} ({len(joints)}), got "
+                         f"njnt={m.njnt}, nv={m.nv}, nq={m.nq}")
+    if any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in joints):
+        raise ValueError("every joint must be a hinge")
     n = int(m.nv)
     if m.nu != n:
         raise ValueError(f"expected one motor per joint ({n}), got nu={m.nu}")
@@ -108,7 +128,7 @@ def _validate(m: mujoco.MjModel, site: str) -> None:
     for i in range(n):
         checks = {
             "transmission is not joint": m.actuator_trntype[i] != mujoco.mjtTrn.mjTRN_JOINT,
-            f"does not drive joint {i}": m.actuator_trnid[i, 0] != i,
+            f"does not drive joint {i} of the chain": m.actuator_trnid[i, 0] != joints[i],
             "gear is not 1": not np.array_equal(m.actuator_gear[i], gear),
             "gain is not fixed 1": (m.actuator_gaintype[i] != mujoco.mjtGain.mjGAIN_FIXED
                                     or m.actuator_gainprm[i, 0] != 1.0),

@@ -249,9 +249,13 @@ def load(model: str = "paper", tool: str = TOOL_DEFAULT, base: str | None = None
          where: str = "robot") -> Loaded:
     """A shipped robot ('paper', 'ur5e', 'panda') or an MJCF file, as a :class:`Loaded` (cached per
     process while the file's size and modification time stay the same)."""
+    return _load(model, file_stamp(model), tool, base, None if parameters is None else tuple(parameters), where)
+
+
+def file_stamp(model: str):
+    """(mtime, size) of a model file, None for a shipped name (the caches' key on the file)."""
     path = None if model in SHIPPED else Path(model)
-    stamp = (path.stat().st_mtime_ns, path.stat().st_size) if path is not None and path.is_file() else None
-    return _load(model, stamp, tool, base, None if parameters is None else tuple(parameters), where)
+    return (path.stat().st_mtime_ns, path.stat().st_size) if path is not None and path.is_file() else None
 
 
 @functools.lru_cache(maxsize=32)

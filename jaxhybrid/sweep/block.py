@@ -42,7 +42,8 @@ def make_draw(config, basis, numbers, key):
     numbers the estimates scale (estimates = "nominal"), or None to scale the drawn truth
     (estimates = "truth")."""
     return scenario.make_draw(numbers, 0, config.plant, nominal=basis, key=key, robot=config.robot,
-                               approach=config.controller.approach, surface=config.controller.surface)
+                               approach=config.controller.approach, surface=config.controller.surface,
+                               dynamics=config.dynamics)
 
 
 def in_axes(drawn: tuple[str, ...]) -> scenario.ScenarioNumbers:

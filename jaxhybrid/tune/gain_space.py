@@ -18,10 +18,11 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-# name -> (Params field, per-axis size of the unconstrained vector, "n_k" the robot's); None is one scalar.
+# name -> (Params field, per-axis size of the unconstrained vector, "n" / "n_k" the robot's joints /
+# kinematic parameters); None is one scalar.
 KINEMATIC = {"K_p": ("gains", 3), "K_o": ("gains", 3), "K_f": ("gains", None), "Gamma_p": ("gains", "n_k"),
              "gamma_f": ("gains", None), "Lambda": ("gains", None)}
-CASCADE = {"K_d": ("dgains", 6), "Lambda_d": ("dgains", 6), "Gamma_d": ("dgains", None)}
+CASCADE = {"K_d": ("dgains", "n"), "Lambda_d": ("dgains", "n"), "Gamma_d": ("dgains", None)}
 TUNABLE = {**KINEMATIC, **CASCADE}
 
 
@@ -32,10 +33,11 @@ class GainSpace:
     names: tuple[str, ...]
     per_axis: bool = True
     n_k: int = 3  # the robot's number of kinematic parameters (Gamma_p's diagonal)
+    n: int = 6    # the robot's number of joints (K_d's and Lambda_d's diagonals)
 
     def shape(self, name: str) -> tuple[int, ...]:
         n = TUNABLE[name][1]
-        n = self.n_k if n == "n_k" else n
+        n = {"n_k": self.n_k, "n": self.n}.get(n, n)
         return (n,) if (self.per_axis and n) else ()
 
     def size(self) -> int:
