@@ -317,3 +317,42 @@ def test_an_edited_inertia_is_another_cascade_run(tmp_path):
     os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))
     assert sweep.resolve(cfg).cfg == sweep.resolve(cfg).cfg
     assert sweep.fingerprint(sweep.resolve(cfg)) != before
+
+
+@pytest.mark.slow
+def test_native_contact_on_the_ur5e_sphere_agrees_with_the_spring():
+    """MuJoCo's own contact on the UR5e's own MJCF against a sphere: the cascade presses with
+    f_d like the spring model on the same draw, 2 mm gap (contact at ~0.58 s), 3 s. The two
+    differ by MuJoCo's added normal mass (~d/((1-d) invweight), tests/test_mjx_plant.py), the
+    one-step sensor lag and the 1e-5 friction floor: the same contact time to a few steps and
+    the same normal force to 3 % of f_d once it has settled."""
+    early = {"robot": {"model": "ur5e"}, "surface": {"kind": "sphere"},
+             "integrator": {"duration": 3.0, "dtype": "float64"}, "metrics": {"steady_start": 2.0},
+             "scenario": {"radius": 0.15, "nominal_radius": 0.15, "gap": 0.002, "nominal_gap": 0.002,
+                          "task_radius": 0.02}}
+    m_n, _, rn = run_cached(early, {"plant": {"kind": "mjx", "contact": "native"}})
+    m_s, _, rs = run_cached(early, {"plant": {"kind": "mjx"}})
+    assert m_n["status"] == m_s["status"] == "ok"
+    assert m_n["t_contact_s"] == pytest.approx(m_s["t_contact_s"], abs=5e-3)
+    assert np.abs(rn.f_n - rs.f_n)[rn.t > 2.0].max() < 0.3
+    assert abs(rn.f_n[-1] - 10.0) < 0.5
+
+
+def test_export_mjcf_writes_the_surface_kind_in_use(tmp_path, capsys):
+    """export-mjcf adds the true surface as the geom of its kind (a sphere for the UR5e example,
+    a plane for the Panda's table), MuJoCo compiles the file, and the geom is where the draw
+    put the surface."""
+    from jaxhybrid.app import cli
+    from jaxhybrid.loop import scenario
+    root = model.MODELS.parents[2] / "experiments"
+    for name, kind, geom in (("ur5e_sphere", "sphere", mujoco.mjtGeom.mjGEOM_SPHERE),
+                             ("panda_table", "plane", mujoco.mjtGeom.mjGEOM_PLANE)):
+        out = tmp_path / f"{name}.xml"
+        assert cli.main(["export-mjcf", str(out), "--config", str(root / f"{name}.toml")]) == 0
+        m = mujoco.MjModel.from_xml_path(str(out))
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "surface")
+        assert g >= 0 and m.geom_type[g] == geom
+        _, _, draw = scenario.build(config.resolve(str(root / f"{name}.toml")))
+        # the draw is float32 (the config's default): 4 ulp of a 1-m position
+        np.testing.assert_allclose(m.geom_pos[g], np.asarray(draw.truth.contact.surface.center), atol=4 * 2**-23)
+    capsys.readouterr()

@@ -125,8 +125,9 @@ def test_task_and_surface_settings_are_checked():
         config.resolve({"surface": {"kind": "cube"}})
     with pytest.raises(ConfigError, match="the cylinder's axis lies within 6 deg of scenario.approach"):
         config.resolve({"scenario": {"approach": [0.0, 1.0, 0.0]}})
-    with pytest.raises(ConfigError, match="plant.contact = 'native' with surface.kind = 'sphere'"):
-        config.resolve({"surface": {"kind": "sphere"}, "plant": {"kind": "mjx", "contact": "native"}})
+    with pytest.raises(ConfigError, match="scenario.radius = 0.005: with plant.contact = 'native' it must exceed"):
+        config.resolve({"surface": {"kind": "sphere"}, "plant": {"kind": "mjx", "contact": "native"},
+                        "scenario": {"radius": 0.005, "nominal_radius": 0.005}})
 
 
 @pytest.mark.parametrize("kind", ["plane", "sphere"])
@@ -158,3 +159,35 @@ def test_the_metrics_norm_has_a_zero_derivative_at_zero_and_sqrts_value(x64):
     v = jnp.asarray([0.3, -0.4, 1.2])
     assert float(_norm(v)) == float(jnp.sqrt(jnp.sum(v ** 2)))
     np.testing.assert_allclose(jax.grad(_norm)(v), v / 1.3, rtol=4 * EPS)
+
+
+@pytest.mark.parametrize("robot,kind", [("paper", "plane"), ("paper", "sphere"), ("ur5e", "sphere")])
+def test_native_surface_of_each_kind_is_the_spring_surface_in_mujoco_c(robot, kind, x64):
+    """MuJoCo's own contact on a sphere and on a plane (plants.dynamic.native_model, on the
+    paper's arm and on the UR5e's own MJCF): the draw's MJX model carried back to MuJoCo C has,
+    at theta0 pressed 2 mm in, the contact distance -d of the spring model's penetration d of
+    the tool site (the tip sphere's radius accounted for), and quasi-static pressing measures the
+    draw's k_s (the static relation of mjx_plant.configure, exact to the settling tolerance)."""
+    import mujoco
+    from jaxhybrid.app import config
+    from jaxhybrid.loop import scenario
+    from jaxhybrid.plants import dynamic, mjx_plant
+    cfg = config.resolve({"robot": {"model": robot}, "surface": {"kind": kind},
+                          "plant": {"kind": "mjx", "contact": "native"}, "integrator": {"dtype": "float64"},
+                          "scenario": {"gap": -0.002, "nominal_gap": -0.002, "stiffness": 2e4}})
+    lc, _, draw = scenario.build(cfg)
+    mx = dynamic.mjx_base("float64", "euler", 1e-3, "native", lc.dynamics, kind)
+    m_draw = dynamic.native_model(draw.truth, mx, lc.dynamics)
+    c_model = dynamic.mjx_base_mujoco("native", kind) if lc.dynamics is None else \
+        dynamic.robot_mujoco(lc.dynamics, "native", kind)
+    base = mjx_plant.configure(c_model, contact="native", integrator="euler", mu=mujoco.mjMINMU)
+    mc = mjx_plant.to_mujoco(base, m_draw)
+    d = mujoco.MjData(mc)
+    d.qpos[:] = np.asarray(draw.truth.theta0)
+    mujoco.mj_forward(mc, d)
+    p0 = d.site_xpos[mujoco.mj_name2id(mc, mujoco.mjtObj.mjOBJ_SITE, "tool")]
+    depth = float(penetration(draw.truth.contact.surface, p0))
+    assert d.ncon == 1 and depth == pytest.approx(0.002, abs=1e-9)
+    assert abs(-d.contact.dist[0] - depth) < 1e-12
+    r = mjx_plant.measure_stiffness(mc, np.asarray(draw.truth.theta0))
+    assert abs(r.k_s / 2e4 - 1.0) < 1e-6, r

@@ -36,6 +36,7 @@ from ..sweep import block
 from . import config
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad")
+ROBOT_SCHEMES = SCHEMES[:5]  # the schemes --robot applies to (sweep-block and tune-grad time the paper's programs)
 SWEEP_BLOCK_HORIZON_S = 2.0
 
 

@@ -40,7 +40,7 @@ def _add_bench(sub):
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per point (>= 3)")
     p.add_argument("--seconds", type=float, default=1.0, help="target wall time of one repeat")
     p.add_argument("--robot", default=None, metavar="NAME",
-                   help="robot.model of the kinematic scheme: paper (default), ur5e, panda or an MJCF file")
+                   help="robot.model of the kinematic, plant and cascade schemes: paper (default), ur5e, panda or an MJCF file")
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
                         "(default: all)")
@@ -153,10 +153,10 @@ def main(argv=None) -> int:
     _add_tune(sub)
     p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true parameters) with the surface, for MuJoCo's viewer",
                        description="Write the robot's MJCF (the paper's arm: generated from the DH table) with "
-                                   "the config's true kinematic parameters and the true cylinder as a static "
-                                   "geom.")
+                                   "the config's true kinematic parameters and the true surface (a cylinder, sphere or "
+                                   "plane geom named 'surface').")
     p.add_argument("path", help="output .xml path")
-    p.add_argument("--config", help="TOML config (for the robot, its true parameters and the cylinder)")
+    p.add_argument("--config", help="TOML config (for the robot, its true parameters and the surface)")
     p = sub.add_parser("config", help="print every setting with its default and allowed range",
                        description="Print all settings, or with --config the resolved configuration. A "
                                    "sweep or tune file (one with [sweep], [uncertainty] or [tune]) is a dry "
@@ -256,11 +256,12 @@ def _dispatch(args) -> int:
         bad = [x for x in (args.schemes or []) if x not in SCHEMES]
         if bad:
             raise ConfigError(f"--schemes {bad[0]!r}: unknown scheme; allowed: {', '.join(SCHEMES)}")
-        schemes = args.schemes or (SCHEMES if args.robot in (None, "paper") else ["kinematic"])
-        if args.robot not in (None, "paper") and any(s != "kinematic" for s in schemes):
-            raise ConfigError(f"--robot {args.robot}: only the kinematic scheme runs on other robots than the paper's "
-                              f"(the cascade's regressor is the DH arm's); allowed: --schemes kinematic",
-                              field="--robot")
+        from .bench import ROBOT_SCHEMES
+        schemes = args.schemes or (SCHEMES if args.robot in (None, "paper") else ROBOT_SCHEMES)
+        other = [x for x in schemes if x not in ROBOT_SCHEMES]
+        if args.robot not in (None, "paper") and other:
+            raise ConfigError(f"--robot {args.robot}: --schemes {other[0]} times the paper case's own sweep or tuning "
+                              f"program; allowed with --robot: {', '.join(ROBOT_SCHEMES)}", field="--robot")
         bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
               schemes=schemes, robot=args.robot)
         return 0
@@ -275,10 +276,10 @@ def _dispatch(args) -> int:
         import numpy as np
         cfg = cm.resolve(args.config)
         _, _, draw = build(cfg)
-        cyl = draw.truth.contact.surface
-        surface = (np.asarray(cyl.center), np.asarray(cyl.axis), float(cyl.radius))
+        srf = draw.truth.contact.surface
+        surface = (srf.kind, np.asarray(srf.center), np.asarray(srf.axis), float(srf.radius))
         if cfg["robot"]["model"] == "paper":
-            path = write_mjcf(args.path, np.asarray(cfg["scenario"]["links"]), cylinder=surface,
+            path = write_mjcf(args.path, np.asarray(cfg["scenario"]["links"]), surface=surface,
                               masses=np.asarray(cfg["scenario"]["masses"]))
         else:
             from pathlib import Path

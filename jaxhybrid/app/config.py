@@ -478,14 +478,10 @@ def validate(cfg: dict) -> dict:
 def _check_robot_plant(out: dict) -> None:
     """The dynamic cascade (§5) runs on any arm, chain or MJX plant: the model must then be the
     arm alone (no joint off the chain, no smooth force the chain does not model:
-    plants.arm.dynamics_from_mjmodel names it). MuJoCo's native contact: the paper's arm."""
+    plants.arm.dynamics_from_mjmodel names it)."""
     kind = out["plant"]["kind"]
     if kind == "kinematic" or out["robot"]["model"] == "paper":
         return
-    if out["plant"]["contact"] == "native":
-        raise ConfigError(f"plant.contact = 'native' with robot.model = {out['robot']['model']!r}: MuJoCo's own "
-                          f"contact is set up on the paper's arm in this version; allowed: plant.contact = "
-                          f"'spring' (chain or mjx) for other robots", field="plant.contact")
     dynamics_of(out)  # the strict reading: a ConfigError naming a joint off the chain
 
 
@@ -527,7 +523,7 @@ def _check_task(out: dict) -> None:
 
 def _check_surface(out: dict) -> None:
     """The placement must be well defined: a cylinder's axis (true and nominal tilt) not along the
-    approach (the direction to the axis would be undefined), MuJoCo's native contact on a cylinder."""
+    approach (the direction to the axis would be undefined)."""
     s, kind = out["scenario"], out["surface"]["kind"]
     if kind == "cylinder":
         a = np.asarray(s["approach"])
@@ -539,10 +535,6 @@ def _check_surface(out: dict) -> None:
                                   f"scenario.approach = {s['approach']!r}, so the surface cannot be placed ahead of "
                                   f"the tool; allowed: an axis across the approach (or surface.kind = 'plane' or "
                                   f"'sphere')", field=f"scenario.{name}")
-    elif out["plant"]["contact"] == "native":
-        raise ConfigError(f"plant.contact = 'native' with surface.kind = {kind!r}: MuJoCo's own contact is set up "
-                          f"for the cylinder in this version; allowed: plant.contact = 'spring' (any surface) or "
-                          f"surface.kind = 'cylinder'", field="plant.contact")
 
 
 def _check_plant(out: dict) -> None:
@@ -564,9 +556,9 @@ def _check_plant(out: dict) -> None:
         raise ConfigError(f"plant.contact = 'native' needs plant.kind = 'mjx' (MuJoCo's own contact), got "
                           f"plant.kind = {p['kind']!r}; allowed: plant.contact = 'spring' with any plant.kind, "
                           f"'native' with plant.kind = 'mjx'", field="plant.contact")
-    if s["radius"] <= TOOL_RADIUS:
+    if out["surface"]["kind"] != "plane" and s["radius"] <= TOOL_RADIUS:
         raise ConfigError(f"scenario.radius = {s['radius']!r}: with plant.contact = 'native' it must exceed the "
-                          f"tool tip sphere's radius {TOOL_RADIUS} m (the surface capsule has radius "
+                          f"tool tip sphere's radius {TOOL_RADIUS} m (MuJoCo's surface, a capsule or a sphere, has radius "
                           f"scenario.radius - {TOOL_RADIUS})", field="scenario.radius")
 
 

@@ -42,7 +42,8 @@ def plant(config: LoopConfig) -> Plant:
     """The dynamic plant of ``config.plant``: the pure-JAX chain or MJX."""
     if config.plant == "chain":
         return dynamic.ChainPlant(config.plant_integrator, config.dynamics)
-    return dynamic.MjxPlant(config.plant_integrator, float(config.dt), config.plant_contact, config.dynamics)
+    return dynamic.MjxPlant(config.plant_integrator, float(config.dt), config.plant_contact, config.dynamics,
+                            config.controller.surface)
 
 
 def init(config: LoopConfig, params: Params, draw: Draw) -> LoopState:

@@ -58,7 +58,7 @@ class DynamicPlantState(NamedTuple):
     native: Any = None  # native contact: the draw's mjx.Model fields {name: value} (native_model)
 
 
-def init(backend: str, truth: DynamicTruth, mx=None) -> DynamicPlantState:
+def init(backend: str, truth: DynamicTruth, mx=None, dyn=None) -> DynamicPlantState:
     """Plant state at theta0, at rest. With a native-contact ``mx`` the draw's model is built
     here, once (it recomputes invweights, too costly per step), and carried in the state; a
     forward pass at zero torque gives the first force reading (nonzero if it starts in contact)."""
@@ -68,7 +68,7 @@ def init(backend: str, truth: DynamicTruth, mx=None) -> DynamicPlantState:
         from . import mjx_plant
         data = mjx_plant.init(mx, truth.theta0, z)
         if mjx_plant.contact_mode(mx) == "native":
-            m = native_model(truth, mx)
+            m = native_model(truth, mx, dyn)
             native = {k: getattr(m, k) for k in mjx_plant.DRAW_FIELDS}
             data = mjx_plant.forward(m, data, z)
     return DynamicPlantState(truth.theta0, z, jnp.zeros(3, truth.theta0.dtype), data, native)
@@ -134,13 +134,28 @@ def _mjx_model_of(truth: DynamicTruth, mx, dyn):
                       body_inertia=mx.body_inertia.at[ids].multiply(scale[:, None]))
 
 
-def robot_mujoco(dyn):
+def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
     """The MuJoCo C model of an arm read from MJCF for the MJX plant: its file through MjSpec
     (includes, defaults and meshes as MuJoCo reads them) with the actuators, sensors and
-    keyframe controls replaced by one unclamped gear-1 motor per chain joint (tau in N m)."""
+    keyframe controls replaced by one unclamped gear-1 motor per chain joint (tau in N m).
+    Native contact: plus a ``tool_tip`` sphere (radius TOOL_RADIUS) centred on the tool site
+    (replacing a geom of that name),
+    the ``surface`` geom of that kind on the base body (every draw places it) and the contact
+    pair (tip, surface), as :func:`mjx_base_mujoco` for the paper's arm."""
     import mujoco
+    from . import mjx_plant
     loaded = model.load(*dyn.key)
-    spec = mujoco.MjSpec.from_file(str(model.model_path(loaded.source)))
+    start = {"cylinder": ((0.0, 0.0, -10.0), (0.0, 1.0, 0.0), 0.25), "sphere": ((0.0, 0.0, -10.0), (1.0, 0.0, 0.0), 0.25),
+             "plane": ((0.0, 0.0, -10.0), (0.0, 0.0, -1.0), 0.25)}[surface]
+    spec = model.spec_with(loaded, loaded.a_k, (surface, *start) if contact == "native" else None)
+    if contact == "native":
+        site = spec.site(loaded.robot.tool.name)
+        old = spec.geom(mjx_plant.TIP)
+        if old is not None:  # the model's own tip sphere (the shipped ones have it): ours replaces it
+            spec.delete(old)
+        site.parent.add_geom(name=mjx_plant.TIP, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TOOL_RADIUS, 0, 0],
+                             pos=site.pos, contype=1, conaffinity=1)
+        spec.add_pair(geomname1=mjx_plant.TIP, geomname2=mjx_plant.SURFACE)
     for el in list(spec.actuators) + list(spec.sensors):
         spec.delete(el)
     for key in spec.keys:
@@ -154,21 +169,30 @@ def robot_mujoco(dyn):
     return spec.compile()
 
 
-def native_model(truth: DynamicTruth, mx):
+def native_model(truth: DynamicTruth, mx, dyn=None):
     """The draw's MJX model for the native contact (``mx`` from mjx_plant.model(contact="native")).
 
     Masses and lengths by with_parameters (invweights recomputed: they set the contact's R);
-    the surface on the TRUE cylinder as the tip's centre sees it (capsule radius rho - r_tip,
-    so MuJoCo's depth is the spring's rho - dist(p, axis)), centred on the axis point nearest
-    p(0) with half-length twice the arm's reach (l1 + l2 + l3), so no reachable tool position
-    is near a cap: capsule = cylinder; then k_s (solref from the new invweights) and mu."""
+    the surface on the TRUE surface as the tip's centre sees it, so MuJoCo's depth is the
+    spring's: a cylinder as a capsule of radius rho - r_tip (depth rho - dist(p, axis)),
+    centred on the axis point nearest p(0) with half-length twice the arm's reach (the sum of
+    |a_k|), so no reachable tool position is near a cap; a sphere of radius rho - r_tip; a plane
+    moved r_tip into the material (mjx_plant.with_sphere / with_plane). Then k_s (solref from
+    the new invweights) and mu. ``dyn``: an arm read from MJCF (None: the paper's)."""
     from . import mjx_plant
-    swapped = mjx_model(truth, mx)
+    swapped = mjx_model(truth, mx, dyn)
     m = mjx_plant.with_parameters(mx, **{k: getattr(swapped, k) for k in mjx_plant.PARAMETER_FIELDS})
-    c, cyl = truth.contact, truth.contact.surface
-    p0 = kinematics.tool_position(model.paper(), truth.theta0, truth.a_k)
-    center = p0 - radial(cyl, p0)
-    m = mjx_plant.with_surface(m, center, cyl.axis, cyl.radius, 2.0 * jnp.sum(truth.a_k))
+    c, srf = truth.contact, truth.contact.surface
+    if srf.kind == "cylinder":
+        robot = model.paper() if dyn is None else dyn.robot
+        p0 = kinematics.tool_position(robot, truth.theta0, truth.a_k)
+        center = p0 - radial(srf, p0)
+        reach = jnp.sum(truth.a_k) if dyn is None else jnp.sum(jnp.abs(truth.a_k))
+        m = mjx_plant.with_surface(m, center, srf.axis, srf.radius, 2.0 * reach)
+    elif srf.kind == "sphere":
+        m = mjx_plant.with_sphere(m, srf.center, srf.radius)
+    else:
+        m = mjx_plant.with_plane(m, srf.center, srf.axis)
     return mjx_plant.with_contact(m, c.k_s, 0.0, c.mu)
 
 
@@ -197,45 +221,52 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
                            kinematics=kin)
         return state._replace(q=q, qd=qd)
     from . import mjx_plant
-    if dyn is not None:
-        data = mjx_plant.step(mjx_model(truth, mx, dyn), state.mjx, tau, -f_on_surface, site=dyn.robot.tool.name)
-    elif state.native is None:
-        data = mjx_plant.step(mjx_model(truth, mx), state.mjx, tau, -f_on_surface)
+    site = {} if dyn is None else {"site": dyn.robot.tool.name}
+    if state.native is None:
+        data = mjx_plant.step(mjx_model(truth, mx, dyn), state.mjx, tau, -f_on_surface, **site)
     else:
-        data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None)
+        data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None, **site)
     data = mjx_plant.astype_floats(data, state.q.dtype)  # a float32 step stays float32 under x64
     return state._replace(q=data.qpos, qd=data.qvel, mjx=data)
 
 
-def mjx_base_mujoco(contact: str = "spring"):
+def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
     """The MuJoCo C model the shared MJX model is built from (before mjx_plant.configure).
 
-    Native: with the ``surface`` geom at the paper's cylinder (each draw moves it, sets its
-    radius, k_s and mu: :func:`native_model`) and a contact pair (tip, surface), whose
+    Native: with the ``surface`` geom of the kind ``surface`` at the paper's placement (each
+    draw moves it, sets its radius, k_s and mu: :func:`native_model`) and a contact pair (tip, surface), whose
     solreffriction gives MuJoCo's friction its slip damping (mjx_plant.configure). Built
     frictional (condim 3, elliptic cone) so that one compiled program serves every mu, 0
     included (MuJoCo's 1e-5 floor)."""
     import mujoco
     from ..robot.kinematics import LINKS_PAPER, THETA0_PAPER
-    cylinder = None
+    placed = None
     if contact == "native":
         with jax.ensure_compile_time_eval():  # may be called while tracing
             p0 = np.asarray(kinematics.tool_position(model.paper(), jnp.asarray(THETA0_PAPER), jnp.asarray(LINKS_PAPER)))
         radius = 0.25  # SPEC §3 placement; only a starting point, every draw sets its own
-        cylinder = (p0 + np.array([0.020 + radius, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), radius)
-    spec = mujoco.MjSpec.from_string(mjcf.arm_mjcf(LINKS_PAPER, cylinder=cylinder, tool_radius=TOOL_RADIUS))
+        x = np.array([1.0, 0.0, 0.0])
+        placed = {"cylinder": (p0 + (0.020 + radius) * x, np.array([0.0, 1.0, 0.0]), radius),
+                  "sphere": (p0 + (0.020 + radius) * x, x, radius),
+                  "plane": (p0 + 0.020 * x, x, radius)}[surface]
+    if placed is None or surface == "cylinder":
+        text = mjcf.arm_mjcf(LINKS_PAPER, cylinder=placed, tool_radius=TOOL_RADIUS)
+    else:
+        text = mjcf.arm_mjcf_with(LINKS_PAPER, (surface, *placed), tool_radius=TOOL_RADIUS)
+    spec = mujoco.MjSpec.from_string(text)
     if contact == "native":  # a pair: the friction rows get their own damping (mjx_plant.configure)
         spec.add_pair(geomname1="tool_tip", geomname2="surface")
     return spec.compile()
 
 
 @functools.lru_cache(maxsize=8)
-def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring", dyn=None):
+def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring", dyn=None,
+             surface: str = "cylinder"):
     """The shared MJX model (paper link lengths, or the model of ``dyn`` with its own numbers;
-    each draw swaps in its own, :func:`mjx_model`)."""
+    each draw swaps in its own, :func:`mjx_model`); native contact with a ``surface`` geom."""
     import mujoco
     from . import mjx_plant
-    m = mjx_base_mujoco(contact) if dyn is None else robot_mujoco(dyn)
+    m = mjx_base_mujoco(contact, surface) if dyn is None else robot_mujoco(dyn, contact, surface)
     m.opt.timestep = dt
     dtype = np.dtype(dtype_name)
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
@@ -273,13 +304,15 @@ class MjxPlant:
     integrator: str = "euler"
     dt: float = 1e-3
     contact: str = "spring"
-    dynamics: Any = None  # plants.arm.Dynamics of an arm read from MJCF (spring contact); None: the paper's arm
+    dynamics: Any = None  # plants.arm.Dynamics of an arm read from MJCF; None: the paper's arm
+    surface: str = "cylinder"  # the native contact's surface geom (surface.KINDS)
 
     def model(self, dtype):
-        return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact, self.dynamics)
+        return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact, self.dynamics,
+                        self.surface if self.contact == "native" else "cylinder")
 
     def init(self, truth: DynamicTruth) -> DynamicPlantState:
-        return init("mjx", truth, self.model(truth.theta0.dtype))
+        return init("mjx", truth, self.model(truth.theta0.dtype), self.dynamics)
 
     def observe(self, truth: DynamicTruth, state: DynamicPlantState):
         return observe(truth, state, self.model(state.q.dtype), dyn=self.dynamics)

@@ -60,7 +60,7 @@ from . import chain
 __all__ = [
     "model", "configure", "init", "astype_floats", "forward", "step", "native_contact_force",
     "contact_mode", "with_parameters", "batch_parameters", "with_contact", "with_surface",
-    "contact_solref", "to_mujoco", "measure_stiffness", "StiffnessMeasurement",
+    "contact_solref", "to_mujoco", "with_sphere", "with_plane", "chain_joints", "measure_stiffness", "StiffnessMeasurement",
     "PARAMETER_FIELDS", "DERIVED_FIELDS", "SURFACE_FIELDS", "DRAW_FIELDS",
 ]
 
@@ -75,6 +75,7 @@ SURFACE_FIELDS = ("geom_pos", "geom_quat", "geom_size", "geom_rbound", "geom_aab
                   "geom_solref", "pair_friction", "pair_solref")
 # every field a draw may change: what a per-draw native model differs in from its base
 DRAW_FIELDS = tuple(dict.fromkeys(PARAMETER_FIELDS + DERIVED_FIELDS + SURFACE_FIELDS))
+SURFACE_GEOMS = (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_PLANE)
 IMPEDANCE = 0.01  # default solimp d of the native contact (see configure)
 IMPRATIO = 1e4    # default friction-to-normal impedance ratio with a contact pair (see configure)
 
@@ -222,14 +223,14 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
     g_srf = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
     if g_tip < 0 or g_srf < 0:
         raise ValueError(f"native contact needs geoms {tip!r} and {surface!r}")
-    if m.geom_bodyid[g_tip] != m.nbody - 1:
-        raise ValueError(f"geom {tip!r} must be on the last body")
+    if m.geom_bodyid[g_tip] != m.site_bodyid[_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)]:
+        raise ValueError(f"geom {tip!r} must be on the body of site {site!r}")
     if m.body_weldid[m.geom_bodyid[g_srf]] != 0:
         raise ValueError(f"geom {surface!r} must be static (welded to the world)")
     if m.geom_type[g_tip] != mujoco.mjtGeom.mjGEOM_SPHERE:
         raise ValueError(f"geom {tip!r} must be a sphere")
-    if m.geom_type[g_srf] != mujoco.mjtGeom.mjGEOM_CYLINDER:
-        raise ValueError(f"geom {surface!r} must be a cylinder")
+    if int(m.geom_type[g_srf]) not in {int(g) for g in SURFACE_GEOMS}:
+        raise ValueError(f"geom {surface!r} must be a cylinder, a sphere or a plane")
     slip_rate = 0.5 / m.opt.timestep if slip_rate is None else slip_rate
     if not (0.0 < impedance < 1.0) or k_s <= 0 or c_s < 0 or mu < 0 or slip_rate < 0 or impratio < 1:
         raise ValueError("need 0 < impedance < 1, k_s > 0, c_s >= 0, mu >= 0, slip_rate >= 0, impratio >= 1")
@@ -241,7 +242,7 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
     m.geom_conaffinity[:] = 0
     if pair < 0:  # else the pair alone collides (a geom-filter contact would duplicate it)
         m.geom_contype[g_tip] = m.geom_conaffinity[g_srf] = 1
-    if surface_as_capsule:
+    if surface_as_capsule and m.geom_type[g_srf] == mujoco.mjtGeom.mjGEOM_CYLINDER:
         r, h = m.geom_size[g_srf, :2]
         m.geom_type[g_srf] = mujoco.mjtGeom.mjGEOM_CAPSULE
         m.geom_rbound[g_srf] = r + h
@@ -563,6 +564,46 @@ def with_surface(mx: mjx.Model, center, axis, radius, half_length, *, tip: str =
         geom_aabb=mx.geom_aabb.at[g_srf].set(jnp.stack([z, z, z, r, r, r + h])))
 
 
+def with_sphere(mx: mjx.Model, center, radius, *, tip: str = TIP, surface: str = SURFACE) -> mjx.Model:
+    """mx (native contact, a sphere ``surface`` geom) with the sphere at ``center`` of ``radius``
+    as seen by the tip's centre (geom radius radius - r_tip, as :func:`with_surface`), so the
+    native depth is the spring model's radius - |p - center|. Jit/vmap-able."""
+    g_tip, g_srf = _pair_geoms(mx, tip, surface)
+    if int(mx.geom_type[g_srf]) != int(mujoco.mjtGeom.mjGEOM_SPHERE):
+        raise ValueError(f"geom {surface!r} must be a sphere")
+    dt = mx.geom_size.dtype
+    r = jnp.asarray(radius, dt) - mx.geom_size[g_tip, 0]
+    z = jnp.zeros((), dt)
+    return mx.replace(geom_pos=mx.geom_pos.at[g_srf].set(jnp.asarray(center, dt)),
+                      geom_size=mx.geom_size.at[g_srf].set(jnp.stack([r, z, z])),
+                      geom_rbound=mx.geom_rbound.at[g_srf].set(r),
+                      geom_aabb=mx.geom_aabb.at[g_srf].set(jnp.stack([z, z, z, r, r, r])))
+
+
+def with_plane(mx: mjx.Model, point, inward_normal, *, tip: str = TIP, surface: str = SURFACE) -> mjx.Model:
+    """mx (native contact, a plane ``surface`` geom) with the plane through ``point`` whose
+    material lies along ``inward_normal``, as seen by the tip's centre: moved r_tip into the
+    material, geom z = -inward_normal, so the native depth is the spring model's
+    (p - point) . inward_normal. Jit/vmap-able."""
+    g_tip, g_srf = _pair_geoms(mx, tip, surface)
+    if int(mx.geom_type[g_srf]) != int(mujoco.mjtGeom.mjGEOM_PLANE):
+        raise ValueError(f"geom {surface!r} must be a plane")
+    dt = mx.geom_size.dtype
+    n = jnp.asarray(inward_normal, dt)
+    pos = jnp.asarray(point, dt) + mx.geom_size[g_tip, 0] * n
+    return mx.replace(geom_pos=mx.geom_pos.at[g_srf].set(pos),
+                      geom_quat=mx.geom_quat.at[g_srf].set(_quat_z_to_signed(-n).astype(mx.geom_quat.dtype)))
+
+
+def _quat_z_to_signed(u):
+    """Unit quaternion (scalar first) of a rotation taking e_z to u itself (a plane's normal has a
+    sign): the half-angle formula, and a half turn about x at u = -e_z."""
+    q = jnp.concatenate([1.0 + u[2:3], jnp.stack([-u[1], u[0], jnp.zeros_like(u[0])])])
+    flip = jnp.asarray([0.0, 1.0, 0.0, 0.0], u.dtype)
+    norm = jnp.sqrt(jnp.sum(q * q))
+    return jnp.where(norm < 1e-9, flip, q / jnp.where(norm < 1e-9, 1.0, norm))
+
+
 def to_mujoco(mj_model: mujoco.MjModel, mx: mjx.Model) -> mujoco.MjModel:
     """Copy of ``mj_model`` (e.g. the :func:`configure` output mx was built from) carrying one
     (unbatched) mx's per-draw fields: parameters, derived constants and surface, so that
@@ -636,8 +677,11 @@ def measure_stiffness(mj_native: mujoco.MjModel, qpos0, forces=(5.0, 10.0, 20.0)
             mujoco.mj_kinematics(m, d)
             axis = d.geom_xmat[g_srf].reshape(3, 3)[:, 2]
             rel = d.geom_xpos[g_srf] - d.geom_xpos[g_tip]
-            n_in = rel - (rel @ axis) * axis
-            n_in /= np.linalg.norm(n_in)
+            if m.geom_type[g_srf] == mujoco.mjtGeom.mjGEOM_PLANE:
+                n_in = -axis  # into the half-space below the plane's z
+            else:  # a capsule's or cylinder's axis is projected out; a sphere's centre direction
+                n_in = rel if m.geom_type[g_srf] == mujoco.mjtGeom.mjGEOM_SPHERE else rel - (rel @ axis) * axis
+                n_in = n_in / np.linalg.norm(n_in)
             f = (f_prev + (F - f_prev) * min(1.0, (k + 1) / n_ramp)) * n_in
             d.xfrc_applied[:] = 0.0
             d.xfrc_applied[b, :3] = f

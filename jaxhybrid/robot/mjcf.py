@@ -203,9 +203,47 @@ def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01, masses=None) -> st
     return "\n".join(lines) + "\n"
 
 
-def write_mjcf(path, links, cylinder=None, masses=None) -> Path:
-    """Write :func:`arm_mjcf` to ``path`` (parent folders created) and return the Path."""
+def add_surface(body, kind: str, center, axis, radius, half_length: float = SURFACE_HALF_LENGTH,
+                name: str = "surface"):
+    """Add the static contact surface to an MjSpec ``body`` (the world or the base): a cylinder
+    about ``axis`` through ``center`` (spanning +- half_length), a sphere of ``radius`` about
+    ``center``, or a plane through ``center`` with inward normal ``axis`` (its geom z axis, the
+    side MuJoCo collides from, is -axis; drawn as a square of half-size half_length). The kinds
+    and numbers of :class:`jaxhybrid.surface.Surface`."""
+    import mujoco
+    center, axis = np.asarray(center, float).reshape(3), np.asarray(axis, float).reshape(3)
+    axis = axis / np.linalg.norm(axis)
+    common = dict(name=name, contype=1, conaffinity=1, rgba=[0.2, 0.6, 0.9, 0.4])
+    if kind == "cylinder":
+        return body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[float(radius), 0.0, 0.0],
+                             fromto=np.r_[center - half_length * axis, center + half_length * axis], **common)
+    if kind == "sphere":
+        return body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[float(radius), 0.0, 0.0], pos=center,
+                             **common)
+    if kind == "plane":
+        return body.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[half_length, half_length, 0.01], pos=center,
+                             quat=_quat_z_to(-axis), **common)
+    raise ValueError(f"unknown surface kind {kind!r}")
+
+
+def arm_mjcf_with(links, surface=None, tool_radius: float = 0.01, masses=None) -> str:
+    """:func:`arm_mjcf` with ``surface`` = (kind, center, axis, radius) added by
+    :func:`add_surface` (a cylinder is written by arm_mjcf itself, as before)."""
+    if surface is None or surface[0] == "cylinder":
+        return arm_mjcf(links, cylinder=None if surface is None else surface[1:], tool_radius=tool_radius,
+                        masses=masses)
+    import mujoco
+    spec = mujoco.MjSpec.from_string(arm_mjcf(links, tool_radius=tool_radius, masses=masses))
+    add_surface(spec.worldbody, *surface)
+    return spec.to_xml()
+
+
+def write_mjcf(path, links, cylinder=None, masses=None, surface=None) -> Path:
+    """Write :func:`arm_mjcf` (or :func:`arm_mjcf_with` for ``surface`` = (kind, center, axis,
+    radius)) to ``path`` (parent folders created) and return the Path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(arm_mjcf(links, cylinder=cylinder, masses=masses))
+    text = arm_mjcf(links, cylinder=cylinder, masses=masses) if surface is None else \
+        arm_mjcf_with(links, surface, masses=masses)
+    path.write_text(text)
     return path

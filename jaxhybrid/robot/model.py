@@ -278,12 +278,19 @@ def model_path(model: str) -> Path | None:
     return MODELS / f"{model}.xml" if model in SHIPPED else Path(model)
 
 
-def mjcf_with(loaded: Loaded, a_k, cylinder=None, half_length: float = 0.3) -> str:
+def mjcf_with(loaded: Loaded, a_k, surface=None) -> str:
     """The robot's MJCF (read with mujoco.MjSpec, so includes and defaults resolve) with the
-    kinematic parameters set to ``a_k`` and, given ``cylinder`` = (center, axis, radius) in the
-    base frame, a static cylinder geom ``surface`` on the base body (for viewing and MuJoCo's own
-    contact). Meshes stay referenced by their files."""
+    kinematic parameters set to ``a_k`` and, given ``surface`` = (kind, center, axis, radius) in
+    the base frame, the static contact surface ``surface`` on the base body
+    (:func:`jaxhybrid.robot.mjcf.add_surface`; for viewing and MuJoCo's own contact). Meshes
+    stay referenced by their files."""
+    return spec_with(loaded, a_k, surface).to_xml()
+
+
+def spec_with(loaded: Loaded, a_k, surface=None):
+    """The mujoco.MjSpec of :func:`mjcf_with`."""
     import mujoco
+    from .mjcf import add_surface
     path = model_path(loaded.source)
     if path is None:
         raise ValueError("the paper's arm is written by jaxhybrid.robot.mjcf.arm_mjcf")
@@ -295,11 +302,6 @@ def mjcf_with(loaded: Loaded, a_k, cylinder=None, half_length: float = 0.3) -> s
         pos = np.array(el.pos, float)
         pos["xyz".index(comp)] = v
         el.pos = pos
-    if cylinder is not None:
-        center, axis, radius = (np.asarray(cylinder[0], float), np.asarray(cylinder[1], float), float(cylinder[2]))
-        base = loaded.base_name
-        body = spec.worldbody if not base else spec.body(base)
-        body.add_geom(name="surface", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                      fromto=np.r_[center - half_length * axis, center + half_length * axis],
-                      size=[radius, 0.0, 0.0], contype=1, conaffinity=1, rgba=[0.2, 0.6, 0.9, 0.4])
-    return spec.to_xml()
+    if surface is not None:
+        add_surface(spec.worldbody if not loaded.base_name else spec.body(loaded.base_name), *surface)
+    return spec
