@@ -267,8 +267,9 @@ def test_dynamic_plants_on_other_robots_follow_their_sizes():
         config.resolve(None, {"robot": {"model": "panda"}, "plant": {"kind": "chain"},
                               "surface": {"kind": "plane"}, "gains": {"K_d": [1.0] * 6}})
     assert e.value.field == "gains.K_d"
-    with pytest.raises(ConfigError, match="plant.contact = 'native' with robot.model = 'ur5e'"):
-        config.resolve(None, {"robot": {"model": "ur5e"}, "plant": {"kind": "mjx", "contact": "native"}})
+    native = config.resolve(None, {"robot": {"model": "ur5e"}, "surface": {"kind": "sphere"},
+                                   "plant": {"kind": "mjx", "contact": "native"}})
+    assert native["plant"]["contact"] == "native" and len(native["gains"]["K_d"]) == 6
 
 
 def test_a_joint_off_the_chain_is_refused_for_dynamic_plants_only(tmp_path):
@@ -356,3 +357,17 @@ def test_export_mjcf_writes_the_surface_kind_in_use(tmp_path, capsys):
         # the draw is float32 (the config's default): 4 ulp of a 1-m position
         np.testing.assert_allclose(m.geom_pos[g], np.asarray(draw.truth.contact.surface.center), atol=4 * 2**-23)
     capsys.readouterr()
+
+
+def test_a_smooth_force_the_chain_does_not_model_is_refused(tmp_path):
+    """A joint spring would make the chain plant and MJX differ from the model: the error names
+    the MuJoCo field, for the dynamic plants only."""
+    xml = model.mjcf_text("ur5e").replace('<joint name="elbow"', '<joint name="elbow" stiffness="5"', 1)
+    assert 'stiffness="5"' in xml
+    path = tmp_path / "ur5e_spring.xml"
+    path.write_text(xml)
+    base = {"robot": {"model": str(path)}, "surface": {"kind": "sphere"}}
+    config.resolve(None, base)
+    with pytest.raises(ConfigError, match="jnt_stiffness") as e:
+        config.resolve(None, {**base, "plant": {"kind": "chain"}})
+    assert e.value.field == "robot.model"
