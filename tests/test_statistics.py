@@ -57,3 +57,24 @@ def test_failure_summary_counts_each_kind():
     assert s["non_finite"]["count"] == 2 and s["contact_lost"]["count"] == 2
     assert s["no_contact"]["count"] == 1 and s["singular"]["count"] == 0
     assert s["any"]["ci95"] == list(statistics.wilson_interval(4, 8))
+
+
+def test_clopper_pearson_upper_bound_against_its_definition():
+    """The one-sided 95 % upper bound: at k = 0 the closed form 1 - 0.05^(1/n) (~3/n, the rule
+    of three); for k > 0 the binomial CDF at the bound is 0.05 (summed here with math.comb,
+    independently of the Beta quantile the library takes); it lies above the point estimate and
+    below the Wilson interval's upper end at k = 0 (the exact bound is the tighter claim)."""
+    import math
+    for n in (10, 1024, 4096):
+        u = statistics.clopper_pearson_upper(0, n)
+        assert u == pytest.approx(1.0 - 0.05 ** (1.0 / n), rel=1e-12)
+        assert u == pytest.approx(-math.log(0.05) / n, rel=2.0 / n)  # 1 - e^-x = x (1 - x/2 + ...)
+        assert u < statistics.wilson_interval(0, n)[1]
+    for k, n in ((1, 10), (5, 10), (3, 1024), (40, 4096)):
+        u = statistics.clopper_pearson_upper(k, n)
+        cdf = math.fsum(math.comb(n, i) * u**i * (1 - u) ** (n - i) for i in range(k + 1))
+        assert cdf == pytest.approx(0.05, rel=1e-9), (k, n, cdf)
+        assert k / n < u < 1.0
+    assert statistics.clopper_pearson_upper(7, 7) == 1.0
+    s = statistics.failure_summary(np.zeros(1024, np.int64))
+    assert s["any"]["upper95"] == pytest.approx(1.0 - 0.05 ** (1.0 / 1024), rel=1e-12)

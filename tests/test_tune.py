@@ -16,7 +16,7 @@ import pytest
 
 from jaxhybrid.app import cli, config, tune
 from jaxhybrid.loop import devices
-from jaxhybrid.sweep import block
+from jaxhybrid.sweep import block, statistics
 from jaxhybrid.tune import gain_space, objective, optimizer
 from jaxhybrid.errors import ConfigError
 
@@ -227,6 +227,10 @@ def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
     res = json.loads((out / "tune.json").read_text())
     ev = res["heldout"]
     assert set(ev) >= {"before", "after", "cvar_J_change", "failure_probability_change"}
+    for name in ("before", "after"):  # the exact one-sided bound beside the Wilson interval (4 draws)
+        k = ev[name]["failures"]
+        assert ev[name]["failure_upper95"] == pytest.approx(statistics.clopper_pearson_upper(k, 4), rel=1e-12)
+    assert "Clopper" in err or "C-P" in err
     assert res["provenance"]["numeric"]["devices"] == len(jax.devices())
     assert (out / "evaluation.csv").exists() and (out / "heldout" / "after" / "draws.csv").exists()
     gains = config.load_gains(out / "gains.toml")["gains"]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..files import write_text
 from ..sweep.results import HEADLINE, envelopes, summarize, table
+from ..sweep.statistics import clopper_pearson_upper
 from .tables import write_columns
 
 
@@ -46,10 +47,12 @@ def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: i
 
 def headline(summary: dict, out) -> str:
     f = summary["failure"]["any"]
+    # a summary.json of an earlier version has no upper95: the same bound from its counts
+    upper = f.get("upper95", clopper_pearson_upper(f["count"], summary["failure"]["draws"]))
     lines = [f"wrote {out}/draws.csv, summary.json, envelopes.csv and figures "
              f"({summary['draws']} draws, {summary['run']['wall_s']:.1f} s)",
-             f"failure probability {f['probability']:.4f} (95 % CI {f['ci95'][0]:.4f}-{f['ci95'][1]:.4f}, "
-             f"{f['count']} of {summary['failure']['draws']})"]
+             f"failure probability {f['probability']:.4f} (95 % CI {f['ci95'][0]:.4f}-{f['ci95'][1]:.4f} Wilson; "
+             f"one-sided 95 % upper bound {upper:.4f} Clopper-Pearson; {f['count']} of {summary['failure']['draws']})"]
     for k in HEADLINE:
         m = summary["metrics"].get(k)
         if m and m["p95"] is not None:

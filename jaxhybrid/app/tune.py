@@ -379,6 +379,7 @@ def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=Tr
                       "non_finite_J": int((~fin).sum()),
                       "failure_probability": summ["failure"]["any"]["probability"],
                       "failure_ci95": summ["failure"]["any"]["ci95"],
+                      "failure_upper95": summ["failure"]["any"]["upper95"],
                       "failures": summ["failure"]["any"]["count"],
                       "status_counts": summ["status_counts"],
                       "p95_peak_xi_m": summ["metrics"]["peak_xi_m"]["p95"],
@@ -397,11 +398,12 @@ def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=Tr
 def format_evaluation(ev: dict) -> str:
     a = ev["cvar_alpha"]
     lines = [f"held-out evaluation, {ev['draws']} draws (seed {ev['seed']}):",
-             f"  {'':8s} {'CVaR_' + str(a) + ' J':>12s} {'mean J':>10s} {'failure p':>10s} {'95 % CI':>17s}"]
+             f"  {'':8s} {'CVaR_' + str(a) + ' J':>12s} {'mean J':>10s} {'failure p':>10s} {'95 % CI (Wilson)':>19s} "
+             f"{'95 % upper (C-P)':>17s}"]
     for name in ("before", "after"):
         r = ev[name]
         lines.append(f"  {name:8s} {r['cvar_J']:12.5g} {r['mean_J']:10.5g} {r['failure_probability']:10.4f} "
-                     f"  [{r['failure_ci95'][0]:.4f}, {r['failure_ci95'][1]:.4f}]")
+                     f"  [{r['failure_ci95'][0]:.4f}, {r['failure_ci95'][1]:.4f}]  {r['failure_upper95']:15.4f}")
     lines.append(f"  CVaR change {100 * ev['cvar_J_change']:+.1f} %, failure probability change "
                  f"{ev['failure_probability_change']:+.4f}")
     return "\n".join(lines)

@@ -1,5 +1,6 @@
 """Sweep statistics (issue 4 groundwork): per-metric quantiles and failure probabilities with
-Wilson score intervals, on host numpy arrays of per-draw results.
+Wilson score intervals and exact one-sided Clopper–Pearson upper bounds, on host numpy arrays
+of per-draw results.
 
 numpy only: it runs on results read back from disk as well as on fresh ones.
 """
@@ -34,6 +35,22 @@ def wilson_interval(k: int, n: int, z: float = Z_95) -> tuple[float, float]:
     return lo, hi
 
 
+def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
+    """The exact one-sided upper confidence bound of a binomial proportion (Clopper–Pearson):
+    the p_u with P(X <= k; n, p_u) = 1 - confidence, i.e. the ``confidence`` quantile of
+    Beta(k + 1, n - k) (scipy, a dependency of jax), so that a true failure probability above
+    p_u would show k or fewer failures in n draws less than 5 % of the time. At k = 0 it is
+    1 - (1 - confidence)^(1/n), ~3/n (the "rule of three"); at k = n it is 1."""
+    if n <= 0:
+        raise ValueError(f"n = {n}: need at least one draw")
+    if not 0 <= k <= n:
+        raise ValueError(f"k = {k}: must be in [0, n = {n}]")
+    if k == n:
+        return 1.0
+    from scipy.stats import beta
+    return float(beta.ppf(confidence, k + 1, n - k))
+
+
 def metric_summary(values) -> dict:
     """mean, p5, p50, p95, p99 of one metric over the draws, NaN (undefined, e.g. an empty
     window or a failed draw) excluded; ``n`` counts the finite values. JSON-ready (None when
@@ -51,7 +68,9 @@ def metric_summary(values) -> dict:
 
 
 def failure_summary(flags) -> dict:
-    """Failure probability with its 95 % Wilson interval, overall (any status bit) and per kind.
+    """Failure probability with its 95 % Wilson interval (``ci95``) and its exact one-sided 95 %
+    upper bound (``upper95``, Clopper–Pearson: the claim to make when no draw failed), overall
+    (any status bit) and per kind.
 
     A draw counts under every kind whose bit it carries (kinds overlap: a non-finite draw may
     also have lost contact before), so the per-kind counts need not add up to the overall."""
@@ -60,7 +79,7 @@ def failure_summary(flags) -> dict:
 
     def entry(k):
         lo, hi = wilson_interval(k, n)
-        return {"count": k, "probability": k / n, "ci95": [lo, hi]}
+        return {"count": k, "probability": k / n, "ci95": [lo, hi], "upper95": clopper_pearson_upper(k, n)}
 
     out = {"draws": n, "any": entry(int(np.count_nonzero(f)))}
     for bit, name in STATUS_KINDS:
