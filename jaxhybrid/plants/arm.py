@@ -266,6 +266,13 @@ def _part_terms(p: Part, a_k, xp, dtype):
                                                                  - xp.outer(r, r))
 
 
+def _body(parts, a_k, xp, dtype):
+    """(m, m c (3,), I_o (3, 3)) of one moving body's parts lumped, about its origin in its
+    frame, at the model's masses: numpy when no part's placement depends on a_k."""
+    terms = [_part_terms(p, a_k, xp, dtype) for p in parts]
+    return tuple(functools.reduce(lambda x, y: x + y, [t[i] for t in terms]) for i in range(3))
+
+
 def lumped(dyn: Dynamics, a_k, masses):
     """(n, 10): per moving body (m, m c, I_o), the ten standard inertial parameters of its parts
     lumped, about the body origin in the body frame (I_o as xx, xy, xz, yy, yz, zz), with the
@@ -275,13 +282,10 @@ def lumped(dyn: Dynamics, a_k, masses):
     dtype = np.float64 if xp is np else jnp.result_type(masses)
     out = []
     for b, ps in enumerate(dyn.parts):
-        terms = [_part_terms(p, a_k, xp, dtype) for p in ps]
-        m_tot = sum(t[0] for t in terms)
-        mc = sum(t[1] for t in terms[1:]) + terms[0][1] if len(terms) > 1 else terms[0][1]
-        I_o = sum(t[2] for t in terms[1:]) + terms[0][2] if len(terms) > 1 else terms[0][2]
+        m, mc, I_o = _body(ps, a_k, xp, dtype)
         s = masses[b] / dyn.mass0[b]
         upper = [I_o[0, 0], I_o[0, 1], I_o[0, 2], I_o[1, 1], I_o[1, 2], I_o[2, 2]]
-        out.append(xp.concatenate([xp.reshape(s * m_tot, (1,)), s * xp.asarray(mc, dtype),
+        out.append(xp.concatenate([xp.reshape(s * m, (1,)), s * xp.asarray(mc, dtype),
                                    s * xp.stack([xp.asarray(v, dtype) for v in upper])]))
     return xp.stack(out)
 
@@ -302,25 +306,16 @@ def inertials(dyn: Dynamics, a_k, masses):
     out = []
     for b, ps in enumerate(dyn.parts):
         s = masses[b] / dyn.mass0[b]
-        if not any(np.any(p.unit) for p in ps):
-            P = lumped(Dynamics(dyn.robot, (ps,), (dyn.mass0[b],), (0.0,), (0.0,), dyn.gravity, 1.0),
-                       np.zeros(dyn.robot.n_k), np.array([dyn.mass0[b]]))[0]
-            c = P[1:4] / P[0]
-            I_o = _sym(P[4:])
-            I_c = I_o - P[0] * (c @ c * np.eye(3) - np.outer(c, c))
-            I_c = [[F.mul(s, float(v)) for v in row] for row in I_c]
-            out.append((masses[b], [float(v) for v in c], I_c))
+        if not any(np.any(p.unit) for p in ps):  # numpy: Python floats, folded
+            m, mc, I_o = _body(ps, None, np, np.float64)
+            c = mc / m
+            I_c = I_o - m * (c @ c * np.eye(3) - np.outer(c, c))
+            out.append((masses[b], [float(v) for v in c], [[F.mul(s, float(v)) for v in row] for row in I_c]))
             continue
-        P = lumped(Dynamics(dyn.robot, (ps,), (dyn.mass0[b],), (0.0,), (0.0,), dyn.gravity, 1.0),
-                   a_k, jnp.reshape(masses[b], (1,)))[0]
-        c = P[1:4] / P[0]
-        I_o = _sym([P[4 + i] for i in range(6)])
-        I_c = [[I_o[r][q] - P[0] * ((c @ c if r == q else 0.0) - c[r] * c[q]) for q in range(3)] for r in range(3)]
-        out.append((P[0], [c[i] for i in range(3)], I_c))
+        dtype = jnp.result_type(masses)
+        m, mc, I_o = _body(ps, a_k, jnp, dtype)
+        c = jnp.asarray(mc, dtype) / m  # a numpy part's float64 must not promote a float32 run
+        I_o = jnp.asarray(I_o, dtype)
+        I_c = s * (I_o - m * (jnp.dot(c, c) * jnp.eye(3, dtype=c.dtype) - jnp.outer(c, c)))
+        out.append((masses[b], [c[i] for i in range(3)], [[I_c[r, q] for q in range(3)] for r in range(3)]))
     return out
-
-
-def _sym(u):
-    xx, xy, xz, yy, yz, zz = u
-    M = [[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]
-    return np.asarray(M, float) if isinstance(xx, (float, np.floating)) else M
