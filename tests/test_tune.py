@@ -209,6 +209,38 @@ def test_resume_follows_the_same_trajectory(tiny, tmp_path):
         tune.run(tmp_path / "cut", other, progress=False, evaluate=False, figures=False)
 
 
+def test_cmaes_is_deterministic_respects_the_box_and_resumes(tiny, tmp_path):
+    """tune.method = "cmaes": the same seed asks the same candidates, every candidate lies in the
+    gain box (a large sigma0 pushes them to it), and an interrupted run resumes (by replaying its
+    history through a fresh strategy) to the uninterrupted run's history and gains."""
+    tn = tune.resolve(TINY, {"tune": {"method": "cmaes", "iterations": 3, "popsize": 5, "sigma0": 3.0}})
+    tune.run(tmp_path / "a", tn, progress=False, evaluate=False, figures=False)
+    tune.run(tmp_path / "b", tn, progress=False, evaluate=False, figures=False)
+    assert tune.run(tmp_path / "cut", tn, progress=False, stop_after=1, evaluate=False, figures=False) is None
+    tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False)
+    a, b, cut = (_rows(tmp_path / d / "history.csv") for d in ("a", "b", "cut"))
+    assert len(a) == 3 and a == b == cut
+    assert (tmp_path / "a" / "gains.toml").read_text() == (tmp_path / "cut" / "gains.toml").read_text()
+    with np.load(tmp_path / "a" / "checkpoint.npz") as z:
+        X, F = z["opt.0000"], z["opt.0001"]
+    assert X.shape == (3, 5, tn.space.size()) and np.all(np.isfinite(F))
+    lo, hi = tune.bounds(tn.space, tn.sweep.cfg, tn.settings["max_ratio"])
+    lo, hi = gain_space.flatten(tn.space, lo), gain_space.flatten(tn.space, hi)
+    assert np.all(X >= lo - 1e-12) and np.all(X <= hi + 1e-12)
+    # sigma0 = 3 against a box of +-ln(10) = +-2.3: unbounded, ~44 % of the entries would fall
+    # outside; cma's transformation folds them in, and some lie close to the edge.
+    assert np.max(np.abs(X) / hi) > 0.75
+    assert len({r["K_p_2"] for r in a}) > 1  # the candidates differ
+    # Each row is the generation's best candidate: its loss is the least of the generation's.
+    assert [float(r["loss"]) for r in a] == pytest.approx(F.min(axis=1).tolist(), rel=1e-12)
+    # Another seed, another search.
+    other = tune.resolve(TINY, {"tune": {"method": "cmaes", "iterations": 1, "popsize": 5, "sigma0": 3.0,
+                                         "seed": 5}})
+    tune.run(tmp_path / "s5", other, progress=False, evaluate=False, figures=False)
+    with np.load(tmp_path / "s5" / "checkpoint.npz") as z:
+        assert not np.allclose(z["opt.0000"][0], X[0])
+
+
 def _cli_tune(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)
@@ -231,6 +263,8 @@ def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
         k = ev[name]["failures"]
         assert ev[name]["failure_upper95"] == pytest.approx(statistics.clopper_pearson_upper(k, 4), rel=1e-12)
     assert "Clopper" in err or "C-P" in err
+    # CVaR_0.9 over 2 draws: 0.2 tail draws, under 30, and the batch that would give 30.
+    assert "rests on 0.2 tail draws" in err and "at least 300" in err
     assert res["provenance"]["numeric"]["devices"] == len(jax.devices())
     assert (out / "evaluation.csv").exists() and (out / "heldout" / "after" / "draws.csv").exists()
     gains = config.load_gains(out / "gains.toml")["gains"]
@@ -288,11 +322,13 @@ def test_a_gains_file_holds_only_gains(tmp_path):
 
 
 @pytest.mark.slow
-def test_cascade_gains_gradient_matches_central_differences():
-    """K_d, Lambda_d and Gamma_d of the §5 cascade on the pure-JAX chain (float64, 0.1 s, one
-    factor per gain): the same checks as the kinematic gains, through the dynamics."""
+@pytest.mark.parametrize("plant", ["chain", "mjx"])
+def test_cascade_gains_gradient_matches_central_differences(plant):
+    """K_d, Lambda_d and Gamma_d of the §5 cascade on the pure-JAX chain and on MJX (float64,
+    0.1 s, one factor per gain): the same checks as the kinematic gains, through the dynamics
+    (for MJX, through mjx.step: the differentiable MJX loop)."""
     jax.config.update("jax_enable_x64", True)
-    tn = tune.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 0.1, "dtype": "float64"},
+    tn = tune.resolve({"plant": {"kind": plant}, "integrator": {"duration": 0.1, "dtype": "float64"},
                        "scenario": {"gap": 0.0003},
                        "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"], "per_axis": False, "batch": 2}})
     st = tune.setup_of(tn)

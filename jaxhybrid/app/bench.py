@@ -12,7 +12,9 @@ An env-step is one time step of one draw. Schemes:
 * ``tune-grad``: the tuner's per-draw gradient of J (``jaxhybrid tune``: the checkpointed
   rollout, vmapped ``value_and_grad``) and the same rollout's forward pass alone, on every
   device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's, ``grad_over_forward`` the
-  time ratio.
+  time ratio;
+* ``tune-grad-chain``: the same for the cascade on the chain plant, tuning ``K_d``, ``Lambda_d``,
+  ``Gamma_d`` and ``Lambda`` (experiments/tune_cascade.toml's gains and plant).
 
 The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
 value, so one compile serves the pilot and every repeat.
@@ -35,7 +37,12 @@ from ..plants.contact import no_contact
 from ..sweep import block
 from . import config
 
-SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad")
+SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad",
+           "tune-grad-chain")
+# tune-grad-chain: the cascade tuner's plant and gains (experiments/tune_cascade.toml)
+TUNE_CASCADE = {"plant": {"kind": "chain", "integrator": "euler"}, "scenario": {"masses_hat_scale": 0.8},
+                "gains": {"K_d": [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "Lambda_d": 20.0, "Gamma_d": 20.0},
+                "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"]}}
 ROBOT_SCHEMES = SCHEMES[:5]  # the schemes --robot applies to (sweep-block and tune-grad time the paper's programs)
 SWEEP_BLOCK_HORIZON_S = 2.0
 
@@ -93,12 +100,13 @@ def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
             "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times}
 
 
-def bench_tune_grad(dtype: str, batch: int, repeats: int = 3) -> dict:
+def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tune-grad") -> dict:
     """The tuner's batch gradient and its forward pass: ``batch`` distinct draws, 2 s."""
     from ..tune import gain_space, objective
     from . import tune
-    tn = tune.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
-                       "tune": {"batch": batch}})
+    over = [TUNE_CASCADE] if scheme == "tune-grad-chain" else []
+    tn = tune.resolve(*over, {"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                              "tune": {"batch": batch}})
     st = tune.setup_of(tn)
     p = st.plan
     nums, keys, _ = block.numbers_for(st.train, p, np.arange(batch))
@@ -110,7 +118,7 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3) -> dict:
     grad, times, compile_s = _median_time(lambda: jax.block_until_ready(objective.batch_value_and_grad(*args)),
                                           repeats)
     n = p.config.n_steps
-    return {"scheme": "tune-grad", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+    return {"scheme": scheme, "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
             "batch": batch, "devices": len(jax.devices()), "env_steps_per_s": batch * n / grad,
             "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": grad / fwd,
             "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
@@ -122,8 +130,8 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
                 scheme: str = "kinematic") -> dict:
     if scheme == "sweep-block":
         return bench_sweep_block(dtype, batch, repeats)
-    if scheme == "tune-grad":
-        return bench_tune_grad(dtype, batch, repeats)
+    if scheme.startswith("tune-grad"):
+        return bench_tune_grad(dtype, batch, repeats, scheme)
     plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
     cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})
     lc, params, draw = scenario.build(cfg)

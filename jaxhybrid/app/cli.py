@@ -43,7 +43,7 @@ def _add_bench(sub):
                    help="robot.model of the kinematic, plant and cascade schemes: paper (default), ur5e, panda or an MJCF file")
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
-                        "(default: all)")
+                        "tune-grad-chain (default: all)")
 
 
 def _add_sweep(sub):
@@ -81,9 +81,10 @@ def _given(**flags) -> dict:
 
 
 def _add_tune(sub):
-    p = sub.add_parser("tune", help="tune gains by gradient descent over uncertain robots; write gains.toml",
+    p = sub.add_parser("tune", help="tune gains by gradient descent (or CMA-ES) over uncertain robots; write "
+                                    "gains.toml",
                        description="Tune the [tune] gains with optax on the gradient of the cost J through "
-                                   "the whole rollout, over a training batch of draws from [uncertainty] "
+                                   "the whole rollout (or with CMA-ES on J alone: --method cmaes), over a training batch of draws from [uncertainty] "
                                    "(mean or CVaR of J), then evaluate the initial and the tuned gains on "
                                    "held-out draws with the sweep. Writes DIR/gains.toml (for --gains), "
                                    "history.csv, loss.png, tune.json, evaluation.csv and heldout/. "
@@ -95,6 +96,9 @@ def _add_tune(sub):
     p.add_argument("--iterations", type=int, default=None, help="tune.iterations")
     p.add_argument("--batch", type=int, default=None, help="tune.batch: training draws per iteration")
     p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
+    p.add_argument("--method", choices=("gradient", "cmaes"), default=None,
+                   help="tune.method: gradient (optax on the gradient, the default) or cmaes (CMA-ES, the "
+                        "gradient-free baseline over the same log-gains, box and objective)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
@@ -109,7 +113,7 @@ def _add_ignore_provenance(p, where, what):
 
 def _tune(args) -> int:
     from . import tune
-    over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws)
+    over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws, method=args.method)
     tn = tune.resolve(args.config, {"tune": over} if over else None)
     tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures,
              ignore_provenance=args.ignore_provenance)

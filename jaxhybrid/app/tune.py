@@ -25,7 +25,7 @@ from ..files import write_atomic, write_text
 from ..loop.metrics import cost_integrals
 from ..loop.scenario import gain_vector, make_config
 from ..sweep.block import Sweep
-from ..tune import gain_space, objective
+from ..tune import cmaes, gain_space, objective
 from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, setup,
                               start, train, training_draws)
 from . import config as config_mod
@@ -216,7 +216,9 @@ def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | 
                 earlier = provenance.check(meta.get("provenance"), prov, str(path), earlier, ignore_provenance)
             theta = {k: jnp.asarray(z[f"theta.{k}"], v.dtype) for k, v in theta0.items()}
             leaves, treedef = jax.tree_util.tree_flatten(opt_state0)
-            restored = [jnp.asarray(z[f"opt.{i:04d}"], getattr(x, "dtype", None)) for i, x in enumerate(leaves)]
+            # jax leaves (optax's state) back in their dtype; numpy leaves (CMA-ES's history) as stored
+            restored = [np.asarray(z[f"opt.{i:04d}"]) if isinstance(x, np.ndarray) else
+                        jnp.asarray(z[f"opt.{i:04d}"], getattr(x, "dtype", None)) for i, x in enumerate(leaves)]
     except RunError:
         raise
     except Exception as exc:  # a damaged or foreign file: zip, JSON, missing members
@@ -251,8 +253,9 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
             raise RunError(f"{before}: holds a held-out sweep of other settings (e.g. another tune.heldout_seed); "
                            f"use another --out", field="--out")
     out.mkdir(parents=True, exist_ok=True)
+    gradient = s["method"] == "gradient"
     opt, sched = make_optimizer(s)
-    state = start(st, opt)
+    state = start(st, opt) if gradient else cmaes.start(st)
     # The gradient is sharded over the devices: their count is part of the round-off.
     prov = provenance.provenance(devices=len(jax.devices()))
     ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
@@ -264,9 +267,15 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "
                        f"from checkpoint.npz")
     else:
+        how = s["optimizer"] if gradient else f"CMA-ES, {s['popsize'] or cmaes.default_popsize(tn.space.size())} candidates"
         _log(progress, f"tune {out.name}: {s['iterations']} iterations, {s['batch']} draws each, "
                        f"{s['aggregate']}" + (f" {s['cvar_alpha']}" if s["aggregate"] == "cvar" else "")
-                       + f", {s['optimizer']}, gains {', '.join(tn.space.names)} (the first compiles: minutes)")
+                       + f", {how}, gains {', '.join(tn.space.names)} (the first compiles: minutes)")
+    tail = cvar_tail(s)
+    if tail is not None and tail < CVAR_TAIL_MIN:
+        _log(progress, f"warning: CVaR_{s['cvar_alpha']} over {s['batch']} draws rests on {tail:.3g} tail draws "
+                       f"(under {CVAR_TAIL_MIN}): the aggregate is noisy; raise tune.batch to at least "
+                       f"{int(np.ceil(CVAR_TAIL_MIN / (1.0 - s['cvar_alpha']) - 1e-9))}")
     labels = tn.space.labels()
 
     def on_iteration(state: TrainState) -> bool:
@@ -277,12 +286,24 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
             write_history(out / "history.csv", state.history)
         return stop_after is None or done < stop_after or done >= s["iterations"]
 
-    state = train(st, state, opt, sched, tn.sweep.cfg["gains"], on_iteration)
+    if gradient:
+        state = train(st, state, opt, sched, tn.sweep.cfg["gains"], on_iteration)
+    else:
+        state = cmaes.train(st, state, tn.sweep.cfg["gains"], on_iteration)
     if state.iteration < s["iterations"]:
         return None
     return finish(out, tn, st, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
                   figures=figures, provenance_record={**prov, "fingerprint": fp, "earlier": earlier},
                   ignore_provenance=ignore_provenance)
+
+
+CVAR_TAIL_MIN = 30  # fewer tail draws than this: the run warns (issue 15)
+
+
+def cvar_tail(s: dict) -> float | None:
+    """The number of draws CVaR_alpha averages over one training batch, (1 - alpha) batch; None
+    for the mean."""
+    return (1.0 - s["cvar_alpha"]) * s["batch"] if s["aggregate"] == "cvar" else None
 
 
 def _log(enabled, text):
@@ -294,8 +315,10 @@ def _line(row, n, labels) -> str:
     g = "  ".join(f"{k}={row[k]:.4g}" for k in labels)
     flags = "".join((" clipped" if row["clipped"] else "", " SKIPPED (non-finite)" if row["skipped"] else "",
                      f" dropped {row['dropped_draws']}" if row["dropped_draws"] else ""))
+    step = (f"|g| {row['grad_norm']:.3g}" if np.isfinite(row["grad_norm"]) else
+            f"sigma {row['learning_rate']:.3g}, {row.get('evaluations', 0)} candidates")
     return (f"[{row['iteration']}/{n}] loss {row['loss']:.5g}  mean J {row['mean_J']:.5g}  "
-            f"|g| {row['grad_norm']:.3g}{flags}  ({row['seconds']:.1f} s)  {g}")
+            f"{step}{flags}  ({row['seconds']:.1f} s)  {g}")
 
 
 def write_history(path: Path, history: list) -> None:

@@ -7,7 +7,7 @@ import copy
 
 from ..errors import ConfigError
 from ..tune import objective
-from ..tune.optimizer import OPTIMIZERS, SCHEDULES
+from ..tune.optimizer import METHODS, OPTIMIZERS, SCHEDULES
 from . import config as config_mod
 from .config import Field
 
@@ -27,6 +27,11 @@ TUNE_SCHEMA = {
                        choices=objective.AGGREGATES),
     "cvar_alpha": Field(0.9, "alpha of CVaR_alpha (the mean of the worst 1 - alpha of the draws); also the "
                         "evaluation's CVaR", 0.0, 1.0, hi_open=True),
+    "method": Field("gradient", "gradient: optax on the gradient of the aggregate; cmaes: CMA-ES (the cma "
+                    "package) on the aggregate alone, popsize forward batches per iteration", choices=METHODS),
+    "popsize": Field(0, "cmaes: candidates per iteration (0: 4 + floor(3 ln P), P the tuned entries)", 0, 10**4,
+                     kind="int"),
+    "sigma0": Field(0.1, "cmaes: initial step size in log-gain (0.1: ~10 % per gain)", 0.0, 10.0, lo_open=True),
     "optimizer": Field("adam", "optax optimiser", choices=OPTIMIZERS),
     "learning_rate": Field(0.05, "peak step size in log-gain (0.05: ~5 % per step)", 0.0, 10.0, lo_open=True),
     "momentum": Field(0.0, "momentum of sgd", 0.0, 1.0, hi_open=True),

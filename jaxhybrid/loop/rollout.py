@@ -30,14 +30,18 @@ def record_period(config: LoopConfig, params: Params, draw: Draw, observe: str =
     """The scan body of one record period: observe (the loop's ``record`` or ``probe``, both
     with sigma_min), fold sigma_min(J_hat) into the metrics, then ``record_every`` steps."""
     loop = select(config)
-    observe_fn = getattr(loop, observe)
 
     def period(state, _):
-        obs = observe_fn(config, params, draw, state)
-        state = state._replace(acc=metrics.observe_sigma(config, state.acc, obs.sigma_min, obs.t))
+        state, obs = observed(config, params, draw, state, observe)
         state = jax.lax.fori_loop(0, config.record_every, lambda i, s: loop.step(config, params, draw, s), state)
         return state, obs
     return period
+
+
+def observed(config: LoopConfig, params: Params, draw: Draw, state, observe: str = "record"):
+    """(state with sigma_min(J_hat) folded into its metrics, the observation): a period's start."""
+    obs = getattr(select(config), observe)(config, params, draw, state)
+    return state._replace(acc=metrics.observe_sigma(config, state.acc, obs.sigma_min, obs.t)), obs
 
 
 def rollout(config: LoopConfig, params: Params, draw: Draw):
@@ -46,25 +50,64 @@ def rollout(config: LoopConfig, params: Params, draw: Draw):
                         length=config.n_records)
 
 
+def packed(like):
+    """(pack, unpack) of a pytree shaped as ``like``: its leaves as ONE flat array per dtype, and
+    back (exact: a concatenate and a split).
+
+    The tuner's scans carry the packed loop state (issue 15). Reverse mode on XLA:CPU pays per
+    leaf of a scan's carry and residuals (JAX issue 40150: one stacked buffer, one
+    dynamic-update-slice kernel per leaf and step), and the loop state has ~40 leaves, the
+    controller's step hundreds of intermediates. ``jax.flatten_util.ravel_pytree`` would cast the
+    int step counter and status bits to the float dtype; this keeps each dtype whole."""
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    info = [(jnp.result_type(x), jnp.shape(x)) for x in leaves]
+    dtypes = sorted({d for d, _ in info}, key=str)
+
+    def pack(tree):
+        flat = jax.tree_util.tree_leaves(tree)
+        return tuple(jnp.concatenate([jnp.ravel(x) for x, (d, _) in zip(flat, info) if d == dt])
+                     for dt in dtypes)
+
+    def unpack(arrays):
+        pieces = {}
+        for dt, a in zip(dtypes, arrays):
+            sizes = [int(np.prod(shape)) for d, shape in info if d == dt]
+            pieces[dt] = iter(jnp.split(a, np.cumsum(sizes)[:-1].tolist()))
+        return jax.tree_util.tree_unflatten(treedef, [next(pieces[d]).reshape(shape) for d, shape in info])
+    return pack, unpack
+
+
 def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int = 1):
     """The final loop state after the whole horizon, nothing else kept (the tuner's forward
     pass). ``segment`` = 0: plain scan (the backward pass keeps every step's residuals); 1: each
     record period checkpointed (``jax.checkpoint``); k > 1: segments of k checkpointed periods,
-    each segment checkpointed too (memory ~ n/k + k states, one more recompute)."""
-    period = record_period(config, params, draw, "probe")
-    state, n = select(config).init(config, params, draw), config.n_records
-    body = lambda s, _: (period(s, None)[0], None)
+    each segment checkpointed too (memory ~ n/k + k states, one more recompute).
+
+    With ``segment`` >= 1 the scans carry the loop state packed (:func:`packed`) and every step is
+    checkpointed too, so the backward pass stores one packed state per step of the period it
+    recomputes, and each step's adjoint is one straight program (docs/performance.md: 1.7-2x
+    faster than the unpacked scan). The values are those of ``segment`` = 0."""
+    loop = select(config)
+    state, n = loop.init(config, params, draw), config.n_records
     if segment == 0:
-        return jax.lax.scan(body, state, None, length=n)[0]
-    body = jax.checkpoint(body)
+        period = record_period(config, params, draw, "probe")
+        return jax.lax.scan(lambda s, _: (period(s, None)[0], None), state, None, length=n)[0]
+    pack, unpack = packed(state)
+    step = jax.checkpoint(lambda x: pack(loop.step(config, params, draw, unpack(x))))
+
+    def period(x, _):
+        x = pack(observed(config, params, draw, unpack(x), "probe")[0])
+        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x), x), None
+    body = jax.checkpoint(period)
+    x = pack(state)
     if segment == 1:
-        return jax.lax.scan(body, state, None, length=n)[0]
+        return unpack(jax.lax.scan(body, x, None, length=n)[0])
     outer, rem = divmod(n, segment)
-    seg = jax.checkpoint(lambda s, _: (jax.lax.scan(body, s, None, length=segment)[0], None))
-    state = jax.lax.scan(seg, state, None, length=outer)[0]
+    seg = jax.checkpoint(lambda x, _: (jax.lax.scan(body, x, None, length=segment)[0], None))
+    x = jax.lax.scan(seg, x, None, length=outer)[0]
     if rem:
-        state = jax.lax.scan(body, state, None, length=rem)[0]
-    return state
+        x = jax.lax.scan(body, x, None, length=rem)[0]
+    return unpack(x)
 
 
 class Series(NamedTuple):

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import folding as F
+from .linalg import parts
 
 PI = np.pi
 
@@ -95,7 +96,8 @@ def _trig(theta, n):
     # cos/sin as ONE materialised array: XLA:CPU otherwise recomputes the trig in every fusion
     # that reads it (measured ~18x more sine/cosine ops than joints).
     flat = jax.lax.optimization_barrier(jnp.concatenate([jnp.cos(theta), jnp.sin(theta)]))
-    return [flat[i] for i in range(n)], [flat[n + i] for i in range(n)]
+    flat = parts(flat)
+    return flat[:n], flat[n:]
 
 
 def _turn(axes, R):
@@ -180,7 +182,7 @@ def _params(a_k, n_k):
     """a_k as a list of scalars (a constant basis vector stays Python floats and folds)."""
     if isinstance(a_k, (list, tuple)):
         return [float(v) if not isinstance(v, jax.Array) else v for v in a_k]
-    return [a_k[k] for k in range(n_k)]
+    return parts(a_k)[:n_k]
 
 
 def point(P: Point, a_k, constant: bool = True):
@@ -220,7 +222,7 @@ def velocity_regressor(ch: Chain, theta_dot, dtype):
     """Y_p(theta, theta_dot) (3, n_k) from a chain: column k = J_p(theta, e_k) theta_dot without the
     constant offsets, exact because J_p is affine in a_k (Property 2, eq. 14)."""
     n, n_k = len(ch.z), len(ch.tool_origin.unit)
-    qd = [theta_dot[j] for j in range(n)]
+    qd = parts(theta_dot)
     cols = []
     for k in range(n_k):
         e_k = [1.0 if m == k else 0.0 for m in range(n_k)]

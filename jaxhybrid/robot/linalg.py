@@ -10,6 +10,19 @@ import jax
 import jax.numpy as jnp
 
 
+def parts(x, axis: int = 0) -> list:
+    """The slices of x along ``axis`` as a list (``jnp.unstack``). Reading the components of a
+    small array through ONE unstack, rather than x[k] each, matters to reverse mode: the
+    transpose of an unstack is one stack, where every x[k] becomes its own padded, unfused
+    kernel (measured: ~1,100 pad kernels per step in the tuner's backward pass)."""
+    return list(jnp.unstack(x, axis=axis))
+
+
+def entries(A) -> list:
+    """A small matrix's entries as a list of rows of scalars (``A[i][j]``), via :func:`parts`."""
+    return [parts(r) for r in parts(A)]
+
+
 def _unrolled_sum(term, n):
     """term(0) + ... + term(n-1) for a static n (a batched dot_general is an Eigen call per
     op on CPU; unrolled, the products fuse into the surrounding element-wise code)."""
@@ -21,30 +34,36 @@ def _unrolled_sum(term, n):
 
 def dot(a, b):
     """a . b for small vectors."""
-    return _unrolled_sum(lambda k: a[k] * b[k], a.shape[0])
+    a, b = parts(a), parts(b)
+    return _unrolled_sum(lambda k: a[k] * b[k], len(a))
 
 
 def mv(A, x):
     """A x."""
-    return _unrolled_sum(lambda k: A[:, k] * x[k], A.shape[1])
+    A, x = parts(A, 1), parts(x)
+    return _unrolled_sum(lambda k: A[k] * x[k], len(x))
 
 
 def mtv(A, x):
     """A^T x."""
-    return _unrolled_sum(lambda k: A[k] * x[k], A.shape[0])
+    A, x = parts(A), parts(x)
+    return _unrolled_sum(lambda k: A[k] * x[k], len(x))
 
 
 def mm(A, B):
     """A B."""
-    return _unrolled_sum(lambda k: A[:, k:k + 1] * B[k:k + 1, :], A.shape[1])
+    A, B = parts(A, 1), parts(B)
+    return _unrolled_sum(lambda k: A[k][:, None] * B[k][None, :], len(A))
 
 
 def mtm(A, B):
     """A^T B."""
-    return _unrolled_sum(lambda k: A[k][:, None] * B[k][None, :], A.shape[0])
+    A, B = parts(A), parts(B)
+    return _unrolled_sum(lambda k: A[k][:, None] * B[k][None, :], len(A))
 
 
 def cross(a, b):
+    a, b = parts(a), parts(b)
     return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
@@ -60,7 +79,8 @@ def skew(w):
 
 def vee(S):
     """Inverse of :func:`skew` (takes the skew part of a nearly skew matrix)."""
-    return 0.5 * jnp.stack([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+    S = entries(S)
+    return 0.5 * jnp.stack([S[2][1] - S[1][2], S[0][2] - S[2][0], S[1][0] - S[0][1]])
 
 
 def normalize(v, eps=1e-12):
@@ -73,16 +93,17 @@ def quat_from_rot(R):
     Shepperd's method: pick the best-conditioned of the four formulas, so it is
     accurate for every rotation (the trace formula alone fails near 180 deg).
     """
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    cands_sq = jnp.stack([1.0 + tr, 1.0 + 2 * R[0, 0] - tr, 1.0 + 2 * R[1, 1] - tr,
-                          1.0 + 2 * R[2, 2] - tr])
+    R = entries(R)
+    tr = R[0][0] + R[1][1] + R[2][2]
+    cands_sq = jnp.stack([1.0 + tr, 1.0 + 2 * R[0][0] - tr, 1.0 + 2 * R[1][1] - tr,
+                          1.0 + 2 * R[2][2] - tr])
     i = jnp.argmax(cands_sq)
     r = 0.5 * jnp.sqrt(jnp.maximum(cands_sq[i], 1e-30))
     s = 0.25 / r
-    q0 = jnp.stack([r, (R[2, 1] - R[1, 2]) * s, (R[0, 2] - R[2, 0]) * s, (R[1, 0] - R[0, 1]) * s])
-    q1 = jnp.stack([(R[2, 1] - R[1, 2]) * s, r, (R[0, 1] + R[1, 0]) * s, (R[0, 2] + R[2, 0]) * s])
-    q2 = jnp.stack([(R[0, 2] - R[2, 0]) * s, (R[0, 1] + R[1, 0]) * s, r, (R[1, 2] + R[2, 1]) * s])
-    q3 = jnp.stack([(R[1, 0] - R[0, 1]) * s, (R[0, 2] + R[2, 0]) * s, (R[1, 2] + R[2, 1]) * s, r])
+    q0 = jnp.stack([r, (R[2][1] - R[1][2]) * s, (R[0][2] - R[2][0]) * s, (R[1][0] - R[0][1]) * s])
+    q1 = jnp.stack([(R[2][1] - R[1][2]) * s, r, (R[0][1] + R[1][0]) * s, (R[0][2] + R[2][0]) * s])
+    q2 = jnp.stack([(R[0][2] - R[2][0]) * s, (R[0][1] + R[1][0]) * s, r, (R[1][2] + R[2][1]) * s])
+    q3 = jnp.stack([(R[1][0] - R[0][1]) * s, (R[0][2] + R[2][0]) * s, (R[1][2] + R[2][1]) * s, r])
     q = jnp.select([i == 0, i == 1, i == 2], [q0, q1, q2], q3)
     return jnp.where(q[0] < 0, -q, q)
 
@@ -105,16 +126,17 @@ def cholesky_solve(A, b):
     smallest eigenvalue of A from above and flags near-singularity.
     """
     n = A.shape[0]
+    A, b = entries(A), parts(b)
     L = [[None] * n for _ in range(n)]
     for j in range(n):
-        s = A[j, j]
+        s = A[j][j]
         for k in range(j):
             s = s - L[j][k] * L[j][k]
         s = jnp.maximum(s, 1e-30)
         L[j][j] = jnp.sqrt(s)
         inv = 1.0 / L[j][j]
         for i in range(j + 1, n):
-            t = A[i, j]
+            t = A[i][j]
             for k in range(j):
                 t = t - L[i][k] * L[j][k]
             L[i][j] = t * inv

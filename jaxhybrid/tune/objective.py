@@ -14,7 +14,8 @@ Gradients are per draw (``vmap`` of ``value_and_grad``), and the aggregate's gra
 sum_i (dA/dJ_i) grad J_i: a draw whose gradient is not finite is dropped from the batch and
 counted, instead of poisoning it. Memory: the scan over record periods is checkpointed
 (``jax.checkpoint``): the backward pass keeps one loop state per period (or per segment of
-periods) and recomputes the steps inside.
+periods) and recomputes the steps inside, each step checkpointed too, over the loop state
+packed into one array per dtype (:func:`jaxhybrid.loop.rollout.rollout_final`).
 """
 from __future__ import annotations
 

@@ -20,6 +20,7 @@ from ..loop import devices
 from ..sweep.block import Plan, Sweep, batched, numbers_for, plan
 from . import gain_space, objective
 
+METHODS = ("gradient", "cmaes")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 
@@ -76,16 +77,35 @@ def batch_indices(settings: dict, iteration: int) -> np.ndarray:
     return np.arange(start, start + b)
 
 
-def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
-    """J, flags and the aggregate's gradient (flat theta order) on the draws ``indices``."""
+def _batch(st: Setup, indices):
+    """The training draws ``indices`` as the batch programs take them (sharded over the devices):
+    (numbers, keys, the padded batch size)."""
     p, n = st.plan, len(indices)
     nums, keys, _ = numbers_for(st.train, p, indices)
     (nums, keys), padded = devices.shard_batch((batched(p, nums, n), keys), n)
+    return nums, keys, padded
+
+
+def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
+    """J, flags and the aggregate's gradient (flat theta order) on the draws ``indices``."""
+    p, n = st.plan, len(indices)
+    nums, keys, padded = _batch(st, indices)
     J, flags, g = objective.batch_value_and_grad(p.config, st.settings["segment_records"], st.space, st.weights,
                                                  theta, p.params, p.basis, nums, keys)
     G = np.concatenate([np.asarray(g[k], float).reshape(padded, -1)[:n] for k in st.space.names], axis=1)
     return objective.combine(np.asarray(J)[:n], np.asarray(flags)[:n], G, st.settings["aggregate"],
                              st.settings["cvar_alpha"])
+
+
+def evaluate(st: Setup, theta: dict, indices) -> objective.BatchGradient:
+    """J, flags and the aggregate on the draws ``indices``, forward passes only (the gradient
+    slot holds zeros): what a gradient-free method ranks."""
+    p, n = st.plan, len(indices)
+    nums, keys, _ = _batch(st, indices)
+    J, flags = objective.batch_value(p.config, st.settings["segment_records"], st.space, st.weights, theta,
+                                     p.params, p.basis, nums, keys)
+    return objective.combine(np.asarray(J)[:n], np.asarray(flags)[:n], np.zeros((n, st.space.size())),
+                             st.settings["aggregate"], st.settings["cvar_alpha"])
 
 
 def step(opt, theta: dict, opt_state, grad: dict, lo: dict, hi: dict):

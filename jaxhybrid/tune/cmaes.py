@@ -1,0 +1,122 @@
+"""Gradient-free gain tuning with CMA-ES (issue 15, the baseline at equal cost).
+
+The same search space as the gradient tuner (the log-gains theta of
+:mod:`jaxhybrid.tune.gain_space`, the same box), the same objective (the aggregate, mean or
+CVaR_alpha, of the per-draw cost J over the same training draws), batched over the draws as the
+sweep is (:func:`jaxhybrid.tune.objective.batch_value`, forward passes only). CMA-ES is Hansen's
+reference implementation, the ``cma`` package: its box handling (``bounds``, a transformation
+into the box) keeps every candidate valid, and its normal draws come from a NumPy generator
+seeded by ``tune.seed``, so a run is deterministic.
+
+A generation evaluates ``popsize`` candidates. The state kept between generations is the
+history of what was asked and told (candidates and their aggregates): resuming replays it
+through a fresh ``CMAEvolutionStrategy`` with the same seed, which reproduces the strategy
+exactly (checked on every replayed generation) without pickling library objects. Nothing here
+prints or writes (``verb_log = 0``).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+from . import gain_space, objective
+from .optimizer import Setup, TrainState, batch_indices, evaluate, unflatten
+
+def default_popsize(n: int) -> int:
+    """CMA-ES's default population, 4 + floor(3 ln n) (Hansen 2016, Table 1)."""
+    return 4 + int(3 * np.log(n))
+
+
+def _flat_box(st: Setup) -> tuple[np.ndarray, np.ndarray]:
+    return gain_space.flatten(st.space, st.lo), gain_space.flatten(st.space, st.hi)
+
+
+def strategy(st: Setup):
+    """A fresh ``cma.CMAEvolutionStrategy`` at theta = 0 (the config's gains)."""
+    import cma
+    s = st.settings
+    n = st.space.size()
+    lo, hi = _flat_box(st)
+    rng = np.random.default_rng(s["seed"])
+    opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": s["popsize"] or default_popsize(n),
+            "randn": lambda *shape: rng.standard_normal(shape), "seed": np.nan, "verbose": -9,
+            "verb_disp": 0, "verb_log": 0, "maxiter": s["iterations"], "tolfun": 0.0, "tolx": 0.0,
+            "tolfunhist": 0.0, "tolstagnation": 10**9, "CMA_stds": None}
+    return cma.CMAEvolutionStrategy(np.zeros(n), s["sigma0"], opts)
+
+
+def start(st: Setup) -> TrainState:
+    """Generation 0: theta = 0, nothing asked yet. ``opt_state`` holds the history of the
+    strategy: (candidates (G, popsize, P), their aggregates (G, popsize))."""
+    n, lam = st.space.size(), st.settings["popsize"] or default_popsize(st.space.size())
+    theta = gain_space.initial(st.space, st.plan.dtype)
+    return TrainState(0, theta, (np.zeros((0, lam, n)), np.zeros((0, lam))), [])
+
+
+def replay(st: Setup, state: TrainState):
+    """The strategy after ``state.iteration`` generations, rebuilt by asking and telling again;
+    a generation that does not ask the stored candidates is a RuntimeError (another library
+    version or seed: the run would not be the one checkpointed)."""
+    es = strategy(st)
+    X, F = (np.asarray(a, float) for a in state.opt_state)
+    for g in range(state.iteration):
+        asked = np.asarray(es.ask())
+        if not np.allclose(asked, X[g], rtol=1e-12, atol=1e-12):
+            raise RuntimeError(f"CMA-ES replay: generation {g + 1} asks other candidates than the checkpoint's")
+        es.tell(list(X[g]), F[g].tolist())
+    return es
+
+
+def population_losses(st: Setup, candidates: np.ndarray, indices) -> list[objective.BatchGradient]:
+    """Each candidate's aggregate and per-draw J on the training draws ``indices`` (the
+    gradient's slot holds zeros: none is computed)."""
+    return [evaluate(st, unflatten(st.space, x, gain_space.initial(st.space, st.plan.dtype)), indices)
+            for x in candidates]
+
+
+def _fitness(losses: list[float]) -> list[float]:
+    """What CMA-ES ranks: the aggregate, a non-finite one worse than every finite one."""
+    f = np.asarray(losses, float)
+    fin = np.isfinite(f)
+    worst = (np.max(f[fin]) + abs(np.max(f[fin])) + 1.0) if fin.any() else 1.0
+    return np.where(fin, f, worst).tolist()
+
+
+def train(st: Setup, state: TrainState, start_gains: dict,
+          on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
+    """Run the generations from ``state`` to ``settings["iterations"]``. After each, the history
+    gets a row for the generation's best candidate (its loss, mean J and gains: the rows the
+    gradient tuner writes, ``grad_norm`` NaN, ``learning_rate`` the step size sigma) and
+    ``on_iteration(state)`` is called; it returns False to stop early."""
+    s = st.settings
+    es = replay(st, state)
+    X, F = (np.asarray(a, float) for a in state.opt_state)
+    history, labels = list(state.history), st.space.labels()
+    like = gain_space.initial(st.space, st.plan.dtype)
+    theta = state.theta
+    for it in range(state.iteration, s["iterations"]):
+        t0 = time.perf_counter()
+        sigma = float(es.sigma)
+        cand = np.asarray(es.ask())
+        evals = population_losses(st, cand, batch_indices(s, it))
+        fit = _fitness([e.loss for e in evals])
+        es.tell(list(cand), fit)
+        best = int(np.argmin(fit))
+        bg = evals[best]
+        theta = unflatten(st.space, cand[best], like)
+        gains_now = gain_space.to_config(st.space, theta, start_gains)
+        finite_J = np.isfinite(bg.J)
+        row = {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.mean(bg.J[finite_J])) if finite_J.any()
+               else float("nan"), "grad_norm": float("nan"), "clipped": False, "skipped": not np.isfinite(bg.loss),
+               "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
+               "learning_rate": sigma, "seconds": 0.0, "evaluations": len(cand),
+               **dict(zip(labels, gain_space.flatten(st.space, gains_now).tolist()))}
+        row["seconds"] = round(time.perf_counter() - t0, 3)
+        history.append(row)
+        X, F = np.concatenate([X, cand[None]]), np.concatenate([F, np.asarray(fit)[None]])
+        state = TrainState(it + 1, theta, (X, F), history)
+        if on_iteration is not None and not on_iteration(state):
+            break
+    return state
