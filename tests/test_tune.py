@@ -301,6 +301,8 @@ def tn_names(tiny):
     ({"tune": {"learnig_rate": 0.1}}, r"unknown setting tune.learnig_rate \(did you mean tune.learning_rate\?\)"),
     ({"tune": {"cost": {"xi": -1.0}}}, r"tune.cost.xi = -1.0: out of range"),
     ({"tune": {"cvar_alpha": 1.0}}, r"tune.cvar_alpha = 1.0: out of range"),
+    ({"tune": {"method": "cma"}}, r"tune.method = 'cma': unknown option \(did you mean 'cmaes'\?\)"),
+    ({"tune": {"sigma0": 0.0}}, r"tune.sigma0 = 0.0: out of range"),
     ({"gains": {"Gamma_p": 0.0}}, "a tuned gain must be > 0"),
 ])
 def test_bad_tune_settings_are_refused_before_compiling(over, match):

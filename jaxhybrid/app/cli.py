@@ -96,7 +96,7 @@ def _add_tune(sub):
     p.add_argument("--iterations", type=int, default=None, help="tune.iterations")
     p.add_argument("--batch", type=int, default=None, help="tune.batch: training draws per iteration")
     p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
-    p.add_argument("--method", choices=("gradient", "cmaes"), default=None,
+    p.add_argument("--method", default=None,
                    help="tune.method: gradient (optax on the gradient, the default) or cmaes (CMA-ES, the "
                         "gradient-free baseline over the same log-gains, box and objective)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
