@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from . import gain_space, objective
-from .optimizer import Setup, TrainState, batch_indices, evaluate, unflatten
+from .optimizer import Setup, TrainState, batch_indices, evaluate, history_row, unflatten
 
 def default_popsize(n: int) -> int:
     """CMA-ES's default population, 4 + floor(3 ln n) (Hansen 2016, Table 1)."""
@@ -93,7 +93,7 @@ def train(st: Setup, state: TrainState, start_gains: dict,
     s = st.settings
     es = replay(st, state)
     X, F = (np.asarray(a, float) for a in state.opt_state)
-    history, labels = list(state.history), st.space.labels()
+    history = list(state.history)
     like = gain_space.initial(st.space, st.plan.dtype)
     theta = state.theta
     for it in range(state.iteration, s["iterations"]):
@@ -106,13 +106,8 @@ def train(st: Setup, state: TrainState, start_gains: dict,
         best = int(np.argmin(fit))
         bg = evals[best]
         theta = unflatten(st.space, cand[best], like)
-        gains_now = gain_space.to_config(st.space, theta, start_gains)
-        finite_J = np.isfinite(bg.J)
-        row = {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.mean(bg.J[finite_J])) if finite_J.any()
-               else float("nan"), "grad_norm": float("nan"), "clipped": False, "skipped": not np.isfinite(bg.loss),
-               "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
-               "learning_rate": sigma, "seconds": 0.0, "evaluations": len(cand),
-               **dict(zip(labels, gain_space.flatten(st.space, gains_now).tolist()))}
+        row = history_row(st, it, bg, theta, start_gains, grad_norm=float("nan"), skipped=not np.isfinite(bg.loss),
+                          learning_rate=sigma, evaluations=len(cand))
         row["seconds"] = round(time.perf_counter() - t0, 3)
         history.append(row)
         X, F = np.concatenate([X, cand[None]]), np.concatenate([F, np.asarray(fit)[None]])

@@ -129,6 +129,19 @@ def start(st: Setup, opt) -> TrainState:
     return TrainState(0, theta, opt.init(theta), [])
 
 
+def history_row(st: Setup, it: int, bg: objective.BatchGradient, theta: dict, start_gains: dict, *,
+                grad_norm: float, skipped: bool, learning_rate: float, clipped: bool = False, **extra) -> dict:
+    """One row of history.csv: iteration ``it`` (0-based) measured at ``theta`` (its loss, mean J
+    over the finite draws, dropped draws, failures, and every gain entry in config units)."""
+    finite = np.isfinite(bg.J)
+    gains_now = gain_space.to_config(st.space, theta, start_gains)
+    return {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.mean(bg.J[finite])) if finite.any()
+            else float("nan"), "grad_norm": grad_norm, "clipped": clipped, "skipped": skipped,
+            "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
+            "learning_rate": learning_rate, "seconds": 0.0, **extra,
+            **dict(zip(st.space.labels(), gain_space.flatten(st.space, gains_now).tolist()))}
+
+
 def train(st: Setup, state: TrainState, opt, sched, start_gains: dict,
           on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
     """Run the iterations from ``state`` to ``settings["iterations"]``. After each, the history
@@ -136,19 +149,14 @@ def train(st: Setup, state: TrainState, opt, sched, start_gains: dict,
     is called; it returns False to stop early. ``start_gains``: the config's [gains] (theta = 0)."""
     s = st.settings
     theta, opt_state, history = state.theta, state.opt_state, list(state.history)
-    labels = st.space.labels()
     for it in range(state.iteration, s["iterations"]):
         t0 = time.perf_counter()
         bg = batch_gradient(st, theta, batch_indices(s, it))
         gnorm = float(np.linalg.norm(bg.grad))
         usable = np.isfinite(bg.loss) and np.all(np.isfinite(bg.grad)) and bg.dropped < len(bg.J)
-        gains_now = gain_space.to_config(st.space, theta, start_gains)
-        row = {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.nanmean(np.where(np.isfinite(bg.J), bg.J, np.nan)))
-               if np.any(np.isfinite(bg.J)) else float("nan"), "grad_norm": gnorm,
-               "clipped": bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]), "skipped": not usable,
-               "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
-               "learning_rate": float(sched(it)), "seconds": 0.0,
-               **dict(zip(labels, gain_space.flatten(st.space, gains_now).tolist()))}
+        row = history_row(st, it, bg, theta, start_gains, grad_norm=gnorm, skipped=not usable,
+                          clipped=bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]),
+                          learning_rate=float(sched(it)))
         if usable:
             theta, opt_state = step(opt, theta, opt_state, unflatten(st.space, bg.grad, theta), st.lo, st.hi)
         row["seconds"] = round(time.perf_counter() - t0, 3)
