@@ -267,7 +267,7 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "
                        f"from checkpoint.npz")
     else:
-        how = s["optimizer"] if gradient else f"CMA-ES, {s['popsize'] or cmaes.default_popsize(tn.space.size())} candidates"
+        how = s["optimizer"] if gradient else f"CMA-ES, {cmaes.popsize(s, tn.space.size())} candidates"
         _log(progress, f"tune {out.name}: {s['iterations']} iterations, {s['batch']} draws each, "
                        f"{s['aggregate']}" + (f" {s['cvar_alpha']}" if s["aggregate"] == "cvar" else "")
                        + f", {how}, gains {', '.join(tn.space.names)} (the first compiles: minutes)")

@@ -85,8 +85,8 @@ def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int =
 
     With ``segment`` >= 1 the scans carry the loop state packed (:func:`packed`) and every step is
     checkpointed too, so the backward pass stores one packed state per step of the period it
-    recomputes, and each step's adjoint is one straight program (docs/performance.md: 1.7-2x
-    faster than the unpacked scan). The values are those of ``segment`` = 0."""
+    recomputes, and each step's adjoint is one straight program (docs/performance.md: with
+    linalg.parts, 2-3.8x faster than the unpacked scan). The values are those of ``segment`` = 0."""
     loop = select(config)
     state, n = loop.init(config, params, draw), config.n_records
     if segment == 0:

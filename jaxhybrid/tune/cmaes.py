@@ -29,6 +29,11 @@ def default_popsize(n: int) -> int:
     return 4 + int(3 * np.log(n))
 
 
+def popsize(settings: dict, n: int) -> int:
+    """Candidates per generation: ``tune.popsize``, or the default for n tuned entries when 0."""
+    return settings["popsize"] or default_popsize(n)
+
+
 def _flat_box(st: Setup) -> tuple[np.ndarray, np.ndarray]:
     return gain_space.flatten(st.space, st.lo), gain_space.flatten(st.space, st.hi)
 
@@ -40,7 +45,7 @@ def strategy(st: Setup):
     n = st.space.size()
     lo, hi = _flat_box(st)
     rng = np.random.default_rng(s["seed"])
-    opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": s["popsize"] or default_popsize(n),
+    opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize(s, n),
             "randn": lambda *shape: rng.standard_normal(shape), "seed": np.nan, "verbose": -9,
             "verb_disp": 0, "verb_log": 0, "maxiter": s["iterations"], "tolfun": 0.0, "tolx": 0.0,
             "tolfunhist": 0.0, "tolstagnation": 10**9, "CMA_stds": None}
@@ -50,7 +55,8 @@ def strategy(st: Setup):
 def start(st: Setup) -> TrainState:
     """Generation 0: theta = 0, nothing asked yet. ``opt_state`` holds the history of the
     strategy: (candidates (G, popsize, P), their aggregates (G, popsize))."""
-    n, lam = st.space.size(), st.settings["popsize"] or default_popsize(st.space.size())
+    n = st.space.size()
+    lam = popsize(st.settings, n)
     theta = gain_space.initial(st.space, st.plan.dtype)
     return TrainState(0, theta, (np.zeros((0, lam, n)), np.zeros((0, lam))), [])
 
