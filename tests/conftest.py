@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 
 import jax
 import numpy as np
@@ -17,6 +18,9 @@ from jaxhybrid.loop import rollout as runner
 # The production setup (one CPU device per core, the faster codegen), as the CLI uses,
 # fixed here so no test depends on which test first touched JAX.
 jaxhybrid.use_cpu_cores()
+# The CLI turns on JAX's persistent compilation cache in the user's cache folder; the suite's
+# in-process CLI calls leave it off (tests that check the cache give it a folder of their own).
+os.environ.setdefault("JAXHYBRID_COMPILE_CACHE", "off")
 
 # Short horizon shared by the closed-loop tests: contact at ~4.45 s, 3.5 s in contact.
 SHORT = {"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}}
@@ -102,3 +106,4 @@ class CompileWatch(logging.Handler):
     def __exit__(self, *exc):
         jax.config.update("jax_log_compiles", False)
         logging.getLogger("jax").removeHandler(self)
+

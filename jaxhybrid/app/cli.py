@@ -28,6 +28,7 @@ def _add_reproduce(sub):
     p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    _add_cache(p)
 
 
 def _add_bench(sub):
@@ -67,12 +68,20 @@ def _add_sweep(sub):
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_cache(p)
     _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="address of process 0's coordination service")
     g.add_argument("--num-processes", type=int, default=None)
     g.add_argument("--process-id", type=int, default=None)
+
+
+def _add_cache(p):
+    p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                   help="JAX's persistent compilation cache: a repeat run loads its compiled programs from here "
+                        "(default: $JAXHYBRID_COMPILE_CACHE, else the user's cache folder, ~/.cache/jaxhybrid/xla; "
+                        "'off' disables it)")
 
 
 def _given(**flags) -> dict:
@@ -101,6 +110,7 @@ def _add_tune(sub):
                         "gradient-free baseline over the same log-gains, box and objective)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_cache(p)
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
 
 
@@ -169,11 +179,13 @@ def main(argv=None) -> int:
     p.add_argument("--config", help="resolve and print this TOML config (validates it; a dry run for sweep and "
                                     "tune files)")
     args = ap.parse_args(argv)
-    from .xla_flags import setup_devices
+    from .xla_flags import setup_devices, use_compile_cache
     try:
         if args.command == "sweep":
             _init_distributed(args)  # before anything touches the XLA backend
         setup_devices()  # one JAX CPU device per usable core, before any computation
+        if hasattr(args, "compile_cache"):  # bench times compiles: it never reads the cache
+            use_compile_cache(args.compile_cache)
         return _dispatch(args)
     except ConfigError as e:
         kind = "run folder error" if isinstance(e, RunError) else "configuration error"

@@ -99,3 +99,48 @@ def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
     """The public form (``jaxhybrid.use_cpu_cores``): ``n`` CPU devices (default: one per usable
     core) and, with ``codegen_flags``, the codegen flag where XLA accepts it (:func:`setup_devices`)."""
     return setup_devices(n) if codegen_flags else devices.use_cpu_cores(n)
+
+
+# ----------------------------------------------------------------------------- compile cache
+
+COMPILE_CACHE_ENV = "JAXHYBRID_COMPILE_CACHE"
+CACHE_OFF = ("off", "none", "0", "false", "no")
+# Programs that compile faster than this are not worth a disk entry (JAX's own default is 1 s;
+# the closed loop's small helper programs compile in 0.1-0.5 s each and add up on a repeat run).
+CACHE_MIN_COMPILE_S = 0.2
+
+
+def compile_cache_dir(setting: str | None = None) -> Path | None:
+    """Where JAX's persistent compilation cache lives: ``setting`` (the ``--compile-cache``
+    flag), else ``$JAXHYBRID_COMPILE_CACHE``, else ``cache_dir()/xla``; None when either says
+    ``off`` (or none, 0, false, no)."""
+    value = setting if setting is not None else os.environ.get(COMPILE_CACHE_ENV)
+    if value is None or value.strip() == "":
+        return cache_dir() / "xla"
+    if value.strip().lower() in CACHE_OFF:
+        return None
+    return Path(value).expanduser()
+
+
+def use_compile_cache(setting: str | Path | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache in :func:`compile_cache_dir` (a repeat run
+    loads its compiled programs from disk instead of compiling them again); returns the folder,
+    or None when the cache is off. Call before the first compilation. A folder that cannot be
+    created turns the cache off, with a ConfigError naming ``--compile-cache``."""
+    import jax
+    from ..errors import ConfigError
+    path = compile_cache_dir(None if setting is None else str(setting))
+    if path is None:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--compile-cache {path}: cannot create the folder ({e.strerror or e}); give a writable "
+                          f"folder, or 'off' (or set {COMPILE_CACHE_ENV}=off)", field="--compile-cache") from None
+    if not path.is_dir():
+        raise ConfigError(f"--compile-cache {path}: is a file; give a folder, or 'off'", field="--compile-cache")
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return path
