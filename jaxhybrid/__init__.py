@@ -12,7 +12,11 @@ The Python API mirrors the CLI::
 The parts, arrows one way (docs/design.md): app -> tune -> sweep -> loop -> control, plants ->
 surface -> robot.
 """
-from .app.bench import bench
+from ._headless import choose_gl as _choose_gl
+
+_choose_gl()  # before anything imports mujoco
+
+from .app.bench import bench  # noqa: E402
 from .app.config import describe as describe_config, resolve as resolve_config
 from .app.reproduce import reproduce
 from .app.sweep import load as load_sweep, resolve as resolve_sweep, run as run_sweep

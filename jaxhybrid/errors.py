@@ -24,6 +24,12 @@ class RunError(ConfigError):
     multi-process run never delivered its share. Reported like a bad setting (exit 2)."""
 
 
+class DisplayError(ConfigError):
+    """What a command needs to show something is missing on this machine: a display for the
+    viewer, an OpenGL context for the offscreen renderer. Reported like a bad setting (exit 2),
+    with what to install."""
+
+
 def did_you_mean(word, choices, fmt: str = "{}") -> str:
     """' (did you mean X?)' for the closest of ``choices`` to ``word``, or '' (the one hint
     every unknown name gets). ``fmt`` shapes the suggestion, e.g. "[{}]" or "{!r}"."""

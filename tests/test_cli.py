@@ -1,5 +1,6 @@
 """The command line: --help, reproduce's run folder, export-mjcf, bench, config errors."""
 import json
+import re
 import subprocess
 import sys
 
@@ -7,8 +8,10 @@ import mujoco
 import numpy as np
 import pytest
 from conftest import SHORT
+from report_checks import check_report, section, table
 
 from jaxhybrid.app import cli, config
+from jaxhybrid.app.reproduce import TABLE_COLUMNS
 
 
 def test_help_lists_subcommands():
@@ -51,6 +54,24 @@ def test_reproduce_writes_run_folder(tmp_path):
     assert config.resolve(out / "config.toml") == config.resolve(cfg)  # the snapshot reloads
     header = (out / "metrics.csv").read_text().splitlines()[0]
     assert header.startswith("run,") and "peak_xi_m" in header
+    # report.md: the changed settings, the metrics table as metrics.json holds it, the figures
+    md = check_report(out, changed=["integrator.duration", "metrics.steady_start"], unchanged=["integrator.dt"])
+    tab = table(md, "Metrics")
+    assert list(tab) == ["paper", "no_force_adaptation"]
+    assert "`gains.gamma_f = 0`" in table(md, "What was run", 1)["no_force_adaptation"]["changes"]
+    for run, row in tab.items():
+        for (key, label, spec, *scale), cell in zip(TABLE_COLUMNS, list(row.values())[1:]):
+            v = m[run][key]
+            if spec == "{}" or v is None:
+                assert cell == (str(v) if v is not None else "-"), (run, key)
+                continue
+            digits, kind = re.fullmatch(r"\{:\.(\d)([fe])\}", spec).groups()
+            tol = 0.51 * 10.0 ** -int(digits)
+            assert float(cell) == pytest.approx(v * (scale[0] if scale else 1.0), **(
+                {"abs": tol} if kind == "f" else {"rel": tol})), (run, key, cell, v)
+    assert table(md, "Status")["ok"]["count"] == "2"
+    for f in ["fig1_errors.png", "fig2_controls.png", "fig3_trajectory.png"]:
+        assert f"]({f})" in section(md, "Figures")
 
 
 def test_export_mjcf_loads_in_mujoco(tmp_path):
@@ -90,4 +111,36 @@ def test_reproduce_plant_chain_reports_sigma(tmp_path):
     assert m["paper"]["peak_sigma"] < 0.05 and m["paper"]["peak_force_err_N"] < 2.0
     assert m["paper"]["reference_accel"] == "jvp" and m["paper"]["torque_limit_Nm"] is None
     assert config.resolve(out / "config.toml")["plant"]["kind"] == "chain"
+    md = check_report(out, changed=["plant.kind", "integrator.duration"], unchanged=["integrator.dt"])
+    assert "--no-figures" in section(md, "Figures") and "![" not in md
     assert cli.main(["reproduce", "--out", str(out), "--runs", "no_dynamic_adaptation"]) == 2  # kinematic
+
+
+def test_reproduce_format_parquet_writes_the_metrics_table_as_parquet(tmp_path):
+    """--format parquet: metrics.parquet (no metrics.csv) holds metrics.json's values, typed."""
+    import pyarrow.parquet as pq
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(config.to_toml(config.resolve(SHORT)))
+    out = tmp_path / "run"
+    assert cli.main(["reproduce", "--config", str(cfg), "--out", str(out), "--runs", "paper", "--no-figures",
+                     "--format", "parquet"]) == 0
+    assert not (out / "metrics.csv").exists()
+    m = json.loads((out / "metrics.json").read_text())["paper"]
+    (row,) = pq.read_table(out / "metrics.parquet").to_pylist()
+    assert row["run"] == "paper" and row["status"] == "ok" and row["peak_sigma"] is None
+    assert row["peak_xi_m"] == m["peak_xi_m"] and row["a_hat_final_3"] == m["a_hat_final"][2]
+
+
+@pytest.mark.parametrize("command, extra", [("reproduce", ["--runs", "paper"]), ("sweep", ["--draws", "4"]),
+                                            ("tune", ["--iterations", "1", "--heldout-draws", "0"])])
+def test_format_parquet_without_pyarrow_exits_2_before_any_work(command, extra, tmp_path, capsys, monkeypatch):
+    from conftest import EAGER_HELPERS, CompileWatch, expect_exit_2
+    out = tmp_path / "o"
+    with CompileWatch() as compiled:
+        expect_exit_2(capsys, [command, "--out", str(out), "--format", "Parquet", *extra],
+                      "--format 'Parquet': unknown table format (did you mean 'parquet'?); allowed: csv, parquet")
+        monkeypatch.setitem(sys.modules, "pyarrow", None)  # as if pyarrow were not installed
+        expect_exit_2(capsys, [command, "--out", str(out), "--format", "parquet", *extra],
+                      "--format parquet: needs pyarrow", "pip install 'jaxhybrid[parquet]'")
+    assert set(compiled) <= EAGER_HELPERS, compiled
+    assert not out.exists()  # nothing ran

@@ -77,6 +77,50 @@ def test_toml_round_trip_and_file_errors(tmp_path):
         config.resolve(tmp_path / "missing.toml")
 
 
+def test_the_snapshot_round_trips_through_tomllib():
+    """resolve -> to_toml (tomli-w) -> tomllib -> resolve gives the same config, floats exact;
+    numpy scalars and arrays, tuples and None (left out) are written as plain TOML."""
+    import tomllib
+
+    import numpy as np
+    for over in (None, {"scenario": {"radius": 0.1 + 0.2, "links": [1 / 3, 0.2286, 1e-3]},
+                        "gains": {"Gamma_p": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1 / 7]]},
+                        "task": {"path": "waypoints", "points": [[0.01, 0.0], [0.01, 0.02]]}}):
+        cfg = config.resolve(over)
+        back = tomllib.loads(config.to_toml(cfg))
+        assert config.resolve(back) == cfg
+        assert back["scenario"]["radius"] == cfg["scenario"]["radius"]  # repr: the same float
+        if over is None:
+            assert cfg["task"]["points"] is None and "points" not in back["task"]  # None: left out
+    doc = {"gains": {"K_p": np.float64(0.1), "n": np.int64(3), "on": np.bool_(True), "L": np.array([1.5, 2.0], np.float32),
+                     "M": np.eye(2), "t": (1, 2.5), "gone": None, "x": 2.0 ** -1074},
+           "uncertainty": {"estimates": "nominal", "links": {"dist": "uniform", "low": np.float64(0.8)}}}
+    assert tomllib.loads(config.to_toml(doc)) == {
+        "gains": {"K_p": 0.1, "n": 3, "on": True, "L": [1.5, 2.0], "M": [[1.0, 0.0], [0.0, 1.0]], "t": [1, 2.5],
+                  "x": 5e-324},
+        "uncertainty": {"estimates": "nominal", "links": {"dist": "uniform", "low": 0.8}}}
+    assert "[uncertainty.links]" in config.to_toml(doc)  # a nested table: its own [a.b] header
+
+
+def test_sweep_and_tune_snapshots_resolve_to_the_same_run(tmp_path):
+    """config.toml of a sweep and of a tuning run (tables [sweep], [uncertainty.NAME], [tune],
+    [tune.cost]) reloads to the same fingerprint (nothing compiled)."""
+    import tomllib
+
+    from pathlib import Path
+
+    from jaxhybrid.app import sweep, tune
+    experiments = Path(__file__).resolve().parents[1] / "experiments"
+    sw = sweep.resolve(experiments / "ur5e_sphere_sweep.toml")
+    assert sweep.fingerprint(sweep.resolve(tomllib.loads(sweep.snapshot(sw)))) == sweep.fingerprint(sw)
+    tn = tune.resolve(experiments / "tune_paper.toml")
+    p = tmp_path / "config.toml"
+    p.write_text(tune.snapshot(tn))
+    again = tune.resolve(p)
+    assert tune.fingerprint(again) == tune.fingerprint(tn) and again.settings == tn.settings
+    assert tomllib.loads(p.read_text())["tune"]["cost"] == tn.weights
+
+
 def test_defaults_are_the_paper_case():
     cfg = config.resolve()
     paper = {"K_p": 20.0, "K_o": 10.0, "K_f": 0.04, "Gamma_p": 20.0, "gamma_f": 2e-3, "Lambda": 2.0}

@@ -107,16 +107,18 @@ def test_devices_follow_the_cpus_this_process_may_use(tmp_path, monkeypatch):
 
 
 def test_the_numeric_libraries_are_pinned_to_the_tested_range():
-    """pyproject.toml bounds jax, jaxlib, mujoco and mujoco-mjx on both sides, and the installed
+    """pyproject.toml bounds jax, jaxlib, mujoco and mujoco-mjx (and the libraries of the run
+    folders' files: tqdm, tomli-w, the optional pyarrow) on both sides, and the installed
     versions (what the suite runs on) lie inside."""
     import tomllib
     from importlib.metadata import version
     from pathlib import Path
 
     from packaging.requirements import Requirement
-    deps = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["dependencies"]
+    project = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]
+    deps = project["dependencies"] + project["optional-dependencies"]["parquet"]
     reqs = {r.name: r for r in map(Requirement, deps)}
-    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx"):
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "tqdm", "tomli-w", "pyarrow"):
         ops = {s.operator for s in reqs[name].specifier}
         assert ops & {">=", ">"} and ops & {"<", "<="}, (name, str(reqs[name].specifier))
         assert reqs[name].specifier.contains(version(name)), (name, version(name), str(reqs[name].specifier))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import inspect
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -85,6 +86,68 @@ def test_the_table_writer_round_trips_exactly(tmp_path):
     assert [r["b"] for r in rows] == ["True", "False", "True", "False", "True"]
     tables.write_rows(tmp_path / "r.csv", {"a": {"v": 1.5, "w": None}, "b": {"v": 2, "w": "x"}}, index="run")
     assert (tmp_path / "r.csv").read_text() == "run,v,w\na,1.5,\nb,2,x\n"
+
+
+def _csv_value(text, kind):
+    """A CSV cell as the value it stands for (what pandas would read)."""
+    if text == "":
+        return None
+    return {"f": float, "i": int, "b": lambda t: t == "True", "s": str}[kind](text)
+
+
+def test_a_parquet_table_holds_the_csvs_values(tmp_path):
+    """--format parquet: the same table as the CSV, typed (NaN, None, ints, bools, strings,
+    float32 from a numpy column), and the file keeps its stem."""
+    import numpy as np
+    import pyarrow.parquet as pq
+    cols = {"x": np.array([0.1, 1 / 3, np.nan, 1e-300, -2.5e17]), "x32": np.array([0.1, 2, 3, np.nan, 5], np.float32),
+            "n": np.arange(5, dtype=np.int64), "s": np.array(list("abcde")), "b": np.array([True, False, True, False, True]),
+            "opt": [1.5, None, float("nan"), 2, None], "name": ["u", None, "w", "x", "y"],
+            "mixed": ["a", 1.5, None, 2, True], "none": [None] * 5}
+    kinds = {"x": "f", "x32": "f", "n": "i", "s": "s", "b": "b", "opt": "f", "name": "s", "mixed": "s", "none": "f"}
+    csv_path = tables.write_columns(tmp_path / "t.csv", cols)
+    pq_path = tables.write_columns(tmp_path / "t.csv", cols, "parquet")
+    assert csv_path.name == "t.csv" and pq_path.name == "t.parquet"
+    back = pq.read_table(pq_path).to_pylist()
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(back) == len(rows) == 5 and list(back[0]) == list(cols)
+    for got, want in zip(back, rows):
+        for k, kind in kinds.items():
+            a, b = got[k], _csv_value(want[k], kind)
+            if k == "mixed":  # a column of mixed kinds holds the CSV's text of each cell
+                assert a == (None if want[k] == "" else want[k]), (k, a, want[k])
+            elif isinstance(b, float) and math.isnan(b):
+                assert isinstance(a, float) and math.isnan(a), (k, a)
+            else:
+                assert a == b and type(a) is type(b), (k, a, b)
+    schema = pq.read_schema(pq_path)
+    assert str(schema.field("x32").type) == "float" and str(schema.field("n").type) == "int64"
+    assert str(schema.field("b").type) == "bool" and str(schema.field("s").type) == "string"
+    tables.write_rows(tmp_path / "r", {"a": {"v": 1.5, "w": None}, "b": {"v": 2, "w": "x"}}, index="run", fmt="parquet")
+    assert pq.read_table(tmp_path / "r.parquet").to_pylist() == [{"run": "a", "v": 1.5, "w": None},
+                                                                 {"run": "b", "v": 2.0, "w": "x"}]
+
+
+def test_a_parquet_table_is_written_atomically(tmp_path, monkeypatch):
+    """Through files.write_atomic (a temporary file, then the rename), as every file is."""
+    from jaxhybrid import files
+    real, renamed = files.os.replace, []
+    monkeypatch.setattr(files.os, "replace", lambda a, b: (renamed.append(Path(b).name), real(a, b)))
+    tables.write_columns(tmp_path / "t", {"x": [1.0, 2.0]}, "parquet")
+    assert renamed == ["t.parquet"] and [p.name for p in tmp_path.iterdir()] == ["t.parquet"]
+
+
+def test_the_table_format_is_checked_before_any_work(monkeypatch):
+    assert tables.table_format(None) == "csv" and tables.table_format("parquet") == "parquet"
+    with pytest.raises(ConfigError, match=r"--format 'parquett': unknown table format \(did you mean 'parquet'\?\); "
+                                          r"allowed: csv, parquet") as info:
+        tables.table_format("parquett")
+    assert info.value.field == "--format"
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # as if pyarrow were not installed
+    with pytest.raises(ConfigError, match=r"--format parquet: needs pyarrow.*pip install 'jaxhybrid\[parquet\]'"):
+        tables.table_format("parquet")
+    assert tables.table_format("csv") == "csv"
 
 
 def test_the_kinematic_plants_sampled_step_is_exact_for_u_held(x64):

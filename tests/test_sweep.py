@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -248,6 +249,112 @@ def test_outputs_table_summary_and_figures(reference):
     # The snapshot re-runs the same sweep.
     assert sweep.fingerprint(sweep.resolve(out / "config.toml")) == sweep.fingerprint(
         sw._replace(settings={**sw.settings, "block": 4}))
+
+
+def _copy_run(reference, to: Path, drop: slice = slice(0)) -> Path:
+    """A copy of the reference run folder without its tables, less the chunk files ``drop`` picks."""
+    import shutil
+    shutil.copytree(reference[0] / "ref", to, ignore=shutil.ignore_patterns("*.csv", "*.parquet"))
+    for f in sorted((to / "chunks").glob("*.npz"))[drop]:
+        f.unlink()
+    return to
+
+
+def _same_as_the_csv(parquet_path: Path, csv_path: Path):
+    """The Parquet table holds the CSV's columns and values (floats exactly, NaN as NaN)."""
+    import pyarrow.parquet as pq
+    got = pq.read_table(parquet_path).to_pydict()
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(got) == list(rows[0]) and all(len(v) == len(rows) for v in got.values())
+    for k, col in got.items():
+        want = [r[k] for r in rows]
+        if isinstance(col[0], str):
+            assert col == want, k
+        else:
+            back = np.array([float(x) for x in want])
+            assert np.array_equal(np.array(col, float), back, equal_nan=True), k
+            assert all(type(x) is (bool if w in ("True", "False") else int if re.fullmatch(r"-?\d+", w) else float)
+                       for x, w in zip(col, want)), k
+
+
+def test_progress_fn_sees_every_block_of_a_resumed_run_and_parquet_tables(reference, tmp_path):
+    """The Python API's ``progress_fn(done, total, metrics)``: called after each block of the
+    draws this call computes (a resume: the missing ones), ``done`` rising to ``total``; and
+    ``table_format="parquet"`` writes draws.parquet and envelopes.parquet, the CSV's values."""
+    tmp, sw, _, ref = reference
+    out = _copy_run(reference, tmp_path / "resumed", slice(1, 3))  # draws 4..11 to compute again
+    seen = []
+    summary = sweep.run(out, sw, progress=False, figures=False, table_format="parquet",
+                        progress_fn=lambda done, total, m: seen.append((done, total, m)))
+    _same(sweep.load(out, 14), ref)
+    assert [(d, t) for d, t, _ in seen] == [(4, 8), (8, 8)]  # two blocks of 4
+    for _, _, m in seen:
+        assert m["done_before"] == 6 and m["draws_per_s"] > 0 and isinstance(m["failures"], int)
+    flags = np.concatenate([ref["m.flags"][4:8], ref["m.flags"][8:12]])
+    assert seen[-1][2]["failures"] == int(np.count_nonzero(flags))
+    assert summary["failure"] == statistics.failure_summary(ref["m.flags"])
+    assert not (out / "draws.csv").exists() and not (out / "envelopes.csv").exists()
+    _same_as_the_csv(out / "draws.parquet", tmp / "ref" / "draws.csv")
+    _same_as_the_csv(out / "envelopes.parquet", tmp / "ref" / "envelopes.csv")
+
+
+def test_cli_sweep_format_parquet(reference, tmp_path, capsys):
+    """``jaxhybrid sweep --format parquet`` (a finished folder: nothing to compute) writes the
+    tables as Parquet and says so; ``--format`` is checked like any setting."""
+    tmp, *_ = reference
+    from conftest import expect_exit_2
+
+    from jaxhybrid.app import cli
+    out = _copy_run(reference, tmp_path / "done")
+    cfg = _toml(tmp_path, TINY)
+    assert cli.main(["sweep", "--config", str(cfg), "--out", str(out), "--no-figures", "--format", "parquet"]) == 0
+    captured = capsys.readouterr()
+    assert f"wrote {out}/draws.parquet, summary.json, envelopes.parquet" in captured.out
+    assert "0 draws to run (resuming: 14 of 14 already done)" in captured.err
+    _same_as_the_csv(out / "draws.parquet", tmp / "ref" / "draws.csv")
+    assert not (out / "draws.csv").exists()
+    expect_exit_2(capsys, ["sweep", "--config", str(cfg), "--out", str(out), "--format", "xls"],
+                  "--format 'xls'", "allowed: csv, parquet")
+
+
+def test_report_md_and_a_rerun_of_the_finished_folder_rewrites_it(reference, tmp_path):
+    """report.md: the changed settings, the headline metrics and failure bounds as summary.json
+    holds them, the status counts and the figures; a rerun of the finished folder (nothing to
+    compute) writes it again, saying that it drew no figures."""
+    import shutil
+
+    from report_checks import check_report, close, interval, section, table
+
+    from jaxhybrid.sweep.results import HEADLINE
+    tmp, sw, _, _ = reference
+    out = tmp / "ref"
+    changed, unchanged = ["integrator.duration", "sweep.draws", "uncertainty.friction"], ["integrator.dt", "sweep.seed"]
+    md = check_report(out, changed, unchanged)
+    s = json.loads((out / "summary.json").read_text())
+    metrics_table, failures = table(md, "Headline", 0), table(md, "Headline", 1)
+    assert list(metrics_table) == list(HEADLINE)
+    for k, row in metrics_table.items():
+        assert int(row["finite draws"]) == s["metrics"][k]["n"]
+        for q in ("p50", "p95", "p99"):
+            close(row[q], s["metrics"][k][q])
+    assert list(failures) == [k for k in s["failure"] if k != "draws"]
+    for kind, row in failures.items():
+        f = s["failure"][kind]
+        assert int(row["draws"]) == f["count"]
+        close(row["probability"], f["probability"])
+        close(row["95 % upper bound (Clopper–Pearson)"], f["upper95"])
+        assert interval(row["95 % CI (Wilson)"]) == pytest.approx(f["ci95"], rel=6e-4)
+    assert {k: int(r["draws"]) for k, r in table(md, "Status").items()} == s["status_counts"]
+    assert re.findall(r"!\[[^\]]*\]\(([^)]+)\)", section(md, "Figures")) == ["envelopes.png", "histograms.png",
+                                                                           "sensitivity.png"]
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    (again / "report.md").unlink()
+    sweep.run(again, sw, progress=False, figures=False)
+    md = check_report(again, changed, unchanged)
+    assert "`--no-figures`" in section(md, "Figures") and "earlier run" in section(md, "Figures")
+    assert "0 of 14 (resumed or already complete)" in section(md, "Run")
 
 
 def test_a_folder_of_another_sweep_is_refused(reference):

@@ -284,7 +284,7 @@ def test_reproduce_writes_through_the_atomic_writer(tmp_path, monkeypatch):
     monkeypatch.setattr(reproduce, "run_case", lambda cfg: fake)
     reproduce.reproduce(tmp_path, runs=["paper"], figures=False, log=lambda s: None)
     assert sorted(written) == sorted(p.name for p in tmp_path.iterdir())
-    assert set(written) == {"config.toml", "metrics.json", "metrics.csv", "timeseries.npz"}
+    assert set(written) == {"config.toml", "metrics.json", "metrics.csv", "timeseries.npz", "report.md"}
 
 
 # ----------------------------------------------------------------------------- bounds on work

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from jaxhybrid.app import cli, config, tune
+from jaxhybrid.app.tables import cell
 from jaxhybrid.loop import devices
 from jaxhybrid.sweep import block, statistics
 from jaxhybrid.tune import gain_space, objective, optimizer
@@ -195,12 +197,19 @@ def _rows(path):
 def test_resume_follows_the_same_trajectory(tiny, tmp_path):
     tn, _ = tiny
     tune.run(tmp_path / "whole", tn, progress=False, evaluate=False, figures=False)
-    assert tune.run(tmp_path / "cut", tn, progress=False, stop_after=2, evaluate=False, figures=False) is None
+    seen = []  # the Python API's progress_fn(done, total, metrics): each iteration, once checkpointed
+    hist = tmp_path / "cut" / "history.csv"
+    on = lambda done, total, row: seen.append((done, total, row, len(_rows(hist)) if hist.exists() else 0))
+    assert tune.run(tmp_path / "cut", tn, progress=False, stop_after=2, evaluate=False, figures=False,
+                    progress_fn=on) is None
     assert not (tmp_path / "cut" / "gains.toml").exists()
     assert len(_rows(tmp_path / "cut" / "history.csv")) == 2
-    tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False)
+    tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False, progress_fn=on)
     whole, cut = _rows(tmp_path / "whole" / "history.csv"), _rows(tmp_path / "cut" / "history.csv")
     assert len(whole) == 4 and whole == cut
+    # done rises to total across the resume; checkpoint_every = 2: history.csv is on disk at 2 and 4
+    assert [(d, t, n) for d, t, _, n in seen] == [(1, 4, 0), (2, 4, 2), (3, 4, 2), (4, 4, 4)]
+    assert [{k: cell(v) for k, v in r.items() if k != "seconds"} for _, _, r, _ in seen] == cut  # the rows
     assert (tmp_path / "whole" / "gains.toml").read_text() == (tmp_path / "cut" / "gains.toml").read_text()
     assert whole[0]["K_p_2"] != whole[-1]["K_p_2"]  # the gains did move
     # Another tuning configuration into the same folder is refused.
@@ -274,6 +283,55 @@ def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
                      "--seed", "1", "--out", str(sw_out), "--no-figures", "--quiet"]) == 0
     a = (out / "heldout" / "after" / "draws.csv").read_text()
     assert (sw_out / "draws.csv").read_text() == a
+    _check_report(out, res)  # report.md
+    # The finished folder again with --format parquet (nothing to compute): the tables as Parquet
+    import pyarrow.parquet as pq
+    assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--iterations", "2", "--heldout-draws", "4",
+                     "--no-figures", "--quiet", "--format", "parquet"]) == 0
+    with open(out / "history.csv", newline="") as fh:
+        assert [{k: cell(v) for k, v in r.items()} for r in pq.read_table(out / "history.parquet").to_pylist()] \
+            == list(csv.DictReader(fh))
+    rows = pq.read_table(out / "evaluation.parquet").to_pylist()
+    assert [r["gains"] for r in rows] == ["before", "after"] and rows[1]["cvar_J"] == ev["after"]["cvar_J"]
+    assert rows[0]["failures"] == ev["before"]["failures"] and isinstance(rows[0]["failures"], int)
+    assert (out / "heldout" / "after" / "draws.parquet").exists()
+
+
+def _check_report(out, res):
+    """report.md of the CLI's tuning run (2 iterations, 4 held-out draws, --no-figures): the
+    changed settings, the held-out before/after table and the training losses as tune.json holds
+    them, the status counts; then heldout_before_after.png, drawn by the report's own code from
+    the held-out folders (as a run with figures does), inline."""
+    from report_checks import check_report, close, interval, section, table
+
+    from jaxhybrid.app import report
+    changed, unchanged = ["integrator.duration", "scenario.gap", "tune.iterations", "tune.heldout_draws"], \
+        ["tune.cvar_alpha", "integrator.dt", "sweep.seed"]
+    md = check_report(out, changed, unchanged)
+    assert "`--no-figures`" in section(md, "Figures") and "![" not in md
+    ev = res["heldout"]
+    held = table(md, "Held-out evaluation")
+    assert list(held) == ["before", "after"]
+    for name, row in held.items():
+        r = ev[name]
+        for col, key in (("CVaR_0.9 J", "cvar_J"), ("mean J", "mean_J"), ("p95 J", "p95_J")):
+            close(row[col], r[key], digits=6)
+        close(row["failure probability"], r["failure_probability"])
+        close(row["95 % upper bound (Clopper–Pearson)"], r["failure_upper95"])
+        assert interval(row["95 % CI (Wilson)"]) == pytest.approx(r["failure_ci95"], rel=6e-4)
+        assert int(row["failures"]) == r["failures"]
+    loss = table(md, "Training")
+    for which, key in (("first", "initial_training_loss"), ("best", "best_training_loss"),
+                       ("last", "final_training_loss")):
+        close(loss[which]["value"], res[key], digits=6)
+    assert {k: (int(r["before"]), int(r["after"])) for k, r in table(md, "Status").items()} == \
+        {k: (v, ev["after"]["status_counts"][k]) for k, v in ev["before"]["status_counts"].items()}
+    assert set(table(md, "Tuned gains")) == set(res["gains"])
+    assert "(heldout/before/report.md)" in md and (out / "heldout" / "after" / "report.md").is_file()
+    report.write_tune(out, res, (out / "config.toml").read_text(), tune.snapshot(tune.resolve()), True)
+    md = check_report(out, changed, unchanged)
+    assert re.findall(r"!\[[^\]]*\]\(([^)]+)\)", section(md, "Figures")) == ["heldout_before_after.png"]
+    assert (out / "heldout_before_after.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.slow  # reproduce's program on top: over CI's 20-min budget

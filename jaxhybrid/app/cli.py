@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..errors import ConfigError, RunError
+from ..errors import ConfigError, DisplayError, RunError
 
 
 def _add_reproduce(sub):
@@ -28,7 +28,48 @@ def _add_reproduce(sub):
     p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--format", default="csv", metavar="FORMAT",
+                   help="the tables' format (metrics): csv (the default) or parquet (needs pyarrow: "
+                        "pip install 'jaxhybrid[parquet]')")
+    p.add_argument("--video", action="store_true",
+                   help="also render the paper run to paper.mp4 with MuJoCo's offscreen renderer (as `jaxhybrid "
+                        "animate`; ~30-60 s for 30 s of motion)")
     _add_cache(p)
+
+
+def _add_video(sub):
+    p = sub.add_parser("animate", help="render a reproduce run to MP4 (or GIF): the arm, the surface, the path, "
+                                       "the force",
+                       description="Render a recorded run of a `jaxhybrid reproduce` folder with MuJoCo's offscreen "
+                                   "renderer: the true arm and surface, the desired path (green), the path so far "
+                                   "(orange), the measured contact force as an arrow (red), the time and the errors. "
+                                   "MP4 through imageio-ffmpeg, GIF where ffmpeg is missing or --out ends in .gif. "
+                                   "Without a display it renders with EGL (MUJOCO_GL=egl) or OSMesa.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder of `jaxhybrid reproduce`")
+    p.add_argument("--run", default=None, metavar="NAME", help="which run (default: the first, paper)")
+    p.add_argument("--out", default=None, metavar="FILE", help="the video file, .mp4 or .gif (default: RUN_DIR/NAME.mp4)")
+    p.add_argument("--fps", type=float, default=30.0, help="frames per second (default 30)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed, times real time (default 1)")
+    p.add_argument("--size", default="640x480", metavar="WxH", help="frame size in pixels (default 640x480)")
+    p.add_argument("--still", type=float, default=None, metavar="SECONDS",
+                   help="write one frame, at this time of the run, as a PNG instead of a video "
+                        "(default --out: RUN_DIR/NAME_tSECONDS.png)")
+    p = sub.add_parser("view", help="replay a reproduce run in MuJoCo's interactive viewer (needs a display)",
+                       description="Replay a recorded run of a `jaxhybrid reproduce` folder in mujoco.viewer, with "
+                                   "the paths and the force arrow, in real time (looping until the window closes).")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder of `jaxhybrid reproduce`")
+    p.add_argument("--run", default=None, metavar="NAME", help="which run (default: the first, paper)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed, times real time (default 1)")
+
+
+def _size(text: str) -> tuple[int, int]:
+    """--size WxH as (width, height); anything else names the flag."""
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size {text!r}: give the frame size as WIDTHxHEIGHT, e.g. 640x480",
+                          field="--size") from None
+    return w, h
 
 
 def _add_bench(sub):
@@ -68,6 +109,9 @@ def _add_sweep(sub):
                                                  "applied over --config")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--format", default="csv", metavar="FORMAT",
+                   help="the tables' format (draws, envelopes): csv (the default) or parquet (needs pyarrow: "
+                        "pip install 'jaxhybrid[parquet]')")
     _add_cache(p)
     _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
@@ -110,6 +154,9 @@ def _add_tune(sub):
                         "gradient-free baseline over the same log-gains, box and objective)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--format", default="csv", metavar="FORMAT",
+                   help="the tables' format (history, evaluation and the held-out sweeps'): csv (the default) or parquet (needs pyarrow: "
+                        "pip install 'jaxhybrid[parquet]')")
     _add_cache(p)
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
 
@@ -126,7 +173,7 @@ def _tune(args) -> int:
     over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws, method=args.method)
     tn = tune.resolve(args.config, {"tune": over} if over else None)
     tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures,
-             ignore_provenance=args.ignore_provenance)
+             ignore_provenance=args.ignore_provenance, table_format=args.format)
     return 0
 
 
@@ -153,7 +200,8 @@ def _sweep(args) -> int:
         import jax
         pid, count = jax.process_index(), jax.process_count()
     sweep.run(args.out, sw, progress=not args.quiet, process_index=pid, process_count=count,
-              figures=not args.no_figures, ignore_provenance=args.ignore_provenance)
+              figures=not args.no_figures, ignore_provenance=args.ignore_provenance,
+              table_format=args.format)
     return 0
 
 
@@ -165,6 +213,7 @@ def main(argv=None) -> int:
     _add_bench(sub)
     _add_sweep(sub)
     _add_tune(sub)
+    _add_video(sub)
     p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true parameters) with the surface, for MuJoCo's viewer",
                        description="Write the robot's MJCF (the paper's arm: generated from the DH table) with "
                                    "the config's true kinematic parameters and the true surface (a cylinder, sphere or "
@@ -188,7 +237,8 @@ def main(argv=None) -> int:
             use_compile_cache(args.compile_cache)
         return _dispatch(args)
     except ConfigError as e:
-        kind = "run folder error" if isinstance(e, RunError) else "configuration error"
+        kind = ("run folder error" if isinstance(e, RunError) else "display error" if isinstance(e, DisplayError)
+                else "configuration error")
         print(f"jaxhybrid {args.command}: {kind}: {e}", file=sys.stderr)
         return 2
 
@@ -198,6 +248,11 @@ def _check_paths(args) -> None:
     before any work, never as a traceback from mkdir or open."""
     from pathlib import Path
     out = getattr(args, "out", None)
+    if args.command == "animate":  # its --out is the video file
+        if out is not None and Path(out).is_dir():
+            raise ConfigError(f"--out {out}: is a directory; give the video's file name (.mp4, .gif; .png "
+                              f"with --still)", field="--out")
+        return
     if out is not None and Path(out).exists() and not Path(out).is_dir():
         raise ConfigError(f"--out {out}: is a file; give a folder for the run (it is created if missing)",
                           field="--out")
@@ -254,7 +309,7 @@ def _dispatch(args) -> int:
         if args.duration is not None:
             over["integrator"] = {"duration": args.duration}
         reproduce(args.out, args.config, overrides=over or None, runs=args.runs, figures=not args.no_figures,
-                  gains_file=args.gains)
+                  gains_file=args.gains, table_format=args.format, video=args.video)
         return 0
     if args.command == "bench":
         from .bench import bench
@@ -285,25 +340,24 @@ def _dispatch(args) -> int:
         return _sweep(args)
     if args.command == "tune":
         return _tune(args)
+    if args.command == "animate":
+        from .video import animate
+        path = animate(args.run_dir, args.run, args.out, _size(args.size), args.fps, args.speed, args.still)
+        print(f"wrote {path}")
+        return 0
+    if args.command == "view":
+        from .video import view
+        view(args.run_dir, args.run, args.speed)
+        return 0
     if args.command == "export-mjcf":
+        from pathlib import Path
         from . import config as cm
-        from ..loop.scenario import build
-        from ..robot.mjcf import write_mjcf
-        import numpy as np
-        cfg = cm.resolve(args.config)
-        _, _, draw = build(cfg)
-        srf = draw.truth.contact.surface
-        surface = (srf.kind, np.asarray(srf.center), np.asarray(srf.axis), float(srf.radius))
-        if cfg["robot"]["model"] == "paper":
-            path = write_mjcf(args.path, np.asarray(cfg["scenario"]["links"]), surface=surface,
-                              masses=np.asarray(cfg["scenario"]["masses"]))
-        else:
-            from pathlib import Path
-            from ..files import write_text
-            from ..robot.model import mjcf_with
-            path = Path(args.path)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_text(path, mjcf_with(cm.load_robot(cfg["robot"]), cfg["scenario"]["links"], surface))
+        from ..files import write_text
+        from .scene import true_scene
+        path = Path(args.path)
+        text = true_scene(cm.resolve(args.config)).mjcf
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text(path, text)
         print(f"wrote {path} (open it with: python -m mujoco.viewer --mjcf={path})")
         return 0
     if args.command == "config":

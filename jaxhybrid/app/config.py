@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from ..control.cascade import REFERENCE_ACCELS
 from ..control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS, IK_MODES
@@ -709,24 +710,26 @@ def resolve(*overrides: dict | str | Path | None, other_sections: tuple = ()) ->
         raise
 
 
-def to_toml(cfg: dict) -> str:
-    """Write a resolved config as TOML (the run folder's snapshot)."""
-    def fmt(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace('\\', '\\\\').replace('"', '\\"') + '"'
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(fmt(x) for x in v) + "]"
-        if isinstance(v, float):
-            return repr(v)
-        return str(v)
-    lines = []
-    for sec, body in cfg.items():
-        lines.append(f"[{sec}]")
-        lines += [f"{k} = {fmt(v)}" for k, v in body.items() if v is not None]
-        lines.append("")
-    return "\n".join(lines)
+def plain(v):
+    """``v`` as the plain Python that TOML holds: numpy scalars and arrays as float, int, bool
+    and (nested) lists, tuples as lists, tables as dicts without their None entries (an unset
+    setting, e.g. task.points, is left out: the reader's default is None)."""
+    if isinstance(v, dict):
+        return {str(k): plain(x) for k, x in v.items() if x is not None}
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def to_toml(doc: dict) -> str:
+    """A document of tables (a resolved config, a run folder's snapshot: {section: {key: value}},
+    a nested table written as [section.name]) as TOML, by tomli-w; floats are written as
+    ``repr``, so ``tomllib.loads(to_toml(doc))`` gives the same numbers back."""
+    return tomli_w.dumps(plain(doc))
 
 
 def describe(schema: dict | None = None) -> str:

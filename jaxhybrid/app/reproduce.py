@@ -14,6 +14,8 @@ from ..files import write_atomic, write_text
 from ..loop import metrics, scenario
 from ..loop.rollout import simulate
 from . import config as config_mod
+from . import report
+from . import tables
 from .tables import write_rows
 
 # Each ablation is an override of the base config (the paper case, or the user's).
@@ -68,7 +70,9 @@ def robust_modification(cfg: dict) -> str:
     return "+".join(mods)
 
 
-def format_table(results: dict) -> str:
+def table_cells(results: dict) -> tuple[list[str], list[list[str]]]:
+    """The per-run metrics table (:data:`TABLE_COLUMNS`) as (header, rows of formatted cells):
+    the console's table and report.md's."""
     head = ["run"] + [c[1] for c in TABLE_COLUMNS]
     rows = []
     for name, m in results.items():
@@ -81,6 +85,11 @@ def format_table(results: dict) -> str:
             v = v * col[3] if len(col) > 3 else v
             row.append(col[2].format(v))
         rows.append(row)
+    return head, rows
+
+
+def format_table(results: dict) -> str:
+    head, rows = table_cells(results)
     w = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: "  ".join(x.rjust(w[i]) if i else x.ljust(w[i]) for i, x in enumerate(r))
     return "\n".join([fmt(head), fmt(["-" * x for x in w])] + [fmt(r) for r in rows])
@@ -92,12 +101,19 @@ def default_runs(plant: str) -> list[str]:
 
 def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | None = None,
               overrides: dict | None = None, runs=None, figures: bool = True,
-              log=print, gains_file: str | Path | None = None) -> dict:
+              log=print, gains_file: str | Path | None = None, table_format: str = "csv",
+              video: bool = False) -> dict:
     """Run the paper case (or the config file's case) and the ablations; write the run folder.
 
     ``runs=None``: the four ablations of the kinematic scheme, plus ``no_dynamic_adaptation``
     when ``plant.kind`` is a dynamic plant. ``gains_file``: a [gains] table (e.g. ``jaxhybrid
-    tune``'s gains.toml) applied over the config file."""
+    tune``'s gains.toml) applied over the config file. ``table_format``: "csv" or "parquet",
+    the format of the metrics table (``--format``). ``video``: also render the paper run (the
+    first run where ``paper`` is not among them) to ``RUN.mp4`` (``jaxhybrid animate``)."""
+    fmt = tables.table_format(table_format)  # before any work
+    if video:
+        from . import video as video_mod
+        video_mod.check_can_render()  # a machine that cannot render says so before any compilation
     gains = config_mod.load_gains(gains_file) if gains_file else None
     base = config_mod.resolve(config_file, gains, overrides)  # validation before any compilation
     runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)
@@ -117,7 +133,7 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
         results[name], series[name] = run_case(cfg)
         log(f"[{i + 1}/{len(cfgs)}] {name}: {results[name]['status']} ({time.perf_counter() - t0:.1f} s)")
     write_text(out / "metrics.json", json.dumps(results, indent=2))
-    write_rows(out / "metrics.csv", {name: flat_columns(m) for name, m in results.items()}, index="run")
+    write_rows(out / "metrics", {name: flat_columns(m) for name, m in results.items()}, index="run", fmt=fmt)
     write_atomic(out / "timeseries.npz", lambda fh: np.savez_compressed(
         fh, **{f"{run}/{k}": v for run, s in series.items() for k, v in s.items()}))
     if figures:
@@ -130,8 +146,14 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
                                 k_s_true=sc["stiffness"], cylinder=surf,
                                 t_contact=results[next(iter(results))].get("t_contact_s"),
                                 basis=tangent_basis(lc.controller.approach), parameter_names=names)
+    if video:
+        shown = "paper" if "paper" in results else next(iter(results))
+        t_video = time.perf_counter()
+        path = video_mod.animate(out, shown)
+        log(f"wrote {path} ({time.perf_counter() - t_video:.1f} s)")
+    report.write_reproduce(out, base, cfgs, results, table_cells(results), figures, time.perf_counter() - t_all)
     log(format_table(results))
-    log(f"wrote {out}/ (metrics.json, metrics.csv, timeseries.npz, config.toml, figures) "
+    log(f"wrote {out}/ (metrics.json, metrics.{fmt}, timeseries.npz, config.toml, figures, report.md) "
         f"in {time.perf_counter() - t_all:.1f} s")
     return results
 

@@ -22,7 +22,7 @@ from ..sweep.block import Sweep, plan, series_stride
 from ..sweep.store import ChunkStore
 from ..sweep.uncertainty import draw_values
 from . import config as config_mod
-from . import uncertainty
+from . import tables, uncertainty
 from .config import Field
 from .progress import Progress
 from .tune_schema import check_tables
@@ -128,15 +128,13 @@ def format_work(work: dict, title: str = "planned work") -> str:
 
 def snapshot(sw: Sweep) -> str:
     """The run folder's config.toml: everything that defines the results."""
-    m = sw.model.to_dict()
-    tables = {"sweep": sw.settings, "uncertainty": {"estimates": m.pop("estimates")},
-              **{f"uncertainty.{name}": body for name, body in m.items()}}
-    return config_mod.to_toml(sw.cfg) + extra_tables(tables)
+    return config_mod.to_toml(snapshot_tables(sw))
 
 
-def extra_tables(tables: dict) -> str:
-    """TOML of the tables a run adds after the experiment config, one blank line after each."""
-    return "".join(config_mod.to_toml({name: body}) + "\n" for name, body in tables.items())
+def snapshot_tables(sw: Sweep) -> dict:
+    """What config.toml holds, as tables: the experiment's, then [sweep] and [uncertainty] (with
+    one [uncertainty.NAME] per drawn setting)."""
+    return {**sw.cfg, "sweep": sw.settings, "uncertainty": sw.model.to_dict()}
 
 
 def fingerprint(sw: Sweep) -> str:
@@ -246,14 +244,23 @@ def preflight(out: Path, sw: Sweep) -> tuple[Sweep, object]:
 
 def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: int = 0,
         process_count: int = 1, figures: bool = True, stop_after_chunks: int | None = None,
-        ignore_provenance: bool = False) -> dict | None:
+        ignore_provenance: bool = False, table_format: str = "csv",
+        progress_fn: executor.ProgressFn | None = None) -> dict | None:
     """Run (or resume) the sweep into ``out_dir``; returns the summary dict (process 0), or None
     from the other processes of a multi-process run and when stopped early. A process other
-    than 0 that stops with an error leaves its message for process 0, which then stops too."""
+    than 0 that stops with an error leaves its message for process 0, which then stops too.
+
+    ``progress``: the bar on stderr and the closing lines. ``progress_fn(done, total, metrics)``
+    is called as well (say, by a notebook), after each block: ``done`` of the ``total`` draws
+    this call computes (a resume skips the stored ones), ``metrics`` = {"draws_per_s": this
+    call's rate, "failures": draws of this call whose status is not ok, "done_before": draws
+    stored before this call}. ``table_format``: "csv" or "parquet", the format of draws and
+    envelopes (``--format``)."""
     out = Path(out_dir)
+    fmt = tables.table_format(table_format)  # before any work
     try:
         return _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks,
-                    ignore_provenance)
+                    ignore_provenance, fmt, progress_fn)
     except BaseException as exc:
         if process_index > 0 and out.is_dir():
             (out / "chunks").mkdir(exist_ok=True)
@@ -261,7 +268,8 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
         raise
 
 
-def _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks, ignore_provenance):
+def _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks, ignore_provenance,
+         fmt="csv", progress_fn=None):
     from . import sweep_report
     t_start = time.perf_counter()
     n = sw.settings["draws"]
@@ -279,9 +287,17 @@ def _run(out, sw, progress, devices, process_index, process_count, figures, stop
     bar = Progress(total, n_done=sched.done_before, n_all=n, enabled=progress,
                    label=f"sweep {out.name}" + (f" [process {process_index}/{process_count}]"
                                                  if process_count > 1 else ""))
-    ex = executor.execute(sw, p, store, sched.chunks, progress_fn=bar.progress_fn, devices=devs,
-                           stop_after_chunks=stop_after_chunks)
-    bar.close()
+
+    def on_block(done, total_now, metrics):
+        bar.progress_fn(done, total_now, metrics)
+        if progress_fn is not None:
+            progress_fn(done, total_now, {**metrics, "done_before": sched.done_before})
+
+    try:
+        ex = executor.execute(sw, p, store, sched.chunks, progress_fn=on_block, devices=devs,
+                              stop_after_chunks=stop_after_chunks)
+    finally:
+        bar.close()  # also on an error or Ctrl-C: the bar's line ends
     if not ex.complete or process_index != 0:
         return None
     if process_count > 1:
@@ -289,7 +305,9 @@ def _run(out, sw, progress, devices, process_index, process_count, figures, stop
                               peer_failure=lambda: _peer_failures(out, process_count))
     summary = sweep_report.finish(out, sw, p, store, record, devices=len(devs), process_count=process_count,
                                   wall_s=time.perf_counter() - t_start, computed=total, compute_s=ex.compute_s,
-                                  figures=figures)
+                                  figures=figures, fmt=fmt)
+    from .report import write_sweep  # report.md: rewritten by every run that completes, resumed or not
+    write_sweep(out, summary, snapshot(sw), snapshot(resolve()), figures)
     if progress:
-        print(sweep_report.headline(summary, out))
+        print(sweep_report.headline(summary, out, fmt))
     return summary

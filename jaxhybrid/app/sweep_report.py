@@ -1,5 +1,6 @@
 """A finished sweep's run folder outputs: ``draws.csv`` (one row per draw), ``summary.json``,
-``envelopes.csv`` and the figures, all from the chunk files."""
+``envelopes.csv`` and the figures, all from the chunk files (the tables as ``.parquet`` with
+``--format parquet``)."""
 from __future__ import annotations
 
 import json
@@ -13,14 +14,15 @@ from .tables import write_columns
 
 
 def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: int, wall_s: float, computed: int,
-           compute_s: float, figures: bool = True) -> dict:
-    """``store``: the run's verified ChunkStore; ``record``: what sweep.json holds (the provenance)."""
+           compute_s: float, figures: bool = True, fmt: str = "csv") -> dict:
+    """``store``: the run's verified ChunkStore; ``record``: what sweep.json holds (the provenance);
+    ``fmt``: the tables' format (:func:`jaxhybrid.app.tables.table_format`)."""
     n = sw.settings["draws"]
     t0 = time.perf_counter()
     res = store.load(n)
-    write_columns(out / "draws.csv", table(res))
+    write_columns(out / "draws", table(res), fmt)
     env = envelopes(res, sw.settings["series_dt"])
-    write_columns(out / "envelopes.csv", env)
+    write_columns(out / "envelopes", env, fmt)
     summary = summarize(res)
     cfg = sw.cfg
     summary = {
@@ -45,11 +47,11 @@ def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: i
     return summary
 
 
-def headline(summary: dict, out) -> str:
+def headline(summary: dict, out, fmt: str = "csv") -> str:
     f = summary["failure"]["any"]
     # a summary.json of an earlier version has no upper95: the same bound from its counts
     upper = f.get("upper95", clopper_pearson_upper(f["count"], summary["failure"]["draws"]))
-    lines = [f"wrote {out}/draws.csv, summary.json, envelopes.csv and figures "
+    lines = [f"wrote {out}/draws.{fmt}, summary.json, envelopes.{fmt} and figures "
              f"({summary['draws']} draws, {summary['run']['wall_s']:.1f} s)",
              f"failure probability {f['probability']:.4f} (95 % CI {f['ci95'][0]:.4f}-{f['ci95'][1]:.4f} Wilson; "
              f"one-sided 95 % upper bound {upper:.4f} Clopper-Pearson; {f['count']} of {summary['failure']['draws']})"]

@@ -29,7 +29,7 @@ from ..tune import cmaes, gain_space, objective
 from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, setup,
                               start, train, training_draws)
 from . import config as config_mod
-from . import sweep
+from . import sweep, tables
 from .config import SCHEMA, slotine_li_inertia, slotine_li_k_d_max
 from .tune_schema import COST_SCHEMA, TUNE_SCHEMA, check_tables  # noqa: F401  (TUNE_SCHEMA: the CLI's)
 from .tables import write_rows
@@ -175,8 +175,9 @@ def planned_work(tn: Tune, devices: int) -> dict:
 # ----------------------------------------------------------------------------- run folder
 
 def snapshot(tn: Tune) -> str:
-    tab = {"gains": list(tn.space.names), **tn.settings}
-    return sweep.snapshot(tn.sweep) + sweep.extra_tables({"tune": tab, "tune.cost": tn.weights})
+    """The run folder's config.toml: the sweep's tables, then [tune] and [tune.cost]."""
+    tab = {"gains": list(tn.space.names), **tn.settings, "cost": tn.weights}
+    return config_mod.to_toml({**sweep.snapshot_tables(tn.sweep), "tune": tab})
 
 
 def fingerprint(tn: Tune) -> str:
@@ -237,9 +238,19 @@ def setup_of(tn: Tune) -> Setup:
 
 
 def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
-        evaluate: bool = True, figures: bool = True, ignore_provenance: bool = False) -> dict | None:
+        evaluate: bool = True, figures: bool = True, ignore_provenance: bool = False,
+        table_format: str = "csv", progress_fn=None) -> dict | None:
     """Tune (or resume tuning) into ``out_dir``; returns the result dict, or None when stopped
-    early by ``stop_after`` iterations (for tests: what an interruption leaves)."""
+    early by ``stop_after`` iterations (for tests: what an interruption leaves).
+
+    ``progress``: the per-iteration lines on stderr (and the held-out sweeps' bars).
+    ``progress_fn(done, total, metrics)`` is called as well (say, by a notebook) after each
+    iteration, once its checkpoint is written: ``done`` of ``total`` iterations (a resume goes
+    on from the checkpoint's), ``metrics`` = the iteration's row of history.csv (iteration,
+    loss, mean_J, grad_norm, clipped, skipped, dropped_draws, failures, learning_rate, seconds,
+    then every gain entry by its label). ``table_format``: "csv" or "parquet", the format of
+    history, evaluation and the held-out sweeps' tables (``--format``)."""
+    fmt = tables.table_format(table_format)  # before any work
     t_start = time.perf_counter()
     out = Path(out_dir)
     fp = fingerprint(tn)
@@ -283,7 +294,9 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         done = state.iteration
         if done % s["checkpoint_every"] == 0 or done == s["iterations"]:
             save_checkpoint(out / "checkpoint.npz", state, fp, prov, earlier)
-            write_history(out / "history.csv", state.history)
+            write_history(out / "history", state.history, fmt)
+        if progress_fn is not None:
+            progress_fn(done, s["iterations"], dict(state.history[-1]))
         return stop_after is None or done < stop_after or done >= s["iterations"]
 
     if gradient:
@@ -294,7 +307,7 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         return None
     return finish(out, tn, st, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
                   figures=figures, provenance_record={**prov, "fingerprint": fp, "earlier": earlier},
-                  ignore_provenance=ignore_provenance)
+                  ignore_provenance=ignore_provenance, fmt=fmt)
 
 
 CVAR_TAIL_MIN = 30  # fewer tail draws than this: the run warns (issue 15)
@@ -321,8 +334,8 @@ def _line(row, n, labels) -> str:
             f"{step}{flags}  ({row['seconds']:.1f} s)  {g}")
 
 
-def write_history(path: Path, history: list) -> None:
-    write_rows(path, history)
+def write_history(path: Path, history: list, fmt: str = "csv") -> None:
+    write_rows(path, history, fmt=fmt)
 
 
 def gains_toml(table: dict, note: str) -> str:
@@ -331,13 +344,14 @@ def gains_toml(table: dict, note: str) -> str:
 
 
 def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: float, progress=True,
-           evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False) -> dict:
+           evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False,
+           fmt: str = "csv") -> dict:
     th, it = chosen_theta(tn.space, tn.settings["select"], history, theta, tn.sweep.cfg["gains"])
     table = gain_space.to_config(tn.space, th, tn.sweep.cfg["gains"])
     which = ("the gains after the last step" if it == 0 else
              f"the gains of iteration {it} of {len(history)}, the lowest training loss")
     write_text(out / "gains.toml", gains_toml(table, f"jaxhybrid tune: tuned gains ({which}); use with --gains"))
-    write_history(out / "history.csv", history)
+    write_history(out / "history", history, fmt)
     if figures:
         from . import tune_figures
         tune_figures.loss_curve(out, history, tn.space.labels())
@@ -347,14 +361,16 @@ def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: 
               "initial_training_loss": history[0]["loss"]}
     if evaluate and tn.settings["heldout_draws"] > 0:
         result["heldout"] = evaluate_heldout(out, tn, table, progress=progress, figures=figures,
-                                             ignore_provenance=ignore_provenance)
+                                             ignore_provenance=ignore_provenance, fmt=fmt)
     result["run"] = {"wall_s": round(time.perf_counter() - t_start, 3),
                      "median_iteration_s": float(np.median([r["seconds"] for r in history])),
                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
                      "devices": len(jax.devices())}
     result["provenance"] = provenance_record or provenance.provenance(devices=len(jax.devices()))
     write_text(out / "tune.json", json.dumps(result, indent=1))
-    _log(progress, f"wrote {out}/gains.toml, history.csv, tune.json" + (", loss.png" if figures else ""))
+    from .report import write_tune  # report.md (and heldout_before_after.png with figures)
+    write_tune(out, result, snapshot(tn), snapshot(resolve()), figures)
+    _log(progress, f"wrote {out}/gains.toml, history.{fmt}, tune.json" + (", loss.png" if figures else ""))
     if "heldout" in result:
         _log(progress, format_evaluation(result["heldout"]))
     return result
@@ -385,7 +401,7 @@ def draw_costs(tn: Tune, res: dict) -> np.ndarray:
 
 
 def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=True,
-                     ignore_provenance: bool = False) -> dict:
+                     ignore_provenance: bool = False, fmt: str = "csv") -> dict:
     """Run the held-out sweep with the initial and the tuned gains; J, its CVaR and the sweep's
     failure statistics for both."""
     rows = {}
@@ -393,7 +409,7 @@ def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=Tr
     for name, gains in (("before", None), ("after", table)):
         sw = heldout_sweep(tn, gains)
         summ = sweep.run(out / "heldout" / name, sw, progress=progress, figures=figures,
-                         ignore_provenance=ignore_provenance)
+                         ignore_provenance=ignore_provenance, table_format=fmt)
         res = sweep.load(out / "heldout" / name, sw.settings["draws"])
         J = draw_costs(tn, res)
         fin = np.isfinite(J)
@@ -413,8 +429,8 @@ def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=Tr
           **rows, "cvar_J_change": a["cvar_J"] / b["cvar_J"] - 1.0 if b["cvar_J"] else float("nan"),
           "failure_probability_change": a["failure_probability"] - b["failure_probability"]}
     cols = [k for k, v in b.items() if not isinstance(v, (dict, list))]
-    write_rows(out / "evaluation.csv", {name: {k: rows[name][k] for k in cols} for name in ("before", "after")},
-               index="gains")
+    write_rows(out / "evaluation", {name: {k: rows[name][k] for k in cols} for name in ("before", "after")},
+               index="gains", fmt=fmt)
     return ev
 
 

@@ -90,12 +90,14 @@ class Record(NamedTuple):
     """Signals stored every ``record_every`` steps (the paper's figures)."""
 
     t: jax.Array
+    theta: jax.Array       # (n,) measured joint angles [rad] (what `jaxhybrid animate` poses the true arm with)
     p: jax.Array
     p_d: jax.Array
     e_p: jax.Array
     xi: jax.Array          # tangential position error in the TRUE surface frame [m]
     f_n: jax.Array         # true normal force [N]
     f_n_meas: jax.Array    # measured normal force along the estimated normal [N]
+    f: jax.Array           # (3,) measured force the tool exerts on the surface, in b [N]
     f_d: jax.Array         # desired normal force at t [N] (the task's force profile)
     e_q: jax.Array
     u: jax.Array
@@ -115,8 +117,9 @@ class Record(NamedTuple):
 
 def make_record(config: LoopConfig, t, meas, contact, out, ode, in_contact, sigma, tau) -> Record:
     """The Record of either loop from its kinematic law's output ``out`` and ODE state ``ode``."""
-    return Record(t=t, p=meas.p, p_d=out.p_d, e_p=out.e_p, xi=metrics.tangential_error(contact, out),
-                  f_n=contact.f_n, f_n_meas=out.f_n, f_d=out.f_d, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
+    return Record(t=t, theta=meas.theta, p=meas.p, p_d=out.p_d, e_p=out.e_p,
+                  xi=metrics.tangential_error(contact, out), f_n=contact.f_n, f_n_meas=out.f_n, f=meas.f,
+                  f_d=out.f_d, e_q=out.e_q, u=out.u, v_h=out.v_h, v_o=out.v_o,
                   v_f=out.v_f, a_hat=ode.a_hat, k_hat_s=1.0 / ode.phi_hat, n_hat=out.R_bs[:, 2],
                   n_true=contact.n_in, tool_z=meas.R_be[:, 2],
                   sigma_min=metrics.sigma_min(out.J_hat, config.differentiable),

@@ -5,7 +5,8 @@ and a rerun skips every draw a chunk file already holds); :func:`execute` comput
 worker thread per device taking the next block, and hands each finished chunk to the
 :class:`~jaxhybrid.sweep.store.ChunkStore`. A ``kill -9`` loses at most the chunks in flight,
 and a resume is bit-identical to an uninterrupted run. Progress goes to ``progress_fn(done,
-total, metrics)`` (draws of this call; Brax's callback style), never to a stream.
+total, metrics)`` after each block (draws of this call; Brax's callback style; metrics:
+``draws_per_s`` and ``failures``, the draws so far whose status is not ok), never to a stream.
 """
 from __future__ import annotations
 
@@ -68,7 +69,7 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
     # and waits for it: one block in flight per device (the CPU client runs every dispatched
     # program at once, so more in flight only time-shares the cores and leaves a lone tail).
     jobs = [(ci, s, min(s + p.block, b)) for ci, (a, b) in enumerate(chunks) for s in range(a, b, p.block)]
-    results, written, computed = {}, 0, 0
+    results, written, computed, failures = {}, 0, 0, 0
     t_compute = time.perf_counter()
     job_iter, lock, stop = iter(jobs), threading.Lock(), threading.Event()
     done: queue.Queue = queue.Queue()
@@ -110,9 +111,11 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
             ci, s, e, summ, series, values = item
             results.setdefault(ci, []).append((s, e, summ, series, values))
             computed += e - s
+            failures += int(np.count_nonzero(summ.flags))
             if progress_fn is not None:
                 elapsed = time.perf_counter() - t_compute
-                progress_fn(computed, total, {"draws_per_s": computed / elapsed if elapsed > 0 else 0.0})
+                progress_fn(computed, total, {"draws_per_s": computed / elapsed if elapsed > 0 else 0.0,
+                                              "failures": failures})
             a, b = chunks[ci]
             if sum(e2 - s2 for s2, e2, *_ in results[ci]) == b - a:
                 parts = sorted(results.pop(ci), key=lambda x: x[0])

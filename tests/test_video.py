@@ -1,0 +1,132 @@
+"""Video of a run (issue 16): `reproduce --video`, `animate`, `view`. Rendered offscreen with
+MuJoCo's own renderer (EGL here); the checks read the written files back (ffmpeg, Pillow) and
+MuJoCo's segmentation images, which say which object each pixel shows."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxhybrid.app import cli, config, video
+from conftest import SHORT
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """One reproduce run (8 s, contact at ~4.45 s) with its video, shared by the tests here."""
+    out = tmp_path_factory.mktemp("video") / "run"
+    cfg = out.parent / "short.toml"
+    cfg.write_text(config.to_toml(config.resolve(SHORT)))
+    assert cli.main(["reproduce", "--config", str(cfg), "--out", str(out), "--runs", "paper", "--no-figures",
+                     "--video"]) == 0
+    return out
+
+
+def test_reproduce_video_writes_a_playable_mp4(run_dir):
+    import imageio_ffmpeg
+    path = run_dir / "paper.mp4"
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = reader.__next__()
+    assert meta["size"] == video.SIZE and meta["fps"] == pytest.approx(video.FPS)
+    frames = [np.frombuffer(f, np.uint8).reshape(video.SIZE[1], video.SIZE[0], 3) for f in reader]
+    # recorded at 0, 0.01, ..., 7.99 s; 30 frames/s from t = 0 to the last record: 240 frames
+    assert len(frames) == len(video.frame_indices(np.arange(800) * 0.01, video.FPS, 1.0)) == 240
+    first, mid, last = (frames[i].astype(float) for i in (0, len(frames) // 2, -1))
+    assert first.std() > 20  # not a blank image
+    # the scene moves: the arm approaches and traces the path (far above the codec's noise, ~1)
+    assert np.abs(mid - first).mean() > 2 and np.abs(last - mid).mean() > 2
+
+
+def test_frames_show_the_arm_moving(run_dir):
+    """Segmentation: a visible share of the pixels is the arm's geoms (bodies other than the
+    world), and which pixels they are changes between the first and the last frame."""
+    import mujoco
+    rec = video.load_recording(run_dir)
+    model = video.Painter(rec).model
+    seg = list(video.frames(rec, size=(320, 240), fps=1.0, segmentation=True))
+    assert len(seg) == 8  # t = 0, 1, ..., 7 s (the record ends at 7.99 s)
+    masks = []
+    for s in seg:
+        obj, kind = s[..., 0], s[..., 1]
+        geom = (kind == mujoco.mjtObj.mjOBJ_GEOM) & (obj >= 0)
+        body = np.where(geom, model.geom_bodyid[np.clip(obj, 0, model.ngeom - 1)], -1)
+        masks.append(body > 0)
+    assert all(m.mean() > 0.01 for m in masks)  # the arm is in every frame
+    assert (masks[0] ^ masks[-1]).mean() > 0.002  # ... and it moved
+
+
+def test_frame_indices_closed_form():
+    t = 0.01 * np.arange(300)  # 3 s recorded at 100 Hz (t[-1] = 2.99 s)
+    k = video.frame_indices(t, fps=10.0, speed=1.0)
+    np.testing.assert_array_equal(k, 10 * np.arange(30))  # frames at 0, 0.1, ..., 2.9 s
+    k2 = video.frame_indices(t, fps=10.0, speed=2.0)  # twice real time: every 0.2 s of the run
+    np.testing.assert_array_equal(k2, 20 * np.arange(15))
+
+
+def test_animate_gif_and_errors(run_dir, tmp_path, capsys):
+    from PIL import Image
+    gif = tmp_path / "paper.gif"
+    assert cli.main(["animate", str(run_dir), "--out", str(gif), "--fps", "2", "--size", "160x120"]) == 0
+    with Image.open(gif) as im:
+        assert im.size == (160, 120) and im.n_frames == 16
+    capsys.readouterr()
+    for argv, field in [(["--run", "paperr"], "--run 'paperr'"), (["--out", "x.avi"], "--out"),
+                        (["--size", "641x480"], "--size"), (["--size", "big"], "--size"), (["--fps", "0"], "--fps")]:
+        assert cli.main(["animate", str(run_dir), *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and field in err[0], err
+    assert "did you mean 'paper'" in (cli.main(["animate", str(run_dir), "--run", "paperr"]) == 2
+                                       and capsys.readouterr().err)
+    assert cli.main(["animate", str(tmp_path / "nowhere")]) == 2
+    assert "no such run folder" in capsys.readouterr().err
+
+
+def test_view_without_a_display_says_so(run_dir, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(video.sys, "platform", "linux")
+    assert cli.main(["view", str(run_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxhybrid view: display error: no display") and "animate" in err
+
+
+def test_decorations_path_trace_and_force_arrow(run_dir):
+    """The drawn overlay: the desired path's segments, the path so far up to the instant, and
+    an arrow at the tool tip along the measured force, of FORCE_SCALE m per largest f_d."""
+    import mujoco
+    rec = video.load_recording(run_dir)
+    painter = video.Painter(rec)
+
+    def drawn(k):
+        scn = mujoco.MjvScene(painter.model, 5000)
+        scn.ngeom = 0
+        painter.decorate(scn, k)
+        return [scn.geoms[i] for i in range(scn.ngeom)]
+
+    arrow = mujoco.mjtGeom.mjGEOM_ARROW
+    before = drawn(100)  # t = 1 s, before contact (~4.45 s): no force, no arrow
+    assert all(g.type != arrow for g in before)
+    assert np.linalg.norm(rec.f[100]) == 0.0
+    k = 700  # t = 7 s, in contact
+    geoms = drawn(k)
+    (a,) = [g for g in geoms if g.type == arrow]
+    f_w = rec.f[k]  # the paper's base frame is the world
+    np.testing.assert_allclose(a.pos, rec.p[k], atol=1e-6)  # from the tool tip ...
+    np.testing.assert_allclose(a.mat.reshape(3, 3)[:, 2], f_w / np.linalg.norm(f_w), atol=1e-5)  # ... along f
+    assert a.size[2] == pytest.approx(video.FORCE_SCALE * np.linalg.norm(f_w) / np.abs(rec.f_d).max(), rel=1e-5)
+    def lines(gs, color):
+        return [g for g in gs if g.type == mujoco.mjtGeom.mjGEOM_LINE and tuple(g.rgba) == pytest.approx(color)]
+
+    path = lines(geoms, video.PATH_COLOR)  # the whole desired path, at every instant
+    assert len(path) == len(lines(before, video.PATH_COLOR))
+    assert video.PATH_SEGMENTS - 1 <= len(path) <= 2 * video.PATH_SEGMENTS
+    # the path so far: its segments end at the recorded tool positions, up to the instant
+    trace = lines(geoms, video.TRACE_COLOR)
+    assert len(lines(before, video.TRACE_COLOR)) < len(trace) < len(lines(drawn(k + 99), video.TRACE_COLOR))
+    ends = np.array([g.pos + g.mat.reshape(3, 3)[:, 2] * g.size[2] for g in trace])
+    np.testing.assert_allclose(ends[-1], rec.p[k], atol=1e-5)
+
+
+def test_report_links_the_video(run_dir):
+    md = (run_dir / "report.md").read_text()
+    video_part = md.split("## Video", 1)[1].split("\n## ", 1)[0]
+    assert "[paper.mp4](paper.mp4)" in video_part
