@@ -62,6 +62,11 @@ def test_compile_cache_folder_flag_then_environment_then_default(monkeypatch, tm
         monkeypatch.setenv("JAXHYBRID_COMPILE_CACHE", off)
         assert xla_flags.compile_cache_dir() is None
     assert xla_flags.compile_cache_dir(str(tmp_path / "flag")) == tmp_path / "flag"  # ... over an 'off'
+    monkeypatch.delenv("JAXHYBRID_COMPILE_CACHE")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))  # JAX's own, where ours is unset
+    assert xla_flags.compile_cache_dir() == tmp_path / "jax"
+    monkeypatch.setenv("JAXHYBRID_COMPILE_CACHE", str(tmp_path / "env"))
+    assert xla_flags.compile_cache_dir() == tmp_path / "env"
 
 
 def test_compile_cache_on_a_file_is_a_one_line_error(tmp_path, capsys):

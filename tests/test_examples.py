@@ -31,6 +31,7 @@ def test_ur5e_sphere_sweep_reaches_contact_on_every_draw(tmp_path):
     assert 'model = "ur5e"' in (tmp_path / "s" / "config.toml").read_text()  # the snapshot
 
 
+@pytest.mark.slow  # 70-110 s on 2 cores: kept out of CI's 20-min run (the paper arm's case of it runs there)
 def test_ur5e_sphere_tune_lowers_the_cost(tmp_path):
     """Three Adam steps on the example, contact within a 0.4-s horizon (gap 0.3 mm), float32:
     the tuned gains are a valid config and the training loss does not rise (the first run of the
@@ -71,6 +72,7 @@ def test_ur5e_cascade_example_is_the_kinematic_case_through_the_cascade():
         case["scenario"]["masses_hat_scale"] == casc["scenario"]["masses_hat_scale"]
 
 
+@pytest.mark.slow  # 70-110 s on 2 cores: kept out of CI's 20-min run (the paper arm's case of it runs there)
 def test_ur5e_sphere_cascade_sweep_draws_masses(tmp_path):
     """The cascade on the UR5e's chain plant, swept over its kinematic parameters and link masses
     (+-20 %), 6 s (contact at ~4 s), float32: every draw ok, and the masses column differs between

@@ -33,6 +33,7 @@ MJX = {"plant": {"kind": "mjx"}}
 NATIVE = {"plant": {"kind": "mjx", "contact": "native"}}
 
 
+@pytest.mark.slow  # 50-80 s on 2 cores: kept out of CI's 20-min run (the native-vs-spring closed loop runs there)
 def test_native_closed_loop_presses_with_f_d(x64):
     m, _, rec = run_cached(EARLY, NATIVE)
     assert m["status"] == "ok"

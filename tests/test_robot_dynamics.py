@@ -288,6 +288,7 @@ def test_a_joint_off_the_chain_is_refused_for_dynamic_plants_only(tmp_path):
     assert e.value.field == "robot.model"
 
 
+@pytest.mark.slow  # 70-110 s on 2 cores: kept out of CI's 20-min run (the paper arm's case of it runs there)
 def test_chain_and_mjx_cascades_agree_on_the_ur5e():
     """The UR5e's own MJCF in MJX (its motors replaced by one gear-1 motor per joint,
     plants.dynamic.robot_mujoco) and the lumped chain plant run the same sampled cascade to

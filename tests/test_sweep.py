@@ -155,8 +155,7 @@ def test_float32_as_users_get_it_resumes_bit_identically(tmp_path):
     share JAX's persistent compilation cache (the same program, compiled once)."""
     cfg = _toml(tmp_path, TINY32)
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    cache = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
-             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    cache = {"JAXHYBRID_COMPILE_CACHE": str(tmp_path / "xla-cache")}  # the CLI's compile cache
     argv, env = _sweep_cli(cfg, cut, 1)
     _kill_after_first_chunk(argv, {**env, **cache}, cut)
     argv, env = _sweep_cli(cfg, whole)

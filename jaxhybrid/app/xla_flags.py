@@ -112,9 +112,11 @@ CACHE_MIN_COMPILE_S = 0.2
 
 def compile_cache_dir(setting: str | None = None) -> Path | None:
     """Where JAX's persistent compilation cache lives: ``setting`` (the ``--compile-cache``
-    flag), else ``$JAXHYBRID_COMPILE_CACHE``, else ``cache_dir()/xla``; None when either says
-    ``off`` (or none, 0, false, no)."""
-    value = setting if setting is not None else os.environ.get(COMPILE_CACHE_ENV)
+    flag), else ``$JAXHYBRID_COMPILE_CACHE``, else JAX's own ``$JAX_COMPILATION_CACHE_DIR``,
+    else ``cache_dir()/xla``; None when the first of them that is set says ``off`` (or none,
+    0, false, no)."""
+    value = setting if setting is not None else os.environ.get(COMPILE_CACHE_ENV) or \
+        os.environ.get("JAX_COMPILATION_CACHE_DIR")  # JAX's own variable, where ours is unset
     if value is None or value.strip() == "":
         return cache_dir() / "xla"
     if value.strip().lower() in CACHE_OFF:
