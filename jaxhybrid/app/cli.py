@@ -33,7 +33,7 @@ def _add_reproduce(sub):
                         "pip install 'jaxhybrid[parquet]')")
     p.add_argument("--video", action="store_true",
                    help="also render the paper run to paper.mp4 with MuJoCo's offscreen renderer (as `jaxhybrid "
-                        "animate`; ~30-60 s for 30 s of motion)")
+                        "animate`; ~25 s for 30 s of motion on 2 cores)")
     _add_cache(p)
 
 
