@@ -366,7 +366,9 @@ def view(run_dir: str | Path, run: str | None = None, speed: float = 1.0) -> Non
     import mujoco.viewer
     painter = Painter(rec)
     with mujoco.viewer.launch_passive(painter.model, painter.data) as v:
-        v.cam.lookat[:], v.cam.distance = painter.camera().lookat, painter.camera().distance
+        cam = painter.camera()  # the 48-view search once; the viewer starts from its view
+        v.cam.lookat[:], v.cam.distance = cam.lookat, cam.distance
+        v.cam.azimuth, v.cam.elevation = cam.azimuth, cam.elevation
         while v.is_running():
             t0 = time.perf_counter()
             for k in range(len(rec.t)):
