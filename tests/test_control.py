@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxhybrid.control import force, frame, hybrid, ik, pose
-from jaxhybrid.robot.linalg import cholesky_solve, min_singular_value, skew
+from jaxhybrid.robot.linalg import cholesky_solve, min_singular_value, skew, spd_solve
 from jaxhybrid.surface import Cylinder, constraint_frame, inward_normal
 
 EPS = float(np.finfo(np.float64).eps)  # 2.2e-16
@@ -135,6 +135,34 @@ def test_inverse_kinematics_and_dls(x64):
     x, _ = cholesky_solve(A, v)
     ref = np.linalg.solve(A, v)
     np.testing.assert_allclose(x, ref, atol=bound(A, ref))
+
+
+def test_spd_solve_value_and_derivatives(x64):
+    """spd_solve: the value is cholesky_solve's bit for bit; its reverse- and forward-mode
+    derivatives (implicit, through custom_linear_solve) equal those of a dense LU solve
+    (jnp.linalg.solve, differentiated through its own factorisation), to the solves' backward
+    error n eps cond(A) |.| times the cotangent's size; the IK's matvec J^T J x gives the same."""
+    rng = np.random.default_rng(3)
+    J = jnp.asarray(rng.normal(size=(6, 6)))
+    b = jnp.asarray(rng.normal(size=6))
+    w = jnp.asarray(rng.normal(size=6))  # cotangent of x
+    A = J.T @ J + 0.1 * jnp.eye(6)
+    np.testing.assert_array_equal(spd_solve(A, b), cholesky_solve(A, b)[0])
+    bound = 6 * EPS * np.linalg.cond(np.asarray(A)) ** 2 * np.linalg.norm(w) * (1 + np.linalg.norm(b))
+    ours = jax.grad(lambda A, b: spd_solve(A, b) @ w, argnums=(0, 1))(A, b)
+    dense = jax.grad(lambda A, b: jnp.linalg.solve(A, b) @ w, argnums=(0, 1))(A, b)
+    for g, r in zip(ours, dense):
+        np.testing.assert_allclose(g, r, rtol=0, atol=bound)
+    # the IK's form: A = J^T J + d^2 I with the product in matvec, differentiated in J, b and d
+    f_ours = lambda J, b, d: ik.joint_velocity(J, b, d) @ w
+    f_dense = lambda J, b, d: jnp.linalg.solve(J.T @ J + d * d * jnp.eye(6), J.T @ b) @ w
+    args = (J, b, jnp.asarray(0.3))
+    for g, r in zip(jax.grad(f_ours, argnums=(0, 1, 2))(*args), jax.grad(f_dense, argnums=(0, 1, 2))(*args)):
+        np.testing.assert_allclose(g, r, rtol=0, atol=bound * (1 + float(np.abs(J).max())) ** 2)
+    tangents = (jnp.asarray(rng.normal(size=(6, 6))), jnp.asarray(rng.normal(size=6)), jnp.asarray(0.7))
+    _, t_ours = jax.jvp(f_ours, args, tangents)
+    _, t_dense = jax.jvp(f_dense, args, tangents)
+    np.testing.assert_allclose(t_ours, t_dense, rtol=0, atol=bound * (1 + float(np.abs(J).max())) ** 2)
 
 
 def test_nominal_frame_rate_matches_finite_differences(x64):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..robot.linalg import cholesky_solve, mm, mtm, mtv, mv
+from ..robot.linalg import mm, mtm, mtv, mv, spd_solve
 
 
 def joint_velocity(J_hat, v_k, damping):
@@ -13,9 +13,9 @@ def joint_velocity(J_hat, v_k, damping):
 
     Both go through one unrolled Cholesky of the 6x6 normal matrix.
     """
-    A = mtm(J_hat, J_hat) + (damping * damping) * jnp.eye(J_hat.shape[1], dtype=J_hat.dtype)
-    u, _ = cholesky_solve(A, mtv(J_hat, v_k))
-    return u
+    d2 = damping * damping
+    A = mtm(J_hat, J_hat) + d2 * jnp.eye(J_hat.shape[1], dtype=J_hat.dtype)
+    return spd_solve(A, mtv(J_hat, v_k), lambda x: mtv(J_hat, mv(J_hat, x)) + d2 * x)
 
 
 def redundant_joint_velocity(J_hat, v_k, damping, z):
@@ -25,6 +25,7 @@ def redundant_joint_velocity(J_hat, v_k, damping, z):
     J_hat) = 0: the posture term moves only the self-motion and J_hat u = v_k as for n = 6
     (tests/test_robots.py, by a jvp); the passivity argument of Theorem 1 reads theta_dot only
     through J_p(a_k) theta_dot - J_p(a_hat_k) theta_dot = -Y_p a_tilde_k, which holds for any u."""
-    A = mm(J_hat, J_hat.T) + (damping * damping) * jnp.eye(J_hat.shape[0], dtype=J_hat.dtype)
-    w, _ = cholesky_solve(A, v_k - mv(J_hat, z))
+    d2 = damping * damping
+    A = mm(J_hat, J_hat.T) + d2 * jnp.eye(J_hat.shape[0], dtype=J_hat.dtype)
+    w = spd_solve(A, v_k - mv(J_hat, z), lambda x: mv(J_hat, mtv(J_hat, x)) + d2 * x)
     return mtv(J_hat, w) + z

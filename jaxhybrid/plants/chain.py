@@ -41,7 +41,7 @@ Implementation. Everything is written on Python lists of scalars (a 3-vector is 
 (batch,) array, so XLA's fused element-wise loops vectorise over the batch (no batched
 ``dot``, no strided [B,3,3] slices). M is the sum over bodies of the COM-Jacobian terms
 m Jv^T Jv + Jw^T I Jw; the bias is a world-frame recursive Newton-Euler pass; the solve is
-the unrolled :func:`jaxhybrid.robot.linalg.cholesky_solve`.
+the unrolled Cholesky of :func:`jaxhybrid.robot.linalg.spd_solve` (differentiated implicitly).
 
 Constants and speed. Model entries are folded in Python when they are compile-time constants:
 ``chain_from_mujoco`` returns numpy leaves, and when these are closed over (not passed as
@@ -70,7 +70,7 @@ import numpy as np
 
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mm as _mm, mul as _mul, mv as _mv
 from ..robot.folding import neg as _neg, sub as _sub, total as _sum, vadd as _vadd, vscale as _vscale, vsub as _vsub
-from ..robot.linalg import cholesky_solve
+from ..robot.linalg import spd_solve
 
 __all__ = [
     "ChainModel", "ChainKinematics", "chain_from_mujoco", "forward_kinematics", "mass_matrix",
@@ -507,7 +507,7 @@ def _accel(model: ChainModel, q, qd, tau, f_ext, implicit_h=None, kinematics=Non
     # Cholesky steps read it instead of each recomputing kinematics, M and the RNEA (measured:
     # -20 % arithmetic after fusion, 1.2-1.5x env-steps/s at batch 1024).
     aug = _to_array([row + [r] for row, r in zip(M, rhs)], dt)
-    qdd, _ = cholesky_solve(aug[:, :n], aug[:, n])
+    qdd = spd_solve(aug[:, :n], aug[:, n])  # its derivative implicit: docs/performance.md
     return qdd
 
 

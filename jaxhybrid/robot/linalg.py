@@ -117,16 +117,11 @@ def rot_from_quat(q):
     ])
 
 
-def cholesky_solve(A, b):
-    """Solve A x = b for a small symmetric positive-definite A by unrolled Cholesky.
-
-    Unrolled over the (static) size: under ``vmap`` every operation is an
-    element-wise op over the batch, ~2x faster on CPU than ``jnp.linalg.solve``.
-    Returns ``(x, min_pivot)``; the smallest pivot of L (squared) bounds the
-    smallest eigenvalue of A from above and flags near-singularity.
-    """
+def cholesky_factor(A) -> list:
+    """The lower Cholesky factor of a small symmetric positive-definite A, unrolled, as a list
+    of rows of scalars (``L[i][j]`` for j <= i). Pivots are floored at 1e-30 before the root."""
     n = A.shape[0]
-    A, b = entries(A), parts(b)
+    A = entries(A)
     L = [[None] * n for _ in range(n)]
     for j in range(n):
         s = A[j][j]
@@ -140,6 +135,14 @@ def cholesky_solve(A, b):
             for k in range(j):
                 t = t - L[i][k] * L[j][k]
             L[i][j] = t * inv
+    return L
+
+
+def cholesky_substitute(L, b):
+    """x with L L^T x = b: forward then back substitution over the factor of
+    :func:`cholesky_factor` (linear in b)."""
+    n = len(L)
+    b = parts(b)
     y = [None] * n
     for i in range(n):
         t = b[i]
@@ -152,10 +155,39 @@ def cholesky_solve(A, b):
         for k in range(i + 1, n):
             t = t - L[k][i] * x[k]
         x[i] = t / L[i][i]
+    return jnp.stack(x)
+
+
+def cholesky_solve(A, b):
+    """Solve A x = b for a small symmetric positive-definite A by unrolled Cholesky.
+
+    Unrolled over the (static) size: under ``vmap`` every operation is an
+    element-wise op over the batch, ~2x faster on CPU than ``jnp.linalg.solve``.
+    Returns ``(x, min_pivot)``; the smallest pivot of L (squared) bounds the
+    smallest eigenvalue of A from above and flags near-singularity.
+    """
+    L = cholesky_factor(A)
     min_pivot = L[0][0]
-    for j in range(1, n):
+    for j in range(1, len(L)):
         min_pivot = jnp.minimum(min_pivot, L[j][j])
-    return jnp.stack(x), min_pivot
+    return cholesky_substitute(L, b), min_pivot
+
+
+def spd_solve(A, b, matvec=None):
+    """x = A^{-1} b for a small symmetric positive-definite A, differentiated implicitly.
+
+    The value is :func:`cholesky_solve`'s, bit for bit. The derivative is the implicit
+    function's, dx = A^{-1} (db - dA x), through ``jax.lax.custom_linear_solve``: reverse mode
+    then runs one more pair of substitutions with the same factor and the transpose of
+    ``matvec`` (default ``v -> A v``; pass e.g. ``v -> J^T (J v)`` to never differentiate the
+    product that formed A), instead of the adjoint of every step of the factorisation (the
+    square roots and divisions of the unrolled Cholesky were ~40 % of the tuner's backward
+    pass, docs/performance.md). Forward mode (``jax.jvp``, the cascade's theta_r_ddot) works
+    the same way."""
+    L = cholesky_factor(jax.lax.stop_gradient(A))
+    if matvec is None:
+        matvec = lambda v: mv(A, v)
+    return jax.lax.custom_linear_solve(matvec, b, lambda _, r: cholesky_substitute(L, r), symmetric=True)
 
 
 def _jacobi_columns(A, sweeps: int, vectors: bool):
