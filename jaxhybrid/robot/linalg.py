@@ -181,7 +181,7 @@ def spd_solve(A, b, matvec=None):
     then runs one more pair of substitutions with the same factor and the transpose of
     ``matvec`` (default ``v -> A v``; pass e.g. ``v -> J^T (J v)`` to never differentiate the
     product that formed A), instead of the adjoint of every step of the factorisation (the
-    square roots and divisions of the unrolled Cholesky were ~40 % of the tuner's backward
+    square roots and divisions of the unrolled Cholesky were 45 % of the tuner's backward
     pass, docs/performance.md). Forward mode (``jax.jvp``, the cascade's theta_r_ddot) works
     the same way."""
     L = cholesky_factor(jax.lax.stop_gradient(A))
