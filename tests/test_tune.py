@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hs
 
 from jaxhybrid.app import cli, config, tune
 from jaxhybrid.app.tables import cell
@@ -163,6 +165,70 @@ def test_cvar_aggregate_and_its_weights():
     bg = objective.combine(np.array([1.0, 2.0, 3.0, np.nan]), np.zeros(4), G, "mean", 0.9)
     assert bg.dropped == 2 and bg.loss == pytest.approx(1.5)
     np.testing.assert_allclose(bg.grad, G[:2].mean(axis=0))
+
+
+class _Gradients:
+    """grads_of for tail_gradient from a full (B, P) table, logging what it is asked for."""
+
+    def __init__(self, G):
+        self.G, self.calls = G, []
+
+    def __call__(self, rows):
+        self.calls.append(np.asarray(rows))
+        return self.G[rows]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=hs.integers(0, 2**31 - 1), n=hs.integers(1, 300), alpha=hs.sampled_from([0.5, 0.8, 0.875, 0.9, 0.95]),
+       n_bad_J=hs.integers(0, 5), n_bad_tail=hs.integers(0, 4), n_bad_rest=hs.integers(0, 4))
+def test_tail_gradient_is_combine_on_all_gradients(seed, n, alpha, n_bad_J, n_bad_tail, n_bad_rest):
+    """The CVaR gradient from the tail's gradients alone against combine() on every draw's.
+
+    Non-finite J anywhere, non-finite gradients on the worst draws (dropped, the tail taken
+    again) and on draws outside the tail (weight zero: ignored here, where combine would drop
+    them, so its reference has those rows zeroed)."""
+    rng = np.random.default_rng(seed)
+    J = rng.exponential(size=n)
+    J[rng.choice(n, min(n_bad_J, n - 1), replace=False)] = np.nan
+    G = rng.normal(size=(n, 3))
+    order = np.argsort(-np.where(np.isfinite(J), J, -np.inf), kind="stable")
+    order = order[np.isfinite(J[order])]
+    k_max = objective.weighted_draws(n, "cvar", alpha)
+    bad_tail = order[:min(n_bad_tail, len(order) - 1)]
+    G[bad_tail, 0] = np.inf
+    rest = order[k_max + len(bad_tail):]  # outside every tail the drops can reach
+    bad_rest = rest[:n_bad_rest]
+    G[bad_rest, 2] = np.nan
+    ref_G = G.copy()
+    ref_G[bad_rest] = 0.0
+    ref = objective.combine(J, np.zeros(n), ref_G, "cvar", alpha)
+    grads = _Gradients(G)
+    bg = objective.tail_gradient(J, np.zeros(n), grads, k_max, "cvar", alpha, 3)
+    assert bg.dropped == ref.dropped == int((~np.isfinite(J)).sum()) + len(bad_tail)
+    np.testing.assert_array_equal(bg.grad, ref.grad)
+    assert bg.loss == ref.loss or (np.isnan(bg.loss) and np.isnan(ref.loss))
+    asked = np.unique(np.concatenate(grads.calls)) if grads.calls else np.array([], int)
+    assert not set(asked) & set(bad_rest)  # never asked for a draw of weight zero
+    assert all(len(c) == k_max for c in grads.calls)  # one program shape
+    # One call unless a tail draw was dropped (then a further call only for draws new to the tail).
+    assert len(grads.calls) == 1 if len(bad_tail) == 0 else 1 <= len(grads.calls) <= 1 + len(bad_tail)
+    assert bg.gradient_draws == len(asked) <= k_max + len(bad_tail)
+
+
+def test_batch_gradient_takes_the_tail_gradients_only(tiny):
+    """optimizer.batch_gradient (CVaR: forward pass of the batch, then the tail's gradients)
+    against combine() on the per-draw gradients of the whole batch (the same compiled program,
+    so the same lane arithmetic: equal to float64 round-off)."""
+    tn, st = tiny
+    assert tn.settings["aggregate"] == "cvar"
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
+    J, G = _per_draw(tn, st, theta)
+    ref = objective.combine(J, np.zeros(len(J), np.int32), G, "cvar", tn.settings["cvar_alpha"])
+    bg = optimizer.batch_gradient(st, theta, np.arange(2))
+    assert bg.gradient_draws == objective.weighted_draws(2, "cvar", tn.settings["cvar_alpha"]) == 1
+    np.testing.assert_allclose(bg.J, J, rtol=1e-12)
+    np.testing.assert_allclose(bg.grad, ref.grad, rtol=1e-12, atol=1e-14 * np.abs(ref.grad).max())
+    assert bg.loss == pytest.approx(ref.loss, rel=1e-12) and bg.dropped == ref.dropped == 0
 
 
 def test_any_step_keeps_the_gains_positive_definite_and_valid(tiny):

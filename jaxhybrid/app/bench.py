@@ -14,7 +14,10 @@ An env-step is one time step of one draw. Schemes:
   device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's, ``grad_over_forward`` the
   time ratio;
 * ``tune-grad-chain``: the same for the cascade on the chain plant, tuning ``K_d``, ``Lambda_d``,
-  ``Gamma_d`` and ``Lambda`` (experiments/tune_cascade.toml's gains and plant).
+  ``Gamma_d`` and ``Lambda`` (experiments/tune_cascade.toml's gains and plant);
+* ``tune-step``: what one tuning iteration's gradient costs (``optimizer.batch_gradient`` with
+  the default CVaR_0.9: the forward pass of the batch, then the gradients of its tail), against
+  the forward pass alone; ``env_steps_per_s`` counts the batch's env-steps.
 
 The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
 value, so one compile serves the pilot and every repeat.
@@ -38,7 +41,7 @@ from ..sweep import block
 from . import config
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad",
-           "tune-grad-chain")
+           "tune-grad-chain", "tune-step")
 # tune-grad-chain: the cascade tuner's plant and gains (experiments/tune_cascade.toml)
 TUNE_CASCADE = {"plant": {"kind": "chain", "integrator": "euler"}, "scenario": {"masses_hat_scale": 0.8},
                 "gains": {"K_d": [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "Lambda_d": 20.0, "Gamma_d": 20.0},
@@ -115,10 +118,15 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
     seg = tn.settings["segment_records"]
     args = (p.config, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
     fwd, fwd_times, fwd_compile = _median_time(lambda: jax.block_until_ready(objective.batch_value(*args)), repeats)
-    grad, times, compile_s = _median_time(lambda: jax.block_until_ready(objective.batch_value_and_grad(*args)),
-                                          repeats)
+    extra = {}
+    if scheme == "tune-step":
+        from ..tune import optimizer
+        call = lambda: extra.update(gradient_draws=optimizer.batch_gradient(st, theta, np.arange(batch)).gradient_draws)
+    else:
+        call = lambda: jax.block_until_ready(objective.batch_value_and_grad(*args))
+    grad, times, compile_s = _median_time(call, repeats)
     n = p.config.n_steps
-    return {"scheme": scheme, "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+    return {**extra, "scheme": scheme, "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
             "batch": batch, "devices": len(jax.devices()), "env_steps_per_s": batch * n / grad,
             "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": grad / fwd,
             "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
@@ -130,7 +138,7 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
                 scheme: str = "kinematic") -> dict:
     if scheme == "sweep-block":
         return bench_sweep_block(dtype, batch, repeats)
-    if scheme.startswith("tune-grad"):
+    if scheme.startswith("tune-"):
         return bench_tune_grad(dtype, batch, repeats, scheme)
     plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
     cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})

@@ -85,7 +85,7 @@ def _add_bench(sub):
                    help="robot.model of the kinematic, plant and cascade schemes: paper (default), ur5e, panda or an MJCF file")
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
-                        "tune-grad-chain (default: all)")
+                        "tune-grad-chain tune-step (default: all)")
 
 
 def _add_sweep(sub):

@@ -247,7 +247,7 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
     ``progress_fn(done, total, metrics)`` is called as well (say, by a notebook) after each
     iteration, once its checkpoint is written: ``done`` of ``total`` iterations (a resume goes
     on from the checkpoint's), ``metrics`` = the iteration's row of history.csv (iteration,
-    loss, mean_J, grad_norm, clipped, skipped, dropped_draws, failures, learning_rate, seconds,
+    loss, mean_J, grad_norm, clipped, skipped, dropped_draws, gradient_draws, failures, learning_rate, seconds,
     then every gain entry by its label). ``table_format``: "csv" or "parquet", the format of
     history, evaluation and the held-out sweeps' tables (``--format``)."""
     fmt = tables.table_format(table_format)  # before any work

@@ -96,7 +96,7 @@ def aggregate_weights(J: np.ndarray, kind: str, alpha: float) -> np.ndarray:
     if kind == "mean":
         a[ok] = 1.0 / n
         return a
-    k = max((1.0 - alpha) * n, 1.0)
+    k = _tail(n, alpha)
     idx = np.flatnonzero(ok)
     order = idx[np.argsort(-J[idx], kind="stable")]
     full = int(np.floor(k))
@@ -104,6 +104,17 @@ def aggregate_weights(J: np.ndarray, kind: str, alpha: float) -> np.ndarray:
     if full < n and k > full:
         a[order[full]] = (k - full) / k
     return a
+
+
+def _tail(n: int, alpha: float) -> float:
+    """k, the number of draws CVaR_alpha counts among n (fractional; never under one)."""
+    return max((1.0 - alpha) * n, 1.0)
+
+
+def weighted_draws(n: int, kind: str, alpha: float) -> int:
+    """The most draws of a batch of n with a nonzero weight dA/dJ_i (:func:`aggregate_weights`):
+    n for the mean, ceil(k) for CVaR_alpha (k = (1 - alpha) n; fewer finite draws, fewer)."""
+    return n if kind == "mean" else min(n, int(np.ceil(_tail(n, alpha))))
 
 
 def aggregate(J: np.ndarray, kind: str, alpha: float) -> float:
@@ -121,6 +132,7 @@ class BatchGradient(NamedTuple):
     flags: np.ndarray    # (B,) status bits
     grad: np.ndarray     # (P,) the aggregate's gradient in the flat theta (zeros if no draw is usable)
     dropped: int         # draws left out: non-finite J or gradient
+    gradient_draws: int = 0  # draws whose gradient was computed (the tail only, for CVaR)
 
 
 def combine(J, flags, G, kind: str, alpha: float) -> BatchGradient:
@@ -132,3 +144,31 @@ def combine(J, flags, G, kind: str, alpha: float) -> BatchGradient:
     a = aggregate_weights(Ju, kind, alpha)
     grad = a[usable] @ G[usable] if usable.any() else np.zeros(G.shape[1])
     return BatchGradient(aggregate(Ju, kind, alpha), J, np.asarray(flags), grad, int((~usable).sum()))
+
+
+def tail_gradient(J, flags, grads_of, capacity: int, kind: str, alpha: float, size: int) -> BatchGradient:
+    """:func:`combine` with the per-draw gradients asked for only where they count: the draws
+    whose weight dA/dJ_i is nonzero (for CVaR_alpha the worst ceil(k) draws, ~10 % of the batch
+    at alpha = 0.9; the others' gradients are multiplied by zero). J and flags come from the
+    forward pass of every draw.
+
+    ``grads_of(rows)`` returns the (capacity, size) gradients of the draws ``rows`` (always
+    ``capacity`` of them, the last repeated as padding: one compiled program). A weighted draw
+    whose gradient is not finite is dropped, as :func:`combine` drops it, and the weights are
+    taken again; the draws that then enter the tail get their gradients in a further call. So
+    the result is :func:`combine`'s on the full gradients whenever no unweighted draw has a
+    non-finite gradient, and such a draw (weight zero) is not dropped here."""
+    J = np.asarray(J, float)
+    n = len(J)
+    G, have = np.zeros((n, size)), np.zeros(n, bool)
+    while True:
+        usable = np.isfinite(J) & np.all(np.isfinite(G), axis=1)
+        need = np.flatnonzero((aggregate_weights(np.where(usable, J, np.nan), kind, alpha) > 0) & ~have)
+        if need.size == 0:
+            break
+        for start in range(0, need.size, capacity):
+            rows = need[start:start + capacity]
+            padded = np.concatenate([rows, np.repeat(rows[-1:], capacity - len(rows))])
+            G[rows] = np.asarray(grads_of(padded), float)[:len(rows)]
+            have[rows] = True
+    return combine(J, flags, G, kind, alpha)._replace(gradient_draws=int(have.sum()))

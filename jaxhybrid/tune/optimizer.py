@@ -87,14 +87,32 @@ def _batch(st: Setup, indices):
 
 
 def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
-    """J, flags and the aggregate's gradient (flat theta order) on the draws ``indices``."""
+    """J, flags and the aggregate's gradient (flat theta order) on the draws ``indices``.
+
+    The mean takes every draw's gradient in one call. CVaR_alpha runs the forward pass of every
+    draw (:func:`evaluate`), then the gradients of the draws in its tail only
+    (:func:`jaxhybrid.tune.objective.tail_gradient`, batches of
+    :func:`~jaxhybrid.tune.objective.weighted_draws`): the same gradient, since the other draws'
+    weights are zero, at ~10 % of the gradients at alpha = 0.9 (docs/tuning.md)."""
+    s, n = st.settings, len(indices)
+    kind, alpha = s["aggregate"], s["cvar_alpha"]
+    if kind == "mean":
+        J, flags, G = _value_and_grads(st, theta, indices)
+        return objective.combine(J, flags, G, kind, alpha)._replace(gradient_draws=n)
+    fwd = evaluate(st, theta, indices)
+    indices = np.asarray(indices)
+    return objective.tail_gradient(fwd.J, fwd.flags, lambda rows: _value_and_grads(st, theta, indices[rows])[2],
+                                   objective.weighted_draws(n, kind, alpha), kind, alpha, st.space.size())
+
+
+def _value_and_grads(st: Setup, theta: dict, indices):
+    """(J, flags, G): per-draw costs, status bits and flat gradients (B, P) of the draws ``indices``."""
     p, n = st.plan, len(indices)
     nums, keys, padded = _batch(st, indices)
     J, flags, g = objective.batch_value_and_grad(p.config, st.settings["segment_records"], st.space, st.weights,
                                                  theta, p.params, p.basis, nums, keys)
     G = np.concatenate([np.asarray(g[k], float).reshape(padded, -1)[:n] for k in st.space.names], axis=1)
-    return objective.combine(np.asarray(J)[:n], np.asarray(flags)[:n], G, st.settings["aggregate"],
-                             st.settings["cvar_alpha"])
+    return np.asarray(J)[:n], np.asarray(flags)[:n], G
 
 
 def evaluate(st: Setup, theta: dict, indices) -> objective.BatchGradient:
@@ -137,7 +155,7 @@ def history_row(st: Setup, it: int, bg: objective.BatchGradient, theta: dict, st
     gains_now = gain_space.to_config(st.space, theta, start_gains)
     return {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.mean(bg.J[finite])) if finite.any()
             else float("nan"), "grad_norm": grad_norm, "clipped": clipped, "skipped": skipped,
-            "dropped_draws": bg.dropped, "failures": int(np.count_nonzero(bg.flags)),
+            "dropped_draws": bg.dropped, "gradient_draws": bg.gradient_draws, "failures": int(np.count_nonzero(bg.flags)),
             "learning_rate": learning_rate, "seconds": 0.0, **extra,
             **dict(zip(st.space.labels(), gain_space.flatten(st.space, gains_now).tolist()))}
 
