@@ -180,13 +180,15 @@ class _Gradients:
 
 @settings(max_examples=60, deadline=None)
 @given(seed=hs.integers(0, 2**31 - 1), n=hs.integers(1, 300), alpha=hs.sampled_from([0.5, 0.8, 0.875, 0.9, 0.95]),
-       n_bad_J=hs.integers(0, 5), n_bad_tail=hs.integers(0, 4), n_bad_rest=hs.integers(0, 4))
-def test_tail_gradient_is_combine_on_all_gradients(seed, n, alpha, n_bad_J, n_bad_tail, n_bad_rest):
+       n_bad_J=hs.integers(0, 5), n_bad_tail=hs.integers(0, 4), n_bad_rest=hs.integers(0, 4),
+       extra=hs.integers(0, 6))
+def test_tail_gradient_is_combine_on_all_gradients(seed, n, alpha, n_bad_J, n_bad_tail, n_bad_rest, extra):
     """The CVaR gradient from the tail's gradients alone against combine() on every draw's.
 
     Non-finite J anywhere, non-finite gradients on the worst draws (dropped, the tail taken
     again) and on draws outside the tail (weight zero: ignored here, where combine would drop
-    them, so its reference has those rows zeroed)."""
+    them, so its reference has those rows zeroed); calls of ``extra`` more rows than the tail
+    (filled with the next-worst draws, then repeats past the batch)."""
     rng = np.random.default_rng(seed)
     J = rng.exponential(size=n)
     J[rng.choice(n, min(n_bad_J, n - 1), replace=False)] = np.nan
@@ -203,16 +205,19 @@ def test_tail_gradient_is_combine_on_all_gradients(seed, n, alpha, n_bad_J, n_ba
     ref_G[bad_rest] = 0.0
     ref = objective.combine(J, np.zeros(n), ref_G, "cvar", alpha)
     grads = _Gradients(G)
-    bg = objective.tail_gradient(J, np.zeros(n), grads, k_max, "cvar", alpha, 3)
+    capacity = min(k_max + extra, n + 1)
+    bg = objective.tail_gradient(J, np.zeros(n), grads, capacity, "cvar", alpha, 3)
     assert bg.dropped == ref.dropped == int((~np.isfinite(J)).sum()) + len(bad_tail)
     np.testing.assert_array_equal(bg.grad, ref.grad)
     assert bg.loss == ref.loss or (np.isnan(bg.loss) and np.isnan(ref.loss))
-    asked = np.unique(np.concatenate(grads.calls)) if grads.calls else np.array([], int)
-    assert not set(asked) & set(bad_rest)  # never asked for a draw of weight zero
-    assert all(len(c) == k_max for c in grads.calls)  # one program shape
-    # One call unless a tail draw was dropped (then a further call only for draws new to the tail).
+    asked = np.unique(np.concatenate(grads.calls))
+    assert all(len(c) == capacity for c in grads.calls)  # one program shape
+    first = set(grads.calls[0].tolist())
+    assert first >= set(np.flatnonzero(objective.aggregate_weights(J, "cvar", alpha) > 0).tolist())
+    # One call unless a tail draw was dropped (then a further call only for draws new to the tail
+    # that no filler covered).
     assert len(grads.calls) == 1 if len(bad_tail) == 0 else 1 <= len(grads.calls) <= 1 + len(bad_tail)
-    assert bg.gradient_draws == len(asked) <= k_max + len(bad_tail)
+    assert bg.gradient_draws == len(asked)
 
 
 def test_batch_gradient_takes_the_tail_gradients_only(tiny):
@@ -225,7 +230,9 @@ def test_batch_gradient_takes_the_tail_gradients_only(tiny):
     J, G = _per_draw(tn, st, theta)
     ref = objective.combine(J, np.zeros(len(J), np.int32), G, "cvar", tn.settings["cvar_alpha"])
     bg = optimizer.batch_gradient(st, theta, np.arange(2))
-    assert bg.gradient_draws == objective.weighted_draws(2, "cvar", tn.settings["cvar_alpha"]) == 1
+    # One tail draw, and the other as the filler of the lane-padded call (one program shape).
+    assert objective.weighted_draws(2, "cvar", tn.settings["cvar_alpha"]) == 1
+    assert bg.gradient_draws == devices.lane_batch(1, 2) == 2
     np.testing.assert_allclose(bg.J, J, rtol=1e-12)
     np.testing.assert_allclose(bg.grad, ref.grad, rtol=1e-12, atol=1e-14 * np.abs(ref.grad).max())
     assert bg.loss == pytest.approx(ref.loss, rel=1e-12) and bg.dropped == ref.dropped == 0

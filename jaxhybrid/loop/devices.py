@@ -103,3 +103,17 @@ def shard_batch(tree, batch: int):
         tree = jax.tree_util.tree_map(
             lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], padded - batch, axis=0)]), tree)
     return jax.device_put(tree, sh), padded
+
+
+LANES = 8  # draws per device that a vmapped program's loops take whole (measured: 13 a device ran slower than 16)
+
+
+def lane_batch(n: int, cap: int) -> int:
+    """n draws rounded up to LANES per device, at most ``cap`` (itself rounded up to the device
+    count): the size of a batch that may take extra draws for free. XLA:CPU vectorises a
+    vmapped loop over the draws; a device's count that is not a multiple of the vector width
+    runs remainder loops (the tuner's gradient: 26 draws took 1.37 s, 32 draws 1.07 s,
+    docs/performance.md)."""
+    d = len(jax.devices())
+    up = lambda m, q: -(-m // q) * q
+    return min(up(n, LANES * d), up(cap, d))

@@ -152,23 +152,32 @@ def tail_gradient(J, flags, grads_of, capacity: int, kind: str, alpha: float, si
     at alpha = 0.9; the others' gradients are multiplied by zero). J and flags come from the
     forward pass of every draw.
 
-    ``grads_of(rows)`` returns the (capacity, size) gradients of the draws ``rows`` (always
-    ``capacity`` of them, the last repeated as padding: one compiled program). A weighted draw
-    whose gradient is not finite is dropped, as :func:`combine` drops it, and the weights are
-    taken again; the draws that then enter the tail get their gradients in a further call. So
-    the result is :func:`combine`'s on the full gradients whenever no unweighted draw has a
-    non-finite gradient, and such a draw (weight zero) is not dropped here."""
+    ``grads_of(rows)`` returns the (capacity, size) gradients of the draws ``rows``: always
+    ``capacity`` of them (one compiled program), the rows beyond the weighted ones filled with
+    the next-worst draws (then repeats). A weighted draw whose gradient is not finite is dropped,
+    as :func:`combine` drops it, and the weights are taken again; a draw that then enters the
+    tail uses its filler gradient, or gets one in a further call. So the result is
+    :func:`combine`'s on the full gradients whenever no unweighted draw has a non-finite
+    gradient, and such a draw (weight zero) is not dropped here. ``gradient_draws``: the draws
+    whose gradient was computed."""
     J = np.asarray(J, float)
     n = len(J)
-    G, have = np.zeros((n, size)), np.zeros(n, bool)
+    G, have, done = np.zeros((n, size)), np.zeros(n, bool), {}
+    finite = np.flatnonzero(np.isfinite(J))
+    ranked = finite[np.argsort(-J[finite], kind="stable")]  # worst first: the fillers' order
     while True:
         usable = np.isfinite(J) & np.all(np.isfinite(G), axis=1)
         need = np.flatnonzero((aggregate_weights(np.where(usable, J, np.nan), kind, alpha) > 0) & ~have)
         if need.size == 0:
             break
-        for start in range(0, need.size, capacity):
-            rows = need[start:start + capacity]
-            padded = np.concatenate([rows, np.repeat(rows[-1:], capacity - len(rows))])
-            G[rows] = np.asarray(grads_of(padded), float)[:len(rows)]
-            have[rows] = True
-    return combine(J, flags, G, kind, alpha)._replace(gradient_draws=int(have.sum()))
+        missing = [i for i in need if i not in done]
+        for start in range(0, len(missing), capacity):
+            rows = missing[start:start + capacity]
+            fill = [i for i in ranked if i not in done and i not in rows][:capacity - len(rows)]
+            rows = np.array(rows + fill + [rows[-1]] * (capacity - len(rows) - len(fill)))
+            out = np.asarray(grads_of(rows), float)
+            for i, g in zip(rows, out):
+                done.setdefault(int(i), g)
+        G[need] = [done[i] for i in need]
+        have[need] = True
+    return combine(J, flags, G, kind, alpha)._replace(gradient_draws=len(done))

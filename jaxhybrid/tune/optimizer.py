@@ -91,9 +91,11 @@ def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
 
     The mean takes every draw's gradient in one call. CVaR_alpha runs the forward pass of every
     draw (:func:`evaluate`), then the gradients of the draws in its tail only
-    (:func:`jaxhybrid.tune.objective.tail_gradient`, batches of
-    :func:`~jaxhybrid.tune.objective.weighted_draws`): the same gradient, since the other draws'
-    weights are zero, at ~10 % of the gradients at alpha = 0.9 (docs/tuning.md)."""
+    (:func:`jaxhybrid.tune.objective.tail_gradient`, in batches of
+    :func:`~jaxhybrid.tune.objective.weighted_draws` rounded up to whole vector lanes,
+    :func:`jaxhybrid.loop.devices.lane_batch`, filled with the next-worst draws): the same
+    gradient, since the other draws' weights are zero, at ~1/8 of the gradients at alpha = 0.9
+    (docs/tuning.md)."""
     s, n = st.settings, len(indices)
     kind, alpha = s["aggregate"], s["cvar_alpha"]
     if kind == "mean":
@@ -102,7 +104,8 @@ def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
     fwd = evaluate(st, theta, indices)
     indices = np.asarray(indices)
     return objective.tail_gradient(fwd.J, fwd.flags, lambda rows: _value_and_grads(st, theta, indices[rows])[2],
-                                   objective.weighted_draws(n, kind, alpha), kind, alpha, st.space.size())
+                                   devices.lane_batch(objective.weighted_draws(n, kind, alpha), n), kind, alpha,
+                                   st.space.size())
 
 
 def _value_and_grads(st: Setup, theta: dict, indices):
