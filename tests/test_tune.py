@@ -7,6 +7,7 @@ the per-draw gradient program once."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import re
 
@@ -19,7 +20,7 @@ from hypothesis import strategies as hs
 
 from jaxhybrid.app import cli, config, tune
 from jaxhybrid.app.tables import cell
-from jaxhybrid.loop import devices
+from jaxhybrid.loop import devices, rollout
 from jaxhybrid.sweep import block, statistics
 from jaxhybrid.tune import gain_space, objective, optimizer
 from jaxhybrid.errors import ConfigError
@@ -59,12 +60,14 @@ def _inputs(tn, st, indices=(0, 1)):
     return nums, keys
 
 
-def _per_draw(tn, st, theta, segment=None):
-    """(J, G): per-draw costs and flat gradients from the batch program."""
+def _per_draw(tn, st, theta, segment=None, adjoint=None):
+    """(J, G): per-draw costs and flat gradients from the batch program (``adjoint``: the step's
+    reverse mode, LoopConfig.adjoint)."""
     p = st.plan
     nums, keys = _inputs(tn, st)
     seg = tn.settings["segment_records"] if segment is None else segment
-    J, _, g = objective.batch_value_and_grad(p.config, seg, tn.space, st.weights, theta, p.params, p.basis,
+    cfg = p.config if adjoint is None else dataclasses.replace(p.config, adjoint=adjoint)
+    J, _, g = objective.batch_value_and_grad(cfg, seg, tn.space, st.weights, theta, p.params, p.basis,
                                              nums, keys)
     G = np.concatenate([np.asarray(g[k]).reshape(len(J), -1) for k in tn.space.names], axis=1)
     return np.asarray(J), G
@@ -114,6 +117,45 @@ def test_checkpointed_gradient_equals_plain(tiny):
     J0, G0 = _per_draw(tn, st, theta, segment=0)
     np.testing.assert_allclose(J1, J0, rtol=1e-12)
     np.testing.assert_allclose(G1, G0, rtol=1e-9, atol=1e-12 * np.abs(G0).max())
+
+
+@pytest.mark.slow  # two more gradient programs: ~2 min of compile
+def test_rk4_step_adjoint_equals_jax_reverse_mode(tiny):
+    """The step's own reverse mode (loop.kinematic._step_adjoint: the discrete RK4 adjoint) against
+    JAX's through the rolled stages, with and without checkpoints: the same derivative, summed
+    in another order (round-off only, float64)."""
+    tn, st = tiny
+    theta = {k: v + 0.1 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
+    J_ref, G_ref = _per_draw(tn, st, theta, segment=1, adjoint="autodiff")
+    for seg in (0, 1):
+        J, G = _per_draw(tn, st, theta, segment=seg)
+        np.testing.assert_allclose(J, J_ref, rtol=1e-12)
+        np.testing.assert_allclose(G, G_ref, rtol=1e-9, atol=1e-12 * np.abs(G_ref).max())
+
+
+def test_gradient_memory_picks_the_checkpointing(tiny):
+    """Without checkpoints the backward pass keeps, per step, at least the four RK4 slopes of
+    (theta, controller ODE) and at most those and the step's whole input state (plus each
+    period's probe); the tuner drops the checkpoints exactly when the call's draws fit in
+    gradient_memory_gb."""
+    tn, st = tiny
+    p = st.plan
+    nums, keys = _inputs(tn, st)
+    one = jax.tree_util.tree_map(lambda x: x[0], nums)
+    draw = block.make_draw(p.config, p.basis, one, keys[0])
+    state = jax.eval_shape(lambda: rollout.select(p.config).init(p.config, p.params, draw))
+    nbytes = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))
+    slopes = 4 * nbytes((state.plant.theta, state.ctrl.ode))
+    probe = jax.eval_shape(lambda s: jax.vjp(lambda s: rollout.observed(p.config, p.params, draw, s, "probe")[0],
+                                             s)[1], state)
+    n = p.config.n_steps
+    assert n * slopes <= st.kept_bytes <= n * (slopes + nbytes(state)) + p.config.n_records * nbytes(probe)
+    budget = st.settings["gradient_memory_gb"] * 2 ** 30
+    fits = int(budget // st.kept_bytes)
+    assert optimizer.gradient_segment(st, fits) == 0
+    assert optimizer.gradient_segment(st, fits + 1) == st.settings["segment_records"]
+    none = st._replace(settings={**st.settings, "gradient_memory_gb": 0.0})
+    assert optimizer.gradient_segment(none, 1) == st.settings["segment_records"]
 
 
 @pytest.mark.slow
@@ -434,6 +476,7 @@ def tn_names(tiny):
     ({"tune": {"cvar_alpha": 1.0}}, r"tune.cvar_alpha = 1.0: out of range"),
     ({"tune": {"method": "cma"}}, r"tune.method = 'cma': unknown option \(did you mean 'cmaes'\?\)"),
     ({"tune": {"sigma0": 0.0}}, r"tune.sigma0 = 0.0: out of range"),
+    ({"tune": {"gradient_memory_gb": -1.0}}, r"tune.gradient_memory_gb = -1.0: out of range"),
     ({"gains": {"Gamma_p": 0.0}}, "a tuned gain must be > 0"),
 ])
 def test_bad_tune_settings_are_refused_before_compiling(over, match):

@@ -9,10 +9,11 @@ An env-step is one time step of one draw. Schemes:
 * ``sweep-block``: the Monte-Carlo sweep's block program (``jaxhybrid sweep``: the kinematic
   scheme with in-scan metrics, distinct draws of the default uncertainty model) on ONE device,
   batch = the block, over a 2-s horizon (a sweep runs one such block per device);
-* ``tune-grad``: the tuner's per-draw gradient of J (``jaxhybrid tune``: the checkpointed
-  rollout, vmapped ``value_and_grad``) and the same rollout's forward pass alone, on every
-  device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's, ``grad_over_forward`` the
-  time ratio;
+* ``tune-grad``: the tuner's per-draw gradient of J (``jaxhybrid tune``: the rollout, vmapped
+  ``value_and_grad``, checkpointed as the tuner chooses for that batch,
+  ``optimizer.gradient_segment``, recorded as ``gradient_segment``) and the tuner's forward pass
+  alone, on every device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's,
+  ``grad_over_forward`` the time ratio;
 * ``tune-grad-chain``: the same for the cascade on the chain plant, tuning ``K_d``, ``Lambda_d``,
   ``Gamma_d`` and ``Lambda`` (experiments/tune_cascade.toml's gains and plant);
 * ``tune-step``: what one tuning iteration's gradient costs (``optimizer.batch_gradient`` with
@@ -105,7 +106,7 @@ def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
 
 def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tune-grad") -> dict:
     """The tuner's batch gradient and its forward pass: ``batch`` distinct draws, 2 s."""
-    from ..tune import gain_space, objective
+    from ..tune import gain_space, objective, optimizer
     from . import tune
     over = [TUNE_CASCADE] if scheme == "tune-grad-chain" else []
     tn = tune.resolve(*over, {"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
@@ -115,12 +116,13 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
     nums, keys, _ = block.numbers_for(st.train, p, np.arange(batch))
     (nums, keys), _ = devices.shard_batch((block.batched(p, nums, batch), keys), batch)
     theta = gain_space.initial(tn.space, p.dtype)
-    seg = tn.settings["segment_records"]
+    seg = optimizer.gradient_segment(st, batch)  # the tuner's choices: its gradient program and its forward one
     args = (p.config, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
-    fwd, fwd_times, fwd_compile = _median_time(lambda: jax.block_until_ready(objective.batch_value(*args)), repeats)
+    fwd_args = (p.config, tn.settings["segment_records"], *args[2:])
+    fwd, fwd_times, fwd_compile = _median_time(lambda: jax.block_until_ready(objective.batch_value(*fwd_args)),
+                                               repeats)
     extra = {}
     if scheme == "tune-step":
-        from ..tune import optimizer
         call = lambda: extra.update(gradient_draws=optimizer.batch_gradient(st, theta, np.arange(batch)).gradient_draws)
     else:
         call = lambda: jax.block_until_ready(objective.batch_value_and_grad(*args))
@@ -131,7 +133,7 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
             "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": grad / fwd,
             "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
             "median_s": grad, "times_s": times, "forward_median_s": fwd, "forward_times_s": fwd_times,
-            "gains": list(tn.space.names), "segment_records": seg}
+            "gains": list(tn.space.names), "segment_records": tn.settings["segment_records"], "gradient_segment": seg}
 
 
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,

@@ -44,6 +44,10 @@ TUNE_SCHEMA = {
     "segment_records": Field(1, "gradient memory: 1 checkpoints every record period of the scan; k > 1 also "
                              "groups k periods per segment (less memory, one more recompute); 0 no "
                              "checkpointing (every step's residuals kept)", 0, 10**6, kind="int"),
+    "gradient_memory_gb": Field(2.0, "memory a gradient call may keep for its backward pass: when every step's "
+                                "residuals of its draws fit (the kinematic scheme's RK4 step, which has its own "
+                                "adjoint), nothing is checkpointed and no step is recomputed; else "
+                                "segment_records applies (0: always checkpoint)", 0.0, 1e6),
     "select": Field("best", "the gains written: the iterate with the lowest training loss, or the last",
                     choices=("best", "last")),
 }

@@ -52,6 +52,8 @@ class LoopConfig:
                                   # read from MJCF; None: the paper's arm (inertias follow its lengths)
     differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
                                   # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
+    adjoint: str = "rk4"          # differentiable kinematic RK4 step's reverse mode: "rk4" the discrete
+                                  # adjoint (loop.kinematic), "autodiff" JAX's through the rolled stages
 
     @property
     def robot(self):
@@ -169,3 +171,5 @@ class Loop(NamedTuple):
     record: Callable[..., Record]
     probe: Callable[..., Probe]
     estimates: Callable[[Any], Any]
+    own_adjoint: Callable[[LoopConfig], bool] = lambda config: False  # step has its own reverse mode:
+                                                                       # the rollout does not checkpoint it

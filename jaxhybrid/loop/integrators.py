@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 INTEGRATORS = ("rk4", "euler", "sampled")
 
@@ -33,14 +34,75 @@ def rk4_rolled(field, X, t, dt):
     """:func:`rk4` with its four stages as a ``lax.scan``: the field is traced once instead of
     four times, so the program, and above all its gradient, compiles ~2x faster (measured for
     the tuner's gradient: 70 s against 125 s). Same arithmetic up to the order of the sum."""
+    return rk4_slopes(field, X, t, dt)[:2]
+
+
+_RK4 = ((0.0, 1 / 6), (0.5, 2 / 6), (0.5, 2 / 6), (1.0, 1 / 6))  # (c_s, b_s): stage s at X + c_s dt k_{s-1}
+
+
+def _inexact(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+def tree_add(a, b):
+    """a + b over the float leaves of two cotangent trees (an integer leaf's float0 is kept)."""
+    return jax.tree_util.tree_map(lambda x, y: x + y if _inexact(x) else x, a, b)
+
+
+def _scale(a, s):
+    return jax.tree_util.tree_map(lambda x: x * s if _inexact(x) else x, a)
+
+
+def rk4_slopes(field, X, t, dt):
+    """:func:`rk4_rolled`, also returning its stage slopes K (k_1..k_4 stacked on a leading
+    axis): (X_new, aux of the first stage, K), what :func:`rk4_vjp` takes."""
     dtype = jax.tree_util.tree_leaves(X)[0].dtype
 
     def stage(carry, c):
         incr, k = carry
         k_new, aux = field(_axpy(c[0] * dt, k, X), t + c[0] * dt)
-        return (_axpy(c[1], k_new, incr), k_new), aux
+        return (_axpy(c[1], k_new, incr), k_new), (k_new, aux)
 
     zero = jax.tree_util.tree_map(jnp.zeros_like, X)
-    coef = jnp.array([[0.0, 1 / 6], [0.5, 2 / 6], [0.5, 2 / 6], [1.0, 1 / 6]], dtype)
-    (incr, _), aux = jax.lax.scan(stage, (zero, zero), coef)
-    return _axpy(dt, incr, X), jax.tree_util.tree_map(lambda x: x[0], aux)
+    (incr, _), (K, aux) = jax.lax.scan(stage, (zero, zero), jnp.array(_RK4, dtype))
+    return _axpy(dt, incr, X), jax.tree_util.tree_map(lambda x: x[0], aux), K
+
+
+def rk4_increment(X, K, dt):
+    """X_new of :func:`rk4_slopes` from X and its slopes K (the same sum, in the same order)."""
+    incr = jax.tree_util.tree_map(jnp.zeros_like, X)
+    for s, (_, b) in enumerate(_RK4):
+        incr = _axpy(b, jax.tree_util.tree_map(lambda k: k[s], K), incr)
+    return _axpy(dt, incr, X)
+
+
+def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp):
+    """The discrete adjoint of one RK4 step (:func:`rk4_slopes`): (X_bar, consts_bar) from the
+    cotangent of X_new, for the field ``field_of(consts)``; ``first_vjp(k_1_bar)`` is the VJP
+    of the first stage (taken by the caller, who also needs that stage's signals), returning
+    the cotangents of (X, consts).
+
+    Stages in reverse, s = 4..1: k_s's cotangent is b_s dt X_new_bar plus c_{s+1} dt times the
+    cotangent of stage s+1's input X + c_{s+1} dt k_s; the field's VJP at stage s's input
+    (recomputed from X and the stored k_{s-1}) sends that input's cotangent to X and to
+    k_{s-1}, and its share to consts. Stages 4..2 are one reverse scan: each stage's residuals
+    live within one iteration, so nothing is stacked per residual leaf."""
+    dtype = jax.tree_util.tree_leaves(X)[0].dtype
+    incr_bar = _scale(X_new_bar, dt)
+
+    def stage(carry, xs):
+        back, X_acc, c_acc = carry
+        c, k_prev = xs
+        k_bar = _axpy(c[1], incr_bar, back)
+        Xs = _axpy(c[0] * dt, k_prev, X)
+        _, vjp = jax.vjp(lambda Y, cs: field_of(cs)(Y, t + c[0] * dt)[0], Xs, consts)
+        Xs_bar, cs_bar = vjp(k_bar)
+        return (_scale(Xs_bar, c[0] * dt), tree_add(X_acc, Xs_bar), tree_add(c_acc, cs_bar)), None
+
+    zero = jax.tree_util.tree_map(jnp.zeros_like, X)
+    K_prev = jax.tree_util.tree_map(lambda k: k[2::-1], K)  # k_3, k_2, k_1: the inputs of stages 4, 3, 2
+    zero_c = jax.tree_util.tree_map(
+        lambda x: jnp.zeros_like(x) if _inexact(x) else np.zeros(jnp.shape(x), jax.dtypes.float0), consts)
+    (back, X_acc, c_acc), _ = jax.lax.scan(stage, (zero, zero, zero_c), (jnp.array(_RK4[:0:-1], dtype), K_prev))
+    X1_bar, c1_bar = first_vjp(_axpy(_RK4[0][1], incr_bar, back))
+    return tree_add(tree_add(X_new_bar, X_acc), X1_bar), tree_add(c_acc, c1_bar)

@@ -7,10 +7,12 @@ controller's continuous state). :data:`LOOP` is this module as a :class:`~jaxhyb
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..control import controller
 from ..plants.kinematic import KinematicPlant, KinematicPlantState
@@ -47,19 +49,18 @@ def _field(config, params, draw, ps, cs):
     return field
 
 
-def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> LoopState:
-    dtype = state.plant.theta.dtype
-    t, ps = step_start(config, draw, state, dtype)
+def _begin(config: LoopConfig, params: Params, draw: Draw, state: LoopState):
+    """A step's start: (t, the plant state held over the step, the controller state after the
+    contact switch, whether it switched)."""
+    t, ps = step_start(config, draw, state, state.plant.theta.dtype)
     meas0, _ = plant(config).observe(draw.truth, ps)
     cs, switched = controller.detect_contact(config.controller, params.settings, state.ctrl, meas0)
+    return t, ps, cs, switched
 
-    field = _field(config, params, draw, ps, cs)
-    X = (ps.theta, cs.ode)
-    if config.integrator == "rk4":
-        rk4 = integrators.rk4_rolled if config.differentiable else integrators.rk4
-        X_new, aux = rk4(field, X, t, config.dt)
-    else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
-        X_new, aux = integrators.euler(field, X, t, config.dt)
+
+def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps, cs, switched, X_new, aux):
+    """A step's end from the integrated X_new = (theta, controller ODE) and the signals at its
+    start (aux): the projection, the non-finite guard, the friction direction and the metrics."""
     theta_new, ode_new = X_new
     ode_new = controller.project(params.settings, ode_new)
     _, contact, out = aux
@@ -70,9 +71,72 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     sampled = plant(config).step(draw.truth, ps, out.u, contact, config.dt)  # the friction direction's v_tool
 
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
-                         sigma_norm=jnp.full((), jnp.nan, dtype))
+                         sigma_norm=jnp.full((), jnp.nan, theta_new.dtype))
     ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, sampled.v_tool, ps.v_tool))
     return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
+
+
+def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> LoopState:
+    if own_adjoint(config):
+        return _step_adjoint(config, params, draw, state)
+    t, ps, cs, switched = _begin(config, params, draw, state)
+    field = _field(config, params, draw, ps, cs)
+    X = (ps.theta, cs.ode)
+    if config.integrator == "rk4":
+        X_new, aux = (integrators.rk4_rolled if config.differentiable else integrators.rk4)(field, X, t, config.dt)
+    else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
+        X_new, aux = integrators.euler(field, X, t, config.dt)
+    return _end(config, params, draw, state, t, ps, cs, switched, X_new, aux)
+
+
+def own_adjoint(config: LoopConfig) -> bool:
+    """Whether :func:`step` runs with its own reverse mode (:func:`_step_adjoint`): the tuner's
+    RK4 programs, unless ``config.adjoint`` asks for JAX's."""
+    return config.differentiable and config.integrator == "rk4" and config.adjoint == "rk4"
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _step_adjoint(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> LoopState:
+    """The tuner's RK4 step (:func:`integrators.rk4_slopes`, the stages as a scan) with a
+    hand-composed reverse mode: the forward pass keeps the step's input state and its four stage
+    slopes; the backward pass takes the VJPs of the step's start and end, and the discrete RK4
+    adjoint (:func:`integrators.rk4_vjp`). The field is evaluated four times per step in the
+    backward pass (one VJP per stage; the first also gives the signals the step's end read), the
+    step is not recomputed as a whole, and no residual is stacked per leaf."""
+    return _step_adjoint_fwd(config, params, draw, state)[0]
+
+
+def _step_adjoint_fwd(config, params, draw, state):
+    t, ps, cs, switched = _begin(config, params, draw, state)
+    X_new, aux, K = integrators.rk4_slopes(_field(config, params, draw, ps, cs), (ps.theta, cs.ode), t, config.dt)
+    return _end(config, params, draw, state, t, ps, cs, switched, X_new, aux), (params, draw, state, K)
+
+
+def _step_adjoint_bwd(config, res, ct):
+    params, draw, state, K = res
+    (t, ps, cs, switched), vjp_begin = jax.vjp(lambda p, s: _begin(config, p, draw, s), params, state)
+    X = (ps.theta, cs.ode)
+    field_of = lambda c: _field(config, c[0], draw, c[1], c[2])
+    (_, aux), vjp_first = jax.vjp(lambda Y, c: field_of(c)(Y, t), X, (params, ps, cs))
+    X_new = integrators.rk4_increment(X, K, config.dt)
+    _, vjp_end = jax.vjp(lambda p, s, ps_, cs_, Xn, ax: _end(config, p, draw, s, t, ps_, cs_, switched, Xn, ax),
+                         params, state, ps, cs, X_new, aux)
+    p_end, s_end, ps_end, cs_end, X_new_bar, aux_bar = vjp_end(ct)
+    X_bar, (p_rk, ps_rk, cs_rk) = integrators.rk4_vjp(field_of, (params, ps, cs), X, t, config.dt, K, X_new_bar,
+                                                       lambda k1_bar: vjp_first((k1_bar, aux_bar)))
+    theta_bar, ode_bar = X_bar
+    ps_bar = integrators.tree_add(ps_end, ps_rk)
+    ps_bar = ps_bar._replace(theta=ps_bar.theta + theta_bar)
+    cs_bar = integrators.tree_add(cs_end, cs_rk)
+    cs_bar = cs_bar._replace(ode=integrators.tree_add(cs_bar.ode, ode_bar))
+    t_bar = jnp.zeros_like(t)
+    sw_bar = np.zeros(jnp.shape(switched), jax.dtypes.float0)
+    p_begin, s_begin = vjp_begin((t_bar, ps_bar, cs_bar, sw_bar))
+    return (integrators.tree_add(integrators.tree_add(p_end, p_rk), p_begin), None,
+            integrators.tree_add(s_end, s_begin))
+
+
+_step_adjoint.defvjp(_step_adjoint_fwd, _step_adjoint_bwd)
 
 
 def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:
@@ -93,4 +157,4 @@ def estimates(state: LoopState) -> controller.ControllerODE:
     return state.ctrl.ode
 
 
-LOOP = Loop(init, step, record, probe, estimates)
+LOOP = Loop(init, step, record, probe, estimates, own_adjoint)

@@ -79,13 +79,16 @@ def packed(like):
 
 def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int = 1):
     """The final loop state after the whole horizon, nothing else kept (the tuner's forward
-    pass). ``segment`` = 0: plain scan (the backward pass keeps every step's residuals); 1: each
+    pass). ``segment`` = 0: plain scan (the backward pass keeps every step's residuals: for a
+    loop with its own step adjoint, ``Loop.own_adjoint``, the step's input and its RK4 slopes,
+    :func:`kept_bytes`); 1: each
     record period checkpointed (``jax.checkpoint``); k > 1: segments of k checkpointed periods,
     each segment checkpointed too (memory ~ n/k + k states, one more recompute).
 
     With ``segment`` >= 1 the scans carry the loop state packed (:func:`packed`) and every step is
-    checkpointed too, so the backward pass stores one packed state per step of the period it
-    recomputes, and each step's adjoint is one straight program (docs/performance.md: with
+    checkpointed too (unless the loop has its own step adjoint, whose residuals are small), so the
+    backward pass stores one packed state per step of the period it recomputes, and each step's
+    adjoint is one straight program (docs/performance.md: with
     linalg.parts, 2-3.8x faster than the unpacked scan). The values are those of ``segment`` = 0."""
     loop = select(config)
     state, n = loop.init(config, params, draw), config.n_records
@@ -93,7 +96,9 @@ def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int =
         period = record_period(config, params, draw, "probe")
         return jax.lax.scan(lambda s, _: (period(s, None)[0], None), state, None, length=n)[0]
     pack, unpack = packed(state)
-    step = jax.checkpoint(lambda x: pack(loop.step(config, params, draw, unpack(x))))
+    step = lambda x: pack(loop.step(config, params, draw, unpack(x)))
+    if not loop.own_adjoint(config):
+        step = jax.checkpoint(step)
 
     def period(x, _):
         x = pack(observed(config, params, draw, unpack(x), "probe")[0])
@@ -108,6 +113,19 @@ def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int =
     if rem:
         x = jax.lax.scan(body, x, None, length=rem)[0]
     return unpack(x)
+
+
+def kept_bytes(config: LoopConfig, params: Params, draw: Draw) -> int:
+    """Bytes the backward pass of :func:`rollout_final` with ``segment`` = 0 keeps for one draw:
+    the residuals of one record period's VJP (shapes only, ``jax.eval_shape``: nothing runs)
+    times the periods. Loop-invariant residuals (the draw, the gains) are counted in every period,
+    so this is an upper bound."""
+    def residuals(params, draw):
+        state = select(config).init(config, params, draw)
+        return jax.vjp(lambda p, s: record_period(config, p, draw, "probe")(s, None)[0], params, state)[1]
+    residuals = jax.eval_shape(residuals, params, draw)
+    per_period = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(residuals))
+    return per_period * config.n_records
 
 
 class Series(NamedTuple):

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..loop.base import Draw, LoopConfig, Params
 from ..loop.metrics import CostIntegrals
-from ..loop.rollout import rollout_final
+from ..loop.rollout import kept_bytes, rollout_final
 from ..sweep.block import make_draw
 from . import gain_space
 
@@ -62,6 +62,12 @@ def draw_loss(config, segment, space, weights, theta, base_params, basis, number
     params = gain_space.from_unconstrained(space, theta, base_params)
     acc = rollout_cost(config, params, make_draw(config, basis, numbers, key), segment)
     return draw_cost(weights, acc.cost, config.horizon), acc.flags
+
+
+def kept_bytes_per_draw(config, base_params, basis, numbers, key) -> int:
+    """Memory the gradient's backward pass keeps per draw without checkpoints (``segment`` = 0,
+    :func:`jaxhybrid.loop.rollout.kept_bytes`), for one draw's ``numbers`` and ``key``."""
+    return kept_bytes(config, base_params, jax.eval_shape(lambda n, k: make_draw(config, basis, n, k), numbers, key))
 
 
 def _batch_value_and_grad(config, segment, space, weights, theta, base_params, basis, numbers, keys):

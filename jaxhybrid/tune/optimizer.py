@@ -13,10 +13,12 @@ import dataclasses
 import time
 from typing import Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..loop import devices
+from ..loop.rollout import select
 from ..sweep.block import Plan, Sweep, batched, numbers_for, plan
 from . import gain_space, objective
 
@@ -56,6 +58,7 @@ class Setup(NamedTuple):
     lo: dict
     hi: dict
     settings: dict
+    kept_bytes: int = 0  # per draw, the gradient's backward pass without checkpoints (0: not offered)
 
 
 def training_draws(settings: dict) -> int:
@@ -68,7 +71,23 @@ def setup(train: Sweep, space: gain_space.GainSpace, settings: dict, weights: di
     p = p._replace(config=dataclasses.replace(p.config, differentiable=True))
     as_dtype = lambda d: {k: jnp.asarray(v, p.dtype) for k, v in d.items()}
     w = objective.CostWeights(**{k: jnp.asarray(v, p.dtype) for k, v in weights.items()})
-    return Setup(p, train, space, w, as_dtype(lo), as_dtype(hi), settings)
+    kept = 0
+    if select(p.config).own_adjoint(p.config):
+        nums, keys, _ = numbers_for(train, p, np.arange(1))
+        one = jax.tree_util.tree_map(lambda x: x[0], batched(p, nums, 1))
+        kept = objective.kept_bytes_per_draw(p.config, p.params, p.basis, one, keys[0])
+    return Setup(p, train, space, w, as_dtype(lo), as_dtype(hi), settings, kept)
+
+
+def gradient_segment(st: Setup, n: int) -> int:
+    """The checkpointing of the gradient program for a call of n draws (the tuner's and the
+    bench's one rule): none (``segment`` 0) when the loop's step has its own adjoint
+    (``Loop.own_adjoint``: every step then keeps only its input and its RK4 slopes) and the n
+    draws' kept residuals fit in ``[tune] gradient_memory_gb``; else ``segment_records``
+    (docs/tuning.md, Memory)."""
+    if st.kept_bytes and n * st.kept_bytes <= st.settings["gradient_memory_gb"] * 2 ** 30:
+        return 0
+    return st.settings["segment_records"]
 
 
 def batch_indices(settings: dict, iteration: int) -> np.ndarray:
@@ -112,7 +131,7 @@ def _value_and_grads(st: Setup, theta: dict, indices):
     """(J, flags, G): per-draw costs, status bits and flat gradients (B, P) of the draws ``indices``."""
     p, n = st.plan, len(indices)
     nums, keys, padded = _batch(st, indices)
-    J, flags, g = objective.batch_value_and_grad(p.config, st.settings["segment_records"], st.space, st.weights,
+    J, flags, g = objective.batch_value_and_grad(p.config, gradient_segment(st, padded), st.space, st.weights,
                                                  theta, p.params, p.basis, nums, keys)
     G = np.concatenate([np.asarray(g[k], float).reshape(padded, -1)[:n] for k in st.space.names], axis=1)
     return np.asarray(J)[:n], np.asarray(flags)[:n], G
