@@ -65,7 +65,7 @@ def _per_draw(tn, st, theta, segment=None, adjoint=None):
     reverse mode, LoopConfig.adjoint)."""
     p = st.plan
     nums, keys = _inputs(tn, st)
-    seg = tn.settings["segment_records"] if segment is None else segment
+    seg = optimizer.gradient_segment(st, len(keys)) if segment is None else segment  # the tuner's program
     cfg = p.config if adjoint is None else dataclasses.replace(p.config, adjoint=adjoint)
     J, _, g = objective.batch_value_and_grad(cfg, seg, tn.space, st.weights, theta, p.params, p.basis,
                                              nums, keys)
@@ -149,9 +149,10 @@ def test_gradient_memory_picks_the_checkpointing(tiny):
     probe = jax.eval_shape(lambda s: jax.vjp(lambda s: rollout.observed(p.config, p.params, draw, s, "probe")[0],
                                              s)[1], state)
     n = p.config.n_steps
-    assert n * slopes <= st.kept_bytes <= n * (slopes + nbytes(state)) + p.config.n_records * nbytes(probe)
+    kept = optimizer.kept_bytes(st)
+    assert n * slopes <= kept <= n * (slopes + nbytes(state)) + p.config.n_records * nbytes(probe)
     budget = st.settings["gradient_memory_gb"] * 2 ** 30
-    fits = int(budget // st.kept_bytes)
+    fits = int(budget // kept)
     assert optimizer.gradient_segment(st, fits) == 0
     assert optimizer.gradient_segment(st, fits + 1) == st.settings["segment_records"]
     none = st._replace(settings={**st.settings, "gradient_memory_gb": 0.0})

@@ -58,8 +58,6 @@ class Setup(NamedTuple):
     lo: dict
     hi: dict
     settings: dict
-    kept_bytes: int = 0  # per draw, the gradient's backward pass without checkpoints (0: not offered)
-
 
 def training_draws(settings: dict) -> int:
     """Draws the whole run trains on: one batch, or a fresh batch per iteration (resample)."""
@@ -71,12 +69,26 @@ def setup(train: Sweep, space: gain_space.GainSpace, settings: dict, weights: di
     p = p._replace(config=dataclasses.replace(p.config, differentiable=True))
     as_dtype = lambda d: {k: jnp.asarray(v, p.dtype) for k, v in d.items()}
     w = objective.CostWeights(**{k: jnp.asarray(v, p.dtype) for k, v in weights.items()})
-    kept = 0
-    if select(p.config).own_adjoint(p.config):
-        nums, keys, _ = numbers_for(train, p, np.arange(1))
+    return Setup(p, train, space, w, as_dtype(lo), as_dtype(hi), settings)
+
+
+_KEPT: dict = {}
+
+
+def kept_bytes(st: Setup) -> int:
+    """Per draw, what the gradient's backward pass keeps without checkpoints
+    (:func:`jaxhybrid.tune.objective.kept_bytes_per_draw`); 0 where the loop's step has no adjoint
+    of its own (then it is not offered). Counted once per program (shapes only, ~1 s)."""
+    p = st.plan
+    if not select(p.config).own_adjoint(p.config):
+        return 0
+    key = (p.config, jax.tree_util.tree_structure(p.params),
+           tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(p.params)))
+    if key not in _KEPT:
+        nums, keys, _ = numbers_for(st.train, p, np.arange(1))
         one = jax.tree_util.tree_map(lambda x: x[0], batched(p, nums, 1))
-        kept = objective.kept_bytes_per_draw(p.config, p.params, p.basis, one, keys[0])
-    return Setup(p, train, space, w, as_dtype(lo), as_dtype(hi), settings, kept)
+        _KEPT[key] = objective.kept_bytes_per_draw(p.config, p.params, p.basis, one, keys[0])
+    return _KEPT[key]
 
 
 def gradient_segment(st: Setup, n: int) -> int:
@@ -85,7 +97,8 @@ def gradient_segment(st: Setup, n: int) -> int:
     (``Loop.own_adjoint``: every step then keeps only its input and its RK4 slopes) and the n
     draws' kept residuals fit in ``[tune] gradient_memory_gb``; else ``segment_records``
     (docs/tuning.md, Memory)."""
-    if st.kept_bytes and n * st.kept_bytes <= st.settings["gradient_memory_gb"] * 2 ** 30:
+    kept = kept_bytes(st)
+    if kept and n * kept <= st.settings["gradient_memory_gb"] * 2 ** 30:
         return 0
     return st.settings["segment_records"]
 
