@@ -59,6 +59,7 @@ class Setup(NamedTuple):
     hi: dict
     settings: dict
 
+
 def training_draws(settings: dict) -> int:
     """Draws the whole run trains on: one batch, or a fresh batch per iteration (resample)."""
     return (settings["iterations"] if settings["resample"] else 1) * settings["batch"]
