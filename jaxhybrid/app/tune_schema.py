@@ -43,11 +43,11 @@ TUNE_SCHEMA = {
     "checkpoint_every": Field(5, "write DIR/checkpoint.npz every this many iterations", 1, 10**6, kind="int"),
     "segment_records": Field(1, "gradient memory: 1 checkpoints every record period of the scan; k > 1 also "
                              "groups k periods per segment (less memory, one more recompute); 0 no "
-                             "checkpointing (every step's residuals kept)", 0, 10**6, kind="int"),
+                             "checkpoint of the periods (every step's input kept)", 0, 10**6, kind="int"),
     "gradient_memory_gb": Field(2.0, "memory a gradient call may keep for its backward pass: when every step's "
-                                "residuals of its draws fit (the kinematic scheme's RK4 step, which has its own "
-                                "adjoint), nothing is checkpointed and no step is recomputed; else "
-                                "segment_records applies (0: always checkpoint)", 0.0, 1e6),
+                                "kept input of its draws fits, the record periods are not checkpointed (and "
+                                "the kinematic scheme's RK4 step, which has its own adjoint, is not "
+                                "recomputed); else segment_records applies (0: always checkpoint)", 0.0, 1e6),
     "select": Field("best", "the gains written: the iterate with the lowest training loss, or the last",
                     choices=("best", "last")),
 }

@@ -44,7 +44,7 @@ from ..robot import model
 from ..robot.kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
 from ..robot.folding import total, vadd as _vadd, vsub as _vsub
-from ..robot.linalg import mtv, mv
+from ..robot.linalg import mtv, mv, parts
 from ..robot.mjcf import GRAVITY
 
 __all__ = [
@@ -103,7 +103,7 @@ def _materialise(tree):
     does not stop that, a barrier on one stacked array does."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     traced = [i for i, v in enumerate(leaves) if not isinstance(v, float)]
-    held = jax.lax.optimization_barrier(jnp.stack([leaves[i] for i in traced]))
+    held = parts(jax.lax.optimization_barrier(jnp.stack([leaves[i] for i in traced])))
     for k, i in enumerate(traced):
         leaves[i] = held[k]
     return jax.tree_util.tree_unflatten(treedef, leaves)
@@ -133,7 +133,7 @@ class _Geometry:
         held = [jnp.cos(theta).astype(dtype), jnp.sin(theta).astype(dtype)]
         if g is None:
             held.append(jnp.asarray(gravity, dtype).reshape(3))
-        flat = jax.lax.optimization_barrier(jnp.concatenate(held))
+        flat = parts(jax.lax.optimization_barrier(jnp.concatenate(held)))
         self.c = [flat[i] for i in range(N_JOINTS)]
         self.s = [flat[N_JOINTS + i] for i in range(N_JOINTS)]
         self.gravity = g if g is not None else [flat[2 * N_JOINTS + i] for i in range(3)]
@@ -230,7 +230,7 @@ def _assemble(plus, minus, jacobians, theta_r_ddot, n, dtype):
              for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
         moments.append((acc, wd, P))
     moments, J = _materialise((moments, jacobians()))
-    qdd_r = [theta_r_ddot[i] for i in range(n)]
+    qdd_r = parts(theta_r_ddot)
     rows = [[] for _ in range(n)]
     for b, (acc, wd, P) in enumerate(moments):
         Phi = _wrench_map(acc, wd, P)
@@ -254,7 +254,7 @@ def regressor(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_
     dtype = jnp.result_type(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k)
     geo = _Geometry(theta, a_k, gravity, dtype)
     g = geo.gravity
-    split = lambda x: [x[i] for i in range(N_JOINTS)]
+    split = parts
     plus = _motion(geo, split(theta_dot + theta_r_dot), split(2.0 * theta_r_ddot),
                    [_mul(gi, -2.0) for gi in g])
     minus = _motion(geo, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),
@@ -324,9 +324,9 @@ def regressor_of(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravit
     pts = [(K.point(ch.anchors[j], a), None if not any(links[j].anchor) else K.point(ch.body_origins[j], a))
            for j in range(n)]
     g = _constant_vector(gravity)
-    g = g if g is not None else [jnp.asarray(gravity, dtype).reshape(3)[i] for i in range(3)]
+    g = g if g is not None else parts(jnp.asarray(gravity, dtype).reshape(3))
     pts = _materialise(pts)
-    split = lambda x: [x[i] for i in range(n)]
+    split = parts
     plus = _chain_motion(robot, ch, pts, split(theta_dot + theta_r_dot), split(2.0 * theta_r_ddot),
                          [_mul(gi, -2.0) for gi in g])
     minus = _chain_motion(robot, ch, pts, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),

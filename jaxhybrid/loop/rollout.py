@@ -79,33 +79,22 @@ def packed(like):
 
 def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int = 1):
     """The final loop state after the whole horizon, nothing else kept (the tuner's forward
-    pass). ``segment`` = 0: plain scan (the backward pass keeps every step's residuals: for a
-    loop with its own step adjoint, ``Loop.own_adjoint``, the step's input and its RK4 slopes,
-    :func:`kept_bytes`); 1: each
-    record period checkpointed (``jax.checkpoint``); k > 1: segments of k checkpointed periods,
-    each segment checkpointed too (memory ~ n/k + k states, one more recompute).
+    pass). ``segment`` = 0: no checkpoint of the record periods (the backward pass keeps every
+    step's residuals, :func:`kept_bytes`: for a loop with its own step adjoint,
+    ``Loop.own_adjoint``, the step's input and its RK4 slopes; for the others, each step is
+    checkpointed and keeps its packed input state); 1: each record period checkpointed
+    (``jax.checkpoint``); k > 1: segments of k checkpointed periods, each segment checkpointed too
+    (memory ~ n/k + k states, one more recompute).
 
-    With ``segment`` >= 1 the scans carry the loop state packed (:func:`packed`) and every step is
-    checkpointed too (unless the loop has its own step adjoint, whose residuals are small), so the
-    backward pass stores one packed state per step of the period it recomputes, and each step's
-    adjoint is one straight program (docs/performance.md: with
-    linalg.parts, 2-3.8x faster than the unpacked scan). The values are those of ``segment`` = 0."""
-    loop = select(config)
-    state, n = loop.init(config, params, draw), config.n_records
-    if segment == 0:
-        period = record_period(config, params, draw, "probe")
-        return jax.lax.scan(lambda s, _: (period(s, None)[0], None), state, None, length=n)[0]
-    pack, unpack = packed(state)
-    step = lambda x: pack(loop.step(config, params, draw, unpack(x)))
-    if not loop.own_adjoint(config):
-        step = jax.checkpoint(step)
-
-    def period(x, _):
-        x = pack(observed(config, params, draw, unpack(x), "probe")[0])
-        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x), x), None
-    body = jax.checkpoint(period)
-    x = pack(state)
-    if segment == 1:
+    Except for an own-adjoint loop at ``segment`` = 0 (the plain scan), the scans carry the loop
+    state packed (:func:`packed`) and every step is checkpointed too (unless the loop has its own
+    step adjoint, whose residuals are small), so the backward pass stores one packed state per
+    step of the period it recomputes, and each step's adjoint is one straight program
+    (docs/performance.md: with linalg.parts, 2-3.8x faster than the unpacked scan). The values
+    are those of the plain scan."""
+    state, n = select(config).init(config, params, draw), config.n_records
+    x, body, unpack = _final_scan(config, params, draw, state, checkpointed=segment > 0)
+    if segment <= 1:
         return unpack(jax.lax.scan(body, x, None, length=n)[0])
     outer, rem = divmod(n, segment)
     seg = jax.checkpoint(lambda x, _: (jax.lax.scan(body, x, None, length=segment)[0], None))
@@ -115,6 +104,25 @@ def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int =
     return unpack(x)
 
 
+def _final_scan(config: LoopConfig, params: Params, draw: Draw, state, checkpointed: bool):
+    """(carry, period body, unpack) of :func:`rollout_final`'s scan from the initial ``state``:
+    the body probes, then runs ``record_every`` steps; ``checkpointed``: the body is a
+    ``jax.checkpoint``."""
+    loop = select(config)
+    if loop.own_adjoint(config) and not checkpointed:
+        period = record_period(config, params, draw, "probe")
+        return state, lambda s, _: (period(s, None)[0], None), lambda s: s
+    pack, unpack = packed(state)
+    step = lambda x: pack(loop.step(config, params, draw, unpack(x)))
+    if not loop.own_adjoint(config):
+        step = jax.checkpoint(step)
+
+    def period(x, _):
+        x = pack(observed(config, params, draw, unpack(x), "probe")[0])
+        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x), x), None
+    return pack(state), (jax.checkpoint(period) if checkpointed else period), unpack
+
+
 def kept_bytes(config: LoopConfig, params: Params, draw: Draw) -> int:
     """Bytes the backward pass of :func:`rollout_final` with ``segment`` = 0 keeps for one draw:
     the residuals of one record period's VJP (shapes only, ``jax.eval_shape``: nothing runs)
@@ -122,7 +130,8 @@ def kept_bytes(config: LoopConfig, params: Params, draw: Draw) -> int:
     so this is an upper bound."""
     def residuals(params, draw):
         state = select(config).init(config, params, draw)
-        return jax.vjp(lambda p, s: record_period(config, p, draw, "probe")(s, None)[0], params, state)[1]
+        period = lambda p, x: _final_scan(config, p, draw, state, False)[1](x, None)[0]
+        return jax.vjp(period, params, _final_scan(config, params, draw, state, False)[0])[1]
     residuals = jax.eval_shape(residuals, params, draw)
     per_period = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(residuals))
     return per_period * config.n_records

@@ -70,7 +70,7 @@ import numpy as np
 
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mm as _mm, mul as _mul, mv as _mv
 from ..robot.folding import neg as _neg, sub as _sub, total as _sum, vadd as _vadd, vscale as _vscale, vsub as _vsub
-from ..robot.linalg import spd_solve
+from ..robot.linalg import parts, spd_solve
 
 __all__ = [
     "ChainModel", "ChainKinematics", "chain_from_mujoco", "forward_kinematics", "mass_matrix",
@@ -434,7 +434,7 @@ def _tool_force(kin: _Kin, f):
 
 
 def _vec(x):
-    return [x[i] for i in range(x.shape[0])]
+    return parts(x)
 
 
 def mass_matrix(model: ChainModel, q, kinematics=None):

@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..loop import devices
-from ..loop.rollout import select
 from ..sweep.block import Plan, Sweep, batched, numbers_for, plan
 from . import gain_space, objective
 
@@ -78,11 +77,9 @@ _KEPT: dict = {}
 
 def kept_bytes(st: Setup) -> int:
     """Per draw, what the gradient's backward pass keeps without checkpoints
-    (:func:`jaxhybrid.tune.objective.kept_bytes_per_draw`); 0 where the loop's step has no adjoint
-    of its own (then it is not offered). Counted once per program (shapes only, ~1 s)."""
+    (:func:`jaxhybrid.tune.objective.kept_bytes_per_draw`). Counted once per program (shapes
+    only, ~1 s)."""
     p = st.plan
-    if not select(p.config).own_adjoint(p.config):
-        return 0
     key = (p.config, jax.tree_util.tree_structure(p.params),
            tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(p.params)))
     if key not in _KEPT:
@@ -94,12 +91,12 @@ def kept_bytes(st: Setup) -> int:
 
 def gradient_segment(st: Setup, n: int) -> int:
     """The checkpointing of the gradient program for a call of n draws (the tuner's and the
-    bench's one rule): none (``segment`` 0) when the loop's step has its own adjoint
-    (``Loop.own_adjoint``: every step then keeps only its input and its RK4 slopes) and the n
-    draws' kept residuals fit in ``[tune] gradient_memory_gb``; else ``segment_records``
-    (docs/tuning.md, Memory)."""
+    bench's one rule): none of the record periods (``segment`` 0: every step keeps its input, and
+    an RK4 step with its own adjoint, ``Loop.own_adjoint``, its slopes) when the n draws' kept
+    residuals fit in ``[tune] gradient_memory_gb``; else ``segment_records`` (docs/tuning.md,
+    Memory)."""
     kept = kept_bytes(st)
-    if kept and n * kept <= st.settings["gradient_memory_gb"] * 2 ** 30:
+    if n * kept <= st.settings["gradient_memory_gb"] * 2 ** 30:
         return 0
     return st.settings["segment_records"]
 
