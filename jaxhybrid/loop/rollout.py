@@ -80,18 +80,16 @@ def packed(like):
 def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int = 1):
     """The final loop state after the whole horizon, nothing else kept (the tuner's forward
     pass). ``segment`` = 0: no checkpoint of the record periods (the backward pass keeps every
-    step's residuals, :func:`kept_bytes`: for a loop with its own step adjoint,
-    ``Loop.own_adjoint``, the step's input and its RK4 slopes; for the others, each step is
-    checkpointed and keeps its packed input state); 1: each record period checkpointed
+    step's residuals, :func:`kept_bytes`); 1: each record period checkpointed
     (``jax.checkpoint``); k > 1: segments of k checkpointed periods, each segment checkpointed too
     (memory ~ n/k + k states, one more recompute).
 
-    Except for an own-adjoint loop at ``segment`` = 0 (the plain scan), the scans carry the loop
-    state packed (:func:`packed`) and every step is checkpointed too (unless the loop has its own
-    step adjoint, whose residuals are small), so the backward pass stores one packed state per
-    step of the period it recomputes, and each step's adjoint is one straight program
-    (docs/performance.md: with linalg.parts, 2-3.8x faster than the unpacked scan). The values
-    are those of the plain scan."""
+    A loop with its own step adjoint (``Loop.own_adjoint``) keeps per step its input and its RK4
+    slopes, and at ``segment`` = 0 runs the plain scan. Otherwise the scans carry the loop state
+    packed (:func:`packed`) and every step without an adjoint of its own is checkpointed, so the
+    backward pass stores one packed state per step and each step's adjoint is one straight
+    program (docs/performance.md: with linalg.parts, 2-3.8x faster than the unpacked scan). The
+    values do not depend on ``segment``."""
     state, n = select(config).init(config, params, draw), config.n_records
     x, body, unpack = _final_scan(config, params, draw, state, checkpointed=segment > 0)
     if segment <= 1:

@@ -12,10 +12,10 @@ a singularity, with the derivative u^T dJ_hat v of sigma_min.
 
 Gradients are per draw (``vmap`` of ``value_and_grad``), and the aggregate's gradient is
 sum_i (dA/dJ_i) grad J_i: a draw whose gradient is not finite is dropped from the batch and
-counted, instead of poisoning it. Memory: the scan over record periods is checkpointed
-(``jax.checkpoint``): the backward pass keeps one loop state per period (or per segment of
-periods) and recomputes the steps inside, each step checkpointed too, over the loop state
-packed into one array per dtype (:func:`jaxhybrid.loop.rollout.rollout_final`).
+counted, instead of poisoning it. Memory: ``segment`` picks what the backward pass keeps,
+every step's input (0) or one loop state per record period or segment of periods, with the
+steps inside recomputed (:func:`jaxhybrid.loop.rollout.rollout_final`); the tuner picks it per
+call by ``tune.gradient_memory_gb`` (:func:`jaxhybrid.tune.optimizer.gradient_segment`).
 """
 from __future__ import annotations
 
