@@ -93,6 +93,31 @@ def test_bench_writes_records(tmp_path):
     assert cli.main(["bench", "--out", str(tmp_path), "--schemes", "cascade-gpu"]) == 2
 
 
+def test_bench_times_the_gradient_and_forward_in_alternation(monkeypatch):
+    """tune-grad's ratio: both programs compiled first, then timed round by round, and the ratio
+    the median of the rounds' gradient / forward. Against a clock whose speed halves every round
+    (a drifting machine), a gradient that costs 5 forward passes reads exactly 5 (timed as two
+    blocks, forward then gradient, the same clock would give 20)."""
+    from jaxhybrid.app import bench
+    clock, speed, log = [0.0], [1.0], []
+    cost = {"forward": 1.0, "gradient": 5.0}
+
+    def call(name):
+        def run():
+            log.append(name)
+            clock[0] += cost[name] * speed[0]
+            if name == "gradient":
+                speed[0] *= 2.0  # the next round runs at half the speed
+        return run
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+    timed = bench._interleaved_times({"forward": call("forward"), "gradient": call("gradient")}, repeats=3)
+    assert log == ["forward", "gradient"] * 4  # compile and warm-up, then 3 rounds
+    (f_med, f_times, _), (g_med, g_times, _) = timed["forward"], timed["gradient"]
+    assert f_times == [2.0, 4.0, 8.0] and g_times == [10.0, 20.0, 40.0]
+    assert bench.paired_ratio(g_times, f_times) == 5.0
+    assert g_med / f_med == 5.0
+
+
 def test_reproduce_plant_chain_reports_sigma(tmp_path):
     """--plant chain runs the cascade: the same metrics.json keys plus peak_sigma, and the
     no_dynamic_adaptation ablation; the kinematic scheme reports peak_sigma as null."""

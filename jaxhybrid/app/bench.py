@@ -13,7 +13,8 @@ An env-step is one time step of one draw. Schemes:
   ``value_and_grad``, checkpointed as the tuner chooses for that batch,
   ``optimizer.gradient_segment``, recorded as ``gradient_segment``) and the tuner's forward pass
   alone, on every device, over a 2-s horizon; ``env_steps_per_s`` is the gradient's,
-  ``grad_over_forward`` the time ratio;
+  ``grad_over_forward`` the time ratio: both programs are compiled first, then timed in
+  alternation, and the ratio is the median over the rounds of gradient / forward;
 * ``tune-grad-chain``: the same for the cascade on the chain plant, tuning ``K_d``, ``Lambda_d``,
   ``Gamma_d`` and ``Lambda`` (experiments/tune_cascade.toml's gains and plant);
 * ``tune-step``: what one tuning iteration's gradient costs (``optimizer.batch_gradient`` with
@@ -75,15 +76,31 @@ def _plant_only(lc, params):
 
 
 def _median_time(call, repeats):
-    t0 = time.perf_counter()
-    call()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
+    """(median, times, compile_s) of ``call``: the first call (compile and warm-up) timed apart."""
+    return _interleaved_times({"": call}, repeats)[""]
+
+
+def _interleaved_times(calls: dict, repeats: int) -> dict:
+    """Per named call, (median, times, compile_s): each is called once first (compile and warm-up,
+    timed apart), then all are timed in alternation, ``repeats`` rounds of one call each. A drift
+    of the machine's speed during the measurement (here +-15 %, at times 2x between minutes)
+    then slows every program of a round alike, rather than the one whose block it fell in."""
+    compile_s, times = {}, {name: [] for name in calls}
+    for name, call in calls.items():
         t0 = time.perf_counter()
         call()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times, compile_s
+        compile_s[name] = time.perf_counter() - t0
+    for _ in range(repeats):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+    return {name: (statistics.median(times[name]), times[name], compile_s[name]) for name in calls}
+
+
+def paired_ratio(times, reference_times) -> float:
+    """The median over rounds of times[i] / reference_times[i] (:func:`_interleaved_times`'s rounds)."""
+    return statistics.median(t / r for t, r in zip(times, reference_times, strict=True))
 
 
 def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
@@ -119,18 +136,20 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
     seg = optimizer.gradient_segment(st, batch)  # the tuner's choices: its gradient program and its forward one
     args = (p.config, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
     fwd_args = (p.config, tn.settings["segment_records"], *args[2:])
-    fwd, fwd_times, fwd_compile = _median_time(lambda: jax.block_until_ready(objective.batch_value(*fwd_args)),
-                                               repeats)
     extra = {}
     if scheme == "tune-step":
-        call = lambda: extra.update(gradient_draws=optimizer.batch_gradient(st, theta, np.arange(batch)).gradient_draws)
+        grad_call = lambda: extra.update(
+            gradient_draws=optimizer.batch_gradient(st, theta, np.arange(batch)).gradient_draws)
     else:
-        call = lambda: jax.block_until_ready(objective.batch_value_and_grad(*args))
-    grad, times, compile_s = _median_time(call, repeats)
+        grad_call = lambda: jax.block_until_ready(objective.batch_value_and_grad(*args))
+    timed = _interleaved_times({"forward": lambda: jax.block_until_ready(objective.batch_value(*fwd_args)),
+                                "gradient": grad_call}, repeats)
+    fwd, fwd_times, fwd_compile = timed["forward"]
+    grad, times, compile_s = timed["gradient"]
     n = p.config.n_steps
     return {**extra, "scheme": scheme, "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
             "batch": batch, "devices": len(jax.devices()), "env_steps_per_s": batch * n / grad,
-            "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": grad / fwd,
+            "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": paired_ratio(times, fwd_times),
             "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
             "median_s": grad, "times_s": times, "forward_median_s": fwd, "forward_times_s": fwd_times,
             "gains": list(tn.space.names), "segment_records": tn.settings["segment_records"], "gradient_segment": seg}
