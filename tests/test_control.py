@@ -47,6 +47,26 @@ def test_orientation_term_gives_xi_dot_equal_minus_Kp_xi(x64, seed):
 
 
 @pytest.mark.parametrize("seed", range(5))
+def test_hybrid_velocity_is_eqs_30_32_in_matrix_form(x64, seed):
+    """The scalar-entry sum against eqs. (30)-(32) written with numpy matrices:
+    v_h = R S_p R^T v_p + v_f R e_3 - R S_p Q(w) R^T e_p - R S_f Q(w) R^T (phi e_f)."""
+    R, w, rng = _random_case(seed)
+    v_p, e_p, e_f = (rng.normal(size=3) for _ in range(3))
+    v_f, phi = float(rng.normal()), float(rng.uniform(1e-4, 1e-2))
+    Rn, Q = np.asarray(R), np.asarray(skew(w))
+    Sp, Sf = np.diag(hybrid.S_P), np.diag(hybrid.S_F)
+    classical = Rn @ Sp @ Rn.T @ v_p + v_f * Rn[:, 2]
+    full = classical - Rn @ Sp @ Q @ Rn.T @ e_p - Rn @ Sf @ Q @ Rn.T @ (phi * e_f)
+    for terms, want in ((False, classical), (True, full)):
+        got = hybrid.hybrid_velocity(R, w, jnp.asarray(v_p), v_f, jnp.asarray(e_p), jnp.asarray(e_f), phi,
+                                     orientation_terms=terms)
+        # each entry sums ~9 products (two roundings each) of rotation entries and terms of at most
+        # `scale`, in either order: 2 x 9 ulp of scale, rounded up to 32
+        scale = max(np.abs(v_p).max(), abs(v_f), np.abs(w).max() * np.abs(e_p).max(), 1.0)
+        assert np.abs(np.asarray(got) - want).max() <= 32 * EPS * scale
+
+
+@pytest.mark.parametrize("seed", range(5))
 def test_force_term_cancels_frame_rotation_in_force_error(x64, seed):
     """Isotropic spring f = k_s (p - p_s) (eq. 21) and exact compliance: the s-frame force error
     eps = e3^T R_bs^T f - f_m obeys eps_dot = -Lambda eps with c_f (eq. 32); without it exactly the

@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..robot.linalg import cross, mtv, mv
+from ..robot.linalg import entries, parts
 
 S_P = np.array([1.0, 1.0, 0.0])  # numpy: no JAX backend at import time
 S_F = np.array([0.0, 0.0, 1.0])
@@ -22,11 +22,22 @@ def hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, phi_hat, orientation_term
     force-error vector e_f = f_m n_in - f (reference minus actual, like e_p),
     scaled to a position by the compliance phi_hat. omega_s is the frame's body
     rate (R_bs_dot = R_bs Q(omega_s)).
-    """
-    Sp, Sf = S_P.astype(v_p.dtype), S_F.astype(v_p.dtype)
-    v_h = mv(R_bs, Sp * mtv(R_bs, v_p)) + v_f * R_bs[:, 2]
+
+    The sum is written over the scalar entries (R_bs's, one unstack each for the vectors) and
+    stacked once: v_h = sum_j R_bs[:, j] w_j with w = (a_0 - x_0, a_1 - x_1, v_f - y), where
+    a = R_bs^T v_p, x = omega_s x (R_bs^T e_p), y = (omega_s x (R_bs^T phi_hat e_f))_3. The
+    matrix-vector helpers unstacked their inputs and stacked their outputs at every product, and
+    their transposes were ~60 stack kernels per step in the tuner's backward pass
+    (docs/performance.md)."""
+    R = entries(R_bs)
+    Rt = lambda v: [R[0][j] * v[0] + R[1][j] * v[1] + R[2][j] * v[2] for j in range(3)]  # R_bs^T v
+    a = Rt(parts(v_p))
+    w = [a[0], a[1], v_f]
     if orientation_terms:
-        c_p = -mv(R_bs, Sp * cross(omega_s, mtv(R_bs, e_p)))
-        c_f = -mv(R_bs, Sf * cross(omega_s, mtv(R_bs, phi_hat * e_f)))
-        v_h = v_h + c_p + c_f
-    return v_h
+        om = parts(omega_s)
+        b = Rt(parts(e_p))
+        d = Rt(parts(phi_hat * e_f))
+        w[0] = w[0] - (om[1] * b[2] - om[2] * b[1])  # S_p (omega_s x b): its first two entries
+        w[1] = w[1] - (om[2] * b[0] - om[0] * b[2])
+        w[2] = w[2] - (om[0] * d[1] - om[1] * d[0])  # S_f (omega_s x d): its third
+    return jnp.stack([R[i][0] * w[0] + R[i][1] * w[1] + R[i][2] * w[2] for i in range(3)])
