@@ -6,7 +6,7 @@ import pytest
 
 from jaxhybrid.control import force, frame, hybrid, ik, pose
 from jaxhybrid.robot.linalg import cholesky_solve, min_singular_value, skew, spd_solve
-from jaxhybrid.surface import Cylinder, constraint_frame, inward_normal
+from jaxhybrid.surface import Cylinder, Surface, constraint_frame, inward_normal
 
 EPS = float(np.finfo(np.float64).eps)  # 2.2e-16
 
@@ -205,6 +205,34 @@ def test_nominal_frame_rate_matches_finite_differences(x64):
     # ... at the closed-form rate v . t2 / dist(p, axis) (the tool sliding round the cylinder)
     np.testing.assert_allclose(w[0], (v @ R[:, 1]) / np.linalg.norm(radial),
                                rtol=1e-12 / (radial @ radial) + 16 * EPS)  # normalize's 1e-12 again
+
+
+@pytest.mark.parametrize("which", ["sphere", "plane", "force"])
+def test_frame_rates_match_finite_differences(which, x64):
+    """omega_s of the sphere's and the plane's nominal frame and of the force estimator's frame
+    (written over scalar components, frame._frame_and_rate): R_dot = R Q(omega_s) by central
+    differences along the argument's rate, R orthonormal and right-handed."""
+    rng = np.random.default_rng(3)
+    a, h = jnp.asarray([0.3, 0.9, -0.2]), jnp.asarray([0.0, 1.0, 0.0])
+    a = a / jnp.linalg.norm(a)
+    x, v = jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=3) * 0.1)
+    if which == "force":
+        R, w = frame.force_frame(x, v, h)
+        Rf = lambda q: constraint_frame(q / jnp.sqrt(q @ q + 1e-12), h)
+    else:
+        s = Surface(jnp.asarray([0.6, 0.0, 0.04]), a, jnp.asarray(0.25), h, which)
+        R, w = frame.nominal_frame(s, x, v)
+        Rf = lambda q: constraint_frame(inward_normal(s, q), h)
+    np.testing.assert_allclose(R, Rf(x), rtol=0, atol=4 * EPS)
+    # normalize's 1e-12 regulariser: unit to 1e-12 / |.|^2 (|x|, |t1 before normalising| >= 0.1 here)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), rtol=0, atol=1e-10 + 16 * EPS)
+    assert np.linalg.det(R) > 0
+    eps = 1e-6
+    Rdot = (Rf(x + eps * v) - Rf(x - eps * v)) / (2 * eps)
+    # central differences: round-off ~4 ulp of |R| <= 1 over eps; truncation eps^2 |v|^3 / |x|^3 << that
+    np.testing.assert_allclose(Rdot, R @ skew(w), rtol=0, atol=4 * EPS / eps)
+    if which == "plane":
+        np.testing.assert_array_equal(w, 0.0)
 
 
 def test_force_estimator_removes_friction_along_velocity(x64):

@@ -6,7 +6,9 @@
     while the tool is slow (speed gate), since the velocity direction is undefined at rest.
 Both return (R_bs, omega_s) with omega_s the frame's body rate,
 R_bs_dot = R_bs Q(omega_s), obtained by forward-mode autodiff of R_bs(.) along the
-measured rate of its argument (analytic, no differencing).
+measured rate of its argument (analytic, no differencing). The frame is differentiated over
+scalar components (the argument's three, the columns' nine), so neither pass stacks and
+unstacks it between the steps (docs/performance.md).
 """
 from __future__ import annotations
 
@@ -15,18 +17,25 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..robot.linalg import dot, mtm, normalize, vee
-from ..surface import Surface, constraint_frame, inward_normal
+from ..robot import folding as F
+from ..robot.linalg import dot, normalize, normalize_parts, parts
+from ..surface import Surface, constraint_frame_parts, inward_normal_parts
 
 
-def _frame_and_rate(R_of, x, x_dot):
-    R, R_dot = jax.jvp(R_of, (x,), (x_dot,))
-    return R, vee(mtm(R, R_dot))
+def _frame_and_rate(cols_of, x, x_dot):
+    """R = [c_0, c_1, c_2] = cols_of(x) and omega = vee(R^T R_dot), R_dot its derivative along
+    x_dot: (R^T R_dot)_ij = c_i . c_j', so omega = 1/2 (c_2.c_1' - c_1.c_2', c_0.c_2' - c_2.c_0',
+    c_1.c_0' - c_0.c_1')."""
+    cols, d = jax.jvp(lambda *xs: cols_of(list(xs)), tuple(parts(x)), tuple(parts(x_dot)))
+    S = lambda i, j: F.dot(cols[i], d[j])
+    omega = 0.5 * jnp.stack([S(2, 1) - S(1, 2), S(0, 2) - S(2, 0), S(1, 0) - S(0, 1)])
+    return jnp.stack([jnp.stack(c) for c in cols], axis=1), omega
 
 
 def nominal_frame(s: Surface, p, p_dot):
     """Estimator (b): the nominal surface frame at p, and its rate along p_dot."""
-    return _frame_and_rate(lambda q: constraint_frame(inward_normal(s, q), s.hint), p, p_dot)
+    hint = parts(s.hint)
+    return _frame_and_rate(lambda q: constraint_frame_parts(inward_normal_parts(s, q), hint), p, p_dot)
 
 
 NORMAL_FILTERS = ("second_order", "first_order")
@@ -63,4 +72,5 @@ def force_normal_rate(n_f, n_r, f, p_dot, tau_n, gate_speed, min_force, order: s
 
 def force_frame(n_f, n_f_dot, axis_hint):
     """Estimator (a): frame about the re-normalised filter state, and its rate."""
-    return _frame_and_rate(lambda n: constraint_frame(normalize(n), axis_hint), n_f, n_f_dot)
+    hint = parts(axis_hint)
+    return _frame_and_rate(lambda n: constraint_frame_parts(normalize_parts(n), hint), n_f, n_f_dot)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import folding as F
+
 
 def parts(x, axis: int = 0) -> list:
     """The slices of x along ``axis`` as a list (``jnp.unstack``). Reading the components of a
@@ -85,6 +87,12 @@ def vee(S):
 
 def normalize(v, eps=1e-12):
     return v / jnp.sqrt(dot(v, v) + eps)
+
+
+def normalize_parts(v: list, eps=1e-12) -> list:
+    """:func:`normalize` over a list of scalar components (the same values)."""
+    s = jnp.sqrt(F.dot(v, v) + eps)
+    return [x / s for x in v]
 
 
 def quat_from_rot(R):

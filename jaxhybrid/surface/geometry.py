@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..robot.linalg import cross, dot, normalize
+from ..robot import folding as F
+from ..robot.linalg import dot, normalize, normalize_parts, parts
 
 KINDS = ("cylinder", "plane", "sphere")
 
@@ -64,18 +65,36 @@ def penetration(s: Surface, p):
     return s.radius - jnp.sqrt(dot(r, r) + 1e-18)
 
 
+def inward_normal_parts(s: Surface, p: list) -> list:
+    """:func:`inward_normal` over p's scalar components (a list of 3), returning its components."""
+    if s.kind == "plane":
+        return parts(s.axis)
+    r = [pi - ci for pi, ci in zip(p, parts(s.center))]
+    if s.kind != "sphere":  # the cylinder's radial(): off the axis
+        a = parts(s.axis)
+        ra = F.dot(r, a)
+        r = [ri - ra * ai for ri, ai in zip(r, a)]
+    return [-x for x in normalize_parts(r)]
+
+
 def inward_normal(s: Surface, p):
     """n_in: unit normal at (the surface point nearest to) p, pointing into the surface."""
     if s.kind == "plane":
         return s.axis + jnp.zeros_like(p)
-    return -normalize(radial(s, p))
+    return jnp.stack(inward_normal_parts(s, parts(p)))
+
+
+def constraint_frame_parts(n_in: list, axis_hint: list) -> list:
+    """:func:`constraint_frame` over components: its columns [t1, t2, n_in], each a list of 3 scalars."""
+    hn = F.dot(axis_hint, n_in)
+    t1 = normalize_parts([h - hn * n for h, n in zip(axis_hint, n_in)])
+    return [t1, F.cross(n_in, t1), list(n_in)]
 
 
 def constraint_frame(n_in, axis_hint):
     """R_bs = [t1, t2, n_in] (SPEC §4): t1 along the axis hint projected off n_in, t2 = n_in x t1."""
-    t1 = normalize(axis_hint - dot(axis_hint, n_in) * n_in)
-    t2 = cross(n_in, t1)
-    return jnp.stack([t1, t2, n_in], axis=1)
+    cols = constraint_frame_parts(parts(n_in), parts(axis_hint))
+    return jnp.stack([jnp.stack(c) for c in cols], axis=1)
 
 
 def tilted_axis(tilt_deg):
