@@ -213,11 +213,16 @@ def test_config_sizes_follow_the_robot():
         config.resolve({"robot": {"model": "panda"}, "scenario": {"masses": [1.0] * 6}})
 
 
-def test_panda_closed_loop_with_exact_kinematics_decays_at_Kp():
+def test_panda_closed_loop_with_exact_kinematics_decays_at_Kp(x64):
     """The 7-joint arm on the cylinder below its tool, with the null-space posture term: contact,
-    and after it |xi| shrinks like exp(-K_p t) (xi_dot = -K_p xi, as for the paper's arm)."""
+    and after it |xi| shrinks like exp(-K_p t) (xi_dot = -K_p xi, as for the paper's arm).
+
+    float64: xi at contact is ~7e-6 m, a few tens of float32 ulps of the tool position, and in
+    float32 it reaches the round-off floor (~1e-7 m) within 0.2 s. The rate measured over the
+    first 0.1 s then moved with the round-off of the contact transient: 21.0 /s and 24.0 /s for
+    two compilations of the same float32 loop (x64 on or off), against 20.9 /s in float64."""
     m, _, rec = run_cached(SHORT, {"robot": {"model": "panda"}, "scenario": {"links_hat_scale": 1.0},
-                                   "gains": {"Gamma_p": 0.0}})
+                                   "gains": {"Gamma_p": 0.0}, "integrator": {"dtype": "float64"}})
     assert m["status"] == "ok"
     xi = np.linalg.norm(rec.xi, axis=1)
     t_c = rec.t[np.argmax(rec.in_contact)]
