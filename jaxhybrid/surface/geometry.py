@@ -50,10 +50,19 @@ def Cylinder(center, axis, radius) -> Surface:
     return Surface(center, axis, radius, axis, "cylinder")
 
 
+def radial_parts(s: Surface, p: list) -> list:
+    """:func:`radial` over p's scalar components (a list of 3), returning its components."""
+    r = [pi - ci for pi, ci in zip(p, parts(s.center))]
+    if s.kind == "sphere":
+        return r
+    a = parts(s.axis)
+    ra = F.dot(r, a)
+    return [ri - ra * ai for ri, ai in zip(r, a)]
+
+
 def radial(s: Surface, p):
     """Vector from the cylinder's axis (the sphere's centre) to p, orthogonal to the axis."""
-    r = p - s.center
-    return r if s.kind == "sphere" else r - dot(r, s.axis) * s.axis
+    return jnp.stack(radial_parts(s, parts(p)))
 
 
 def penetration(s: Surface, p):
@@ -69,12 +78,7 @@ def inward_normal_parts(s: Surface, p: list) -> list:
     """:func:`inward_normal` over p's scalar components (a list of 3), returning its components."""
     if s.kind == "plane":
         return parts(s.axis)
-    r = [pi - ci for pi, ci in zip(p, parts(s.center))]
-    if s.kind != "sphere":  # the cylinder's radial(): off the axis
-        a = parts(s.axis)
-        ra = F.dot(r, a)
-        r = [ri - ra * ai for ri, ai in zip(r, a)]
-    return [-x for x in normalize_parts(r)]
+    return [-x for x in normalize_parts(radial_parts(s, p))]
 
 
 def inward_normal(s: Surface, p):
