@@ -53,3 +53,29 @@ def test_rk4_vjp_equals_reverse_mode_through_the_stages(x64):
     for got, ref in ((got_X[0], ref_X[0]), (got_X[1], ref_X[1]), (got_W, ref_W), (got_c, ref_c)):
         np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-14)
     assert got_n.dtype == jax.dtypes.float0
+
+
+def test_flagged_vjp_is_jax_vjp_on_the_flagged_leaves(x64):
+    """integrators.flagged_vjp against jax.vjp: the flagged leaves' cotangents equal, the others'
+    zeros (float0 for an integer leaf), and its pullback a pytree of residuals that a scan stacks
+    (what the rollout's reverse mode keeps per record period)."""
+    rng = np.random.default_rng(1)
+    f = lambda p, s: (jnp.sin(p["w"]) * s[0] + p["c"] * jnp.sum(s[1] ** 2), s[2] + 1)
+    p = {"w": jnp.asarray(rng.normal(size=3)), "c": jnp.asarray(0.4)}
+    s = (jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=2)), jnp.asarray(3, jnp.int32))
+    flags = ({"w": True, "c": False}, (True, False, False))
+    ct = (jnp.asarray(rng.normal(size=3)), np.zeros((), jax.dtypes.float0))
+    out, back = integrators.flagged_vjp(f, (p, s), flags)
+    ref_out, ref_vjp = jax.vjp(f, p, s)
+    np.testing.assert_array_equal(out[0], ref_out[0])
+    (gp, gs), (rp, rs) = back(ct), ref_vjp(ct)
+    np.testing.assert_allclose(gp["w"], rp["w"], rtol=1e-15)
+    np.testing.assert_allclose(gs[0], rs[0], rtol=1e-15)
+    assert float(rp["c"]) != 0 and float(gp["c"]) == 0 and not np.any(np.asarray(gs[1]))
+    assert gs[2].dtype == jax.dtypes.float0
+
+    xs = jnp.asarray(rng.normal(size=(4, 3)))
+    _, backs = jax.lax.scan(lambda c, x: (c, integrators.flagged_vjp(f, (p, (x, s[1], s[2])), flags)[1]), 0.0, xs)
+    for i in range(4):
+        one = jax.tree_util.tree_map(lambda r: r[i], backs)
+        np.testing.assert_allclose(one(ct)[1][0], jax.vjp(f, p, (xs[i], s[1], s[2]))[1](ct)[1][0], rtol=1e-15)

@@ -109,14 +109,37 @@ def test_gradient_matches_central_differences(tiny):
         assert np.all(np.abs(G[:, labels.index(name)]) > 1e-6 * J), name
 
 
-@pytest.mark.slow  # a second gradient program: ~1 min of compile
+@pytest.mark.slow  # two more gradient programs: ~2 min of compile
 def test_checkpointed_gradient_equals_plain(tiny):
+    """Checkpoints of every period (segment 1) and of segments of 4 periods (30 periods: 7
+    segments and a remainder of 2, recomputed in the backward pass) give the plain gradient."""
     tn, st = tiny
     theta = {k: v + 0.1 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
-    J1, G1 = _per_draw(tn, st, theta, segment=1)
     J0, G0 = _per_draw(tn, st, theta, segment=0)
-    np.testing.assert_allclose(J1, J0, rtol=1e-12)
-    np.testing.assert_allclose(G1, G0, rtol=1e-9, atol=1e-12 * np.abs(G0).max())
+    assert st.plan.config.n_records % 4 == 2
+    for seg in (1, 4):
+        J, G = _per_draw(tn, st, theta, segment=seg)
+        np.testing.assert_allclose(J, J0, rtol=1e-12)
+        np.testing.assert_allclose(G, G0, rtol=1e-9, atol=1e-12 * np.abs(G0).max())
+
+
+def test_perturbed_state_of_the_tuned_gains(tiny):
+    """The rollout's reverse mode carries cotangents only for the loop state that the tuned gains
+    reach (rollout.perturbed_state): the joint angles, the controller's ODE state and the cost,
+    not the measured p(0), the nominal surface or the step counter."""
+    tn, st = tiny
+    p = st.plan
+    nums, keys = _inputs(tn, st)
+    draw = block.make_draw(p.config, p.basis, jax.tree_util.tree_map(lambda x: x[0], nums), keys[0])
+    state = rollout.select(p.config).init(p.config, p.params, draw)
+    gains = [jax.tree_util.keystr(k).startswith(".gains") for k, _ in jax.tree_util.tree_flatten_with_path(p.params)[0]]
+    paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(state)[0]]
+    reached = rollout.perturbed_state(p.config, p.params, draw, state, gains, [False] * len(paths))
+    reached = {k for k, r in zip(paths, reached) if r}
+    assert {".plant.theta", ".ctrl.ode.a_hat", ".ctrl.ode.phi_hat", ".acc.cost.xi2", ".acc.cost.force_err2"} <= reached
+    assert not reached & {".ctrl.p0", ".ctrl.R0", ".ctrl.surface.radius", ".ctrl.surface.center", ".k"}
+    assert rollout.perturbed_state(p.config, p.params, draw, state, [False] * len(gains), [False] * len(paths)) \
+        == [False] * len(paths)
 
 
 @pytest.mark.slow  # two more gradient programs: ~2 min of compile

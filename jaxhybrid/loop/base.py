@@ -172,4 +172,7 @@ class Loop(NamedTuple):
     probe: Callable[..., Probe]
     estimates: Callable[[Any], Any]
     own_adjoint: Callable[[LoopConfig], bool] = lambda config: False  # step has its own reverse mode:
-                                                                       # the rollout does not checkpoint it
+                                                                       # the rollout runs it (loop.rollout)
+    step_with_slopes: Callable[..., Any] | None = None  # (config, params, draw, state) -> (state, K): the step
+                                                         # and what its reverse mode takes
+    step_vjp: Callable[..., Any] | None = None  # (config, params, draw, state, K, ct) -> (params_bar, state_bar)

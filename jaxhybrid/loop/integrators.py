@@ -5,6 +5,8 @@ aux of the first evaluation (the signals at the start of the step).
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,6 +55,46 @@ def _scale(a, s):
     return jax.tree_util.tree_map(lambda x: x * s if _inexact(x) else x, a)
 
 
+def zeros_as(x):
+    """Zeros shaped as the float array x that depend on it: select(isnan(x), 0, 0), which XLA
+    folds to a constant. Under ``vmap`` a batched x gives batched zeros, so a scan whose carry
+    starts from them is batched from its first pass: JAX's scan batching rule traces the body
+    once, not a second time after the first pass finds the carry batched."""
+    zero = jnp.zeros((), jnp.result_type(x))
+    return jnp.where(jnp.isnan(x), zero, zero)
+
+
+def zero_cotangent(x):
+    """The zero cotangent of x: zeros of its shape and dtype, float0 for an integer or bool leaf."""
+    if _inexact(x):
+        return jnp.zeros(jnp.shape(x), jnp.result_type(x))
+    return np.zeros(jnp.shape(x), jax.dtypes.float0)
+
+
+def flagged_vjp(f, args: tuple, flags=None):
+    """``jax.vjp(f, *args)`` over the leaves of args flagged True in ``flags`` (a pytree of bools
+    shaped as args; None: every leaf), the others held as constants, so no cotangent is formed
+    for them: (f(*args), back), back(ct) giving the args' cotangents with zeros for the unflagged
+    leaves (:func:`zero_cotangent`). ``back`` is a ``jax.tree_util.Partial``, a pytree of the
+    linearization's residuals (a scan may stack it)."""
+    if flags is None:
+        return jax.vjp(f, *args)
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    flags = tuple(bool(m) for m in jax.tree_util.tree_leaves(flags))
+
+    def of_flagged(*moving):
+        it = iter(moving)
+        return f(*jax.tree_util.tree_unflatten(tree, [next(it) if m else x for x, m in zip(leaves, flags, strict=True)]))
+    out, vjp = jax.vjp(of_flagged, *[x for x, m in zip(leaves, flags, strict=True) if m])
+    like = tuple(jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for x in leaves)
+    return out, jax.tree_util.Partial(functools.partial(_flagged_back, tree, flags, like), vjp)
+
+
+def _flagged_back(tree, flags, like, vjp, ct):
+    it = iter(vjp(ct))
+    return tuple(jax.tree_util.tree_unflatten(tree, [next(it) if m else zero_cotangent(x) for x, m in zip(like, flags)]))
+
+
 def rk4_slopes(field, X, t, dt):
     """:func:`rk4_rolled`, also returning its stage slopes K (k_1..k_4 stacked on a leading
     axis): (X_new, aux of the first stage, K), what :func:`rk4_vjp` takes."""
@@ -63,7 +105,7 @@ def rk4_slopes(field, X, t, dt):
         k_new, aux = field(_axpy(c[0] * dt, k, X), t + c[0] * dt)
         return (_axpy(c[1], k_new, incr), k_new), (k_new, aux)
 
-    zero = jax.tree_util.tree_map(jnp.zeros_like, X)
+    zero = jax.tree_util.tree_map(zeros_as, X)
     (incr, _), (K, aux) = jax.lax.scan(stage, (zero, zero), jnp.array(_RK4, dtype))
     return _axpy(dt, incr, X), jax.tree_util.tree_map(lambda x: x[0], aux), K
 
@@ -76,11 +118,12 @@ def rk4_increment(X, K, dt):
     return _axpy(dt, incr, X)
 
 
-def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp):
+def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp, flags=None):
     """The discrete adjoint of one RK4 step (:func:`rk4_slopes`): (X_bar, consts_bar) from the
     cotangent of X_new, for the field ``field_of(consts)``; ``first_vjp(k_1_bar)`` is the VJP
     of the first stage (taken by the caller, who also needs that stage's signals), returning
-    the cotangents of (X, consts).
+    the cotangents of (X, consts). ``flags``: the leaves of consts differentiated
+    (:func:`flagged_vjp`; None: all).
 
     Stages in reverse, s = 4..1: k_s's cotangent is b_s dt X_new_bar plus c_{s+1} dt times the
     cotangent of stage s+1's input X + c_{s+1} dt k_s; the field's VJP at stage s's input
@@ -89,20 +132,28 @@ def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp):
     live within one iteration, so nothing is stacked per residual leaf."""
     dtype = jax.tree_util.tree_leaves(X)[0].dtype
     incr_bar = _scale(X_new_bar, dt)
+    leaves, tree = jax.tree_util.tree_flatten(consts)
+    moving = [bool(m) and _inexact(x) for x, m in
+              zip(leaves, [True] * len(leaves) if flags is None else jax.tree_util.tree_leaves(flags), strict=True)]
+    flags = jax.tree_util.tree_unflatten(tree, moving)
 
     def stage(carry, xs):
         back, X_acc, c_acc = carry
         c, k_prev = xs
         k_bar = _axpy(c[1], incr_bar, back)
         Xs = _axpy(c[0] * dt, k_prev, X)
-        _, vjp = jax.vjp(lambda Y, cs: field_of(cs)(Y, t + c[0] * dt)[0], Xs, consts)
+        _, vjp = flagged_vjp(lambda Y, cs: field_of(cs)(Y, t + c[0] * dt)[0], (Xs, consts),
+                             (jax.tree_util.tree_map(lambda _: True, Xs), flags))
         Xs_bar, cs_bar = vjp(k_bar)
-        return (_scale(Xs_bar, c[0] * dt), tree_add(X_acc, Xs_bar), tree_add(c_acc, cs_bar)), None
+        cs_bar = [x for x, m in zip(jax.tree_util.tree_leaves(cs_bar), moving) if m]
+        return (_scale(Xs_bar, c[0] * dt), tree_add(X_acc, Xs_bar), [a + b for a, b in zip(c_acc, cs_bar)]), None
 
-    zero = jax.tree_util.tree_map(jnp.zeros_like, X)
+    zero = jax.tree_util.tree_map(zeros_as, X)
     K_prev = jax.tree_util.tree_map(lambda k: k[2::-1], K)  # k_3, k_2, k_1: the inputs of stages 4, 3, 2
-    zero_c = jax.tree_util.tree_map(
-        lambda x: jnp.zeros_like(x) if _inexact(x) else np.zeros(jnp.shape(x), jax.dtypes.float0), consts)
+    batched = zeros_as(jax.tree_util.tree_leaves(K)[0][0].ravel()[0])  # see zeros_as
+    zero_c = [jnp.zeros_like(x) + batched for x, m in zip(leaves, moving) if m]
     (back, X_acc, c_acc), _ = jax.lax.scan(stage, (zero, zero, zero_c), (jnp.array(_RK4[:0:-1], dtype), K_prev))
+    it = iter(c_acc)
+    c_acc = jax.tree_util.tree_unflatten(tree, [next(it) if m else zero_cotangent(x) for x, m in zip(leaves, moving)])
     X1_bar, c1_bar = first_vjp(_axpy(_RK4[0][1], incr_bar, back))
     return tree_add(tree_add(X_new_bar, X_acc), X1_bar), tree_add(c_acc, c1_bar)

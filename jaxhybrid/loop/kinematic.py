@@ -106,24 +106,37 @@ def _step_adjoint(config: LoopConfig, params: Params, draw: Draw, state: LoopSta
     return _step_adjoint_fwd(config, params, draw, state)[0]
 
 
-def _step_adjoint_fwd(config, params, draw, state):
+def step_with_slopes(config: LoopConfig, params: Params, draw: Draw, state: LoopState):
+    """(the new state, the step's RK4 slopes K): the tuner's RK4 step (:func:`integrators.rk4_slopes`,
+    the stages as a scan) with what its reverse mode :func:`step_vjp` takes besides the input state."""
     t, ps, cs, switched = _begin(config, params, draw, state)
     X_new, aux, K = integrators.rk4_slopes(_field(config, params, draw, ps, cs), (ps.theta, cs.ode), t, config.dt)
-    return _end(config, params, draw, state, t, ps, cs, switched, X_new, aux), (params, draw, state, K)
+    return _end(config, params, draw, state, t, ps, cs, switched, X_new, aux), K
 
 
-def _step_adjoint_bwd(config, res, ct):
-    params, draw, state, K = res
-    (t, ps, cs, switched), vjp_begin = jax.vjp(lambda p, s: _begin(config, p, draw, s), params, state)
+def step_vjp(config: LoopConfig, params: Params, draw: Draw, state: LoopState, K, ct, flags=None):
+    """(params_bar, state_bar): the VJP of :func:`step_with_slopes`'s new state at ``state``
+    (whose slopes were K) for the cotangent ``ct``. The VJPs of the step's start and end, and
+    the discrete RK4 adjoint (:func:`integrators.rk4_vjp`); the draw is not differentiated.
+    ``flags``: (params, state) as pytrees of bools, the leaves differentiated
+    (:func:`integrators.flagged_vjp`; the others' cotangents are zeros); None: all."""
+    vjp_of = integrators.flagged_vjp
+    p_f, s_f = (None, None) if flags is None else flags
+    ps_f, cs_f = (None, None) if flags is None else (s_f.plant, s_f.ctrl)  # _begin keeps each leaf's dependence
+    every = lambda tree: jax.tree_util.tree_map(lambda _: True, tree)
+    (t, ps, cs, switched), vjp_begin = vjp_of(lambda p, s: _begin(config, p, draw, s), (params, state), flags)
     X = (ps.theta, cs.ode)
+    consts_f = None if flags is None else (p_f, ps_f, cs_f)
     field_of = lambda c: _field(config, c[0], draw, c[1], c[2])
-    (_, aux), vjp_first = jax.vjp(lambda Y, c: field_of(c)(Y, t), X, (params, ps, cs))
+    (_, aux), vjp_first = vjp_of(lambda Y, c: field_of(c)(Y, t), (X, (params, ps, cs)),
+                                 None if flags is None else (every(X), consts_f))
     X_new = integrators.rk4_increment(X, K, config.dt)
-    _, vjp_end = jax.vjp(lambda p, s, ps_, cs_, Xn, ax: _end(config, p, draw, s, t, ps_, cs_, switched, Xn, ax),
-                         params, state, ps, cs, X_new, aux)
+    _, vjp_end = vjp_of(lambda p, s, ps_, cs_, Xn, ax: _end(config, p, draw, s, t, ps_, cs_, switched, Xn, ax),
+                        (params, state, ps, cs, X_new, aux),
+                        None if flags is None else (p_f, s_f, ps_f, cs_f, every(X_new), every(aux)))
     p_end, s_end, ps_end, cs_end, X_new_bar, aux_bar = vjp_end(ct)
     X_bar, (p_rk, ps_rk, cs_rk) = integrators.rk4_vjp(field_of, (params, ps, cs), X, t, config.dt, K, X_new_bar,
-                                                       lambda k1_bar: vjp_first((k1_bar, aux_bar)))
+                                                       lambda k1_bar: vjp_first((k1_bar, aux_bar)), consts_f)
     theta_bar, ode_bar = X_bar
     ps_bar = integrators.tree_add(ps_end, ps_rk)
     ps_bar = ps_bar._replace(theta=ps_bar.theta + theta_bar)
@@ -132,8 +145,18 @@ def _step_adjoint_bwd(config, res, ct):
     t_bar = jnp.zeros_like(t)
     sw_bar = np.zeros(jnp.shape(switched), jax.dtypes.float0)
     p_begin, s_begin = vjp_begin((t_bar, ps_bar, cs_bar, sw_bar))
-    return (integrators.tree_add(integrators.tree_add(p_end, p_rk), p_begin), None,
-            integrators.tree_add(s_end, s_begin))
+    return (integrators.tree_add(integrators.tree_add(p_end, p_rk), p_begin), integrators.tree_add(s_end, s_begin))
+
+
+def _step_adjoint_fwd(config, params, draw, state):
+    new, K = step_with_slopes(config, params, draw, state)
+    return new, (params, draw, state, K)
+
+
+def _step_adjoint_bwd(config, res, ct):
+    params, draw, state, K = res
+    params_bar, state_bar = step_vjp(config, params, draw, state, K, ct)
+    return params_bar, None, state_bar
 
 
 _step_adjoint.defvjp(_step_adjoint_fwd, _step_adjoint_bwd)
@@ -157,4 +180,4 @@ def estimates(state: LoopState) -> controller.ControllerODE:
     return state.ctrl.ode
 
 
-LOOP = Loop(init, step, record, probe, estimates, own_adjoint)
+LOOP = Loop(init, step, record, probe, estimates, own_adjoint, step_with_slopes, step_vjp)

@@ -8,14 +8,17 @@ accumulators with the scan checkpointed for reverse mode (:func:`rollout_final`,
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero, custom_vjp_primal_tree_values
+from jax.extend.core import Literal
 
-from . import cascade, devices, kinematic, metrics
+from . import cascade, devices, integrators, kinematic, metrics
 from .base import Draw, Loop, LoopConfig, Params
 
 LOOPS = {"kinematic": kinematic.LOOP, "chain": cascade.LOOP, "mjx": cascade.LOOP}
@@ -80,17 +83,20 @@ def packed(like):
 def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int = 1):
     """The final loop state after the whole horizon, nothing else kept (the tuner's forward
     pass). ``segment`` = 0: no checkpoint of the record periods (the backward pass keeps every
-    step's residuals, :func:`kept_bytes`); 1: each record period checkpointed
-    (``jax.checkpoint``); k > 1: segments of k checkpointed periods, each segment checkpointed too
-    (memory ~ n/k + k states, one more recompute).
+    step's residuals, :func:`kept_bytes`); 1: one loop state kept per record period, the period
+    recomputed in the backward pass; k > 1: one kept per segment of k periods, the segment
+    recomputed (memory ~ n/k + k periods' residuals). The values do not depend on ``segment``.
 
-    A loop with its own step adjoint (``Loop.own_adjoint``) keeps per step its input and its RK4
-    slopes, and at ``segment`` = 0 runs the plain scan. Otherwise the scans carry the loop state
-    packed (:func:`packed`) and every step without an adjoint of its own is checkpointed, so the
-    backward pass stores one packed state per step and each step's adjoint is one straight
-    program (docs/performance.md: with linalg.parts, 2-3.8x faster than the unpacked scan). The
-    values do not depend on ``segment``."""
-    state, n = select(config).init(config, params, draw), config.n_records
+    A loop with its own step adjoint (``Loop.own_adjoint``) runs the reverse mode of
+    :func:`_adjoint_rollout`: per step its input state and RK4 slopes, per period its probe's
+    linearization. Otherwise the scans carry the loop state packed (:func:`packed`) and every step is
+    checkpointed, so the backward pass stores one packed state per step and each step's adjoint
+    is one straight program (docs/performance.md: with linalg.parts, 2-3.8x faster than the
+    unpacked scan)."""
+    loop, n = select(config), config.n_records
+    state = loop.init(config, params, draw)
+    if loop.own_adjoint(config):
+        return _adjoint_rollout(config, segment, params, draw, state)
     x, body, unpack = _final_scan(config, params, draw, state, checkpointed=segment > 0)
     if segment <= 1:
         return unpack(jax.lax.scan(body, x, None, length=n)[0])
@@ -103,17 +109,12 @@ def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int =
 
 
 def _final_scan(config: LoopConfig, params: Params, draw: Draw, state, checkpointed: bool):
-    """(carry, period body, unpack) of :func:`rollout_final`'s scan from the initial ``state``:
-    the body probes, then runs ``record_every`` steps; ``checkpointed``: the body is a
-    ``jax.checkpoint``."""
+    """(carry, period body, unpack) of :func:`rollout_final`'s scan from the initial ``state``
+    for a loop without a step adjoint of its own: the body probes, then runs ``record_every``
+    checkpointed steps; ``checkpointed``: the body is a ``jax.checkpoint``."""
     loop = select(config)
-    if loop.own_adjoint(config) and not checkpointed:
-        period = record_period(config, params, draw, "probe")
-        return state, lambda s, _: (period(s, None)[0], None), lambda s: s
     pack, unpack = packed(state)
-    step = lambda x: pack(loop.step(config, params, draw, unpack(x)))
-    if not loop.own_adjoint(config):
-        step = jax.checkpoint(step)
+    step = jax.checkpoint(lambda x: pack(loop.step(config, params, draw, unpack(x))))
 
     def period(x, _):
         x = pack(observed(config, params, draw, unpack(x), "probe")[0])
@@ -121,18 +122,210 @@ def _final_scan(config: LoopConfig, params: Params, draw: Draw, state, checkpoin
     return pack(state), (jax.checkpoint(period) if checkpointed else period), unpack
 
 
+def cotangent_leaves(like, keep=None):
+    """(flat, unflat) of the cotangents of a pytree shaped as ``like`` (what ``jax.vjp`` takes
+    and gives): the list of the cotangents of its inexact leaves flagged in ``keep`` (a bool per
+    leaf; None: all), and back, with zeros for the others (float0 for an integer leaf). A
+    symbolic zero (``jax.custom_derivatives.SymbolicZero``) is made a zero array."""
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    keep = [True] * len(leaves) if keep is None else keep
+    kept = [k and jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x, k in zip(leaves, keep, strict=True)]
+    zero = integrators.zero_cotangent
+
+    def flat(ct):
+        return [zero(c) if isinstance(c, SymbolicZero) else c
+                for c, k in zip(jax.tree_util.tree_leaves(ct), kept, strict=True) if k]
+
+    def unflat(cts):
+        it = iter(cts)
+        return jax.tree_util.tree_unflatten(treedef, [next(it) if k else zero(x) for x, k in zip(leaves, kept)])
+    return flat, unflat
+
+
+def _dataflow(closed, flagged) -> list[bool]:
+    """Which outputs of a traced function (``jax.make_jaxpr``) depend on its inputs flagged in
+    ``flagged`` (a bool per input leaf): an equation's outputs depend on its inputs, an input
+    passed straight through only on itself."""
+    dep = {v for v, f in zip(closed.jaxpr.invars, flagged, strict=True) if f}
+    for eqn in closed.jaxpr.eqns:
+        if any(not isinstance(v, Literal) and v in dep for v in eqn.invars):
+            dep.update(eqn.outvars)
+    return [not isinstance(v, Literal) and v in dep for v in closed.jaxpr.outvars]
+
+
+def perturbed_state(config: LoopConfig, params: Params, draw: Draw, state, params_flags, state_flags):
+    """The loop state's leaves that the flagged leaves of params and state reach over the rollout
+    (a bool per leaf): the fixpoint of the dataflow of one step and one probe (:func:`_dataflow`).
+    The others (the measured p(0), the nominal surface, ...) hold no derivative, and the backward
+    pass of :func:`_adjoint_rollout` carries no cotangent for them."""
+    loop = select(config)
+    shapes = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
+                                    (params, draw, state))
+    n_d = len(jax.tree_util.tree_leaves(draw))
+    traced = [jax.make_jaxpr(lambda p, d, s: loop.step_with_slopes(config, p, d, s)[0])(*shapes),
+              jax.make_jaxpr(lambda p, d, s: observed(config, p, d, s, "probe")[0])(*shapes)]
+    flags = list(state_flags)
+    while True:
+        reached = [_dataflow(c, list(params_flags) + [False] * n_d + flags) for c in traced]
+        new = [f or a or b for f, a, b in zip(flags, *reached, strict=True)]
+        if new == flags:
+            return flags
+        flags = new
+
+
+@functools.partial(jax.tree_util.register_static)
+@dataclasses.dataclass(frozen=True)
+class _Flags:
+    """Which leaves of params and of the loop state are differentiated (a residual with no array)."""
+
+    params: tuple
+    state: tuple
+
+
+class _Adjoint(NamedTuple):
+    """The pieces of :func:`_adjoint_rollout` for one (config, params, draw), over packed states."""
+
+    periods: Callable      # (x, m) -> x after m record periods
+    residuals: Callable    # (x, m) -> (x after m periods, their residuals)
+    reverse: Callable      # ((ct_x, params_bar), residuals) -> (ct_x, params_bar) before those periods
+    pack: Callable
+    unpack: Callable
+    ct: tuple              # (flat, unflat) of the state's cotangents (:func:`cotangent_leaves`)
+    ct_params: tuple       # (flat, unflat) of the params' cotangents
+
+
+def _adjoint(config: LoopConfig, params: Params, draw: Draw, state, flags: _Flags | None = None) -> _Adjoint:
+    loop = select(config)
+    pack, unpack = packed(state)
+    ct_pack, ct_unpack = cotangent_leaves(state, None if flags is None else flags.state)
+    p_pack, p_unpack = cotangent_leaves(params, None if flags is None else flags.params)
+    observe = lambda p, s: observed(config, p, draw, s, "probe")[0]
+    trees = None if flags is None else tuple(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(t), f)
+                                             for t, f in ((params, flags.params), (state, flags.state)))
+    step = lambda x: (lambda s, K: (pack(s), K))(*loop.step_with_slopes(config, params, draw, unpack(x)))
+
+    def period(x, _):
+        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x)[0], pack(observe(params, unpack(x)))), None
+
+    def period_residuals(x, _):
+        def one(y, _):
+            y_new, K = step(y)
+            return y_new, (y, K)
+        s, observe_back = integrators.flagged_vjp(observe, (params, unpack(x)), trees)
+        x_new, (xs, Ks) = jax.lax.scan(one, pack(s), None, length=config.record_every)
+        return x_new, (observe_back, xs, Ks)
+
+    def period_reverse(carry, res):
+        observe_back, xs, Ks = res
+
+        def one(c, r):
+            ct_x, p_bar = c
+            p_step, s_bar = loop.step_vjp(config, params, draw, unpack(r[0]), r[1], ct_unpack(ct_x), trees)
+            return (ct_pack(s_bar), _add(p_bar, p_pack(p_step))), None
+        (ct_x, p_bar), _ = jax.lax.scan(one, carry, (xs, Ks), reverse=True)
+        p_obs, s_bar = observe_back(ct_unpack(ct_x))
+        return (ct_pack(s_bar), _add(p_bar, p_pack(p_obs))), None
+
+    return _Adjoint(periods=lambda x, m: jax.lax.scan(period, x, None, length=m)[0],
+                    residuals=lambda x, m: jax.lax.scan(period_residuals, x, None, length=m),
+                    reverse=lambda carry, res: jax.lax.scan(period_reverse, carry, res, reverse=True)[0],
+                    pack=pack, unpack=unpack, ct=(ct_pack, ct_unpack), ct_params=(p_pack, p_unpack))
+
+
+def _batched_as(tree, ref):
+    """tree, its values unchanged, made to depend on the float scalar ``ref`` (plus
+    :func:`integrators.zeros_as`): under ``vmap`` with ref batched every leaf is, so the scans
+    that carry it batch their bodies in one pass (the rollout's scans nest three deep, and each
+    extra pass of an outer body re-batches the inner ones)."""
+    z = integrators.zeros_as(ref)
+    same = lambda x: x | (z != 0) if jnp.result_type(x) == jnp.bool_ else x + z.astype(jnp.result_type(x))
+    return jax.tree_util.tree_map(same, tree)
+
+
+def _first_float(tree):
+    """A float scalar of tree (a batched one under ``vmap`` where tree is: :func:`_batched_as`)."""
+    return next(x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)).ravel()[0]
+
+
+def _add(a, b):
+    return [x + y for x, y in zip(a, b, strict=True)]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _adjoint_rollout(config: LoopConfig, segment: int, params: Params, draw: Draw, state):
+    """The final state after ``config.n_records`` record periods from ``state``, for a loop with
+    its own step adjoint (``Loop.step_with_slopes``, ``Loop.step_vjp``), with the whole rollout's
+    reverse mode written out (issue 15): the forward pass keeps, per step, its packed input state
+    and RK4 slopes, and per period its probe's linearization (``segment`` = 0), or only every
+    ``segment``-th period's input state, each segment's residuals recomputed in the backward pass;
+    the backward pass runs the steps' VJPs and the periods' probe VJPs in reverse, carrying the
+    cotangents of the perturbed leaves only (:func:`perturbed_state`). JAX neither linearizes nor
+    transposes a scan of the rollout, nor re-batches their bodies under ``vmap``; the draw is not
+    differentiated."""
+    adj = _adjoint(config, params, draw, state)
+    return adj.unpack(adj.periods(_batched_as(adj.pack(state), _first_float(draw)), config.n_records))
+
+
+def _adjoint_rollout_fwd(config, segment, params, draw, state):
+    perturbed = lambda t: tuple(x.perturbed for x in jax.tree_util.tree_leaves(t))
+    p_flags, s_flags = perturbed(params), perturbed(state)
+    params, draw, state = custom_vjp_primal_tree_values((params, draw, state))
+    flags = _Flags(p_flags, tuple(perturbed_state(config, params, draw, state, p_flags, s_flags)))
+    adj, n = _adjoint(config, params, draw, state, flags), config.n_records
+    x = _batched_as(adj.pack(state), _first_float(draw))
+    if segment <= 0:
+        x, res = adj.residuals(x, n)
+        return adj.unpack(x), (params, draw, state, flags, res)
+    outer, rem = divmod(n, segment)
+    x, starts = jax.lax.scan(lambda x, _: (adj.periods(x, segment), x), x, None, length=outer)
+    last = x
+    if rem:
+        x = adj.periods(x, rem)
+    return adj.unpack(x), (params, draw, state, flags, (starts, last))
+
+
+def _adjoint_rollout_bwd(config, segment, res, ct):
+    params, draw, state, flags, saved = res
+    adj, n = _adjoint(config, params, draw, state, flags), config.n_records
+    (ct_pack, ct_unpack), (p_pack, p_unpack) = adj.ct, adj.ct_params
+    carry = _batched_as((ct_pack(ct), p_pack(jax.tree_util.tree_map(jnp.zeros_like, params))), _first_float(saved))
+    if segment <= 0:
+        carry = adj.reverse(carry, saved)
+    else:
+        starts, last = saved
+        outer, rem = divmod(n, segment)
+        if rem:
+            carry = adj.reverse(carry, adj.residuals(last, rem)[1])
+        carry = jax.lax.scan(lambda c, x: (adj.reverse(c, adj.residuals(x, segment)[1]), None), carry, starts,
+                             reverse=True)[0]
+    ct_x, p_bar = carry
+    return p_unpack(p_bar), None, ct_unpack(ct_x)
+
+
+_adjoint_rollout.defvjp(_adjoint_rollout_fwd, _adjoint_rollout_bwd, symbolic_zeros=True)
+
+
 def kept_bytes(config: LoopConfig, params: Params, draw: Draw) -> int:
     """Bytes the backward pass of :func:`rollout_final` with ``segment`` = 0 keeps for one draw:
-    the residuals of one record period's VJP (shapes only, ``jax.eval_shape``: nothing runs)
-    times the periods. Loop-invariant residuals (the draw, the gains) are counted in every period,
-    so this is an upper bound."""
+    the residuals of the record periods (shapes only, ``jax.eval_shape``: nothing runs). For a
+    loop without its own step adjoint, one period's VJP residuals times the periods, counting the
+    loop-invariant ones (the draw, the gains) in every period: an upper bound."""
+    if select(config).own_adjoint(config):
+        def residuals(params, draw):
+            state = select(config).init(config, params, draw)
+            adj = _adjoint(config, params, draw, state)
+            return adj.residuals(adj.pack(state), config.n_records)[1]
+        return _nbytes(jax.eval_shape(residuals, params, draw))
+
     def residuals(params, draw):
         state = select(config).init(config, params, draw)
         period = lambda p, x: _final_scan(config, p, draw, state, False)[1](x, None)[0]
         return jax.vjp(period, params, _final_scan(config, params, draw, state, False)[0])[1]
-    residuals = jax.eval_shape(residuals, params, draw)
-    per_period = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(residuals))
-    return per_period * config.n_records
+    return _nbytes(jax.eval_shape(residuals, params, draw)) * config.n_records
+
+
+def _nbytes(tree) -> int:
+    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
 
 
 class Series(NamedTuple):
