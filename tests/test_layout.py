@@ -39,7 +39,11 @@ def test_both_loops_are_one_interface_selected_by_the_config():
     for kind in ("chain", "mjx"):
         assert rollout.select(base.LoopConfig(plant=kind)) is cascade.LOOP
     for loop in (kinematic.LOOP, cascade.LOOP):
-        assert isinstance(loop, base.Loop) and all(callable(f) for f in loop)
+        assert isinstance(loop, base.Loop)
+        assert all(callable(f) for f in (loop.init, loop.step, loop.record, loop.probe, loop.estimates, loop.own_adjoint))
+        # The step's own reverse mode: both pieces or neither (the rollout runs them, loop.rollout).
+        assert (loop.step_with_slopes is None) == (loop.step_vjp is None)
+    assert callable(kinematic.LOOP.step_vjp) and cascade.LOOP.step_vjp is None
     assert isinstance(cascade.plant(base.LoopConfig(plant="chain")), ChainPlant)
     assert isinstance(cascade.plant(base.LoopConfig(plant="mjx")), MjxPlant)
 
