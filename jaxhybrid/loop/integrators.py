@@ -10,6 +10,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 INTEGRATORS = ("rk4", "euler", "sampled")
 
@@ -69,6 +70,26 @@ def zero_cotangent(x):
     if _inexact(x):
         return jnp.zeros(jnp.shape(x), jnp.result_type(x))
     return np.zeros(jnp.shape(x), jax.dtypes.float0)
+
+
+def cotangent_leaves(like, keep=None):
+    """(flat, unflat) of the cotangents of a pytree shaped as ``like`` (what ``jax.vjp`` takes
+    and gives): the list of the cotangents of its inexact leaves flagged in ``keep`` (a bool per
+    leaf; None: all), and back, with zeros for the others (float0 for an integer leaf). A
+    symbolic zero (``jax.custom_derivatives.SymbolicZero``) is made a zero array."""
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    keep = [True] * len(leaves) if keep is None else keep
+    kept = [k and _inexact(x) for x, k in zip(leaves, keep, strict=True)]
+    zero = zero_cotangent
+
+    def flat(ct):
+        return [zero(c) if isinstance(c, SymbolicZero) else c
+                for c, k in zip(jax.tree_util.tree_leaves(ct), kept, strict=True) if k]
+
+    def unflat(cts):
+        it = iter(cts)
+        return jax.tree_util.tree_unflatten(treedef, [next(it) if k else zero(x) for x, k in zip(leaves, kept)])
+    return flat, unflat
 
 
 def flagged_vjp(f, args: tuple, flags=None):
@@ -132,10 +153,7 @@ def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp, flags=None):
     live within one iteration, so nothing is stacked per residual leaf."""
     dtype = jax.tree_util.tree_leaves(X)[0].dtype
     incr_bar = _scale(X_new_bar, dt)
-    leaves, tree = jax.tree_util.tree_flatten(consts)
-    moving = [bool(m) and _inexact(x) for x, m in
-              zip(leaves, [True] * len(leaves) if flags is None else jax.tree_util.tree_leaves(flags), strict=True)]
-    flags = jax.tree_util.tree_unflatten(tree, moving)
+    flat, unflat = cotangent_leaves(consts, None if flags is None else jax.tree_util.tree_leaves(flags))
 
     def stage(carry, xs):
         back, X_acc, c_acc = carry
@@ -143,17 +161,15 @@ def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp, flags=None):
         k_bar = _axpy(c[1], incr_bar, back)
         Xs = _axpy(c[0] * dt, k_prev, X)
         _, vjp = flagged_vjp(lambda Y, cs: field_of(cs)(Y, t + c[0] * dt)[0], (Xs, consts),
-                             (jax.tree_util.tree_map(lambda _: True, Xs), flags))
+                             None if flags is None else (jax.tree_util.tree_map(lambda _: True, Xs), flags))
         Xs_bar, cs_bar = vjp(k_bar)
-        cs_bar = [x for x, m in zip(jax.tree_util.tree_leaves(cs_bar), moving) if m]
-        return (_scale(Xs_bar, c[0] * dt), tree_add(X_acc, Xs_bar), [a + b for a, b in zip(c_acc, cs_bar)]), None
+        return (_scale(Xs_bar, c[0] * dt), tree_add(X_acc, Xs_bar), [a + b for a, b in zip(c_acc, flat(cs_bar))]), None
 
     zero = jax.tree_util.tree_map(zeros_as, X)
     K_prev = jax.tree_util.tree_map(lambda k: k[2::-1], K)  # k_3, k_2, k_1: the inputs of stages 4, 3, 2
     batched = zeros_as(jax.tree_util.tree_leaves(K)[0][0].ravel()[0])  # see zeros_as
-    zero_c = [jnp.zeros_like(x) + batched for x, m in zip(leaves, moving) if m]
+    zero_c = [x + batched for x in flat(jax.tree_util.tree_map(zero_cotangent, consts))]
     (back, X_acc, c_acc), _ = jax.lax.scan(stage, (zero, zero, zero_c), (jnp.array(_RK4[:0:-1], dtype), K_prev))
-    it = iter(c_acc)
-    c_acc = jax.tree_util.tree_unflatten(tree, [next(it) if m else zero_cotangent(x) for x, m in zip(leaves, moving)])
+    c_acc = unflat(c_acc)
     X1_bar, c1_bar = first_vjp(_axpy(_RK4[0][1], incr_bar, back))
     return tree_add(tree_add(X_new_bar, X_acc), X1_bar), tree_add(c_acc, c1_bar)

@@ -15,7 +15,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import SymbolicZero, custom_vjp_primal_tree_values
+from jax.custom_derivatives import custom_vjp_primal_tree_values
 from jax.extend.core import Literal
 
 from . import cascade, devices, integrators, kinematic, metrics
@@ -122,26 +122,6 @@ def _final_scan(config: LoopConfig, params: Params, draw: Draw, state, checkpoin
     return pack(state), (jax.checkpoint(period) if checkpointed else period), unpack
 
 
-def cotangent_leaves(like, keep=None):
-    """(flat, unflat) of the cotangents of a pytree shaped as ``like`` (what ``jax.vjp`` takes
-    and gives): the list of the cotangents of its inexact leaves flagged in ``keep`` (a bool per
-    leaf; None: all), and back, with zeros for the others (float0 for an integer leaf). A
-    symbolic zero (``jax.custom_derivatives.SymbolicZero``) is made a zero array."""
-    leaves, treedef = jax.tree_util.tree_flatten(like)
-    keep = [True] * len(leaves) if keep is None else keep
-    kept = [k and jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x, k in zip(leaves, keep, strict=True)]
-    zero = integrators.zero_cotangent
-
-    def flat(ct):
-        return [zero(c) if isinstance(c, SymbolicZero) else c
-                for c, k in zip(jax.tree_util.tree_leaves(ct), kept, strict=True) if k]
-
-    def unflat(cts):
-        it = iter(cts)
-        return jax.tree_util.tree_unflatten(treedef, [next(it) if k else zero(x) for x, k in zip(leaves, kept)])
-    return flat, unflat
-
-
 def _dataflow(closed, flagged) -> list[bool]:
     """Which outputs of a traced function (``jax.make_jaxpr``) depend on its inputs flagged in
     ``flagged`` (a bool per input leaf): an equation's outputs depend on its inputs, an input
@@ -190,15 +170,15 @@ class _Adjoint(NamedTuple):
     reverse: Callable      # ((ct_x, params_bar), residuals) -> (ct_x, params_bar) before those periods
     pack: Callable
     unpack: Callable
-    ct: tuple              # (flat, unflat) of the state's cotangents (:func:`cotangent_leaves`)
+    ct: tuple              # (flat, unflat) of the state's cotangents (:func:`integrators.cotangent_leaves`)
     ct_params: tuple       # (flat, unflat) of the params' cotangents
 
 
 def _adjoint(config: LoopConfig, params: Params, draw: Draw, state, flags: _Flags | None = None) -> _Adjoint:
     loop = select(config)
     pack, unpack = packed(state)
-    ct_pack, ct_unpack = cotangent_leaves(state, None if flags is None else flags.state)
-    p_pack, p_unpack = cotangent_leaves(params, None if flags is None else flags.params)
+    ct_pack, ct_unpack = integrators.cotangent_leaves(state, None if flags is None else flags.state)
+    p_pack, p_unpack = integrators.cotangent_leaves(params, None if flags is None else flags.params)
     observe = lambda p, s: observed(config, p, draw, s, "probe")[0]
     trees = None if flags is None else tuple(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(t), f)
                                              for t, f in ((params, flags.params), (state, flags.state)))
