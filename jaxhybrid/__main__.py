@@ -1,6 +1,4 @@
 """``python -m jaxhybrid``: the ``jaxhybrid`` command line (:mod:`jaxhybrid.app.cli`)."""
-import sys
+from .app.cli import entry
 
-from .app.cli import main
-
-sys.exit(main())
+entry()

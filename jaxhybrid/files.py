@@ -1,5 +1,12 @@
-"""Atomic file writes: every file the package writes goes through here, so that a reader (or a
-rerun after ``kill -9``) sees the old state or the whole new file, never a part."""
+"""Atomic file writes, so that a reader (or a rerun after ``kill -9``) sees the old state or the
+whole new file, never a part.
+
+Every file the package writes goes through here: the run folders' tables (CSV, Parquet), JSON,
+TOML, ``timeseries.npz``, the tuner's checkpoint, the sweep's chunks, ``report.md``, the PNG
+figures (``app.figures.save``), ``animate --still``'s PNG, ``export-mjcf``'s and
+``robot.mjcf.write_mjcf``'s MJCF (:func:`write_atomic`), and the videos, which ffmpeg writes by
+file name to a temporary name that :func:`commit` then puts in place. (The run folder's lock file,
+``app.run_folder``, is the one file written in place: it is a lock, not a result.)"""
 from __future__ import annotations
 
 import os
@@ -15,14 +22,23 @@ def write_atomic(path: Path, write) -> None:
     try:
         with open(tmp, "wb") as fh:
             write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        commit(tmp, path)
     except BaseException:  # an error or Ctrl-C mid-write: the old file stays, the part goes
         tmp.unlink(missing_ok=True)
         raise
+
+
+def commit(tmp: Path, path: Path) -> None:
+    """Put the complete file ``tmp`` (in ``path``'s folder) in place as ``path``: fsync it, rename
+    it over ``path``, fsync the folder."""
+    fd = os.open(tmp, os.O_RDONLY)
     try:
-        fd = os.open(path.parent, os.O_RDONLY)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    try:
+        fd = os.open(Path(path).parent, os.O_RDONLY)
         os.fsync(fd)
         os.close(fd)
     except OSError:

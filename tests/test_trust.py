@@ -259,7 +259,7 @@ def test_bench_keeps_every_point_it_measured_when_killed(tmp_path, monkeypatch):
 
     def write(path, fn):
         calls.append(Path(path).name)
-        if len(calls) == 3:
+        if calls.count("bench.json") == 3 and Path(path).name == "bench.json":
             def killed(fh):
                 fn(fh)
                 raise KeyboardInterrupt  # after the bytes, before the rename
@@ -283,8 +283,29 @@ def test_reproduce_writes_through_the_atomic_writer(tmp_path, monkeypatch):
     fake = ({"status": "ok", "t_contact_s": 1.0}, {"t": np.zeros(3)})
     monkeypatch.setattr(reproduce, "run_case", lambda cfg: fake)
     reproduce.reproduce(tmp_path, runs=["paper"], figures=False, log=lambda s: None)
-    assert sorted(written) == sorted(p.name for p in tmp_path.iterdir())
-    assert set(written) == {"config.toml", "metrics.json", "metrics.csv", "timeseries.npz", "report.md"}
+    from jaxhybrid.app import run_folder
+    assert sorted(written) == sorted(p.name for p in tmp_path.iterdir() if p.name != run_folder.LOCK)
+    assert set(written) == {"config.toml", "metrics.json", "metrics.csv", "timeseries.npz", "report.md",
+                            run_folder.MARKER}
+
+
+def test_figures_videos_and_mjcf_go_through_the_atomic_writer(tmp_path, monkeypatch):
+    """The figures' one writer, the video writer and write_mjcf put complete files in place by
+    rename (files.commit): a cut run leaves the old file or the new one."""
+    import matplotlib.pyplot as plt
+    from jaxhybrid.app import figures, video
+    from jaxhybrid.robot import mjcf
+    written = []
+    real = os.replace
+    monkeypatch.setattr(files.os, "replace", lambda a, b: (written.append(Path(b).name), real(a, b)))
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    figures.save(fig, tmp_path, "fig.png")
+    assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    video.write_video(tmp_path / "v.gif", [np.zeros((16, 16, 3), np.uint8)] * 2, 10.0, (16, 16))
+    mjcf.write_mjcf(tmp_path / "arm.xml", [0.3, 0.2, 0.1])
+    assert written == ["fig.png", "v.gif", "arm.xml"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["arm.xml", "fig.png", "v.gif"]  # no temporary left
 
 
 # ----------------------------------------------------------------------------- bounds on work

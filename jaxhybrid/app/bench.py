@@ -40,7 +40,7 @@ from ..files import write_text
 from ..loop import cascade, devices, rollout, scenario
 from ..plants.contact import no_contact
 from ..sweep import block
-from . import config
+from . import config, run_folder
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad",
            "tune-grad-chain", "tune-step")
@@ -213,7 +213,11 @@ def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float
     """``robot``: robot.model of the kinematic and plant/cascade schemes (None: the paper's arm)."""
     over = None if robot is None else {"robot": {"model": robot}}
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with run_folder.claim(out, "bench"):  # a bench folder, locked until the bench ends
+        return _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over)
+
+
+def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over) -> list[dict]:
     info = machine()
     records = []
     # All float32 points first: the first float64 point turns x64 on for the process.

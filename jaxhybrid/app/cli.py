@@ -241,21 +241,59 @@ def main(argv=None) -> int:
                 else "configuration error")
         print(f"jaxhybrid {args.command}: {kind}: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # the disk is full, the folder became read-only, ...: what is written is kept
+        print(f"jaxhybrid {args.command}: {write_error(e, getattr(args, 'out', None))}", file=sys.stderr)
+        return 2
+
+
+def write_error(exc: OSError, out) -> str:
+    """The one line of a file-system error during a run (exit code 2, as for a bad setting): what
+    failed, where, and that a rerun resumes (every file is written atomically: nothing half-written
+    is left, and a sweep or a tuning run keeps its finished chunks and checkpoints)."""
+    import errno
+    where = str(exc.filename or out or "the run folder")
+    where = where if len(where) <= 200 else where[:200] + "..."
+    what = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.EROFS: "cannot write",
+            errno.EACCES: "cannot write", errno.EPERM: "cannot write"}.get(exc.errno, "file system error")
+    return (f"{what}: {where}: {exc.strerror or exc}; what was finished is kept: fix that and rerun the same "
+            f"command (a sweep or a tuning run resumes)")
+
+
+def entry() -> None:
+    """The console script: :func:`main`, then the process ends with its exit code. A run stopped by
+    an error (a full disk, Ctrl-C) may leave device threads inside XLA; a normal interpreter exit
+    would then abort in C++ (rc 134) while tearing them down, so the process exits at once instead,
+    its output flushed (every file it wrote is already complete: atomic writes)."""
+    import os
+    import threading
+    try:
+        rc = main()
+    except KeyboardInterrupt:
+        print("jaxhybrid: interrupted; what was finished is kept: rerun the same command to resume",
+              file=sys.stderr)
+        rc = 130
+    if threading.active_count() > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
 
 
 def _check_paths(args) -> None:
     """Where a command writes must be a folder (``--out``) or a file (export-mjcf's path): say so
     before any work, never as a traceback from mkdir or open."""
     from pathlib import Path
+    from .run_folder import KINDS as RUN_KINDS, check_path, precheck
     out = getattr(args, "out", None)
     if args.command == "animate":  # its --out is the video file
         if out is not None and Path(out).is_dir():
             raise ConfigError(f"--out {out}: is a directory; give the video's file name (.mp4, .gif; .png "
                               f"with --still)", field="--out")
         return
-    if out is not None and Path(out).exists() and not Path(out).is_dir():
-        raise ConfigError(f"--out {out}: is a file; give a folder for the run (it is created if missing)",
-                          field="--out")
+    if out is not None:
+        check_path(out)  # empty, a file, a dangling symlink, a loop, under a file
+        if args.command in RUN_KINDS:  # another command's folder, one in use, one not writable: at once
+            precheck(out, args.command)
     if args.command == "export-mjcf" and Path(args.path).is_dir():
         raise ConfigError(f"{args.path}: is a directory; give the .xml file to write", field="path")
 
@@ -366,4 +404,4 @@ def _dispatch(args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

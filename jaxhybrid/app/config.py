@@ -6,7 +6,12 @@ Every field is checked before anything is compiled; a bad value raises
 from __future__ import annotations
 
 import copy
+import errno
 import math
+import os
+import reprlib
+import stat
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -40,6 +45,80 @@ INF = math.inf
 # numbers (loop.base.Record) are ~0.25 GB per run in float32, and reproduce keeps four runs.
 MAX_STEPS = 10**8
 MAX_RECORDS = 10**6
+
+# The deepest list nesting a setting takes is 2 (a matrix, a list of [a, b] pairs); deeper is
+# refused before numpy (whose arrays stop at 64 dimensions) or a recursive repr sees it.
+MAX_NEST = 8
+
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxtuple, _SHORT.maxdict = 3, 10, 10, 4
+_SHORT.maxstring, _SHORT.maxlong, _SHORT.maxother = 60, 40, 60
+_LONG_TEXT = 60
+
+
+def echo(value, name: bool = False) -> str:
+    """A user's value as every error message shows it: its repr, abbreviated (the first entries
+    of a long list and its length, the start of a long text and its length, lists cut three
+    levels deep), so that a 1e6-entry array or a 50-MB text gives a short line. ``name``: a key
+    (a setting's or a section's name), shown as is, not quoted."""
+    if name:
+        text = str(value)
+        return text if len(text) <= _LONG_TEXT else f"{text[:40]}... ({len(text)} characters)"
+    try:
+        text = _SHORT.repr(value)
+    except ValueError:  # an integer beyond Python's int-to-text limit
+        return f"<an integer of more than {sys.get_int_max_str_digits()} digits>"
+    if isinstance(value, str) and len(value) > _SHORT.maxstring:
+        text += f" ({len(value)} characters)"
+    elif isinstance(value, (list, tuple, dict)) and len(value) > _SHORT.maxlist:
+        text += f" ({len(value)} entries)"
+    return text
+
+
+def suggest(word, choices, fmt: str = "{}") -> str:
+    """:func:`did_you_mean` for a short text; '' for anything else (a list, a 50-MB text: no
+    string matching over it)."""
+    return did_you_mean(word, choices, fmt) if isinstance(word, str) and len(word) <= _LONG_TEXT else ""
+
+
+def is_number(x) -> bool:
+    """A number: int or float (or a numpy one, from the Python API), not a boolean (Python's
+    bool is an int)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _numeric_leaf(x) -> bool:
+    """A number, or a numpy array of numbers (the Python API may pass one whole)."""
+    return is_number(x) or (isinstance(x, np.ndarray) and x.dtype.kind in "iuf")
+
+
+def as_numbers(value) -> tuple[np.ndarray | None, str | None]:
+    """``value`` (a TOML number, or lists of them nested as an array) as a float array:
+    ``(array, None)``, or ``(None, why)`` naming the first entry that is not a number (text,
+    a boolean, a table), a list that mixes numbers and lists, nesting deeper than
+    :data:`MAX_NEST`, ragged rows or an integer beyond the float range. Walks the lists level by
+    level (no recursion), before numpy sees them (which reads "0.3" and true as numbers)."""
+    level, depth, none = [value], 0, object()
+    while True:
+        bad = next((x for x in level if not (_numeric_leaf(x) or isinstance(x, (list, tuple)))), none)
+        if bad is not none:
+            return None, ("not a number or list of numbers" if depth == 0 else
+                          f"entry {echo(bad)} is not a number")
+        lists = sum(isinstance(x, (list, tuple)) for x in level)
+        if not lists:
+            break
+        if lists != len(level):
+            return None, "a list that mixes numbers and lists"
+        depth += 1
+        if depth > MAX_NEST:
+            return None, f"lists nested more than {MAX_NEST} deep"
+        level = [y for x in level for y in x]
+    try:
+        return np.asarray(value, dtype=float), None
+    except OverflowError:
+        return None, "a number beyond the float range (+-1.8e308)"
+    except ValueError:
+        return None, "ragged lists (rows of different lengths)"
 
 
 class Field:
@@ -91,12 +170,12 @@ class Field:
 
     def check(self, name, value, dims: dict | None = None):
         def fail(why):
-            raise ConfigError(f"{name} = {value!r}: {why}; allowed: {self.range_text(dims)}", field=name)
+            raise ConfigError(f"{name} = {echo(value)}: {why}; allowed: {self.range_text(dims)}", field=name)
         if value is None and self.default is None:
             return None
         if self.choices is not None:
             if value not in self.choices:
-                fail("unknown option" + did_you_mean(value, self.choices, "{!r}"))
+                fail("unknown option" + suggest(value, self.choices, "{!r}"))
             return value
         if value is None and self.default is None:
             return None
@@ -111,24 +190,23 @@ class Field:
                 fail("a name is repeated")
             return list(value)
         if self.kind == "pairs":
-            arr = np.asarray(value, dtype=float) if isinstance(value, list) and value and all(
-                isinstance(v, list) and len(v) == 2 and not any(isinstance(x, (bool, str)) for x in v)
-                for v in value) else None
-            if arr is None:
-                fail("not a non-empty list of [a, b] number pairs")
+            arr, why = as_numbers(value)
+            if why:
+                fail(why)
+            if arr.ndim != 2 or not len(arr) or arr.shape[1] != 2:
+                fail(f"not a non-empty list of [a, b] number pairs (shape {arr.shape}, not k x 2)")
             if not np.all(np.isfinite(arr)) or self.outside(arr):
                 fail("out of range")
             return arr.tolist()
         if self.kind == "bool":
             if not isinstance(value, bool):
-                raise ConfigError(f"{name} = {value!r}: must be true or false", field=name)
+                raise ConfigError(f"{name} = {echo(value)}: must be true or false", field=name)
             return value
         if isinstance(value, bool) or isinstance(value, str):
             fail("not a number")
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            fail("not a number or list of numbers")
+        arr, why = as_numbers(value)
+        if why:
+            fail(why)
         if arr.shape not in self.resolved_shapes(dims):
             fail(f"wrong shape {arr.shape}")
         if self.kind == "int":
@@ -316,11 +394,11 @@ def merge(base: dict, overrides: dict, where: str = "", other_sections: tuple = 
         if sec not in SCHEMA:
             elsewhere = {"sweep": "jaxhybrid sweep and tune", "uncertainty": "jaxhybrid sweep and tune",
                          "tune": "jaxhybrid tune"}.get(sec) if not other_sections else None
-            raise ConfigError(f"{where}unknown section [{sec}]" + did_you_mean(sec, known, "[{}]")
+            raise ConfigError(f"{where}unknown section [{echo(sec, name=True)}]" + suggest(sec, known, "[{}]")
                               + (f" (a table of {elsewhere}, not of this command)" if elsewhere else "")
                               + f"; sections: {', '.join(known)}", field=sec)
         if not isinstance(body, dict):
-            raise ConfigError(f"{where}[{sec}] must be a table of settings")
+            raise ConfigError(f"{where}[{sec}] must be a table of settings, got {sec} = {echo(body)}", field=sec)
         check_names(where, sec, body, SCHEMA[sec])
         out[sec].update(body)
     return out
@@ -378,7 +456,7 @@ def _resolve_robot(cfg: dict) -> tuple[dict, robot_model.Loaded, dict]:
     theta0 = fields["theta0"].check("robot.theta0", cfg["robot"]["theta0"], dims)
     if theta0 is None:
         if loaded.theta0 is None:
-            raise ConfigError(f"robot.theta0: unset, and robot.model = {r['model']!r} has no <key name='home'>; "
+            raise ConfigError(f"robot.theta0: unset, and robot.model = {echo(r['model'])} has no <key name='home'>; "
                               f"allowed: robot.theta0 = a list of {dims['n']} joint angles [rad] (joints "
                               f"{', '.join(loaded.robot.joints)})", field="robot.theta0")
         theta0 = loaded.theta0.tolist()
@@ -414,7 +492,7 @@ def validate(cfg: dict) -> dict:
     for name in ("Gamma_p", "Gamma_s"):
         G = gain_matrix(g[name], dims["n_k"])
         if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
-            raise ConfigError(f"gains.{name} = {g[name]!r}: must be symmetric positive semi-definite "
+            raise ConfigError(f"gains.{name} = {echo(g[name])}: must be symmetric positive semi-definite "
                               f"(a scalar or diagonal entries >= 0)", field=f"gains.{name}")
     if c["contact_threshold"] >= out["scenario"]["f_d"]:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be < scenario.f_d = "
@@ -447,11 +525,12 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
                           f"min({', '.join(taus)}) / 2 = {0.5 * tau:g} s "
                           f"(else the filters are inaccurate, and unstable for dt > ~2 tau)", field="integrator.dt")
-    n_steps = int(round(i["duration"] / i["dt"]))  # before the cut to whole record periods
-    if n_steps > MAX_STEPS:
-        raise ConfigError(f"integrator.dt = {i['dt']!r}: {n_steps:.3g} steps over integrator.duration = "
+    steps = i["duration"] / i["dt"]  # a float first: a tiny dt gives inf steps, which int() refuses
+    if not math.isfinite(steps) or round(steps) > MAX_STEPS:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: {steps:.3g} steps over integrator.duration = "
                           f"{i['duration']!r} s; allowed: at most {MAX_STEPS:.0e} steps per run (dt >= "
                           f"{i['duration'] / MAX_STEPS:.3g} s for this duration)", field="integrator.dt")
+    n_steps = int(round(steps))  # before the cut to whole record periods
     if abs(n_steps * i["dt"] - i["duration"]) > 1e-9 * i["duration"]:
         raise ConfigError(f"integrator.duration = {i['duration']!r}: must be a whole number of steps of "
                           f"integrator.dt = {i['dt']!r}", field="integrator.duration")
@@ -499,23 +578,24 @@ def _check_task(out: dict) -> None:
     approach stalls before contact, as for scenario.f_d)."""
     t, thr = out["task"], out["controller"]["contact_threshold"]
     if t["path"] == "waypoints" and t["points"] is None:
+        # field: the setting that asks for them (so the error names the file that set it)
         raise ConfigError("task.points: task.path = 'waypoints' needs the points, e.g. points = [[0.05, 0.0], "
-                          "[0.05, 0.05]]", field="task.points")
+                          "[0.05, 0.05]]", field="task.path")
     if t["path"] == "waypoints":
         P = np.vstack([[0.0, 0.0], np.asarray(t["points"])])
         if np.any(np.linalg.norm(np.diff(P, axis=0), axis=1) < 1e-6):
-            raise ConfigError(f"task.points = {t['points']!r}: two consecutive points (p(0) = [0, 0] first) "
+            raise ConfigError(f"task.points = {echo(t['points'])}: two consecutive points (p(0) = [0, 0] first) "
                               f"coincide", field="task.points")
     if t["force"] == "steps":
         if t["steps"] is None:
             raise ConfigError("task.steps: task.force = 'steps' needs the steps, e.g. steps = [[10.0, 15.0]]",
-                              field="task.steps")
+                              field="task.force")
         times = [s[0] for s in t["steps"]]
         if any(b <= a for a, b in zip(times, times[1:])):
-            raise ConfigError(f"task.steps = {t['steps']!r}: the times must increase", field="task.steps")
+            raise ConfigError(f"task.steps = {echo(t['steps'])}: the times must increase", field="task.steps")
         low = min(s[1] for s in t["steps"])
         if low <= thr:
-            raise ConfigError(f"task.steps = {t['steps']!r}: every force must exceed controller.contact_threshold "
+            raise ConfigError(f"task.steps = {echo(t['steps'])}: every force must exceed controller.contact_threshold "
                               f"= {thr!r} N", field="task.steps")
     if t["force"] == "ramp" and t["force_initial"] <= thr:
         raise ConfigError(f"task.force_initial = {t['force_initial']!r}: must exceed controller.contact_threshold "
@@ -578,7 +658,7 @@ def _check_slotine_li_step(out: dict) -> None:
         j = int(bad[0])
         k_max = slotine_li_k_d_max(dt, L, M_ii)
         raise ConfigError(
-            f"gains.K_d = {g['K_d']!r}, gains.Lambda_d = {g['Lambda_d']!r}: joint {j + 1} has integrator.dt "
+            f"gains.K_d = {echo(g['K_d'])}, gains.Lambda_d = {echo(g['Lambda_d'])}: joint {j + 1} has integrator.dt "
             f"(K_d/M_hat + Lambda_d) = {rate[j]:.2f} > 1 with dt = {dt:g} s and the controller's inertia "
             f"M_hat_{j + 1}{j + 1}(theta0) = {M_ii[j]:.4g} kg m^2 (a 1-ms sampled Slotine-Li loop diverges near 2); "
             f"allowed: K_d_i <= (1/dt - Lambda_d_i) M_hat_ii = {np.array2string(k_max, precision=3)} N m s/rad "
@@ -625,33 +705,77 @@ class TomlDocument(dict):
     path: str = ""
 
 
-def load_toml(path: str | Path) -> TomlDocument:
-    """A TOML file as a dict; a missing, unreadable, non-UTF-8 or malformed file is a
-    ConfigError naming it (never a traceback)."""
+def load_toml(path: str | Path, field: str = "--config", what: str = "config file") -> TomlDocument:
+    """A TOML file as a dict; a missing, unreadable, non-UTF-8 or malformed file, a directory and
+    anything else that is not a regular file (a device such as /dev/null, a FIFO, a socket) or a
+    symlink loop is a ConfigError naming it and ``field`` (never a traceback). The path is
+    classified by ``os.stat`` before it is opened, and opened without blocking, so a FIFO never
+    blocks the command and /dev/zero is never read.
+
+    A UTF-8 byte-order mark at the start (what Notepad and other Windows editors write) is
+    skipped: TOML forbids it, but it carries no content, and a file that looks right in the
+    editor should read right."""
     path = Path(path)
-    if path.is_dir():
-        raise ConfigError(f"config file {str(path)!r} is a directory; give a TOML file", field="--config")
-    if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} not found", field="--config")
+    label = f"{what} {str(path)!r}"
+
+    def fail(why):
+        raise ConfigError(f"{label} {why}", field=field)
     try:
-        with open(path, "rb") as fh:
+        st = os.stat(path)
+    except FileNotFoundError:
+        fail("not found" + (" (a symlink to a missing file)" if path.is_symlink() else ""))
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            fail("is a symlink loop (it never reaches a file); give a TOML file")
+        fail(f"cannot be read: {e.strerror or e}")
+    if stat.S_ISDIR(st.st_mode):
+        fail("is a directory; give a TOML file")
+    if not stat.S_ISREG(st.st_mode):
+        fail(f"is not a regular file ({_file_kind(st.st_mode)}); give a TOML file")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        with open(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):  # replaced since the stat
+                fail(f"is not a regular file ({_file_kind(os.fstat(fh.fileno()).st_mode)}); give a TOML file")
+            bom = fh.read(len(UTF8_BOM)) == UTF8_BOM
+            if not bom:
+                fh.seek(0)
             doc = TomlDocument(tomllib.load(fh))
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}", field="--config") from None
+        raise ConfigError(f"{path}: not valid TOML: {echo(str(e))}", field=field) from None
+    except RecursionError:  # tomllib recurses once per level of nested arrays or inline tables
+        raise ConfigError(f"{path}: arrays or tables nested too deeply to read (hundreds of levels); no "
+                          f"setting nests deeper than {MAX_NEST}", field=field) from None
     except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); TOML "
-                          f"files are UTF-8", field="--config") from None
+        at = e.start + (len(UTF8_BOM) if bom else 0)
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {at}); TOML "
+                          f"files are UTF-8", field=field) from None
     except OSError as e:
-        raise ConfigError(f"config file {str(path)!r} cannot be read: {e.strerror or e}", field="--config") from None
+        fail(f"cannot be read: {e.strerror or e}")
+    except ValueError as e:  # an integer of more digits than Python converts (sys.int_info's limit)
+        raise ConfigError(f"{path}: a number too long to read ({echo(str(e))}); numbers are at most "
+                          f"{sys.get_int_max_str_digits()} digits", field=field) from None
     doc.path = str(path)
     return doc
+
+
+UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def _file_kind(mode: int) -> str:
+    """What a non-regular file is, in words (for the message)."""
+    for test, name in ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a file"
 
 
 def check_names(where: str, name: str, tab: dict, schema: dict) -> None:
     """Every key of the table [name] is a setting of ``schema``: else an error with a did-you-mean."""
     for k in tab:
         if k not in schema:
-            raise ConfigError(f"{where}unknown setting {name}.{k}" + did_you_mean(k, schema, name + ".{}")
+            raise ConfigError(f"{where}unknown setting {name}.{echo(k, name=True)}" + suggest(k, schema, name + ".{}")
                               + f"; settings of [{name}]: {', '.join(schema)}", field=f"{name}.{k}")
 
 
@@ -672,14 +796,18 @@ def check_table(where: str, name: str, tab: dict, schema: dict) -> dict:
 
 def load_gains(path: str | Path) -> dict:
     """A gains file (``jaxhybrid tune``'s DIR/gains.toml, or any TOML with only a [gains] table) as
-    an override: {"gains": {...}}; the values are checked with the rest of the config."""
-    d = load_toml(path)
+    an override: {"gains": {...}}, a :class:`TomlDocument` that remembers the file, so that an error
+    in a value names it as one in --config does (:func:`source`); the values are checked with the
+    rest of the config."""
+    d = load_toml(path, field="--gains", what="--gains file")
     other = [k for k in d if k != "gains"]
     if other or not isinstance(d.get("gains"), dict):
         raise ConfigError(f"{path}: a gains file holds one [gains] table and nothing else"
-                          + (f" (found [{other[0]}])" if other else ""))
-    check_names(f"{path}: ", "gains", d["gains"], SCHEMA["gains"])
-    return {"gains": d["gains"]}
+                          + (f" (found [{other[0]}])" if other else ""), field="--gains")
+    check_names(source(d), "gains", d["gains"], SCHEMA["gains"])
+    out = TomlDocument({"gains": d["gains"]})
+    out.path = d.path
+    return out
 
 
 def source(ov) -> str:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import os
+from pathlib import Path
 
 import matplotlib
 
@@ -21,6 +22,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from ..files import write_atomic  # noqa: E402
 
 DPI = 200
 ZOOM = (15.0, 30.0)  # steady-state window [s]
@@ -109,8 +112,11 @@ def save(fig, out_dir, name) -> str:
     the path as a string."""
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, name)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
+    fmt = os.path.splitext(name)[1].lstrip(".") or "png"
+    try:  # atomic, as every file of a run folder: a cut run leaves the old figure or the new one
+        write_atomic(Path(path), lambda fh: fig.savefig(fh, format=fmt, dpi=DPI, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -14,7 +14,7 @@ from ..files import write_atomic, write_text
 from ..loop import metrics, scenario
 from ..loop.rollout import simulate
 from . import config as config_mod
-from . import report
+from . import report, run_folder
 from . import tables
 from .tables import write_rows
 
@@ -124,7 +124,11 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
         raise ConfigError("run 'no_dynamic_adaptation' needs a dynamic plant (--plant chain or mjx)", field="--runs")
     cfgs = {name: config_mod.resolve(base, ALL_RUNS[name]) for name in runs}
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with run_folder.claim(out, "reproduce"):  # a reproduce folder, locked until the run ends
+        return _reproduce_claimed(out, base, cfgs, fmt, figures, video, log)
+
+
+def _reproduce_claimed(out: Path, base: dict, cfgs: dict, fmt: str, figures: bool, video: bool, log) -> dict:
     write_text(out / "config.toml", config_mod.to_toml(base))
     results, series = {}, {}
     t_all = time.perf_counter()
@@ -147,6 +151,7 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
                                 t_contact=results[next(iter(results))].get("t_contact_s"),
                                 basis=tangent_basis(lc.controller.approach), parameter_names=names)
     if video:
+        from . import video as video_mod
         shown = "paper" if "paper" in results else next(iter(results))
         t_video = time.perf_counter()
         path = video_mod.animate(out, shown)

@@ -8,6 +8,7 @@ import copy
 import hashlib
 import json
 import time
+import tomllib
 from pathlib import Path
 
 import jax
@@ -22,7 +23,7 @@ from ..sweep.block import Sweep, plan, series_stride
 from ..sweep.store import ChunkStore
 from ..sweep.uncertainty import draw_values
 from . import config as config_mod
-from . import tables, uncertainty
+from . import run_folder, tables, uncertainty
 from .config import Field
 from .progress import Progress
 from .tune_schema import check_tables
@@ -59,7 +60,7 @@ CHECK_SLICE = 1 << 16
 def resolve(*overrides) -> Sweep:
     """Defaults, then each override (a dict or a TOML path: experiment sections plus [sweep] and
     [uncertainty]) in order; every field validated before anything compiles."""
-    sweep_tab, unc_tab, rest = {}, {}, []
+    sweep_tab, unc_tab, unc_where, rest = {}, {}, {}, []
     for ov in overrides:
         if ov is None:
             continue
@@ -67,9 +68,10 @@ def resolve(*overrides) -> Sweep:
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         if "tune" in d:  # a tuning config is a sweep config plus [tune]: checked, then left to the tuner
             check_tables(where, d.pop("tune"))
-        tab = d.pop("sweep", None) or {}
+        tab = d.pop("sweep", {})  # not `or {}`: sweep = 0 or false is an error, not an empty table
         if not isinstance(tab, dict):
-            raise ConfigError(f"{where}[sweep] must be a table of settings, got {tab!r}", field="sweep")
+            raise ConfigError(f"{where}[sweep] must be a table of settings, got sweep = {config_mod.echo(tab)}",
+                              field="sweep")
         config_mod.check_table(where, "sweep", tab, SWEEP_SCHEMA)  # names the file of a bad setting
         sweep_tab.update(tab)
         u = d.pop("uncertainty", None)
@@ -78,12 +80,14 @@ def resolve(*overrides) -> Sweep:
                 raise ConfigError(f"{where}[uncertainty] must be a table", field="uncertainty")
             for k, v in u.items():
                 unc_tab[k] = v
+                unc_where[k] = where  # an error in it names the file
         rest.append(d)
     cfg = config_mod.resolve(*rest, other_sections=OTHER_SECTIONS)
     settings = config_mod.check_table("", "sweep", sweep_tab, SWEEP_SCHEMA)
-    model = uncertainty.parse(unc_tab, cfg["scenario"], cfg["plant"]["kind"])
+    model = uncertainty.parse(unc_tab, cfg["scenario"], cfg["plant"]["kind"], unc_where)
     series_steps = settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])
-    if abs(series_steps - round(series_steps)) > 1e-6 or series_stride(cfg, settings) < 1:
+    if (not np.isfinite(series_steps) or abs(series_steps - round(series_steps)) > 1e-6
+            or series_stride(cfg, settings) < 1):  # inf for a record period of ~1e-324 s: no round()
         raise ConfigError(f"sweep.series_dt = {settings['series_dt']!r}: must be a whole multiple of the "
                           f"record period integrator.dt * integrator.record_every = "
                           f"{cfg['integrator']['dt'] * cfg['integrator']['record_every']:g} s", field="sweep.series_dt")
@@ -168,6 +172,40 @@ def read_record(out: Path) -> dict | None:
                        field="--out") from None
 
 
+def snapshot_differences(old_tables: dict, new_tables: dict, ignore: tuple = ()) -> list[str]:
+    """The settings where a run folder's config snapshot (``old_tables``: its config.toml) and this
+    run's (``new_tables``) differ, as 'tune.learning_rate: 0.05 in the folder, 0.1 now', in the
+    order of the new snapshot. ``ignore``: dotted names of sections or settings that may differ
+    (a resume's result-neutral ones). Compared and written by the report's one config diff
+    (:func:`jaxhybrid.app.report.differences` and :func:`~jaxhybrid.app.report.value`; here, not
+    in app.config, which the report imports). Used by the sweep's and the tuner's refusals."""
+    from .report import differences as diff, value
+    skip = lambda name: any(name == i or name.startswith(i + ".") for i in ignore)
+    out = []
+    for name, new, old in diff(new_tables, old_tables):
+        if not skip(name):
+            a, b = value(old), value(new)
+            if a == b:  # equal to 10 digits: every digit
+                a, b = repr(old), repr(new)
+            out.append(f"{name}: {a} in the folder, {b} now")
+    return out
+
+
+def changed_settings(snapshot_path: Path, new_snapshot: str, ignore: tuple = (), limit: int = 3) -> str:
+    """What a refused resume says about the folder: the first ``limit`` :func:`snapshot_differences`
+    between the folder's snapshot file and this run's snapshot (TOML text), or why there are none
+    to name (an unreadable snapshot; equal settings, so the robot's model file changed)."""
+    try:
+        old = config_mod.load_toml(snapshot_path, field="--out", what="the run folder's config snapshot")
+    except ConfigError:
+        return f"its {snapshot_path} cannot be compared"
+    found = snapshot_differences(old, tomllib.loads(new_snapshot), ignore)
+    if not found:
+        return "every setting is the same, so the robot's model file changed since"
+    more = f"; and {len(found) - limit} more (see {snapshot_path})" if len(found) > limit else ""
+    return "; ".join(found[:limit]) + more
+
+
 def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0) -> dict:
     """config.toml + sweep.json pin what the folder holds: a different sweep is refused, and so
     is a resume under other versions, flags or CPU (:func:`jaxhybrid.provenance.check`) unless
@@ -188,9 +226,10 @@ def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = Fals
     record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": []}
     if old is not None:
         if old["fingerprint"] != fp:
-            raise RunError(f"{out}: holds a sweep of another configuration (fingerprint {old['fingerprint']}, "
-                           f"this one {fp}; see {out / 'config.toml'}); use another --out, or the same "
-                           f"config (only " + ", ".join(f"sweep.{k}" for k in RESULT_NEUTRAL) + " may change)",
+            changed = changed_settings(out / "config.toml", snapshot(sw),
+                                       ignore=tuple(f"sweep.{k}" for k in RESULT_NEUTRAL))
+            raise RunError(f"{out}: holds a sweep of another configuration ({changed}); use another --out, or "
+                           f"the same config (only " + ", ".join(f"sweep.{k}" for k in RESULT_NEUTRAL) + " may change)",
                            field="--out")
         record["earlier_provenance"] = provenance.check(old.get("provenance"), prov, str(out / "sweep.json"),
                                                         old.get("earlier_provenance", []), ignore_provenance)
@@ -270,11 +309,19 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
 
 def _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks, ignore_provenance,
          fmt="csv", progress_fn=None):
-    from . import sweep_report
     t_start = time.perf_counter()
-    n = sw.settings["draws"]
     sw, p = preflight(out, sw)
-    out.mkdir(parents=True, exist_ok=True)  # only once the run is known to be valid
+    # The folder is claimed only once the run is known to be valid: its kind checked, and (process 0)
+    # its lock held until the run ends, so no second run ever writes into it meanwhile.
+    with run_folder.claim(out, "sweep", exclusive=process_index == 0):
+        return _run_claimed(out, sw, p, t_start, progress, devices, process_index, process_count, figures,
+                            stop_after_chunks, ignore_provenance, fmt, progress_fn)
+
+
+def _run_claimed(out, sw, p, t_start, progress, devices, process_index, process_count, figures,
+                 stop_after_chunks, ignore_provenance, fmt, progress_fn):
+    from . import sweep_report
+    n = sw.settings["draws"]
     if process_index == 0:
         for k in range(1, process_count):  # a peer's failure note of an earlier attempt
             _failed_path(out, k).unlink(missing_ok=True)

@@ -29,7 +29,7 @@ from ..tune import cmaes, gain_space, objective
 from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, setup,
                               start, train, training_draws)
 from . import config as config_mod
-from . import sweep, tables
+from . import run_folder, sweep, tables
 from .config import SCHEMA, slotine_li_inertia, slotine_li_k_d_max
 from .tune_schema import COST_SCHEMA, TUNE_SCHEMA, check_tables  # noqa: F401  (TUNE_SCHEMA: the CLI's)
 from .tables import write_rows
@@ -180,9 +180,15 @@ def snapshot(tn: Tune) -> str:
     return config_mod.to_toml({**sweep.snapshot_tables(tn.sweep), "tune": tab})
 
 
+# The [tune] settings a resume may change (the training does not depend on them).
+NEUTRAL = ("checkpoint_every", "heldout_draws", "heldout_seed")
+# What of the run folder's config.toml a resume may change: those, and [sweep] (the held-out
+# sweeps' settings, pinned by their own folders).
+FOLDER_NEUTRAL = ("sweep", *(f"tune.{k}" for k in NEUTRAL))
+
+
 def fingerprint(tn: Tune) -> str:
-    neutral = ("checkpoint_every", "heldout_draws", "heldout_seed")
-    s = {k: v for k, v in tn.settings.items() if k not in neutral}
+    s = {k: v for k, v in tn.settings.items() if k not in NEUTRAL}
     text = json.dumps([tn.sweep.cfg, tn.sweep.model.to_dict(), s, tn.weights, tn.space.names,
                        config_mod.robot_digest(tn.sweep.cfg)], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -199,19 +205,22 @@ def save_checkpoint(path: Path, ck: TrainState, fp: str, prov: dict | None = Non
 
 
 def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | None = None,
-                    ignore_provenance: bool = False) -> tuple[TrainState, list] | None:
+                    ignore_provenance: bool = False, snapshot_text: str | None = None) -> tuple[TrainState, list] | None:
     """(the checkpoint's TrainState, the earlier provenances), or None without a checkpoint.
-    Another run's checkpoint is refused; so is one written under other versions, flags, CPU or
-    device count (:func:`jaxhybrid.provenance.check`), unless ``ignore_provenance``; a damaged
-    one is a RunError naming it."""
+    Another run's checkpoint is refused, naming the settings that differ between the folder's
+    config.toml and ``snapshot_text`` (this run's :func:`snapshot`) where given; so is one
+    written under other versions, flags, CPU or device count (:func:`jaxhybrid.provenance.check`),
+    unless ``ignore_provenance``; a damaged one is a RunError naming it."""
     if not path.exists():
         return None
     try:
         with np.load(path) as z:
             meta = json.loads(bytes(z["meta"]).decode())
             if meta["fingerprint"] != fp:
-                raise RunError(f"{path}: a checkpoint of another tuning configuration (fingerprint "
-                               f"{meta['fingerprint']}, this one {fp}); use another --out", field="--out")
+                changed = (f"fingerprint {meta['fingerprint']}, this one {fp}" if snapshot_text is None else
+                           sweep.changed_settings(path.parent / "config.toml", snapshot_text, FOLDER_NEUTRAL))
+                raise RunError(f"{path}: a checkpoint of another tuning configuration ({changed}); use another "
+                               f"--out", field="--out")
             earlier = meta.get("earlier_provenance", [])
             if prov is not None:
                 earlier = provenance.check(meta.get("provenance"), prov, str(path), earlier, ignore_provenance)
@@ -261,16 +270,26 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
         held, _ = sweep.preflight(before, heldout_sweep(tn, None))
         old = sweep.read_record(before)
         if old is not None and old["fingerprint"] != sweep.fingerprint(held):
-            raise RunError(f"{before}: holds a held-out sweep of other settings (e.g. another tune.heldout_seed); "
-                           f"use another --out", field="--out")
-    out.mkdir(parents=True, exist_ok=True)
+            changed = sweep.changed_settings(before / "config.toml", sweep.snapshot(held),
+                                             tuple(f"sweep.{k}" for k in sweep.RESULT_NEUTRAL))
+            raise RunError(f"{before}: holds a held-out sweep of other settings ({changed}; e.g. another "
+                           f"tune.heldout_seed); use another --out", field="--out")
+    # Claimed once the run is known to be valid: a tune folder, locked until the run ends.
+    with run_folder.claim(out, "tune"):
+        return _run_claimed(out, tn, fp, st, t_start, progress, stop_after, evaluate, figures, ignore_provenance,
+                            fmt, progress_fn)
+
+
+def _run_claimed(out, tn, fp, st, t_start, progress, stop_after, evaluate, figures, ignore_provenance, fmt,
+                 progress_fn):
+    s = tn.settings
     gradient = s["method"] == "gradient"
     opt, sched = make_optimizer(s)
     state = start(st, opt) if gradient else cmaes.start(st)
     # The gradient is sharded over the devices: their count is part of the round-off.
     prov = provenance.provenance(devices=len(jax.devices()))
     ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
-                         ignore_provenance)  # refuses another run's folder
+                         ignore_provenance, snapshot(tn))  # refuses another run's folder
     write_text(out / "config.toml", snapshot(tn))  # only once the folder is known to be this run's
     earlier = []
     if ck is not None:

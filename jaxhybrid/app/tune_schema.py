@@ -69,10 +69,11 @@ def check_tables(where: str, t) -> tuple[dict, dict]:
     (the [tune] entries, the [tune.cost] entries)."""
     t = copy.deepcopy(t) if t is not None else {}
     if not isinstance(t, dict):
-        raise ConfigError(f"{where}[tune] must be a table", field="tune")
-    c = t.pop("cost", None) or {}
+        raise ConfigError(f"{where}[tune] must be a table, got tune = {config_mod.echo(t)}", field="tune")
+    c = t.pop("cost", {})  # not `or {}`: cost = 0 or false is an error, not an empty table
     if not isinstance(c, dict):
-        raise ConfigError(f"{where}[tune.cost] must be a table", field="tune.cost")
+        raise ConfigError(f"{where}[tune.cost] must be a table, got tune.cost = {config_mod.echo(c)}",
+                          field="tune.cost")
     config_mod.check_table(where, "tune", {k: v for k, v in t.items() if k != "gains"}, TUNE_SCHEMA)
     config_mod.check_table(where, "tune.cost", c, COST_SCHEMA)
     return t, c

@@ -7,72 +7,93 @@ from statistics import NormalDist
 
 import numpy as np
 
-from ..errors import ConfigError, did_you_mean
+from ..errors import ConfigError
 from ..sweep.uncertainty import (DEFAULT, DISTRIBUTIONS, DRAWABLE, DYNAMIC_ONLY, ESTIMATES, MODES, Distribution,
                                  UncertaintyModel, k_hat0)
-from .config import SCHEMA
+from .config import SCHEMA, as_numbers, echo, suggest
 
 
 def _fail(where, msg):
     raise ConfigError(f"uncertainty.{where}: {msg}", field=f"uncertainty.{where}")
 
 
-def parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
+def parse(table: dict | None, scenario: dict, plant: str, sources: dict | None = None) -> UncertaintyModel:
     """Validate an ``[uncertainty]`` table (merged over :data:`DEFAULT`) against the resolved
-    ``[scenario]`` (shapes) and the plant (masses are drawable for the dynamic plants only)."""
+    ``[scenario]`` (shapes) and the plant (masses are drawable for the dynamic plants only).
+    ``sources``: per entry of ``table`` (a drawn setting, or ``estimates``), the 'FILE: ' prefix
+    of the file that set it (:func:`jaxhybrid.app.config.source`), put before an error in it."""
+    try:
+        return _parse(table, scenario, plant)
+    except ConfigError as e:
+        key = (e.field or "").split(".")[1:2]
+        where = (sources or {}).get(key[0], "") if key else ""
+        if not where or str(e).startswith(where):
+            raise
+        raise ConfigError(where + str(e), field=e.field) from None
+
+
+def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
+    if table is None:
+        table = {}
+    if not isinstance(table, dict):
+        raise ConfigError(f"[uncertainty] must be a table, got uncertainty = {echo(table)}", field="uncertainty")
     merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in DEFAULT.items()}
-    for k, v in (table or {}).items():
+    for k, v in table.items():
         merged[k] = v
     estimates = merged.pop("estimates")
-    if estimates not in ESTIMATES:
-        _fail("estimates", f"{estimates!r} is not one of {', '.join(map(repr, ESTIMATES))}"
-              + did_you_mean(estimates, ESTIMATES, "{!r}"))
+    if not isinstance(estimates, str) or estimates not in ESTIMATES:
+        _fail("estimates", f"{echo(estimates)} is not one of {', '.join(map(repr, ESTIMATES))}"
+              + suggest(estimates, ESTIMATES, "{!r}"))
     out = []
     for name, body in merged.items():
         if name not in DRAWABLE:
-            _fail(name, "not a drawable setting" + did_you_mean(name, DRAWABLE + ("estimates",), "uncertainty.{}")
-                  + f"; drawable: estimates, {', '.join(DRAWABLE)}")
+            raise ConfigError(f"uncertainty.{echo(name, name=True)}: not a drawable setting"
+                              + suggest(name, DRAWABLE + ("estimates",), "uncertainty.{}")
+                              + f"; drawable: estimates, {', '.join(DRAWABLE)}", field=f"uncertainty.{name}")
         if not isinstance(body, dict):
-            _fail(name, "must be a table with dist, mode and the distribution's arguments")
+            _fail(name, f"{echo(body)}: must be a table with dist, mode and the distribution's arguments")
         dist = body.get("dist")
-        if dist not in DISTRIBUTIONS:
-            _fail(f"{name}.dist", f"{dist!r} is not one of {', '.join(map(repr, DISTRIBUTIONS))}"
-                  + did_you_mean(dist, DISTRIBUTIONS, "{!r}"))
+        if not isinstance(dist, str) or dist not in DISTRIBUTIONS:
+            _fail(f"{name}.dist", f"{echo(dist)} is not one of {', '.join(map(repr, DISTRIBUTIONS))}"
+                  + suggest(dist, DISTRIBUTIONS, "{!r}"))
         if dist == "fixed":
             continue
         if name in DYNAMIC_ONLY and plant == "kinematic":
             _fail(name, "drawn, but plant.kind = 'kinematic' has no masses; allowed: a dynamic plant "
                         "(plant.kind = 'chain' or 'mjx'), or dist = 'fixed'")
         mode = body.get("mode", "relative")
-        if mode not in MODES:
-            _fail(f"{name}.mode", f"{mode!r} is not one of {', '.join(map(repr, MODES))}")
+        if not isinstance(mode, str) or mode not in MODES:
+            _fail(f"{name}.mode", f"{echo(mode)} is not one of {', '.join(map(repr, MODES))}"
+                  + suggest(mode, MODES, "{!r}"))
         needed = DISTRIBUTIONS[dist]
         for k in body:
             if k not in ("dist", "mode") + needed:
-                _fail(f"{name}.{k}", f"not an argument of dist = {dist!r}; its arguments: {', '.join(needed)}")
+                raise ConfigError(f"uncertainty.{name}.{echo(k, name=True)}: not an argument of dist = {dist!r}; "
+                                  f"its arguments: {', '.join(needed)}", field=f"uncertainty.{name}.{k}")
         shape = np.shape(scenario[name])
         args = []
         for k in needed:
             if k not in body:
                 _fail(name, f"dist = {dist!r} needs {k!r} (arguments: {', '.join(needed)})")
             v = body[k]
-            try:
-                a = np.asarray(v, float)
-            except (TypeError, ValueError):
-                _fail(f"{name}.{k}", f"{v!r} is not a number or a list of numbers")
-            if isinstance(v, (bool, str)) or not np.all(np.isfinite(a)):
-                _fail(f"{name}.{k}", f"{v!r}: must be a finite number")
+            a, why = as_numbers(v) if not isinstance(v, (bool, str)) else (None, "not a number")
+            if why:
+                _fail(f"{name}.{k}", f"{echo(v)}: {why}; allowed: a finite number, or a list of them shaped "
+                                     f"as scenario.{name} {shape}")
+            if not np.all(np.isfinite(a)):
+                _fail(f"{name}.{k}", f"{echo(v)}: must be a finite number")
             if a.shape not in ((), shape):
-                _fail(f"{name}.{k}", f"shape {a.shape}: must be a scalar or match scenario.{name}'s {shape}")
+                _fail(f"{name}.{k}", f"{echo(v)}: shape {a.shape}: must be a scalar or match scenario.{name}'s "
+                                     f"{shape}")
             args.append((k, np.broadcast_to(a, shape).copy()))
         a = dict(args)
         for k in ("std", "sigma"):
             if k in a and np.any(a[k] <= 0):
-                _fail(f"{name}.{k}", f"{body[k]!r}: must be > 0")
+                _fail(f"{name}.{k}", f"{echo(body[k])}: must be > 0")
         if "median" in a and np.any(a["median"] <= 0):
-            _fail(f"{name}.median", f"{body['median']!r}: must be > 0")
+            _fail(f"{name}.median", f"{echo(body['median'])}: must be > 0")
         if "low" in a and np.any(a["low"] >= a["high"]):
-            _fail(f"{name}.low", f"{body['low']!r}: must be < uncertainty.{name}.high = {body['high']!r}")
+            _fail(f"{name}.low", f"{echo(body['low'])}: must be < uncertainty.{name}.high = {echo(body['high'])}")
         if dist == "truncnormal":
             Phi = NormalDist().cdf
             mass = [Phi((h - m) / s) - Phi((l - m) / s) for l, h, m, s in

@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import os
 import sys
-import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import ConfigError, DisplayError, RunError, did_you_mean
-from ..files import write_atomic
+from ..files import commit, write_atomic
 
 PATH_COLOR = (0.1, 0.7, 0.2, 1.0)     # the desired path
 TRACE_COLOR = (1.0, 0.55, 0.0, 1.0)   # the path so far
@@ -57,20 +56,37 @@ class Recording(NamedTuple):
     n_true: np.ndarray  # (T, 3) the true surface normal at the tool, in b
 
 
+# The signals a recording needs per run, in timeseries.npz as RUN/NAME.
+SIGNALS = ("t", "theta", "p", "p_d", "f", "f_n_meas", "f_d", "xi", "e_q", "n_true")
+
+
 def load_recording(run_dir: str | Path, run: str | None = None) -> Recording:
     """Run ``run`` (default: the first, ``paper`` for reproduce's folder) of a reproduce run
-    folder; a folder that is not one, or an unknown run, is a :class:`RunError` naming it."""
+    folder; a folder that is not one, an unknown run, and a damaged folder (a truncated or
+    foreign timeseries.npz, a signal missing from it, a config.toml that is not valid TOML or not
+    a valid config) are a :class:`RunError` naming the file and how to rewrite it."""
     from . import config as config_mod
     run_dir = Path(run_dir)
     ts_path, cfg_path = run_dir / "timeseries.npz", run_dir / "config.toml"
+    redo = f"`jaxhybrid reproduce --out {run_dir}` (with the run's --config) writes it again"
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run folder", field="RUN_DIR")
     if not (ts_path.is_file() and cfg_path.is_file()):
         raise RunError(f"{run_dir}: not a reproduce run folder (it needs timeseries.npz and config.toml; "
                        f"`jaxhybrid reproduce --out {run_dir}` writes them)", field="RUN_DIR")
-    with np.load(ts_path) as z:
-        series = {k: z[k] for k in z.files}
+    import zipfile
+    if not zipfile.is_zipfile(ts_path):  # else numpy takes any other bytes for a pickle
+        raise RunError(f"{ts_path}: damaged or not a recording (not an .npz archive: truncated, or another "
+                       f"file); {redo}", field="RUN_DIR")
+    try:
+        with np.load(ts_path, allow_pickle=False) as z:
+            series = {k: z[k] for k in z.files}
+    except Exception as exc:  # a truncated or foreign file: zip, npy header, pickled objects
+        why = " ".join(f"{type(exc).__name__}: {exc}".split())
+        raise RunError(f"{ts_path}: damaged or not a recording ({why}); {redo}", field="RUN_DIR") from None
     runs = list(dict.fromkeys(k.split("/", 1)[0] for k in series))
+    if not runs:
+        raise RunError(f"{ts_path}: damaged or not a recording (no runs in it); {redo}", field="RUN_DIR")
     name = runs[0] if run is None else run
     if name not in runs:
         raise RunError(f"--run {name!r}: not in {run_dir}" + did_you_mean(name, runs, "{!r}")
@@ -78,13 +94,22 @@ def load_recording(run_dir: str | Path, run: str | None = None) -> Recording:
     if f"{name}/theta" not in series:
         raise RunError(f"{run_dir}: recorded by an older jaxhybrid (no joint angles in timeseries.npz); run "
                        f"`jaxhybrid reproduce` again to record them", field="RUN_DIR")
-    with open(cfg_path, "rb") as fh:
-        doc = tomllib.load(fh)
-    cfg = config_mod.resolve(doc)
-    s = {k.split("/", 1)[1]: np.asarray(v, float) for k, v in series.items() if k.startswith(name + "/")}
-    return Recording(name=name, cfg=cfg, t=s["t"], theta=s["theta"], p=s["p"], p_d=s["p_d"], f=s["f"],
-                     f_n=s["f_n_meas"], f_d=s["f_d"], xi=s["xi"],
-                     e_qv=np.linalg.norm(s["e_q"][:, 1:], axis=1), n_true=s["n_true"])
+    missing = [f"{name}/{k}" for k in SIGNALS if f"{name}/{k}" not in series]
+    if missing:
+        raise RunError(f"{ts_path}: damaged or not a recording (no {', '.join(missing)}); {redo}", field="RUN_DIR")
+    try:
+        cfg = config_mod.resolve(config_mod.load_toml(cfg_path, field="RUN_DIR", what="run folder file"))
+    except ConfigError as e:
+        msg = str(e) if str(cfg_path) in str(e) else f"{cfg_path}: {e}"
+        raise RunError(f"{msg} (the run's config snapshot); {redo}", field="RUN_DIR") from None
+    try:
+        s = {k.split("/", 1)[1]: np.asarray(v, float) for k, v in series.items() if k.startswith(name + "/")}
+        return Recording(name=name, cfg=cfg, t=s["t"], theta=s["theta"], p=s["p"], p_d=s["p_d"], f=s["f"],
+                         f_n=s["f_n_meas"], f_d=s["f_d"], xi=s["xi"],
+                         e_qv=np.linalg.norm(s["e_q"][:, 1:], axis=1), n_true=s["n_true"])
+    except (TypeError, ValueError, IndexError) as exc:  # signals of the wrong type or shape
+        raise RunError(f"{ts_path}: damaged or not a recording ({type(exc).__name__}: {exc}); {redo}",
+                       field="RUN_DIR") from None
 
 
 def frame_indices(t: np.ndarray, fps: float, speed: float) -> np.ndarray:
@@ -303,7 +328,7 @@ def write_video(path: Path, images, fps: float, size) -> Path:
             from PIL import Image
             ims = [Image.fromarray(img).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for img in images]
             ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=round(1000 / fps), loop=0)
-        os.replace(tmp, path)
+        commit(tmp, path)  # fsync, rename, fsync the folder
     finally:
         if tmp.exists():
             tmp.unlink()

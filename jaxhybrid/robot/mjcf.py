@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import write_text
 from .kinematics import DH_A, DH_ALPHA, DH_D, N_JOINTS, THETA0_PAPER
 
 MODEL_NAME = "jaxhybrid_arm"
@@ -245,5 +246,5 @@ def write_mjcf(path, links, cylinder=None, masses=None, surface=None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     text = arm_mjcf(links, cylinder=cylinder, masses=masses) if surface is None else \
         arm_mjcf_with(links, surface, masses=masses)
-    path.write_text(text)
+    write_text(path, text)  # atomic (jaxhybrid.files)
     return path

@@ -25,8 +25,10 @@ and ``<include>``, so every way of writing the model reads the same.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -226,20 +228,125 @@ def mjcf_text(model: str) -> str:
 
 def compile_model(model: str, where: str = "robot"):
     """The mujoco.MjModel of a shipped name or an MJCF file path; an unreadable or invalid
-    file is a ConfigError naming it and MuJoCo's message."""
+    file is a ConfigError naming it and MuJoCo's message. MuJoCo's warning of a NaN in the XML
+    (on stderr and in ./MUJOCO_LOG.TXT) is held back: :func:`check_numbers` names the element
+    instead; other warnings go to stderr as MuJoCo writes them."""
     import mujoco
-    if model in SHIPPED:
-        return mujoco.MjModel.from_xml_string(mjcf_text(model)) if model == "paper" else \
-            mujoco.MjModel.from_xml_path(str(MODELS / f"{model}.xml"))
-    path = Path(model)
-    if not path.is_file():
-        raise ConfigError(f"{where}.model = {model!r}: neither a shipped robot ({', '.join(map(repr, SHIPPED))}) nor "
-                          f"an MJCF file", field=f"{where}.model")
+    with mujoco_warnings():
+        if model in SHIPPED:
+            return mujoco.MjModel.from_xml_string(mjcf_text(model)) if model == "paper" else \
+                mujoco.MjModel.from_xml_path(str(MODELS / f"{model}.xml"))
+        path = Path(model)
+        if not _is_file(path):
+            raise ConfigError(f"{where}.model = {_short(model)}: neither a shipped robot "
+                              f"({', '.join(map(repr, SHIPPED))}) nor an MJCF file", field=f"{where}.model")
+        try:
+            return mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as e:
+            msg = " ".join(str(e).split())
+            raise ConfigError(f"{where}.model = {_short(model)}: MuJoCo cannot compile it: {msg}",
+                              field=f"{where}.model") from None
+
+
+def _is_file(path: Path) -> bool:
+    """A regular file at ``path``; False for any path the OS refuses (too long, a loop, ...)."""
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
-    except ValueError as e:
-        msg = " ".join(str(e).split())
-        raise ConfigError(f"{where}.model = {model!r}: MuJoCo cannot compile it: {msg}", field=f"{where}.model") from None
+        return path.is_file()
+    except OSError:
+        return False
+
+
+def _short(text: str, limit: int = 80) -> str:
+    """repr of a user's text, cut to ``limit`` characters (an error line never echoes megabytes)."""
+    r = repr(text)
+    return r if len(r) <= limit else f"{r[:limit]}... ({len(text)} characters)"
+
+
+@contextlib.contextmanager
+def mujoco_warnings():
+    """MuJoCo's warnings while parsing or compiling, caught instead of printed and logged to
+    ./MUJOCO_LOG.TXT; on leaving, all but the NaN warning (a model with a NaN is refused by
+    :func:`check_numbers`, naming the element) are written to stderr."""
+    import mujoco
+    caught: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(caught.append)
+    try:
+        yield caught
+    finally:
+        mujoco.set_mju_user_warning(previous)
+        for w in caught:
+            if "'NaN'" not in w:
+                print(f"WARNING: {w}", file=sys.stderr)
+
+
+# MjModel's element arrays, by prefix: the MJCF element and the model's count of them.
+ELEMENTS = {"body": ("body", "nbody"), "jnt": ("joint", "njnt"), "dof": ("joint", "nv"), "geom": ("geom", "ngeom"),
+            "site": ("site", "nsite"), "cam": ("camera", "ncam"), "light": ("light", "nlight"),
+            "mesh": ("mesh", "nmesh"), "mat": ("material", "nmat"), "pair": ("pair", "npair"),
+            "eq": ("equality", "neq"), "tendon": ("tendon", "ntendon"), "actuator": ("actuator", "nu"),
+            "sensor": ("sensor", "nsensor"), "key": ("key", "nkey"), "hfield": ("hfield", "nhfield"),
+            "flex": ("flex", "nflex"), "skin": ("skin", "nskin")}
+# Arrays checked first: what the MJCF writes (the others are derived from them, e.g. body_subtreemass,
+# and would name another element than the one at fault).
+WRITTEN = ("body_pos", "body_quat", "body_ipos", "body_iquat", "body_mass", "body_inertia", "jnt_pos", "jnt_axis",
+           "jnt_range", "jnt_stiffness", "dof_armature", "dof_damping", "dof_frictionloss", "site_pos", "site_quat",
+           "site_size", "geom_pos", "geom_quat", "geom_size", "key_qpos")
+ATTRIBUTES = {"ipos": "<inertial> pos", "iquat": "<inertial> quat", "inertia": "<inertial> diaginertia",
+              "mass": "mass", "quat": "orientation (quat)"}
+USER_DATA = ("numeric_data", "tuple_objprm", "text_data")  # and every *_user: never read by a simulator
+
+
+def check_numbers(m, model: str, where: str = "robot") -> None:
+    """Every number of the compiled model is finite: a NaN or inf (``pos="nan"``, ``mass="inf"``)
+    makes every draw non-finite, so it is a ConfigError naming the element and its attribute."""
+    arrays = [f for f in dir(m) if "_" in f and not f.startswith("_") and f.split("_")[0] in ELEMENTS
+              and not f.endswith("_user") and f not in USER_DATA]
+    for f in (*WRITTEN, *sorted(set(arrays) - set(WRITTEN))):
+        v = getattr(m, f, None)
+        if not isinstance(v, np.ndarray) or v.dtype.kind != "f" or v.size == 0 or np.all(np.isfinite(v)):
+            continue
+        prefix, attr = f.split("_", 1)
+        tag, count = ELEMENTS[prefix]
+        rows = v.reshape(len(v), -1) if v.ndim else v.reshape(1, 1)
+        i = int(np.flatnonzero(~np.all(np.isfinite(rows), axis=1))[0])
+        what = f"the model's {f}[{i}]" if len(v) != getattr(m, count, -1) else _element(m, prefix, i)
+        label = ATTRIBUTES.get(attr, attr) if prefix == "body" else attr
+        values = [float(x) for x in rows[i]]
+        raise ConfigError(f"{where}.model = {model!r}: {what} {label} = {values[0] if len(values) == 1 else values} "
+                          f"is not finite; allowed: finite numbers (every number of the model)", field=f"{where}.model")
+
+
+def _element(m, prefix: str, i: int) -> str:
+    """'<body name='forearm_link'>', or for an unnamed element its index and body."""
+    import mujoco
+    if prefix == "dof":
+        prefix, i = "jnt", int(m.dof_jntid[i])
+    tag = ELEMENTS[prefix][0]
+    kind = getattr(mujoco.mjtObj, f"mjOBJ_{tag.upper()}", None)
+    name = mujoco.mj_id2name(m, kind, i) if kind is not None else None
+    if name:
+        return f"<{tag} name={name!r}>"
+    body = getattr(m, f"{prefix}_bodyid", None)
+    inside = f" in <body name={_name(m, mujoco.mjtObj.mjOBJ_BODY, int(body[i]))!r}>" if body is not None else ""
+    return f"<{tag}> number {i}{inside}"
+
+
+def check_home(m, model: str, where: str = "robot") -> None:
+    """A ``home`` keyframe gives one qpos value per entry of qpos: MuJoCo fills a short ``qpos``
+    with the model's qpos0 (zeros) and keeps quiet, which would give a theta0 of zeros (read from
+    the keyframe as written, :class:`mujoco.MjSpec`)."""
+    import mujoco
+    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home") < 0:
+        return
+    with mujoco_warnings():
+        path = model_path(model)
+        spec = mujoco.MjSpec.from_string(mjcf_text(model)) if path is None else mujoco.MjSpec.from_file(str(path))
+    n = len(spec.key("home").qpos)
+    if n != m.nq:
+        raise ConfigError(f"{where}.model = {model!r}: <key name='home'> has {n} qpos values, the model has "
+                          f"{m.nq} (nq); allowed: qpos with one value per joint coordinate (MuJoCo would fill the "
+                          f"missing ones with zeros)", field=f"{where}.model")
 
 
 TOOL_DEFAULT = "tool"
@@ -255,13 +362,15 @@ def load(model: str = "paper", tool: str = TOOL_DEFAULT, base: str | None = None
 def file_stamp(model: str):
     """(mtime, size) of a model file, None for a shipped name (the caches' key on the file)."""
     path = None if model in SHIPPED else Path(model)
-    return (path.stat().st_mtime_ns, path.stat().st_size) if path is not None and path.is_file() else None
+    return (path.stat().st_mtime_ns, path.stat().st_size) if path is not None and _is_file(path) else None
 
 
 @functools.lru_cache(maxsize=32)
 def _load(model, stamp, tool, base, parameters, where) -> Loaded:
     del stamp  # Unused: part of the cache key only.
     m = compile_model(model, where)
+    check_numbers(m, model, where)
+    check_home(m, model, where)
     name = model if model in SHIPPED else Path(model).stem
     return dataclasses.replace(from_mjmodel(m, tool, base, parameters, name, where), source=model)
 
