@@ -1,11 +1,17 @@
 """The sweep's unit of computation: a *block* of draws vmapped in one jitted program on one
 device, and the plan that fixes it.
 
-Draw ``i`` is lane ``i mod block`` of some block; lanes never interact, and the block program
-is the same whichever device runs it, so a draw's result does not depend on the chunk size, the
-device count or the process count. (A program sharded by the SPMD partitioner over several CPU
-devices differs from the one-device program in float32 round-off, ~3e-5 relative, measured; so
-blocks are placed whole on each device: :mod:`jaxhybrid.sweep.executor`.)
+Draw ``i`` always runs in lane ``i mod block`` of block cell ``i // block`` (the fixed grid
+``k * block`` of draws; :func:`jaxhybrid.sweep.executor.cells`), whatever the chunk size, the
+resume point, the device count or the process count: XLA's vectorised CPU code rounds float32
+differently in different lanes of one program (measured, draw 1 of a 2-s sweep at block 8:
+peak |e_qv| 1.2222e-6 in lane 1, 1.1504e-6 in lane 0), so a draw's bits depend on its lane,
+and its lane must not move. The cell's other lanes are other draws or padding (:func:`pad`:
+copies of a real draw of the cell); lanes never interact, so their content does not touch a
+draw's bits. The block program is the same whichever device runs it. (A program sharded by
+the SPMD partitioner over several CPU devices differs from the one-device program in float32
+round-off, ~3e-5 relative, measured; so blocks are placed whole on each device:
+:mod:`jaxhybrid.sweep.executor`.)
 
 Only what is drawn is batched (brax's ``in_axes`` tree): the block program takes the drawn
 numbers with a leading axis and every other scenario number once, unbatched.
@@ -176,12 +182,19 @@ def batched(p: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.Scen
         for k, v in numbers._asdict().items()})
 
 
-def pad(p: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int):
-    """Pad the drawn fields and the keys to ``width`` lanes by repeating the last draw (lanes are
-    independent; the padding is dropped after the call)."""
-    extra = width - len(keys)
-    if not extra:
+def pad(p: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int, lanes=None):
+    """The block program's ``width`` lanes from the inputs of some draws of one block cell: the
+    k-th draw goes to lane ``lanes[k]`` (ascending, distinct; default ``0, 1, ...``), and every
+    other lane is padding, a copy of the nearest draw below it (above it, before the first), so
+    every lane computes a real draw's numbers. Lanes are independent (the padding's content
+    does not touch the other lanes' bits; tested), and the padding is dropped after the call."""
+    n = len(keys)
+    lanes = np.arange(n) if lanes is None else np.asarray(lanes)
+    if n < 1 or len(lanes) != n or np.any(np.diff(lanes) <= 0) or lanes[0] < 0 or lanes[-1] >= width:
+        raise ValueError(f"block.pad: lanes {lanes.tolist()} of {n} draws are not ascending in [0, {width})")
+    if n == width:
         return numbers, keys
-    rep = lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], extra, 0)])
-    numbers = scenario.ScenarioNumbers(**{k: (rep(v) if k in p.drawn else v) for k, v in numbers._asdict().items()})
-    return numbers, rep(keys)
+    src = np.maximum(np.searchsorted(lanes, np.arange(width), side="right") - 1, 0)  # the draw each lane runs
+    take = lambda x: np.asarray(x)[src]
+    numbers = scenario.ScenarioNumbers(**{k: (take(v) if k in p.drawn else v) for k, v in numbers._asdict().items()})
+    return numbers, take(keys)

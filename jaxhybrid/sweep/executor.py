@@ -1,12 +1,18 @@
 """Running a sweep's blocks on every device and storing them chunk by chunk.
 
 :func:`schedule` says which chunks this process still owes (the chunk grid is fixed by the run,
-and a rerun skips every draw a chunk file already holds); :func:`execute` computes them, one
-worker thread per device taking the next block, and hands each finished chunk to the
-:class:`~jaxhybrid.sweep.store.ChunkStore`. A ``kill -9`` loses at most the chunks in flight,
-and a resume is bit-identical to an uninterrupted run. Progress goes to ``progress_fn(done,
-total, metrics)`` after each block (draws of this call; Brax's callback style; metrics:
-``draws_per_s`` and ``failures``, the draws so far whose status is not ok), never to a stream.
+and a rerun skips every draw a chunk file already holds); :func:`execute` computes them. Two
+grids: chunks (``sweep.chunk`` draws, the unit of storage and of process ownership) and block
+cells (``block`` draws, the unit of computation). Draw i always runs in lane ``i mod block`` of
+cell ``i // block``, so its bits depend neither on the chunk size nor on where a run resumed
+(:mod:`jaxhybrid.sweep.block`). The work is grouped by cell: one block call per cell serves
+every piece of this process's chunks in it, one worker thread per device taking the next cell,
+and each chunk goes to the :class:`~jaxhybrid.sweep.store.ChunkStore` once all its draws are
+back. A ``kill -9`` loses at most the chunks in flight, and a resume is bit-identical to an
+uninterrupted run. Progress goes to ``progress_fn(done, total, metrics)`` after each block call
+(``done`` of the ``total`` draws of this call, padding lanes not counted; Brax's callback style;
+metrics: ``draws_per_s`` and ``failures``, the draws so far whose status is not ok), never to a
+stream.
 """
 from __future__ import annotations
 
@@ -57,31 +63,58 @@ class Executed(NamedTuple):
     complete: bool     # False when stopped early (stop_after_chunks)
 
 
+def cells(chunks: list, width: int) -> list:
+    """The block cells that hold the draws of ``chunks``, in order of first need: ``(c, pieces)``
+    with cell ``c`` the draws ``[c * width, (c + 1) * width)`` and ``pieces`` the
+    ``(chunk position, start, stop)`` parts of the chunks that fall in it, in draw order. One
+    block call per cell serves every piece (so a chunk smaller than the block does not multiply
+    the calls); draw i is lane ``i - c * width = i mod width``."""
+    out: dict[int, list] = {}
+    for ci, (a, b) in enumerate(chunks):
+        s = a
+        while s < b:
+            e = min(b, (s // width + 1) * width)
+            out.setdefault(s // width, []).append((ci, s, e))
+            s = e
+    return [(c, sorted(pieces, key=lambda x: x[1])) for c, pieces in out.items()]
+
+
 def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: ProgressFn | None = None,
             devices=None, stop_after_chunks: int | None = None) -> Executed:
-    """Compute the draws of ``chunks`` and write each chunk to ``store`` once all its blocks are back."""
+    """Compute the draws of ``chunks`` and write each chunk to ``store`` once all its draws are back.
+
+    The work is the block cells of the grid ``k * block`` that hold the chunks' draws
+    (:func:`cells`): draw i runs in lane ``i mod block`` of cell ``i // block``, whatever the
+    chunk size and the resume point, so its bits are always the same (XLA's vectorised code
+    rounds float32 differently in different lanes). The cell's lanes this call does not need
+    (draws of other chunks, of other processes, or past the last draw) are padding: copies of a
+    needed draw of the cell (:func:`~jaxhybrid.sweep.block.pad`), dropped after the call."""
     devs = list(devices or jax.local_devices())
     total = sum(b - a for a, b in chunks)
     params = {d: jax.device_put(p.params, SingleDeviceSharding(d)) for d in devs}
     basis = {d: jax.device_put(p.basis, SingleDeviceSharding(d)) for d in devs}
 
-    # Blocks of every chunk in order. One worker thread per device takes the next block, runs it
-    # and waits for it: one block in flight per device (the CPU client runs every dispatched
-    # program at once, so more in flight only time-shares the cores and leaves a lone tail).
-    jobs = [(ci, s, min(s + p.block, b)) for ci, (a, b) in enumerate(chunks) for s in range(a, b, p.block)]
-    results, written, computed, failures = {}, 0, 0, 0
+    # The cells in order. One worker thread per device takes the next cell, runs it and waits
+    # for it: one block in flight per device (the CPU client runs every dispatched program at
+    # once, so more in flight only time-shares the cores and leaves a lone tail).
+    jobs = cells(chunks, p.block)
+    parts: dict[int, list] = {}                   # chunk position -> its pieces back so far
+    owed = {ci: b - a for ci, (a, b) in enumerate(chunks)}  # draws of each chunk not back yet
+    written, computed, failures = 0, 0, 0
     t_compute = time.perf_counter()
     job_iter, lock, stop = iter(jobs), threading.Lock(), threading.Event()
     done: queue.Queue = queue.Queue()
 
     def run_block(dev, job):
-        ci, s, e = job
-        nums, keys, values = block.numbers_for(sw, p, np.arange(s, e))
-        nums, keys = block.pad(p, nums, keys, p.block)
+        c, pieces = job
+        idx = np.concatenate([np.arange(s, e) for _, s, e in pieces])
+        lanes = idx - c * p.block
+        nums, keys, values = block.numbers_for(sw, p, idx)
+        nums, keys = block.pad(p, nums, keys, p.block, lanes)
         put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
         res = block.block_program(p.config, p.stride, p.drawn, params[dev], basis[dev], put(nums), put(keys))
-        summ, series = jax.tree_util.tree_map(lambda x: np.asarray(x)[: e - s], res)
-        return ci, s, e, summ, series, values
+        summ, series = jax.tree_util.tree_map(lambda x: np.asarray(x)[lanes], res)
+        return pieces, summ, series, values
 
     def worker(dev):
         try:
@@ -96,6 +129,13 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
         finally:
             done.put(None)
 
+    def write(ci):
+        a, b = chunks[ci]
+        got = sorted(parts.pop(ci), key=lambda x: x[0])
+        cat = lambda xs: jax.tree_util.tree_map(lambda *v: np.concatenate(v), *xs)
+        store.write(a, b, chunk_arrays(np.arange(a, b), cat([x[1] for x in got]), cat([x[2] for x in got]),
+                                       {k: np.concatenate([x[3][k] for x in got]) for k in got[0][3]}))
+
     threads = [threading.Thread(target=worker, args=(d,), daemon=True) for d in devs[:max(1, len(jobs))]]
     for t in threads:
         t.start()
@@ -108,21 +148,26 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
                 continue
             if isinstance(item, BaseException):
                 raise item
-            ci, s, e, summ, series, values = item
-            results.setdefault(ci, []).append((s, e, summ, series, values))
-            computed += e - s
+            pieces, summ, series, values = item
+            n_cell = sum(e - s for _, s, e in pieces)
+            computed += n_cell
             failures += int(np.count_nonzero(summ.flags))
             if progress_fn is not None:
                 elapsed = time.perf_counter() - t_compute
                 progress_fn(computed, total, {"draws_per_s": computed / elapsed if elapsed > 0 else 0.0,
                                               "failures": failures})
-            a, b = chunks[ci]
-            if sum(e2 - s2 for s2, e2, *_ in results[ci]) == b - a:
-                parts = sorted(results.pop(ci), key=lambda x: x[0])
-                cat = lambda xs: jax.tree_util.tree_map(lambda *v: np.concatenate(v), *xs)
-                store.write(a, b, chunk_arrays(np.arange(a, b), cat([x[2] for x in parts]),
-                                               cat([x[3] for x in parts]),
-                                               {k: np.concatenate([x[4][k] for x in parts]) for k in parts[0][4]}))
+            at, ready = 0, []
+            for ci, s, e in pieces:  # the cell's results, piece by piece (in draw order)
+                take = lambda x, lo=at, hi=at + e - s: x[lo:hi]
+                parts.setdefault(ci, []).append((s, jax.tree_util.tree_map(take, summ),
+                                                 jax.tree_util.tree_map(take, series),
+                                                 {k: take(v) for k, v in values.items()}))
+                at += e - s
+                owed[ci] -= e - s
+                if not owed[ci]:
+                    ready.append(ci)
+            for ci in ready:  # every chunk whose last draws this cell brought, in draw order
+                write(ci)
                 written += 1
                 if stop_after_chunks is not None and written >= stop_after_chunks:
                     return Executed(computed, time.perf_counter() - t_compute, len(devs), False)
