@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -230,7 +230,7 @@ def compile_model(model: str, where: str = "robot"):
     """The mujoco.MjModel of a shipped name or an MJCF file path; an unreadable or invalid
     file is a ConfigError naming it and MuJoCo's message. MuJoCo's warning of a NaN in the XML
     (on stderr and in ./MUJOCO_LOG.TXT) is held back: :func:`check_numbers` names the element
-    instead; other warnings go to stderr as MuJoCo writes them."""
+    instead; other warnings become Python warnings (RuntimeWarning, shown on stderr)."""
     import mujoco
     with mujoco_warnings():
         if model in SHIPPED:
@@ -256,7 +256,7 @@ def _is_file(path: Path) -> bool:
         return False
 
 
-def _short(text: str, limit: int = 80) -> str:
+def _short(text: str, limit: int = 400) -> str:
     """repr of a user's text, cut to ``limit`` characters (an error line never echoes megabytes)."""
     r = repr(text)
     return r if len(r) <= limit else f"{r[:limit]}... ({len(text)} characters)"
@@ -266,7 +266,7 @@ def _short(text: str, limit: int = 80) -> str:
 def mujoco_warnings():
     """MuJoCo's warnings while parsing or compiling, caught instead of printed and logged to
     ./MUJOCO_LOG.TXT; on leaving, all but the NaN warning (a model with a NaN is refused by
-    :func:`check_numbers`, naming the element) are written to stderr."""
+    :func:`check_numbers`, naming the element) are issued as Python warnings."""
     import mujoco
     caught: list[str] = []
     previous = mujoco.get_mju_user_warning()
@@ -275,9 +275,9 @@ def mujoco_warnings():
         yield caught
     finally:
         mujoco.set_mju_user_warning(previous)
-        for w in caught:
+        for w in caught:  # the library never prints: Python's warnings show them (or a caller filters them)
             if "'NaN'" not in w:
-                print(f"WARNING: {w}", file=sys.stderr)
+                warnings.warn(f"MuJoCo: {w}", RuntimeWarning, stacklevel=3)
 
 
 # MjModel's element arrays, by prefix: the MJCF element and the model's count of them.
