@@ -26,10 +26,54 @@ os.environ.setdefault("JAXHYBRID_COMPILE_CACHE", "off")
 SHORT = {"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}}
 
 
+# Precision, per test (issue 30): jax_enable_x64 is process-wide, and with --dist loadfile a worker
+# runs whatever files it is handed, so a test must not inherit it from the tests before it (a
+# float32 program traced with x64 on need not round as one traced with it off: a decay rate moved
+# between 21.0 and 24.0 /s). Every test starts with x64 off (as users run the default path),
+# unless it requests ``x64`` or uses a module/session-scoped fixture whose setup turned x64 on
+# (such a fixture holds float64 arrays, which a program run with x64 off would silently make
+# float32); every test ends with x64 off. A test that builds a float64 config turns x64 on
+# itself (``scenario.set_precision``, as in the library) for the rest of that test. Switching
+# x64 off after float64 work is supported (``jax.enable_x64`` is JAX's public context manager
+# for the same flag), and jit's caches are keyed on it (``include_in_jit_key``), so a program
+# compiled under one setting is never reused under the other (tests/test_precision.py).
+_X64_FIXTURES: set[tuple[str, str]] = set()  # (baseid, argname) of such higher-scoped fixtures
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_fixture_setup(fixturedef, request):
+    yield
+    # x64 is off when a higher-scoped fixture's setup starts (the test before ended with it off)
+    # unless a fixture it depends on turned it on (recorded as well) or JAX_ENABLE_X64 is set:
+    # in each case the fixture built its values with x64 on, and its tests get it.
+    if fixturedef.scope != "function" and jax.config.jax_enable_x64:
+        _X64_FIXTURES.add((fixturedef.baseid, fixturedef.argname))
+
+
+def _visible(baseid: str, nodeid: str) -> bool:
+    return not baseid or nodeid == baseid or nodeid.startswith((baseid + "::", baseid + "/"))
+
+
+def wants_x64(request) -> bool:
+    """Whether this test runs with x64 on: it requests ``x64`` (directly or through a fixture),
+    or one of its fixtures is a higher-scoped one whose setup turned x64 on."""
+    names = set(request.fixturenames)
+    return "x64" in names or any(name in names and _visible(baseid, request.node.nodeid)
+                                 for baseid, name in _X64_FIXTURES)
+
+
+@pytest.fixture(autouse=True)
+def _precision(request):
+    jax.config.update("jax_enable_x64", wants_x64(request))
+    yield
+    jax.config.update("jax_enable_x64", False)
+
+
 @pytest.fixture
 def x64():
-    """Tests that need float64 say so. x64 stays on afterwards (JAX does not support turning
-    it off between computations); float32 code builds explicit float32 arrays regardless."""
+    """Tests that need float64 say so: x64 is on during the test and off after it (the autouse
+    ``_precision`` above turns it on for any test whose fixtures include ``x64``, so a test
+    module's own module-scoped ``x64`` fixture, as tests/test_adjoint.py has, works too)."""
     jax.config.update("jax_enable_x64", True)
     yield
 
@@ -51,14 +95,20 @@ def run(*overrides):
 
 
 @functools.lru_cache(maxsize=None)
-def _cached(key):
+def _cached(key, x64_on):
     import json
     return run(json.loads(key))
 
 
 def run_cached(*overrides):
+    """``run``, cached per process. A float64 case turns x64 on first (as ``run`` would, through
+    ``scenario.set_precision``), so a cached float64 result comes with x64 on as a fresh one
+    does; and the key holds the x64 setting, so a float32 case run with x64 on (after a float64
+    one in the same test) is never handed to a test running it with x64 off, or back."""
     import json
-    return _cached(json.dumps(deep_merge(*overrides), sort_keys=True))
+    merged = deep_merge(*overrides)
+    scenario.set_precision(config.resolve(merged)["integrator"]["dtype"])
+    return _cached(json.dumps(merged, sort_keys=True), bool(jax.config.jax_enable_x64))
 
 
 def assert_same_loop(rx, rc, tol):

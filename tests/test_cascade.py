@@ -103,3 +103,36 @@ def test_chain_and_mjx_cascades_agree(x64):
     tol = 1e-11
     assert_same_loop(rx, rc, tol)
     assert m_x["peak_sigma"] == pytest.approx(m_c["peak_sigma"], rel=tol)
+
+
+def test_a_sweep_of_the_cascade_draws_masses_and_equals_single_runs(x64, tmp_path):
+    """The cheap sibling of tests/test_examples.py's test_ur5e_sphere_cascade_sweep_draws_masses
+    (-m slow): a sweep on the chain plant with the link masses drawn (+-20 %, relative). Each
+    draw's truth holds its own masses (in the drawn range, the draws.csv columns), they reach the
+    plant (the draws' sigma differ), and the sweep's block program (vmapped, metrics in the scan)
+    gives each draw's metrics as its single run through the recorded rollout (runner.simulate:
+    the program of test_batched_cascade_equals_single_runs_and_flags_a_bad_draw, same config),
+    to float64 round-off of batched against unbatched code (rtol 1e-8, as that test)."""
+    from jaxhybrid.app import sweep
+    from jaxhybrid.sweep import block
+    case = deep_merge(FREE, CHAIN, {"integrator": {"duration": 0.5}, "metrics": {"steady_start": 0.25}})
+    sw = sweep.resolve(deep_merge(case, {
+        "uncertainty": {"masses": {"dist": "uniform", "mode": "relative", "low": 0.8, "high": 1.2}},
+        "sweep": {"draws": 2, "block": 2, "chunk": 2}}))
+    sweep.run(tmp_path / "s", sw, progress=False, figures=False)
+    res = sweep.load(tmp_path / "s", 2)
+    p = block.plan(sw)
+    nums, keys, _ = block.numbers_for(sw, p, np.arange(2))
+    draws = jax.vmap(lambda n, k: block.make_draw(p.config, p.basis, n, k))(block.batched(p, nums, 2), keys)
+    nominal = np.asarray(config.resolve(case)["scenario"]["masses"], float)
+    masses = np.asarray(draws.truth.masses)
+    ratio = masses / nominal
+    assert np.all((ratio >= 0.8) & (ratio <= 1.2)) and np.all(np.abs(ratio - 1.0) > 1e-6)
+    assert not np.allclose(masses[0], masses[1])
+    np.testing.assert_allclose(res["p.masses"], masses, rtol=1e-15)  # the drawn values, as run
+    for i in range(2):
+        summ = jax.tree_util.tree_map(np.asarray, runner.simulate(p.config, p.params,
+                                                                  jax.tree_util.tree_map(lambda x: x[i], draws))[0])
+        for k, v in summ._asdict().items():
+            np.testing.assert_allclose(res[f"m.{k}"][i], v, rtol=1e-8, atol=1e-14, err_msg=k)
+    assert abs(res["m.peak_sigma"][0] - res["m.peak_sigma"][1]) > 1e-3 * res["m.peak_sigma"][0]

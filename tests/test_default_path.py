@@ -1,6 +1,10 @@
 """The default path exactly as users get it (issue 13, §4): ``jaxhybrid reproduce`` in a fresh
-process, float32 with x64 off (this test process has x64 on once any float64 test ran, and a
-float32 program traced with x64 on need not round alike), the codegen flag as the CLI sets it.
+process, float32 with x64 off (a float32 program traced with x64 on need not round alike), the
+codegen flag as the CLI sets it.
+
+Its numbers are held to the float64 run of the same case (``F64``) within the float32 rounding
+floor of the case (tests/test_closed_loop.py derives it from the ulp of theta and the loops'
+rates), not to a bound picked above what the code gave (issue 30).
 """
 from __future__ import annotations
 
@@ -10,6 +14,17 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
+from test_closed_loop import DT, EPS32, METRIC_KEYS, SIG_EQV, SIG_XI, _sig_force
+
+# The same case (defaults, 8 s, window [6, 8] s) in float64: `jaxhybrid reproduce --config F
+# --duration 8 --runs paper` with F = "[metrics] steady_start = 6.0 [integrator] dtype =
+# "float64"" (test_float64_reference_is_the_float64_run below, -m slow, reruns it). float64
+# round-off, even grown by the MRAC ringing's gain (~1.5e6, test_closed_loop), is ~3e-10 of these.
+F64 = {"peak_xi_m": 1.1581882993542943e-03, "rms_xi_m": 7.612147002559355e-04,
+       "peak_force_err_N": 0.5162283943729773, "rms_force_err_N": 0.2692676366498788,
+       "peak_eqv": 6.940387953133883e-05, "rms_eqv": 6.1429488067779e-05,
+       "t_contact_s": 4.449, "k_hat_s_final": 3129.10343307738}
 
 
 def _reproduce(cfg, out, env):
@@ -39,14 +54,38 @@ def test_reproduce_in_float32_as_users_get_it(tmp_path):
     assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files)
     m = json.loads((out / "metrics.json").read_text())["paper"]
     assert m["status"] == "ok" and m["horizon_s"] == 8.0
-    # In contact from ~4.4 s; over the last 2 s the errors are of the paper's order or smaller
-    # (SPEC §6: peak |xi| ~2.5 mm, |f_n - f_d| ~1.0 N, |e_qv| ~2e-2), in float32 as in float64.
-    assert 4.0 < m["t_contact_s"] < 5.0
-    assert m["peak_xi_m"] <= 2.5e-3 and m["peak_eqv"] <= 2e-2
+    # float32 against float64 within the float32 rounding floor (test_closed_loop's SIG_*, the
+    # stationary std that the per-step rounding of theta holds in each loop): a peak moves by
+    # <= 4 std, an RMS by <= 1 std. That is 8e-7 m on peak |xi| (7e-4 of it), 1.4e-2 N on the
+    # force peak (3 % of it), 3.4e-6 on peak |e_qv| (5 % of it), where the README's ablations move
+    # peak |xi| by 5 % to 130 % and the force peak by 40 % to 100 %. Measured here (x64 off, this
+    # codegen): 2.6e-8 m, 3.7e-4 N, 2.3e-7; RMS 7e-10 m, 1.6e-4 N, 8e-9: 10 to 300 times inside
+    # the floor, which leaves room for other CPUs' float32 rounding.
+    sig_f = _sig_force(F64["k_hat_s_final"])
+    atol = {"peak_xi_m": 4 * SIG_XI, "rms_xi_m": SIG_XI, "peak_force_err_N": 4 * sig_f,
+            "rms_force_err_N": sig_f, "peak_eqv": 4 * SIG_EQV, "rms_eqv": SIG_EQV}
+    for k in METRIC_KEYS:
+        assert abs(m[k] - F64[k]) <= atol[k], (k, m[k], F64[k], atol[k])
+    # the switch is taken at a step start: the same step or the next one (plus float32's t ~ 8 s)
+    assert abs(m["t_contact_s"] - F64["t_contact_s"]) <= DT + 8.0 * EPS32
     ts = np.load(out / "timeseries.npz")
     assert ts["paper/f_n"].dtype == np.float32 and ts["paper/t"].shape[0] == 800
     cfg = (out / "config.toml").read_text()
     assert 'dtype = "float32"' in cfg
+
+
+@pytest.mark.slow  # one more reproduce (float64): ~30 s
+def test_float64_reference_is_the_float64_run(tmp_path):
+    """F64 above is what the float64 run of the case gives (to 1e-6: far below the float32
+    floors the default-path test allows, far above float64 round-off)."""
+    cfg = tmp_path / "f64.toml"
+    cfg.write_text('[metrics]\nsteady_start = 6.0\n[integrator]\ndtype = "float64"\n')
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    env["JAXHYBRID_COMPILE_CACHE"] = "off"
+    _reproduce(cfg, tmp_path / "run", env)
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())["paper"]
+    for k, v in F64.items():
+        np.testing.assert_allclose(m[k], v, rtol=1e-6, err_msg=k)
 
 
 def test_compile_cache_folder_flag_then_environment_then_default(monkeypatch, tmp_path):

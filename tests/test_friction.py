@@ -91,3 +91,23 @@ def test_the_cascade_runs_with_the_force_estimator():
     summ = jax.tree_util.tree_map(np.asarray, summ)
     assert np.all(summ.flags == 0), [metrics.status_name(f) for f in summ.flags]
     assert np.all(summ.peak_xi_m <= 2.5e-3), summ.peak_xi_m
+
+
+def test_the_cascade_with_the_force_estimator_on_a_short_horizon():
+    """The cheap sibling of test_the_cascade_runs_with_the_force_estimator (-m slow, 20 s): the
+    §5 cascade (chain plant) with estimator (a) and the second-order filter, without friction and
+    at friction 0.3 in one batch, over 6 s (contact at ~5.1 s) with the window [5.5, 6] s: in
+    contact, finite, non-singular, peak |xi| within the paper's ~2.5 mm, and the estimated normal
+    within MAX_ANGLE_DEG of the true one (the surface's, not the controller's) in the window."""
+    cfgs = [config.resolve(CASE, {"integrator": {"duration": 6.0}, "metrics": {"steady_start": 5.5},
+                                  "plant": {"kind": "chain"}, "scenario": {"friction": mu}}) for mu in (0.0, 0.3)]
+    built = [scenario.build(c) for c in cfgs]
+    draws = jax.tree_util.tree_map(lambda *x: np.stack(x), *[b[2] for b in built])
+    summ, rec = jax.tree_util.tree_map(np.asarray, runner.simulate_batch(built[0][0], built[0][1], draws))
+    assert np.all(summ.flags == 0), [metrics.status_name(f) for f in summ.flags]
+    assert np.all(summ.peak_xi_m <= 2.5e-3), summ.peak_xi_m
+    steady = rec.t[0] >= 5.5
+    cos = np.clip(np.sum(rec.n_hat * rec.n_true, -1), -1.0, 1.0)[:, steady]
+    angle = np.degrees(np.arccos(cos)).max(axis=1)
+    assert np.all(angle <= MAX_ANGLE_DEG), angle
+    assert np.all(rec.in_contact[:, steady])

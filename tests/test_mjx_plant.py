@@ -349,3 +349,49 @@ def test_native_parameters_keep_stiffness(surface_arm):
         for ref, k_s in ((kept[i, g], 1e4), (set_k[i, g], k[i])):
             want = P.configure(m, contact="native", k_s=k_s).geom_solref[g]
             assert _rel(np.asarray(ref) / want[0], want / want[0]) < TOL_QACC
+
+
+# A two-hinge arm (not the DH arm: joint axes z then y, off-axis COMs, the tool site off the
+# last body's axis), small enough that MJX's RK4 step compiles in a few seconds.
+TWO_JOINT_ARM = """<mujoco model="two_joint">
+  <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
+  <option timestep="0.001" integrator="RK4" gravity="0 0 -9.81"/>
+  <default><joint type="hinge" limited="false" damping="0" armature="0.01"/>
+    <geom contype="0" conaffinity="0"/><motor ctrllimited="false" gear="1"/></default>
+  <worldbody>
+    <body name="b1" pos="0 0 0.1">
+      <joint name="j1" axis="0 0 1"/>
+      <inertial pos="0.1 0 0" mass="1.5" diaginertia="0.002 0.01 0.01"/>
+      <body name="b2" pos="0.2 0 0">
+        <joint name="j2" axis="0 1 0"/>
+        <inertial pos="0.08 0.01 0" mass="0.8" diaginertia="0.001 0.004 0.004"/>
+        <site name="tool" pos="0.17 0 0.02"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator><motor joint="j1"/><motor joint="j2"/></actuator>
+</mujoco>"""
+
+
+def test_rk4_step_of_a_two_joint_arm_matches_mj_step_and_chain(x64):
+    """The cheap sibling of test_rk4_step_matches_chain_and_mj_step (-m slow, the paper arm): the
+    MJX RK4 step (plants.mjx_plant.step, the later stages in a scan) on a two-hinge arm against
+    MuJoCo C's mj_step with RK4 (no tool force: C holds the first stage's COM wrench, we the
+    force at the moving site) and against the chain's RK4 with the tool force, both to 1e-12
+    (float64 RK4 of a 2-body recursion: a few ulp of four stages, as the slow test's bound)."""
+    base = mujoco.MjModel.from_xml_string(TWO_JOINT_ARM)
+    mc, mx = P.configure(base, integrator="rk4"), P.model(base, integrator="rk4")
+    assert mc.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    rng = np.random.default_rng(21)
+    q, v, tau = rng.uniform(-np.pi, np.pi, (B, 2)), 2.0 * rng.normal(size=(B, 2)), 5.0 * rng.normal(size=(B, 2))
+    f = 10.0 * rng.normal(size=(B, 3))
+    q0, v0 = STEP(_tile(mx), q, v, tau, np.zeros_like(f))
+    for i in range(B):
+        d = _c_data(mc, q[i], v[i], tau[i], np.zeros(3))
+        mujoco.mj_step(mc, d)
+        assert _rel(q0[i], d.qpos) < 1e-12 and _rel(v0[i], d.qvel) < 1e-12
+    q1, v1 = STEP(_tile(mx), q, v, tau, f)
+    cm = chain.chain_from_mujoco(mc)
+    qc, vc = jax.vmap(lambda *a: chain.step(cm, *a[:3], H, f_ext_tool=a[3], integrator="rk4"))(q, v, tau, f)
+    assert _rel(q1, qc) < 1e-12 and _rel(v1, vc) < 1e-12
+    assert _rel(v1, v0) > 1e-4  # the tool force acts (10 N on a ~1 kg arm over 1 ms)

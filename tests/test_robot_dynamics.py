@@ -9,6 +9,8 @@ Tolerances: as tests/test_dynamic.py, float64 eps x cond(M) x the ~10 n rounding
 recursion, relative to each state's scale: 1e-12 (n <= 7, cond(M) <= ~1e3 here).
 """
 import functools
+import re
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -67,12 +69,18 @@ def _dofs(m, loaded):
     return [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]
 
 
+def state_seed(name: str) -> int:
+    """The seed of ``name``'s random states: the same in every process (``hash(name)``, the
+    seed once, is salted per process, so each run tested other states)."""
+    return zlib.crc32(name.encode())
+
+
 @functools.lru_cache(maxsize=None)
 def _states(name):
     """Random states at drawn a_k (+-10 %) and masses (x 0.7-1.5) with MuJoCo C's references."""
     m0, loaded, dyn = _arm(name)
     n = loaded.robot.n
-    rng = np.random.default_rng(hash(name) % 2**32)
+    rng = np.random.default_rng(state_seed(name))
     rows = {k: [] for k in ("q", "qd", "qdd", "a_k", "masses", "a_d", "inverse", "bias", "M", "qacc", "tau",
                             "f", "jacp", "q1", "qd1")}
     for _ in range(N_STATES):
@@ -169,6 +177,23 @@ def test_chain_plant_of_any_arm_matches_mujoco(name):
     _close(qacc, s["qacc"], "qacc", 1e-11)  # one solve more: cond(M) ~ 1e3 on the Panda
     _close(q1, s["q1"], "qpos after mj_step", 1e-11)
     _close(qd1, s["qd1"], "qvel after mj_step", 1e-11)
+
+
+def test_the_random_states_are_the_same_in_every_process():
+    """state_seed, run in two fresh interpreters with other hash salts (PYTHONHASHSEED), gives
+    this process's seeds: the states tested above are the same in every run. (With the former
+    seed, hash(name) % 2**32, the two processes disagree.)"""
+    import inspect
+    import os
+    import subprocess
+    import sys
+    import textwrap
+    code = "import zlib\n" + textwrap.dedent(inspect.getsource(state_seed)) + \
+        f"print([state_seed(n) for n in {ARMS!r}])"
+    out = [subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONHASHSEED": salt},
+                          capture_output=True, text=True, check=True).stdout.strip() for salt in ("1", "2")]
+    assert out[0] == out[1] == str([state_seed(n) for n in ARMS])
+    assert len({state_seed(n) for n in ARMS}) == len(ARMS)  # each arm its own states
 
 
 def test_static_term_with_constant_offsets_is_mujocos_site_jacobian():
@@ -278,6 +303,8 @@ def test_a_joint_off_the_chain_is_refused_for_dynamic_plants_only(tmp_path):
     xml = model.mjcf_text("ur5e").replace(
         '<site name="tool"', '<body name="finger" pos="0 0.02 0"><joint name="finger_joint" type="slide"/>'
         '<inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/></body><site name="tool"', 1)
+    # the home keyframe gets the finger's coordinate (last in qpos): a short one is refused
+    xml = re.sub(r'(<key name="home" qpos="[^"]*)"', r'\1 0"', xml, count=1)
     path = tmp_path / "ur5e_finger.xml"
     path.write_text(xml)
     (tmp_path / "ur5e_finger.xml").write_text(xml)

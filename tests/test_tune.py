@@ -486,6 +486,33 @@ def test_cli_tune_gains_file_feeds_reproduce(tiny, tmp_path, capsys):
         np.testing.assert_allclose(snap[k], v)
 
 
+def test_cli_reproduce_gains_file_is_the_config_route(tmp_path, capsys):
+    """The cheap sibling of test_cli_tune_gains_file_feeds_reproduce (-m slow: a tuning run on top):
+    `reproduce --gains FILE` runs FILE's [gains] over --config, so its metrics equal, bit for bit,
+    those of the same gains written into the config itself (the same compiled program, an
+    independent route to the gains), and differ from the config's own gains; config.toml holds
+    them. A gains.toml as tune writes it: the tuned gains only, K_p per axis."""
+    gains = {"K_p": [26.0, 17.0, 23.0], "Lambda": 2.6, "gamma_f": 1.6e-3}
+    table = "[gains]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in gains.items())
+    (tmp_path / "gains.toml").write_text(table)
+    (tmp_path / "experiment.toml").write_text(EXPERIMENT_TOML)
+    (tmp_path / "with_gains.toml").write_text(EXPERIMENT_TOML + table)
+    runs = {"file": ["--config", str(tmp_path / "experiment.toml"), "--gains", str(tmp_path / "gains.toml")],
+            "config": ["--config", str(tmp_path / "with_gains.toml")],
+            "none": ["--config", str(tmp_path / "experiment.toml")]}
+    metrics = {}
+    for name, args in runs.items():
+        assert cli.main(["reproduce", *args, "--runs", "paper", "--no-figures", "--out", str(tmp_path / name)]) == 0
+        metrics[name] = json.loads((tmp_path / name / "metrics.json").read_text())["paper"]
+    capsys.readouterr()
+    assert metrics["file"] == metrics["config"]
+    assert metrics["file"]["peak_force_err_N"] != metrics["none"]["peak_force_err_N"]  # the gains acted
+    snap = config.load_toml(tmp_path / "file" / "config.toml")["gains"]
+    for k, v in gains.items():
+        np.testing.assert_array_equal(snap[k], v)
+    assert config.load_toml(tmp_path / "none" / "config.toml")["gains"]["Lambda"] != gains["Lambda"]
+
+
 def tn_names(tiny):
     return tiny[0].space.names
 
@@ -543,3 +570,38 @@ def test_cascade_gains_gradient_matches_central_differences(plant):
         fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
         assert np.all(np.abs(G[:, col] - fd) <= 1e-3 * np.abs(fd) + 1e-7 * J), (k, G[:, col], fd)
         assert np.all(np.abs(G[:, col]) > 1e-6 * J), k
+
+
+def test_cascade_gains_directional_derivative_matches_central_differences(x64):
+    """The cheap sibling of test_cascade_gains_gradient_matches_central_differences (-m slow: the
+    cascade's gradient program compiles for minutes, and for over a minute even at 5 steps):
+    the tuner's cost J of one draw through the §5 cascade on the pure-JAX chain (3 steps: K_d
+    and Lambda_d act on the first torque, Gamma_d through the adapted parameters on the third
+    step's state; cost from t = 0), differentiated in forward mode along d = 1 in each of the
+    log-gains K_d, Lambda_d, Gamma_d, op by op (jax.disable_jit: nothing to compile but the ops),
+    against central differences of J. Forward mode through the same objective the tuner's
+    reverse mode transposes (no custom_vjp on the cascade's path: JAX's own rules both ways).
+
+    Tolerance: h = 1e-5 in log-gain; the truncation (~h^2 of J's third derivative, ~1e-10 J)
+    and J's float64 round-off (~1e-12 J over 3 steps) over h give ~1e-7 absolute here (J ~ 1e4,
+    measured error 1e-8): 1e-6 of the derivative (-62). Each gain's own part is far above that
+    (K_d -50, Lambda_d -11, Gamma_d -1.4; measured), so a lost or wrong path of any fails."""
+    tn = tune.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 0.003, "record_every": 1,
+                                                                  "dtype": "float64"},
+                       "scenario": {"gap": 0.0003}, "metrics": {"cost_start": 0.0},
+                       "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d"], "per_axis": False, "batch": 2}})
+    st = tune.setup_of(tn)
+    p = st.plan
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
+    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
+    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
+
+    def J(th):
+        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    h = 1e-5
+    with jax.disable_jit():
+        J0, dJ = jax.jvp(J, (theta,), ({k: jnp.ones_like(v) for k, v in theta.items()},))
+        fd = (J({k: v + h for k, v in theta.items()}) - J({k: v - h for k, v in theta.items()})) / (2 * h)
+    assert np.isfinite(float(dJ)) and float(J0) > 0
+    assert abs(float(dJ) - float(fd)) <= 1e-6 * abs(float(fd)), (float(dJ), float(fd))
+    assert abs(float(fd)) > 10.0  # the gains act within the 3 steps (the test is not vacuous)
