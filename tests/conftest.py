@@ -157,3 +157,17 @@ class CompileWatch(logging.Handler):
         jax.config.update("jax_log_compiles", False)
         logging.getLogger("jax").removeHandler(self)
 
+
+
+@pytest.fixture
+def compiled():
+    """The names of the XLA programs compiled in the test body."""
+    with CompileWatch() as names:
+        yield names
+
+
+@pytest.fixture
+def no_compile(compiled):
+    """Nothing of the closed loop is compiled in the test body (only EAGER_HELPERS)."""
+    yield
+    assert set(compiled) <= EAGER_HELPERS, compiled

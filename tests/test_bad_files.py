@@ -25,19 +25,6 @@ from jaxhybrid.tune import optimizer
 _fails = expect_exit_2
 
 
-@pytest.fixture
-def compiled():
-    with CompileWatch() as names:
-        yield names
-
-
-@pytest.fixture
-def no_compile(compiled):
-    """Nothing of the closed loop is compiled in the test body (only conftest.EAGER_HELPERS)."""
-    yield
-    assert set(compiled) <= EAGER_HELPERS, compiled
-
-
 # ----------------------------------------------------------------------------- not a regular file
 
 @pytest.fixture

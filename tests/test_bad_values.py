@@ -14,19 +14,6 @@ from jaxhybrid.app import config, reproduce, sweep, tune
 _fails = expect_exit_2
 
 
-@pytest.fixture
-def compiled():
-    with CompileWatch() as names:
-        yield names
-
-
-@pytest.fixture
-def no_compile(compiled):
-    """Nothing of the closed loop is compiled in the test body (only conftest.EAGER_HELPERS)."""
-    yield
-    assert set(compiled) <= EAGER_HELPERS, compiled
-
-
 def _would_run(*a, **kw):
     raise AssertionError("a faulty document was accepted and would have started work")
 

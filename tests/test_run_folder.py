@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import CompileWatch, EAGER_HELPERS, expect_exit_2
+from conftest import expect_exit_2
 
 from jaxhybrid.app import run_folder
 from jaxhybrid.errors import RunError
@@ -27,13 +27,6 @@ from jaxhybrid.errors import RunError
 REPO = Path(__file__).resolve().parents[1]
 BASE = "[integrator]\nduration = 0.3\n[metrics]\nsteady_start = 0.1\n"
 TUNE = BASE + "[tune]\niterations = 1\nbatch = 2\nheldout_draws = 0\n"
-
-
-@pytest.fixture
-def no_compile():
-    with CompileWatch() as names:
-        yield
-    assert set(names) <= EAGER_HELPERS, names
 
 
 def _cfg(tmp_path, text=BASE, name="base.toml") -> str:

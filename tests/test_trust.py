@@ -29,20 +29,6 @@ SMALL = {"integrator": {"duration": 2.0}, "metrics": {"steady_start": 1.0},
 
 # ----------------------------------------------------------------------------- compile events
 
-@pytest.fixture
-def compiled():
-    """The names of the XLA programs compiled in the test body."""
-    with CompileWatch() as names:
-        yield names
-
-
-@pytest.fixture
-def no_compile(compiled):
-    """Nothing of the closed loop is compiled in the test body (only conftest.EAGER_HELPERS)."""
-    yield
-    assert set(compiled) <= EAGER_HELPERS, compiled
-
-
 def test_the_compile_watch_sees_a_program(compiled):
     """The no_compile fixture can fail: a fresh jitted function is seen by its name."""
     def fresh_program(x):

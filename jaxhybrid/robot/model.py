@@ -288,10 +288,11 @@ ELEMENTS = {"body": ("body", "nbody"), "jnt": ("joint", "njnt"), "dof": ("joint"
             "sensor": ("sensor", "nsensor"), "key": ("key", "nkey"), "hfield": ("hfield", "nhfield"),
             "flex": ("flex", "nflex"), "skin": ("skin", "nskin")}
 # Arrays checked first: what the MJCF writes (the others are derived from them, e.g. body_subtreemass,
-# and would name another element than the one at fault).
-WRITTEN = ("body_pos", "body_quat", "body_ipos", "body_iquat", "body_mass", "body_inertia", "jnt_pos", "jnt_axis",
-           "jnt_range", "jnt_stiffness", "dof_armature", "dof_damping", "dof_frictionloss", "site_pos", "site_quat",
-           "site_size", "geom_pos", "geom_quat", "geom_size", "key_qpos")
+# and would name another element than the one at fault). The geoms come before the bodies' inertials,
+# which MuJoCo infers from the geoms of a body without <inertial> (an inf geom size, an inf body mass).
+WRITTEN = ("geom_pos", "geom_quat", "geom_size", "body_pos", "body_quat", "body_ipos", "body_iquat", "body_mass",
+           "body_inertia", "jnt_pos", "jnt_axis", "jnt_range", "jnt_stiffness", "dof_armature", "dof_damping",
+           "dof_frictionloss", "site_pos", "site_quat", "site_size", "key_qpos")
 ATTRIBUTES = {"ipos": "<inertial> pos", "iquat": "<inertial> quat", "inertia": "<inertial> diaginertia",
               "mass": "mass", "quat": "orientation (quat)"}
 USER_DATA = ("numeric_data", "tuple_objprm", "text_data")  # and every *_user: never read by a simulator
