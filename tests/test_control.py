@@ -111,7 +111,7 @@ def test_force_lyapunov_identity(x64, seed):
     np.testing.assert_allclose(a + b, -2 * Lam * eps_f ** 2, rtol=0, atol=16 * EPS * (abs(a) + abs(b)))
 
 
-def test_projection_blocks_only_outward_rates():
+def test_projection_blocks_only_outward_rates(x64):  # float64 eps below: it asks for float64
     kw = dict(gamma_f=2e-3, Omega=-2.0, phi_min=1.0, phi_max=2.0, sigma_mod=0.0, phi_0=1.5, dead_zone=0.0)
     free = -2e-3 * -2.0 * 1.0  # SPEC §4.2: phi_hat_dot = -gamma_f Omega eps_f = 4e-3 for eps_f = 1
     rate = lambda **k: float(force.compliance_rate(**{**kw, **k}))

@@ -1,8 +1,8 @@
 """Monte-Carlo sweeps: the uncertainty model, resumability (a real kill -9), chunk-size,
 device-count and process-count invariance, per-draw failure isolation, outputs, config errors.
 
-The in-process exact-equality tests run in float64: the test process may have x64 on (other
-tests), and a float32 program traced with and without x64 need not round alike. The default
+The in-process exact-equality tests run in float64 (a float32 program traced with and without x64
+need not round alike; tests/conftest.py gives each test the precision it asks for). The default
 precision as users get it (float32, x64 off) is checked in subprocesses: a kill -9 and resume
 against an uninterrupted run, bit for bit."""
 from __future__ import annotations

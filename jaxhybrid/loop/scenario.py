@@ -28,7 +28,10 @@ def set_precision(dtype: str):
 
     float64 turns on ``jax_enable_x64`` for the process and leaves it on: every array
     the library builds carries an explicit dtype, so float32 runs stay float32 with
-    x64 enabled, and JAX does not support switching x64 back off between computations.
+    x64 enabled. Their round-off need not equal a fresh process's (a program traced with
+    x64 on is another program): a caller who wants that back turns x64 off itself
+    (``jax.config.update("jax_enable_x64", False)`` or ``jax.enable_x64(False)``; jit's
+    caches are keyed on the flag, as tests/conftest.py does between tests).
     """
     if dtype == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
