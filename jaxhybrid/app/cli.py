@@ -290,10 +290,10 @@ def _check_paths(args) -> None:
             raise ConfigError(f"--out {out}: is a directory; give the video's file name (.mp4, .gif; .png "
                               f"with --still)", field="--out")
         return
-    if out is not None:
+    if out is not None and args.command in RUN_KINDS:  # the path, the folder's kind, its lock, writable
+        precheck(out, args.command)
+    elif out is not None:
         check_path(out)  # empty, a file, a dangling symlink, a loop, under a file
-        if args.command in RUN_KINDS:  # another command's folder, one in use, one not writable: at once
-            precheck(out, args.command)
     if args.command == "export-mjcf" and Path(args.path).is_dir():
         raise ConfigError(f"{args.path}: is a directory; give the .xml file to write", field="path")
 
