@@ -191,6 +191,44 @@ def test_nested_segment_checkpointing_equals_plain(tiny):
     np.testing.assert_allclose(G7, G1, rtol=1e-9, atol=1e-12 * np.abs(G1).max())
 
 
+@pytest.mark.parametrize("segment", [1, 4, 7, 30, 31])
+def test_segment_schedules_give_the_plain_gradient(x64, segment):
+    """The default-run sibling of the two slow segment tests above: the segment schedules that
+    ``segment`` > 1 adds to the tuner's gradient (rollout.checkpointed_segments for JAX's reverse
+    mode, rollout.segments_forward/backward for the loop's own adjoint), on a toy period map
+    (30 periods: segments of 4 and 7 leave remainders of 2; 30 and 31, one segment or none),
+    against JAX's reverse mode through the plain scan. The rest of those programs, the periods'
+    residuals and reverse, is the segment-0 program of the tests above."""
+    n = 30
+    a = jnp.array([0.9, -0.3, 0.2])
+
+    def period(x, p):
+        return jnp.tanh(p[0] * x + p[1] * jnp.roll(x, 1)) + p[2] * jnp.sin(x)
+    periods = lambda p: lambda x, m: jax.lax.scan(lambda x, _: (period(x, p), None), x, None, length=m)[0]
+    loss = lambda x: jnp.sum(x ** 2)
+    x0 = jnp.linspace(-0.5, 0.7, 5)
+    plain = jax.grad(lambda p, x: loss(periods(p)(x, n)), argnums=(0, 1))(a, x0)
+    # JAX's reverse mode through checkpointed segments
+    got = jax.grad(lambda p, x: loss(rollout.checkpointed_segments(periods(p), x, n, segment)), argnums=(0, 1))(a, x0)
+    # the written-out reverse mode: residuals are the periods' inputs, reverse their VJPs
+    def residuals(x, m):
+        return jax.lax.scan(lambda x, _: (period(x, a), x), x, None, length=m)
+
+    def reverse(carry, xs):
+        def one(c, x):
+            ct_x, p_bar = c
+            dp, dx = jax.vjp(period, x, a)[1](ct_x)
+            return (dp, p_bar + dx), None
+        return jax.lax.scan(one, carry, xs, reverse=True)[0]
+    x_n, saved = rollout.segments_forward(periods(a), x0, n, segment)
+    np.testing.assert_array_equal(x_n, periods(a)(x0, n))
+    ct_x, p_bar = rollout.segments_backward(residuals, reverse, (jax.grad(loss)(x_n), jnp.zeros(3)), saved, n, segment)
+    for g in (got, (p_bar, ct_x)):
+        # the same products of the same Jacobians, in the same order: round-off of float64
+        np.testing.assert_allclose(g[0], plain[0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(g[1], plain[1], rtol=1e-12, atol=1e-14)
+
+
 @pytest.mark.slow  # a third gradient program: ~1 min of compile
 def test_batch_gradient_is_the_mean_of_per_draw_gradients(tiny):
     tn, st = tiny

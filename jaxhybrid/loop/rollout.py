@@ -100,12 +100,39 @@ def rollout_final(config: LoopConfig, params: Params, draw: Draw, segment: int =
     x, body, unpack = _final_scan(config, params, draw, state, checkpointed=segment > 0)
     if segment <= 1:
         return unpack(jax.lax.scan(body, x, None, length=n)[0])
+    return unpack(checkpointed_segments(lambda x, m: jax.lax.scan(body, x, None, length=m)[0], x, n, segment))
+
+
+def checkpointed_segments(periods: Callable, x, n: int, segment: int):
+    """``periods(x, n)`` run as ``n // segment`` checkpointed segments of ``segment`` periods
+    and a remainder of ``n % segment`` (JAX's reverse mode: one carry kept per segment, each
+    segment recomputed in the backward pass). ``periods(x, m)``: the carry after m periods."""
     outer, rem = divmod(n, segment)
-    seg = jax.checkpoint(lambda x, _: (jax.lax.scan(body, x, None, length=segment)[0], None))
+    seg = jax.checkpoint(lambda x, _: (periods(x, segment), None))
     x = jax.lax.scan(seg, x, None, length=outer)[0]
+    return periods(x, rem) if rem else x
+
+
+def segments_forward(periods: Callable, x, n: int, segment: int):
+    """The forward pass of a written-out reverse mode over ``n`` periods kept per segment of
+    ``segment`` periods: (the carry after n periods, (each whole segment's input carry, the
+    remainder's input carry)). ``periods(x, m)``: the carry after m periods."""
+    outer, rem = divmod(n, segment)
+    x, starts = jax.lax.scan(lambda x, _: (periods(x, segment), x), x, None, length=outer)
+    last = x
+    return (periods(x, rem) if rem else x), (starts, last)
+
+
+def segments_backward(residuals: Callable, reverse: Callable, carry, saved, n: int, segment: int):
+    """The backward pass of :func:`segments_forward`: the remainder, then each segment from the
+    last to the first, its residuals recomputed from its saved input. ``residuals(x, m)``: (the
+    carry after m periods, their residuals); ``reverse(carry, residuals)``: the cotangent carry
+    before those periods from the one after them."""
+    starts, last = saved
+    outer, rem = divmod(n, segment)
     if rem:
-        x = jax.lax.scan(body, x, None, length=rem)[0]
-    return unpack(x)
+        carry = reverse(carry, residuals(last, rem)[1])
+    return jax.lax.scan(lambda c, x: (reverse(c, residuals(x, segment)[1]), None), carry, starts, reverse=True)[0]
 
 
 def _final_scan(config: LoopConfig, params: Params, draw: Draw, state, checkpointed: bool):
@@ -256,12 +283,8 @@ def _adjoint_rollout_fwd(config, segment, params, draw, state):
     if segment <= 0:
         x, res = adj.residuals(x, n)
         return adj.unpack(x), (params, draw, state, flags, res)
-    outer, rem = divmod(n, segment)
-    x, starts = jax.lax.scan(lambda x, _: (adj.periods(x, segment), x), x, None, length=outer)
-    last = x
-    if rem:
-        x = adj.periods(x, rem)
-    return adj.unpack(x), (params, draw, state, flags, (starts, last))
+    x, saved = segments_forward(adj.periods, x, n, segment)
+    return adj.unpack(x), (params, draw, state, flags, saved)
 
 
 def _adjoint_rollout_bwd(config, segment, res, ct):
@@ -272,12 +295,7 @@ def _adjoint_rollout_bwd(config, segment, res, ct):
     if segment <= 0:
         carry = adj.reverse(carry, saved)
     else:
-        starts, last = saved
-        outer, rem = divmod(n, segment)
-        if rem:
-            carry = adj.reverse(carry, adj.residuals(last, rem)[1])
-        carry = jax.lax.scan(lambda c, x: (adj.reverse(c, adj.residuals(x, segment)[1]), None), carry, starts,
-                             reverse=True)[0]
+        carry = segments_backward(adj.residuals, adj.reverse, carry, saved, n, segment)
     ct_x, p_bar = carry
     return p_unpack(p_bar), None, ct_unpack(ct_x)
 
@@ -351,7 +369,7 @@ def rollout_metrics(config: LoopConfig, params: Params, draw: Draw, stride: int)
 
 def summarize(config: LoopConfig, draw: Draw, final, t, a_hat, k_hat_s) -> metrics.Summary:
     """The SPEC §6 summary of a finished rollout from its final state and estimate history."""
-    return metrics.summarize(final.acc, select(config).estimates(final), t, a_hat, k_hat_s,
+    return metrics.summarize(config, final.acc, select(config).estimates(final), t, a_hat, k_hat_s,
                              draw.truth.a_k, draw.truth.contact.k_s)
 
 
