@@ -5,6 +5,8 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import shutil
+import tempfile
 
 import jax
 import numpy as np
@@ -18,12 +20,39 @@ from jaxhybrid.loop import rollout as runner
 # The production setup (one CPU device per core, the faster codegen), as the CLI uses,
 # fixed here so no test depends on which test first touched JAX.
 jaxhybrid.use_cpu_cores()
-# The CLI turns on JAX's persistent compilation cache in the user's cache folder; the suite's
-# in-process CLI calls leave it off (tests that check the cache give it a folder of their own).
-os.environ.setdefault("JAXHYBRID_COMPILE_CACHE", "off")
 
 # Short horizon shared by the closed-loop tests: contact at ~4.45 s, 3.5 s in contact.
 SHORT = {"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}}
+
+
+# One persistent compilation cache for the session, never the user's (issue 30: CI under 20
+# minutes): a fresh folder that both xdist workers, their in-process CLI calls and the CLI
+# subprocesses share, so a program that another test (in another file, worker or process)
+# compiled is loaded from disk. A loaded program is the compiled one: the numbers are the same.
+# Tests that check the cache give it a folder of their own; JAXHYBRID_COMPILE_CACHE set by the
+# caller (a folder, or "off") wins.
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller's folder
+        folder = config.workerinput.get("jaxhybrid_compile_cache")
+    elif "JAXHYBRID_COMPILE_CACHE" in os.environ:
+        folder = None
+    else:
+        folder = config._jaxhybrid_compile_cache = tempfile.mkdtemp(prefix="jaxhybrid-test-xla-")
+    if folder:
+        os.environ["JAXHYBRID_COMPILE_CACHE"] = folder
+    from jaxhybrid.app.xla_flags import use_compile_cache
+    use_compile_cache()  # before the first compilation (JAX reads the setting once)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):
+    node.workerinput["jaxhybrid_compile_cache"] = getattr(node.config, "_jaxhybrid_compile_cache", None)
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_jaxhybrid_compile_cache", None)
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 # Precision, per test (issue 30): jax_enable_x64 is process-wide, and with --dist loadfile a worker
