@@ -2,6 +2,8 @@
 
 Each distinct static configuration compiles once for the whole suite (``run_cached``).
 """
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -359,8 +361,55 @@ def test_empty_steady_state_window_reports_nan_not_zero():
     ode = closed_loop.controller.ControllerODE(jnp.ones(3), jnp.asarray(1e-4), jnp.asarray(0.0),
                                                jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
     t = jnp.linspace(0.0, 1.0, 5)
-    s = metrics.summarize(acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
+    s = metrics.summarize(closed_loop.LoopConfig(), acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
     assert np.isnan(s.peak_xi_m) and np.isnan(s.rms_force_err_N)
+
+
+def _window_run(lc, t_switch, n_steps, f_n_before=0.0, f_n_after=10.0):
+    """Accumulators after ``n_steps`` steps of dt with the controller's contact switch at
+    ``t_switch`` (None: never), f_d = 10 N and the true f_n below (before the switch) and after
+    it: the force error is f_d - f_n_before on the approach, 0 after it."""
+    from types import SimpleNamespace as NS
+    acc = metrics.init_accumulators(jnp.float32)
+    z3 = jnp.zeros(3, jnp.float32)
+    out = NS(e_p=z3, f_d=jnp.float32(10.0), e_q=jnp.array([1.0, 0, 0, 0], jnp.float32), u=z3)
+    for k in range(n_steps):
+        t = jnp.float32(k * lc.dt)
+        touched = t_switch is not None and k * lc.dt >= t_switch - 1e-9
+        switched = t_switch is not None and abs(k * lc.dt - t_switch) < 1e-9
+        contact = NS(n_in=jnp.array([1.0, 0, 0], jnp.float32), depth=jnp.float32(0.0),
+                     f_n=jnp.float32(f_n_after if touched else f_n_before))
+        acc = metrics.update(lc, None, acc, t, NS(in_contact=jnp.asarray(touched)), jnp.asarray(switched),
+                             contact, out, jnp.asarray(True), sigma_norm=jnp.float32(jnp.nan))
+    return acc
+
+
+def test_the_steady_window_starts_after_contact_and_a_short_one_is_flagged():
+    """Issue 31, metrics that cannot mislead: steady_start 0.5 s, contact at 0.6 s, settle 0.2 s:
+    the window is [0.8, 1.0) s, 20 steps of 10 ms, and holds none of the approach's 10-N force
+    error (with the window at steady_start, the peak would be exactly f_d). A window shorter than
+    min_window flags too_short, ahead of saturated and behind no_contact."""
+    ode = closed_loop.controller.ControllerODE(jnp.ones(3), jnp.asarray(1e-4), jnp.asarray(0.0),
+                                               jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
+    t, est = jnp.linspace(0.0, 1.0, 5), (jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
+    base = closed_loop.LoopConfig(dt=0.01, duration=1.0, steady_start=0.5, settle=0.2)
+    acc = _window_run(base, 0.6, 100)
+    assert int(acc.n_ss) == 20 and float(acc.peak_ferr) == 0.0 and float(acc.t_contact) == pytest.approx(0.6)
+    for min_window, short in ((0.2, False), (0.25, True)):
+        s = metrics.summarize(dataclasses.replace(base, min_window=min_window), acc, ode, t, *est)
+        assert float(s.steady_window_s) == pytest.approx(0.2)
+        assert bool(int(s.flags) & metrics.TOO_SHORT) is short, min_window
+        assert metrics.status_name(s.flags) == ("too_short" if short else "ok")
+    # contact before steady_start + settle: the window is steady_start's, as before
+    early = _window_run(base, 0.1, 100)
+    assert int(early.n_ss) == 50
+    # settle 0 counts the switch step itself; never in contact: an empty window, NaN peaks
+    assert int(_window_run(dataclasses.replace(base, settle=0.0), 0.6, 100).n_ss) == 40
+    never = _window_run(base, None, 100, f_n_before=0.0)
+    s = metrics.summarize(dataclasses.replace(base, min_window=0.1), never, ode, t, *est)
+    assert int(never.n_ss) == 0 and np.isnan(s.peak_force_err_N)
+    assert metrics.status_name(s.flags) == "no_contact" and int(s.flags) & metrics.TOO_SHORT
+    assert metrics.status_name(metrics.TOO_SHORT | metrics.SATURATED) == "too_short"
 
 
 def test_noise_draw_under_a_noiseless_config_is_an_error():

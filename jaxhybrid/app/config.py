@@ -368,7 +368,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "dtype": Field("float32", "floating-point precision", choices=DTYPES),
     },
     "metrics": {
-        "steady_start": Field(None, "start of the steady-state window [s] (unset: half the duration, 15 s for the paper)", 0.0, None),
+        "steady_start": Field(None, "the steady-state window starts here at the earliest [s] (unset: half the "
+                              "duration, 15 s for the paper)", 0.0, None),
+        "settle": Field(None, "the steady-state window starts this long after the first contact at the "
+                        "earliest, so it never holds the approach or the impact [s] (unset: 1 s, or a tenth of "
+                        "the duration if shorter)", 0.0, None),
+        "min_window": Field(None, "a steady-state window shorter than this flags the draw too_short [s] "
+                            "(unset: a quarter of duration - steady_start)", 0.0, None),
         "sigma_singular": Field(1e-3, "sigma_min(J_hat) that flags singular", 0.0, 10.0),
         "sigma_margin": Field(1e-2, "sigma_min(J_hat) below which the tuning objective's singular-J_hat "
                               "penalty (1 - sigma/sigma_margin)^2 acts", 0.0, 10.0, lo_open=True),
@@ -552,6 +558,16 @@ def validate(cfg: dict) -> dict:
     if m["steady_start"] >= i["duration"]:
         raise ConfigError(f"metrics.steady_start = {m['steady_start']!r}: must be in [0, integrator.duration = "
                           f"{i['duration']!r})", field="metrics.steady_start")
+    if m["settle"] is None:
+        m["settle"] = min(1.0, 0.1 * i["duration"])
+    if m["settle"] >= i["duration"]:
+        raise ConfigError(f"metrics.settle = {m['settle']!r}: must be in [0, integrator.duration = "
+                          f"{i['duration']!r})", field="metrics.settle")
+    if m["min_window"] is None:
+        m["min_window"] = 0.25 * (i["duration"] - m["steady_start"])
+    if m["min_window"] > i["duration"] - m["steady_start"]:
+        raise ConfigError(f"metrics.min_window = {m['min_window']!r}: must be in [0, integrator.duration - "
+                          f"metrics.steady_start = {i['duration'] - m['steady_start']!r}]", field="metrics.min_window")
     return out
 
 

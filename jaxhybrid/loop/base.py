@@ -38,6 +38,8 @@ class LoopConfig:
     duration: float = 30.0
     record_every: int = 10        # one record (and one sigma_min(J_hat)) every this many steps
     steady_start: float = 15.0    # start of the steady-state window of the metrics [s]
+    settle: float = 1.0           # the window starts this long after first contact at the earliest [s]
+    min_window: float = 0.0       # a shorter steady-state window flags "too_short" [s]
     sensor_noise: bool = False    # draw force-sensor noise each step
     sigma_singular: float = 1e-3  # sigma_min(J_hat) below this flags "singular"
     sigma_margin: float = 1e-2    # sigma_min(J_hat) below this is penalised by the tuning objective

@@ -19,9 +19,10 @@ CONTACT_LOST = 4
 SWEEPS = 6
 NO_CONTACT = 8
 SATURATED = 16  # an actuator limit (the cascade's torque_limit) active in the steady-state window
+TOO_SHORT = 32  # the steady-state window (after contact + settle) is shorter than metrics.min_window
 # Reported kind, in order of precedence.
-STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"),
-                (CONTACT_LOST, "contact_lost"), (NO_CONTACT, "no_contact"), (SATURATED, "saturated"))
+STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"), (CONTACT_LOST, "contact_lost"),
+                (NO_CONTACT, "no_contact"), (TOO_SHORT, "too_short"), (SATURATED, "saturated"))
 
 
 class Accumulators(NamedTuple):
@@ -31,7 +32,7 @@ class Accumulators(NamedTuple):
     sum_ferr2: jax.Array
     peak_eqv: jax.Array
     sum_eqv2: jax.Array
-    n_ss: jax.Array        # samples in the steady-state window
+    n_ss: jax.Array        # steps in the steady-state window
     t_contact: jax.Array   # first contact time (NaN: none yet)
     lost_time: jax.Array   # time out of contact after first contact [s]
     min_sigma: jax.Array   # min sigma_min(J_hat) over the records
@@ -121,9 +122,11 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
            sigma_norm, tau_abs_max=None, saturated=None) -> Accumulators:
     """Fold the signals at the start of one step into the accumulators.
 
+    The steady-state window is t >= max(steady_start, t_contact + settle) (:func:`in_window`).
     ``sigma_norm`` = |sigma| of the cascade, NaN for the kinematic plant (which has none: its
     NaN peak is reported as null, "not applicable")."""
-    ss = t >= config.steady_start
+    t_contact = jnp.where(switched, t, acc.t_contact)
+    ss = in_window(config, t, t_contact)
     xi = _norm(tangential_error(contact, out))
     ferr = jnp.abs(contact.f_n - out.f_d)
     eqv = _norm(out.e_q[1:])
@@ -153,7 +156,7 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         peak_eqv=jnp.where(ss, jnp.maximum(acc.peak_eqv, eqv), acc.peak_eqv),
         sum_eqv2=acc.sum_eqv2 + w * eqv * eqv,
         n_ss=acc.n_ss + w,
-        t_contact=jnp.where(switched, t, acc.t_contact),
+        t_contact=t_contact,
         lost_time=lost_time,
         min_sigma=acc.min_sigma,
         flags=flags,
@@ -165,6 +168,13 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         saturated_s=acc.saturated_s + jnp.where(sat, config.dt, 0.0),
         cost=cost,
     )
+
+
+def in_window(config, t, t_contact):
+    """Whether time t is in the steady-state window: after ``metrics.steady_start`` and at least
+    ``metrics.settle`` after the controller's first contact (never before contact: a NaN
+    t_contact, none yet, compares false)."""
+    return (t >= config.steady_start) & (t >= t_contact + config.settle)
 
 
 def settle_time(t, x, tol=0.02):
@@ -198,6 +208,7 @@ class Summary(NamedTuple):
     rms_sigma: jax.Array
     peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
     saturated_s: jax.Array              # time at an actuator limit over the run [s]
+    steady_window_s: jax.Array          # length of the steady-state window [s] (in_window)
     # The tuning objective's integrals (CostIntegrals, flattened: jaxhybrid.tune.objective).
     cost_xi2: jax.Array
     cost_force_err2: jax.Array
@@ -214,15 +225,19 @@ def cost_integrals(s: Summary) -> CostIntegrals:
                            for k in CostIntegrals._fields))
 
 
-def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true, k_s_true) -> Summary:
+def summarize(config, acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true, k_s_true) -> Summary:
     """Per-draw SPEC §6 metrics from the accumulators, the recorded estimates and the truth
-    (the truth is only used here, to score the estimates)."""
+    (the truth is only used here, to score the estimates). A window shorter than
+    ``metrics.min_window`` flags ``too_short``."""
     # An empty steady-state window reports NaN, never a perfect 0.
     n = jnp.where(acc.n_ss > 0, acc.n_ss, jnp.nan)
     ss = lambda x: jnp.where(acc.n_ss > 0, x, jnp.nan)
     params = jnp.concatenate([rec_a_hat, rec_k_hat[:, None]], axis=1)
     settle = settle_time(rec_t, params)
     flags = jnp.where(jnp.isnan(acc.t_contact), acc.flags | NO_CONTACT, acc.flags)
+    window = acc.n_ss * config.dt
+    # half a step of slack: n_ss counts steps, min_window is a time
+    flags = jnp.where(window < config.min_window - 0.5 * config.dt, flags | TOO_SHORT, flags)
     k_hat = 1.0 / final_ode.phi_hat
     return Summary(
         peak_xi_m=ss(acc.peak_xi), rms_xi_m=jnp.sqrt(acc.sum_xi2 / n),
@@ -233,7 +248,7 @@ def summarize(acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat, a_true,
         a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
         min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
-        saturated_s=acc.saturated_s, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
+        saturated_s=acc.saturated_s, steady_window_s=window, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
 
 
 def status_name(flags: int) -> str:

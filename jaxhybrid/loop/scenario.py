@@ -216,6 +216,7 @@ def make_config(cfg: dict) -> LoopConfig:
                              surface=cfg["surface"]["kind"], task=task_spec(cfg["task"]))
     return LoopConfig(controller=opts, integrator=i["method"], dt=i["dt"], duration=i["duration"],
                       record_every=i["record_every"], steady_start=m["steady_start"],
+                      settle=m["settle"], min_window=m["min_window"],
                       sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],
                       sigma_margin=m["sigma_margin"], cost_start=m["cost_start"],
                       contact_loss_s=m["contact_loss_s"], plant=cfg["plant"]["kind"],

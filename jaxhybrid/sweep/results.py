@@ -10,7 +10,7 @@ from . import statistics
 # Scalar metrics of the summary (SPEC §6), in table order; vectors get one column per component.
 SUMMARY_METRICS = ("peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N", "peak_eqv", "rms_eqv",
                    "t_contact_s", "settle_time_s", "k_hat_s_rel_err", "a_hat_rel_err", "min_sigma_jhat",
-                   "lost_contact_s", "peak_sigma", "rms_sigma", "peak_tau_Nm", "saturated_s")
+                   "lost_contact_s", "peak_sigma", "rms_sigma", "peak_tau_Nm", "saturated_s", "steady_window_s")
 TABLE_EXTRA = ("settle_time_per_param_s", "a_hat_final", "k_hat_s_final", "cost_xi2", "cost_force_err2",
                "cost_eqv2", "cost_effort2", "cost_separation2", "cost_singular")
 
