@@ -13,10 +13,17 @@ from jaxhybrid.loop import rollout as runner
 from jaxhybrid.robot import kinematics
 from jaxhybrid.robot.mjcf import arm_mjcf
 
-# 2 s: the initial 100-mm task offset is absorbed by ~0.3 s; no contact yet.
-FREE = {"integrator": {"duration": 2.0, "dtype": "float64"}, "metrics": {"steady_start": 1.0}}
+# 2 s with the paper's step start: the initial 100-mm task offset is absorbed by ~0.3 s; no contact yet.
+FREE = {"integrator": {"duration": 2.0, "dtype": "float64"}, "metrics": {"steady_start": 1.0},
+        "task": {"start": "step"}}
 EXACT = {"scenario": {"links_hat_scale": 1.0, "masses_hat_scale": 1.0}, "gains": {"Gamma_d": 0.0}}
 CHAIN = {"plant": {"kind": "chain"}}
+
+
+def peak_sigma(rec, t0=1.0):
+    """max |sigma| over the records from t0 (FREE's steady_start): these runs are in free space by
+    design, where the metrics' steady-state window (after contact, issue 31) is empty."""
+    return float(np.linalg.norm(rec.sigma[rec.t >= t0], axis=1).max())
 
 
 def test_exact_cascade_follows_the_kinematic_scheme(x64):
@@ -27,7 +34,7 @@ def test_exact_cascade_follows_the_kinematic_scheme(x64):
     and no dynamic adaptation sigma is many times larger (the test can fail)."""
     _, _, kin = run_cached(FREE, EXACT, {"integrator": {"method": "euler"}})
     m, _, cas = run_cached(FREE, EXACT, CHAIN)
-    m_bad, _, _ = run_cached(FREE, EXACT, CHAIN, {"scenario": {"masses_hat_scale": 0.8}})
+    m_bad, _, bad = run_cached(FREE, EXACT, CHAIN, {"scenario": {"masses_hat_scale": 0.8}})
     assert m["status"] == "no_contact" and m_bad["status"] == "no_contact"  # free space, by design
     late = cas.t >= 0.5
     sig = np.linalg.norm(cas.sigma[late], axis=1)
@@ -47,16 +54,17 @@ def test_exact_cascade_follows_the_kinematic_scheme(x64):
     d.qpos[:] = kinematics.THETA0_PAPER
     mujoco.mj_forward(mj, d)
     K_d = np.asarray(config.resolve(CHAIN)["gains"]["K_d"], float)
-    assert m_bad["peak_sigma"] == pytest.approx(np.linalg.norm(0.2 * d.qfrc_bias / K_d), rel=0.2)
-    assert m_bad["peak_sigma"] > 10 * m["peak_sigma"], (m_bad["peak_sigma"], m["peak_sigma"])
+    assert peak_sigma(bad) == pytest.approx(np.linalg.norm(0.2 * d.qfrc_bias / K_d), rel=0.2)
+    assert peak_sigma(bad) > 10 * peak_sigma(cas), (peak_sigma(bad), peak_sigma(cas))
+    assert m["peak_sigma"] is None  # no contact: the steady-state window is empty
 
 
 def test_dynamic_adaptation_reduces_sigma(x64):
     """(44) learns the 20 % mass error: the steady |sigma| drops with Gamma_d > 0."""
     base = (FREE, CHAIN, {"scenario": {"links_hat_scale": 1.0, "masses_hat_scale": 0.8}})
-    m0, _, _ = run_cached(*base, {"gains": {"Gamma_d": 0.0}})
-    m1, _, _ = run_cached(*base, {"gains": {"Gamma_d": 20.0}})
-    assert m1["peak_sigma"] < 0.2 * m0["peak_sigma"], (m1["peak_sigma"], m0["peak_sigma"])
+    _, _, r0 = run_cached(*base, {"gains": {"Gamma_d": 0.0}})
+    _, _, r1 = run_cached(*base, {"gains": {"Gamma_d": 20.0}})
+    assert peak_sigma(r1) < 0.2 * peak_sigma(r0), (peak_sigma(r1), peak_sigma(r0))
 
 
 def test_batched_cascade_equals_single_runs_and_flags_a_bad_draw(x64):
@@ -76,7 +84,8 @@ def test_batched_cascade_equals_single_runs_and_flags_a_bad_draw(x64):
         summ, rec = runner.simulate(lc, params, d_i)
         np.testing.assert_allclose(np.asarray(rec_b.p[i]), np.asarray(rec.p), atol=1e-10)
         np.testing.assert_allclose(np.asarray(rec_b.tau[i]), np.asarray(rec.tau), rtol=1e-8, atol=1e-8)
-        assert float(summ_b.peak_sigma[i]) == pytest.approx(float(summ.peak_sigma), rel=1e-8)
+        np.testing.assert_allclose(np.asarray(rec_b.sigma[i]), np.asarray(rec.sigma), rtol=1e-8, atol=1e-12)
+        assert float(summ_b.peak_tau_Nm[i]) == pytest.approx(float(summ.peak_tau_Nm), rel=1e-8)
 
 
 def test_torque_limit_clips_the_initial_transient(x64):
@@ -87,9 +96,12 @@ def test_torque_limit_clips_the_initial_transient(x64):
     assert m_free["peak_tau_Nm"] > 100.0
     assert m_lim["peak_tau_Nm"] <= 40.0 + 1e-9
     assert np.abs(rec.tau).max() <= 40.0 + 1e-9
-    assert m_lim["peak_sigma"] < 3e-3  # settled within the first second
+    assert peak_sigma(rec) < 3e-3  # settled within the first second
 
 
+@pytest.mark.slow  # ~100 s (the MJX cascade's program). The default run's siblings, per step against MuJoCo C and
+# each other: tests/test_mjx_plant.py's test_euler_step_matches_mj_step_and_chain and
+# test_rk4_step_of_a_two_joint_arm_matches_mj_step_and_chain
 def test_chain_and_mjx_cascades_agree(x64):
     """The same sampled loop on both backends (one mj_step per 1 ms with tau and the tool force
     held): the MJX plant and the pure-JAX chain give the same closed loop to round-off over
@@ -102,14 +114,14 @@ def test_chain_and_mjx_cascades_agree(x64):
     # tests/test_mjx_plant.py); the loop (K_p, K_d) contracts, so round-off does not grow: 1e-11
     tol = 1e-11
     assert_same_loop(rx, rc, tol)
-    assert m_x["peak_sigma"] == pytest.approx(m_c["peak_sigma"], rel=tol)
+    assert m_x["peak_tau_Nm"] == pytest.approx(m_c["peak_tau_Nm"], rel=tol)
 
 
 def test_a_sweep_of_the_cascade_draws_masses_and_equals_single_runs(x64, tmp_path):
     """The cheap sibling of tests/test_examples.py's test_ur5e_sphere_cascade_sweep_draws_masses
     (-m slow): a sweep on the chain plant with the link masses drawn (+-20 %, relative). Each
     draw's truth holds its own masses (in the drawn range, the draws.csv columns), they reach the
-    plant (the draws' sigma differ), and the sweep's block program (vmapped, metrics in the scan)
+    plant (the draws' tracking costs differ), and the sweep's block program (vmapped, metrics in the scan)
     gives each draw's metrics as its single run through the recorded rollout (runner.simulate:
     the program of test_batched_cascade_equals_single_runs_and_flags_a_bad_draw, same config),
     to float64 round-off of batched against unbatched code (rtol 1e-8, as that test)."""
@@ -135,4 +147,5 @@ def test_a_sweep_of_the_cascade_draws_masses_and_equals_single_runs(x64, tmp_pat
                                                                   jax.tree_util.tree_map(lambda x: x[i], draws))[0])
         for k, v in summ._asdict().items():
             np.testing.assert_allclose(res[f"m.{k}"][i], v, rtol=1e-8, atol=1e-14, err_msg=k)
-    assert abs(res["m.peak_sigma"][0] - res["m.peak_sigma"][1]) > 1e-3 * res["m.peak_sigma"][0]
+    # the peak torque is the first step's, the controller's (the same for both); the tracking is the plant's
+    assert abs(res["m.cost_xi2"][0] - res["m.cost_xi2"][1]) > 1e-3 * res["m.cost_xi2"][0]

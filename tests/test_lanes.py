@@ -19,8 +19,10 @@ from jaxhybrid.sweep import block, executor, store
 
 BLOCK = 8
 DEVICES = jax.local_devices()[:1]  # one device: the block program is compiled once for the file
-# 2 s: on a 1-s horizon the lanes happened to round alike (measured), on 2 s they do not.
+# 2 s: on a 1-s horizon the lanes happened to round alike (measured), on 2 s they do not. A 2-mm
+# gap: most draws touch by 0.5 s, so the steady-state window [1, 2] s (after contact) has numbers.
 LANES = {"integrator": {"duration": 2.0, "dtype": "float32"}, "metrics": {"steady_start": 1.0},
+         "scenario": {"gap": 0.002},
          "sweep": {"draws": 96, "block": BLOCK, "series_dt": 0.5}}
 
 

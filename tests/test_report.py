@@ -34,8 +34,9 @@ def test_differences_of_a_hand_built_pair():
     # The real defaults against themselves, and one change of a resolved config.
     assert report.differences(config.resolve(), config.resolve()) == []
     changed = config.resolve({"integrator": {"duration": 8.0}, "metrics": {"steady_start": 6.0}})
-    assert [n for n, _, _ in report.differences(changed, config.resolve())] == ["integrator.duration",
-                                                                               "metrics.steady_start"]
+    # settle and min_window follow the horizon where unset (1 s or a tenth of it; a quarter of the window)
+    assert [n for n, _, _ in report.differences(changed, config.resolve())] == [
+        "integrator.duration", "metrics.steady_start", "metrics.settle", "metrics.min_window"]
 
 
 def test_md_table_and_config_section():
