@@ -196,7 +196,7 @@ def test_models_that_are_not_serial_hinge_arms_are_refused_by_element():
         model.from_mjmodel(m, "tip", base="nobody")
     with pytest.raises(ConfigError, match="robot.parameters: 'b0.q' is not an offset"):
         model.from_mjmodel(m, "tip", parameters=["b0.q"])
-    with pytest.raises(ConfigError, match="neither a shipped robot"):
+    with pytest.raises(ConfigError, match="not found .relative paths are read from the working folder"):
         model.load("no/such/arm.xml")
 
 

@@ -100,6 +100,42 @@ def test_task_paths_are_smooth_and_pass_where_they_say(x64):
     np.testing.assert_allclose(pd, p0 + jnp.stack([0.0, 0.1 * jnp.cos(1.2 * t), 0.1 * jnp.sin(0.6 * t)]), atol=1e-15)
 
 
+def test_the_smooth_start_leaves_the_tool_at_rest_and_joins_the_path_c2(x64):
+    """Issue 31: with the smooth start the desired position equals p(0) at t = 0 with zero rate
+    and acceleration, its rate is the derivative of the position and its acceleration is
+    continuous (central differences of the analytic rate, at the two ends of the blend too), and
+    from blend_time on it is the path itself. The Lissajous (its p_path(0) is r from p(0)) and a
+    circle (at rest at p(0) but moving at r w from t = 0)."""
+    import jax
+    p0 = jnp.asarray([0.3, 0.0, 0.04])
+    T = 2.0
+    for path in ("lissajous", "circle"):
+        smooth, step = task.TaskSpec(path=path, blend=T), task.TaskSpec(path=path)
+        ref = lambda spec, s: task.reference(spec, p0, jnp.asarray(s, jnp.float64), 0.1, 0.6)
+        pd, vd = ref(smooth, 0.0)
+        np.testing.assert_array_equal(pd, p0)
+        np.testing.assert_array_equal(vd, 0.0)
+        acc = jax.jacfwd(lambda s: ref(smooth, s)[1])  # d(p_d_dot)/dt, analytic
+        jerk = jax.jacfwd(acc)
+        np.testing.assert_allclose(acc(jnp.asarray(1e-9)), 0.0, atol=1e-9)  # a(0+) = 0: b' = b'' = 0 there
+        for t in np.linspace(0.05, 3.95, 28):  # away from the blend's ends (T = 2 is not a sample)
+            fd_v = (ref(smooth, t + FD_STEP)[0] - ref(smooth, t - FD_STEP)[0]) / (2 * FD_STEP)
+            np.testing.assert_allclose(ref(smooth, t)[1], fd_v, atol=FD_TOL)
+            fd_a = (ref(smooth, t + FD_STEP)[1] - ref(smooth, t - FD_STEP)[1]) / (2 * FD_STEP)
+            np.testing.assert_allclose(acc(jnp.asarray(t)), fd_a, atol=FD_TOL)
+        # C2 at the blend's end: the jerk jumps there (the quintic's third derivative is not 0 at
+        # s = 1), the acceleration does not: across +-d it moves by at most d times the jerk on
+        # either side (plus round-off)
+        d = 1e-6
+        bound = d * (np.abs(jerk(jnp.asarray(T - d))) + np.abs(jerk(jnp.asarray(T + d)))) + 1e-12
+        assert np.all(np.abs(acc(jnp.asarray(T + d)) - acc(jnp.asarray(T - d))) <= bound)
+        for t in (T, 2.5, 7.0):
+            np.testing.assert_allclose(ref(smooth, t)[0], ref(step, t)[0], atol=1e-15)
+            np.testing.assert_allclose(ref(smooth, t)[1], ref(step, t)[1], atol=1e-15)
+    # the step start: the Lissajous begins r = 0.1 m from p(0)
+    assert float(jnp.linalg.norm(ref(task.TaskSpec(), 0.0)[0] - p0)) == pytest.approx(0.1)
+
+
 def test_force_profiles(x64):
     ramp = task.TaskSpec(force="ramp", force_initial=2.0, ramp_start=1.0, ramp_time=4.0)
     steps = task.TaskSpec(force="steps", steps=((3.0, 15.0), (6.0, 5.0)))
@@ -140,8 +176,9 @@ def test_xi_decays_at_rate_Kp_on_planes_and_spheres_with_exact_kinematics(kind):
     # a 1-m sphere: the Lissajous' 0.1-m start offset would carry the tool off a 0.25-m one
     # (sagitta r^2 / 2 rho = 20 mm, as much as the gap) before the 8-s horizon's contact
     size = {"radius": 1.0, "nominal_radius": 1.0} if kind == "sphere" else {}
+    start = {"task": {"start": "step"}} if kind == "plane" else {}  # the plane's window starts at the step
     m, _, rec = run_cached(SHORT, {"surface": {"kind": kind}, "scenario": {"links_hat_scale": 1.0, **size},
-                                   "gains": {"Gamma_p": 0.0}})
+                                   "gains": {"Gamma_p": 0.0}}, start)
     assert m["status"] == "ok"
     xi = np.linalg.norm(rec.xi, axis=1)
     t_c = 0.0 if kind == "plane" else rec.t[np.argmax(rec.in_contact)]

@@ -25,7 +25,9 @@ from jaxhybrid.sweep import block, statistics
 from jaxhybrid.tune import gain_space, objective, optimizer
 from jaxhybrid.errors import ConfigError
 
-TINY = {"integrator": {"duration": 0.3, "dtype": "float64"}, "scenario": {"gap": 0.0003},
+# The paper's step start (task.start = "step"): the Lissajous' 0.1-m offset excites the tangential
+# gains within the 0.3-s horizon (the smooth start's blend would barely have begun).
+TINY = {"integrator": {"duration": 0.3, "dtype": "float64"}, "scenario": {"gap": 0.0003}, "task": {"start": "step"},
         "tune": {"iterations": 4, "batch": 2, "heldout_draws": 0, "checkpoint_every": 2, "learning_rate": 0.2}}
 EXPERIMENT_TOML = """
 [integrator]
@@ -33,6 +35,8 @@ duration = 0.3
 dtype = "float64"
 [scenario]
 gap = 0.0003
+[task]
+start = "step"
 """
 TINY_TOML = EXPERIMENT_TOML + """
 [tune]
@@ -626,7 +630,7 @@ def test_cascade_gains_directional_derivative_matches_central_differences(x64):
     (K_d -50, Lambda_d -11, Gamma_d -1.4; measured), so a lost or wrong path of any fails."""
     tn = tune.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 0.003, "record_every": 1,
                                                                   "dtype": "float64"},
-                       "scenario": {"gap": 0.0003}, "metrics": {"cost_start": 0.0},
+                       "scenario": {"gap": 0.0003}, "metrics": {"cost_start": 0.0}, "task": {"start": "step"},
                        "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d"], "per_axis": False, "batch": 2}})
     st = tune.setup_of(tn)
     p = st.plan

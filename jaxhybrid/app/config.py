@@ -29,7 +29,7 @@ from ..plants.arm import mujoco_model_at
 from ..plants.dynamic import BACKENDS, PLANT_INTEGRATORS, TOOL_RADIUS
 from ..plants.dynamic import CONTACTS as PLANT_CONTACTS
 from ..robot import model as robot_model
-from ..control.task import FORCES, PATHS
+from ..control.task import FORCES, PATHS, START_MODES
 from ..surface import KINDS
 from ..robot.mjcf import LINK_MASSES
 
@@ -237,8 +237,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "base": Field(None, "the <body> whose frame is the base frame b (unset: the world)", kind="str"),
         "parameters": Field(None, "the translational offsets to adapt, as BODY.x|y|z or TOOLSITE.x|y|z (unset: "
                             "every nonzero one along the chain)", kind="strlist"),
-        "theta0": Field(None, "the initial posture [rad] (unset: the model's keyframe 'home')", -10.0, 10.0,
-                        shapes=N_VEC),
+        "keyframe": Field(robot_model.KEYFRAME_DEFAULT, "the model's <key> whose qpos is the initial posture "
+                          "(when robot.theta0 is unset)", kind="str"),
+        "theta0": Field(None, "the initial posture [rad] (unset: the model's keyframe robot.keyframe, 'home')",
+                        -10.0, 10.0, shapes=N_VEC),
+        "velocity_limit": Field(None, "rated joint speeds |theta_dot_i| [rad/s], one or one per joint (0: none; "
+                                "unset: the model's <numeric name='velocity_limit/JOINT'>, else none): the "
+                                "kinematic plant clips its joint rates to them, the cascade counts the time "
+                                "above them (rate_saturated_s)", 0.0, 1e3, shapes=((), ("n",))),
     },
     "surface": {
         "kind": Field("cylinder", "the contact surface, true and nominal: the paper's cylinder (axis along "
@@ -252,6 +258,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
                       "(length, spacing, lines, speed) or a C1 curve through waypoints (points, speed)",
                       choices=PATHS),
         "start_s": Field(0.0, "when the circle, raster or waypoint path starts [s]", 0.0, 3600.0),
+        "start": Field("smooth", "how the desired pose enters the path: 'smooth' blends it from the tool's "
+                       "initial pose over blend_time (a C2 quintic, no step reaches the controller), 'step' "
+                       "starts on the path at t = 0 (the paper's: the Lissajous starts task_radius from p(0))",
+                       choices=START_MODES),
+        "blend_time": Field(2.0, "smooth start: the blend's duration [s] (its own speed peaks at 15/8 x "
+                            "|path(0) - p(0)| / blend_time)", 0.0, 3600.0, lo_open=True),
         "length": Field(0.2, "raster: length of each line along t1 [m]", 0.0, 10.0, lo_open=True),
         "spacing": Field(0.02, "raster: distance between the lines along t2 [m]", 0.0, 10.0, lo_open=True),
         "lines": Field(5, "raster: number of lines", 1, 1000, kind="int"),
@@ -357,7 +369,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "reference_accel": Field("jvp", "cascade: theta_r_ddot by jax.jvp of the kinematic law, or a "
                                  "filtered derivative of u", choices=REFERENCE_ACCELS),
         "tau_u": Field(0.005, "cascade: time constant of the filtered u derivative [s]", 0.0, 1.0, lo_open=True),
-        "torque_limit": Field(0.0, "cascade: |tau_i| bound [N m] (0: no limit)", 0.0, 1e6, shapes=((), ("n",))),
+        "torque_limit": Field(None, "cascade: |tau_i| bound [N m], one or one per joint (0: no limit; unset: "
+                              "the model's rated torques, from the actuators' forcerange x gear, a motor's "
+                              "ctrlrange x gear, or the joint's actuatorfrcrange; none stated: no limit)",
+                              0.0, 1e6, shapes=((), ("n",))),
     },
     "integrator": {
         "method": Field("rk4", "fixed-step integrator of the kinematic scheme (the dynamic plants step "
@@ -443,7 +458,7 @@ def robot_digest(cfg: dict) -> str:
     import hashlib
     loaded = load_robot(cfg["robot"])
     home = None if loaded.theta0 is None else loaded.theta0.tolist()
-    text = repr((loaded.robot, loaded.a_k.tolist(), home))
+    text = repr((loaded.robot, loaded.a_k.tolist(), home, loaded.limits))
     if cfg["plant"]["kind"] != "kinematic" and cfg["robot"]["model"] != "paper":
         text += repr(dynamics_of(cfg))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -456,13 +471,16 @@ def robot_dims(loaded: robot_model.Loaded) -> dict:
 
 def _resolve_robot(cfg: dict) -> tuple[dict, robot_model.Loaded, dict]:
     fields = SCHEMA["robot"]
-    r = {k: f.check(f"robot.{k}", cfg["robot"][k]) for k, f in fields.items() if k != "theta0"}
+    sized = ("theta0", "velocity_limit")  # their shapes follow the model's joints
+    r = {k: f.check(f"robot.{k}", cfg["robot"][k]) for k, f in fields.items() if k not in sized}
     loaded = load_robot(r)
     dims = robot_dims(loaded)
+    r["velocity_limit"] = fields["velocity_limit"].check("robot.velocity_limit", cfg["robot"]["velocity_limit"], dims)
     theta0 = fields["theta0"].check("robot.theta0", cfg["robot"]["theta0"], dims)
     if theta0 is None:
         if loaded.theta0 is None:
-            raise ConfigError(f"robot.theta0: unset, and robot.model = {echo(r['model'])} has no <key name='home'>; "
+            raise ConfigError(f"robot.theta0: unset, and robot.model = {echo(r['model'])} has no "
+                              f"<key name={r['keyframe']!r}>; "
                               f"allowed: robot.theta0 = a list of {dims['n']} joint angles [rad] (joints "
                               f"{', '.join(loaded.robot.joints)})", field="robot.theta0")
         theta0 = loaded.theta0.tolist()
@@ -490,6 +508,13 @@ def validate(cfg: dict) -> dict:
     _check_robot_plant(out)
     if s["masses"] is None:
         s["masses"] = default_masses(out)
+    def rated(values):  # the model's limits as the fields write them: 0 for none, 0.0 when none is stated
+        v = [float(x) if np.isfinite(x) else 0.0 for x in values]
+        return v if any(v) else 0.0
+    if out["controller"]["torque_limit"] is None:
+        out["controller"]["torque_limit"] = rated(loaded.limits.torque)
+    if robot["velocity_limit"] is None:
+        robot["velocity_limit"] = rated(loaded.limits.velocity)
     if out["gains"]["K_d"] is None:
         out["gains"]["K_d"] = (K_D_PAPER + K_D_PAPER[-1:] * dims["n"])[:dims["n"]]
     _check_surface(out)

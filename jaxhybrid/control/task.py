@@ -27,6 +27,7 @@ from ..robot import folding as F
 
 PATHS = ("lissajous", "circle", "raster", "waypoints")
 FORCES = ("constant", "ramp", "steps")
+START_MODES = ("smooth", "step")
 
 
 def tangent_basis(approach) -> tuple[tuple, tuple]:
@@ -57,6 +58,8 @@ class TaskSpec:
     ramp_start: float = 0.0     # [s]
     ramp_time: float = 1.0      # [s]
     steps: tuple = ()           # ((t_i, f_i), ...) [s, N]
+    blend: float = 0.0          # smooth start: p_d blends from p(0) into the path over this time [s]
+                                # (0: the path from t = 0, a step of |p_path(0) - p(0)|)
 
     @property
     def duration(self) -> float:
@@ -129,7 +132,12 @@ def lissajous(p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):
 
 
 def reference(spec: TaskSpec, p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):
-    """(p_d, p_d_dot) of the task's path at t."""
+    """(p_d, p_d_dot) of the task at t: the path, entered by the smooth start (:func:`smooth_start`)."""
+    return smooth_start(spec, p0, t, *path(spec, p0, t, radius, omega, approach))
+
+
+def path(spec: TaskSpec, p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):
+    """(p, p_dot) of the task's path at t."""
     if spec.path == "lissajous":
         return lissajous(p0, t, radius, omega, approach)
     if spec.path == "circle":
@@ -140,6 +148,28 @@ def reference(spec: TaskSpec, p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):
         return p0 + _plane(t, u, v, approach), _plane(t, u_dot, v_dot, approach)
     uv, uv_dot = _hermite(spec, t)
     return p0 + _plane(t, uv[0], uv[1], approach), _plane(t, uv_dot[0], uv_dot[1], approach)
+
+
+def blend(t, duration: float):
+    """(b, b_dot) of the quintic smoothstep b(s) = 10 s^3 - 15 s^4 + 6 s^5, s = t / duration
+    clipped to [0, 1]: 0 at the start and 1 from ``duration`` on, with b' and b'' zero at both
+    ends (C2), and max b' = 15/8 (at s = 1/2)."""
+    s = jnp.clip(t / duration, 0.0, 1.0)
+    b = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+    b_dot = 30.0 * s * s * (1.0 - s) * (1.0 - s) / duration
+    return b, b_dot
+
+
+def smooth_start(spec: TaskSpec, p0, t, p_path, p_path_dot):
+    """The smooth start (issue 31): p_d = p(0) + b(t) (p_path - p(0)) and its rate
+    b_dot (p_path - p(0)) + b p_path_dot (:func:`blend`), so p_d(0) = p(0), p_d_dot(0) = 0 and
+    p_d is C2 wherever the path is; from ``spec.blend`` on, p_d is the path. The blend's own
+    speed peaks at 15/8 |p_path - p(0)| / blend (the Lissajous' r = 0.1 m over 2 s: 94 mm/s)."""
+    if spec.blend <= 0.0:
+        return p_path, p_path_dot
+    b, b_dot = blend(t, spec.blend)
+    offset = p_path - p0
+    return p0 + b * offset, b_dot * offset + b * p_path_dot
 
 
 def desired_force(spec: TaskSpec, f_d, t):

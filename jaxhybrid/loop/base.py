@@ -11,6 +11,7 @@ import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from ..control.cascade import DynamicGains, DynamicSettings
 from ..control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
@@ -50,6 +51,10 @@ class LoopConfig:
     plant_contact: str = "spring"    # mjx plant: SPEC §3 spring via xfrc_applied, or MuJoCo's "native"
     reference_accel: str = "jvp"  # cascade: theta_r_ddot by "jvp" or "filtered" (control.cascade)
     torque_limit: bool = False    # cascade: clip the joint torques
+    rate_limit: tuple | None = None   # rated |theta_dot_i| [rad/s] (None: none): the kinematic plant
+                                      # clips its joint rates to it, the cascade counts the time above it
+    joint_range: tuple | None = None  # ((lo, hi), ...) of the joints [rad] (None: none): leaving it
+                                      # flags joint_limit
     dynamics: Any = None          # dynamic plants: the arm's rigid bodies (plants.arm.Dynamics) when it is
                                   # read from MJCF; None: the paper's arm (inertias follow its lengths)
     differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
@@ -145,6 +150,23 @@ def probe_from(config: LoopConfig, k, theta, ode) -> Probe:
     J_hat = kinematics.jacobian(kinematics.chain(config.robot, theta), ode.a_hat, theta.dtype)
     return Probe(k.astype(theta.dtype) * config.dt, ode.a_hat, 1.0 / ode.phi_hat,
                  metrics.sigma_min(J_hat, config.differentiable))
+
+
+def rate_limited(config: LoopConfig, theta_dot):
+    """(theta_dot clipped to the rated speeds, whether one is at or above its speed); the rates
+    unchanged and None without rated speeds (``config.rate_limit``)."""
+    if config.rate_limit is None:
+        return theta_dot, None
+    lim = jnp.asarray(config.rate_limit, theta_dot.dtype)
+    return jnp.clip(theta_dot, -lim, lim), jnp.any(jnp.abs(theta_dot) >= lim)
+
+
+def out_of_range(config: LoopConfig, theta):
+    """Whether a joint angle is outside its range (``config.joint_range``); None without ranges."""
+    if config.joint_range is None:
+        return None
+    lo, hi = (jnp.asarray([r[k] for r in config.joint_range], theta.dtype) for k in (0, 1))
+    return jnp.any((theta < lo) | (theta > hi))
 
 
 def step_start(config: LoopConfig, draw: Draw, state, dtype):

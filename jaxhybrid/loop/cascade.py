@@ -23,7 +23,8 @@ from ..control import cascade
 from ..plants import dynamic
 from ..plants.base import Plant
 from . import metrics
-from .base import Draw, Loop, LoopConfig, Params, Probe, Record, make_record, probe_from, step_start
+from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, out_of_range, probe_from,
+                   rate_limited, step_start)
 
 
 class LoopState(NamedTuple):
@@ -79,7 +80,9 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     acc = metrics.update(config, params.settings, state.acc, t, cs.kin, switched, contact, out.kin, ok,
                          sigma_norm=sigma_norm, tau_abs_max=jnp.max(jnp.abs(out.tau)),
                          saturated=(jnp.any(jnp.abs(out.tau) >= params.dsettings.torque_limit)
-                                    if config.torque_limit else None))
+                                    if config.torque_limit else None),
+                         rate_saturated=rate_limited(config, meas.theta_dot)[1],
+                         out_of_range=out_of_range(config, meas.theta))
     return LoopState(ps_new, cs_new, state.k + 1, acc)
 
 

@@ -17,7 +17,8 @@ import numpy as np
 from ..control import controller
 from ..plants.kinematic import KinematicPlant, KinematicPlantState
 from . import integrators, metrics
-from .base import Draw, Loop, LoopConfig, Params, Probe, Record, make_record, probe_from, step_start
+from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, out_of_range, probe_from,
+                   rate_limited, step_start)
 
 
 
@@ -45,7 +46,7 @@ def _field(config, params, draw, ps, cs):
         meas, contact = plant(config).observe(draw.truth, ps._replace(theta=theta))
         d_ode, out = controller.rates(config.controller, params.gains, params.settings,
                                       cs._replace(ode=ode), meas, t)
-        return (out.u, d_ode), (meas, contact, out)
+        return (rate_limited(config, out.u)[0], d_ode), (meas, contact, out)
     return field
 
 
@@ -68,10 +69,11 @@ def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps
     ok = metrics.all_finite((theta_new, ode_new)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
     theta_new = jnp.where(ok, theta_new, ps.theta)
     ode_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), ode_new, cs.ode)
-    sampled = plant(config).step(draw.truth, ps, out.u, contact, config.dt)  # the friction direction's v_tool
+    sampled = plant(config).step(draw.truth, ps, rate_limited(config, out.u)[0], contact, config.dt)  # v_tool
 
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
-                         sigma_norm=jnp.full((), jnp.nan, theta_new.dtype))
+                         sigma_norm=jnp.full((), jnp.nan, theta_new.dtype),
+                         rate_saturated=rate_limited(config, out.u)[1], out_of_range=out_of_range(config, ps.theta))
     ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, sampled.v_tool, ps.v_tool))
     return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
 

@@ -20,9 +20,11 @@ SWEEPS = 6
 NO_CONTACT = 8
 SATURATED = 16  # an actuator limit (the cascade's torque_limit) active in the steady-state window
 TOO_SHORT = 32  # the steady-state window (after contact + settle) is shorter than metrics.min_window
+JOINT_LIMIT = 64  # a joint left the model's range (jnt_range) at some step
 # Reported kind, in order of precedence.
-STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"), (CONTACT_LOST, "contact_lost"),
-                (NO_CONTACT, "no_contact"), (TOO_SHORT, "too_short"), (SATURATED, "saturated"))
+STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"), (JOINT_LIMIT, "joint_limit"),
+                (CONTACT_LOST, "contact_lost"), (NO_CONTACT, "no_contact"), (TOO_SHORT, "too_short"),
+                (SATURATED, "saturated"))
 
 
 class Accumulators(NamedTuple):
@@ -42,6 +44,8 @@ class Accumulators(NamedTuple):
     peak_tau: jax.Array    # peak |tau_i| over the whole run [N m] (NaN: kinematic plant)
     saturated_s: jax.Array  # time with an actuator at its limit, whole run [s]
     cost: "CostIntegrals"   # the terms of the tuning objective (jaxhybrid.tune.objective)
+    torque_saturated_s: jax.Array  # time with a torque at its rated limit [s] (cascade)
+    rate_saturated_s: jax.Array    # time with a joint rate at its rated speed [s]
 
 
 class CostIntegrals(NamedTuple):
@@ -63,7 +67,7 @@ def init_accumulators(dtype) -> Accumulators:
     z = jnp.zeros((), dtype)
     return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
                         jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z, z,
-                        CostIntegrals(z, z, z, z, z, z))
+                        CostIntegrals(z, z, z, z, z, z), z, z)
 
 
 def all_finite(tree) -> jax.Array:
@@ -119,10 +123,13 @@ def _norm_jvp(primals, tangents):
 
 
 def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok,
-           sigma_norm, tau_abs_max=None, saturated=None) -> Accumulators:
+           sigma_norm, tau_abs_max=None, saturated=None, rate_saturated=None, out_of_range=None) -> Accumulators:
     """Fold the signals at the start of one step into the accumulators.
 
     The steady-state window is t >= max(steady_start, t_contact + settle) (:func:`in_window`).
+    ``saturated``: a torque at its limit; ``rate_saturated``: a joint rate at its rated speed
+    (either one in the window flags saturated); ``out_of_range``: a joint outside its range
+    (flags joint_limit); None: not compiled in.
     ``sigma_norm`` = |sigma| of the cascade, NaN for the kinematic plant (which has none: its
     NaN peak is reported as null, "not applicable")."""
     t_contact = jnp.where(switched, t, acc.t_contact)
@@ -136,8 +143,13 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
     flags = acc.flags
     flags = jnp.where(ok, flags, flags | NON_FINITE)
     flags = jnp.where(lost_time > config.contact_loss_s, flags | CONTACT_LOST, flags)
-    sat = jnp.zeros((), bool) if saturated is None else saturated & ok
+    no = jnp.zeros((), bool)
+    tau_sat = no if saturated is None else saturated & ok
+    rate_sat = no if rate_saturated is None else rate_saturated & ok
+    sat = tau_sat | rate_sat
     flags = jnp.where(sat & ss, flags | SATURATED, flags)
+    if out_of_range is not None:
+        flags = jnp.where(out_of_range & ok, flags | JOINT_LIMIT, flags)
     c = acc.cost
     dt = jnp.where(t >= config.cost_start, config.dt, 0.0).astype(xi.dtype)
     sep = jnp.maximum(-contact.depth, 0.0)
@@ -167,6 +179,8 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
                   else jnp.where(ok, jnp.maximum(acc.peak_tau, tau_abs_max), acc.peak_tau)),
         saturated_s=acc.saturated_s + jnp.where(sat, config.dt, 0.0),
         cost=cost,
+        torque_saturated_s=acc.torque_saturated_s + jnp.where(tau_sat, config.dt, 0.0),
+        rate_saturated_s=acc.rate_saturated_s + jnp.where(rate_sat, config.dt, 0.0),
     )
 
 
@@ -207,7 +221,9 @@ class Summary(NamedTuple):
     peak_sigma: jax.Array               # steady-state peak |sigma| [rad/s] (cascade only)
     rms_sigma: jax.Array
     peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
-    saturated_s: jax.Array              # time at an actuator limit over the run [s]
+    saturated_s: jax.Array              # time at an actuator limit (torque or rate) over the run [s]
+    torque_saturated_s: jax.Array       # time with a torque at its rated limit [s] (cascade)
+    rate_saturated_s: jax.Array         # time with a joint rate at its rated speed [s]
     steady_window_s: jax.Array          # length of the steady-state window [s] (in_window)
     # The tuning objective's integrals (CostIntegrals, flattened: jaxhybrid.tune.objective).
     cost_xi2: jax.Array
@@ -248,7 +264,8 @@ def summarize(config, acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat,
         a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
         min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
-        saturated_s=acc.saturated_s, steady_window_s=window, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
+        saturated_s=acc.saturated_s, torque_saturated_s=acc.torque_saturated_s,
+        rate_saturated_s=acc.rate_saturated_s, steady_window_s=window, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
 
 
 def status_name(flags: int) -> str:

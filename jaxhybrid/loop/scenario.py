@@ -150,7 +150,8 @@ def robot_of(cfg: dict) -> model.Loaded:
     """The resolved config's arm ([robot]; the model is compiled once per process)."""
     r = cfg["robot"]
     params = r.get("parameters")
-    return model.load(r["model"], r["tool"], r.get("base"), None if params is None else tuple(params))
+    return model.load(r["model"], r["tool"], r.get("base"), None if params is None else tuple(params),
+                      keyframe=r.get("keyframe", model.KEYFRAME_DEFAULT))
 
 
 def make_params(cfg: dict, dtype) -> Params:
@@ -223,14 +224,29 @@ def make_config(cfg: dict) -> LoopConfig:
                       plant_integrator=cfg["plant"]["integrator"], plant_contact=cfg["plant"]["contact"],
                       reference_accel=c["reference_accel"],
                       torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)),
+                      rate_limit=rated_speeds(cfg), joint_range=joint_ranges(cfg),
                       dynamics=dynamics_of(cfg) if cfg["plant"]["kind"] != "kinematic" else None)
+
+
+def rated_speeds(cfg: dict) -> tuple | None:
+    """The static rated joint speeds of ``[robot] velocity_limit`` (0: none, inf in the program;
+    None: no joint has one, nothing compiled in)."""
+    v = gain_vector(cfg["robot"].get("velocity_limit", 0.0), robot_of(cfg).robot.n)
+    return tuple(float(x) if x > 0 else float("inf") for x in v) if np.any(v > 0) else None
+
+
+def joint_ranges(cfg: dict) -> tuple | None:
+    """The static joint ranges of the model (None: no joint is limited, nothing compiled in)."""
+    rng = robot_of(cfg).limits.joint_range
+    return tuple(rng) if any(np.isfinite(r).any() for r in rng) else None
 
 
 def task_spec(t: dict) -> TaskSpec:
     """The static task of a resolved [task] table (the Hermite knots of a raster or waypoint path)."""
     kw = dict(path=t["path"], start=float(t["start_s"]), force=t["force"], force_initial=float(t["force_initial"]),
               ramp_start=float(t["ramp_start"]), ramp_time=float(t["ramp_time"]),
-              steps=tuple(tuple(s) for s in (t["steps"] or ())))
+              steps=tuple(tuple(s) for s in (t["steps"] or ())),
+              blend=float(t["blend_time"]) if t["start"] == "smooth" else 0.0)
     if t["path"] in ("raster", "waypoints"):
         pts = raster_points(t["length"], t["spacing"], t["lines"]) if t["path"] == "raster" else \
             [(0.0, 0.0)] + [tuple(p) for p in t["points"]]

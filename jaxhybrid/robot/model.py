@@ -39,6 +39,7 @@ MIN_JOINTS = 6
 SNAP = 1e-12  # model entries this close to 0 or +-1 are taken as exactly 0 or +-1 (folding)
 SHIPPED = ("paper", "ur5e", "panda")
 MODELS = Path(__file__).parent / "models"
+KEYFRAME_DEFAULT = "home"  # the posture keyframe read for theta0 ([robot] keyframe names another)
 
 
 def snap(v: float) -> float:
@@ -112,6 +113,64 @@ class Loaded:
     site_id: int
     source: str               # where it came from (a shipped name or a file path)
     base_name: str | None = None  # the base body (None: the world)
+    limits: "Limits | None" = None  # the chain joints' rated limits (:func:`limits_of`)
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """The rated limits of the chain's joints that the model states (inf: none stated), in
+    chain order, as MuJoCo C compiled them (radians, N m)."""
+
+    joint_range: tuple        # ((lo, hi), ...) of each limited joint (jnt_range), (-inf, inf) otherwise
+    torque: tuple             # rated |tau_i| [N m]: the tightest of the joint's actuatorfrcrange and, per
+                              # actuator on it, forcerange x gear, or a motor's ctrlrange x gain x gear
+    velocity: tuple           # rated |theta_dot_i| [rad/s]: <numeric name="velocity_limit/JOINT">
+
+
+VELOCITY_NUMERIC = "velocity_limit/"  # MJCF has no speed limit: <custom><numeric name="velocity_limit/JOINT" data="v"/>
+
+
+def limits_of(m, joint_ids) -> Limits:
+    """The :class:`Limits` of the joints ``joint_ids`` (MjModel joint ids, chain order).
+
+    Torque: an actuator's ``forcerange`` bounds its force, which the joint feels times ``gear``;
+    a motor (fixed gain, no bias) with a ``ctrlrange`` is bounded by ctrlrange x gain x gear; the
+    joint's actuators add up (one without a bound: none), and the joint's ``actuatorfrcrange``
+    bounds the sum, as in MuJoCo C's qfrc_actuator. The symmetric bound min(|lo|, |hi|) is kept.
+    Actuators on tendons or sites are not read (the cascade drives the joints with torque motors
+    of its own)."""
+    import mujoco
+    JNT = mujoco.mjtObj.mjOBJ_JOINT
+    index = {int(j): i for i, j in enumerate(joint_ids)}
+    n = len(joint_ids)
+    rng = [(-np.inf, np.inf)] * n
+    tau = np.full(n, np.inf)
+    vel = np.full(n, np.inf)
+    sym = lambda lo, hi: min(abs(float(lo)), abs(float(hi)))
+    for j, i in index.items():
+        if m.jnt_limited[j]:
+            rng[i] = (float(m.jnt_range[j, 0]), float(m.jnt_range[j, 1]))
+        if m.jnt_actfrclimited[j]:
+            tau[i] = min(tau[i], sym(*m.jnt_actfrcrange[j]))
+        k = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, VELOCITY_NUMERIC + _name(m, JNT, j))
+        if k >= 0 and m.numeric_size[k] >= 1:
+            vel[i] = abs(float(m.numeric_data[m.numeric_adr[k]]))
+    driven = np.zeros(n)  # the sum of each joint's actuator bounds (0: no actuator on it)
+    for a in range(m.nu):
+        j = int(m.actuator_trnid[a, 0])
+        if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or j not in index:
+            continue
+        gear = abs(float(m.actuator_gear[a, 0]))
+        if m.actuator_forcelimited[a]:
+            bound = sym(*m.actuator_forcerange[a]) * gear
+        elif (m.actuator_ctrllimited[a] and m.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+              and m.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE):
+            bound = sym(*m.actuator_ctrlrange[a]) * abs(float(m.actuator_gainprm[a, 0])) * gear
+        else:
+            bound = np.inf
+        driven[index[j]] += bound
+    tau = np.minimum(tau, np.where(driven > 0, driven, np.inf))
+    return Limits(tuple(rng), tuple(float(x) for x in tau), tuple(float(x) for x in vel))
 
 
 def _name(m, kind, i: int) -> str:
@@ -120,7 +179,7 @@ def _name(m, kind, i: int) -> str:
 
 
 def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: str = "robot",
-                 where: str = "robot") -> Loaded:
+                 where: str = "robot", keyframe: str = KEYFRAME_DEFAULT) -> Loaded:
     """The serial hinge chain of ``m`` from body ``base`` (None: the world) to the site ``tool``.
 
     ``parameters``: names of the offsets to adapt ("BODY.x|y|z", the tool site as "SITE.x|y|z");
@@ -153,7 +212,7 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     chain.reverse()
 
     wanted = None if parameters is None else list(parameters)
-    names, a_k, links, qpos, moving = [], [], [], [], []
+    names, a_k, links, qpos, moving, joint_ids = [], [], [], [], [], []
 
     def offset(label, pos):
         idx, const = [], []
@@ -193,6 +252,7 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
             anchor = tuple(snap(v) for v in m.jnt_pos[j])
             qpos.append(int(m.jnt_qposadr[j]))
             moving.append(b)
+            joint_ids.append(j)
         links.append(Link(bname, None if _identity(R) else R, idx, const, joint, axis, anchor))
     R = _mat(m.site_quat[site_id])
     idx, const = offset(tool, m.site_pos[site_id])
@@ -210,11 +270,19 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     if not names:
         raise ConfigError(f"{where}.parameters: no kinematic parameter to adapt", field=f"{where}.parameters")
     theta0 = None
-    key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home")
+    key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe)
+    if key < 0 and keyframe != KEYFRAME_DEFAULT:
+        keys = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_KEY, i) or f"(unnamed {i})" for i in range(m.nkey)]
+        from ..errors import did_you_mean
+        raise ConfigError(f"{where}.keyframe = {keyframe!r}: the model has no <key name={keyframe!r}>"
+                          + did_you_mean(keyframe, keys, "{!r}")
+                          + (f"; its keyframes: {', '.join(keys)}" if keys else "; it has no keyframes"),
+                          field=f"{where}.keyframe")
     if key >= 0:
         theta0 = np.asarray(m.key_qpos[key][qpos], float)
     robot = Robot(name, tuple(links), tool_link, tuple(names))
-    return Loaded(robot, np.asarray(a_k, float), theta0, tuple(qpos), tuple(moving), site_id, name, base or None)
+    return Loaded(robot, np.asarray(a_k, float), theta0, tuple(qpos), tuple(moving), site_id, name, base or None,
+                  limits_of(m, joint_ids))
 
 
 def mjcf_text(model: str) -> str:
@@ -238,14 +306,24 @@ def compile_model(model: str, where: str = "robot"):
                 mujoco.MjModel.from_xml_path(str(MODELS / f"{model}.xml"))
         path = Path(model)
         if not _is_file(path):
-            raise ConfigError(f"{where}.model = {_short(model)}: neither a shipped robot "
-                              f"({', '.join(map(repr, SHIPPED))}) nor an MJCF file", field=f"{where}.model")
+            import os
+            seen = "not found" if not _exists(path) else "not a regular file"
+            folder = "" if path.is_absolute() else f" (relative paths are read from the working folder {os.getcwd()})"
+            raise ConfigError(f"{where}.model = {_short(model)}: {seen}{folder}; allowed: a shipped robot "
+                              f"({', '.join(map(repr, SHIPPED))}) or an MJCF file", field=f"{where}.model")
         try:
             return mujoco.MjModel.from_xml_path(str(path))
         except ValueError as e:
             msg = " ".join(str(e).split())
             raise ConfigError(f"{where}.model = {_short(model)}: MuJoCo cannot compile it: {msg}",
                               field=f"{where}.model") from None
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except OSError:
+        return False
 
 
 def _is_file(path: Path) -> bool:
@@ -333,19 +411,19 @@ def _element(m, prefix: str, i: int) -> str:
     return f"<{tag}> number {i}{inside}"
 
 
-def check_home(m, model: str, where: str = "robot") -> None:
-    """A ``home`` keyframe gives one qpos value per entry of qpos: MuJoCo fills a short ``qpos``
-    with the model's qpos0 (zeros) and keeps quiet, which would give a theta0 of zeros (read from
-    the keyframe as written, :class:`mujoco.MjSpec`)."""
+def check_home(m, model: str, where: str = "robot", keyframe: str = "home") -> None:
+    """The posture keyframe (``home``, or ``[robot] keyframe``) gives one qpos value per entry of
+    qpos: MuJoCo fills a short ``qpos`` with the model's qpos0 (zeros) and keeps quiet, which
+    would give a theta0 of zeros (read from the keyframe as written, :class:`mujoco.MjSpec`)."""
     import mujoco
-    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home") < 0:
+    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe) < 0:
         return
     with mujoco_warnings():
         path = model_path(model)
         spec = mujoco.MjSpec.from_string(mjcf_text(model)) if path is None else mujoco.MjSpec.from_file(str(path))
-    n = len(spec.key("home").qpos)
+    n = len(spec.key(keyframe).qpos)
     if n != m.nq:
-        raise ConfigError(f"{where}.model = {model!r}: <key name='home'> has {n} qpos values, the model has "
+        raise ConfigError(f"{where}.model = {model!r}: <key name={keyframe!r}> has {n} qpos values, the model has "
                           f"{m.nq} (nq); allowed: qpos with one value per joint coordinate (MuJoCo would fill the "
                           f"missing ones with zeros)", field=f"{where}.model")
 
@@ -354,10 +432,11 @@ TOOL_DEFAULT = "tool"
 
 
 def load(model: str = "paper", tool: str = TOOL_DEFAULT, base: str | None = None, parameters: tuple | None = None,
-         where: str = "robot") -> Loaded:
+         where: str = "robot", keyframe: str = KEYFRAME_DEFAULT) -> Loaded:
     """A shipped robot ('paper', 'ur5e', 'panda') or an MJCF file, as a :class:`Loaded` (cached per
     process while the file's size and modification time stay the same)."""
-    return _load(model, file_stamp(model), tool, base, None if parameters is None else tuple(parameters), where)
+    return _load(model, file_stamp(model), tool, base, None if parameters is None else tuple(parameters), where,
+                 keyframe)
 
 
 def file_stamp(model: str):
@@ -367,13 +446,13 @@ def file_stamp(model: str):
 
 
 @functools.lru_cache(maxsize=32)
-def _load(model, stamp, tool, base, parameters, where) -> Loaded:
+def _load(model, stamp, tool, base, parameters, where, keyframe=KEYFRAME_DEFAULT) -> Loaded:
     del stamp  # Unused: part of the cache key only.
     m = compile_model(model, where)
     check_numbers(m, model, where)
-    check_home(m, model, where)
+    check_home(m, model, where, keyframe)
     name = model if model in SHIPPED else Path(model).stem
-    return dataclasses.replace(from_mjmodel(m, tool, base, parameters, name, where), source=model)
+    return dataclasses.replace(from_mjmodel(m, tool, base, parameters, name, where, keyframe), source=model)
 
 
 def paper() -> Robot:
