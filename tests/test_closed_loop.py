@@ -280,6 +280,8 @@ print(json.dumps({"devices": len(jax.devices()),
 '''
 
 
+@pytest.mark.slow  # ~70 s (two processes). The default run's sibling: tests/test_sweep.py's
+# test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes (one device against all, bit for bit)
 def test_sharded_batch_equals_single_device():
     """Draws sharded over two CPU devices (with padding) give the one-device results.
     float64: the per-device batch shape differs (2 vs 3), so XLA's vector loops and their

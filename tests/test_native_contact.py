@@ -33,7 +33,7 @@ MJX = {"plant": {"kind": "mjx"}}
 NATIVE = {"plant": {"kind": "mjx", "contact": "native"}}
 
 
-@pytest.mark.slow  # 50-80 s on 2 cores: kept out of CI's 20-min run (the native-vs-spring closed loop runs there)
+@pytest.mark.slow  # 50-80 s on 2 cores: kept out of CI's 20-min run, as the native-vs-spring closed loops below
 def test_native_closed_loop_presses_with_f_d(x64):
     m, _, rec = run_cached(EARLY, NATIVE)
     assert m["status"] == "ok"
@@ -47,6 +47,8 @@ def test_native_closed_loop_presses_with_f_d(x64):
     np.testing.assert_allclose(rec.f_n_meas[after], rec.f_n[after], rtol=1e-11)
 
 
+@pytest.mark.slow  # ~115 s (two MJX closed loops). The default run's sibling: tests/test_mjx_plant.py's
+# test_native_contact_mjx_matches_c (MJX's native contact against MuJoCo C's, per step)
 def test_native_and_spring_agree_on_the_normal_force(x64):
     """Same draw, same controller. MuJoCo's soft contact is the spring k_s * depth in statics
     (tests/test_mjx_plant.py); in the loop it differs by its added normal mass (~0.03 kg), the
@@ -64,6 +66,7 @@ def test_native_and_spring_agree_on_the_normal_force(x64):
     assert m_n["peak_xi_m"] == pytest.approx(m_s["peak_xi_m"], rel=0.05)
 
 
+@pytest.mark.slow  # the two MJX closed loops of the test above, with friction
 def test_friction_native_and_spring(x64):
     """mu = 0.3 (same compiled loops): MuJoCo's Coulomb cone (sticks below it) against the
     smoothed Coulomb law; the sliding friction feeds back into the normal force through the

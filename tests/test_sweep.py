@@ -148,6 +148,9 @@ def test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes(refer
     _same(sweep.load(tmp_path / "c3", 14), ref)
 
 
+@pytest.mark.slow  # ~160 s (three CLI processes, two programs). The default run's siblings: tests/test_lanes.py
+# (float32 with x64 off, chunk 1/3/8, extended and resumed at every chunk boundary: byte-identical) and
+# test_resume_after_kill_is_bit_identical_across_devices_and_chunk_sizes (a SIGKILLed CLI process, resumed)
 def test_float32_as_users_get_it_resumes_bit_identically(tmp_path):
     """The default precision with x64 off, in fresh processes (the CLI, as users run it): a
     one-device run killed after its first chunk and resumed on all devices with another chunk
