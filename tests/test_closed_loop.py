@@ -235,9 +235,10 @@ def test_gradient_with_respect_to_gains_matches_finite_differences(x64):
     """jax.grad through the scanned closed loop, unchanged, against central differences
     (float64, 0.6 s, surface 0.5 mm away and a 20 mm Lissajous, so contact and both
     adaptations happen inside the horizon)."""
+    # the paper's step start: the 20-mm offset excites the tangential loop within the 0.6 s
     cfg = config.resolve({"integrator": {"duration": 0.6, "dtype": "float64"},
                           "scenario": {"gap": 5e-4, "nominal_gap": 5e-4, "task_radius": 0.02},
-                          "metrics": {"steady_start": 0.0}})
+                          "metrics": {"steady_start": 0.0}, "task": {"start": "step"}})
     lc, params, draw = scenario.build(cfg)
 
     def loss(gains):

@@ -355,7 +355,10 @@ def test_native_contact_on_the_ur5e_sphere_agrees_with_the_spring():
     differ by MuJoCo's added normal mass (~d/((1-d) invweight), tests/test_mjx_plant.py), the
     one-step sensor lag and the 1e-5 friction floor: the same contact time to a few steps and
     the same normal force to 3 % of f_d once it has settled."""
-    early = {"robot": {"model": "ur5e"}, "surface": {"kind": "sphere"},
+    # The paper's step start: with the smooth one the tool, held at p(0) while the 20 % light model
+    # lets the arm sag, touches the sphere 2 mm below at 0.045 s and bounces off (contact_lost;
+    # measured), which is not what this compares.
+    early = {"robot": {"model": "ur5e"}, "surface": {"kind": "sphere"}, "task": {"start": "step"},
              "integrator": {"duration": 3.0, "dtype": "float64"}, "metrics": {"steady_start": 2.0},
              "scenario": {"radius": 0.15, "nominal_radius": 0.15, "gap": 0.002, "nominal_gap": 0.002,
                           "task_radius": 0.02}}
