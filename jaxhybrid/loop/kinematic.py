@@ -69,11 +69,12 @@ def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps
     ok = metrics.all_finite((theta_new, ode_new)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
     theta_new = jnp.where(ok, theta_new, ps.theta)
     ode_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), ode_new, cs.ode)
-    sampled = plant(config).step(draw.truth, ps, rate_limited(config, out.u)[0], contact, config.dt)  # v_tool
+    u, rate_saturated = rate_limited(config, out.u)  # the rates the plant took at the step's start
+    sampled = plant(config).step(draw.truth, ps, u, contact, config.dt)  # the friction direction's v_tool
 
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
                          sigma_norm=jnp.full((), jnp.nan, theta_new.dtype),
-                         rate_saturated=rate_limited(config, out.u)[1], out_of_range=out_of_range(config, ps.theta))
+                         rate_saturated=rate_saturated, out_of_range=out_of_range(config, ps.theta))
     ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, sampled.v_tool, ps.v_tool))
     return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
 
