@@ -11,7 +11,7 @@ EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 UR5E_SWEEP = str(EXPERIMENTS / "ur5e_sphere_sweep.toml")
 
 
-@pytest.mark.parametrize("name", ["ur5e_sphere", "panda_table"])
+@pytest.mark.parametrize("name", ["ur5e_sphere", "panda_table", "ur5e_realistic"])
 def test_example_configs_resolve(name):
     cfg = config.resolve(str(EXPERIMENTS / f"{name}.toml"))
     assert cfg["robot"]["model"] in ("ur5e", "panda") and cfg["scenario"]["approach"] == [0.0, 0.0, -1.0]

@@ -4,10 +4,14 @@ default class, a motor with a gear, a joint's actuatorfrcrange, a gripper on a t
 against MuJoCo C: the compiled ranges, and the actuator torque MuJoCo C applies at saturation."""
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
+from jaxhybrid.app import config
+from jaxhybrid.loop import scenario
 from jaxhybrid.robot import model
 
 ARM = """
@@ -165,3 +169,54 @@ def test_a_named_keyframe_is_the_posture_and_a_wrong_name_lists_the_keyframes(tm
     with np.testing.assert_raises_regex(ConfigError, "robot.keyframe = 'raedy': the model has no "
                                         "<key name='raedy'>.*'ready'.*its keyframes: home, ready"):
         config.resolve({"robot": {"model": str(path), "keyframe": "raedy"}})
+
+
+def test_one_saturated_joint_clips_to_its_limit_holds_the_adaptation_and_leaves_the_rest_passive():
+    """The cascade's torque law (42) with one joint's limit at half its torque, at a state of the
+    paper case 0.2 s into its step start, before contact (sigma and the adaptation rates nonzero): the closed
+    form of the clip (that joint at +-limit, the others the unclipped law's torques), the
+    anti-windup (both adaptations that act through tau held: a_hat_d_dot = 0 and (43)'s static
+    term removed from a_hat_k_dot, the rest of the controller's rates unchanged), and the
+    passivity identity of the unsaturated part, tau_i + K_d,i sigma_i = (Y_d a_hat_d + Y_s
+    a_hat_k + J_c^T f)_i, so sum_i sigma_i (tau_i - (Y_d a_hat_d + ...)_i) = -sum K_d,i sigma_i^2."""
+    import dataclasses
+
+    from jaxhybrid.control import cascade, dynamic
+    from jaxhybrid.loop import cascade as cascade_loop
+
+    cfg = config.resolve({"plant": {"kind": "chain"}, "task": {"start": "step"}, "integrator": {"duration": 1.0}})
+    lc, params, draw = scenario.build(cfg)
+    state = cascade_loop.init(lc, params, draw)
+    state = jax.jit(lambda s: jax.lax.fori_loop(0, 200, lambda i, s: cascade_loop.step(lc, params, draw, s), s))(state)
+    meas, _ = cascade_loop.plant(lc).observe(draw.truth, state.plant)
+    t = state.k * lc.dt
+    free = dataclasses.replace(cascade_loop.options(lc), torque_limit=False)
+    clip = dataclasses.replace(free, torque_limit=True)
+    rates = lambda opts, ds: cascade.rates(opts, params.gains, params.dgains, params.settings, ds, state.ctrl, meas, t)
+    (k0, d0), o0 = rates(free, params.dsettings)
+    tau0 = np.asarray(o0.tau)
+    j = int(np.argmax(np.abs(tau0)))
+    assert abs(tau0[j]) > 1.0 and np.abs(np.asarray(o0.sigma)).max() > 1e-3
+    limit = np.full(6, np.inf)
+    limit[j] = 0.5 * abs(tau0[j])
+    (k1, d1), o1 = rates(clip, params.dsettings._replace(torque_limit=jnp.asarray(limit, tau0.dtype)))
+    want = tau0.copy()
+    want[j] = np.sign(tau0[j]) * limit[j]
+    np.testing.assert_array_equal(o1.tau, want)
+    np.testing.assert_array_equal(d1.a_hat_d, np.zeros_like(d0.a_hat_d))
+    Y_s = dynamic.static_regressor(meas.theta, meas.f, robot=lc.robot)
+    static = np.asarray(jnp.where(state.ctrl.kin.in_contact, dynamic.static_rate(params.dgains.Gamma_s, Y_s, o0.sigma), 0.0))
+    np.testing.assert_allclose(k1.a_hat, np.asarray(k0.a_hat) - static, rtol=0, atol=1e-6 * np.abs(k0.a_hat).max())
+    for name in ("phi_hat", "f_m", "z_v"):
+        np.testing.assert_array_equal(getattr(k1, name), getattr(k0, name))
+    # the unsaturated joints: (42) exactly, hence the passivity identity
+    Y_d = dynamic.slotine_li_regressor(lc.robot, meas.theta, meas.theta_dot, o1.theta_r_dot, o1.theta_r_ddot,
+                                       state.ctrl.kin.ode.a_hat, params.dsettings.gravity)
+    off = dynamic.static_offset(lc.robot, meas.theta, meas.f)
+    model_tau = np.asarray(Y_d @ state.ctrl.dyn.a_hat_d + Y_s @ state.ctrl.kin.ode.a_hat + (0.0 if off is None else off))
+    sigma, K_d = np.asarray(o1.sigma), np.asarray(params.dgains.K_d)
+    rest = np.arange(6) != j
+    scale = np.abs(model_tau).max()
+    np.testing.assert_allclose(want[rest] + K_d[rest] * sigma[rest], model_tau[rest], rtol=0, atol=1e-5 * scale)
+    power = np.sum(sigma[rest] * (want[rest] - model_tau[rest]))
+    np.testing.assert_allclose(power, -np.sum(K_d[rest] * sigma[rest] ** 2), rtol=1e-4)

@@ -107,10 +107,15 @@ def _add_sweep(sub):
                    help="sweep.memory_budget_mb: device memory for the blocks in flight, per device")
     p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
                                                  "applied over --config")
+    p.add_argument("--grid", metavar="NAME=V1,V2,...",
+                   help="a stability-margin sweep over one drawable setting (e.g. delay=0,1,2,4,8): draw i runs "
+                        "value i %% (number of values), the other settings drawn from [uncertainty] as for draw "
+                        "i // (number of values); writes DIR/margin.csv and DIR/margin.png (the same as "
+                        "[uncertainty.NAME] dist = 'grid', mode = 'absolute', values = [...])")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--format", default="csv", metavar="FORMAT",
-                   help="the tables' format (draws, envelopes): csv (the default) or parquet (needs pyarrow: "
+                   help="the tables' format (draws, envelopes, margin): csv (the default) or parquet (needs pyarrow: "
                         "pip install 'jaxhybrid[parquet]')")
     _add_cache(p)
     _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
@@ -194,7 +199,8 @@ def _sweep(args) -> int:
     over = _given(draws=args.draws, seed=args.seed, chunk=args.chunk, block=args.block,
                   memory_budget_mb=args.memory_budget)
     gains = config_mod.load_gains(args.gains) if args.gains else None
-    sw = sweep.resolve(args.config, gains, {"sweep": over} if over else None)
+    grid = sweep.grid_table(args.grid) if args.grid else None
+    sw = sweep.resolve(args.config, gains, {"sweep": over} if over else None, grid)
     pid, count = 0, 1
     if args.coordinator:
         import jax

@@ -295,6 +295,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "friction": Field(0.0, "Coulomb friction coefficient mu", 0.0, 5.0),
         "friction_v_eps": Field(1e-3, "friction smoothing speed [m/s]", 0.0, 1.0, lo_open=True),
         "force_noise_std": Field(0.0, "force-sensor noise, std per axis [N]", 0.0, 100.0),
+        "force_bias": Field([0.0, 0.0, 0.0], "force-sensor bias, a constant offset in the sensor's (the tool's) "
+                            "frame [N] (nonzero: the realistic loop, docs/robots.md)", -1e3, 1e3, shapes=VEC3),
+        "force_filter_tau": Field(0.0, "time constant of the force sensor's first-order low-pass filter [s] "
+                                  "(0: none; > 0: the realistic loop)", 0.0, 1.0),
+        "velocity_lag": Field(0.0, "kinematic plant: time constant of each joint's first-order tracking of its "
+                              "commanded rate, tau theta_ddot = u - theta_dot [s], one or one per joint (0: "
+                              "theta_dot = u, eq. 5; > 0: the realistic loop)", 0.0, 10.0, shapes=((), ("n",))),
         "noise_seed": Field(0, "seed of the sensor noise", 0, 2**31 - 1, kind="int"),
         "links_hat_scale": Field(0.8, "a_hat_k(0) = scale * links", 0.0, 10.0, lo_open=True),
         "stiffness_hat_scale": Field(0.5, "k_hat_s(0) = scale * stiffness", 0.0, 100.0, lo_open=True),
@@ -369,6 +376,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "reference_accel": Field("jvp", "cascade: theta_r_ddot by jax.jvp of the kinematic law, or a "
                                  "filtered derivative of u", choices=REFERENCE_ACCELS),
         "tau_u": Field(0.005, "cascade: time constant of the filtered u derivative [s]", 0.0, 1.0, lo_open=True),
+        "period": Field(None, "the control period [s]: the controller samples its measurements and sets its "
+                        "command every period, held in between (a whole multiple of integrator.dt; unset: "
+                        "integrator.dt; longer: the realistic loop, docs/robots.md)", 0.0, 60.0, lo_open=True),
+        "delay": Field(0, "actuation delay [control periods]: the command computed at one sample is applied "
+                       "this many periods later (> 0: the realistic loop)", 0, 10**4, kind="int"),
         "torque_limit": Field(None, "cascade: |tau_i| bound [N m], one or one per joint (0: no limit; unset: "
                               "the model's rated torques, from the actuators' forcerange x gear, a motor's "
                               "ctrlrange x gear, or the joint's actuatorfrcrange; none stated: no limit)",
@@ -540,22 +552,20 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be >= 3 x "
                           f"scenario.force_noise_std = {3.0 * noise:g} N, or sensor noise alone ends the "
                           f"approach phase (a false contact)", field="controller.contact_threshold")
+    if i["dt"] > i["duration"]:
+        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]",
+                          field="integrator.dt")
+    _check_period(out)
     _check_plant(out)
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]",
                           field="integrator.dt")
-    # tau_u filters u only in the cascade with reference_accel = "filtered".
-    uses_tau_u = out["plant"]["kind"] != "kinematic" and c["reference_accel"] == "filtered"
-    # The second-order normal filter's poles are at sqrt(2) / tau_n (control.frame).
-    taus = {"controller.tau_v": c["tau_v"],
-            "controller.tau_n": c["tau_n"] / (math.sqrt(2.0) if c["normal_filter"] == "second_order" else 1.0)}
-    if uses_tau_u:
-        taus["controller.tau_u"] = c["tau_u"]
-    tau = min(taus.values())
-    if i["dt"] > 0.5 * tau:
-        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be <= half the fastest filter time constant "
-                          f"min({', '.join(taus)}) / 2 = {0.5 * tau:g} s "
-                          f"(else the filters are inaccurate, and unstable for dt > ~2 tau)", field="integrator.dt")
+    tau, names = fastest_filter(out)
+    if c["period"] > 0.5 * tau:  # the controller's filters step once per control period (explicit Euler)
+        name = "controller.period" if c["period"] > i["dt"] else "integrator.dt"
+        raise ConfigError(f"{name} = {c['period'] if c['period'] > i['dt'] else i['dt']!r}: must be <= half the "
+                          f"fastest filter time constant min({names}) / 2 = {0.5 * tau:g} s "
+                          f"(else the filters are inaccurate, and unstable for a step > ~2 tau)", field=name)
     steps = i["duration"] / i["dt"]  # a float first: a tiny dt gives inf steps, which int() refuses
     if not math.isfinite(steps) or round(steps) > MAX_STEPS:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: {steps:.3g} steps over integrator.duration = "
@@ -594,6 +604,36 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"metrics.min_window = {m['min_window']!r}: must be in [0, integrator.duration - "
                           f"metrics.steady_start = {i['duration'] - m['steady_start']!r}]", field="metrics.min_window")
     return out
+
+
+def fastest_filter(out: dict) -> tuple[float, str]:
+    """(the controller's fastest filter time constant [s], the settings it comes from): the
+    controller's step, its control period, must stay under half of it."""
+    c = out["controller"]
+    # The second-order normal filter's poles are at sqrt(2) / tau_n (control.frame).
+    taus = {"controller.tau_v": c["tau_v"],
+            "controller.tau_n": c["tau_n"] / (math.sqrt(2.0) if c["normal_filter"] == "second_order" else 1.0)}
+    if out["plant"]["kind"] != "kinematic" and c["reference_accel"] == "filtered":  # tau_u filters u only here
+        taus["controller.tau_u"] = c["tau_u"]
+    return min(taus.values()), ", ".join(taus)
+
+
+def _check_period(out: dict) -> None:
+    """controller.period (unset: integrator.dt) is a whole multiple of integrator.dt, within the
+    horizon; the joints' velocity lag is the kinematic plant's (a dynamic plant has its own)."""
+    c, i = out["controller"], out["integrator"]
+    if c["period"] is None:
+        c["period"] = i["dt"]
+    ratio = c["period"] / i["dt"]
+    if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio or c["period"] > i["duration"]:
+        raise ConfigError(f"controller.period = {c['period']!r}: must be a whole multiple of integrator.dt = "
+                          f"{i['dt']!r} s (the plant step) in [integrator.dt, integrator.duration = "
+                          f"{i['duration']!r}]", field="controller.period")
+    if out["plant"]["kind"] != "kinematic" and np.any(np.asarray(out["scenario"]["velocity_lag"]) > 0):
+        raise ConfigError(f"scenario.velocity_lag = {echo(out['scenario']['velocity_lag'])}: the joints' velocity "
+                          f"lag is the kinematic plant's (eq. 5 made first order); plant.kind = "
+                          f"{out['plant']['kind']!r} has the arm's own dynamics; allowed: 0 with a dynamic "
+                          f"plant", field="scenario.velocity_lag")
 
 
 def _check_robot_plant(out: dict) -> None:
@@ -689,7 +729,8 @@ def _check_slotine_li_step(out: dict) -> None:
     M sigma_dot = -K_d sigma with theta_tilde_dot = sigma - Lambda_d theta_tilde is stepped
     stably only while dt (K_d,i / M_ii + Lambda_d,i) stays well under 2. Require <= 1, with M
     the controller's own inertia M_hat(theta0) (its initial beliefs, MuJoCo C: no compile)."""
-    g, dt = out["gains"], out["integrator"]["dt"]
+    g, dt = out["gains"], out["controller"]["period"]
+    step = "controller.period" if dt > out["integrator"]["dt"] else "integrator.dt"
     M_ii = slotine_li_inertia(out)
     K = gain_vector(g["K_d"], len(M_ii))
     L = gain_vector(g["Lambda_d"], len(M_ii))
@@ -699,11 +740,11 @@ def _check_slotine_li_step(out: dict) -> None:
         j = int(bad[0])
         k_max = slotine_li_k_d_max(dt, L, M_ii)
         raise ConfigError(
-            f"gains.K_d = {echo(g['K_d'])}, gains.Lambda_d = {echo(g['Lambda_d'])}: joint {j + 1} has integrator.dt "
+            f"gains.K_d = {echo(g['K_d'])}, gains.Lambda_d = {echo(g['Lambda_d'])}: joint {j + 1} has {step} "
             f"(K_d/M_hat + Lambda_d) = {rate[j]:.2f} > 1 with dt = {dt:g} s and the controller's inertia "
             f"M_hat_{j + 1}{j + 1}(theta0) = {M_ii[j]:.4g} kg m^2 (a 1-ms sampled Slotine-Li loop diverges near 2); "
             f"allowed: K_d_i <= (1/dt - Lambda_d_i) M_hat_ii = {np.array2string(k_max, precision=3)} N m s/rad "
-            f"for this dt and Lambda_d, or a smaller integrator.dt", field="gains.K_d")
+            f"for this dt and Lambda_d, or a smaller {step}", field="gains.K_d")
 
 
 def slotine_li_k_d_max(dt: float, Lambda_d, M_ii) -> np.ndarray:

@@ -21,6 +21,7 @@ from ..sweep import executor
 from ..sweep import block
 from ..sweep.block import Sweep, plan, series_stride
 from ..sweep.store import ChunkStore
+from ..loop.scenario import drawable_settings
 from ..sweep.uncertainty import draw_values
 from . import config as config_mod
 from . import run_folder, tables, uncertainty
@@ -84,7 +85,7 @@ def resolve(*overrides) -> Sweep:
         rest.append(d)
     cfg = config_mod.resolve(*rest, other_sections=OTHER_SECTIONS)
     settings = config_mod.check_table("", "sweep", sweep_tab, SWEEP_SCHEMA)
-    model = uncertainty.parse(unc_tab, cfg["scenario"], cfg["plant"]["kind"], unc_where)
+    model = uncertainty.parse(unc_tab, drawable_settings(cfg), cfg["plant"]["kind"], unc_where)
     series_steps = settings["series_dt"] / (cfg["integrator"]["dt"] * cfg["integrator"]["record_every"])
     if (not np.isfinite(series_steps) or abs(series_steps - round(series_steps)) > 1e-6
             or series_stride(cfg, settings) < 1):  # inf for a record period of ~1e-324 s: no round()
@@ -92,6 +93,24 @@ def resolve(*overrides) -> Sweep:
                           f"record period integrator.dt * integrator.record_every = "
                           f"{cfg['integrator']['dt'] * cfg['integrator']['record_every']:g} s", field="sweep.series_dt")
     return Sweep(cfg, model, settings)
+
+
+def grid_table(text: str) -> dict:
+    """The override of ``--grid NAME=V1,V2,...``: {"uncertainty": {NAME: a grid of the values}}
+    (checked further by :func:`jaxhybrid.app.uncertainty.parse`, as the same table in a file)."""
+    name, eq, rest = text.partition("=")
+    values = []
+    for v in rest.split(","):
+        try:
+            values.append(float(v))
+        except ValueError:
+            values = None
+            break
+    if not eq or not name.strip() or not values:
+        raise ConfigError(f"--grid {text}: must be NAME=V1,V2,... with numbers, e.g. --grid delay=0,1,2,4,8",
+                          field="--grid")
+    values = [int(v) if v == int(v) else v for v in values]
+    return {"uncertainty": {name.strip(): {"dist": "grid", "mode": "absolute", "values": values}}}
 
 
 # Rough env-steps/s of one CPU device running the sweep's block program in float32 (the 2-core
@@ -152,8 +171,8 @@ def check(sw: Sweep, indices) -> None:
     of :data:`CHECK_SLICE` draws so that the memory does not grow with the draws."""
     for at in range(0, len(indices), CHECK_SLICE):  # indices: an array or a range (never materialised)
         part = np.asarray(indices[at:at + CHECK_SLICE])
-        values = draw_values(sw.model, sw.cfg["scenario"], sw.settings["seed"], part)
-        uncertainty.check_values(values, sw.cfg["scenario"], sw.cfg["controller"], part)
+        values = draw_values(sw.model, drawable_settings(sw.cfg), sw.settings["seed"], part)
+        uncertainty.check_values(values, sw.cfg, part)
         uncertainty.check_estimates(values, sw.cfg["scenario"], sw.cfg["controller"], sw.model.estimates, part)
 
 

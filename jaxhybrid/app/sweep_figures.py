@@ -87,8 +87,36 @@ def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | No
     return Path(save(fig, out, "sensitivity.png"))
 
 
+UNITS = {"delay": "control periods", "period": "s", "velocity_lag": "s", "force_filter_tau": "s", "force_bias": "N"}
+
+
+@styled
+def fig_margin(out: Path, margin: dict) -> Path:
+    """margin.png: the failure probability against the grid setting, with its 95 % Wilson
+    interval (band) and one-sided 95 % Clopper–Pearson upper bound (dashed)."""
+    name = next(iter(margin))
+    x = np.asarray(margin[name], float)
+    col = lambda k: np.asarray([np.nan if v is None else v for v in margin[k]], float)
+    fig, ax = plt.subplots(figsize=(5.0, 3.2))
+    ax.fill_between(x, col("ci95_low"), col("ci95_high"), alpha=0.3, lw=0, label="95 % interval (Wilson)")
+    ax.plot(x, col("probability"), "o-", label="failure probability")
+    ax.plot(x, col("upper95"), "--", color="C3", lw=1, label="95 % upper bound (Clopper-Pearson)")
+    base = name.rsplit("_", 1)[0] if name not in UNITS else name
+    ax.set_xlabel(f"{name} [{UNITS.get(base, '-')}]")
+    ax.set_ylabel("P(failure)")
+    ax.set_ylim(-0.02, 1.02)
+    n = margin["draws"]
+    ax.set_title(f"{min(n)}-{max(n)} draws per value" if min(n) != max(n) else f"{n[0]} draws per value",
+                 fontsize="small")
+    ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return Path(save(fig, out, "margin.png"))
+
+
 def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:
     flags = res["m.flags"].astype(np.int64)
     paths = [fig_envelopes(out, env, summary.get("steady_start_s")), fig_histograms(out, res, (flags & NON_FINITE) == 0),
              fig_sensitivity(out, res, names, flags)]
+    if "margin" in summary:
+        paths.append(fig_margin(out, summary["margin"]))
     return [p for p in paths if p is not None]

@@ -7,9 +7,11 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ..files import write_text
 from ..sweep.results import HEADLINE, envelopes, summarize, table
-from ..sweep.statistics import clopper_pearson_upper
+from ..sweep.statistics import clopper_pearson_upper, margin
 from .tables import write_columns
 
 
@@ -24,6 +26,10 @@ def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: i
     env = envelopes(res, sw.settings["series_dt"])
     write_columns(out / "envelopes", env, fmt)
     summary = summarize(res)
+    grid = sw.model.grid
+    if grid is not None:  # a stability-margin sweep: failure probability per grid value
+        summary["margin"] = margin_table(res, grid)
+        write_columns(out / "margin", summary["margin"], fmt)
     cfg = sw.cfg
     summary = {
         "draws": n, "seed": sw.settings["seed"], "plant": cfg["plant"]["kind"],
@@ -47,6 +53,17 @@ def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: i
     return summary
 
 
+def margin_table(res: dict, grid) -> dict:
+    """margin.csv's columns (JSON-ready lists): the grid setting's value (one column per component
+    of a vector setting), then :func:`jaxhybrid.sweep.statistics.margin`'s counts and bounds."""
+    values = grid.arg("values")
+    m = margin(res[f"p.{grid.name}"], res["m.flags"], values)
+    flat = values.reshape(len(values), -1)
+    cols = {grid.name: flat[:, 0]} if flat.shape[1] == 1 else {f"{grid.name}_{i}": flat[:, i] for i in range(flat.shape[1])}
+    clean = lambda x: [None if isinstance(v, float) and not np.isfinite(v) else v for v in np.asarray(x).tolist()]
+    return {k: clean(v) for k, v in {**cols, **m}.items()}
+
+
 def headline(summary: dict, out, fmt: str = "csv") -> str:
     f = summary["failure"]["any"]
     # a summary.json of an earlier version has no upper95: the same bound from its counts
@@ -55,6 +72,12 @@ def headline(summary: dict, out, fmt: str = "csv") -> str:
              f"({summary['draws']} draws, {summary['run']['wall_s']:.1f} s)",
              f"failure probability {f['probability']:.4f} (95 % CI {f['ci95'][0]:.4f}-{f['ci95'][1]:.4f} Wilson; "
              f"one-sided 95 % upper bound {upper:.4f} Clopper-Pearson; {f['count']} of {summary['failure']['draws']})"]
+    if "margin" in summary:
+        m = summary["margin"]
+        name = next(iter(m))
+        lines.append(f"margin ({out}/margin.{fmt}): failure probability per {name} = " + ", ".join(
+            f"{v:g}: {p:.3f} [{lo:.3f}, {hi:.3f}]" for v, p, lo, hi in
+            zip(m[name], m["probability"], m["ci95_low"], m["ci95_high"]) if p is not None))
     for k in HEADLINE:
         m = summary["metrics"].get(k)
         if m and m["p95"] is not None:

@@ -8,9 +8,12 @@ from statistics import NormalDist
 import numpy as np
 
 from ..errors import ConfigError
-from ..sweep.uncertainty import (DEFAULT, DISTRIBUTIONS, DRAWABLE, DYNAMIC_ONLY, ESTIMATES, MODES, Distribution,
+from ..loop.sampling import steps_per_period
+from ..loop.scenario import number_section
+from ..sweep.uncertainty import (DEFAULT, DISTRIBUTIONS, DRAWABLE, DYNAMIC_ONLY, ESTIMATES, KINEMATIC_ONLY, MODES,
+                                 Distribution,
                                  UncertaintyModel, k_hat0)
-from .config import SCHEMA, as_numbers, echo, suggest
+from .config import SCHEMA, as_numbers, echo, fastest_filter, suggest
 
 
 def _fail(where, msg):
@@ -61,6 +64,9 @@ def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
         if name in DYNAMIC_ONLY and plant == "kinematic":
             _fail(name, "drawn, but plant.kind = 'kinematic' has no masses; allowed: a dynamic plant "
                         "(plant.kind = 'chain' or 'mjx'), or dist = 'fixed'")
+        if name in KINEMATIC_ONLY and plant != "kinematic":
+            _fail(name, f"drawn, but the joints' velocity lag is the kinematic plant's and plant.kind = "
+                        f"{plant!r}; allowed: plant.kind = 'kinematic', or dist = 'fixed'")
         mode = body.get("mode", "relative")
         if not isinstance(mode, str) or mode not in MODES:
             _fail(f"{name}.mode", f"{echo(mode)} is not one of {', '.join(map(repr, MODES))}"
@@ -71,6 +77,10 @@ def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
                 raise ConfigError(f"uncertainty.{name}.{echo(k, name=True)}: not an argument of dist = {dist!r}; "
                                   f"its arguments: {', '.join(needed)}", field=f"uncertainty.{name}.{k}")
         shape = np.shape(scenario[name])
+        where = f"{number_section(name)}.{name}"
+        if dist == "grid":
+            out.append(_grid(name, body, shape, where, mode))
+            continue
         args = []
         for k in needed:
             if k not in body:
@@ -79,11 +89,11 @@ def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
             a, why = as_numbers(v) if not isinstance(v, (bool, str)) else (None, "not a number")
             if why:
                 _fail(f"{name}.{k}", f"{echo(v)}: {why}; allowed: a finite number, or a list of them shaped "
-                                     f"as scenario.{name} {shape}")
+                                     f"as {where} {shape}")
             if not np.all(np.isfinite(a)):
                 _fail(f"{name}.{k}", f"{echo(v)}: must be a finite number")
             if a.shape not in ((), shape):
-                _fail(f"{name}.{k}", f"{echo(v)}: shape {a.shape}: must be a scalar or match scenario.{name}'s "
+                _fail(f"{name}.{k}", f"{echo(v)}: shape {a.shape}: must be a scalar or match {where}'s "
                                      f"{shape}")
             args.append((k, np.broadcast_to(a, shape).copy()))
         a = dict(args)
@@ -101,23 +111,69 @@ def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
             if min(mass) < 1e-9:
                 _fail(f"{name}.low", "[low, high] lies more than 6 std from the mean: the truncated normal "
                                      "has no probability mass there")
+        if name == "delay" and dist in ("normal", "lognormal"):
+            _fail(f"{name}.dist", f"{dist!r} is unbounded, and the delay line's length is fixed before the run; "
+                                  f"allowed: 'uniform', 'truncnormal' or 'grid'")
         out.append(Distribution(name, dist, mode, tuple(args)))
+    grids = [d.name for d in out if d.dist == "grid"]
+    if len(grids) > 1:
+        _fail(f"{grids[1]}.dist", f"'grid' for {' and '.join(grids)}: one setting at most is a grid (the "
+                                  f"margin figure's axis); allowed: one grid, the others drawn")
     out.sort(key=lambda d: DRAWABLE.index(d.name))
     return UncertaintyModel(estimates, tuple(out))
 
 
-def check_values(values: dict, scenario: dict, controller: dict, indices) -> None:
-    """Every drawn value inside its [scenario] range, and the cross-setting rules the config
-    checks for one case (k_hat_s(0) inside the projection, contact threshold above the noise),
-    per draw, before anything is compiled. Names the setting, the draw and the allowed range."""
+MAX_GRID = 1000  # values of a grid
+
+
+def _grid(name, body, shape, where, mode) -> Distribution:
+    """dist = "grid": ``values`` a non-empty list of finite numbers (each broadcast to the
+    setting's shape) or of values shaped as the setting."""
+    if "values" not in body:
+        _fail(name, "dist = 'grid' needs 'values', e.g. values = [0, 1, 2, 4]")
+    v = body["values"]
+    a, why = as_numbers(v) if isinstance(v, list) else (None, "not a list")
+    if not why and (a.ndim < 1 or not len(a)):
+        why = "an empty list"
+    if not why and len(a) > MAX_GRID:
+        why = f"{len(a)} values"
+    if why:
+        _fail(f"{name}.values", f"{echo(v)}: {why}; allowed: a list of 1 to {MAX_GRID} numbers (or of values "
+                                f"shaped as {where} {shape})")
+    if not np.all(np.isfinite(a)):
+        _fail(f"{name}.values", f"{echo(v)}: must be finite numbers")
+    if a.shape[1:] not in ((), shape):
+        _fail(f"{name}.values", f"{echo(v)}: each value must be a number or shaped as {where} {shape}")
+    if len(np.unique(a.reshape(len(a), -1), axis=0)) != len(a):
+        _fail(f"{name}.values", f"{echo(v)}: a value is repeated")
+    if a.ndim == 1:  # one number per value: broadcast to the setting's shape
+        a = a.reshape((len(a),) + (1,) * len(shape))
+    return Distribution(name, "grid", mode, (("values", np.broadcast_to(a, (len(a),) + shape).copy()),))
+
+
+def check_values(values: dict, cfg: dict, indices) -> None:
+    """Every drawn value inside its [scenario] (or [controller]) range, and the cross-setting
+    rules the config checks for one case (k_hat_s(0) inside the projection, contact threshold
+    above the noise, the control period under half the fastest filter), per draw, before anything
+    is compiled. Names the setting, the draw and the allowed range."""
+    scenario, controller = cfg["scenario"], cfg["controller"]
     for name, v in values.items():
-        f = SCHEMA["scenario"][name]
+        f = SCHEMA[number_section(name)][name]
         bad = f.outside(v, axis=tuple(range(1, v.ndim)))
         if bad.any():
             j = int(np.flatnonzero(bad)[0])
-            raise ConfigError(f"uncertainty.{name}: draw {int(indices[j])} gives scenario.{name} = "
+            raise ConfigError(f"uncertainty.{name}: draw {int(indices[j])} gives {number_section(name)}.{name} = "
                               f"{np.round(v[j], 6).tolist()}, outside its range {f.range_text()}; narrow the "
                               f"distribution or use dist = 'truncnormal' with low/high inside the range")
+    if "period" in values:  # as the loop rounds it (loop.sampling)
+        dt = cfg["integrator"]["dt"]
+        period = steps_per_period(values["period"], dt) * dt
+        tau, names = fastest_filter(cfg)
+        if np.any(period > 0.5 * tau * (1 + 1e-9)):
+            j = int(np.argmax(period))
+            raise ConfigError(f"uncertainty.period: draw {int(indices[j])} gives controller.period = {period[j]:g} s "
+                              f"(rounded to whole steps of integrator.dt = {dt:g} s); it must stay <= half the "
+                              f"fastest filter time constant min({names}) / 2 = {0.5 * tau:g} s")
     noise = values.get("force_noise_std", np.full(len(indices), scenario["force_noise_std"]))
     if np.any(controller["contact_threshold"] < 3.0 * noise):
         j = int(np.argmax(noise))

@@ -20,6 +20,7 @@ from ..plants.dynamic import DynamicTruth
 from ..plants.kinematic import KinematicTruth
 from ..robot import kinematics
 from . import metrics
+from .sampling import Timing
 
 
 def step_counts(duration: float, dt: float, record_every: int) -> tuple[int, int]:
@@ -61,6 +62,10 @@ class LoopConfig:
                                   # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
     adjoint: str = "rk4"          # differentiable kinematic RK4 step's reverse mode: "rk4" the discrete
                                   # adjoint (loop.kinematic), "autodiff" JAX's through the rolled stages
+    realistic: bool = False       # the realistic loop (loop.realistic, loop.cascade): the controller sampled
+                                  # every control period (Draw.timing), its command delayed and held, the
+                                  # joints' velocity lag and the force sensor's bias and filter
+    max_delay: int = 0            # the delay line's length - 1 [control periods] (loop.sampling)
 
     @property
     def robot(self):
@@ -93,6 +98,7 @@ class Draw(NamedTuple):
     truth: KinematicTruth | DynamicTruth  # the kinematic plant's truth, or the dynamic plants' (+ masses)
     est0: InitialEstimates
     key: jax.Array  # uint32[2] sensor-noise key
+    timing: Timing | None = None  # the control period and delay (the realistic loop, LoopConfig.realistic)
 
 
 class Record(NamedTuple):

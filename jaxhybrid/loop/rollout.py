@@ -18,14 +18,17 @@ import numpy as np
 from jax.custom_derivatives import custom_vjp_primal_tree_values
 from jax.extend.core import Literal
 
-from . import cascade, devices, integrators, kinematic, metrics
+from . import cascade, devices, integrators, kinematic, metrics, realistic
 from .base import Draw, Loop, LoopConfig, Params
 
 LOOPS = {"kinematic": kinematic.LOOP, "chain": cascade.LOOP, "mjx": cascade.LOOP}
 
 
 def select(config: LoopConfig) -> Loop:
-    """The loop that composes this config's plant: the kinematic scheme or the cascade (§5)."""
+    """The loop that composes this config's plant: the kinematic scheme (its realistic loop with
+    ``config.realistic``, loop.realistic) or the cascade (§5)."""
+    if config.plant == "kinematic" and config.realistic:
+        return realistic.LOOP
     return LOOPS[config.plant]
 
 

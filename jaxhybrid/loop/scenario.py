@@ -14,13 +14,14 @@ import numpy as np
 from ..control.cascade import DynamicGains, DynamicSettings
 from ..control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from ..plants import arm
-from ..plants.contact import ContactTruth
+from ..plants.contact import ContactTruth, SensorTruth
 from ..plants.dynamic import DynamicTruth
 from ..plants.kinematic import KinematicTruth
 from ..robot import kinematics, mjcf, model
 from ..control.task import TaskSpec, hermite_knots, raster_points, tangent_basis
 from ..surface import surface_ahead_of
 from .base import Draw, LoopConfig, Params
+from .sampling import Timing, steps_per_period, whole_delay
 
 
 def set_precision(dtype: str):
@@ -55,11 +56,30 @@ class ScenarioNumbers(NamedTuple):
     stiffness_hat_scale: jax.Array
     masses: jax.Array
     masses_hat_scale: jax.Array
+    velocity_lag: jax.Array       # the realistic loop's numbers (loop.realistic)
+    force_bias: jax.Array
+    force_filter_tau: jax.Array
+    period: jax.Array             # [controller] period and delay
+    delay: jax.Array
+
+
+# The ScenarioNumbers read from [controller] (the rest are [scenario] settings).
+CONTROLLER_NUMBERS = ("period", "delay")
+
+
+def number_section(name: str) -> str:
+    """The config section of a drawable number: [controller] for the control period and delay."""
+    return "controller" if name in CONTROLLER_NUMBERS else "scenario"
+
+
+def drawable_settings(cfg: dict) -> dict:
+    """The nominal values of every drawable number by name ([scenario], and the [controller]'s
+    period and delay): what an uncertainty model draws around."""
+    return {**cfg["scenario"], **{k: cfg["controller"][k] for k in CONTROLLER_NUMBERS}}
 
 
 def scenario_numbers(cfg: dict, dtype) -> ScenarioNumbers:
-    s = cfg["scenario"]
-    return ScenarioNumbers(*[jnp.asarray(s[k], dtype) for k in ScenarioNumbers._fields])
+    return ScenarioNumbers(*[jnp.asarray(cfg[number_section(k)][k], dtype) for k in ScenarioNumbers._fields])
 
 
 def initial_estimate(scale, drawn, nominal=None):
@@ -88,17 +108,19 @@ def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
     contact = ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps)
     nom = (lambda name: None) if nominal is None else (lambda name: getattr(nominal, name))
     a_hat = initial_estimate(n.links_hat_scale, n.links, nom("links"))
+    sensor = SensorTruth(n.force_bias, n.force_filter_tau)
     if plant == "kinematic":
-        truth = KinematicTruth(a_k=n.links, contact=contact, noise_std=n.force_noise_std, theta0=n.theta0)
+        truth = KinematicTruth(a_k=n.links, contact=contact, noise_std=n.force_noise_std, theta0=n.theta0,
+                               lag=n.velocity_lag, sensor=sensor)
         a_hat_d = None
     else:
         truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
-                             theta0=n.theta0)
+                             theta0=n.theta0, sensor=sensor)
         a_hat_d = dynamic_parameters(dynamics, a_hat,
                                      initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
     est0 = InitialEstimates(a_hat=a_hat, k_hat_s=initial_estimate(n.stiffness_hat_scale, n.stiffness,
                                                                   nom("stiffness")), a_hat_d=a_hat_d)
-    return Draw(truth, est0, jax.random.PRNGKey(noise_seed) if key is None else key)
+    return Draw(truth, est0, jax.random.PRNGKey(noise_seed) if key is None else key, Timing(n.period, n.delay))
 
 
 def gain_matrix(v, n: int = 3) -> np.ndarray:
@@ -225,7 +247,24 @@ def make_config(cfg: dict) -> LoopConfig:
                       reference_accel=c["reference_accel"],
                       torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)),
                       rate_limit=rated_speeds(cfg), joint_range=joint_ranges(cfg),
-                      dynamics=dynamics_of(cfg) if cfg["plant"]["kind"] != "kinematic" else None)
+                      dynamics=dynamics_of(cfg) if cfg["plant"]["kind"] != "kinematic" else None,
+                      realistic=realistic(cfg), max_delay=int(whole_delay(c.get("delay", 0), MAX_DELAY)))
+
+
+# The numbers of the realistic loop (loop.realistic): any of them away from its ideal value puts a
+# run on it, and so does drawing one (jaxhybrid.sweep.block.plan).
+REALISTIC_NUMBERS = ("velocity_lag", "force_bias", "force_filter_tau", "period", "delay")
+MAX_DELAY = 10**4  # [control periods] (the config's range of controller.delay)
+
+
+def realistic(cfg: dict) -> bool:
+    """Whether a resolved config runs the realistic loop: a control period longer than the plant
+    step, an actuation delay, a joint velocity lag, or a force sensor with a bias or a filter."""
+    c, s = cfg["controller"], cfg["scenario"]
+    nonzero = lambda name, default=0.0: bool(np.any(np.asarray(s.get(name, default)) != 0))
+    return bool(steps_per_period(c.get("period") or cfg["integrator"]["dt"], cfg["integrator"]["dt"]) > 1
+                or c.get("delay", 0) > 0 or nonzero("velocity_lag") or nonzero("force_bias")
+                or nonzero("force_filter_tau"))
 
 
 def rated_speeds(cfg: dict) -> tuple | None:

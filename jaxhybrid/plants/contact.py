@@ -49,3 +49,25 @@ def no_contact(dtype) -> ContactState:
     """Zero force, no surface (a plant stepped without contact, e.g. the plant-only benchmark)."""
     z3, z = jnp.zeros(3, dtype), jnp.zeros((), dtype)
     return ContactState(z3, z, z3, z)
+
+
+class SensorTruth(NamedTuple):
+    """The force sensor's own errors beyond its noise (the realistic loop, loop.realistic)."""
+
+    bias: jax.Array  # (3,) constant offset in the sensor's (the tool's) frame e [N]: f + R_be bias
+    tau: jax.Array   # () time constant of its first-order low-pass filter [s] (0: none)
+
+
+def filter_gain(tau, dt):
+    """alpha of the sensor's low-pass filter y_k = alpha x_k + (1 - alpha) y_(k-1) sampled at dt:
+    the exact zero-order-hold discretisation of tau y' = x - y, alpha = 1 - exp(-dt / tau); 1
+    (no filter: y_k = x_k exactly) at tau = 0."""
+    safe = jnp.where(tau > 0, tau, 1.0)
+    return jnp.where(tau > 0, -jnp.expm1(-dt / safe), 1.0)
+
+
+def sensor_reading(sensor: SensorTruth, f, R_be, y_prev, alpha):
+    """The force sensor's output at a step: the force f (with its noise) plus the bias, turned
+    with the tool (R_be bias), through the low-pass filter from its last output y_prev."""
+    x = f + R_be @ sensor.bias
+    return alpha * x + (1.0 - alpha) * y_prev

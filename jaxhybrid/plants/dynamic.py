@@ -34,7 +34,7 @@ from ..robot.linalg import dot
 from ..robot.signals import Measurement
 from ..surface import inward_normal, penetration, radial
 from . import arm, chain
-from .contact import ContactState, ContactTruth, contact_force
+from .contact import ContactState, ContactTruth, SensorTruth, contact_force
 
 BACKENDS = ("chain", "mjx")
 PLANT_INTEGRATORS = ("euler", "rk4")  # MuJoCo integrators of the step (mjx_plant.INTEGRATORS)
@@ -48,6 +48,7 @@ class DynamicTruth(NamedTuple):
     contact: ContactTruth
     noise_std: jax.Array  # () force-sensor noise std per axis [N]
     theta0: jax.Array     # (n,) initial joint angles [rad]
+    sensor: SensorTruth | None = None  # the force sensor's bias and filter (the realistic loop)
 
 
 class DynamicPlantState(NamedTuple):

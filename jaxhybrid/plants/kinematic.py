@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from ..robot import kinematics, model
 from ..robot.signals import Measurement
-from .contact import ContactState, ContactTruth, contact_force
+from .contact import ContactState, ContactTruth, SensorTruth, contact_force
 
 
 class KinematicTruth(NamedTuple):
@@ -21,6 +21,9 @@ class KinematicTruth(NamedTuple):
     contact: ContactTruth
     noise_std: jax.Array  # () force-sensor noise standard deviation per axis [N]
     theta0: jax.Array     # (n,) initial joint angles [rad]
+    lag: jax.Array | None = None  # (n,) or (): joint-velocity tracking time constants [s] (the realistic
+                                  # loop, loop.realistic; 0: theta_dot = u exactly)
+    sensor: SensorTruth | None = None  # the force sensor's bias and filter (loop.realistic)
 
 
 class KinematicPlantState(NamedTuple):
@@ -62,3 +65,17 @@ class KinematicPlant:
         del contact  # Unused: the spring acts on the controller through the measurement only.
         u = command
         return state._replace(theta=state.theta + dt * u, v_tool=tool_velocity(self.robot, truth, state.theta, u))
+
+    def step_lagged(self, truth: KinematicTruth, state: KinematicPlantState, rate, command, dt: float):
+        """(state, rate) after one step dt of the joints' velocity tracking tau theta_ddot = u - theta_dot
+        (per joint, time constant ``truth.lag``) with the command u held, solved exactly:
+        theta_dot(dt) = u + (theta_dot - u) e^(-dt/tau), theta(dt) = theta + u dt + (theta_dot - u)
+        tau (1 - e^(-dt/tau)). A joint with tau = 0 follows u at once (eq. 5: theta + dt u). The
+        friction direction of the next sample is the tool velocity at the new joint rates."""
+        u, tau = command, truth.lag
+        safe = jnp.where(tau > 0, tau, 1.0)
+        decay = -jnp.expm1(-dt / safe)  # 1 - e^(-dt/tau)
+        lagged = state.theta + dt * u + (rate - u) * safe * decay
+        theta = jnp.where(tau > 0, lagged, state.theta + dt * u)
+        rate = jnp.where(tau > 0, u + (rate - u) * jnp.exp(-dt / safe), u)
+        return state._replace(theta=theta, v_tool=tool_velocity(self.robot, truth, state.theta, rate)), rate

@@ -98,6 +98,8 @@ def plan(sw: Sweep) -> Plan:
     nominal = scenario.scenario_numbers(cfg, dtype)
     noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
+    if any(name in scenario.REALISTIC_NUMBERS for name in sw.model.names):  # drawn: the realistic loop
+        lc = dataclasses.replace(lc, realistic=True, max_delay=max_delay(sw, lc))
     stride = series_stride(cfg, sw.settings)
     basis = nominal if sw.model.estimates == "nominal" else None
     drawn = tuple(k for k in scenario.ScenarioNumbers._fields if k in sw.model.names)
@@ -119,6 +121,16 @@ def plan(sw: Sweep) -> Plan:
                           f"allowed: draws <= {max(1, int(limit // (RESULT_COPIES * out)))} (or a larger "
                           f"sweep.series_dt, or raise the limit)", field="sweep.draws")
     return p
+
+
+def max_delay(sw: Sweep, lc) -> int:
+    """The delay line's static length - 1: the nominal delay's, or the largest a drawn delay can take
+    (its distribution is bounded: jaxhybrid.app.uncertainty)."""
+    d = next((d for d in sw.model.parameters if d.name == "delay"), None)
+    if d is None:
+        return lc.max_delay
+    top = uncertainty.upper_bound(d, sw.cfg["controller"]["delay"])
+    return max(lc.max_delay, int(scenario.whole_delay(top, scenario.MAX_DELAY)))
 
 
 def memory_in_flight(p: Plan) -> int:
@@ -168,10 +180,10 @@ def auto_block(lane: int, budget_mb: float, draws: int) -> int:
 def numbers_for(sw: Sweep, p: Plan, indices) -> tuple[scenario.ScenarioNumbers, np.ndarray, dict]:
     """The block program's inputs for draws ``indices``: (numbers, noise keys, drawn values).
     The drawn fields have a leading draw axis; the others are the plan's nominal, unbatched."""
-    values = uncertainty.draw_values(sw.model, sw.cfg["scenario"], sw.settings["seed"], indices)
+    values = uncertainty.draw_values(sw.model, scenario.drawable_settings(sw.cfg), sw.settings["seed"], indices)
     fields = {name: (values[name].astype(p.dtype) if name in p.drawn else getattr(p.nominal, name))
               for name in scenario.ScenarioNumbers._fields}
-    return scenario.ScenarioNumbers(**fields), uncertainty.noise_keys(sw.settings["seed"], indices), values
+    return scenario.ScenarioNumbers(**fields), uncertainty.noise_keys(sw.settings["seed"], indices, sw.model), values
 
 
 def batched(p: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.ScenarioNumbers:

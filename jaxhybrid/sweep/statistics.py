@@ -85,3 +85,21 @@ def failure_summary(flags) -> dict:
     for bit, name in STATUS_KINDS:
         out[name] = entry(int(np.count_nonzero(f & bit)))
     return out
+
+
+def margin(values, flags, grid) -> dict[str, np.ndarray]:
+    """The stability margin of a grid sweep: per grid value (``grid``: (G,) or (G, ...)), the draws
+    that ran it (``values``: each draw's value, shaped as one grid entry), how many failed (any
+    status bit), the failure probability, its 95 % Wilson interval and its one-sided 95 %
+    Clopper–Pearson upper bound. Columns of a table, one row per grid value."""
+    v = np.asarray(values, float).reshape(len(flags), -1)
+    g = np.asarray(grid, float).reshape(len(grid), -1)
+    f = np.asarray(flags, np.int64).ravel()
+    rows = {"draws": [], "failures": [], "probability": [], "ci95_low": [], "ci95_high": [], "upper95": []}
+    for point in g:
+        at = np.all(v == point, axis=1)
+        n, k = int(at.sum()), int(np.count_nonzero(f[at]))
+        lo, hi = wilson_interval(k, n) if n else (np.nan, np.nan)
+        for key, x in zip(rows, (n, k, k / n if n else np.nan, lo, hi, clopper_pearson_upper(k, n) if n else np.nan)):
+            rows[key].append(x)
+    return {key: np.asarray(x) for key, x in rows.items()}

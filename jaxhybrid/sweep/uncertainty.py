@@ -11,7 +11,16 @@ Distributions (of a number ``x``; ``mode`` says what it means):
 - ``uniform``: ``low``, ``high``;  ``normal``: ``mean``, ``std``;
 - ``lognormal``: ``median``, ``sigma`` (``x = median * exp(sigma z)``);
 - ``truncnormal``: ``mean``, ``std``, ``low``, ``high`` (a normal conditioned on [low, high]);
-- ``fixed``: not drawn (switches a default off).
+- ``fixed``: not drawn (switches a default off);
+- ``grid``: ``values``, a list: draw i takes ``values[i % len(values)]`` (a stability-margin
+  sweep, :func:`margin`). The other settings of draw i are drawn as those of draw ``i // len(values)``
+  (and so is its sensor noise): every grid value meets the same robots (common random numbers),
+  so the margin's differences are the grid's, not the draws'. One setting at most is a grid.
+
+Drawable: the ``[scenario]`` truth and initial estimates, and the realistic loop's numbers
+(``[scenario]`` velocity_lag, force_bias, force_filter_tau; ``[controller]`` period and delay:
+a drawn period is rounded to a whole number of plant steps, a drawn delay to a whole number of
+periods, :mod:`jaxhybrid.loop.sampling`).
 
 ``mode = "relative"``: value = nominal * x (``low = 0.8, high = 1.2`` is +-20 %);
 ``mode = "absolute"``: value = x, in the setting's own units.
@@ -36,14 +45,22 @@ import numpy as np
 
 from ..loop.scenario import initial_estimate
 
-# Drawable [scenario] settings, in a fixed order: the order is part of each number's RNG key.
+# Drawable settings, in a fixed order: the order is part of each number's RNG key (stream).
 DRAWABLE = ("links", "theta0", "stiffness", "radius", "gap", "axis_offset", "axis_tilt_deg", "friction",
-            "force_noise_std", "links_hat_scale", "stiffness_hat_scale", "masses", "masses_hat_scale")
-NOISE_STREAM = len(DRAWABLE)  # the per-draw sensor-noise key's stream index
+            "force_noise_std", "links_hat_scale", "stiffness_hat_scale", "masses", "masses_hat_scale",
+            "velocity_lag", "force_bias", "force_filter_tau", "period", "delay")
+NOISE_STREAM = 13  # the per-draw sensor-noise key's stream index (the settings after it skip it)
 DYNAMIC_ONLY = ("masses", "masses_hat_scale")
+KINEMATIC_ONLY = ("velocity_lag",)
 
 DISTRIBUTIONS = {"uniform": ("low", "high"), "normal": ("mean", "std"), "lognormal": ("median", "sigma"),
-                 "truncnormal": ("mean", "std", "low", "high"), "fixed": ()}
+                 "truncnormal": ("mean", "std", "low", "high"), "fixed": (), "grid": ("values",)}
+
+
+def stream(name: str) -> int:
+    """The RNG stream of a drawable setting: its place in DRAWABLE, past the noise's stream."""
+    i = DRAWABLE.index(name)
+    return i if i < NOISE_STREAM else i + 1
 MODES = ("relative", "absolute")
 ESTIMATES = ("nominal", "truth")
 
@@ -75,6 +92,17 @@ class UncertaintyModel:
     @property
     def names(self):
         return tuple(d.name for d in self.parameters)
+
+    @property
+    def grid(self) -> Distribution | None:
+        """The setting drawn on a grid (dist = "grid"), if any."""
+        return next((d for d in self.parameters if d.dist == "grid"), None)
+
+    def replicate(self, indices) -> np.ndarray:
+        """The draw whose other settings (and noise) draw i shares: i // len(grid) with a grid, else i."""
+        indices = np.asarray(indices, np.int64)
+        g = self.grid
+        return indices // len(g.arg("values")) if g is not None else indices
 
     def to_dict(self) -> dict:
         out = {"estimates": self.estimates}
@@ -140,18 +168,37 @@ def sample(d: Distribution, u: np.ndarray) -> np.ndarray:
 def draw_values(model: UncertaintyModel, scenario: dict, seed: int, indices) -> dict[str, np.ndarray]:
     """{name: float64 array (n, *shape)}: each drawn setting's value for draws ``indices``."""
     indices = np.asarray(indices, np.int64)
+    shared = model.replicate(indices)
     out = {}
     for d in model.parameters:
         nominal = np.asarray(scenario[d.name], float)
-        u = uniforms(seed, indices, DRAWABLE.index(d.name), max(nominal.size, 1))
-        x = sample(d, u.reshape((len(indices),) + nominal.shape))
+        if d.dist == "grid":
+            values = d.arg("values")
+            x = values[indices % len(values)]
+        else:
+            u = uniforms(seed, shared, stream(d.name), max(nominal.size, 1))
+            x = sample(d, u.reshape((len(indices),) + nominal.shape))
         out[d.name] = nominal * x if d.mode == "relative" else x
     return out
 
 
-def noise_keys(seed: int, indices) -> np.ndarray:
-    """uint32 (n, 2): each draw's sensor-noise PRNG key, from (seed, i) only."""
-    return _bits(seed, indices, NOISE_STREAM)[:, 0, :]
+def upper_bound(d: Distribution, nominal) -> float:
+    """The largest value a distribution can draw (a static size: the delay line's length), or inf."""
+    if d.dist == "grid":
+        x = d.arg("values")
+    elif d.dist in ("uniform", "truncnormal"):
+        x = d.arg("high")
+    else:
+        return float("inf")
+    x = np.asarray(nominal, float) * x if d.mode == "relative" else np.asarray(x, float)
+    return float(np.max(x))
+
+
+def noise_keys(seed: int, indices, model: UncertaintyModel | None = None) -> np.ndarray:
+    """uint32 (n, 2): each draw's sensor-noise PRNG key, from (seed, i) only (with a grid, the
+    replicate i // len(grid): :meth:`UncertaintyModel.replicate`)."""
+    shared = np.asarray(indices, np.int64) if model is None else model.replicate(indices)
+    return _bits(seed, shared, NOISE_STREAM)[:, 0, :]
 
 
 def k_hat0(values: dict, scenario: dict, estimates: str, n: int) -> np.ndarray:
