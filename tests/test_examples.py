@@ -51,16 +51,18 @@ def test_ur5e_sphere_tune_lowers_the_cost(tmp_path):
 
 
 def test_draws_of_more_than_six_components_extend_the_first_six():
-    """The Panda's 7 kinematic parameters are drawn (the sweep of panda_table_sweep.toml); each
-    component's uniform depends on (seed, draw, setting, component) only, so the first six are
-    those of a 6-vector setting."""
+    """The Panda's 7 joint angles are drawn (over the sweep of panda_table_sweep.toml, whose links
+    are 6 since link1.z lies before joint 1); each component's uniform depends on (seed, draw,
+    setting, component) only, so the first six are those of a 6-vector setting."""
     from jaxhybrid.sweep.uncertainty import uniforms
     idx = np.arange(5)
     u7, u6 = uniforms(3, idx, 0, 7), uniforms(3, idx, 0, 6)
     assert u7.shape == (5, 7)
     np.testing.assert_array_equal(u7[:, :6], u6)
-    sw = sweep.resolve(str(EXPERIMENTS / "panda_table_sweep.toml"), {"sweep": {"draws": 8}})
+    sw = sweep.resolve(str(EXPERIMENTS / "panda_table_sweep.toml"), {"sweep": {"draws": 8}, "uncertainty": {
+        "theta0": {"dist": "uniform", "mode": "relative", "low": 0.99, "high": 1.01}}})
     sweep.check(sw, range(8))  # every draw in range, the 7-vector included
+    assert np.shape(sw.cfg["scenario"]["theta0"]) == (7,) and "theta0" in sw.model.names
 
 
 def test_ur5e_cascade_example_is_the_kinematic_case_through_the_cascade():

@@ -202,13 +202,13 @@ def test_models_that_are_not_serial_hinge_arms_are_refused_by_element():
 
 def test_config_sizes_follow_the_robot():
     from jaxhybrid.app import config
-    cfg = config.resolve({"robot": {"model": "panda"}})
-    assert len(cfg["scenario"]["links"]) == 7 and len(cfg["scenario"]["theta0"]) == 7
+    cfg = config.resolve({"robot": {"model": "panda"}})  # link1.z = 0.333 lies before joint 1: the base's
+    assert len(cfg["scenario"]["links"]) == 6 and len(cfg["scenario"]["theta0"]) == 7
     assert cfg["scenario"]["approach"] == [0.0, 0.0, -1.0]  # the tool's z axis at home
     with pytest.raises(ConfigError, match=r"scenario.theta0 = .*wrong shape \(6,\); allowed: 7-vector"):
         config.resolve({"robot": {"model": "panda"}, "scenario": {"theta0": [0.0] * 6}})
-    with pytest.raises(ConfigError, match=r"gains.Gamma_p = .*allowed: scalar or 7-vector or 7x7 matrix"):
-        config.resolve({"robot": {"model": "panda"}, "gains": {"Gamma_p": [1.0, 1.0, 1.0]}})
+    with pytest.raises(ConfigError, match=r"gains.Gamma_p = .*allowed: scalar or 6-vector or 6x6 matrix"):
+        config.resolve({"robot": {"model": "panda"}, "gains": {"Gamma_p": [1.0] * 7}})
     with pytest.raises(ConfigError, match=r"scenario.masses = .*allowed: 7-vector"):
         config.resolve({"robot": {"model": "panda"}, "scenario": {"masses": [1.0] * 6}})
 
@@ -279,12 +279,16 @@ def test_a_model_file_from_disk_resolves_and_builds(tmp_path, capsys):
     with pytest.raises(ConfigError, match="robot.theta0: unset, and robot.model = .* has no <key name='home'>"):
         config.resolve({"robot": {"model": str(f), "tool": "tip"}})
     theta0 = [0.3, -0.4, 0.5, 0.2, -0.3, 0.6, 0.1]
+    with pytest.raises(ConfigError, match="scenario.task_radius: the desired path leaves the arm's reach"):
+        config.resolve({"robot": {"model": str(f), "tool": "tip", "theta0": theta0},  # the paper's 0.1-m task
+                        "scenario": {"approach": [1.0, 0.0, 0.0]}})
     cfg = config.resolve({"robot": {"model": str(f), "tool": "tip", "theta0": theta0},
-                          "scenario": {"approach": [1.0, 0.0, 0.0]}})
+                          "scenario": {"approach": [1.0, 0.0, 0.0]}, "task": {"scale": 0.3}})
     lc, params, draw = scenario.build(cfg)
     assert lc.robot.n == 7 and draw.truth.a_k.shape == (lc.robot.n_k,)
     assert params.gains.Gamma_p.shape == (lc.robot.n_k, lc.robot.n_k)
     toml = tmp_path / "my.toml"
-    toml.write_text(f'[robot]\nmodel = "{f}"\ntool = "tip"\ntheta0 = {theta0}\n[scenario]\napproach = [1.0, 0.0, 0.0]\n')
+    toml.write_text(f'[robot]\nmodel = "{f}"\ntool = "tip"\ntheta0 = {theta0}\n[scenario]\napproach = [1.0, 0.0, 0.0]\n'
+                    f'[task]\nscale = 0.3\n')
     assert cli.main(["config", "--config", str(toml)]) == 0
     assert "# robot my_arm: 7 joints (j0, j1, j2, j3, j5, j6, j7)" in capsys.readouterr().out

@@ -335,9 +335,22 @@ def _config(args) -> int:
 def describe_robot(loaded) -> str:
     """Comment lines naming the robot's joints and the entries of a_k (scenario.links)."""
     r = loaded.robot
-    return (f"# robot {r.name}: {r.n} joints ({', '.join(r.joints)}); base frame: "
-            f"{loaded.base_name or 'the world'}; tool site: {r.tool.name}\n"
-            f"# kinematic parameters a_k (scenario.links, in order): {', '.join(r.parameters)}")
+    base, other, seen_joint = [], [], False
+    for lk in r.links + (r.tool,):
+        for c, i, v in zip("xyz", lk.offset_index, lk.offset_const):
+            if i < 0 and v != 0.0:
+                (other if seen_joint else base).append(f"{lk.name}.{c} = {v:g}")
+        seen_joint = seen_joint or lk.joint is not None
+    mount = "" if loaded.mount is None else f" (on body {loaded.mount.body} at {list(loaded.mount.offset)})"
+    lines = [f"# robot {r.name}: {r.n} joints ({', '.join(r.joints)}); base frame: "
+             f"{loaded.base_name or 'the world'}; tool site: {r.tool.name}{mount}",
+             f"# kinematic parameters a_k (scenario.links, in order): {', '.join(r.parameters)} (the adapted ones)"]
+    if base:
+        lines.append(f"# fixed, the base's (before the first joint: they move the arm rigidly, Y_p has no column "
+                     f"for them): {', '.join(base)}")
+    if other:
+        lines.append(f"# fixed (not in robot.parameters): {', '.join(other)}")
+    return "\n".join(lines)
 
 
 def _dispatch(args) -> int:

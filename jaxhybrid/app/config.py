@@ -233,7 +233,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "robot": {
         "model": Field("paper", "the arm: a shipped robot ('paper', 'ur5e', 'panda') or an MJCF file (a path, "
                        "relative to the working folder; docs/robots.md)", kind="str"),
-        "tool": Field(robot_model.TOOL_DEFAULT, "the tool-tip <site> of the model", kind="str"),
+        "tool": Field(robot_model.TOOL_DEFAULT, "the tool-tip <site> of the model, or with tool_offset a <body> (a "
+                      "URDF link) that carries the tool", kind="str"),
+        "tool_offset": Field(None, "the tool point in the frame of the body robot.tool [m] (a model without a tool "
+                             "site, or a URDF: e.g. tool = 'hand', tool_offset = [0, 0, 0.1034] for the Panda's "
+                             "fingertips); unset: robot.tool is a site", -10.0, 10.0, shapes=VEC3),
+        "tool_quat": Field(None, "the tool frame's orientation in that body, a quaternion (w, x, y, z), normalised "
+                           "(its z axis is the approach axis; unset: the body's own axes; needs tool_offset)",
+                           -1.0, 1.0, shapes=((4,),)),
         "base": Field(None, "the <body> whose frame is the base frame b (unset: the world)", kind="str"),
         "parameters": Field(None, "the translational offsets to adapt, as BODY.x|y|z or TOOLSITE.x|y|z (unset: "
                             "every nonzero one along the chain)", kind="strlist"),
@@ -241,6 +248,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
                           "(when robot.theta0 is unset)", kind="str"),
         "theta0": Field(None, "the initial posture [rad] (unset: the model's keyframe robot.keyframe, 'home')",
                         -10.0, 10.0, shapes=N_VEC),
+        "check_path": Field(True, "before compiling, check that the tool's z axis points toward the surface, "
+                            "that the initial posture and the desired path stay away from singularities "
+                            "(sigma_min(J) >= metrics.sigma_margin) and that the path is in reach (MuJoCo C; false: "
+                            "skip, docs/robots.md)", kind="bool"),
         "velocity_limit": Field(None, "rated joint speeds |theta_dot_i| [rad/s], one or one per joint (0: none; "
                                 "unset: the model's <numeric name='velocity_limit/JOINT'>, else none): the "
                                 "kinematic plant clips its joint rates to them, the cascade counts the time "
@@ -262,6 +273,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
                        "initial pose over blend_time (a C2 quintic, no step reaches the controller), 'step' "
                        "starts on the path at t = 0 (the paper's: the Lissajous starts task_radius from p(0))",
                        choices=START_MODES),
+        "scale": Field(1.0, "multiplies the task's lengths (scenario.task_radius, the raster's length, spacing and "
+                       "speed, the waypoints and their speed; the timing is kept): the default task is the paper's, "
+                       "sized for its 0.6-m arm, so scale = (your arm's reach) / 0.6 m sizes it to yours "
+                       "(docs/robots.md, Tasks)", 0.0, 100.0, lo_open=True),
         "blend_time": Field(2.0, "smooth start: the blend's duration [s] (its own speed peaks at 15/8 x "
                             "|path(0) - p(0)| / blend_time)", 0.0, 3600.0, lo_open=True),
         "length": Field(0.2, "raster: length of each line along t1 [m]", 0.0, 10.0, lo_open=True),
@@ -449,7 +464,7 @@ def approach_direction(approach, loaded: robot_model.Loaded, theta0) -> list:
     (so the paper's is exactly +x and the task plane's zeros fold)."""
     if approach is None:
         import mujoco
-        m = robot_model.compile_model(loaded.source)
+        m = robot_model.compile_loaded(loaded)
         d = mujoco.MjData(m)
         d.qpos[list(loaded.qpos_index)] = theta0
         mujoco.mj_kinematics(m, d)
@@ -485,6 +500,13 @@ def _resolve_robot(cfg: dict) -> tuple[dict, robot_model.Loaded, dict]:
     fields = SCHEMA["robot"]
     sized = ("theta0", "velocity_limit")  # their shapes follow the model's joints
     r = {k: f.check(f"robot.{k}", cfg["robot"][k]) for k, f in fields.items() if k not in sized}
+    if r["tool_quat"] is not None and r["tool_offset"] is None:
+        raise ConfigError(f"robot.tool_quat = {echo(r['tool_quat'])}: orients a tool placed on a body, which needs "
+                          f"robot.tool_offset (the tool point in the body's frame, e.g. [0, 0, 0]); a site has its "
+                          f"own orientation", field="robot.tool_quat")
+    if r["tool_quat"] is not None and np.linalg.norm(r["tool_quat"]) < 1e-6:
+        raise ConfigError(f"robot.tool_quat = {echo(r['tool_quat'])}: not a rotation (a zero quaternion); allowed: "
+                          f"(w, x, y, z), normalised", field="robot.tool_quat")
     loaded = load_robot(r)
     dims = robot_dims(loaded)
     r["velocity_limit"] = fields["velocity_limit"].check("robot.velocity_limit", cfg["robot"]["velocity_limit"], dims)
@@ -603,6 +625,9 @@ def validate(cfg: dict) -> dict:
     if m["min_window"] > i["duration"] - m["steady_start"]:
         raise ConfigError(f"metrics.min_window = {m['min_window']!r}: must be in [0, integrator.duration - "
                           f"metrics.steady_start = {i['duration'] - m['steady_start']!r}]", field="metrics.min_window")
+    if robot["check_path"]:
+        from . import posture
+        posture.check(out, loaded)
     return out
 
 
@@ -765,7 +790,7 @@ def slotine_li_inertia(cfg: dict) -> np.ndarray:
         qpos = list(range(m.nq))
     else:
         loaded = robot_of(cfg)
-        m = mujoco_model_at(dynamics_of(cfg), loaded, robot_model.compile_model(cfg["robot"]["model"]),
+        m = mujoco_model_at(dynamics_of(cfg), loaded, robot_model.compile_loaded(loaded),
                             links_hat, masses_hat)
         qpos = list(loaded.qpos_index)
         dofs = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]

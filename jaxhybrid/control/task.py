@@ -30,6 +30,11 @@ FORCES = ("constant", "ramp", "steps")
 START_MODES = ("smooth", "step")
 
 
+def _xp(t):
+    """numpy for a numpy time (the config's checks before any compile: app.posture), else jax.numpy."""
+    return np if isinstance(t, (np.ndarray, np.generic, float)) else jnp
+
+
 def tangent_basis(approach) -> tuple[tuple, tuple]:
     """(t1, t2): a static right-handed basis of the plane orthogonal to the unit ``approach``
     direction (Python floats, folded): t2 along base z off the approach (base x when the
@@ -96,38 +101,43 @@ def raster_points(length: float, spacing: float, lines: int):
 
 def _hermite(spec: TaskSpec, t):
     """(u, v) and (u_dot, v_dot) of the static Hermite path at t (held at the last point after it)."""
+    xp = _xp(t)
     T = np.asarray(spec.knots)
     P, V = np.asarray(spec.points), np.asarray(spec.velocities)
-    tp = jnp.maximum(t - spec.start, 0.0)
-    i = jnp.clip(jnp.searchsorted(jnp.asarray(T[1:-1], t.dtype), tp, side="right"), 0, len(T) - 2)
-    t0 = jnp.asarray(T[:-1], t.dtype)[i]
-    h = jnp.asarray(np.diff(T), t.dtype)[i]
-    s = jnp.clip((tp - t0) / h, 0.0, 1.0)
+    tp = xp.maximum(t - spec.start, 0.0)
+    i = xp.clip(xp.searchsorted(xp.asarray(T[1:-1], t.dtype), tp, side="right"), 0, len(T) - 2)
+    t0 = xp.asarray(T[:-1], t.dtype)[i]
+    h = xp.asarray(np.diff(T), t.dtype)[i]
+    s = xp.clip((tp - t0) / h, 0.0, 1.0)
     s2, s3 = s * s, s * s * s
     b = (2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2)
     db = (6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s)
     moving = ((tp - t0) < h) & (tp > 0)
-    get = lambda A: jnp.asarray(A, t.dtype)[i]
+    get = lambda A: xp.asarray(A, t.dtype)[i]
     Pi, Pj, Vi, Vj = get(P[:-1]), get(P[1:]), get(V[:-1]), get(V[1:])
     pos = b[0] * Pi + b[1] * h * Vi + b[2] * Pj + b[3] * h * Vj
     vel = (db[0] * Pi + db[1] * h * Vi + db[2] * Pj + db[3] * h * Vj) / h
-    return pos, jnp.where(moving, vel, 0.0)
+    return pos, xp.where(moving, vel, 0.0)
 
 
 def _plane(t, u, v, approach):
     """u t1 + v t2 with the basis' zeros and units folded."""
+    xp = _xp(t)
     t1, t2 = tangent_basis(approach)
-    z = jnp.zeros_like(t)
+    z = xp.zeros_like(t)
     comps = [F.add(F.mul(u, t1[m]), F.mul(v, t2[m])) for m in range(3)]
-    return jnp.stack([z if F.isconst(c) else c for c in comps])
+    if xp is np:  # numbers, not a trace: a numpy float is a float to the folding, so no zero is structural
+        return np.stack([z + c for c in comps])
+    return xp.stack([z if F.isconst(c) else c for c in comps])
 
 
 def lissajous(p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):
     """p_d(t) = p(0) + r cos(2 w t) t1 + r sin(w t) t2 and its time derivative, in the plane
     orthogonal to the approach direction (:func:`tangent_basis`; the paper's: p(0) + [0, r cos(2 w t),
     r sin(w t)])."""
-    a, b = radius * jnp.cos(2 * omega * t), radius * jnp.sin(omega * t)
-    a_dot, b_dot = -2 * omega * radius * jnp.sin(2 * omega * t), omega * radius * jnp.cos(omega * t)
+    xp = _xp(t)
+    a, b = radius * xp.cos(2 * omega * t), radius * xp.sin(omega * t)
+    a_dot, b_dot = -2 * omega * radius * xp.sin(2 * omega * t), omega * radius * xp.cos(omega * t)
     return p0 + _plane(t, a, b, approach), _plane(t, a_dot, b_dot, approach)
 
 
@@ -141,10 +151,11 @@ def path(spec: TaskSpec, p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):
     if spec.path == "lissajous":
         return lissajous(p0, t, radius, omega, approach)
     if spec.path == "circle":
-        tp = jnp.maximum(t - spec.start, 0.0)
+        xp = _xp(t)
+        tp = xp.maximum(t - spec.start, 0.0)
         on = (t > spec.start).astype(t.dtype)
-        u, v = radius * (jnp.cos(omega * tp) - 1.0), radius * jnp.sin(omega * tp)
-        u_dot, v_dot = -on * radius * omega * jnp.sin(omega * tp), on * radius * omega * jnp.cos(omega * tp)
+        u, v = radius * (xp.cos(omega * tp) - 1.0), radius * xp.sin(omega * tp)
+        u_dot, v_dot = -on * radius * omega * xp.sin(omega * tp), on * radius * omega * xp.cos(omega * tp)
         return p0 + _plane(t, u, v, approach), _plane(t, u_dot, v_dot, approach)
     uv, uv_dot = _hermite(spec, t)
     return p0 + _plane(t, uv[0], uv[1], approach), _plane(t, uv_dot[0], uv_dot[1], approach)
@@ -154,7 +165,7 @@ def blend(t, duration: float):
     """(b, b_dot) of the quintic smoothstep b(s) = 10 s^3 - 15 s^4 + 6 s^5, s = t / duration
     clipped to [0, 1]: 0 at the start and 1 from ``duration`` on, with b' and b'' zero at both
     ends (C2), and max b' = 15/8 (at s = 1/2)."""
-    s = jnp.clip(t / duration, 0.0, 1.0)
+    s = _xp(t).clip(t / duration, 0.0, 1.0)
     b = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
     b_dot = 30.0 * s * s * (1.0 - s) * (1.0 - s) / duration
     return b, b_dot

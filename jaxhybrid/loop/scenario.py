@@ -165,14 +165,24 @@ def dynamics_of(cfg: dict, strict: bool = True):
     if r["model"] == "paper":
         return None
     params = r.get("parameters")
-    return arm.dynamics((r["model"], r["tool"], r.get("base"), None if params is None else tuple(params)), strict)
+    return arm.dynamics((r["model"], tool_of(r), r.get("base"), None if params is None else tuple(params)), strict)
+
+
+def tool_of(robot: dict):
+    """The [robot] table's tool: its site's name, or with ``tool_offset`` a model.ToolMount on the
+    body ``tool`` (``tool_quat`` normalised; unset: the body's axes)."""
+    if robot.get("tool_offset") is None:
+        return robot["tool"]
+    q = np.asarray(robot.get("tool_quat") or (1.0, 0.0, 0.0, 0.0), float)
+    return model.ToolMount(robot["tool"], tuple(float(x) for x in robot["tool_offset"]),
+                           tuple(float(x) for x in q / np.linalg.norm(q)))
 
 
 def robot_of(cfg: dict) -> model.Loaded:
     """The resolved config's arm ([robot]; the model is compiled once per process)."""
     r = cfg["robot"]
     params = r.get("parameters")
-    return model.load(r["model"], r["tool"], r.get("base"), None if params is None else tuple(params),
+    return model.load(r["model"], tool_of(r), r.get("base"), None if params is None else tuple(params),
                       keyframe=r.get("keyframe", model.KEYFRAME_DEFAULT))
 
 
@@ -190,7 +200,7 @@ def make_params(cfg: dict, dtype) -> Params:
         gate_speed=f(c["gate_speed"]), sigma_mod=f(c["sigma_mod"]), dead_zone=f(c["dead_zone"]),
         dls_damping=f(c["dls_damping"]), nominal_radius=f(s["nominal_radius"]),
         nominal_gap=f(s["nominal_gap"]), nominal_axis_tilt_deg=jnp.asarray(s["nominal_axis_tilt_deg"], dtype),
-        task_radius=f(s["task_radius"]),
+        task_radius=f(task_radius(cfg)),
         task_omega=f(s["task_omega"]),
         null_gain=f(c["null_gain"]) if redundant else None,
         theta_rest=jnp.asarray(c["rest_posture"], dtype) if redundant else None)
@@ -280,16 +290,23 @@ def joint_ranges(cfg: dict) -> tuple | None:
     return tuple(rng) if any(np.isfinite(r).any() for r in rng) else None
 
 
+def task_radius(cfg: dict) -> float:
+    """The Lissajous' and the circle's r: scenario.task_radius times task.scale."""
+    return cfg["scenario"]["task_radius"] * cfg["task"].get("scale", 1.0)
+
+
 def task_spec(t: dict) -> TaskSpec:
-    """The static task of a resolved [task] table (the Hermite knots of a raster or waypoint path)."""
+    """The static task of a resolved [task] table (the Hermite knots of a raster or waypoint path,
+    their lengths and speed times ``task.scale``)."""
     kw = dict(path=t["path"], start=float(t["start_s"]), force=t["force"], force_initial=float(t["force_initial"]),
               ramp_start=float(t["ramp_start"]), ramp_time=float(t["ramp_time"]),
               steps=tuple(tuple(s) for s in (t["steps"] or ())),
               blend=float(t["blend_time"]) if t["start"] == "smooth" else 0.0)
     if t["path"] in ("raster", "waypoints"):
-        pts = raster_points(t["length"], t["spacing"], t["lines"]) if t["path"] == "raster" else \
-            [(0.0, 0.0)] + [tuple(p) for p in t["points"]]
-        kw["knots"], kw["points"], kw["velocities"] = hermite_knots(pts, t["speed"], t["path"] == "raster")
+        k = t.get("scale", 1.0)
+        pts = raster_points(k * t["length"], k * t["spacing"], t["lines"]) if t["path"] == "raster" else \
+            [(0.0, 0.0)] + [(k * p[0], k * p[1]) for p in t["points"]]
+        kw["knots"], kw["points"], kw["velocities"] = hermite_knots(pts, k * t["speed"], t["path"] == "raster")
     return TaskSpec(**kw)
 
 

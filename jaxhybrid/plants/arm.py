@@ -228,7 +228,7 @@ def dynamics(loaded_key, strict: bool = True) -> Dynamics:
 def _dynamics(loaded_key, stamp, strict: bool) -> Dynamics:
     del stamp  # Unused: part of the cache key only.
     loaded = robot_model.load(*loaded_key)
-    dyn = dynamics_from_mjmodel(robot_model.compile_model(loaded.source), loaded, strict=strict)
+    dyn = dynamics_from_mjmodel(robot_model.compile_loaded(loaded), loaded, strict=strict)
     return dataclasses.replace(dyn, key=loaded_key)
 
 

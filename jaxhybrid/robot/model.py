@@ -102,6 +102,22 @@ class Robot:
 
 
 @dataclasses.dataclass(frozen=True)
+class ToolMount:
+    """A tool placed on a body (a model without a tool site, a URDF link): a site named as the
+    body is added to it at ``offset`` [m] with the orientation ``quat`` (w, x, y, z) in the
+    body's frame, before the model is compiled (:func:`model_spec`)."""
+
+    body: str
+    offset: tuple = (0.0, 0.0, 0.0)
+    quat: tuple = (1.0, 0.0, 0.0, 0.0)
+
+
+def tool_name(tool) -> str:
+    """The name of the tool site: the site itself, or a mount's body."""
+    return tool.body if isinstance(tool, ToolMount) else tool
+
+
+@dataclasses.dataclass(frozen=True)
 class Loaded:
     """A robot read from a model: its structure, and the model's own numbers (not static)."""
 
@@ -114,6 +130,7 @@ class Loaded:
     source: str               # where it came from (a shipped name or a file path)
     base_name: str | None = None  # the base body (None: the world)
     limits: "Limits | None" = None  # the chain joints' rated limits (:func:`limits_of`)
+    mount: ToolMount | None = None  # the tool site added to a body ([robot] tool_offset), None: the model's site
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,9 +209,14 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     if site_id < 0:
         sites = [_name(m, SITE, i) for i in range(m.nsite)]
         from ..errors import did_you_mean
+        hint = (f"; it has a <body name={tool!r}>: put the tool on it with {where}.tool_offset = [x, y, z], the "
+                f"tool point in the body's frame [m] (and {where}.tool_quat, its orientation)"
+                if mujoco.mj_name2id(m, BODY, tool) >= 0 else
+                f"; or name a body (a URDF link) with {where}.tool and the tool point in its frame with "
+                f"{where}.tool_offset = [x, y, z]")
         raise ConfigError(f"{where}.tool = {tool!r}: the model has no <site name={tool!r}>"
                           + did_you_mean(tool, sites, "{!r}")
-                          + (f"; its sites: {', '.join(sites)}" if sites else "; it has no sites"),
+                          + (f"; its sites: {', '.join(sites)}" if sites else "; it has no sites") + hint,
                           field=f"{where}.tool")
     base_id = 0
     if base:
@@ -214,11 +236,18 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     wanted = None if parameters is None else list(parameters)
     names, a_k, links, qpos, moving, joint_ids = [], [], [], [], [], []
 
-    def offset(label, pos):
+    base_fixed = []  # the offsets before the first joint: the base's, not a_k's (their Y_p column is zero)
+
+    def offset(label, pos, before_joint=False):
         idx, const = [], []
         for c, v in zip("xyz", pos):
             v = snap(v)
             key = f"{label}.{c}"
+            if before_joint:
+                base_fixed.append(key)
+                idx.append(-1)
+                const.append(v)
+                continue
             adapt = (v != 0.0) if wanted is None else key in wanted
             if adapt:
                 idx.append(len(names))
@@ -233,7 +262,7 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     for b in chain:
         bname = _name(m, BODY, b)
         R = _mat(m.body_quat[b])
-        idx, const = offset(bname, m.body_pos[b])
+        idx, const = offset(bname, m.body_pos[b], before_joint=not joint_ids)
         nj = int(m.body_jntnum[b])
         if nj > 1:
             raise ConfigError(f"{where}.model: <body name={bname!r}> has {nj} joints; a serial arm has one hinge "
@@ -258,6 +287,11 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     idx, const = offset(tool, m.site_pos[site_id])
     tool_link = Link(tool, None if _identity(R) else R, idx, const, None, None, (0.0, 0.0, 0.0))
     if wanted is not None:
+        fixed = [p for p in wanted if p in base_fixed]
+        if fixed:
+            raise ConfigError(f"{where}.parameters: {fixed[0]!r} lies before the first joint: it moves the whole arm "
+                              f"rigidly, its column of Y_p is zero, so it cannot adapt (it is part of the base, "
+                              f"fixed at the model's value)", field=f"{where}.parameters")
         unknown = [p for p in wanted if p not in names]
         if unknown:
             raise ConfigError(f"{where}.parameters: {unknown[0]!r} is not an offset of the chain to site {tool!r} "
@@ -294,29 +328,118 @@ def mjcf_text(model: str) -> str:
     return (MODELS / f"{model}.xml").read_text()
 
 
-def compile_model(model: str, where: str = "robot"):
-    """The mujoco.MjModel of a shipped name or an MJCF file path; an unreadable or invalid
-    file is a ConfigError naming it and MuJoCo's message. MuJoCo's warning of a NaN in the XML
-    (on stderr and in ./MUJOCO_LOG.TXT) is held back: :func:`check_numbers` names the element
-    instead; other warnings become Python warnings (RuntimeWarning, shown on stderr)."""
+def compile_model(model: str, where: str = "robot", mount: ToolMount | None = None):
+    """The mujoco.MjModel of a shipped name, an MJCF file or a URDF file (:func:`model_spec`), with
+    the tool site of ``mount`` added; an unreadable or invalid file is a ConfigError naming it and
+    MuJoCo's message. MuJoCo's warning of a NaN in the XML (on stderr and in ./MUJOCO_LOG.TXT) is
+    held back: :func:`check_numbers` names the element instead; other warnings become Python
+    warnings (RuntimeWarning, shown on stderr)."""
     import mujoco
     with mujoco_warnings():
-        if model in SHIPPED:
+        if model in SHIPPED and mount is None:
             return mujoco.MjModel.from_xml_string(mjcf_text(model)) if model == "paper" else \
                 mujoco.MjModel.from_xml_path(str(MODELS / f"{model}.xml"))
-        path = Path(model)
-        if not _is_file(path):
-            import os
-            seen = "not found" if not _exists(path) else "not a regular file"
-            folder = "" if path.is_absolute() else f" (relative paths are read from the working folder {os.getcwd()})"
-            raise ConfigError(f"{where}.model = {_short(model)}: {seen}{folder}; allowed: a shipped robot "
-                              f"({', '.join(map(repr, SHIPPED))}) or an MJCF file", field=f"{where}.model")
+        path = None if model in SHIPPED else _existing(model, where)
         try:
-            return mujoco.MjModel.from_xml_path(str(path))
+            if path is not None and not is_urdf(path) and mount is None:
+                return mujoco.MjModel.from_xml_path(str(path))
+            return model_spec(model, where, mount).compile()
         except ValueError as e:
             msg = " ".join(str(e).split())
             raise ConfigError(f"{where}.model = {_short(model)}: MuJoCo cannot compile it: {msg}",
                               field=f"{where}.model") from None
+
+
+def _existing(model: str, where: str) -> Path:
+    """The path of a model file, or a ConfigError: not found, and from which folder."""
+    path = Path(model)
+    if not _is_file(path):
+        import os
+        seen = "not found" if not _exists(path) else "not a regular file"
+        folder = "" if path.is_absolute() else f" (relative paths are read from the working folder {os.getcwd()})"
+        raise ConfigError(f"{where}.model = {_short(model)}: {seen}{folder}; allowed: a shipped robot "
+                          f"({', '.join(map(repr, SHIPPED))}), an MJCF or a URDF file", field=f"{where}.model")
+    return path
+
+
+def is_urdf(path) -> bool:
+    """A URDF file: its suffix, or a <robot> root element."""
+    path = Path(path)
+    if path.suffix.lower() == ".urdf":
+        return True
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    import re
+    m = re.search(rb"<\s*([A-Za-z_][\w:.-]*)", re.sub(rb"<\?.*?\?>|<!--.*?-->", b"", head, flags=re.S))
+    return bool(m) and m.group(1) == b"robot"
+
+
+def model_spec(model: str, where: str = "robot", mount: ToolMount | None = None):
+    """The mujoco.MjSpec of a shipped name, an MJCF file or a URDF file, with the tool site of
+    ``mount`` added to its body.
+
+    A URDF (ROS) is read by MuJoCo's own URDF parser after :func:`urdf_for_mujoco`: every link
+    stays a body (fixed joints included, so a tool link such as ``tool0`` can carry the tool),
+    ``<limit effort>`` is each joint's rated torque (MuJoCo reads it as actuatorfrcrange) and
+    ``<limit velocity>`` its rated speed (added as ``velocity_limit/JOINT``), and the meshes a
+    ``package://`` path names (which need ROS to resolve) are left out."""
+    import mujoco
+    path = model_path(model)
+    if path is None:
+        spec = mujoco.MjSpec.from_string(mjcf_text(model))
+    elif is_urdf(path):
+        text, speeds = urdf_for_mujoco(path.read_text(errors="replace"))
+        spec = mujoco.MjSpec.from_string(text)
+        spec.meshdir = str(path.resolve().parent)
+        for joint, v in speeds.items():
+            spec.add_numeric(name=VELOCITY_NUMERIC + joint, data=[v], size=1)
+    else:
+        spec = mujoco.MjSpec.from_file(str(path))
+    if mount is not None:
+        body = spec.body(mount.body)
+        if body is None:
+            bodies = [b.name for b in spec.bodies if b.name]
+            from ..errors import did_you_mean
+            raise ConfigError(f"{where}.tool = {mount.body!r}: with {where}.tool_offset the tool is placed on a body, "
+                              f"and the model has no <body name={mount.body!r}>" + did_you_mean(mount.body, bodies, "{!r}")
+                              + f"; its bodies: {', '.join(bodies)}", field=f"{where}.tool")
+        if spec.site(mount.body) is not None:
+            raise ConfigError(f"{where}.tool = {mount.body!r}: the model already has a <site name={mount.body!r}>; "
+                              f"name it without {where}.tool_offset (the site places the tool), or another body",
+                              field=f"{where}.tool_offset")
+        body.add_site(name=mount.body, pos=list(mount.offset), quat=list(mount.quat))
+    return spec
+
+
+def urdf_for_mujoco(text: str) -> tuple[str, dict]:
+    """(the URDF text MuJoCo compiles, {joint: rated speed [rad/s]}): a ``<mujoco><compiler
+    fusestatic="false"/></mujoco>`` extension (every link a body), the visuals dropped (MuJoCo
+    discards them anyway) and the collision meshes of ``package://`` paths; the speeds read from
+    each joint's ``<limit velocity>``."""
+    import xml.etree.ElementTree as ET
+    root = ET.fromstring(text)
+    speeds = {}
+    for j in root.findall("joint"):
+        lim = j.find("limit")
+        if lim is not None and lim.get("velocity") not in (None, "") and float(lim.get("velocity")) > 0:
+            speeds[j.get("name")] = float(lim.get("velocity"))
+    for link in root.findall("link"):
+        for tag in ("visual", "collision"):
+            for el in link.findall(tag):
+                mesh = el.find("geometry/mesh")
+                if tag == "visual" or (mesh is not None and mesh.get("filename", "").startswith("package://")):
+                    link.remove(el)
+    ext = root.find("mujoco")
+    if ext is None:
+        ext = ET.SubElement(root, "mujoco")
+    comp = ext.find("compiler")
+    if comp is None:
+        comp = ET.SubElement(ext, "compiler")
+    comp.set("fusestatic", "false")
+    return ET.tostring(root, encoding="unicode"), speeds
 
 
 def _exists(path: Path) -> bool:
@@ -411,7 +534,7 @@ def _element(m, prefix: str, i: int) -> str:
     return f"<{tag}> number {i}{inside}"
 
 
-def check_home(m, model: str, where: str = "robot", keyframe: str = "home") -> None:
+def check_home(m, model: str, where: str = "robot", keyframe: str = "home", mount: ToolMount | None = None) -> None:
     """The posture keyframe (``home``, or ``[robot] keyframe``) gives one qpos value per entry of
     qpos: MuJoCo fills a short ``qpos`` with the model's qpos0 (zeros) and keeps quiet, which
     would give a theta0 of zeros (read from the keyframe as written, :class:`mujoco.MjSpec`)."""
@@ -419,8 +542,7 @@ def check_home(m, model: str, where: str = "robot", keyframe: str = "home") -> N
     if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe) < 0:
         return
     with mujoco_warnings():
-        path = model_path(model)
-        spec = mujoco.MjSpec.from_string(mjcf_text(model)) if path is None else mujoco.MjSpec.from_file(str(path))
+        spec = model_spec(model, where, mount)
     n = len(spec.key(keyframe).qpos)
     if n != m.nq:
         raise ConfigError(f"{where}.model = {model!r}: <key name={keyframe!r}> has {n} qpos values, the model has "
@@ -448,11 +570,18 @@ def file_stamp(model: str):
 @functools.lru_cache(maxsize=32)
 def _load(model, stamp, tool, base, parameters, where, keyframe=KEYFRAME_DEFAULT) -> Loaded:
     del stamp  # Unused: part of the cache key only.
-    m = compile_model(model, where)
+    mount = tool if isinstance(tool, ToolMount) else None
+    m = compile_model(model, where, mount)
     check_numbers(m, model, where)
-    check_home(m, model, where, keyframe)
+    check_home(m, model, where, keyframe, mount)
     name = model if model in SHIPPED else Path(model).stem
-    return dataclasses.replace(from_mjmodel(m, tool, base, parameters, name, where, keyframe), source=model)
+    loaded = from_mjmodel(m, tool_name(tool), base, parameters, name, where, keyframe)
+    return dataclasses.replace(loaded, source=model, mount=mount)
+
+
+def compile_loaded(loaded: Loaded):
+    """The mujoco.MjModel a Loaded robot was read from (its file, with its tool mount)."""
+    return compile_model(loaded.source, mount=loaded.mount)
 
 
 def paper() -> Robot:
@@ -478,12 +607,10 @@ def mjcf_with(loaded: Loaded, a_k, surface=None) -> str:
 
 def spec_with(loaded: Loaded, a_k, surface=None):
     """The mujoco.MjSpec of :func:`mjcf_with`."""
-    import mujoco
     from .mjcf import add_surface
-    path = model_path(loaded.source)
-    if path is None:
+    if model_path(loaded.source) is None:
         raise ValueError("the paper's arm is written by jaxhybrid.robot.mjcf.arm_mjcf")
-    spec = mujoco.MjSpec.from_file(str(path))
+    spec = model_spec(loaded.source, mount=loaded.mount)
     tool = loaded.robot.tool.name
     for name, v in zip(loaded.robot.parameters, np.asarray(a_k, float)):
         owner, comp = name.rsplit(".", 1)
