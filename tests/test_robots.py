@@ -70,15 +70,8 @@ def _with_parameters(m, loaded: model.Loaded, a_k):
 
 
 def _mujoco_pose_and_jacobian(m, loaded, theta):
-    d = mujoco.MjData(m)
-    d.qpos[list(loaded.qpos_index)] = theta
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_comPos(m, d)
-    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jp, jr, loaded.site_id)
-    dofs = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]
-    return d.site_xpos[loaded.site_id].copy(), d.site_xmat[loaded.site_id].reshape(3, 3).copy(), \
-        np.vstack([jp, jr])[:, dofs]
+    from jaxhybrid.app.posture import site_pose_and_jacobian  # MuJoCo C
+    return site_pose_and_jacobian(m, mujoco.MjData(m), loaded, theta)
 
 
 def _loaded(name):

@@ -26,8 +26,9 @@ NEWTON_STEPS = 50
 MAX_STEP = 0.2        # [rad] the largest joint change of one Newton step
 
 
-def _kinematics(m, d, loaded, theta):
-    """(p, R, J (6, n) over the chain's joints) of the tool site at theta (MuJoCo C)."""
+def site_pose_and_jacobian(m, d, loaded, theta):
+    """(p, R, J (6, n) over the chain's joints) of the tool site at theta (MuJoCo C's mj_kinematics
+    and mj_jacSite: the reference the tests compare jaxhybrid's kinematics with, too)."""
     import mujoco
     d.qpos[list(loaded.qpos_index)] = theta
     mujoco.mj_kinematics(m, d)
@@ -67,7 +68,7 @@ def check(cfg: dict, loaded) -> None:
     m = model_at(cfg, loaded)
     d = mujoco.MjData(m)
     theta0 = np.asarray(s["theta0"], float)
-    p0, R0, J0 = _kinematics(m, d, loaded, theta0)
+    p0, R0, J0 = site_pose_and_jacobian(m, d, loaded, theta0)
     tool = loaded.robot.tool.name
     a = np.asarray(s["approach"], float)
     angle = math.degrees(math.acos(float(np.clip(R0[:, 2] @ a, -1.0, 1.0))))
@@ -124,7 +125,7 @@ def _check_path(cfg, loaded, m, d, theta0, p0, R0, bound) -> None:
     rest = np.asarray(cfg["controller"]["rest_posture"], float)
     for t, target in zip(times, targets):
         for _ in range(NEWTON_STEPS):
-            p, R, J = _kinematics(m, d, loaded, theta)
+            p, R, J = site_pose_and_jacobian(m, d, loaded, theta)
             err = np.concatenate([target - p, 0.5 * (np.cross(R[:, 0], R0[:, 0]) + np.cross(R[:, 1], R0[:, 1])
                                                      + np.cross(R[:, 2], R0[:, 2]))])
             if np.linalg.norm(err[:3]) < 1e-6 and np.linalg.norm(err[3:]) < 1e-6:
@@ -133,7 +134,7 @@ def _check_path(cfg, loaded, m, d, theta0, p0, R0, bound) -> None:
             # a redundant arm's self-motion pulled to its rest posture, as the controller's null-space term does
             step = J_pinv @ err + (np.eye(len(theta)) - J_pinv @ J) @ (0.5 * (rest - theta))
             theta = theta + step * min(1.0, MAX_STEP / max(np.abs(step).max(), 1e-300))
-        p, R, J = _kinematics(m, d, loaded, theta)
+        p, R, J = site_pose_and_jacobian(m, d, loaded, theta)
         miss = float(np.linalg.norm(target - p))
         if miss > REACH_TOL:
             raise ConfigError(
