@@ -45,6 +45,23 @@ def test_the_ideal_realistic_loop_is_the_euler_loop_bit_for_bit():
         np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
 
 
+def test_the_ideal_realistic_cascade_is_the_cascade_bit_for_bit_in_float64(x64):
+    """The cascade's realistic path (loop.cascade with LoopConfig.realistic) at period = dt, no
+    delay and an ideal sensor: the cascade's own loop, noise and friction on, through contact
+    (6 s), every metric and the series to the bit in float64. (In float32 with one CPU device per
+    core the two programs' fusions round the Slotine-Li law differently: 1e-5 relative after 6000
+    steps, measured; on one device they are bit-identical in float32 too.)"""
+    cfg = config.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 6.0, "dtype": "float64"},
+                          "metrics": {"steady_start": 5.0},
+                          "scenario": {"force_noise_std": 0.01, "friction": 0.2}})
+    lc, params, draw = scenario.build(cfg)
+    run = lambda c: jax.jit(lambda p, d: rollout.rollout_metrics(c, p, d, 10))(params, draw)
+    a, b = run(lc), run(dataclasses.replace(lc, realistic=True))
+    assert np.isfinite(np.asarray(a[0].t_contact_s))
+    same = jax.tree_util.tree_map(lambda x, y: bool(np.array_equal(x, y, equal_nan=True)), a, b)
+    assert all(jax.tree_util.tree_leaves(same)), same
+
+
 def _trace(lc, params, draw, steps):
     """Per plant step: (whether it sampled, the newest command in the line, the applied command,
     theta before the step)."""

@@ -12,7 +12,7 @@ With ``LoopConfig.realistic`` (the realistic loop, docs/robots.md) the controlle
 samples only (every control period of ``Draw.timing``, explicit Euler over the period), its
 torque goes through the delay line (:mod:`jaxhybrid.loop.sampling`) and the force sensor adds
 its bias and filter; at a period of one step, no delay and an ideal sensor it is this loop bit
-for bit.
+for bit in float64 (tested; in float32 XLA may fuse the two programs differently, round-off).
 
 ``LoopConfig.plant_contact = "native"`` (mjx only) replaces the spring by MuJoCo's own contact
 (plants.dynamic): the draw's model is built once in :func:`init` and carried in the plant
