@@ -579,9 +579,6 @@ def validate(cfg: dict) -> dict:
                           field="integrator.dt")
     _check_period(out)
     _check_plant(out)
-    if i["dt"] > i["duration"]:
-        raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]",
-                          field="integrator.dt")
     tau, names = fastest_filter(out)
     if c["period"] > 0.5 * tau:  # the controller's filters step once per control period (explicit Euler)
         name = "controller.period" if c["period"] > i["dt"] else "integrator.dt"

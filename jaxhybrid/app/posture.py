@@ -56,7 +56,7 @@ def model_at(cfg: dict, loaded):
     if cfg["robot"]["model"] == "paper":
         from ..robot.mjcf import arm_mjcf
         return mujoco.MjModel.from_xml_string(arm_mjcf(np.asarray(cfg["scenario"]["links"], float)))
-    if np.allclose(cfg["scenario"]["links"], loaded.a_k, rtol=0, atol=0):
+    if np.array_equal(cfg["scenario"]["links"], loaded.a_k):
         return compile_loaded(loaded)
     return spec_with(loaded, cfg["scenario"]["links"]).compile()
 

@@ -158,6 +158,11 @@ def probe_from(config: LoopConfig, k, theta, ode) -> Probe:
                  metrics.sigma_min(J_hat, config.differentiable))
 
 
+def select_tree(c, new, old):
+    """jnp.where(c, new, old) leaf by leaf over two pytrees of one structure (a held or kept state)."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), new, old)
+
+
 def rate_limited(config: LoopConfig, theta_dot):
     """(theta_dot clipped to the rated speeds, whether one is at or above its speed); the rates
     unchanged and None without rated speeds (``config.rate_limit``)."""

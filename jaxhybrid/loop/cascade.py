@@ -31,7 +31,7 @@ from ..plants.base import Plant
 from ..plants.contact import filter_gain, sensor_reading
 from . import metrics, sampling
 from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, out_of_range, probe_from,
-                   rate_limited, step_start)
+                   rate_limited, select_tree, step_start)
 
 
 class LoopState(NamedTuple):
@@ -89,7 +89,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     cs, switched = cascade.detect_contact(opts, params.settings, state.ctrl, meas)
     if config.realistic:  # the controller acts at its samples only, and holds in between (loop.sampling)
         sample, every, d = sampling.schedule(draw.timing, config.dt, config.max_delay, state.k)
-        cs = _where(sample, cs, state.ctrl)
+        cs = select_tree(sample, cs, state.ctrl)
         switched = switched & sample
         periods = every.astype(dtype)
     (d_kin, d_dyn), out = cascade.rates(opts, params.gains, params.dgains, params.settings, params.dsettings,
@@ -101,14 +101,14 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     cs_new = cascade.project(params.settings, cs_new)
     tau, line = out.tau, state.line
     if config.realistic:
-        cs_new = _where(sample, cs_new, cs)
+        cs_new = select_tree(sample, cs_new, cs)
         line = jnp.where(sample, sampling.push(state.line, out.tau, state.k == 0), state.line)
         tau = sampling.applied(line, d)
     ps_new = pl.step(draw.truth, ps, tau, contact, config.dt)
 
     ok = metrics.all_finite((ps_new.q, ps_new.qd, cs_new.kin.ode, cs_new.dyn)) \
         & ~metrics.failed(state.acc, metrics.NON_FINITE)
-    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+    keep = lambda new, old: select_tree(ok, new, old)
     ps_new = keep(ps_new, ps)
     cs_new = cs_new._replace(kin=cs_new.kin._replace(ode=keep(cs_new.kin.ode, cs.kin.ode)),
                              dyn=keep(cs_new.dyn, cs.dyn))
@@ -122,10 +122,6 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     if config.realistic:
         return LoopState(ps_new, cs_new, state.k + 1, acc, keep(line, state.line), meas.f)
     return LoopState(ps_new, cs_new, state.k + 1, acc)
-
-
-def _where(c, new, old):
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), new, old)
 
 
 def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:

@@ -30,7 +30,8 @@ from ..control import controller
 from ..plants.contact import filter_gain, sensor_reading
 from ..plants.kinematic import KinematicPlantState
 from . import metrics, sampling
-from .base import Draw, Loop, LoopConfig, Params, Record, make_record, out_of_range, rate_limited, step_start
+from .base import (Draw, Loop, LoopConfig, Params, Record, make_record, out_of_range, rate_limited, select_tree,
+                   step_start)
 from . import kinematic
 from .kinematic import plant
 
@@ -71,7 +72,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     sample, every, d = sampling.schedule(draw.timing, config.dt, config.max_delay, state.k)
 
     cs, switched = controller.detect_contact(config.controller, params.settings, state.ctrl, meas)
-    cs = jax.tree_util.tree_map(lambda a, b: jnp.where(sample, a, b), cs, state.ctrl)
+    cs = select_tree(sample, cs, state.ctrl)
     switched = switched & sample
     d_ode, out = controller.rates(config.controller, params.gains, params.settings, cs, meas, t)
     periods = every.astype(dtype)  # the control period is periods * dt
@@ -81,9 +82,9 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     u, rate_saturated = rate_limited(config, sampling.applied(line, d))
     ps_new, rate = plant(config).step_lagged(draw.truth, ps, state.rate, u, config.dt)
 
-    ode = jax.tree_util.tree_map(lambda a, b: jnp.where(sample, a, b), ode, cs.ode)
+    ode = select_tree(sample, ode, cs.ode)
     ok = metrics.all_finite((ps_new.theta, rate, ode)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
-    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+    keep = lambda new, old: select_tree(ok, new, old)
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
                          sigma_norm=jnp.full((), jnp.nan, dtype), rate_saturated=rate_saturated,
                          out_of_range=out_of_range(config, ps.theta))
