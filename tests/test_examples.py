@@ -20,6 +20,14 @@ def test_example_configs_resolve(name):
         assert sw.cfg[sec] == cfg[sec]
 
 
+def test_the_realistic_cascade_example_has_joint_friction():
+    from jaxhybrid.loop import scenario
+    cfg = config.resolve(str(EXPERIMENTS / "ur5e_realistic_cascade.toml"))
+    lc = scenario.make_config(cfg)
+    assert cfg["plant"]["kind"] == "chain" and lc.realistic and lc.joint_friction
+    assert cfg["scenario"]["joint_friction"] == [2.0, 2.0, 1.5, 0.5, 0.5, 0.5]
+
+
 def test_ur5e_sphere_sweep_reaches_contact_on_every_draw(tmp_path):
     """6 s (contact at ~4 s), 4 draws of the example's uncertainty."""
     sw = sweep.resolve(UR5E_SWEEP, {"integrator": {"duration": 6.0}, "metrics": {"steady_start": 5.0},

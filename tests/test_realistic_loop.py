@@ -205,9 +205,9 @@ def test_a_drawn_period_longer_than_the_filters_allow_is_refused_before_compilin
 
 def test_the_margin_counts_failures_per_grid_value_with_its_bounds():
     from jaxhybrid.sweep import statistics as st
-    values = np.array([0, 4, 8, 0, 4, 8, 0, 4, 8, 0, 4, 8], float)
+    points = np.array([0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1, 2])  # a grid of 4 values, the last one not run
     flags = np.array([0, 0, 4, 0, 8, 4, 0, 0, 4, 0, 0, 1])
-    m = st.margin(values, flags, np.array([0.0, 4.0, 8.0, 16.0]))
+    m = st.margin(points, flags, 4)
     np.testing.assert_array_equal(m["draws"], [4, 4, 4, 0])
     np.testing.assert_array_equal(m["failures"][:3], [0, 1, 4])
     np.testing.assert_array_equal(m["probability"][:3], [0.0, 0.25, 1.0])
@@ -238,3 +238,20 @@ def test_the_realistic_example_holds_contact_at_one_period_of_delay_and_loses_it
     assert [(float(r["delay"]), int(r["draws"]), int(r["failures"])) for r in margin] == [(1.0, 2, 0), (64.0, 2, 2)]
     assert json.loads((tmp_path / "m" / "summary.json").read_text())["margin"]["failures"] == [0, 2]
     assert summary["margin"]["delay"] == [1.0, 64.0] and (tmp_path / "m" / "margin.png").stat().st_size > 0
+
+
+def test_a_relative_grid_on_a_vector_setting_is_counted_by_position():
+    """A relative grid of the joint friction (one factor for all joints): the drawn values are the
+    factors times the nominal ones, never the grid's numbers; draw i counts at grid value i % G,
+    and the table has one column, NAME_relative, as the grid gave it."""
+    from jaxhybrid.app.sweep_report import margin_table
+    from jaxhybrid.sweep.uncertainty import Distribution
+    values = np.broadcast_to(np.array([0.0, 1.0, 2.0])[:, None], (3, 6))
+    grid = Distribution("joint_friction", "grid", "relative", (("values", values),))
+    index = np.arange(9)
+    res = {"index": index, "m.flags": np.array([0, 0, 4, 0, 0, 4, 0, 1, 4]),
+           "p.joint_friction": values[index % 3] * np.array([2.0, 2.0, 1.5, 0.5, 0.5, 0.5])}
+    m = margin_table(res, grid)
+    assert list(m)[:2] == ["joint_friction_relative", "draws"]
+    assert m["joint_friction_relative"] == [0.0, 1.0, 2.0] and m["draws"] == [3, 3, 3]
+    assert m["failures"] == [0, 1, 3]

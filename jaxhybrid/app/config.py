@@ -317,6 +317,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "velocity_lag": Field(0.0, "kinematic plant: time constant of each joint's first-order tracking of its "
                               "commanded rate, tau theta_ddot = u - theta_dot [s], one or one per joint (0: "
                               "theta_dot = u, eq. 5; > 0: the realistic loop)", 0.0, 10.0, shapes=((), ("n",))),
+        "joint_damping": Field(None, "dynamic plants: viscous joint damping b, tau_f = -b theta_dot - ..., one or one "
+                               "per joint [N m s/rad] (unset: the model's dof_damping; kinematic plant: 0)", 0.0, 1e4,
+                               shapes=((), ("n",))),
+        "joint_friction": Field(None, "dynamic plants: Coulomb joint friction F_c, tau_f = ... - F_c theta_dot / "
+                                "sqrt(theta_dot^2 + joint_friction_speed^2), one or one per joint [N m] (unset: the "
+                                "model's dof_frictionloss; kinematic plant: 0)", 0.0, 1e4, shapes=((), ("n",))),
+        "joint_friction_speed": Field(0.01, "dynamic plants: the Coulomb joint friction's smoothing speed v_s "
+                                      "[rad/s] (a joint loaded at r F_c creeps at v_s r / sqrt(1 - r^2))", 0.0, 10.0,
+                                      lo_open=True),
         "noise_seed": Field(0, "seed of the sensor noise", 0, 2**31 - 1, kind="int"),
         "links_hat_scale": Field(0.8, "a_hat_k(0) = scale * links", 0.0, 10.0, lo_open=True),
         "stiffness_hat_scale": Field(0.5, "k_hat_s(0) = scale * stiffness", 0.0, 100.0, lo_open=True),
@@ -542,6 +551,7 @@ def validate(cfg: dict) -> dict:
     _check_robot_plant(out)
     if s["masses"] is None:
         s["masses"] = default_masses(out)
+    _resolve_joint_friction(out, dims["n"])
     def rated(values):  # the model's limits as the fields write them: 0 for none, 0.0 when none is stated
         v = [float(x) if np.isfinite(x) else 0.0 for x in values]
         return v if any(v) else 0.0
@@ -666,6 +676,29 @@ def _check_robot_plant(out: dict) -> None:
     if kind == "kinematic" or out["robot"]["model"] == "paper":
         return
     dynamics_of(out)  # the strict reading: a ConfigError naming a joint off the chain
+
+
+JOINT_FRICTION = ("joint_damping", "joint_friction")  # the [scenario] joint friction (plants.friction)
+
+
+def _resolve_joint_friction(out: dict, n: int) -> None:
+    """scenario.joint_damping and joint_friction as n-lists: unset, the model's dof_damping and
+    dof_frictionloss (the paper's arm: none) for a dynamic plant, 0 for the kinematic one, which
+    has no joint dynamics (set there, they are refused)."""
+    s, kind = out["scenario"], out["plant"]["kind"]
+    if kind == "kinematic":
+        for name in JOINT_FRICTION:
+            if s[name] is not None and np.any(np.asarray(s[name]) > 0):
+                raise ConfigError(f"scenario.{name} = {echo(s[name])}: joint friction acts in the dynamic plants "
+                                  f"(the arm's torques); plant.kind = 'kinematic' commands the joint rates "
+                                  f"(eq. 5); allowed: 0 or unset, or plant.kind = 'chain' or 'mjx'",
+                                  field=f"scenario.{name}")
+            s[name] = [0.0] * n
+        return
+    own = (([0.0] * n, [0.0] * n) if out["robot"]["model"] == "paper" else
+           (lambda d: (list(d.damping), list(d.frictionloss)))(dynamics_of(out, strict=False)))
+    for name, model_value in zip(JOINT_FRICTION, own):
+        s[name] = model_value if s[name] is None else np.broadcast_to(np.asarray(s[name], float), (n,)).tolist()
 
 
 def default_masses(out: dict) -> list:

@@ -87,7 +87,8 @@ def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | No
     return Path(save(fig, out, "sensitivity.png"))
 
 
-UNITS = {"delay": "control periods", "period": "s", "velocity_lag": "s", "force_filter_tau": "s", "force_bias": "N"}
+UNITS = {"delay": "control periods", "period": "s", "velocity_lag": "s", "force_filter_tau": "s", "force_bias": "N",
+         "joint_damping": "N m s/rad", "joint_friction": "N m"}
 
 
 @styled
@@ -102,7 +103,8 @@ def fig_margin(out: Path, margin: dict) -> Path:
     ax.plot(x, col("probability"), "o-", label="failure probability")
     ax.plot(x, col("upper95"), "--", color="C3", lw=1, label="95 % upper bound (Clopper-Pearson)")
     base = name.rsplit("_", 1)[0] if name not in UNITS else name
-    ax.set_xlabel(f"{name} [{UNITS.get(base, '-')}]")
+    unit = "x nominal" if name.endswith("_relative") else UNITS.get(base, "-")  # sweep_report.margin_table's names
+    ax.set_xlabel(f"{name} [{unit}]")
     ax.set_ylabel("P(failure)")
     ax.set_ylim(-0.02, 1.02)
     n = margin["draws"]

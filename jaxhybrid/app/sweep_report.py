@@ -54,12 +54,17 @@ def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: i
 
 
 def margin_table(res: dict, grid) -> dict:
-    """margin.csv's columns (JSON-ready lists): the grid setting's value (one column per component
-    of a vector setting), then :func:`jaxhybrid.sweep.statistics.margin`'s counts and bounds."""
+    """margin.csv's columns (JSON-ready lists): the grid setting's value as the grid gives it (one
+    column per component of a vector setting, one where every component is the same; in relative
+    mode named NAME_relative: the factor on the nominal value), then
+    :func:`jaxhybrid.sweep.statistics.margin`'s counts and bounds, draw i counted at grid value
+    i % len(values)."""
     values = grid.arg("values")
-    m = margin(res[f"p.{grid.name}"], res["m.flags"], values)
+    m = margin(np.asarray(res["index"]) % len(values), res["m.flags"], len(values))
     flat = values.reshape(len(values), -1)
-    cols = {grid.name: flat[:, 0]} if flat.shape[1] == 1 else {f"{grid.name}_{i}": flat[:, i] for i in range(flat.shape[1])}
+    name = grid.name + ("_relative" if grid.mode == "relative" else "")
+    same = bool(np.all(flat == flat[:, :1]))
+    cols = {name: flat[:, 0]} if same else {f"{name}_{i}": flat[:, i] for i in range(flat.shape[1])}
     clean = lambda x: [None if isinstance(v, float) and not np.isfinite(v) else v for v in np.asarray(x).tolist()]
     return {k: clean(v) for k, v in {**cols, **m}.items()}
 

@@ -62,7 +62,8 @@ def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
         if dist == "fixed":
             continue
         if name in DYNAMIC_ONLY and plant == "kinematic":
-            _fail(name, "drawn, but plant.kind = 'kinematic' has no masses; allowed: a dynamic plant "
+            _fail(name, "drawn, but plant.kind = 'kinematic' has no rigid-body dynamics (masses, joint friction); "
+                        "allowed: a dynamic plant "
                         "(plant.kind = 'chain' or 'mjx'), or dist = 'fixed'")
         if name in KINEMATIC_ONLY and plant != "kinematic":
             _fail(name, f"drawn, but the joints' velocity lag is the kinematic plant's and plant.kind = "

@@ -66,6 +66,8 @@ class LoopConfig:
                                   # every control period (Draw.timing), its command delayed and held, the
                                   # joints' velocity lag and the force sensor's bias and filter
     max_delay: int = 0            # the delay line's length - 1 [control periods] (loop.sampling)
+    joint_friction: bool = False  # dynamic plants: step the draw's joint damping and Coulomb friction
+                                  # (DynamicTruth.joint, plants.friction); False: the model's damping
 
     @property
     def robot(self):

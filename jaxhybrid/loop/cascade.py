@@ -51,9 +51,9 @@ def options(config: LoopConfig) -> cascade.CascadeOptions:
 def plant(config: LoopConfig) -> Plant:
     """The dynamic plant of ``config.plant``: the pure-JAX chain or MJX."""
     if config.plant == "chain":
-        return dynamic.ChainPlant(config.plant_integrator, config.dynamics)
+        return dynamic.ChainPlant(config.plant_integrator, config.dynamics, config.joint_friction)
     return dynamic.MjxPlant(config.plant_integrator, float(config.dt), config.plant_contact, config.dynamics,
-                            config.controller.surface)
+                            config.controller.surface, config.joint_friction)
 
 
 def init(config: LoopConfig, params: Params, draw: Draw) -> LoopState:

@@ -16,6 +16,7 @@ from ..control.controller import ControllerOptions, ControllerSettings, Gains, I
 from ..plants import arm
 from ..plants.contact import ContactTruth, SensorTruth
 from ..plants.dynamic import DynamicTruth
+from ..plants.friction import JointFriction
 from ..plants.kinematic import KinematicTruth
 from ..robot import kinematics, mjcf, model
 from ..control.task import TaskSpec, hermite_knots, raster_points, tangent_basis
@@ -61,6 +62,9 @@ class ScenarioNumbers(NamedTuple):
     force_filter_tau: jax.Array
     period: jax.Array             # [controller] period and delay
     delay: jax.Array
+    joint_damping: jax.Array      # (n,) the dynamic plants' joint friction (plants.friction)
+    joint_friction: jax.Array     # (n,)
+    joint_friction_speed: jax.Array
 
 
 # The ScenarioNumbers read from [controller] (the rest are [scenario] settings).
@@ -115,7 +119,8 @@ def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
         a_hat_d = None
     else:
         truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
-                             theta0=n.theta0, sensor=sensor)
+                             theta0=n.theta0, sensor=sensor,
+                             joint=JointFriction(n.joint_damping, n.joint_friction, n.joint_friction_speed))
         a_hat_d = dynamic_parameters(dynamics, a_hat,
                                      initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
     est0 = InitialEstimates(a_hat=a_hat, k_hat_s=initial_estimate(n.stiffness_hat_scale, n.stiffness,
@@ -258,7 +263,8 @@ def make_config(cfg: dict) -> LoopConfig:
                       torque_limit=bool(np.any(np.asarray(c["torque_limit"]) > 0)),
                       rate_limit=rated_speeds(cfg), joint_range=joint_ranges(cfg),
                       dynamics=dynamics_of(cfg) if cfg["plant"]["kind"] != "kinematic" else None,
-                      realistic=realistic(cfg), max_delay=int(whole_delay(c.get("delay", 0), MAX_DELAY)))
+                      realistic=realistic(cfg), max_delay=int(whole_delay(c.get("delay", 0), MAX_DELAY)),
+                      joint_friction=joint_friction(cfg))
 
 
 # The numbers of the realistic loop (loop.realistic): any of them away from its ideal value puts a
@@ -275,6 +281,21 @@ def realistic(cfg: dict) -> bool:
     return bool(steps_per_period(c.get("period") or cfg["integrator"]["dt"], cfg["integrator"]["dt"]) > 1
                 or c.get("delay", 0) > 0 or nonzero("velocity_lag") or nonzero("force_bias")
                 or nonzero("force_filter_tau"))
+
+
+# The dynamic plants' joint friction (plants.friction): nonzero, or drawn, it is stepped per draw.
+JOINT_FRICTION_NUMBERS = ("joint_damping", "joint_friction")
+
+
+def joint_friction(cfg: dict) -> bool:
+    """Whether a resolved config's dynamic plant steps the draw's joint friction (plants.friction):
+    a joint damping or Coulomb friction above 0, or a model with damping of its own (which a
+    scenario.joint_damping of 0 then switches off). False: the model's damping, fixed."""
+    if cfg["plant"]["kind"] == "kinematic":
+        return False
+    s, dyn = cfg["scenario"], dynamics_of(cfg)
+    own = dyn is not None and any(dyn.damping)
+    return bool(own or any(np.any(np.asarray(s.get(k, 0.0)) > 0) for k in JOINT_FRICTION_NUMBERS))
 
 
 def rated_speeds(cfg: dict) -> tuple | None:

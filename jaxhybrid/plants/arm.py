@@ -98,7 +98,7 @@ class Part:
 class Dynamics:
     """The static rigid-body data of an arm read from MJCF (hashable: part of the compiled
     program). Per moving body its parts (lumped into one rigid body per joint), the joint's
-    armature and damping, and the nominal lumped mass that ``masses`` scale."""
+    armature, damping and friction loss, and the nominal lumped mass that ``masses`` scale."""
 
     robot: Robot
     parts: tuple       # per moving body: tuple of Part
@@ -109,6 +109,8 @@ class Dynamics:
     eulerdamp: float   # 1.0, or 0.0 with mjDSBL_EULERDAMP
     offsets: tuple = ()  # per kinematic parameter (body id, or -1 for the tool site; component 0-2)
     site: int = -1     # the tool site's id
+    frictionloss: tuple = ()  # (n,) joint Coulomb friction [N m] (0 where mjDSBL_FRICTIONLOSS): the default
+                              # of scenario.joint_friction (plants.friction)
     key: tuple = ()    # (model, tool, base, parameters) of robot.model.load, () for a model in memory
 
 
@@ -214,7 +216,8 @@ def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool 
                     tuple(float(m.dof_armature[d]) for d in dofs),
                     tuple(0.0 if flag("mjDSBL_DAMPER") else float(m.dof_damping[d]) for d in dofs),
                     _tuple(np.zeros(3) if flag("mjDSBL_GRAVITY") else m.opt.gravity),
-                    0.0 if flag("mjDSBL_EULERDAMP") else 1.0, offsets, int(loaded.site_id))
+                    0.0 if flag("mjDSBL_EULERDAMP") else 1.0, offsets, int(loaded.site_id),
+                    tuple(0.0 if flag("mjDSBL_FRICTIONLOSS") else float(m.dof_frictionloss[d]) for d in dofs))
 
 
 def dynamics(loaded_key, strict: bool = True) -> Dynamics:

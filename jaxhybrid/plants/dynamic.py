@@ -18,6 +18,11 @@ models (``CONTACTS``):
   mj_step.
 
 The measurement is exact forward kinematics of the true model plus force-sensor noise.
+
+Joint friction (``joint_friction=True`` on the plant, the draw's ``DynamicTruth.joint``): the
+viscous damping and smoothed Coulomb law of :mod:`jaxhybrid.plants.friction`, stepped the same
+way in both backends (linearised about the step's rate, the slope as the step's joint damping).
+Without it the plants keep the model's own damping, as MuJoCo does (no Coulomb term).
 """
 from __future__ import annotations
 
@@ -33,8 +38,9 @@ from ..robot import kinematics, mjcf, model
 from ..robot.linalg import dot
 from ..robot.signals import Measurement
 from ..surface import inward_normal, penetration, radial
-from . import arm, chain
+from . import arm, chain, friction
 from .contact import ContactState, ContactTruth, SensorTruth, contact_force
+from .friction import JointFriction
 
 BACKENDS = ("chain", "mjx")
 PLANT_INTEGRATORS = ("euler", "rk4")  # MuJoCo integrators of the step (mjx_plant.INTEGRATORS)
@@ -49,6 +55,7 @@ class DynamicTruth(NamedTuple):
     noise_std: jax.Array  # () force-sensor noise std per axis [N]
     theta0: jax.Array     # (n,) initial joint angles [rad]
     sensor: SensorTruth | None = None  # the force sensor's bias and filter (the realistic loop)
+    joint: JointFriction | None = None  # the joints' damping and Coulomb friction (plants.friction)
 
 
 class DynamicPlantState(NamedTuple):
@@ -164,6 +171,7 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
         key.act = []
     for j in loaded.robot.joints:
         spec.joint(j).actfrclimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        spec.joint(j).frictionloss = 0.0  # the plants' own law replaces MuJoCo's row (plants.friction)
         spec.add_actuator(name=f"jaxhybrid_{j}", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT,
                           ctrllimited=mujoco.mjtLimited.mjLIMITED_FALSE,
                           forcelimited=mujoco.mjtLimited.mjLIMITED_FALSE)
@@ -198,35 +206,43 @@ def native_model(truth: DynamicTruth, mx, dyn=None):
 
 
 
-def chain_plant_model(truth: DynamicTruth, dyn=None):
+def chain_plant_model(truth: DynamicTruth, dyn=None, damping=None):
     """(model, kinematics) of the chain plant for a draw: the paper's arm as a ChainModel whose
     inertias follow the drawn lengths (plants.arm.chain_model), or an arm read from MJCF
-    (``dyn``) as its lumped inertials with the kinematics of its folded chain at the true a_k."""
+    (``dyn``) as its lumped inertials with the kinematics of its folded chain at the true a_k.
+    ``damping`` (n,): the joint damping of the step (None: the model's own)."""
     if dyn is None:
-        return arm.chain_model(truth.a_k, truth.masses), None
+        cm = arm.chain_model(truth.a_k, truth.masses)
+        return (cm if damping is None else cm._replace(dof_damping=damping)), None
     inert = arm.inertials(dyn, truth.a_k, truth.masses)
     dtype = truth.a_k.dtype
     I = chain.Inertials(truth.masses, [x[1] for x in inert], [x[2] for x in inert],
-                        np.asarray(dyn.armature, dtype), np.asarray(dyn.damping, dtype),
+                        np.asarray(dyn.armature, dtype), np.asarray(dyn.damping, dtype) if damping is None else damping,
                         np.asarray(dyn.gravity, dtype), np.asarray(dyn.eulerdamp, dtype))
     return I, lambda q: chain.robot_kinematics(dyn.robot, I, q, truth.a_k)
 
 
 def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: DynamicPlantState,
-         tau, f_on_surface, mx=None, dyn=None) -> DynamicPlantState:
+         tau, f_on_surface, mx=None, dyn=None, joint_friction: bool = False) -> DynamicPlantState:
     """One mj_step with tau held. Spring contact: f_on_surface held too, the robot feels
-    -f_on_surface. Native contact: f_on_surface is ignored (MuJoCo computes the contact)."""
+    -f_on_surface. Native contact: f_on_surface is ignored (MuJoCo computes the contact).
+    ``joint_friction``: the draw's joint friction (truth.joint), linearised about qd
+    (plants.friction.linearised): its slope as the joints' damping, the rest held with tau."""
+    damping = None
+    if joint_friction:
+        damping, tau_c = friction.linearised(truth.joint, state.qd)
+        tau = tau + tau_c
     if backend == "chain":
-        cm, kin = chain_plant_model(truth, dyn)
+        cm, kin = chain_plant_model(truth, dyn, damping)
         q, qd = chain.step(cm, state.q, state.qd, tau, dt, f_ext_tool=-f_on_surface, integrator=integrator,
                            kinematics=kin)
         return state._replace(q=q, qd=qd)
     from . import mjx_plant
     site = {} if dyn is None else {"site": dyn.robot.tool.name}
-    if state.native is None:
-        data = mjx_plant.step(mjx_model(truth, mx, dyn), state.mjx, tau, -f_on_surface, **site)
-    else:
-        data = mjx_plant.step(mx.replace(**state.native), state.mjx, tau, None, **site)
+    m = mjx_model(truth, mx, dyn) if state.native is None else mx.replace(**state.native)
+    if damping is not None:
+        m = m.replace(dof_damping=damping.astype(m.dof_damping.dtype))
+    data = mjx_plant.step(m, state.mjx, tau, None if state.native is not None else -f_on_surface, **site)
     data = mjx_plant.astype_floats(data, state.q.dtype)  # a float32 step stays float32 under x64
     return state._replace(q=data.qpos, qd=data.qvel, mjx=data)
 
@@ -262,9 +278,11 @@ def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
 
 @functools.lru_cache(maxsize=8)
 def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring", dyn=None,
-             surface: str = "cylinder"):
+             surface: str = "cylinder", joint_friction: bool = False):
     """The shared MJX model (paper link lengths, or the model of ``dyn`` with its own numbers;
-    each draw swaps in its own, :func:`mjx_model`); native contact with a ``surface`` geom."""
+    each draw swaps in its own, :func:`mjx_model`); native contact with a ``surface`` geom.
+    ``joint_friction``: each step sets the joints' damping (:func:`step`), so the Euler step keeps
+    its implicit damping even where the model has none (as the chain's)."""
     import mujoco
     from . import mjx_plant
     m = mjx_base_mujoco(contact, surface) if dyn is None else robot_mujoco(dyn, contact, surface)
@@ -273,8 +291,8 @@ def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
     with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
         site = {} if dyn is None else {"site": dyn.robot.tool.name}
-        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator, **extra, **site),
-                                       dtype)
+        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator,
+                                                       implicit_damping=joint_friction, **extra, **site), dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -284,6 +302,7 @@ class ChainPlant:
 
     integrator: str = "euler"  # MuJoCo's "euler" (semi-implicit) or "rk4"
     dynamics: Any = None       # plants.arm.Dynamics of an arm read from MJCF; None: the paper's arm
+    joint_friction: bool = False  # the draw's joint friction (DynamicTruth.joint); False: the model's damping
 
     def init(self, truth: DynamicTruth) -> DynamicPlantState:
         return init("chain", truth)
@@ -293,7 +312,8 @@ class ChainPlant:
 
     def step(self, truth: DynamicTruth, state: DynamicPlantState, command, contact: ContactState, dt: float):
         """``command``: the joint torques tau, held over the step (one mj_step)."""
-        return step("chain", self.integrator, dt, truth, state, command, contact.f, dyn=self.dynamics)
+        return step("chain", self.integrator, dt, truth, state, command, contact.f, dyn=self.dynamics,
+                    joint_friction=self.joint_friction)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -307,10 +327,11 @@ class MjxPlant:
     contact: str = "spring"
     dynamics: Any = None  # plants.arm.Dynamics of an arm read from MJCF; None: the paper's arm
     surface: str = "cylinder"  # the native contact's surface geom (surface.KINDS)
+    joint_friction: bool = False  # the draw's joint friction (DynamicTruth.joint); False: the model's damping
 
     def model(self, dtype):
         return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact, self.dynamics,
-                        self.surface if self.contact == "native" else "cylinder")
+                        self.surface if self.contact == "native" else "cylinder", self.joint_friction)
 
     def init(self, truth: DynamicTruth) -> DynamicPlantState:
         return init("mjx", truth, self.model(truth.theta0.dtype), self.dynamics)
@@ -323,4 +344,4 @@ class MjxPlant:
         if dt != self.dt:
             raise ValueError(f"MjxPlant.step: dt = {dt} differs from the model's timestep {self.dt}")
         return step("mjx", self.integrator, dt, truth, state, command, contact.f, self.model(state.q.dtype),
-                    dyn=self.dynamics)
+                    dyn=self.dynamics, joint_friction=self.joint_friction)

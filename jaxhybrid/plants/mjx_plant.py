@@ -161,8 +161,13 @@ def contact_solref(k_s, c_s, invweight, impedance):
 def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: str | None = None,
               k_s: float = 1e4, c_s: float = 0.0, mu: float = 0.0, slip_rate: float | None = None,
               impratio: float = IMPRATIO, impedance: float = IMPEDANCE, surface_as_capsule: bool = True,
-              site: str = SITE, tip: str = TIP, surface: str = SURFACE) -> mujoco.MjModel:
+              site: str = SITE, tip: str = TIP, surface: str = SURFACE,
+              implicit_damping: bool = False) -> mujoco.MjModel:
     """Validated copy of ``mj_model`` set up for :func:`model` (also the MuJoCo C reference).
+
+    ``implicit_damping``: keep the Euler step's implicit damping even when the model has no
+    damping (a caller that sets dof_damping per step, plants.dynamic's joint friction); else a
+    model without damping gets mjDSBL_EULERDAMP (the same numbers, one factorisation less).
 
     ``integrator``: "euler" | "rk4" | None (keep the model's, which must be one of those).
     ``contact="spring"``: mjDSBL_CONSTRAINT, nothing but the smooth dynamics.
@@ -212,7 +217,7 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
         raise ValueError(f"unsupported integrator {mujoco.mjtIntegrator(m.opt.integrator).name};"
                          " pass integrator='euler' or 'rk4'")
     _validate(m, site)
-    if m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and not np.any(m.dof_damping):
+    if m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and not np.any(m.dof_damping) and not implicit_damping:
         m.opt.disableflags |= int(_DSBL.mjDSBL_EULERDAMP)  # same numbers, one factorisation less
 
     if contact == "spring":

@@ -100,6 +100,8 @@ def plan(sw: Sweep) -> Plan:
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
     if any(name in scenario.REALISTIC_NUMBERS for name in sw.model.names):  # drawn: the realistic loop
         lc = dataclasses.replace(lc, realistic=True, max_delay=max_delay(sw, lc))
+    if lc.plant != "kinematic" and any(name in scenario.JOINT_FRICTION_NUMBERS for name in sw.model.names):
+        lc = dataclasses.replace(lc, joint_friction=True)  # drawn: stepped per draw
     stride = series_stride(cfg, sw.settings)
     basis = nominal if sw.model.estimates == "nominal" else None
     drawn = tuple(k for k in scenario.ScenarioNumbers._fields if k in sw.model.names)

@@ -87,17 +87,18 @@ def failure_summary(flags) -> dict:
     return out
 
 
-def margin(values, flags, grid) -> dict[str, np.ndarray]:
-    """The stability margin of a grid sweep: per grid value (``grid``: (G,) or (G, ...)), the draws
-    that ran it (``values``: each draw's value, shaped as one grid entry), how many failed (any
-    status bit), the failure probability, its 95 % Wilson interval and its one-sided 95 %
-    Clopper–Pearson upper bound. Columns of a table, one row per grid value."""
-    v = np.asarray(values, float).reshape(len(flags), -1)
-    g = np.asarray(grid, float).reshape(len(grid), -1)
+def margin(points, flags, n_points: int) -> dict[str, np.ndarray]:
+    """The stability margin of a grid sweep: per grid value (0 .. n_points - 1; ``points``: the
+    grid value each draw ran, draw i's being i % n_points: jaxhybrid.sweep.uncertainty), the draws
+    that ran it, how many failed (any status bit), the failure probability, its 95 % Wilson
+    interval and its one-sided 95 % Clopper–Pearson upper bound. Columns of a table, one row per
+    grid value. By position, not by the drawn value: a relative grid, a period rounded to whole
+    plant steps or a float32 value need not equal the grid's number."""
+    p = np.asarray(points, np.int64).ravel()
     f = np.asarray(flags, np.int64).ravel()
     rows = {"draws": [], "failures": [], "probability": [], "ci95_low": [], "ci95_high": [], "upper95": []}
-    for point in g:
-        at = np.all(v == point, axis=1)
+    for point in range(n_points):
+        at = p == point
         n, k = int(at.sum()), int(np.count_nonzero(f[at]))
         lo, hi = wilson_interval(k, n) if n else (np.nan, np.nan)
         for key, x in zip(rows, (n, k, k / n if n else np.nan, lo, hi, clopper_pearson_upper(k, n) if n else np.nan)):

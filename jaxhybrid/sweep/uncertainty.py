@@ -20,7 +20,8 @@ Distributions (of a number ``x``; ``mode`` says what it means):
 Drawable: the ``[scenario]`` truth and initial estimates, and the realistic loop's numbers
 (``[scenario]`` velocity_lag, force_bias, force_filter_tau; ``[controller]`` period and delay:
 a drawn period is rounded to a whole number of plant steps, a drawn delay to a whole number of
-periods, :mod:`jaxhybrid.loop.sampling`).
+periods, :mod:`jaxhybrid.loop.sampling`), and the dynamic plants' joint friction (``[scenario]``
+joint_damping, joint_friction: :mod:`jaxhybrid.plants.friction`).
 
 ``mode = "relative"``: value = nominal * x (``low = 0.8, high = 1.2`` is +-20 %);
 ``mode = "absolute"``: value = x, in the setting's own units.
@@ -48,9 +49,9 @@ from ..loop.scenario import initial_estimate
 # Drawable settings, in a fixed order: the order is part of each number's RNG key (stream).
 DRAWABLE = ("links", "theta0", "stiffness", "radius", "gap", "axis_offset", "axis_tilt_deg", "friction",
             "force_noise_std", "links_hat_scale", "stiffness_hat_scale", "masses", "masses_hat_scale",
-            "velocity_lag", "force_bias", "force_filter_tau", "period", "delay")
+            "velocity_lag", "force_bias", "force_filter_tau", "period", "delay", "joint_damping", "joint_friction")
 NOISE_STREAM = 13  # the per-draw sensor-noise key's stream index (the settings after it skip it)
-DYNAMIC_ONLY = ("masses", "masses_hat_scale")
+DYNAMIC_ONLY = ("masses", "masses_hat_scale", "joint_damping", "joint_friction")
 KINEMATIC_ONLY = ("velocity_lag",)
 
 DISTRIBUTIONS = {"uniform": ("low", "high"), "normal": ("mean", "std"), "lognormal": ("median", "sigma"),
