@@ -16,7 +16,7 @@ from ._headless import choose_gl as _choose_gl
 
 _choose_gl()  # before anything imports mujoco
 
-from .app.bench import bench  # noqa: E402
+from .app.bench import bench
 from .app.config import describe as describe_config, resolve as resolve_config
 from .app.reproduce import reproduce
 from .app.sweep import load as load_sweep, resolve as resolve_sweep, run as run_sweep
@@ -32,4 +32,11 @@ from .loop.scenario import build, make_draw, make_params, set_precision
 from .plants.base import Plant
 from .robot.mjcf import arm_mjcf, write_mjcf
 
+__all__ = [
+    "bench", "describe_config", "resolve_config", "reproduce", "load_sweep", "resolve_sweep", "run_sweep",
+    "resolve_tune", "run_tune", "use_cpu_cores", "ControllerOptions", "ControllerSettings", "Gains",
+    "InitialEstimates", "ConfigError", "Draw", "Loop", "LoopConfig", "Params", "Record", "LoopState", "init",
+    "step", "Summary", "status_name", "summary_to_dict", "rollout", "simulate", "simulate_batch", "build",
+    "make_draw", "make_params", "set_precision", "Plant", "arm_mjcf", "write_mjcf",
+]
 __version__ = "0.2.0"

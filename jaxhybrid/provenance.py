@@ -62,7 +62,7 @@ def cpu_isa() -> str:
 def xla_flags() -> str:
     """``XLA_FLAGS`` as it will be read, sorted, without the flags that change no number."""
     flags = os.environ.get("XLA_FLAGS", "").split()
-    return " ".join(sorted(f for f in flags if not f.split("=")[0] in NEUTRAL_XLA_FLAGS))
+    return " ".join(sorted(f for f in flags if f.split("=")[0] not in NEUTRAL_XLA_FLAGS))
 
 
 def provenance(**numeric_extra) -> dict:

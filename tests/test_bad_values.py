@@ -7,7 +7,7 @@ compiles a program of the closed loop."""
 from __future__ import annotations
 
 import pytest
-from conftest import EAGER_HELPERS, CompileWatch, expect_exit_2
+from conftest import expect_exit_2
 
 from jaxhybrid.app import config, reproduce, sweep, tune
 

@@ -67,6 +67,9 @@ def test_dynamic_adaptation_reduces_sigma(x64):
     assert peak_sigma(r1) < 0.2 * peak_sigma(r0), (peak_sigma(r1), peak_sigma(r0))
 
 
+@pytest.mark.slow  # ~180 s on 2 cores (a second float64 cascade program, simulate_batch's). The default run's
+# sibling: test_a_sweep_of_the_cascade_draws_masses_and_equals_single_runs (the sweep's vmapped block against
+# single runs, and a NaN draw flagged without touching its neighbour)
 def test_batched_cascade_equals_single_runs_and_flags_a_bad_draw(x64):
     """vmap over draws with other masses equals one-by-one runs; a NaN draw is flagged
     non_finite and leaves its neighbour unchanged."""
@@ -124,7 +127,9 @@ def test_a_sweep_of_the_cascade_draws_masses_and_equals_single_runs(x64, tmp_pat
     plant (the draws' tracking costs differ), and the sweep's block program (vmapped, metrics in the scan)
     gives each draw's metrics as its single run through the recorded rollout (runner.simulate:
     the program of test_batched_cascade_equals_single_runs_and_flags_a_bad_draw, same config),
-    to float64 round-off of batched against unbatched code (rtol 1e-8, as that test)."""
+    to float64 round-off of batched against unbatched code (rtol 1e-8, as that test); and a NaN
+    draw in the same block is flagged non_finite without touching its neighbour (as that test,
+    -m slow, does through simulate_batch)."""
     from jaxhybrid.app import sweep
     from jaxhybrid.sweep import block
     case = deep_merge(FREE, CHAIN, {"integrator": {"duration": 0.5}, "metrics": {"steady_start": 0.25}})
@@ -149,3 +154,12 @@ def test_a_sweep_of_the_cascade_draws_masses_and_equals_single_runs(x64, tmp_pat
             np.testing.assert_allclose(res[f"m.{k}"][i], v, rtol=1e-8, atol=1e-14, err_msg=k)
     # the peak torque is the first step's, the controller's (the same for both); the tracking is the plant's
     assert abs(res["m.cost_xi2"][0] - res["m.cost_xi2"][1]) > 1e-3 * res["m.cost_xi2"][0]
+    # A draw with a NaN mass, through the same compiled block program: flagged non_finite, and its
+    # neighbour's metrics are those of the sweep, bit for bit.
+    bad = nums._replace(masses=nums.masses.copy())
+    bad.masses[1, 0] = np.nan
+    summ_bad, _ = jax.tree_util.tree_map(np.asarray, block.block_program(p.config, p.stride, p.drawn, p.params,
+                                                                         p.basis, bad, keys))
+    assert summ_bad.flags[1] & metrics.NON_FINITE and not summ_bad.flags[0] & metrics.NON_FINITE
+    for k, v in summ_bad._asdict().items():
+        assert np.array_equal(v[0], res[f"m.{k}"][0], equal_nan=True), k

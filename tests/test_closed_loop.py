@@ -162,7 +162,7 @@ def test_rk4_1ms_agrees_with_0p1ms(x64):
 
 
 def _draw_batch(overrides_list):
-    draws, cfg0 = [], None
+    draws = []
     for ov in overrides_list:
         cfg = config.resolve(deep_merge(SHORT, ov))
         lc, params, draw = scenario.build(cfg)
@@ -175,7 +175,8 @@ def test_vmap_equals_loop_and_a_nan_draw_does_not_poison_the_batch(x64):
     amplifies rounding: in float32 (test_float32_matches_float64) eps32 = 1.2e-7 grows to <= 0.18 of
     k_hat_s along the run (gain 1.5e6), so eps64 = 2.2e-16 grows to <= 3.4e-10: rtol 5e-10."""
     F64 = {"integrator": {"dtype": "float64"}}
-    ovs = [F64, deep_merge(F64, {"scenario": {"links_hat_scale": 0.9, "stiffness": 1.5e4, "stiffness_hat_scale": 1 / 3}}),
+    ovs = [F64, deep_merge(F64, {"scenario": {"links_hat_scale": 0.9, "stiffness": 1.5e4,
+                                              "stiffness_hat_scale": 1 / 3}}),
            deep_merge(F64, {"scenario": {"radius": 0.3, "friction": 0.1}}),
            deep_merge(F64, {"scenario": {"links": [0.29, 0.22, 0.1]}})]  # another robot
     lc, params, draws = _draw_batch(ovs)
@@ -346,7 +347,6 @@ def test_nominal_surface_is_placed_from_each_draws_measured_p0():
     """The controller builds its nominal cylinder from the measured p(0) of its own draw, so a
     Monte-Carlo draw with other link lengths keeps the nominal gap (SPEC §3)."""
     from jaxhybrid.robot import kinematics
-    from jaxhybrid.control import controller
     from jaxhybrid.surface import penetration
     cfg = config.resolve({"scenario": {"links": [0.31, 0.2, 0.11], "nominal_gap": 0.015}})
     lc, params, draw = scenario.build(cfg)
@@ -364,7 +364,8 @@ def test_empty_steady_state_window_reports_nan_not_zero():
     ode = closed_loop.controller.ControllerODE(jnp.ones(3), jnp.asarray(1e-4), jnp.asarray(0.0),
                                                jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
     t = jnp.linspace(0.0, 1.0, 5)
-    s = metrics.summarize(closed_loop.LoopConfig(), acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
+    s = metrics.summarize(closed_loop.LoopConfig(), acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3),
+                          jnp.asarray(1e4))
     assert np.isnan(s.peak_xi_m) and np.isnan(s.rms_force_err_N)
 
 

@@ -92,7 +92,8 @@ def test_the_snapshot_round_trips_through_tomllib():
         assert back["scenario"]["radius"] == cfg["scenario"]["radius"]  # repr: the same float
         if over is None:
             assert cfg["task"]["points"] is None and "points" not in back["task"]  # None: left out
-    doc = {"gains": {"K_p": np.float64(0.1), "n": np.int64(3), "on": np.bool_(True), "L": np.array([1.5, 2.0], np.float32),
+    doc = {"gains": {"K_p": np.float64(0.1), "n": np.int64(3), "on": np.bool_(True),
+                     "L": np.array([1.5, 2.0], np.float32),
                      "M": np.eye(2), "t": (1, 2.5), "gone": None, "x": 2.0 ** -1074},
            "uncertainty": {"estimates": "nominal", "links": {"dist": "uniform", "low": np.float64(0.8)}}}
     assert tomllib.loads(config.to_toml(doc)) == {
@@ -140,7 +141,8 @@ def test_dynamic_plant_settings():
         config.resolve({"plant": {"kind": "chian"}})
     with pytest.raises(ConfigError, match=r"controller.normal_filter = 'first_order' with controller.estimator = "
                                           r"'force' and plant.kind = 'chain'.*allowed: normal_filter = 'second_order'"):
-        config.resolve({"plant": {"kind": "chain"}, "controller": {"estimator": "force", "normal_filter": "first_order"}})
+        config.resolve({"plant": {"kind": "chain"},
+                        "controller": {"estimator": "force", "normal_filter": "first_order"}})
     config.resolve({"plant": {"kind": "chain"}, "controller": {"estimator": "force"}})  # the second-order filter
     # A scalar K_d = 20 puts the light wrist past the sampled loop's stability (measured: NaN in 0.5 s).
     with pytest.raises(ConfigError, match=r"gains.K_d = 20.0.*joint 4 .*> 1 .*allowed: K_d_i <="):

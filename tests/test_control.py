@@ -286,6 +286,7 @@ def test_smooth_min_singular_value_has_the_singular_vector_derivative(x64):
         for j in range(6):
             E = np.zeros_like(A)
             E[i, j] = h
-            fd[i, j] = (np.linalg.svd(A + E, compute_uv=False)[-1] - np.linalg.svd(A - E, compute_uv=False)[-1]) / (2 * h)
+            fd[i, j] = (np.linalg.svd(A + E, compute_uv=False)[-1]
+                        - np.linalg.svd(A - E, compute_uv=False)[-1]) / (2 * h)
     np.testing.assert_allclose(g, fd, atol=1e-8)
     np.testing.assert_allclose(g, np.outer(U[:, -1], Vt[-1]) * np.sign(fd[0, 0] / (U[0, -1] * Vt[-1, 0])), atol=1e-8)

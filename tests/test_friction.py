@@ -68,6 +68,8 @@ def test_the_orientation_law_is_never_worse_than_the_classical_by_more_than_the_
     assert np.all(df_o <= (1 + MARGIN) * df_c), (df_o, df_c)
 
 
+@pytest.mark.slow  # ~85 s (a third 20-s program): the diagnosis behind the default second-order filter. The default
+# run keeps the second-order filter's own bounds (the tests above) on the same case
 def test_the_first_order_filter_whirls_under_friction():
     """The diagnosis: SPEC's first-order filter, whose derivative feeds omega_s, is fine without
     friction and rings at friction 0.3 (peak |xi| several times the frictionless one, the normal

@@ -57,7 +57,8 @@ def test_sweep_sections_get_a_did_you_mean(tmp_path, capsys, typo, hint):
     p = tmp_path / "s.toml"
     p.write_text(f"[{typo}]\n")
     err = _fails(capsys, ["sweep", "--config", str(p), "--out", str(tmp_path / "s")], f"did you mean {hint}?")
-    assert "sections: robot, surface, task, scenario, plant, gains, controller, integrator, metrics, sweep, uncertainty, tune" in err
+    assert ("sections: robot, surface, task, scenario, plant, gains, controller, integrator, metrics, sweep, "
+            "uncertainty, tune" in err)
 
 
 @pytest.mark.parametrize("command", ["reproduce", "sweep"])

@@ -76,7 +76,8 @@ def _rollout(backend, dyn, cases, n_steps):
              else dynamic.MjxPlant("euler", H, "spring", dyn, joint_friction=True))
 
     def one(tau6, b, fc, vs):
-        truth = dynamic.DynamicTruth(jnp.asarray(model.load(*dyn.key).a_k), jnp.asarray(dyn.mass0), None, jnp.zeros(()), q0,
+        truth = dynamic.DynamicTruth(jnp.asarray(model.load(*dyn.key).a_k), jnp.asarray(dyn.mass0), None,
+                                     jnp.zeros(()), q0,
                                      joint=JointFriction(jnp.full(6, b), jnp.full(6, fc), vs))
         tau = jnp.zeros(6).at[5].set(tau6)
         contact = dynamic.ContactState(jnp.zeros(3), jnp.zeros(()), jnp.zeros(3), jnp.zeros(()))

@@ -102,7 +102,8 @@ def test_the_lane_of_a_draw_is_what_changes_its_float32_bits(reference):
         nums, keys, _ = block.numbers_for(sw, p, np.asarray(indices))
         res = block.block_program(p.config, p.stride, p.drawn, put(p.params), put(p.basis), put(nums), put(keys))
         summ, series = jax.tree_util.tree_map(np.asarray, res)
-        return {**{f"m.{k}": v for k, v in summ._asdict().items()}, **{f"s.{k}": v for k, v in series._asdict().items()}}
+        return {**{f"m.{k}": v for k, v in summ._asdict().items()},
+                **{f"s.{k}": v for k, v in series._asdict().items()}}
 
     shifted = lanes(np.roll(np.arange(BLOCK), 1))  # draw i in lane i + 1
     assert any(shifted[k][1:].tobytes() != ref[k][:BLOCK - 1].tobytes() for k in shifted)

@@ -40,7 +40,8 @@ def test_both_loops_are_one_interface_selected_by_the_config():
         assert rollout.select(base.LoopConfig(plant=kind)) is cascade.LOOP
     for loop in (kinematic.LOOP, cascade.LOOP):
         assert isinstance(loop, base.Loop)
-        assert all(callable(f) for f in (loop.init, loop.step, loop.record, loop.probe, loop.estimates, loop.own_adjoint))
+        assert all(callable(f) for f in (loop.init, loop.step, loop.record, loop.probe, loop.estimates,
+                                         loop.own_adjoint))
         # The step's own reverse mode: both pieces or neither (the rollout runs them, loop.rollout).
         assert (loop.step_with_slopes is None) == (loop.step_vjp is None)
     assert callable(kinematic.LOOP.step_vjp) and cascade.LOOP.step_vjp is None
@@ -105,7 +106,8 @@ def test_a_parquet_table_holds_the_csvs_values(tmp_path):
     import numpy as np
     import pyarrow.parquet as pq
     cols = {"x": np.array([0.1, 1 / 3, np.nan, 1e-300, -2.5e17]), "x32": np.array([0.1, 2, 3, np.nan, 5], np.float32),
-            "n": np.arange(5, dtype=np.int64), "s": np.array(list("abcde")), "b": np.array([True, False, True, False, True]),
+            "n": np.arange(5, dtype=np.int64), "s": np.array(list("abcde")),
+            "b": np.array([True, False, True, False, True]),
             "opt": [1.5, None, float("nan"), 2, None], "name": ["u", None, "w", "x", "y"],
             "mixed": ["a", 1.5, None, 2, True], "none": [None] * 5}
     kinds = {"x": "f", "x32": "f", "n": "i", "s": "s", "b": "b", "opt": "f", "name": "s", "mixed": "s", "none": "f"}

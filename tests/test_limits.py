@@ -205,7 +205,8 @@ def test_one_saturated_joint_clips_to_its_limit_holds_the_adaptation_and_leaves_
     np.testing.assert_array_equal(o1.tau, want)
     np.testing.assert_array_equal(d1.a_hat_d, np.zeros_like(d0.a_hat_d))
     Y_s = dynamic.static_regressor(meas.theta, meas.f, robot=lc.robot)
-    static = np.asarray(jnp.where(state.ctrl.kin.in_contact, dynamic.static_rate(params.dgains.Gamma_s, Y_s, o0.sigma), 0.0))
+    static = np.asarray(jnp.where(state.ctrl.kin.in_contact,
+                                  dynamic.static_rate(params.dgains.Gamma_s, Y_s, o0.sigma), 0.0))
     np.testing.assert_allclose(k1.a_hat, np.asarray(k0.a_hat) - static, rtol=0, atol=1e-6 * np.abs(k0.a_hat).max())
     for name in ("phi_hat", "f_m", "z_v"):
         np.testing.assert_array_equal(getattr(k1, name), getattr(k0, name))
@@ -213,7 +214,8 @@ def test_one_saturated_joint_clips_to_its_limit_holds_the_adaptation_and_leaves_
     Y_d = dynamic.slotine_li_regressor(lc.robot, meas.theta, meas.theta_dot, o1.theta_r_dot, o1.theta_r_ddot,
                                        state.ctrl.kin.ode.a_hat, params.dsettings.gravity)
     off = dynamic.static_offset(lc.robot, meas.theta, meas.f)
-    model_tau = np.asarray(Y_d @ state.ctrl.dyn.a_hat_d + Y_s @ state.ctrl.kin.ode.a_hat + (0.0 if off is None else off))
+    model_tau = np.asarray(Y_d @ state.ctrl.dyn.a_hat_d + Y_s @ state.ctrl.kin.ode.a_hat
+                           + (0.0 if off is None else off))
     sigma, K_d = np.asarray(o1.sigma), np.asarray(params.dgains.K_d)
     rest = np.arange(6) != j
     scale = np.abs(model_tau).max()

@@ -21,7 +21,8 @@ from jaxhybrid.robot import model
 def test_the_checked_path_is_the_controllers_desired_path(x64, task_table):
     """desired_path (numpy, nothing compiled) equals control.task.reference under jit, float64,
     moved the nominal gap along the approach; task.scale scales it."""
-    cfg = config.resolve({"robot": {"model": "ur5e"}, "task": {**task_table, "scale": 0.7}, "integrator": {"duration": 12.0}})
+    cfg = config.resolve({"robot": {"model": "ur5e"}, "task": {**task_table, "scale": 0.7},
+                          "integrator": {"duration": 12.0}})
     p0 = np.array([0.3, -0.1, 0.4])
     times = np.linspace(0.0, 12.0, 49)
     spec, s = scenario.task_spec(cfg["task"]), cfg["scenario"]
@@ -74,4 +75,5 @@ def test_an_offset_before_the_first_joint_belongs_to_the_base():
 
 def kinematics_tool(loaded, q):
     from jaxhybrid.robot import kinematics
-    return np.asarray(kinematics.tool_position(loaded.robot, jnp.asarray(q, jnp.float32), jnp.asarray(loaded.a_k, jnp.float32)))
+    return np.asarray(kinematics.tool_position(loaded.robot, jnp.asarray(q, jnp.float32),
+                                               jnp.asarray(loaded.a_k, jnp.float32)))

@@ -66,7 +66,8 @@ def out_of_range(f):
     return st.one_of(*opts)
 
 
-numeric = [(s, k, f) for s, k, f in FIELDS if f.choices is None and f.kind != "bool" and (f.lo is not None or f.hi is not None)]
+numeric = [(s, k, f) for s, k, f in FIELDS
+           if f.choices is None and f.kind != "bool" and (f.lo is not None or f.hi is not None)]
 identifier = st.text(string.ascii_lowercase + "_", min_size=2, max_size=12)
 
 
@@ -83,7 +84,8 @@ def faulty_documents(draw):
         return f"[{name}]\nx = 1\n", f"[{name}]"
     if kind == "unknown_key":
         sec = draw(st.sampled_from(sorted(SCHEMAS)))
-        key = draw(identifier.filter(lambda k: k not in SCHEMAS[sec] and not (sec == "tune" and k in ("gains", "cost"))))
+        key = draw(identifier.filter(lambda k: k not in SCHEMAS[sec]
+                                     and not (sec == "tune" and k in ("gains", "cost"))))
         return f"[{sec}]\n{key} = 1\n", f"{sec}.{key}"
     if kind == "wrong_type":
         sec, key, f = draw(st.sampled_from(FIELDS))
@@ -170,7 +172,8 @@ def faulty_uncertainty(draw):
                                  "missing_argument", "not_a_table", "estimates", "not_drawable"]))
     field = f"uncertainty.{name}"
     if kind == "dist":
-        body["dist"] = draw(st.one_of(not_a_number(), st.integers(-3, 3), words.filter(lambda w: w not in unc.DISTRIBUTIONS)))
+        body["dist"] = draw(st.one_of(not_a_number(), st.integers(-3, 3),
+                                      words.filter(lambda w: w not in unc.DISTRIBUTIONS)))
         field += ".dist"
     elif kind == "mode":
         body["mode"] = draw(st.one_of(not_a_number(), st.integers(-3, 3), words.filter(lambda w: w not in unc.MODES)))

@@ -315,15 +315,19 @@ def test_a_joint_off_the_chain_is_refused_for_dynamic_plants_only(tmp_path):
     assert e.value.field == "robot.model"
 
 
-@pytest.mark.slow  # 70-110 s on 2 cores: kept out of CI's 20-min run (the paper arm's case of it runs there)
-def test_chain_and_mjx_cascades_agree_on_the_ur5e():
+@pytest.mark.slow  # 70-110 s on 2 cores each: kept out of CI's 20-min run (the paper arm's case of it runs
+@pytest.mark.parametrize("friction", [False, True])  # there, and tests/test_joint_friction.py's steps)
+def test_chain_and_mjx_cascades_agree_on_the_ur5e(friction):
     """The UR5e's own MJCF in MJX (its motors replaced by one gear-1 motor per joint,
     plants.dynamic.robot_mujoco) and the lumped chain plant run the same sampled cascade to
     round-off over 0.3 s, with the adaptation running and drawn masses (as
     tests/test_cascade.py for the paper's arm: one step of either agrees with MuJoCo C to
-    1e-12 relative, and the contracting loop does not grow it)."""
+    1e-12 relative, and the contracting loop does not grow it); and with joint friction
+    (plants.friction: both step it the same way)."""
+    joints = {"joint_damping": [2.0, 2.0, 1.0, 0.5, 0.5, 0.5], "joint_friction": [3.0, 3.0, 2.0, 1.0, 1.0, 1.0]}
     short = {"robot": {"model": "ur5e"}, "surface": {"kind": "sphere"},
-             "scenario": {"radius": 0.15, "nominal_radius": 0.15, "masses": [3.0, 9.0, 2.5, 1.5, 1.2, 0.4]},
+             "scenario": {"radius": 0.15, "nominal_radius": 0.15, "masses": [3.0, 9.0, 2.5, 1.5, 1.2, 0.4],
+                          **(joints if friction else {})},
              "integrator": {"duration": 0.3, "dtype": "float64"}, "metrics": {"steady_start": 0.1}}
     m_c, _, rc = run_cached(short, {"plant": {"kind": "chain"}})
     m_x, _, rx = run_cached(short, {"plant": {"kind": "mjx"}})

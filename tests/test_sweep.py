@@ -23,7 +23,7 @@ import pytest
 
 from jaxhybrid.app import config, sweep
 from jaxhybrid.app import uncertainty as uncertainty_table
-from jaxhybrid.loop import metrics, scenario
+from jaxhybrid.loop import metrics
 from jaxhybrid.loop import rollout as runner
 from jaxhybrid.sweep import block, statistics, store, uncertainty
 from jaxhybrid.errors import ConfigError
@@ -221,11 +221,14 @@ def test_a_non_finite_draw_leaves_the_others_alone(reference):
     bad.links[1] = np.nan
     run = lambda n: jax.tree_util.tree_map(np.asarray, block.block_program(p.config, p.stride, p.drawn, p.params,
                                                                            p.basis, n, keys))
-    (s_ok, _), (s_bad, series_bad) = run(nums), run(bad)
+    (s_ok, series_ok), (s_bad, series_bad) = run(nums), run(bad)
     assert s_bad.flags[1] & metrics.NON_FINITE and not s_ok.flags[1] & metrics.NON_FINITE
     for k, v in s_ok._asdict().items():
         w = getattr(s_bad, k)
         assert np.array_equal(np.delete(v, 1, 0), np.delete(w, 1, 0), equal_nan=True), k
+    same = jax.tree_util.tree_map(lambda a, b: np.array_equal(np.delete(a, 1, 0), np.delete(b, 1, 0), equal_nan=True),
+                                  series_ok, series_bad)
+    assert all(jax.tree_util.tree_leaves(same))  # the other draws' series too
 
 
 def test_outputs_table_summary_and_figures(reference):

@@ -20,7 +20,8 @@ URDF = """<?xml version="1.0"?>
   <link name="base_link">
     <visual><geometry><mesh filename="package://six_r_description/meshes/base.dae"/></geometry></visual>
     <collision><geometry><mesh filename="package://six_r_description/meshes/base.stl"/></geometry></collision>
-    <inertial><mass value="4.0"/><origin xyz="0 0 0.05"/><inertia ixx="0.0044" ixy="0" ixz="0" iyy="0.0044" iyz="0" izz="0.0072"/></inertial>
+    <inertial><mass value="4.0"/><origin xyz="0 0 0.05"/>\
+<inertia ixx="0.0044" ixy="0" ixz="0" iyy="0.0044" iyz="0" izz="0.0072"/></inertial>
   </link>
 {links}
   <link name="tool0"/>
@@ -50,7 +51,8 @@ def urdf_text(effort=150.0, velocity=3.14):
         limit = (f'<limit effort="{effort}" velocity="{velocity}"/>' if kind == "continuous" else
                  f'<limit lower="-3.0" upper="3.0" effort="{effort}" velocity="{velocity}"/>')
         joints.append(f'  <joint name="j{i + 1}" type="{kind}"><parent link="{"base_link" if i == 0 else f"link{i}"}"/>'
-                      f'<child link="link{i + 1}"/><origin xyz="{" ".join(map(str, xyz))}" rpy="{" ".join(map(str, rpy))}"/>'
+                      f'<child link="link{i + 1}"/><origin xyz="{" ".join(map(str, xyz))}"'
+                      f' rpy="{" ".join(map(str, rpy))}"/>'
                       f'<axis xyz="{" ".join(map(str, axis))}"/>{limit}</joint>')
     return URDF.format(links=links, joints="\n".join(joints))
 

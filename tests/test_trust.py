@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import EAGER_HELPERS, CompileWatch, expect_exit_2
+from conftest import expect_exit_2
 
 from jaxhybrid import files, provenance
 from jaxhybrid.app import bench, cli, sweep, tune, xla_flags

@@ -44,10 +44,9 @@ from . import config, run_folder
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad",
            "tune-grad-chain", "tune-step")
-# tune-grad-chain: the cascade tuner's plant and gains (experiments/tune_cascade.toml)
-TUNE_CASCADE = {"plant": {"kind": "chain", "integrator": "euler"}, "scenario": {"masses_hat_scale": 0.8},
-                "gains": {"K_d": [20.0, 20.0, 10.0, 2.0, 2.0, 1.0], "Lambda_d": 20.0, "Gamma_d": 20.0},
-                "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"]}}
+# tune-grad-chain: the cascade tuner's plant and tuned gains (experiments/tune_cascade.toml), at their
+# default values, which that file restates for its reader
+TUNE_CASCADE = {"plant": {"kind": "chain"}, "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"]}}
 ROBOT_SCHEMES = SCHEMES[:5]  # the schemes --robot applies to (sweep-block and tune-grad time the paper's programs)
 SWEEP_BLOCK_HORIZON_S = 2.0
 
@@ -106,17 +105,17 @@ def paired_ratio(times, reference_times) -> float:
 def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
     """The sweep's block program on one device: ``batch`` distinct draws, 2 s of simulated time."""
     from . import sweep
-    sw = sweep.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
-                        "sweep": {"block": batch, "draws": batch}})
-    p = block.plan(sw)
-    nums, keys, _ = block.numbers_for(sw, p, np.arange(batch))
+    sweep_case = sweep.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                                "sweep": {"block": batch, "draws": batch}})
+    plan = block.plan(sweep_case)
+    nums, keys, _ = block.numbers_for(sweep_case, plan, np.arange(batch))
     dev = jax.devices()[0]
     nums, keys = jax.device_put((nums, keys), dev)
-    call = lambda: jax.block_until_ready(block.block_program(p.config, p.stride, p.drawn, p.params, p.basis,
-                                                             nums, keys))
+    call = lambda: jax.block_until_ready(block.block_program(plan.config, plan.stride, plan.drawn, plan.params,
+                                                             plan.basis, nums, keys))
     med, times, compile_s = _median_time(call, repeats)
-    n = p.config.n_steps
-    return {"scheme": "sweep-block", "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+    n = plan.config.n_steps
+    return {"scheme": "sweep-block", "integrator": plan.config.integrator, "dt": plan.config.dt, "dtype": dtype,
             "batch": batch, "devices": 1, "env_steps_per_s": batch * n / med, "compile_s": compile_s,
             "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times}
 
@@ -126,33 +125,34 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
     from ..tune import gain_space, objective, optimizer
     from . import tune
     over = [TUNE_CASCADE] if scheme == "tune-grad-chain" else []
-    tn = tune.resolve(*over, {"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
-                              "tune": {"batch": batch}})
-    st = tune.setup_of(tn)
-    p = st.plan
-    nums, keys, _ = block.numbers_for(st.train, p, np.arange(batch))
-    (nums, keys), _ = devices.shard_batch((block.batched(p, nums, batch), keys), batch)
-    theta = gain_space.initial(tn.space, p.dtype)
-    seg = optimizer.gradient_segment(st, batch)  # the tuner's choices: its gradient program and its forward one
-    args = (p.config, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
-    fwd_args = (p.config, tn.settings["segment_records"], *args[2:])
+    tune_case = tune.resolve(*over, {"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                                     "tune": {"batch": batch}})
+    setup = tune.setup_of(tune_case)
+    plan = setup.plan
+    nums, keys, _ = block.numbers_for(setup.train, plan, np.arange(batch))
+    (nums, keys), _ = devices.shard_batch((block.batched(plan, nums, batch), keys), batch)
+    theta = gain_space.initial(tune_case.space, plan.dtype)
+    seg = optimizer.gradient_segment(setup, batch)  # the tuner's choices: its gradient program and its forward one
+    args = (plan.config, seg, tune_case.space, setup.weights, theta, plan.params, plan.basis, nums, keys)
+    fwd_args = (plan.config, tune_case.settings["segment_records"], *args[2:])
     extra = {}
     if scheme == "tune-step":
         grad_call = lambda: extra.update(
-            gradient_draws=optimizer.batch_gradient(st, theta, np.arange(batch)).gradient_draws)
+            gradient_draws=optimizer.batch_gradient(setup, theta, np.arange(batch)).gradient_draws)
     else:
         grad_call = lambda: jax.block_until_ready(objective.batch_value_and_grad(*args))
     timed = _interleaved_times({"forward": lambda: jax.block_until_ready(objective.batch_value(*fwd_args)),
                                 "gradient": grad_call}, repeats)
     fwd, fwd_times, fwd_compile = timed["forward"]
     grad, times, compile_s = timed["gradient"]
-    n = p.config.n_steps
-    return {**extra, "scheme": scheme, "integrator": p.config.integrator, "dt": p.config.dt, "dtype": dtype,
+    n = plan.config.n_steps
+    return {**extra, "scheme": scheme, "integrator": plan.config.integrator, "dt": plan.config.dt, "dtype": dtype,
             "batch": batch, "devices": len(jax.devices()), "env_steps_per_s": batch * n / grad,
             "forward_env_steps_per_s": batch * n / fwd, "grad_over_forward": paired_ratio(times, fwd_times),
             "compile_s": compile_s, "forward_compile_s": fwd_compile, "steps_per_repeat": n, "repeats": repeats,
             "median_s": grad, "times_s": times, "forward_median_s": fwd, "forward_times_s": fwd_times,
-            "gains": list(tn.space.names), "segment_records": tn.settings["segment_records"], "gradient_segment": seg}
+            "gains": list(tune_case.space.names), "segment_records": tune_case.settings["segment_records"],
+            "gradient_segment": seg}
 
 
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
@@ -229,7 +229,8 @@ def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, 
                 r["machine"] = info
                 records.append(r)
                 extra = (f", {r['grad_over_forward']:.1f}x the forward pass" if "grad_over_forward" in r else "")
-                log(f"{robot or 'paper':6s} {scheme:13s}  {dtype}  batch {b:5d}: {r['env_steps_per_s']:12,.0f} env-steps/s  "
+                log(f"{robot or 'paper':6s} {scheme:13s}  {dtype}  batch {b:5d}: "
+                    f"{r['env_steps_per_s']:12,.0f} env-steps/s  "
                     f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps{extra})")
                 # bench.json is rewritten (atomically) after every point: an interrupted bench keeps
                 # what it measured

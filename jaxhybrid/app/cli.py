@@ -38,8 +38,8 @@ def _add_reproduce(sub):
 
 
 def _add_video(sub):
-    p = sub.add_parser("animate", help="render a reproduce run to MP4 (or GIF): the arm, the surface, the path, "
-                                       "the force",
+    short = "render a reproduce run to MP4 (or GIF): the arm, the surface, the path, the force"
+    p = sub.add_parser("animate", help=short,
                        description="Render a recorded run of a `jaxhybrid reproduce` folder with MuJoCo's offscreen "
                                    "renderer: the true arm and surface, the desired path (green), the path so far "
                                    "(orange), the measured contact force as an arrow (red), the time and the errors. "
@@ -47,7 +47,8 @@ def _add_video(sub):
                                    "Without a display it renders with EGL (MUJOCO_GL=egl) or OSMesa.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder of `jaxhybrid reproduce`")
     p.add_argument("--run", default=None, metavar="NAME", help="which run (default: the first, paper)")
-    p.add_argument("--out", default=None, metavar="FILE", help="the video file, .mp4 or .gif (default: RUN_DIR/NAME.mp4)")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="the video file, .mp4 or .gif (default: RUN_DIR/NAME.mp4)")
     p.add_argument("--fps", type=float, default=30.0, help="frames per second (default 30)")
     p.add_argument("--speed", type=float, default=1.0, help="playback speed, times real time (default 1)")
     p.add_argument("--size", default="640x480", metavar="WxH", help="frame size in pixels (default 640x480)")
@@ -82,7 +83,8 @@ def _add_bench(sub):
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per point (>= 3)")
     p.add_argument("--seconds", type=float, default=1.0, help="target wall time of one repeat")
     p.add_argument("--robot", default=None, metavar="NAME",
-                   help="robot.model of the kinematic, plant and cascade schemes: paper (default), ur5e, panda or an MJCF file")
+                   help="robot.model of the kinematic, plant and cascade schemes: paper (default), ur5e, panda "
+                        "or an MJCF file")
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
                         "tune-grad-chain tune-step (default: all)")
@@ -142,7 +144,8 @@ def _add_tune(sub):
     p = sub.add_parser("tune", help="tune gains by gradient descent (or CMA-ES) over uncertain robots; write "
                                     "gains.toml",
                        description="Tune the [tune] gains with optax on the gradient of the cost J through "
-                                   "the whole rollout (or with CMA-ES on J alone: --method cmaes), over a training batch of draws from [uncertainty] "
+                                   "the whole rollout (or with CMA-ES on J alone: --method cmaes), over a training "
+                                   "batch of draws from [uncertainty] "
                                    "(mean or CVaR of J), then evaluate the initial and the tuned gains on "
                                    "held-out draws with the sweep. Writes DIR/gains.toml (for --gains), "
                                    "history.csv, loss.png, tune.json, evaluation.csv and heldout/. "
@@ -160,7 +163,8 @@ def _add_tune(sub):
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--format", default="csv", metavar="FORMAT",
-                   help="the tables' format (history, evaluation and the held-out sweeps'): csv (the default) or parquet (needs pyarrow: "
+                   help="the tables' format (history, evaluation and the held-out sweeps'): csv (the default) "
+                        "or parquet (needs pyarrow: "
                         "pip install 'jaxhybrid[parquet]')")
     _add_cache(p)
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
@@ -176,8 +180,8 @@ def _add_ignore_provenance(p, where, what):
 def _tune(args) -> int:
     from . import tune
     over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws, method=args.method)
-    tn = tune.resolve(args.config, {"tune": over} if over else None)
-    tune.run(args.out, tn, progress=not args.quiet, figures=not args.no_figures,
+    tune_case = tune.resolve(args.config, {"tune": over} if over else None)
+    tune.run(args.out, tune_case, progress=not args.quiet, figures=not args.no_figures,
              ignore_provenance=args.ignore_provenance, table_format=args.format)
     return 0
 
@@ -200,12 +204,12 @@ def _sweep(args) -> int:
                   memory_budget_mb=args.memory_budget)
     gains = config_mod.load_gains(args.gains) if args.gains else None
     grid = sweep.grid_table(args.grid) if args.grid else None
-    sw = sweep.resolve(args.config, gains, {"sweep": over} if over else None, grid)
+    sweep_case = sweep.resolve(args.config, gains, {"sweep": over} if over else None, grid)
     pid, count = 0, 1
     if args.coordinator:
         import jax
         pid, count = jax.process_index(), jax.process_count()
-    sweep.run(args.out, sw, progress=not args.quiet, process_index=pid, process_count=count,
+    sweep.run(args.out, sweep_case, progress=not args.quiet, process_index=pid, process_count=count,
               figures=not args.no_figures, ignore_provenance=args.ignore_provenance,
               table_format=args.format)
     return 0
@@ -220,7 +224,8 @@ def main(argv=None) -> int:
     _add_sweep(sub)
     _add_tune(sub)
     _add_video(sub)
-    p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true parameters) with the surface, for MuJoCo's viewer",
+    p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true parameters) with the surface, for MuJoCo's "
+                                           "viewer",
                        description="Write the robot's MJCF (the paper's arm: generated from the DH table) with "
                                    "the config's true kinematic parameters and the true surface (a cylinder, sphere or "
                                    "plane geom named 'surface').")
@@ -318,13 +323,13 @@ def _config(args) -> int:
     import jax
     doc = cm.load_toml(args.config)
     if "tune" in doc:
-        tn = tune.resolve(args.config)
-        print(tune.snapshot(tn))
-        print(sweep.format_work(tune.planned_work(tn, len(jax.devices())), "planned tuning work"))
+        tune_case = tune.resolve(args.config)
+        print(tune.snapshot(tune_case))
+        print(sweep.format_work(tune.planned_work(tune_case, len(jax.devices())), "planned tuning work"))
     elif "sweep" in doc or "uncertainty" in doc:
-        sw = sweep.resolve(args.config)
-        print(sweep.snapshot(sw))
-        print(sweep.format_work(sweep.planned_work(sw, len(jax.devices()))))
+        sweep_case = sweep.resolve(args.config)
+        print(sweep.snapshot(sweep_case))
+        print(sweep.format_work(sweep.planned_work(sweep_case, len(jax.devices()))))
     else:
         cfg = cm.resolve(args.config)
         print(cm.to_toml(cfg))
@@ -356,10 +361,7 @@ def describe_robot(loaded) -> str:
 def _dispatch(args) -> int:
     _check_paths(args)
     if args.command == "reproduce":
-        from .reproduce import ALL_RUNS, reproduce
-        bad = [r for r in (args.runs or []) if r not in ALL_RUNS]
-        if bad:
-            raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ALL_RUNS)}")
+        from .reproduce import reproduce
         over = {}
         if args.plant is not None:
             over["plant"] = {"kind": args.plant}

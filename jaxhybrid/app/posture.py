@@ -140,7 +140,8 @@ def _check_path(cfg, loaded, m, d, theta0, p0, R0, bound) -> None:
             raise ConfigError(
                 f"scenario.task_radius: the desired path leaves the arm's reach at t = {t:.2f} s: the tool gets "
                 f"within {miss * 1e3:.1f} mm of the path's point {np.round(target, 4).tolist()} on the surface "
-                f"(its attitude the contact's); allowed: a smaller task (task.scale, scenario.task_radius, the raster's or the "
+                f"(its attitude the contact's); allowed: a smaller task (task.scale, scenario.task_radius, "
+                f"the raster's or the "
                 f"waypoints' size) or a surface and posture nearer the arm", field="scenario.task_radius")
         sig = _sigma_min(J)
         if sig < bound:

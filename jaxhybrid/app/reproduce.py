@@ -99,6 +99,13 @@ def default_runs(plant: str) -> list[str]:
     return list(ABLATIONS) + ([] if plant == "kinematic" else list(DYNAMIC_ABLATIONS))
 
 
+def check_runs(runs) -> None:
+    """The --runs names (None: the defaults) must be runs of :data:`ALL_RUNS`."""
+    bad = [r for r in (runs or []) if r not in ALL_RUNS]
+    if bad:
+        raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ALL_RUNS)}", field="--runs")
+
+
 def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | None = None,
               overrides: dict | None = None, runs=None, figures: bool = True,
               log=print, gains_file: str | Path | None = None, table_format: str = "csv",
@@ -110,16 +117,14 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
     tune``'s gains.toml) applied over the config file. ``table_format``: "csv" or "parquet",
     the format of the metrics table (``--format``). ``video``: also render the paper run (the
     first run where ``paper`` is not among them) to ``RUN.mp4`` (``jaxhybrid animate``)."""
-    fmt = tables.table_format(table_format)  # before any work
+    check_runs(runs)  # before any work
+    fmt = tables.table_format(table_format)
     if video:
         from . import video as video_mod
         video_mod.check_can_render()  # a machine that cannot render says so before any compilation
     gains = config_mod.load_gains(gains_file) if gains_file else None
     base = config_mod.resolve(config_file, gains, overrides)  # validation before any compilation
     runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)
-    bad = [r for r in runs if r not in ALL_RUNS]
-    if bad:
-        raise ConfigError(f"run {bad[0]!r}: unknown; allowed: {', '.join(ALL_RUNS)}", field="--runs")
     if base["plant"]["kind"] == "kinematic" and any(r in DYNAMIC_ABLATIONS for r in runs):
         raise ConfigError("run 'no_dynamic_adaptation' needs a dynamic plant (--plant chain or mjx)", field="--runs")
     cfgs = {name: config_mod.resolve(base, ALL_RUNS[name]) for name in runs}

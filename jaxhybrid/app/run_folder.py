@@ -153,7 +153,8 @@ def precheck(out, kind: str, field: str = "--out") -> Path:
                 os.close(fd)
     here = next(q for q in (folder, *folder.parents) if q.exists())
     if not os.access(here, os.W_OK | os.X_OK):
-        reason = "Read-only file system" if _read_only(here) else "Permission denied: see its permissions and attributes (lsattr)"
+        reason = ("Read-only file system" if _read_only(here)
+                  else "Permission denied: see its permissions and attributes (lsattr)")
         raise RunError(f"{field} {folder}: cannot write there ({reason} at {here}); give a folder you can write",
                        field=field)
     return folder

@@ -33,7 +33,8 @@ SWEEP_SCHEMA = {
     "seed": Field(0, "seed of the draws: draw i depends only on (seed, i)", 0, 2**31 - 1, kind="int"),
     "draws": Field(4096, "number of draws", 1, 10**8, kind="int"),
     "block": Field(0, "draws vmapped per device in one compiled call (0: the largest power of two "
-               "<= 1024 that fits memory_budget_mb and is not far above draws/2); part of the float32 round-off, pinned per run folder",
+               "<= 1024 that fits memory_budget_mb and is not far above draws/2); part of the float32 round-off, "
+               "pinned per run folder",
                0, 65536, kind="int"),
     "chunk": Field(0, "draws per checkpoint file (0: one block); the grid every process of a run shares; "
                "does not change results", 0, 10**8, kind="int"),
@@ -120,19 +121,20 @@ REFERENCE_RATE = {"kinematic": 3.9e5, "chain": 2.8e5, "mjx": 1.1e5}
 FLOAT64_FACTOR = 0.75
 
 
-def planned_work(sw: Sweep, devices: int) -> dict:
-    """What a run of ``sw`` will do, from shapes only (nothing compiled): draws, block, blocks,
+def planned_work(sweep_case: Sweep, devices: int) -> dict:
+    """What a run of ``sweep_case`` will do, from shapes only (nothing compiled): draws, block, blocks,
     chunks, memory per device and for the results, steps, and a rough time on ``devices``."""
-    p = plan(sw)
-    n = sw.settings["draws"]
-    chunk = executor.chunk_size(sw, p)
-    rate = REFERENCE_RATE[sw.cfg["plant"]["kind"]] * (FLOAT64_FACTOR if p.dtype == np.float64 else 1.0)
-    env_steps = n * p.config.n_steps
-    return {"draws": n, "block": p.block, "blocks": -(-n // p.block), "chunk": chunk, "chunks": -(-n // chunk),
-            "devices": devices, "steps_per_draw": p.config.n_steps, "env_steps": env_steps,
-            "memory_per_device_mib": _sig(block.memory_in_flight(p) / 2**20),
-            "memory_budget_mib": sw.settings["memory_budget_mb"],
-            "results_memory_mib": _sig(block.results_memory(p, n) / 2**20),
+    sweep_plan = plan(sweep_case)
+    n = sweep_case.settings["draws"]
+    chunk = executor.chunk_size(sweep_case, sweep_plan)
+    rate = REFERENCE_RATE[sweep_case.cfg["plant"]["kind"]] * (FLOAT64_FACTOR if sweep_plan.dtype == np.float64 else 1.0)
+    env_steps = n * sweep_plan.config.n_steps
+    return {"draws": n, "block": sweep_plan.block, "blocks": -(-n // sweep_plan.block), "chunk": chunk,
+            "chunks": -(-n // chunk), "devices": devices, "steps_per_draw": sweep_plan.config.n_steps,
+            "env_steps": env_steps,
+            "memory_per_device_mib": _sig(block.memory_in_flight(sweep_plan) / 2**20),
+            "memory_budget_mib": sweep_case.settings["memory_budget_mb"],
+            "results_memory_mib": _sig(block.results_memory(sweep_plan, n) / 2**20),
             "estimated_s": _sig(env_steps / (rate * devices))}
 
 
@@ -149,31 +151,33 @@ def format_work(work: dict, title: str = "planned work") -> str:
     return "\n".join(lines)
 
 
-def snapshot(sw: Sweep) -> str:
+def snapshot(sweep_case: Sweep) -> str:
     """The run folder's config.toml: everything that defines the results."""
-    return config_mod.to_toml(snapshot_tables(sw))
+    return config_mod.to_toml(snapshot_tables(sweep_case))
 
 
-def snapshot_tables(sw: Sweep) -> dict:
+def snapshot_tables(sweep_case: Sweep) -> dict:
     """What config.toml holds, as tables: the experiment's, then [sweep] and [uncertainty] (with
     one [uncertainty.NAME] per drawn setting)."""
-    return {**sw.cfg, "sweep": sw.settings, "uncertainty": sw.model.to_dict()}
+    return {**sweep_case.cfg, "sweep": sweep_case.settings, "uncertainty": sweep_case.model.to_dict()}
 
 
-def fingerprint(sw: Sweep) -> str:
-    s = {k: v for k, v in sw.settings.items() if k not in RESULT_NEUTRAL}
-    text = json.dumps([sw.cfg, s, sw.model.to_dict(), config_mod.robot_digest(sw.cfg)], sort_keys=True, default=str)
+def fingerprint(sweep_case: Sweep) -> str:
+    s = {k: v for k, v in sweep_case.settings.items() if k not in RESULT_NEUTRAL}
+    text = json.dumps([sweep_case.cfg, s, sweep_case.model.to_dict(), config_mod.robot_digest(sweep_case.cfg)],
+                      sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def check(sw: Sweep, indices) -> None:
+def check(sweep_case: Sweep, indices) -> None:
     """Every draw's values are in range, before anything compiles (cheap: host numpy), in slices
     of :data:`CHECK_SLICE` draws so that the memory does not grow with the draws."""
     for at in range(0, len(indices), CHECK_SLICE):  # indices: an array or a range (never materialised)
         part = np.asarray(indices[at:at + CHECK_SLICE])
-        values = draw_values(sw.model, drawable_settings(sw.cfg), sw.settings["seed"], part)
-        uncertainty.check_values(values, sw.cfg, part)
-        uncertainty.check_estimates(values, sw.cfg["scenario"], sw.cfg["controller"], sw.model.estimates, part)
+        values = draw_values(sweep_case.model, drawable_settings(sweep_case.cfg), sweep_case.settings["seed"], part)
+        uncertainty.check_values(values, sweep_case.cfg, part)
+        uncertainty.check_estimates(values, sweep_case.cfg["scenario"], sweep_case.cfg["controller"],
+                                    sweep_case.model.estimates, part)
 
 
 def read_record(out: Path) -> dict | None:
@@ -225,15 +229,15 @@ def changed_settings(snapshot_path: Path, new_snapshot: str, ignore: tuple = (),
     return "; ".join(found[:limit]) + more
 
 
-def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0) -> dict:
+def pin(out: Path, sweep_case: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0) -> dict:
     """config.toml + sweep.json pin what the folder holds: a different sweep is refused, and so
     is a resume under other versions, flags or CPU (:func:`jaxhybrid.provenance.check`) unless
     ``ignore_provenance`` (``--ignore-provenance``; sweep.json then keeps the earlier ones).
     Process 0 writes them; the other processes wait up to ``wait_s`` for process 0's and are
     checked against it, so every process of a run is compared with the same record. Returns
     what sweep.json holds."""
-    fp = fingerprint(sw)
-    prov = provenance.provenance(block=sw.settings["block"])
+    fp = fingerprint(sweep_case)
+    prov = provenance.provenance(block=sweep_case.settings["block"])
     old = read_record(out)
     t0 = time.monotonic()
     while process_index != 0 and old is None:
@@ -242,10 +246,10 @@ def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = Fals
                            f"(sweep.peer_timeout_s); start it with the same command", field="sweep.peer_timeout_s")
         time.sleep(0.2)
         old = read_record(out)
-    record = {"fingerprint": fp, "block": sw.settings["block"], "provenance": prov, "earlier_provenance": []}
+    record = {"fingerprint": fp, "block": sweep_case.settings["block"], "provenance": prov, "earlier_provenance": []}
     if old is not None:
         if old["fingerprint"] != fp:
-            changed = changed_settings(out / "config.toml", snapshot(sw),
+            changed = changed_settings(out / "config.toml", snapshot(sweep_case),
                                        ignore=tuple(f"sweep.{k}" for k in RESULT_NEUTRAL))
             raise RunError(f"{out}: holds a sweep of another configuration ({changed}); use another --out, or "
                            f"the same config (only " + ", ".join(f"sweep.{k}" for k in RESULT_NEUTRAL) + " may change)",
@@ -253,7 +257,7 @@ def pin(out: Path, sw: Sweep, process_index: int, ignore_provenance: bool = Fals
         record["earlier_provenance"] = provenance.check(old.get("provenance"), prov, str(out / "sweep.json"),
                                                         old.get("earlier_provenance", []), ignore_provenance)
     if process_index == 0:
-        write_text(out / "config.toml", snapshot(sw))
+        write_text(out / "config.toml", snapshot(sweep_case))
         write_text(out / "sweep.json", json.dumps(record, indent=1))
     return record
 
@@ -289,18 +293,18 @@ def _peer_failures(out: Path, process_count: int) -> str | None:
     return None
 
 
-def preflight(out: Path, sw: Sweep) -> tuple[Sweep, object]:
+def preflight(out: Path, sweep_case: Sweep) -> tuple[Sweep, object]:
     """What a run checks before it touches the folder: the block it keeps (a resume keeps the
     folder's), the plan's bounds on memory (instant), every draw's values (in slices). Returns
     (the sweep with its block, the plan)."""
-    if not sw.settings["block"] and pinned_block(out):
-        sw = sw._replace(settings={**sw.settings, "block": pinned_block(out)})
-    p = plan(sw)
-    check(sw, range(sw.settings["draws"]))
-    return sw._replace(settings={**sw.settings, "block": p.block}), p
+    if not sweep_case.settings["block"] and pinned_block(out):
+        sweep_case = sweep_case._replace(settings={**sweep_case.settings, "block": pinned_block(out)})
+    sweep_plan = plan(sweep_case)
+    check(sweep_case, range(sweep_case.settings["draws"]))
+    return sweep_case._replace(settings={**sweep_case.settings, "block": sweep_plan.block}), sweep_plan
 
 
-def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: int = 0,
+def run(out_dir, sweep_case: Sweep, progress: bool = True, devices=None, process_index: int = 0,
         process_count: int = 1, figures: bool = True, stop_after_chunks: int | None = None,
         ignore_provenance: bool = False, table_format: str = "csv",
         progress_fn: executor.ProgressFn | None = None) -> dict | None:
@@ -317,7 +321,7 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
     out = Path(out_dir)
     fmt = tables.table_format(table_format)  # before any work
     try:
-        return _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks,
+        return _run(out, sweep_case, progress, devices, process_index, process_count, figures, stop_after_chunks,
                     ignore_provenance, fmt, progress_fn)
     except BaseException as exc:
         if process_index > 0 and out.is_dir():
@@ -326,29 +330,29 @@ def run(out_dir, sw: Sweep, progress: bool = True, devices=None, process_index: 
         raise
 
 
-def _run(out, sw, progress, devices, process_index, process_count, figures, stop_after_chunks, ignore_provenance,
-         fmt="csv", progress_fn=None):
+def _run(out, sweep_case, progress, devices, process_index, process_count, figures, stop_after_chunks,
+         ignore_provenance, fmt="csv", progress_fn=None):
     t_start = time.perf_counter()
-    sw, p = preflight(out, sw)
+    sweep_case, plan = preflight(out, sweep_case)
     # The folder is claimed only once the run is known to be valid: its kind checked, and (process 0)
     # its lock held until the run ends, so no second run ever writes into it meanwhile.
     with run_folder.claim(out, "sweep", exclusive=process_index == 0):
-        return _run_claimed(out, sw, p, t_start, progress, devices, process_index, process_count, figures,
+        return _run_claimed(out, sweep_case, plan, t_start, progress, devices, process_index, process_count, figures,
                             stop_after_chunks, ignore_provenance, fmt, progress_fn)
 
 
-def _run_claimed(out, sw, p, t_start, progress, devices, process_index, process_count, figures,
+def _run_claimed(out, sweep_case, plan, t_start, progress, devices, process_index, process_count, figures,
                  stop_after_chunks, ignore_provenance, fmt, progress_fn):
     from . import sweep_report
-    n = sw.settings["draws"]
+    n = sweep_case.settings["draws"]
     if process_index == 0:
         for k in range(1, process_count):  # a peer's failure note of an earlier attempt
             _failed_path(out, k).unlink(missing_ok=True)
-    record = pin(out, sw, process_index, ignore_provenance, wait_s=sw.settings["peer_timeout_s"])
+    record = pin(out, sweep_case, process_index, ignore_provenance, wait_s=sweep_case.settings["peer_timeout_s"])
     store = ChunkStore(out, record["fingerprint"], provenance.digest(record["provenance"])).create()
 
     devs = list(devices or jax.local_devices())
-    sched = executor.schedule(sw, p, store, process_index, process_count)
+    sched = executor.schedule(sweep_case, plan, store, process_index, process_count)
     total = sum(b - a for a, b in sched.chunks)
     bar = Progress(total, n_done=sched.done_before, n_all=n, enabled=progress,
                    label=f"sweep {out.name}" + (f" [process {process_index}/{process_count}]"
@@ -360,20 +364,20 @@ def _run_claimed(out, sw, p, t_start, progress, devices, process_index, process_
             progress_fn(done, total_now, {**metrics, "done_before": sched.done_before})
 
     try:
-        ex = executor.execute(sw, p, store, sched.chunks, progress_fn=on_block, devices=devs,
+        ex = executor.execute(sweep_case, plan, store, sched.chunks, progress_fn=on_block, devices=devs,
                               stop_after_chunks=stop_after_chunks)
     finally:
         bar.close()  # also on an error or Ctrl-C: the bar's line ends
     if not ex.complete or process_index != 0:
         return None
     if process_count > 1:
-        executor.wait_for_all(store, n, sched.chunk, process_count, sw.settings["peer_timeout_s"],
+        executor.wait_for_all(store, n, sched.chunk, process_count, sweep_case.settings["peer_timeout_s"],
                               peer_failure=lambda: _peer_failures(out, process_count))
-    summary = sweep_report.finish(out, sw, p, store, record, devices=len(devs), process_count=process_count,
+    summary = sweep_report.finish(out, sweep_case, plan, store, record, devices=len(devs), process_count=process_count,
                                   wall_s=time.perf_counter() - t_start, computed=total, compute_s=ex.compute_s,
                                   figures=figures, fmt=fmt)
     from .report import write_sweep  # report.md: rewritten by every run that completes, resumed or not
-    write_sweep(out, summary, snapshot(sw), snapshot(resolve()), figures)
+    write_sweep(out, summary, snapshot(sweep_case), snapshot(resolve()), figures)
     if progress:
         print(sweep_report.headline(summary, out, fmt))
     return summary

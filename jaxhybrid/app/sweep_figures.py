@@ -117,7 +117,8 @@ def fig_margin(out: Path, margin: dict) -> Path:
 
 def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:
     flags = res["m.flags"].astype(np.int64)
-    paths = [fig_envelopes(out, env, summary.get("steady_start_s")), fig_histograms(out, res, (flags & NON_FINITE) == 0),
+    paths = [fig_envelopes(out, env, summary.get("steady_start_s")),
+             fig_histograms(out, res, (flags & NON_FINITE) == 0),
              fig_sensitivity(out, res, names, flags)]
     if "margin" in summary:
         paths.append(fig_margin(out, summary["margin"]))

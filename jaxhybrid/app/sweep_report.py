@@ -15,29 +15,29 @@ from ..sweep.statistics import clopper_pearson_upper, margin
 from .tables import write_columns
 
 
-def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: int, wall_s: float, computed: int,
-           compute_s: float, figures: bool = True, fmt: str = "csv") -> dict:
+def finish(out: Path, sweep_case, plan, store, record: dict, devices: int, process_count: int, wall_s: float,
+           computed: int, compute_s: float, figures: bool = True, fmt: str = "csv") -> dict:
     """``store``: the run's verified ChunkStore; ``record``: what sweep.json holds (the provenance);
     ``fmt``: the tables' format (:func:`jaxhybrid.app.tables.table_format`)."""
-    n = sw.settings["draws"]
+    n = sweep_case.settings["draws"]
     t0 = time.perf_counter()
     res = store.load(n)
     write_columns(out / "draws", table(res), fmt)
-    env = envelopes(res, sw.settings["series_dt"])
+    env = envelopes(res, sweep_case.settings["series_dt"])
     write_columns(out / "envelopes", env, fmt)
     summary = summarize(res)
-    grid = sw.model.grid
+    grid = sweep_case.model.grid
     if grid is not None:  # a stability-margin sweep: failure probability per grid value
         summary["margin"] = margin_table(res, grid)
         write_columns(out / "margin", summary["margin"], fmt)
-    cfg = sw.cfg
+    cfg = sweep_case.cfg
     summary = {
-        "draws": n, "seed": sw.settings["seed"], "plant": cfg["plant"]["kind"],
+        "draws": n, "seed": sweep_case.settings["seed"], "plant": cfg["plant"]["kind"],
         "dtype": cfg["integrator"]["dtype"], "horizon_s": cfg["integrator"]["duration"],
         "dt_s": cfg["integrator"]["dt"], "steady_start_s": cfg["metrics"]["steady_start"],
-        "uncertainty": sw.model.to_dict(), **summary,
+        "uncertainty": sweep_case.model.to_dict(), **summary,
         "metric_draws": "the draws that stayed finite (status other than non_finite)",
-        "run": {"block": p.block, "devices_per_process": devices, "processes": process_count,
+        "run": {"block": plan.block, "devices_per_process": devices, "processes": process_count,
                 "draws_computed_now": computed, "compute_s": round(compute_s, 3),
                 "draws_per_s": round(computed / compute_s, 3) if computed and compute_s > 0 else None,
                 "wall_s": None, "machine": record["provenance"]["machine"]["cpu"]},
@@ -47,7 +47,7 @@ def finish(out: Path, sw, p, store, record: dict, devices: int, process_count: i
     }
     if figures:
         from . import sweep_figures
-        sweep_figures.write_all(out, res, env, summary, sw.model.names)
+        sweep_figures.write_all(out, res, env, summary, sweep_case.model.names)
     summary["run"]["wall_s"] = round(wall_s + time.perf_counter() - t0, 3)
     write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary

@@ -66,22 +66,23 @@ def resolve(*overrides) -> Tune:
     if not any(weights.values()):
         raise ConfigError(f"{where}[tune.cost]: every weight is 0, so J = 0 for all gains and there is nothing to "
                           f"tune; allowed: at least one of {', '.join(COST_SCHEMA)} > 0", field="tune.cost")
-    sw = sweep.resolve(*rest)
-    dims = config_mod.robot_dims(config_mod.load_robot(sw.cfg["robot"]))
+    sweep_case = sweep.resolve(*rest)
+    dims = config_mod.robot_dims(config_mod.load_robot(sweep_case.cfg["robot"]))
     space = gain_space.GainSpace(tuple(names), settings["per_axis"], dims["n_k"], dims["n"])
-    check(space, sw.cfg)
+    check(space, sweep_case.cfg)
     if settings["heldout_seed"] == settings["seed"]:
         raise ConfigError(f"tune.heldout_seed = {settings['heldout_seed']}: must differ from tune.seed "
                           f"(held-out draws are other draws)")
     if settings["warmup_iterations"] >= settings["iterations"] and settings["schedule"] == "warmup_cosine":
         raise ConfigError(f"tune.warmup_iterations = {settings['warmup_iterations']}: must be < tune.iterations "
                           f"= {settings['iterations']}")
-    bounds(space, sw.cfg, settings["max_ratio"])
-    return Tune(sw, settings, weights, space, tuple(o for o in overrides if o is not None))
+    bounds(space, sweep_case.cfg, settings["max_ratio"])
+    return Tune(sweep_case, settings, weights, space, tuple(o for o in overrides if o is not None))
 
 
-def training_sweep(tn: Tune, draws: int) -> Sweep:
-    return tn.sweep._replace(settings={**tn.sweep.settings, "seed": tn.settings["seed"], "draws": draws})
+def training_sweep(tune_case: Tune, draws: int) -> Sweep:
+    return tune_case.sweep._replace(settings={**tune_case.sweep.settings, "seed": tune_case.settings["seed"],
+                                              "draws": draws})
 
 
 def check(space: gain_space.GainSpace, cfg: dict) -> None:
@@ -157,15 +158,16 @@ def _k_d_limit(space, cfg, max_ratio):
     return np.min(k_max / K0) * np.max(K0)  # one factor: the tightest joint binds
 
 
-def planned_work(tn: Tune, devices: int) -> dict:
+def planned_work(tune_case: Tune, devices: int) -> dict:
     """What a tuning run will do (the dry run of ``jaxhybrid config --config``): the training and
     the held-out sweeps' plans, from shapes only."""
-    s = tn.settings
-    train = sweep.planned_work(training_sweep(tn, training_draws(s)), devices)
+    s = tune_case.settings
+    train = sweep.planned_work(training_sweep(tune_case, training_draws(s)), devices)
     work = {"iterations": s["iterations"], "batch": s["batch"], "training_draws": train["draws"],
-            "gains": list(tn.space.names), "forward_env_steps_per_iteration": s["batch"] * train["steps_per_draw"]}
+            "gains": list(tune_case.space.names),
+            "forward_env_steps_per_iteration": s["batch"] * train["steps_per_draw"]}
     if s["heldout_draws"] > 0:
-        held = sweep.planned_work(heldout_sweep(tn, None), devices)
+        held = sweep.planned_work(heldout_sweep(tune_case, None), devices)
         work.update({"heldout_draws": held["draws"], "heldout_block": held["block"],
                      "heldout_memory_per_device_mib": held["memory_per_device_mib"],
                      "heldout_estimated_s": 2 * held["estimated_s"]})  # before and after
@@ -174,10 +176,10 @@ def planned_work(tn: Tune, devices: int) -> dict:
 
 # ----------------------------------------------------------------------------- run folder
 
-def snapshot(tn: Tune) -> str:
+def snapshot(tune_case: Tune) -> str:
     """The run folder's config.toml: the sweep's tables, then [tune] and [tune.cost]."""
-    tab = {"gains": list(tn.space.names), **tn.settings, "cost": tn.weights}
-    return config_mod.to_toml({**sweep.snapshot_tables(tn.sweep), "tune": tab})
+    tab = {"gains": list(tune_case.space.names), **tune_case.settings, "cost": tune_case.weights}
+    return config_mod.to_toml({**sweep.snapshot_tables(tune_case.sweep), "tune": tab})
 
 
 # The [tune] settings a resume may change (the training does not depend on them).
@@ -187,10 +189,11 @@ NEUTRAL = ("checkpoint_every", "heldout_draws", "heldout_seed")
 FOLDER_NEUTRAL = ("sweep", *(f"tune.{k}" for k in NEUTRAL))
 
 
-def fingerprint(tn: Tune) -> str:
-    s = {k: v for k, v in tn.settings.items() if k not in NEUTRAL}
-    text = json.dumps([tn.sweep.cfg, tn.sweep.model.to_dict(), s, tn.weights, tn.space.names,
-                       config_mod.robot_digest(tn.sweep.cfg)], sort_keys=True, default=str)
+def fingerprint(tune_case: Tune) -> str:
+    s = {k: v for k, v in tune_case.settings.items() if k not in NEUTRAL}
+    text = json.dumps([tune_case.sweep.cfg, tune_case.sweep.model.to_dict(), s, tune_case.weights,
+                       tune_case.space.names, config_mod.robot_digest(tune_case.sweep.cfg)],
+                      sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -205,7 +208,8 @@ def save_checkpoint(path: Path, ck: TrainState, fp: str, prov: dict | None = Non
 
 
 def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | None = None,
-                    ignore_provenance: bool = False, snapshot_text: str | None = None) -> tuple[TrainState, list] | None:
+                    ignore_provenance: bool = False,
+                    snapshot_text: str | None = None) -> tuple[TrainState, list] | None:
     """(the checkpoint's TrainState, the earlier provenances), or None without a checkpoint.
     Another run's checkpoint is refused, naming the settings that differ between the folder's
     config.toml and ``snapshot_text`` (this run's :func:`snapshot`) where given; so is one
@@ -238,15 +242,15 @@ def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | 
     return state, earlier
 
 
-def setup_of(tn: Tune) -> Setup:
+def setup_of(tune_case: Tune) -> Setup:
     """The library's Setup: the training draws checked in range before compiling, the box."""
-    train_sw = training_sweep(tn, training_draws(tn.settings))
-    sweep.check(train_sw, np.arange(train_sw.settings["draws"]))
-    lo, hi = bounds(tn.space, tn.sweep.cfg, tn.settings["max_ratio"])
-    return setup(train_sw, tn.space, tn.settings, tn.weights, lo, hi)
+    training_case = training_sweep(tune_case, training_draws(tune_case.settings))
+    sweep.check(training_case, np.arange(training_case.settings["draws"]))
+    lo, hi = bounds(tune_case.space, tune_case.sweep.cfg, tune_case.settings["max_ratio"])
+    return setup(training_case, tune_case.space, tune_case.settings, tune_case.weights, lo, hi)
 
 
-def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
+def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None = None,
         evaluate: bool = True, figures: bool = True, ignore_provenance: bool = False,
         table_format: str = "csv", progress_fn=None) -> dict | None:
     """Tune (or resume tuning) into ``out_dir``; returns the result dict, or None when stopped
@@ -262,12 +266,12 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
     fmt = tables.table_format(table_format)  # before any work
     t_start = time.perf_counter()
     out = Path(out_dir)
-    fp = fingerprint(tn)
-    s = tn.settings
-    st = setup_of(tn)
+    fp = fingerprint(tune_case)
+    s = tune_case.settings
+    setup = setup_of(tune_case)
     if evaluate and s["heldout_draws"] > 0:  # the held-out sweep's checks, before hours of training
         before = out / "heldout" / "before"  # ("after" has the same draws and bounds, other gains)
-        held, _ = sweep.preflight(before, heldout_sweep(tn, None))
+        held, _ = sweep.preflight(before, heldout_sweep(tune_case, None))
         old = sweep.read_record(before)
         if old is not None and old["fingerprint"] != sweep.fingerprint(held):
             changed = sweep.changed_settings(before / "config.toml", sweep.snapshot(held),
@@ -276,37 +280,37 @@ def run(out_dir, tn: Tune, progress: bool = True, stop_after: int | None = None,
                            f"tune.heldout_seed); use another --out", field="--out")
     # Claimed once the run is known to be valid: a tune folder, locked until the run ends.
     with run_folder.claim(out, "tune"):
-        return _run_claimed(out, tn, fp, st, t_start, progress, stop_after, evaluate, figures, ignore_provenance,
-                            fmt, progress_fn)
+        return _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evaluate, figures,
+                            ignore_provenance, fmt, progress_fn)
 
 
-def _run_claimed(out, tn, fp, st, t_start, progress, stop_after, evaluate, figures, ignore_provenance, fmt,
+def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evaluate, figures, ignore_provenance, fmt,
                  progress_fn):
-    s = tn.settings
+    s = tune_case.settings
     gradient = s["method"] == "gradient"
     opt, sched = make_optimizer(s)
-    state = start(st, opt) if gradient else cmaes.start(st)
+    state = start(setup, opt) if gradient else cmaes.start(setup)
     # The gradient is sharded over the devices: their count is part of the round-off.
     prov = provenance.provenance(devices=len(jax.devices()))
     ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
-                         ignore_provenance, snapshot(tn))  # refuses another run's folder
-    write_text(out / "config.toml", snapshot(tn))  # only once the folder is known to be this run's
+                         ignore_provenance, snapshot(tune_case))  # refuses another run's folder
+    write_text(out / "config.toml", snapshot(tune_case))  # only once the folder is known to be this run's
     earlier = []
     if ck is not None:
         state, earlier = ck
         _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "
                        f"from checkpoint.npz")
     else:
-        how = s["optimizer"] if gradient else f"CMA-ES, {cmaes.popsize(s, tn.space.size())} candidates"
+        how = s["optimizer"] if gradient else f"CMA-ES, {cmaes.popsize(s, tune_case.space.size())} candidates"
         _log(progress, f"tune {out.name}: {s['iterations']} iterations, {s['batch']} draws each, "
                        f"{s['aggregate']}" + (f" {s['cvar_alpha']}" if s["aggregate"] == "cvar" else "")
-                       + f", {how}, gains {', '.join(tn.space.names)} (the first compiles: minutes)")
+                       + f", {how}, gains {', '.join(tune_case.space.names)} (the first compiles: minutes)")
     tail = cvar_tail(s)
     if tail is not None and tail < CVAR_TAIL_MIN:
         _log(progress, f"warning: CVaR_{s['cvar_alpha']} over {s['batch']} draws rests on {tail:.3g} tail draws "
                        f"(under {CVAR_TAIL_MIN}): the aggregate is noisy; raise tune.batch to at least "
                        f"{int(np.ceil(CVAR_TAIL_MIN / (1.0 - s['cvar_alpha']) - 1e-9))}")
-    labels = tn.space.labels()
+    labels = tune_case.space.labels()
 
     def on_iteration(state: TrainState) -> bool:
         _log(progress, _line(state.history[-1], s["iterations"], labels))
@@ -319,12 +323,12 @@ def _run_claimed(out, tn, fp, st, t_start, progress, stop_after, evaluate, figur
         return stop_after is None or done < stop_after or done >= s["iterations"]
 
     if gradient:
-        state = train(st, state, opt, sched, tn.sweep.cfg["gains"], on_iteration)
+        state = train(setup, state, opt, sched, tune_case.sweep.cfg["gains"], on_iteration)
     else:
-        state = cmaes.train(st, state, tn.sweep.cfg["gains"], on_iteration)
+        state = cmaes.train(setup, state, tune_case.sweep.cfg["gains"], on_iteration)
     if state.iteration < s["iterations"]:
         return None
-    return finish(out, tn, st, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
+    return finish(out, tune_case, setup, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
                   figures=figures, provenance_record={**prov, "fingerprint": fp, "earlier": earlier},
                   ignore_provenance=ignore_provenance, fmt=fmt)
 
@@ -362,24 +366,24 @@ def gains_toml(table: dict, note: str) -> str:
     return f"# {note}\n" + body
 
 
-def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: float, progress=True,
+def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list, t_start: float, progress=True,
            evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False,
            fmt: str = "csv") -> dict:
-    th, it = chosen_theta(tn.space, tn.settings["select"], history, theta, tn.sweep.cfg["gains"])
-    table = gain_space.to_config(tn.space, th, tn.sweep.cfg["gains"])
+    th, it = chosen_theta(tune_case.space, tune_case.settings["select"], history, theta, tune_case.sweep.cfg["gains"])
+    table = gain_space.to_config(tune_case.space, th, tune_case.sweep.cfg["gains"])
     which = ("the gains after the last step" if it == 0 else
              f"the gains of iteration {it} of {len(history)}, the lowest training loss")
     write_text(out / "gains.toml", gains_toml(table, f"jaxhybrid tune: tuned gains ({which}); use with --gains"))
     write_history(out / "history", history, fmt)
     if figures:
         from . import tune_figures
-        tune_figures.loss_curve(out, history, tn.space.labels())
-    result = {"gains": table, "initial_gains": {k: tn.sweep.cfg["gains"][k] for k in tn.space.names},
+        tune_figures.loss_curve(out, history, tune_case.space.labels())
+    result = {"gains": table, "initial_gains": {k: tune_case.sweep.cfg["gains"][k] for k in tune_case.space.names},
               "selected_iteration": it, "iterations": len(history),
               "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in history),
               "initial_training_loss": history[0]["loss"]}
-    if evaluate and tn.settings["heldout_draws"] > 0:
-        result["heldout"] = evaluate_heldout(out, tn, table, progress=progress, figures=figures,
+    if evaluate and tune_case.settings["heldout_draws"] > 0:
+        result["heldout"] = evaluate_heldout(out, tune_case, table, progress=progress, figures=figures,
                                              ignore_provenance=ignore_provenance, fmt=fmt)
     result["run"] = {"wall_s": round(time.perf_counter() - t_start, 3),
                      "median_iteration_s": float(np.median([r["seconds"] for r in history])),
@@ -388,7 +392,7 @@ def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: 
     result["provenance"] = provenance_record or provenance.provenance(devices=len(jax.devices()))
     write_text(out / "tune.json", json.dumps(result, indent=1))
     from .report import write_tune  # report.md (and heldout_before_after.png with figures)
-    write_tune(out, result, snapshot(tn), snapshot(resolve()), figures)
+    write_tune(out, result, snapshot(tune_case), snapshot(resolve()), figures)
     _log(progress, f"wrote {out}/gains.toml, history.{fmt}, tune.json" + (", loss.png" if figures else ""))
     if "heldout" in result:
         _log(progress, format_evaluation(result["heldout"]))
@@ -397,12 +401,12 @@ def finish(out: Path, tn: Tune, st: Setup, theta: dict, history: list, t_start: 
 
 # ----------------------------------------------------------------------------- held-out evaluation
 
-def heldout_sweep(tn: Tune, gains: dict | None) -> Sweep:
+def heldout_sweep(tune_case: Tune, gains: dict | None) -> Sweep:
     """The sweep of the held-out draws with the initial gains (None) or the given [gains]."""
     extra = [{"gains": gains}] if gains else []
-    sw = sweep.resolve(*[_strip_tune(o) for o in tn.overrides], *extra)
-    return sw._replace(settings={**sw.settings, "seed": tn.settings["heldout_seed"],
-                                 "draws": tn.settings["heldout_draws"]})
+    sweep_case = sweep.resolve(*[_strip_tune(o) for o in tune_case.overrides], *extra)
+    return sweep_case._replace(settings={**sweep_case.settings, "seed": tune_case.settings["heldout_seed"],
+                                         "draws": tune_case.settings["heldout_draws"]})
 
 
 def _strip_tune(ov):
@@ -411,26 +415,26 @@ def _strip_tune(ov):
     return d
 
 
-def draw_costs(tn: Tune, res: dict) -> np.ndarray:
+def draw_costs(tune_case: Tune, res: dict) -> np.ndarray:
     """J per held-out draw from the sweep's cost_* columns (the tuner's cost, its horizon T)."""
     c = cost_integrals({k[2:]: v for k, v in res.items() if k.startswith("m.cost_")})
-    w = objective.CostWeights(**tn.weights)
+    w = objective.CostWeights(**tune_case.weights)
     return np.asarray(objective.draw_cost(w, jax.tree_util.tree_map(lambda x: np.asarray(x, float), c),
-                                          make_config(tn.sweep.cfg).horizon))
+                                          make_config(tune_case.sweep.cfg).horizon))
 
 
-def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=True,
+def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, figures=True,
                      ignore_provenance: bool = False, fmt: str = "csv") -> dict:
     """Run the held-out sweep with the initial and the tuned gains; J, its CVaR and the sweep's
     failure statistics for both."""
     rows = {}
-    alpha = tn.settings["cvar_alpha"]
+    alpha = tune_case.settings["cvar_alpha"]
     for name, gains in (("before", None), ("after", table)):
-        sw = heldout_sweep(tn, gains)
-        summ = sweep.run(out / "heldout" / name, sw, progress=progress, figures=figures,
+        sweep_case = heldout_sweep(tune_case, gains)
+        summ = sweep.run(out / "heldout" / name, sweep_case, progress=progress, figures=figures,
                          ignore_provenance=ignore_provenance, table_format=fmt)
-        res = sweep.load(out / "heldout" / name, sw.settings["draws"])
-        J = draw_costs(tn, res)
+        res = sweep.load(out / "heldout" / name, sweep_case.settings["draws"])
+        J = draw_costs(tune_case, res)
         fin = np.isfinite(J)
         rows[name] = {"cvar_J": objective.aggregate(J, "cvar", alpha), "mean_J": float(np.mean(J[fin])),
                       "p50_J": float(np.percentile(J[fin], 50)), "p95_J": float(np.percentile(J[fin], 95)),
@@ -444,7 +448,7 @@ def evaluate_heldout(out: Path, tn: Tune, table: dict, progress=True, figures=Tr
                       "p95_peak_force_err_N": summ["metrics"]["peak_force_err_N"]["p95"],
                       "p95_peak_eqv": summ["metrics"]["peak_eqv"]["p95"]}
     b, a = rows["before"], rows["after"]
-    ev = {"draws": tn.settings["heldout_draws"], "seed": tn.settings["heldout_seed"], "cvar_alpha": alpha,
+    ev = {"draws": tune_case.settings["heldout_draws"], "seed": tune_case.settings["heldout_seed"], "cvar_alpha": alpha,
           **rows, "cvar_J_change": a["cvar_J"] / b["cvar_J"] - 1.0 if b["cvar_J"] else float("nan"),
           "failure_probability_change": a["failure_probability"] - b["failure_probability"]}
     cols = [k for k, v in b.items() if not isinstance(v, (dict, list))]

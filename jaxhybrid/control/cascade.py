@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from ..robot.linalg import mm, mv, skew
-from ..robot.signals import Measurement
+from ..robot.measurement import Measurement
 from . import controller, dynamic
 from .controller import ControllerOptions, ControllerSettings, ControllerState, Gains
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from ..robot import kinematics, model
 from ..robot.linalg import cross, dot, mm, mtm, mv, normalize
-from ..robot.signals import Measurement
+from ..robot.measurement import Measurement
 from ..surface import Surface, constraint_frame, inward_normal, surface_ahead_of
 from . import adaptation, force, frame, hybrid, ik, pose, task
 

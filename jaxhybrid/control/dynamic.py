@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..robot import model
-from ..robot.kinematics import N_JOINTS, N_K, dh_row, geometric_jacobian
+from ..robot.kinematics import N_JOINTS, dh_row, geometric_jacobian
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
 from ..robot.folding import total, vadd as _vadd, vsub as _vsub
 from ..robot.linalg import mtv, mv, parts
@@ -77,10 +77,6 @@ def body_parameters(mass, com, inertia_com) -> np.ndarray:
 
 # --------------------------------------------------------------------------------------------
 # scalar algebra with structural zeros: a scalar is a Python float (static) or a 0-d array
-
-
-def _sum(*terms):
-    return total(terms)
 
 
 def _quarter_diff(a, b):

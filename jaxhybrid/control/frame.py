@@ -17,7 +17,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..robot import folding as F
+from ..robot import folding
 from ..robot.linalg import dot, normalize, normalize_parts, parts
 from ..surface import Surface, constraint_frame_parts, inward_normal_parts
 
@@ -27,7 +27,7 @@ def _frame_and_rate(cols_of, x, x_dot):
     x_dot: (R^T R_dot)_ij = c_i . c_j', so omega = 1/2 (c_2.c_1' - c_1.c_2', c_0.c_2' - c_2.c_0',
     c_1.c_0' - c_0.c_1')."""
     cols, d = jax.jvp(lambda *xs: cols_of(list(xs)), tuple(parts(x)), tuple(parts(x_dot)))
-    S = lambda i, j: F.dot(cols[i], d[j])
+    S = lambda i, j: folding.dot(cols[i], d[j])
     omega = 0.5 * jnp.stack([S(2, 1) - S(1, 2), S(0, 2) - S(2, 0), S(1, 0) - S(0, 1)])
     return jnp.stack([jnp.stack(c) for c in cols], axis=1), omega
 

@@ -1,7 +1,6 @@
 """Pose control: position law (9) and quaternion orientation law (10)."""
 from __future__ import annotations
 
-import jax.numpy as jnp
 
 from ..robot.linalg import mtm, mtv, quat_from_rot
 

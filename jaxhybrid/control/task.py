@@ -23,7 +23,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from ..robot import folding as F
+from ..robot import folding
 
 PATHS = ("lissajous", "circle", "raster", "waypoints")
 FORCES = ("constant", "ramp", "steps")
@@ -125,10 +125,10 @@ def _plane(t, u, v, approach):
     xp = _xp(t)
     t1, t2 = tangent_basis(approach)
     z = xp.zeros_like(t)
-    comps = [F.add(F.mul(u, t1[m]), F.mul(v, t2[m])) for m in range(3)]
+    comps = [folding.add(folding.mul(u, t1[m]), folding.mul(v, t2[m])) for m in range(3)]
     if xp is np:  # numbers, not a trace: a numpy float is a float to the folding, so no zero is structural
         return np.stack([z + c for c in comps])
-    return xp.stack([z if F.isconst(c) else c for c in comps])
+    return xp.stack([z if folding.isconst(c) else c for c in comps])
 
 
 def lissajous(p0, t, radius, omega, approach=(1.0, 0.0, 0.0)):

@@ -105,7 +105,8 @@ def flagged_vjp(f, args: tuple, flags=None):
 
     def of_flagged(*moving):
         it = iter(moving)
-        return f(*jax.tree_util.tree_unflatten(tree, [next(it) if m else x for x, m in zip(leaves, flags, strict=True)]))
+        return f(*jax.tree_util.tree_unflatten(tree, [next(it) if m else x
+                                                      for x, m in zip(leaves, flags, strict=True)]))
     out, vjp = jax.vjp(of_flagged, *[x for x, m in zip(leaves, flags, strict=True) if m])
     like = tuple(jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for x in leaves)
     return out, jax.tree_util.Partial(functools.partial(_flagged_back, tree, flags, like), vjp)
@@ -113,7 +114,8 @@ def flagged_vjp(f, args: tuple, flags=None):
 
 def _flagged_back(tree, flags, like, vjp, ct):
     it = iter(vjp(ct))
-    return tuple(jax.tree_util.tree_unflatten(tree, [next(it) if m else zero_cotangent(x) for x, m in zip(like, flags)]))
+    return tuple(jax.tree_util.tree_unflatten(tree, [next(it) if m else zero_cotangent(x)
+                                                     for x, m in zip(like, flags)]))
 
 
 def rk4_slopes(field, X, t, dt):

@@ -209,12 +209,12 @@ class Summary(NamedTuple):
     rms_eqv: jax.Array
     t_contact_s: jax.Array
     settle_time_s: jax.Array            # max over the estimates
-    settle_time_per_param_s: jax.Array  # (4,) l1, l2, l3, k_s
+    settle_time_per_param_s: jax.Array  # (n_k + 1,) each kinematic parameter's, then k_s's
     a_hat_final: jax.Array
     k_hat_s_final: jax.Array
     a_true: jax.Array
     k_s_true: jax.Array
-    a_hat_rel_err: jax.Array            # (3,) (a_hat - a) / a at the end
+    a_hat_rel_err: jax.Array            # (n_k,) (a_hat - a) / a at the end
     k_hat_s_rel_err: jax.Array
     min_sigma_jhat: jax.Array
     lost_contact_s: jax.Array
@@ -265,7 +265,8 @@ def summarize(config, acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat,
         min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
         saturated_s=acc.saturated_s, torque_saturated_s=acc.torque_saturated_s,
-        rate_saturated_s=acc.rate_saturated_s, steady_window_s=window, flags=flags, **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
+        rate_saturated_s=acc.rate_saturated_s, steady_window_s=window, flags=flags,
+        **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
 
 
 def status_name(flags: int) -> str:

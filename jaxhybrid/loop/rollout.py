@@ -215,7 +215,8 @@ def _adjoint(config: LoopConfig, params: Params, draw: Draw, state, flags: _Flag
     step = lambda x: (lambda s, K: (pack(s), K))(*loop.step_with_slopes(config, params, draw, unpack(x)))
 
     def period(x, _):
-        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x)[0], pack(observe(params, unpack(x)))), None
+        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x)[0],
+                                 pack(observe(params, unpack(x)))), None
 
     def period_residuals(x, _):
         def one(y, _):
@@ -254,7 +255,8 @@ def _batched_as(tree, ref):
 
 def _first_float(tree):
     """A float scalar of tree (a batched one under ``vmap`` where tree is: :func:`_batched_as`)."""
-    return next(x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)).ravel()[0]
+    return next(x for x in jax.tree_util.tree_leaves(tree)
+                if jnp.issubdtype(jnp.result_type(x), jnp.inexact)).ravel()[0]
 
 
 def _add(a, b):

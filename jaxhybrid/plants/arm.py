@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ConfigError
-from ..robot import folding as F
+from ..robot import folding
 from ..robot import mjcf
 from ..robot import model as robot_model
 from ..robot.model import Loaded, Robot
@@ -313,7 +313,7 @@ def inertials(dyn: Dynamics, a_k, masses):
             m, mc, I_o = _body(ps, None, np, np.float64)
             c = mc / m
             I_c = I_o - m * (c @ c * np.eye(3) - np.outer(c, c))
-            out.append((masses[b], [float(v) for v in c], [[F.mul(s, float(v)) for v in row] for row in I_c]))
+            out.append((masses[b], [float(v) for v in c], [[folding.mul(s, float(v)) for v in row] for row in I_c]))
             continue
         dtype = jnp.result_type(masses)
         m, mc, I_o = _body(ps, a_k, jnp, dtype)

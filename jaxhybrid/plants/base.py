@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Any, Protocol, runtime_checkable
 
-from ..robot.signals import Measurement
+from ..robot.measurement import Measurement
 from .contact import ContactState
 
 

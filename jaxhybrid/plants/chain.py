@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mm as _mm, mul as _mul, mv as _mv
-from ..robot.folding import neg as _neg, sub as _sub, total as _sum, vadd as _vadd, vscale as _vscale, vsub as _vsub
+from ..robot.folding import neg as _neg, sub as _sub, vadd as _vadd, vscale as _vscale, vsub as _vsub
 from ..robot.linalg import parts, spd_solve
 
 __all__ = [
@@ -194,10 +194,7 @@ def chain_from_mujoco(m, dtype=np.float64, site: str = "tool") -> ChainModel:
     dis = int(m.opt.disableflags)
     flag = lambda name: bool(dis & int(getattr(mujoco.mjtDisableBit, name)))
 
-    try:
-        sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
-    except Exception:  # pragma: no cover - older bindings
-        sid = -1
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)  # -1: no such site
     if sid < 0:
         raise ValueError(f"no site named {site!r}")
     if m.site_bodyid[sid] != n:

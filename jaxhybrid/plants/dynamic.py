@@ -36,7 +36,7 @@ import numpy as np
 
 from ..robot import kinematics, mjcf, model
 from ..robot.linalg import dot
-from ..robot.signals import Measurement
+from ..robot.measurement import Measurement
 from ..surface import inward_normal, penetration, radial
 from . import arm, chain, friction
 from .contact import ContactState, ContactTruth, SensorTruth, contact_force
@@ -153,7 +153,8 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
     import mujoco
     from . import mjx_plant
     loaded = model.load(*dyn.key)
-    start = {"cylinder": ((0.0, 0.0, -10.0), (0.0, 1.0, 0.0), 0.25), "sphere": ((0.0, 0.0, -10.0), (1.0, 0.0, 0.0), 0.25),
+    start = {"cylinder": ((0.0, 0.0, -10.0), (0.0, 1.0, 0.0), 0.25),
+             "sphere": ((0.0, 0.0, -10.0), (1.0, 0.0, 0.0), 0.25),
              "plane": ((0.0, 0.0, -10.0), (0.0, 0.0, -1.0), 0.25)}[surface]
     spec = model.spec_with(loaded, loaded.a_k, (surface, *start) if contact == "native" else None)
     if contact == "native":
@@ -260,7 +261,8 @@ def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
     placed = None
     if contact == "native":
         with jax.ensure_compile_time_eval():  # may be called while tracing
-            p0 = np.asarray(kinematics.tool_position(model.paper(), jnp.asarray(THETA0_PAPER), jnp.asarray(LINKS_PAPER)))
+            p0 = np.asarray(kinematics.tool_position(model.paper(), jnp.asarray(THETA0_PAPER),
+                                                     jnp.asarray(LINKS_PAPER)))
         radius = 0.25  # SPEC §3 placement; only a starting point, every draw sets its own
         x = np.array([1.0, 0.0, 0.0])
         placed = {"cylinder": (p0 + (0.020 + radius) * x, np.array([0.0, 1.0, 0.0]), radius),

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from ..robot import kinematics, model
-from ..robot.signals import Measurement
+from ..robot.measurement import Measurement
 from .contact import ContactState, ContactTruth, SensorTruth, contact_force
 
 

@@ -55,12 +55,14 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from ..robot.model import body_path
 from . import chain
 
 __all__ = [
     "model", "configure", "init", "astype_floats", "forward", "step", "native_contact_force",
     "contact_mode", "with_parameters", "batch_parameters", "with_contact", "with_surface",
-    "contact_solref", "to_mujoco", "with_sphere", "with_plane", "chain_joints", "measure_stiffness", "StiffnessMeasurement",
+    "contact_solref", "to_mujoco", "with_sphere", "with_plane", "chain_joints", "measure_stiffness",
+    "StiffnessMeasurement",
     "PARAMETER_FIELDS", "DERIVED_FIELDS", "SURFACE_FIELDS", "DRAW_FIELDS",
 ]
 
@@ -86,24 +88,14 @@ _DSBL = mujoco.mjtDisableBit
 # building the model (host side)
 
 
-def _name2id(m, obj, name: str) -> int:
-    try:
-        return int(mujoco.mj_name2id(m, obj, name))
-    except Exception:  # pragma: no cover - older bindings raise instead of returning -1
-        return -1
-
-
 def chain_joints(m: mujoco.MjModel, site: str) -> list:
     """The joint ids from the world to the body of ``site``, base to tool (ValueError without
-    the site)."""
-    sid = _name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+    the site): the joints of robot.model.body_path's bodies."""
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
     if sid < 0:
         raise ValueError(f"no site named {site!r}")
-    out, b = [], int(m.site_bodyid[sid])
-    while b:
-        out += [int(m.body_jntadr[b]) + k for k in reversed(range(int(m.body_jntnum[b])))]
-        b = int(m.body_parentid[b])
-    return out[::-1]
+    return [int(m.body_jntadr[b]) + k for b in body_path(m, int(m.site_bodyid[sid]))
+            for k in range(int(m.body_jntnum[b]))]
 
 
 def _validate(m: mujoco.MjModel, site: str) -> None:
@@ -224,11 +216,11 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
         m.opt.disableflags |= int(_DSBL.mjDSBL_CONSTRAINT)
         return m
 
-    g_tip = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
-    g_srf = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
+    g_tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    g_srf = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
     if g_tip < 0 or g_srf < 0:
         raise ValueError(f"native contact needs geoms {tip!r} and {surface!r}")
-    if m.geom_bodyid[g_tip] != m.site_bodyid[_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)]:
+    if m.geom_bodyid[g_tip] != m.site_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)]:
         raise ValueError(f"geom {tip!r} must be on the body of site {site!r}")
     if m.body_weldid[m.geom_bodyid[g_srf]] != 0:
         raise ValueError(f"geom {surface!r} must be static (welded to the world)")
@@ -536,14 +528,6 @@ def with_contact(mx: mjx.Model, k_s, c_s=0.0, mu=None, *, tip: str = TIP,
     return out
 
 
-def _quat_z_to(u):
-    """Unit quaternion (scalar first) of a rotation taking e_z to +-u (a capsule's axis has no
-    sign: the flip keeps the half-angle formula away from its singularity at u = -e_z)."""
-    u = u * jnp.where(u[2] < 0, -1.0, 1.0)
-    q = jnp.concatenate([1.0 + u[2:3], jnp.stack([-u[1], u[0], jnp.zeros_like(u[0])])])
-    return q / jnp.sqrt(jnp.sum(q * q))
-
-
 def with_surface(mx: mjx.Model, center, axis, radius, half_length, *, tip: str = TIP,
                  surface: str = SURFACE) -> mjx.Model:
     """mx (native contact, surface made a capsule by :func:`configure`) with the surface on the
@@ -563,7 +547,8 @@ def with_surface(mx: mjx.Model, center, axis, radius, half_length, *, tip: str =
     z = jnp.zeros((), dt)
     return mx.replace(
         geom_pos=mx.geom_pos.at[g_srf].set(center),
-        geom_quat=mx.geom_quat.at[g_srf].set(_quat_z_to(axis).astype(mx.geom_quat.dtype)),
+        geom_quat=mx.geom_quat.at[g_srf].set(_quat_z_to(axis * jnp.where(axis[2] < 0, -1.0, 1.0))
+                                              .astype(mx.geom_quat.dtype)),
         geom_size=mx.geom_size.at[g_srf].set(jnp.stack([r, h, z])),
         geom_rbound=mx.geom_rbound.at[g_srf].set(r + h),
         geom_aabb=mx.geom_aabb.at[g_srf].set(jnp.stack([z, z, z, r, r, r + h])))
@@ -597,12 +582,13 @@ def with_plane(mx: mjx.Model, point, inward_normal, *, tip: str = TIP, surface: 
     n = jnp.asarray(inward_normal, dt)
     pos = jnp.asarray(point, dt) + mx.geom_size[g_tip, 0] * n
     return mx.replace(geom_pos=mx.geom_pos.at[g_srf].set(pos),
-                      geom_quat=mx.geom_quat.at[g_srf].set(_quat_z_to_signed(-n).astype(mx.geom_quat.dtype)))
+                      geom_quat=mx.geom_quat.at[g_srf].set(_quat_z_to(-n).astype(mx.geom_quat.dtype)))
 
 
-def _quat_z_to_signed(u):
-    """Unit quaternion (scalar first) of a rotation taking e_z to u itself (a plane's normal has a
-    sign): the half-angle formula, and a half turn about x at u = -e_z."""
+def _quat_z_to(u):
+    """Unit quaternion (scalar first) of a rotation taking e_z to u (a plane's normal, which has a
+    sign): the half-angle formula, and a half turn about x at u = -e_z, its singularity. A
+    capsule's axis has no sign: pass it flipped to u_z >= 0, away from the singularity."""
     q = jnp.concatenate([1.0 + u[2:3], jnp.stack([-u[1], u[0], jnp.zeros_like(u[0])])])
     flip = jnp.asarray([0.0, 1.0, 0.0, 0.0], u.dtype)
     norm = jnp.sqrt(jnp.sum(q * q))
@@ -668,10 +654,10 @@ def measure_stiffness(mj_native: mujoco.MjModel, qpos0, forces=(5.0, 10.0, 20.0)
     m.dof_damping[:] = joint_damping
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
-    sid = _name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
     b = int(m.site_bodyid[sid])
-    g_tip = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
-    g_srf = _name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
+    g_tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    g_srf = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
     dt = m.opt.timestep
     n_ramp, n_hold, n_max = (int(round(t / dt)) for t in (ramp_s, hold_s, max_hold_s))
     f6 = np.zeros(6)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import folding as F
+from . import folding
 from .linalg import parts
 
 PI = np.pi
@@ -32,8 +32,6 @@ DH_ALPHA = np.array([PI / 2, 0.0, -PI / 2, PI / 2, -PI / 2, 0.0])
 LINKS_PAPER = np.array([0.2794, 0.2286, 0.0923])  # l1, l2, l3 [m]
 THETA0_PAPER = np.array([0.0, PI / 3, -7 * PI / 6, PI, -PI / 3, PI / 2])
 N_JOINTS = 6
-N_K = 3
-
 
 
 class Frames(NamedTuple):
@@ -103,7 +101,8 @@ def _trig(theta, n):
 def _turn(axes, R):
     """The frame ``axes`` (columns) turned by the constant rotation R (rows): column c of
     axes R is sum_r R[r][c] axes[r]."""
-    return [F.vadd(F.vadd(F.vscale(R[0][c], axes[0]), F.vscale(R[1][c], axes[1])), F.vscale(R[2][c], axes[2]))
+    return [folding.vadd(folding.vadd(folding.vscale(R[0][c], axes[0]), folding.vscale(R[1][c], axes[1])),
+                         folding.vscale(R[2][c], axes[2]))
             for c in range(3)]
 
 
@@ -114,19 +113,25 @@ def _hinge(axes, axis, c, s):
     x, y, z = axes
     if axis in ((0.0, 0.0, 1.0), (0.0, 0.0, -1.0)):
         s = s if axis[2] > 0 else -s
-        return [F.vadd(F.vscale(c, x), F.vscale(s, y)), F.vsub(F.vscale(c, y), F.vscale(s, x)), z]
+        return [folding.vadd(folding.vscale(c, x), folding.vscale(s, y)),
+                folding.vsub(folding.vscale(c, y), folding.vscale(s, x)), z]
     if axis in ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0)):
         s = s if axis[0] > 0 else -s
-        return [x, F.vadd(F.vscale(c, y), F.vscale(s, z)), F.vsub(F.vscale(c, z), F.vscale(s, y))]
+        return [x, folding.vadd(folding.vscale(c, y), folding.vscale(s, z)),
+                folding.vsub(folding.vscale(c, z), folding.vscale(s, y))]
     if axis in ((0.0, 1.0, 0.0), (0.0, -1.0, 0.0)):
         s = s if axis[1] > 0 else -s
-        return [F.vsub(F.vscale(c, x), F.vscale(s, z)), y, F.vadd(F.vscale(c, z), F.vscale(s, x))]
+        return [folding.vsub(folding.vscale(c, x), folding.vscale(s, z)), y,
+                folding.vadd(folding.vscale(c, z), folding.vscale(s, x))]
     a = axis
     one_c = 1.0 - c
     K = [[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]]
-    R = [[F.add(F.add(c if r == q else 0.0, F.mul(s, K[r][q])), F.mul(one_c, a[r] * a[q])) for q in range(3)]
+    R = [[folding.add(folding.add(c if r == q else 0.0, folding.mul(s, K[r][q])), folding.mul(one_c, a[r] * a[q]))
+          for q in range(3)]
          for r in range(3)]
-    return [F.vadd(F.vadd(F.vscale(R[0][q], x), F.vscale(R[1][q], y)), F.vscale(R[2][q], z)) for q in range(3)]
+    return [folding.vadd(folding.vadd(folding.vscale(R[0][q], x), folding.vscale(R[1][q], y)),
+                         folding.vscale(R[2][q], z))
+            for q in range(3)]
 
 
 def _translate(P: Point, axes, link) -> Point:
@@ -136,15 +141,15 @@ def _translate(P: Point, axes, link) -> Point:
     for comp in (2, 0, 1):  # z, then x, then y: the DH table's Tz(d) Tx(a) order
         k, v = link.offset_index[comp], link.offset_const[comp]
         if k >= 0:
-            unit[k] = F.vadd(unit[k], axes[comp])
+            unit[k] = folding.vadd(unit[k], axes[comp])
         elif v != 0.0:
-            const = F.vadd(const, F.vscale(v, axes[comp]))
+            const = folding.vadd(const, folding.vscale(v, axes[comp]))
     return Point(const, unit)
 
 
 def _shift(P: Point, v) -> Point:
     """P + v for a constant-part vector v (3 scalars)."""
-    return Point(F.vadd(P.const, v), P.unit)
+    return Point(folding.vadd(P.const, v), P.unit)
 
 
 def chain(robot, theta) -> Chain:
@@ -161,14 +166,14 @@ def chain(robot, theta) -> Chain:
             axes = _turn(axes, link.rotation)
         if link.joint is None:
             continue
-        ca = [F.total(F.mul(link.anchor[r], axes[r][m]) for r in range(3)) for m in range(3)]
+        ca = [folding.total(folding.mul(link.anchor[r], axes[r][m]) for r in range(3)) for m in range(3)]
         A = _shift(O, ca)
-        z.append([F.total(F.mul(link.axis[r], axes[r][m]) for r in range(3)) for m in range(3)])
+        z.append([folding.total(folding.mul(link.axis[r], axes[r][m]) for r in range(3)) for m in range(3)])
         anchors.append(A)
         axes = _hinge(axes, link.axis, c[j], s[j])
         if any(v != 0.0 for v in link.anchor):  # the body origin turns about the anchor
-            Rc = [F.total(F.mul(link.anchor[r], axes[r][m]) for r in range(3)) for m in range(3)]
-            O = _shift(A, [F.neg(v) for v in Rc])
+            Rc = [folding.total(folding.mul(link.anchor[r], axes[r][m]) for r in range(3)) for m in range(3)]
+            O = _shift(A, [folding.neg(v) for v in Rc])
         body_axes.append(axes)
         body_origins.append(O)
         j += 1
@@ -188,8 +193,8 @@ def _params(a_k, n_k):
 def point(P: Point, a_k, constant: bool = True):
     """const + sum_k a_k unit[k], a list of 3 scalars (``constant`` False: the linear part only)."""
     a = _params(a_k, len(P.unit))
-    lin = [F.total(F.mul(a[k], P.unit[k][m]) for k in range(len(P.unit))) for m in range(3)]
-    return F.vadd(P.const, lin) if constant else lin
+    lin = [folding.total(folding.mul(a[k], P.unit[k][m]) for k in range(len(P.unit))) for m in range(3)]
+    return folding.vadd(P.const, lin) if constant else lin
 
 
 def _array(v, dtype):
@@ -206,7 +211,7 @@ def rotation(ch: Chain, dtype):
 def jacobian_p_columns(ch: Chain, a_k, constant: bool = True):
     """Columns z_j x (p - o_j) of J_p(theta, a_k) (eq. 2), each a list of 3 scalars."""
     p = point(ch.tool_origin, a_k, constant)
-    return [F.cross(ch.z[j], F.vsub(p, point(ch.anchors[j], a_k, constant))) for j in range(len(ch.z))]
+    return [folding.cross(ch.z[j], folding.vsub(p, point(ch.anchors[j], a_k, constant))) for j in range(len(ch.z))]
 
 
 def jacobian(ch: Chain, a_k, dtype):
@@ -227,7 +232,7 @@ def velocity_regressor(ch: Chain, theta_dot, dtype):
     for k in range(n_k):
         e_k = [1.0 if m == k else 0.0 for m in range(n_k)]
         Jp = jacobian_p_columns(ch, e_k, constant=False)
-        cols.append([F.total(F.mul(Jp[j][m], qd[j]) for j in range(n)) for m in range(3)])
+        cols.append([folding.total(folding.mul(Jp[j][m], qd[j]) for j in range(n)) for m in range(3)])
     return _array([[cols[k][m] for k in range(n_k)] for m in range(3)], dtype)
 
 

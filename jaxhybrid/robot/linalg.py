@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import folding as F
+from . import folding
 
 
 def parts(x, axis: int = 0) -> list:
@@ -79,19 +79,13 @@ def skew(w):
     ])
 
 
-def vee(S):
-    """Inverse of :func:`skew` (takes the skew part of a nearly skew matrix)."""
-    S = entries(S)
-    return 0.5 * jnp.stack([S[2][1] - S[1][2], S[0][2] - S[2][0], S[1][0] - S[0][1]])
-
-
 def normalize(v, eps=1e-12):
     return v / jnp.sqrt(dot(v, v) + eps)
 
 
 def normalize_parts(v: list, eps=1e-12) -> list:
     """:func:`normalize` over a list of scalar components (the same values)."""
-    s = jnp.sqrt(F.dot(v, v) + eps)
+    s = jnp.sqrt(folding.dot(v, v) + eps)
     return [x / s for x in v]
 
 

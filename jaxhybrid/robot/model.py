@@ -195,6 +195,19 @@ def _name(m, kind, i: int) -> str:
     return mujoco.mj_id2name(m, kind, i) or f"{'body' if kind == mujoco.mjtObj.mjOBJ_BODY else 'object'}{i}"
 
 
+def body_path(m, body: int, ancestor: int = 0) -> list[int] | None:
+    """The bodies from ``ancestor`` (excluded) down to ``body`` (included) in a compiled MjModel,
+    ancestor first; None when ``ancestor`` is not an ancestor of ``body`` (the world, 0, is every
+    body's)."""
+    path, b = [], int(body)
+    while b != ancestor:
+        if b == 0:
+            return None
+        path.append(b)
+        b = int(m.body_parentid[b])
+    return path[::-1]
+
+
 def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: str = "robot",
                  where: str = "robot", keyframe: str = KEYFRAME_DEFAULT) -> Loaded:
     """The serial hinge chain of ``m`` from body ``base`` (None: the world) to the site ``tool``.
@@ -224,14 +237,10 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
         if base_id < 0:
             raise ConfigError(f"{where}.base = {base!r}: the model has no <body name={base!r}>",
                               field=f"{where}.base")
-    chain, b = [], int(m.site_bodyid[site_id])
-    while b != base_id:
-        if b == 0:
-            raise ConfigError(f"{where}.base = {base!r}: body {base!r} is not an ancestor of the tool site "
-                              f"{tool!r}", field=f"{where}.base")
-        chain.append(b)
-        b = int(m.body_parentid[b])
-    chain.reverse()
+    chain = body_path(m, int(m.site_bodyid[site_id]), base_id)
+    if chain is None:
+        raise ConfigError(f"{where}.base = {base!r}: body {base!r} is not an ancestor of the tool site "
+                          f"{tool!r}", field=f"{where}.base")
 
     wanted = None if parameters is None else list(parameters)
     names, a_k, links, qpos, moving, joint_ids = [], [], [], [], [], []
@@ -404,7 +413,8 @@ def model_spec(model: str, where: str = "robot", mount: ToolMount | None = None)
             bodies = [b.name for b in spec.bodies if b.name]
             from ..errors import did_you_mean
             raise ConfigError(f"{where}.tool = {mount.body!r}: with {where}.tool_offset the tool is placed on a body, "
-                              f"and the model has no <body name={mount.body!r}>" + did_you_mean(mount.body, bodies, "{!r}")
+                              f"and the model has no <body name={mount.body!r}>"
+                              + did_you_mean(mount.body, bodies, "{!r}")
                               + f"; its bodies: {', '.join(bodies)}", field=f"{where}.tool")
         if spec.site(mount.body) is not None:
             raise ConfigError(f"{where}.tool = {mount.body!r}: the model already has a <site name={mount.body!r}>; "

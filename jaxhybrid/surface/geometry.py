@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..robot import folding as F
+from ..robot import folding
 from ..robot.linalg import dot, normalize, normalize_parts, parts
 
 KINDS = ("cylinder", "plane", "sphere")
@@ -56,7 +56,7 @@ def radial_parts(s: Surface, p: list) -> list:
     if s.kind == "sphere":
         return r
     a = parts(s.axis)
-    ra = F.dot(r, a)
+    ra = folding.dot(r, a)
     return [ri - ra * ai for ri, ai in zip(r, a)]
 
 
@@ -90,9 +90,9 @@ def inward_normal(s: Surface, p):
 
 def constraint_frame_parts(n_in: list, axis_hint: list) -> list:
     """:func:`constraint_frame` over components: its columns [t1, t2, n_in], each a list of 3 scalars."""
-    hn = F.dot(axis_hint, n_in)
+    hn = folding.dot(axis_hint, n_in)
     t1 = normalize_parts([h - hn * n for h, n in zip(axis_hint, n_in)])
-    return [t1, F.cross(n_in, t1), list(n_in)]
+    return [t1, folding.cross(n_in, t1), list(n_in)]
 
 
 def constraint_frame(n_in, axis_hint):

@@ -89,60 +89,61 @@ class Plan(NamedTuple):
     result_bytes: int  # bytes of one draw's results
 
 
-def plan(sw: Sweep) -> Plan:
+def plan(sweep_case: Sweep) -> Plan:
     """The compiled program's inputs of a sweep: LoopConfig, Params, the nominal numbers and the
     block width (``sweep.block``, or the auto rule of :func:`auto_block`)."""
-    cfg = sw.cfg
+    cfg = sweep_case.cfg
     dtype = scenario.set_precision(cfg["integrator"]["dtype"])
     lc, params = scenario.make_config(cfg), scenario.make_params(cfg, dtype)
     nominal = scenario.scenario_numbers(cfg, dtype)
-    noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sw.model.names
+    noisy = cfg["scenario"]["force_noise_std"] > 0 or "force_noise_std" in sweep_case.model.names
     lc = dataclasses.replace(lc, sensor_noise=bool(noisy))
-    if any(name in scenario.REALISTIC_NUMBERS for name in sw.model.names):  # drawn: the realistic loop
-        lc = dataclasses.replace(lc, realistic=True, max_delay=max_delay(sw, lc))
-    if lc.plant != "kinematic" and any(name in scenario.JOINT_FRICTION_NUMBERS for name in sw.model.names):
+    if any(name in scenario.REALISTIC_NUMBERS for name in sweep_case.model.names):  # drawn: the realistic loop
+        lc = dataclasses.replace(lc, realistic=True, max_delay=max_delay(sweep_case, lc))
+    if lc.plant != "kinematic" and any(name in scenario.JOINT_FRICTION_NUMBERS for name in sweep_case.model.names):
         lc = dataclasses.replace(lc, joint_friction=True)  # drawn: stepped per draw
-    stride = series_stride(cfg, sw.settings)
-    basis = nominal if sw.model.estimates == "nominal" else None
-    drawn = tuple(k for k in scenario.ScenarioNumbers._fields if k in sw.model.names)
+    stride = series_stride(cfg, sweep_case.settings)
+    basis = nominal if sweep_case.model.estimates == "nominal" else None
+    drawn = tuple(k for k in scenario.ScenarioNumbers._fields if k in sweep_case.model.names)
     lane, out = lane_bytes(lc, params, nominal, basis, stride)
-    budget = sw.settings["memory_budget_mb"]
-    block = sw.settings["block"] or auto_block(lane, budget, sw.settings["draws"])
-    p = Plan(lc, params, nominal, basis, stride, dtype, block, drawn, lane, out)
-    if memory_in_flight(p) > budget * 2**20:
+    budget = sweep_case.settings["memory_budget_mb"]
+    block = sweep_case.settings["block"] or auto_block(lane, budget, sweep_case.settings["draws"])
+    sweep_plan = Plan(lc, params, nominal, basis, stride, dtype, block, drawn, lane, out)
+    if memory_in_flight(sweep_plan) > budget * 2**20:
         raise ConfigError(f"sweep.block = {block}: {block} draws in flight need ~{block * lane / 2**20:.0f} MiB "
                           f"per device, over sweep.memory_budget_mb = {budget:g}; allowed: block <= "
                           f"{max(1, int(budget * 2**20 // (IN_FLIGHT_PER_DEVICE * lane)))} (or raise the budget)",
                           field="sweep.block")
-    need = results_memory(p, sw.settings["draws"])
-    limit = sw.settings["results_memory_mb"] * 2**20
+    need = results_memory(sweep_plan, sweep_case.settings["draws"])
+    limit = sweep_case.settings["results_memory_mb"] * 2**20
     if need > limit:
-        raise ConfigError(f"sweep.draws = {sw.settings['draws']}: the finished table of per-draw results needs "
+        raise ConfigError(f"sweep.draws = {sweep_case.settings['draws']}: the finished table of per-draw results needs "
                           f"~{need / 2**20:.0f} MiB of host memory ({out} bytes a draw, x{RESULT_COPIES} while "
-                          f"the report is built), over sweep.results_memory_mb = {sw.settings['results_memory_mb']:g}; "
+                          f"the report is built), over sweep.results_memory_mb = "
+                          f"{sweep_case.settings['results_memory_mb']:g}; "
                           f"allowed: draws <= {max(1, int(limit // (RESULT_COPIES * out)))} (or a larger "
                           f"sweep.series_dt, or raise the limit)", field="sweep.draws")
-    return p
+    return sweep_plan
 
 
-def max_delay(sw: Sweep, lc) -> int:
+def max_delay(sweep_case: Sweep, lc) -> int:
     """The delay line's static length - 1: the nominal delay's, or the largest a drawn delay can take
     (its distribution is bounded: jaxhybrid.app.uncertainty)."""
-    d = next((d for d in sw.model.parameters if d.name == "delay"), None)
+    d = next((d for d in sweep_case.model.parameters if d.name == "delay"), None)
     if d is None:
         return lc.max_delay
-    top = uncertainty.upper_bound(d, sw.cfg["controller"]["delay"])
+    top = uncertainty.upper_bound(d, sweep_case.cfg["controller"]["delay"])
     return max(lc.max_delay, int(scenario.whole_delay(top, scenario.MAX_DELAY)))
 
 
-def memory_in_flight(p: Plan) -> int:
+def memory_in_flight(plan: Plan) -> int:
     """Device memory of the blocks in flight on one device [bytes]."""
-    return IN_FLIGHT_PER_DEVICE * p.block * p.lane_bytes
+    return IN_FLIGHT_PER_DEVICE * plan.block * plan.lane_bytes
 
 
-def results_memory(p: Plan, draws: int) -> int:
+def results_memory(plan: Plan, draws: int) -> int:
     """Host memory of a finished sweep's per-draw results while its report is built [bytes]."""
-    return RESULT_COPIES * p.result_bytes * draws
+    return RESULT_COPIES * plan.result_bytes * draws
 
 
 def lane_bytes(lc, params, nominal, basis, stride) -> tuple[int, int]:
@@ -179,24 +180,26 @@ def auto_block(lane: int, budget_mb: float, draws: int) -> int:
     return b
 
 
-def numbers_for(sw: Sweep, p: Plan, indices) -> tuple[scenario.ScenarioNumbers, np.ndarray, dict]:
+def numbers_for(sweep_case: Sweep, plan: Plan, indices) -> tuple[scenario.ScenarioNumbers, np.ndarray, dict]:
     """The block program's inputs for draws ``indices``: (numbers, noise keys, drawn values).
     The drawn fields have a leading draw axis; the others are the plan's nominal, unbatched."""
-    values = uncertainty.draw_values(sw.model, scenario.drawable_settings(sw.cfg), sw.settings["seed"], indices)
-    fields = {name: (values[name].astype(p.dtype) if name in p.drawn else getattr(p.nominal, name))
+    values = uncertainty.draw_values(sweep_case.model, scenario.drawable_settings(sweep_case.cfg),
+                                     sweep_case.settings["seed"], indices)
+    fields = {name: (values[name].astype(plan.dtype) if name in plan.drawn else getattr(plan.nominal, name))
               for name in scenario.ScenarioNumbers._fields}
-    return scenario.ScenarioNumbers(**fields), uncertainty.noise_keys(sw.settings["seed"], indices, sw.model), values
+    return (scenario.ScenarioNumbers(**fields), uncertainty.noise_keys(sweep_case.settings["seed"], indices,
+                                                                       sweep_case.model), values)
 
 
-def batched(p: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.ScenarioNumbers:
+def batched(plan: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.ScenarioNumbers:
     """Every field with a leading axis of n (the nominal ones broadcast): for a program that
     vmaps every leaf, such as the tuner's."""
     return scenario.ScenarioNumbers(**{
-        k: (v if k in p.drawn else np.broadcast_to(np.asarray(v), (n,) + np.shape(v)))
+        k: (v if k in plan.drawn else np.broadcast_to(np.asarray(v), (n,) + np.shape(v)))
         for k, v in numbers._asdict().items()})
 
 
-def pad(p: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int, lanes=None):
+def pad(plan: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int, lanes=None):
     """The block program's ``width`` lanes from the inputs of some draws of one block cell: the
     k-th draw goes to lane ``lanes[k]`` (ascending, distinct; default ``0, 1, ...``), and every
     other lane is padding, a copy of the nearest draw below it (above it, before the first), so
@@ -210,5 +213,5 @@ def pad(p: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int
         return numbers, keys
     src = np.maximum(np.searchsorted(lanes, np.arange(width), side="right") - 1, 0)  # the draw each lane runs
     take = lambda x: np.asarray(x)[src]
-    numbers = scenario.ScenarioNumbers(**{k: (take(v) if k in p.drawn else v) for k, v in numbers._asdict().items()})
+    numbers = scenario.ScenarioNumbers(**{k: (take(v) if k in plan.drawn else v) for k, v in numbers._asdict().items()})
     return numbers, take(keys)

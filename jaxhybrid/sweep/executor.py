@@ -40,20 +40,21 @@ class Schedule(NamedTuple):
     done_before: int   # draws already stored when the run (re)started
 
 
-def schedule(sw: Sweep, p: Plan, store: ChunkStore, process_index: int = 0, process_count: int = 1) -> Schedule:
+def schedule(sweep_case: Sweep, plan: Plan, store: ChunkStore, process_index: int = 0,
+             process_count: int = 1) -> Schedule:
     """The chunks this process owes: the grid is ``sweep.chunk`` draws (0: one block), fixed by
     the run alone, never by a process's device count, so processes with different devices
     agree on it; grid cell k belongs to process k mod process_count."""
-    n = sw.settings["draws"]
-    chunk = chunk_size(sw, p)
+    n = sweep_case.settings["draws"]
+    chunk = chunk_size(sweep_case, plan)
     todo = chunk_grid(store.missing(n), chunk)
     mine = [c for c in todo if (c[0] // chunk) % process_count == process_index]
     return Schedule(mine, chunk, n - sum(b - a for a, b in todo))
 
 
-def chunk_size(sw: Sweep, p: Plan) -> int:
+def chunk_size(sweep_case: Sweep, plan: Plan) -> int:
     """Draws per chunk file: ``sweep.chunk``, or one block."""
-    return sw.settings["chunk"] or p.block
+    return sweep_case.settings["chunk"] or plan.block
 
 
 class Executed(NamedTuple):
@@ -79,7 +80,7 @@ def cells(chunks: list, width: int) -> list:
     return [(c, sorted(pieces, key=lambda x: x[1])) for c, pieces in out.items()]
 
 
-def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: ProgressFn | None = None,
+def execute(sweep_case: Sweep, plan: Plan, store: ChunkStore, chunks: list, progress_fn: ProgressFn | None = None,
             devices=None, stop_after_chunks: int | None = None) -> Executed:
     """Compute the draws of ``chunks`` and write each chunk to ``store`` once all its draws are back.
 
@@ -91,13 +92,13 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
     needed draw of the cell (:func:`~jaxhybrid.sweep.block.pad`), dropped after the call."""
     devs = list(devices or jax.local_devices())
     total = sum(b - a for a, b in chunks)
-    params = {d: jax.device_put(p.params, SingleDeviceSharding(d)) for d in devs}
-    basis = {d: jax.device_put(p.basis, SingleDeviceSharding(d)) for d in devs}
+    params = {d: jax.device_put(plan.params, SingleDeviceSharding(d)) for d in devs}
+    basis = {d: jax.device_put(plan.basis, SingleDeviceSharding(d)) for d in devs}
 
     # The cells in order. One worker thread per device takes the next cell, runs it and waits
     # for it: one block in flight per device (the CPU client runs every dispatched program at
     # once, so more in flight only time-shares the cores and leaves a lone tail).
-    jobs = cells(chunks, p.block)
+    jobs = cells(chunks, plan.block)
     parts: dict[int, list] = {}                   # chunk position -> its pieces back so far
     owed = {ci: b - a for ci, (a, b) in enumerate(chunks)}  # draws of each chunk not back yet
     written, computed, failures = 0, 0, 0
@@ -108,11 +109,11 @@ def execute(sw: Sweep, p: Plan, store: ChunkStore, chunks: list, progress_fn: Pr
     def run_block(dev, job):
         c, pieces = job
         idx = np.concatenate([np.arange(s, e) for _, s, e in pieces])
-        lanes = idx - c * p.block
-        nums, keys, values = block.numbers_for(sw, p, idx)
-        nums, keys = block.pad(p, nums, keys, p.block, lanes)
+        lanes = idx - c * plan.block
+        nums, keys, values = block.numbers_for(sweep_case, plan, idx)
+        nums, keys = block.pad(plan, nums, keys, plan.block, lanes)
         put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
-        res = block.block_program(p.config, p.stride, p.drawn, params[dev], basis[dev], put(nums), put(keys))
+        res = block.block_program(plan.config, plan.stride, plan.drawn, params[dev], basis[dev], put(nums), put(keys))
         summ, series = jax.tree_util.tree_map(lambda x: np.asarray(x)[lanes], res)
         return pieces, summ, series, values
 

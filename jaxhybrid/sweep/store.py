@@ -183,7 +183,3 @@ class ChunkStore:
         return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
-def load_results(out_dir, n: int, fingerprint: str | None = None) -> dict[str, np.ndarray]:
-    """The results of draws 0..n-1 of the run folder ``out_dir`` (:meth:`ChunkStore.load`);
-    ``fingerprint``: the run's (None: whichever one run all the chunks belong to)."""
-    return ChunkStore(out_dir, fingerprint).load(n)

@@ -34,16 +34,16 @@ def popsize(settings: dict, n: int) -> int:
     return settings["popsize"] or default_popsize(n)
 
 
-def _flat_box(st: Setup) -> tuple[np.ndarray, np.ndarray]:
-    return gain_space.flatten(st.space, st.lo), gain_space.flatten(st.space, st.hi)
+def _flat_box(setup: Setup) -> tuple[np.ndarray, np.ndarray]:
+    return gain_space.flatten(setup.space, setup.lo), gain_space.flatten(setup.space, setup.hi)
 
 
-def strategy(st: Setup):
+def strategy(setup: Setup):
     """A fresh ``cma.CMAEvolutionStrategy`` at theta = 0 (the config's gains)."""
     import cma
-    s = st.settings
-    n = st.space.size()
-    lo, hi = _flat_box(st)
+    s = setup.settings
+    n = setup.space.size()
+    lo, hi = _flat_box(setup)
     rng = np.random.default_rng(s["seed"])
     opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize(s, n),
             "randn": lambda *shape: rng.standard_normal(shape), "seed": np.nan, "verbose": -9,
@@ -52,20 +52,20 @@ def strategy(st: Setup):
     return cma.CMAEvolutionStrategy(np.zeros(n), s["sigma0"], opts)
 
 
-def start(st: Setup) -> TrainState:
+def start(setup: Setup) -> TrainState:
     """Generation 0: theta = 0, nothing asked yet. ``opt_state`` holds the history of the
     strategy: (candidates (G, popsize, P), their aggregates (G, popsize))."""
-    n = st.space.size()
-    lam = popsize(st.settings, n)
-    theta = gain_space.initial(st.space, st.plan.dtype)
+    n = setup.space.size()
+    lam = popsize(setup.settings, n)
+    theta = gain_space.initial(setup.space, setup.plan.dtype)
     return TrainState(0, theta, (np.zeros((0, lam, n)), np.zeros((0, lam))), [])
 
 
-def replay(st: Setup, state: TrainState):
+def replay(setup: Setup, state: TrainState):
     """The strategy after ``state.iteration`` generations, rebuilt by asking and telling again;
     a generation that does not ask the stored candidates is a RuntimeError (another library
     version or seed: the run would not be the one checkpointed)."""
-    es = strategy(st)
+    es = strategy(setup)
     X, F = (np.asarray(a, float) for a in state.opt_state)
     for g in range(state.iteration):
         asked = np.asarray(es.ask())
@@ -75,10 +75,10 @@ def replay(st: Setup, state: TrainState):
     return es
 
 
-def population_losses(st: Setup, candidates: np.ndarray, indices) -> list[objective.BatchGradient]:
+def population_losses(setup: Setup, candidates: np.ndarray, indices) -> list[objective.BatchGradient]:
     """Each candidate's aggregate and per-draw J on the training draws ``indices`` (the
     gradient's slot holds zeros: none is computed)."""
-    return [evaluate(st, unflatten(st.space, x, gain_space.initial(st.space, st.plan.dtype)), indices)
+    return [evaluate(setup, unflatten(setup.space, x, gain_space.initial(setup.space, setup.plan.dtype)), indices)
             for x in candidates]
 
 
@@ -90,29 +90,29 @@ def _fitness(losses: list[float]) -> list[float]:
     return np.where(fin, f, worst).tolist()
 
 
-def train(st: Setup, state: TrainState, start_gains: dict,
+def train(setup: Setup, state: TrainState, start_gains: dict,
           on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
     """Run the generations from ``state`` to ``settings["iterations"]``. After each, the history
     gets a row for the generation's best candidate (its loss, mean J and gains: the rows the
     gradient tuner writes, ``grad_norm`` NaN, ``learning_rate`` the step size sigma) and
     ``on_iteration(state)`` is called; it returns False to stop early."""
-    s = st.settings
-    es = replay(st, state)
+    s = setup.settings
+    es = replay(setup, state)
     X, F = (np.asarray(a, float) for a in state.opt_state)
     history = list(state.history)
-    like = gain_space.initial(st.space, st.plan.dtype)
+    like = gain_space.initial(setup.space, setup.plan.dtype)
     theta = state.theta
     for it in range(state.iteration, s["iterations"]):
         t0 = time.perf_counter()
         sigma = float(es.sigma)
         cand = np.asarray(es.ask())
-        evals = population_losses(st, cand, batch_indices(s, it))
+        evals = population_losses(setup, cand, batch_indices(s, it))
         fit = _fitness([e.loss for e in evals])
         es.tell(list(cand), fit)
         best = int(np.argmin(fit))
         bg = evals[best]
-        theta = unflatten(st.space, cand[best], like)
-        row = history_row(st, it, bg, theta, start_gains, grad_norm=float("nan"), skipped=not np.isfinite(bg.loss),
+        theta = unflatten(setup.space, cand[best], like)
+        row = history_row(setup, it, bg, theta, start_gains, grad_norm=float("nan"), skipped=not np.isfinite(bg.loss),
                           learning_rate=sigma, evaluations=len(cand))
         row["seconds"] = round(time.perf_counter() - t0, 3)
         history.append(row)

@@ -65,40 +65,40 @@ def training_draws(settings: dict) -> int:
 
 
 def setup(train: Sweep, space: gain_space.GainSpace, settings: dict, weights: dict, lo: dict, hi: dict) -> Setup:
-    p = plan(train)
-    p = p._replace(config=dataclasses.replace(p.config, differentiable=True))
-    as_dtype = lambda d: {k: jnp.asarray(v, p.dtype) for k, v in d.items()}
-    w = objective.CostWeights(**{k: jnp.asarray(v, p.dtype) for k, v in weights.items()})
-    return Setup(p, train, space, w, as_dtype(lo), as_dtype(hi), settings)
+    sweep_plan = plan(train)
+    sweep_plan = sweep_plan._replace(config=dataclasses.replace(sweep_plan.config, differentiable=True))
+    as_dtype = lambda d: {k: jnp.asarray(v, sweep_plan.dtype) for k, v in d.items()}
+    w = objective.CostWeights(**{k: jnp.asarray(v, sweep_plan.dtype) for k, v in weights.items()})
+    return Setup(sweep_plan, train, space, w, as_dtype(lo), as_dtype(hi), settings)
 
 
 _KEPT: dict = {}
 
 
-def kept_bytes(st: Setup) -> int:
+def kept_bytes(setup: Setup) -> int:
     """Per draw, what the gradient's backward pass keeps without checkpoints
     (:func:`jaxhybrid.tune.objective.kept_bytes_per_draw`). Counted once per program (shapes
     only, ~1 s)."""
-    p = st.plan
-    key = (p.config, jax.tree_util.tree_structure(p.params),
-           tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(p.params)))
+    plan = setup.plan
+    key = (plan.config, jax.tree_util.tree_structure(plan.params),
+           tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(plan.params)))
     if key not in _KEPT:
-        nums, keys, _ = numbers_for(st.train, p, np.arange(1))
-        one = jax.tree_util.tree_map(lambda x: x[0], batched(p, nums, 1))
-        _KEPT[key] = objective.kept_bytes_per_draw(p.config, p.params, p.basis, one, keys[0])
+        nums, keys, _ = numbers_for(setup.train, plan, np.arange(1))
+        one = jax.tree_util.tree_map(lambda x: x[0], batched(plan, nums, 1))
+        _KEPT[key] = objective.kept_bytes_per_draw(plan.config, plan.params, plan.basis, one, keys[0])
     return _KEPT[key]
 
 
-def gradient_segment(st: Setup, n: int) -> int:
+def gradient_segment(setup: Setup, n: int) -> int:
     """The checkpointing of the gradient program for a call of n draws (the tuner's and the
     bench's one rule): none of the record periods (``segment`` 0: every step keeps its input, and
     an RK4 step with its own adjoint, ``Loop.own_adjoint``, its slopes) when the n draws' kept
     residuals fit in ``[tune] gradient_memory_gb``; else ``segment_records`` (docs/tuning.md,
     Memory)."""
-    kept = kept_bytes(st)
-    if n * kept <= st.settings["gradient_memory_gb"] * 2 ** 30:
+    kept = kept_bytes(setup)
+    if n * kept <= setup.settings["gradient_memory_gb"] * 2 ** 30:
         return 0
-    return st.settings["segment_records"]
+    return setup.settings["segment_records"]
 
 
 def batch_indices(settings: dict, iteration: int) -> np.ndarray:
@@ -107,16 +107,16 @@ def batch_indices(settings: dict, iteration: int) -> np.ndarray:
     return np.arange(start, start + b)
 
 
-def _batch(st: Setup, indices):
+def _batch(setup: Setup, indices):
     """The training draws ``indices`` as the batch programs take them (sharded over the devices):
     (numbers, keys, the padded batch size)."""
-    p, n = st.plan, len(indices)
-    nums, keys, _ = numbers_for(st.train, p, indices)
-    (nums, keys), padded = devices.shard_batch((batched(p, nums, n), keys), n)
+    plan, n = setup.plan, len(indices)
+    nums, keys, _ = numbers_for(setup.train, plan, indices)
+    (nums, keys), padded = devices.shard_batch((batched(plan, nums, n), keys), n)
     return nums, keys, padded
 
 
-def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
+def batch_gradient(setup: Setup, theta: dict, indices) -> objective.BatchGradient:
     """J, flags and the aggregate's gradient (flat theta order) on the draws ``indices``.
 
     The mean takes every draw's gradient in one call. CVaR_alpha runs the forward pass of every
@@ -126,37 +126,37 @@ def batch_gradient(st: Setup, theta: dict, indices) -> objective.BatchGradient:
     :func:`jaxhybrid.loop.devices.lane_batch`, filled with the next-worst draws): the same
     gradient, since the other draws' weights are zero, at ~1/8 of the gradients at alpha = 0.9
     (docs/tuning.md)."""
-    s, n = st.settings, len(indices)
+    s, n = setup.settings, len(indices)
     kind, alpha = s["aggregate"], s["cvar_alpha"]
     if kind == "mean":
-        J, flags, G = _value_and_grads(st, theta, indices)
+        J, flags, G = _value_and_grads(setup, theta, indices)
         return objective.combine(J, flags, G, kind, alpha)._replace(gradient_draws=n)
-    fwd = evaluate(st, theta, indices)
+    fwd = evaluate(setup, theta, indices)
     indices = np.asarray(indices)
-    return objective.tail_gradient(fwd.J, fwd.flags, lambda rows: _value_and_grads(st, theta, indices[rows])[2],
+    return objective.tail_gradient(fwd.J, fwd.flags, lambda rows: _value_and_grads(setup, theta, indices[rows])[2],
                                    devices.lane_batch(objective.weighted_draws(n, kind, alpha), n), kind, alpha,
-                                   st.space.size())
+                                   setup.space.size())
 
 
-def _value_and_grads(st: Setup, theta: dict, indices):
+def _value_and_grads(setup: Setup, theta: dict, indices):
     """(J, flags, G): per-draw costs, status bits and flat gradients (B, P) of the draws ``indices``."""
-    p, n = st.plan, len(indices)
-    nums, keys, padded = _batch(st, indices)
-    J, flags, g = objective.batch_value_and_grad(p.config, gradient_segment(st, padded), st.space, st.weights,
-                                                 theta, p.params, p.basis, nums, keys)
-    G = np.concatenate([np.asarray(g[k], float).reshape(padded, -1)[:n] for k in st.space.names], axis=1)
+    plan, n = setup.plan, len(indices)
+    nums, keys, padded = _batch(setup, indices)
+    J, flags, g = objective.batch_value_and_grad(plan.config, gradient_segment(setup, padded), setup.space,
+                                                 setup.weights, theta, plan.params, plan.basis, nums, keys)
+    G = np.concatenate([np.asarray(g[k], float).reshape(padded, -1)[:n] for k in setup.space.names], axis=1)
     return np.asarray(J)[:n], np.asarray(flags)[:n], G
 
 
-def evaluate(st: Setup, theta: dict, indices) -> objective.BatchGradient:
+def evaluate(setup: Setup, theta: dict, indices) -> objective.BatchGradient:
     """J, flags and the aggregate on the draws ``indices``, forward passes only (the gradient
     slot holds zeros): what a gradient-free method ranks."""
-    p, n = st.plan, len(indices)
-    nums, keys, _ = _batch(st, indices)
-    J, flags = objective.batch_value(p.config, st.settings["segment_records"], st.space, st.weights, theta,
-                                     p.params, p.basis, nums, keys)
-    return objective.combine(np.asarray(J)[:n], np.asarray(flags)[:n], np.zeros((n, st.space.size())),
-                             st.settings["aggregate"], st.settings["cvar_alpha"])
+    plan, n = setup.plan, len(indices)
+    nums, keys, _ = _batch(setup, indices)
+    J, flags = objective.batch_value(plan.config, setup.settings["segment_records"], setup.space, setup.weights, theta,
+                                     plan.params, plan.basis, nums, keys)
+    return objective.combine(np.asarray(J)[:n], np.asarray(flags)[:n], np.zeros((n, setup.space.size())),
+                             setup.settings["aggregate"], setup.settings["cvar_alpha"])
 
 
 def step(opt, theta: dict, opt_state, grad: dict, lo: dict, hi: dict):
@@ -174,42 +174,43 @@ class TrainState(NamedTuple):
     history: list      # one row (dict) per iteration done
 
 
-def start(st: Setup, opt) -> TrainState:
+def start(setup: Setup, opt) -> TrainState:
     """Iteration 0: theta = 0 (the config's gains) and a fresh optimiser state."""
-    theta = gain_space.initial(st.space, st.plan.dtype)
+    theta = gain_space.initial(setup.space, setup.plan.dtype)
     return TrainState(0, theta, opt.init(theta), [])
 
 
-def history_row(st: Setup, it: int, bg: objective.BatchGradient, theta: dict, start_gains: dict, *,
+def history_row(setup: Setup, it: int, bg: objective.BatchGradient, theta: dict, start_gains: dict, *,
                 grad_norm: float, skipped: bool, learning_rate: float, clipped: bool = False, **extra) -> dict:
     """One row of history.csv: iteration ``it`` (0-based) measured at ``theta`` (its loss, mean J
     over the finite draws, dropped draws, failures, and every gain entry in config units)."""
     finite = np.isfinite(bg.J)
-    gains_now = gain_space.to_config(st.space, theta, start_gains)
+    gains_now = gain_space.to_config(setup.space, theta, start_gains)
     return {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.mean(bg.J[finite])) if finite.any()
             else float("nan"), "grad_norm": grad_norm, "clipped": clipped, "skipped": skipped,
-            "dropped_draws": bg.dropped, "gradient_draws": bg.gradient_draws, "failures": int(np.count_nonzero(bg.flags)),
+            "dropped_draws": bg.dropped, "gradient_draws": bg.gradient_draws,
+            "failures": int(np.count_nonzero(bg.flags)),
             "learning_rate": learning_rate, "seconds": 0.0, **extra,
-            **dict(zip(st.space.labels(), gain_space.flatten(st.space, gains_now).tolist()))}
+            **dict(zip(setup.space.labels(), gain_space.flatten(setup.space, gains_now).tolist()))}
 
 
-def train(st: Setup, state: TrainState, opt, sched, start_gains: dict,
+def train(setup: Setup, state: TrainState, opt, sched, start_gains: dict,
           on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
     """Run the iterations from ``state`` to ``settings["iterations"]``. After each, the history
     gets a row (loss, mean J, |g|, the gains it was measured at, ...) and ``on_iteration(state)``
     is called; it returns False to stop early. ``start_gains``: the config's [gains] (theta = 0)."""
-    s = st.settings
+    s = setup.settings
     theta, opt_state, history = state.theta, state.opt_state, list(state.history)
     for it in range(state.iteration, s["iterations"]):
         t0 = time.perf_counter()
-        bg = batch_gradient(st, theta, batch_indices(s, it))
+        bg = batch_gradient(setup, theta, batch_indices(s, it))
         gnorm = float(np.linalg.norm(bg.grad))
         usable = np.isfinite(bg.loss) and np.all(np.isfinite(bg.grad)) and bg.dropped < len(bg.J)
-        row = history_row(st, it, bg, theta, start_gains, grad_norm=gnorm, skipped=not usable,
+        row = history_row(setup, it, bg, theta, start_gains, grad_norm=gnorm, skipped=not usable,
                           clipped=bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]),
                           learning_rate=float(sched(it)))
         if usable:
-            theta, opt_state = step(opt, theta, opt_state, unflatten(st.space, bg.grad, theta), st.lo, st.hi)
+            theta, opt_state = step(opt, theta, opt_state, unflatten(setup.space, bg.grad, theta), setup.lo, setup.hi)
         row["seconds"] = round(time.perf_counter() - t0, 3)
         history.append(row)
         state = TrainState(it + 1, theta, opt_state, history)
