@@ -1,4 +1,4 @@
-"""jaxhybrid.plants.mjx_plant against MuJoCo C and the pure-JAX chain (float64).
+"""jaxhybrid.plants.mjx_plant (and its model, mjx_model) against MuJoCo C and the pure-JAX chain (float64).
 
 Few compiled programs: the jitted functions below are module-level and always take a model
 whose every leaf carries the batch axis (``_tile``), so the nominal model, the per-draw models
@@ -14,6 +14,7 @@ from mujoco import mjx
 from jaxhybrid.robot.kinematics import LINKS_PAPER, THETA0_PAPER
 from jaxhybrid.robot.mjcf import arm_mjcf
 from jaxhybrid.plants import chain
+from jaxhybrid.plants import mjx_model, native_stiffness
 from jaxhybrid.plants import mjx_plant as P
 
 B = 8  # batch of every compiled call
@@ -77,7 +78,7 @@ def _c_data(m, q, v, tau, f):
 def arm():
     jax.config.update("jax_enable_x64", True)
     base = mujoco.MjModel.from_xml_string(arm_mjcf(LINKS_PAPER))
-    return base, P.configure(base, integrator="euler"), P.model(base, integrator="euler")
+    return base, mjx_model.configure(base, integrator="euler"), mjx_model.model(base, integrator="euler")
 
 
 @pytest.fixture(scope="module")
@@ -103,31 +104,31 @@ def test_spring_model_has_only_smooth_dynamics(arm):
     d = jax.eval_shape(lambda: P.forward(mx, P.init(mx, THETA0_PAPER, np.zeros(6))))
     assert d._impl.efc_J.shape[0] == 0 and d._impl.ncon == 0
     assert base.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4  # the input is not modified
-    assert P.configure(base).opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    assert mjx_model.configure(base).opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
 
 
 def test_validation_errors():
     base = mujoco.MjModel.from_xml_string(arm_mjcf(LINKS_PAPER))
     with pytest.raises(ValueError, match="contact"):
-        P.configure(base, contact="penalty")
+        mjx_model.configure(base, contact="penalty")
     with pytest.raises(ValueError, match="integrator"):
-        P.configure(base, integrator="implicit")
+        mjx_model.configure(base, integrator="implicit")
     with pytest.raises(ValueError, match="site"):
-        P.configure(base, site="flange")
+        mjx_model.configure(base, site="flange")
     with pytest.raises(ValueError, match="geoms"):
-        P.configure(base, contact="native")  # no surface geom
+        mjx_model.configure(base, contact="native")  # no surface geom
     bad = mujoco.MjModel.from_xml_string(arm_mjcf(LINKS_PAPER))
     bad.actuator_gear[2, 0] = 2.0
     with pytest.raises(ValueError, match="gear"):
-        P.configure(bad)
+        mjx_model.configure(bad)
     bad = mujoco.MjModel.from_xml_string(arm_mjcf(LINKS_PAPER))
     bad.actuator_ctrllimited[0] = 1
     with pytest.raises(ValueError, match="clipped"):
-        P.configure(bad)
+        mjx_model.configure(bad)
     bad = mujoco.MjModel.from_xml_string(arm_mjcf(LINKS_PAPER))
     bad.jnt_stiffness[1] = 1.0
     with pytest.raises(ValueError, match="unsupported"):
-        P.configure(bad)
+        mjx_model.configure(bad)
 
 
 # --------------------------------------------------------------------------------------------
@@ -167,8 +168,8 @@ def test_rk4_step_matches_chain_and_mj_step(arm):
     """RK4 re-evaluates the tool wrench per stage (force held at the moving site), like the
     chain; C's RK4 holds the first stage's COM wrench, an O(h^2) difference per step."""
     base = arm[0]
-    mc = P.configure(base, integrator="rk4")
-    mx = P.model(base, integrator="rk4")
+    mc = mjx_model.configure(base, integrator="rk4")
+    mx = mjx_model.model(base, integrator="rk4")
     q, v, tau, f = _states(2)
     q1, v1 = STEP(_tile(mx), q, v, tau, f)
     cm = chain.chain_from_mujoco(mc)
@@ -202,7 +203,7 @@ def _draws(n=B, seed=5):
         m.body_inertia[1:] *= rng.uniform(0.7, 1.3, (6, 3))
         m.body_ipos[1:] += rng.uniform(-0.01, 0.01, (6, 3))
         mujoco.mj_setConst(m, mujoco.MjData(m))
-        out.append(P.configure(m, integrator="euler"))
+        out.append(mjx_model.configure(m, integrator="euler"))
     return out
 
 
@@ -213,7 +214,7 @@ def test_with_parameters_matches_compiled_models(arm):
     _, _, mx = arm
     refs = _draws()
     params = {k: np.stack([getattr(m, k) for m in refs]) for k in FIELDS}
-    models, axes = P.batch_parameters(mx, **params)
+    models, axes = mjx_model.batch_parameters(mx, **params)
     assert axes.body_mass == 0 and axes.geom_pos == 0 and axes.dof_damping is None
     full = jax.tree_util.tree_map(
         lambda a, x: x if a == 0 else jnp.broadcast_to(x, (B,) + x.shape), axes, models,
@@ -250,16 +251,16 @@ def test_native_stiffness_measured_in_mujoco(surface_arm):
     """Quasi-static pressing in MuJoCo C gives the requested k_s (static relation exact)."""
     for k_s in (5e3, 1e4, 2e4):
         for mu in (0.0, 0.5):
-            m = P.configure(surface_arm, contact="native", k_s=k_s, mu=mu)
-            r = P.measure_stiffness(m, THETA0_PAPER)
+            m = mjx_model.configure(surface_arm, contact="native", k_s=k_s, mu=mu)
+            r = native_stiffness.measure_stiffness(m, THETA0_PAPER)
             assert abs(r.k_s / k_s - 1.0) < 1e-6, (k_s, mu, r)
             assert np.all(np.abs(r.force / r.depth / k_s - 1.0) < 1e-6)
             assert np.allclose(r.force, r.applied, rtol=1e-5)  # settled: contact = push
 
 
 def test_surface_capsule_equals_cylinder_in_c(surface_arm):
-    cap = P.configure(surface_arm, contact="native")
-    cyl = P.configure(surface_arm, contact="native", surface_as_capsule=False)
+    cap = mjx_model.configure(surface_arm, contact="native")
+    cyl = mjx_model.configure(surface_arm, contact="native", surface_as_capsule=False)
     rng = np.random.default_rng(4)
     hits = 0
     for _ in range(200):
@@ -294,8 +295,8 @@ def test_native_contact_mjx_matches_c(surface_arm):
     """MJX native forward vs MuJoCo C: contact force (sign, frame), qacc, and a per-draw
     stiffness (with_contact) seen through the static relation f = k_s * depth at a1 = 0."""
     k_s = 1e4
-    mc = P.configure(surface_arm, contact="native", k_s=k_s, integrator="euler")
-    mx = P.model(surface_arm, contact="native", k_s=k_s, integrator="euler")
+    mc = mjx_model.configure(surface_arm, contact="native", k_s=k_s, integrator="euler")
+    mx = mjx_model.model(surface_arm, contact="native", k_s=k_s, integrator="euler")
     q, v, tau = _native_states(mc)
     qacc, f, dist = NATIVE(_tile(mx), q, v, tau)
     for i in range(B):
@@ -323,12 +324,12 @@ def test_native_contact_mjx_matches_c(surface_arm):
 def test_native_parameters_keep_stiffness(surface_arm):
     """with_parameters on a native model gives the invweight and solref of the model compiled
     with those parameters and configured with the same k_s; with_contact sets a per-draw k_s."""
-    mx = P.model(surface_arm, contact="native", k_s=1e4, integrator="euler")
+    mx = mjx_model.model(surface_arm, contact="native", k_s=1e4, integrator="euler")
     g = surface_arm.geom("tool_tip").id
     rng = np.random.default_rng(8)
     refs = []
     for _ in range(B):
-        m = P.configure(surface_arm, integrator="euler")
+        m = mjx_model.configure(surface_arm, integrator="euler")
         m.body_mass[1:] *= rng.uniform(0.7, 1.3, 6)
         m.body_inertia[1:] *= rng.uniform(0.7, 1.3, (6, 3))
         mujoco.mj_setConst(m, mujoco.MjData(m))
@@ -340,14 +341,14 @@ def test_native_parameters_keep_stiffness(surface_arm):
     @jax.jit
     @jax.vmap
     def build(p, kk):
-        kept = P.with_parameters(mx, **p)
-        return kept.geom_solref, P.with_contact(kept, kk).geom_solref, kept.body_invweight0
+        kept = mjx_model.with_parameters(mx, **p)
+        return kept.geom_solref, mjx_model.with_contact(kept, kk).geom_solref, kept.body_invweight0
 
     kept, set_k, invweight = build(params, k)
     for i, m in enumerate(refs):
         assert _rel(invweight[i], m.body_invweight0) < TOL_QACC
         for ref, k_s in ((kept[i, g], 1e4), (set_k[i, g], k[i])):
-            want = P.configure(m, contact="native", k_s=k_s).geom_solref[g]
+            want = mjx_model.configure(m, contact="native", k_s=k_s).geom_solref[g]
             assert _rel(np.asarray(ref) / want[0], want / want[0]) < TOL_QACC
 
 
@@ -380,7 +381,7 @@ def test_rk4_step_of_a_two_joint_arm_matches_mj_step_and_chain(x64):
     force at the moving site) and against the chain's RK4 with the tool force, both to 1e-12
     (float64 RK4 of a 2-body recursion: a few ulp of four stages, as the slow test's bound)."""
     base = mujoco.MjModel.from_xml_string(TWO_JOINT_ARM)
-    mc, mx = P.configure(base, integrator="rk4"), P.model(base, integrator="rk4")
+    mc, mx = mjx_model.configure(base, integrator="rk4"), mjx_model.model(base, integrator="rk4")
     assert mc.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     rng = np.random.default_rng(21)
     q, v, tau = rng.uniform(-np.pi, np.pi, (B, 2)), 2.0 * rng.normal(size=(B, 2)), 5.0 * rng.normal(size=(B, 2))

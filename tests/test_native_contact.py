@@ -21,7 +21,7 @@ from jaxhybrid.loop import scenario
 from jaxhybrid.robot import kinematics
 from jaxhybrid.errors import ConfigError
 from jaxhybrid.plants import dynamic
-from jaxhybrid.plants import mjx_plant as P
+from jaxhybrid.plants import mjx_model, native_stiffness
 from jaxhybrid.surface import penetration
 from jaxhybrid.robot.model import paper as _paper
 
@@ -116,9 +116,9 @@ def test_draw_model_places_the_true_surface_with_its_stiffness(x64):
     lc, _, draw = scenario.build(cfg)
     tr = draw.truth
     mx = jax.jit(dynamic.native_model)(tr, cascade_loop.plant(lc).model(jnp.float64))
-    mc = P.configure(dynamic.mjx_base_mujoco("native"), contact="native", integrator="euler",
+    mc = mjx_model.configure(dynamic.mjx_base_mujoco("native"), contact="native", integrator="euler",
                      mu=mujoco.mjMINMU)
-    mc = P.to_mujoco(mc, mx)
+    mc = mjx_model.to_mujoco(mc, mx)
     g = mc.geom("tool_tip").id
     assert mc.geom_condim[g] == 3 and mc.geom_friction[g, 0] == pytest.approx(0.3)
 
@@ -141,7 +141,7 @@ def test_draw_model_places_the_true_surface_with_its_stiffness(x64):
         else:
             assert depth < 0
     assert 3 <= hits <= 18
-    r = P.measure_stiffness(mc, np.asarray(tr.theta0))
+    r = native_stiffness.measure_stiffness(mc, np.asarray(tr.theta0))
     assert r.k_s == pytest.approx(2e4, rel=1e-6)
 
     axis = np.asarray(tr.contact.surface.axis)

@@ -204,11 +204,11 @@ def test_native_surface_of_each_kind_is_the_spring_surface_in_mujoco_c(robot, ki
     paper's arm and on the UR5e's own MJCF): the draw's MJX model carried back to MuJoCo C has,
     at theta0 pressed 2 mm in, the contact distance -d of the spring model's penetration d of
     the tool site (the tip sphere's radius accounted for), and quasi-static pressing measures the
-    draw's k_s (the static relation of mjx_plant.configure, exact to the settling tolerance)."""
+    draw's k_s (the static relation of mjx_model.configure, exact to the settling tolerance)."""
     import mujoco
     from jaxhybrid.app import config
     from jaxhybrid.loop import scenario
-    from jaxhybrid.plants import dynamic, mjx_plant
+    from jaxhybrid.plants import dynamic, mjx_model, native_stiffness
     cfg = config.resolve({"robot": {"model": robot}, "surface": {"kind": kind},
                           "plant": {"kind": "mjx", "contact": "native"}, "integrator": {"dtype": "float64"},
                           "scenario": {"gap": -0.002, "nominal_gap": -0.002, "stiffness": 2e4}})
@@ -217,8 +217,8 @@ def test_native_surface_of_each_kind_is_the_spring_surface_in_mujoco_c(robot, ki
     m_draw = dynamic.native_model(draw.truth, mx, lc.dynamics)
     c_model = dynamic.mjx_base_mujoco("native", kind) if lc.dynamics is None else \
         dynamic.robot_mujoco(lc.dynamics, "native", kind)
-    base = mjx_plant.configure(c_model, contact="native", integrator="euler", mu=mujoco.mjMINMU)
-    mc = mjx_plant.to_mujoco(base, m_draw)
+    base = mjx_model.configure(c_model, contact="native", integrator="euler", mu=mujoco.mjMINMU)
+    mc = mjx_model.to_mujoco(base, m_draw)
     d = mujoco.MjData(mc)
     d.qpos[:] = np.asarray(draw.truth.theta0)
     mujoco.mj_forward(mc, d)
@@ -226,5 +226,5 @@ def test_native_surface_of_each_kind_is_the_spring_surface_in_mujoco_c(robot, ki
     depth = float(penetration(draw.truth.contact.surface, p0))
     assert d.ncon == 1 and depth == pytest.approx(0.002, abs=1e-9)
     assert abs(-d.contact.dist[0] - depth) < 1e-12
-    r = mjx_plant.measure_stiffness(mc, np.asarray(draw.truth.theta0))
+    r = native_stiffness.measure_stiffness(mc, np.asarray(draw.truth.theta0))
     assert abs(r.k_s / 2e4 - 1.0) < 1e-6, r

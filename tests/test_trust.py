@@ -279,7 +279,7 @@ def test_figures_videos_and_mjcf_go_through_the_atomic_writer(tmp_path, monkeypa
     """The figures' one writer, the video writer and write_mjcf put complete files in place by
     rename (files.commit): a cut run leaves the old file or the new one."""
     import matplotlib.pyplot as plt
-    from jaxhybrid.app import figures, video
+    from jaxhybrid.app import encode, figures
     from jaxhybrid.robot import mjcf
     written = []
     real = os.replace
@@ -288,7 +288,7 @@ def test_figures_videos_and_mjcf_go_through_the_atomic_writer(tmp_path, monkeypa
     ax.plot([0, 1], [1, 0])
     figures.save(fig, tmp_path, "fig.png")
     assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    video.write_video(tmp_path / "v.gif", [np.zeros((16, 16, 3), np.uint8)] * 2, 10.0, (16, 16))
+    encode.write_video(tmp_path / "v.gif", [np.zeros((16, 16, 3), np.uint8)] * 2, 10.0, (16, 16))
     mjcf.write_mjcf(tmp_path / "arm.xml", [0.3, 0.2, 0.1])
     assert written == ["fig.png", "v.gif", "arm.xml"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["arm.xml", "fig.png", "v.gif"]  # no temporary left

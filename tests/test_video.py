@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from jaxhybrid.app import cli, config, video
+from jaxhybrid.app import cli, config, recording, render, video
 from conftest import SHORT
 
 
@@ -26,10 +26,10 @@ def test_reproduce_video_writes_a_playable_mp4(run_dir):
     path = run_dir / "paper.mp4"
     reader = imageio_ffmpeg.read_frames(str(path))
     meta = reader.__next__()
-    assert meta["size"] == video.SIZE and meta["fps"] == pytest.approx(video.FPS)
-    frames = [np.frombuffer(f, np.uint8).reshape(video.SIZE[1], video.SIZE[0], 3) for f in reader]
+    assert meta["size"] == render.SIZE and meta["fps"] == pytest.approx(render.FPS)
+    frames = [np.frombuffer(f, np.uint8).reshape(render.SIZE[1], render.SIZE[0], 3) for f in reader]
     # recorded at 0, 0.01, ..., 7.99 s; 30 frames/s from t = 0 to the last record: 240 frames
-    assert len(frames) == len(video.frame_indices(np.arange(800) * 0.01, video.FPS, 1.0)) == 240
+    assert len(frames) == len(recording.frame_indices(np.arange(800) * 0.01, render.FPS, 1.0)) == 240
     first, mid, last = (frames[i].astype(float) for i in (0, len(frames) // 2, -1))
     assert first.std() > 20  # not a blank image
     # the scene moves: the arm approaches and traces the path (far above the codec's noise, ~1)
@@ -40,9 +40,9 @@ def test_frames_show_the_arm_moving(run_dir):
     """Segmentation: a visible share of the pixels is the arm's geoms (bodies other than the
     world), and which pixels they are changes between the first and the last frame."""
     import mujoco
-    rec = video.load_recording(run_dir)
-    model = video.Painter(rec).model
-    seg = list(video.frames(rec, size=(320, 240), fps=1.0, segmentation=True))
+    rec = recording.load_recording(run_dir)
+    model = render.Painter(rec).model
+    seg = list(render.frames(rec, size=(320, 240), fps=1.0, segmentation=True))
     assert len(seg) == 8  # t = 0, 1, ..., 7 s (the record ends at 7.99 s)
     masks = []
     for s in seg:
@@ -56,9 +56,9 @@ def test_frames_show_the_arm_moving(run_dir):
 
 def test_frame_indices_closed_form():
     t = 0.01 * np.arange(300)  # 3 s recorded at 100 Hz (t[-1] = 2.99 s)
-    k = video.frame_indices(t, fps=10.0, speed=1.0)
+    k = recording.frame_indices(t, fps=10.0, speed=1.0)
     np.testing.assert_array_equal(k, 10 * np.arange(30))  # frames at 0, 0.1, ..., 2.9 s
-    k2 = video.frame_indices(t, fps=10.0, speed=2.0)  # twice real time: every 0.2 s of the run
+    k2 = recording.frame_indices(t, fps=10.0, speed=2.0)  # twice real time: every 0.2 s of the run
     np.testing.assert_array_equal(k2, 20 * np.arange(15))
 
 
@@ -93,8 +93,8 @@ def test_decorations_path_trace_and_force_arrow(run_dir):
     """The drawn overlay: the desired path's segments, the path so far up to the instant, and
     an arrow at the tool tip along the measured force, of FORCE_SCALE m per largest f_d."""
     import mujoco
-    rec = video.load_recording(run_dir)
-    painter = video.Painter(rec)
+    rec = recording.load_recording(run_dir)
+    painter = render.Painter(rec)
 
     def drawn(k):
         scn = mujoco.MjvScene(painter.model, 5000)
@@ -112,16 +112,16 @@ def test_decorations_path_trace_and_force_arrow(run_dir):
     f_w = rec.f[k]  # the paper's base frame is the world
     np.testing.assert_allclose(a.pos, rec.p[k], atol=1e-6)  # from the tool tip ...
     np.testing.assert_allclose(a.mat.reshape(3, 3)[:, 2], f_w / np.linalg.norm(f_w), atol=1e-5)  # ... along f
-    assert a.size[2] == pytest.approx(video.FORCE_SCALE * np.linalg.norm(f_w) / np.abs(rec.f_d).max(), rel=1e-5)
+    assert a.size[2] == pytest.approx(render.FORCE_SCALE * np.linalg.norm(f_w) / np.abs(rec.f_d).max(), rel=1e-5)
     def lines(gs, color):
         return [g for g in gs if g.type == mujoco.mjtGeom.mjGEOM_LINE and tuple(g.rgba) == pytest.approx(color)]
 
-    path = lines(geoms, video.PATH_COLOR)  # the whole desired path, at every instant
-    assert len(path) == len(lines(before, video.PATH_COLOR))
-    assert video.PATH_SEGMENTS - 1 <= len(path) <= 2 * video.PATH_SEGMENTS
+    path = lines(geoms, render.PATH_COLOR)  # the whole desired path, at every instant
+    assert len(path) == len(lines(before, render.PATH_COLOR))
+    assert render.PATH_SEGMENTS - 1 <= len(path) <= 2 * render.PATH_SEGMENTS
     # the path so far: its segments end at the recorded tool positions, up to the instant
-    trace = lines(geoms, video.TRACE_COLOR)
-    assert len(lines(before, video.TRACE_COLOR)) < len(trace) < len(lines(drawn(k + 99), video.TRACE_COLOR))
+    trace = lines(geoms, render.TRACE_COLOR)
+    assert len(lines(before, render.TRACE_COLOR)) < len(trace) < len(lines(drawn(k + 99), render.TRACE_COLOR))
     ends = np.array([g.pos + g.mat.reshape(3, 3)[:, 2] * g.size[2] for g in trace])
     np.testing.assert_allclose(ends[-1], rec.p[k], atol=1e-5)
 

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import provenance
+from ..errors import ConfigError
 from ..files import write_text
 from ..loop import cascade, devices, rollout, scenario
 from ..plants.contact import no_contact
@@ -208,9 +209,35 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
             "repeats": repeats, "median_s": med, "times_s": times}
 
 
+def check_request(batches, repeats: int, seconds: float, schemes, robot: str | None) -> tuple:
+    """The schemes a bench request times (None: all that apply to ``robot``), after its flags'
+    rules: ConfigError naming the flag, before any work."""
+    from .sweep import SWEEP_SCHEMA
+    if not 3 <= repeats <= 1000:
+        raise ConfigError(f"--repeats {repeats}: must be in [3, 1000]", field="--repeats")
+    widest = SWEEP_SCHEMA["block"].hi  # a bench batch is a sweep block at most
+    if any(not 1 <= b <= widest for b in batches):
+        raise ConfigError(f"--batches {list(batches)}: every batch size must be in [1, {widest}]", field="--batches")
+    if not 0.01 <= seconds <= 600:  # also refuses nan
+        raise ConfigError(f"--seconds {seconds!r}: the target time of one repeat must be in [0.01, 600] s",
+                          field="--seconds")
+    bad = [x for x in (schemes or []) if x not in SCHEMES]
+    if bad:
+        raise ConfigError(f"--schemes {bad[0]!r}: unknown scheme; allowed: {', '.join(SCHEMES)}", field="--schemes")
+    paper = robot in (None, "paper")
+    schemes = tuple(schemes or (SCHEMES if paper else ROBOT_SCHEMES))
+    other = [x for x in schemes if x not in ROBOT_SCHEMES]
+    if not paper and other:
+        raise ConfigError(f"--robot {robot}: --schemes {other[0]} times the paper case's own sweep or tuning "
+                          f"program; allowed with --robot: {', '.join(ROBOT_SCHEMES)}", field="--robot")
+    return schemes
+
+
 def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float64"), repeats=3,
-          seconds=1.0, schemes=SCHEMES, log=print, robot: str | None = None) -> list[dict]:
-    """``robot``: robot.model of the kinematic and plant/cascade schemes (None: the paper's arm)."""
+          seconds=1.0, schemes=None, log=print, robot: str | None = None) -> list[dict]:
+    """``robot``: robot.model of the kinematic and plant/cascade schemes (None: the paper's arm);
+    ``schemes``: None, every scheme that applies to it (:func:`check_request`)."""
+    schemes = check_request(batches, repeats, seconds, schemes, robot)
     over = None if robot is None else {"robot": {"model": robot}}
     out = Path(out_dir)
     with run_folder.claim(out, "bench"):  # a bench folder, locked until the bench ends

@@ -372,28 +372,8 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "bench":
         from .bench import bench
-        if not 3 <= args.repeats <= 1000:
-            raise ConfigError(f"--repeats {args.repeats}: must be in [3, 1000]", field="--repeats")
-        from .sweep import SWEEP_SCHEMA
-        widest = SWEEP_SCHEMA["block"].hi  # a bench batch is a sweep block at most
-        if any(not 1 <= b <= widest for b in args.batches):
-            raise ConfigError(f"--batches {args.batches}: every batch size must be in [1, {widest}]",
-                              field="--batches")
-        if not 0.01 <= args.seconds <= 600:  # also refuses nan
-            raise ConfigError(f"--seconds {args.seconds!r}: the target time of one repeat must be in [0.01, 600] s",
-                              field="--seconds")
-        from .bench import SCHEMES
-        bad = [x for x in (args.schemes or []) if x not in SCHEMES]
-        if bad:
-            raise ConfigError(f"--schemes {bad[0]!r}: unknown scheme; allowed: {', '.join(SCHEMES)}")
-        from .bench import ROBOT_SCHEMES
-        schemes = args.schemes or (SCHEMES if args.robot in (None, "paper") else ROBOT_SCHEMES)
-        other = [x for x in schemes if x not in ROBOT_SCHEMES]
-        if args.robot not in (None, "paper") and other:
-            raise ConfigError(f"--robot {args.robot}: --schemes {other[0]} times the paper case's own sweep or tuning "
-                              f"program; allowed with --robot: {', '.join(ROBOT_SCHEMES)}", field="--robot")
         bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
-              schemes=schemes, robot=args.robot)
+              schemes=args.schemes, robot=args.robot)
         return 0
     if args.command == "sweep":
         return _sweep(args)

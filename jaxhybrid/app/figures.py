@@ -293,7 +293,8 @@ def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact
                    basis=((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), parameter_names=None):
     """Fig. 3: (a) the path in the task plane (t1, t2; the paper's y-z), (b) the 3-D path on the
     surface (``cylinder``: the true Surface of any kind), (c) kinematic-parameter and (d)
-    stiffness estimates."""
+    stiffness estimates. One function for the four panels of one figure, drawn in order (their
+    shared axes and legend are set as they are drawn): 87 lines."""
     name0, run0 = _first(runs)
     b1, b2 = np.asarray(basis[0], float), np.asarray(basis[1], float)
     paper_plane = np.array_equal(b1, [0, 1, 0]) and np.array_equal(b2, [0, 0, 1])

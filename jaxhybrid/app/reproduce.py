@@ -120,8 +120,8 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
     check_runs(runs)  # before any work
     fmt = tables.table_format(table_format)
     if video:
-        from . import video as video_mod
-        video_mod.check_can_render()  # a machine that cannot render says so before any compilation
+        from . import render
+        render.check_can_render()  # a machine that cannot render says so before any compilation
     gains = config_mod.load_gains(gains_file) if gains_file else None
     base = config_mod.resolve(config_file, gains, overrides)  # validation before any compilation
     runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)

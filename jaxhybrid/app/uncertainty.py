@@ -36,6 +36,9 @@ def parse(table: dict | None, scenario: dict, plant: str, sources: dict | None =
 
 
 def _parse(table: dict | None, scenario: dict, plant: str) -> UncertaintyModel:
+    """:func:`parse` without the file names: each [uncertainty.NAME] table's rules in the order a
+    reader fixes them (the name, the distribution, the plant, the mode, the arguments, their
+    shapes and ranges), one after the other, so the first error is the first fault (87 lines)."""
     if table is None:
         table = {}
     if not isinstance(table, dict):

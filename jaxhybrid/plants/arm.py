@@ -126,6 +126,20 @@ def _tuple(a):
     return tuple(_tuple(x) for x in a) if a.ndim > 1 else tuple(float(x) for x in a)
 
 
+def _check_arm_alone(m, loaded: Loaded, where: str) -> None:
+    """Every joint of ``m`` is one of the chain's: else a ConfigError naming the first other one
+    (the dynamic plants simulate the arm alone)."""
+    import mujoco
+    chain_joints = set(int(m.body_jntadr[b]) for b in loaded.body_ids)
+    for j in range(m.njnt):
+        if j not in chain_joints:
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+            body = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.jnt_bodyid[j])) or f"body{m.jnt_bodyid[j]}"
+            raise ConfigError(f"{where}.model: <joint name={name!r}> in <body name={body!r}> is not on the chain to "
+                              f"site {loaded.robot.tool.name!r}; the dynamic plants simulate the arm alone (remove "
+                              f"the joint, or use plant.kind = 'kinematic')", field=f"{where}.model")
+
+
 def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool = True) -> Dynamics:
     """The :class:`Dynamics` of ``loaded``'s chain in the compiled model ``m``.
 
@@ -133,23 +147,15 @@ def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool 
     may be kinematic parameters) and every body welded to those off the chain (no joint on the
     way). Bodies welded to the base carry no dynamics. A joint off the chain (a gripper's finger,
     a free object) is a ConfigError naming it (``strict``: the dynamic plants simulate the arm
-    alone; else the subtree it moves is left out, for the default masses of a kinematic run)."""
+    alone; else the subtree it moves is left out, for the default masses of a kinematic run).
+    One walk down the chain lumps each moving body's parts as it places them (the placement of a
+    welded part is the running product of the walk): 82 lines."""
     import mujoco
     robot = loaded.robot
-    BODY, JNT = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT
-    chain_ids = {int(m.site_bodyid[loaded.site_id])}
-    b = int(m.site_bodyid[loaded.site_id])
-    while b != 0:
-        chain_ids.add(b)
-        b = int(m.body_parentid[b])
-    chain_joints = set(int(m.body_jntadr[b]) for b in loaded.body_ids)
-    for j in range(m.njnt if strict else 0):
-        if j not in chain_joints:
-            name = mujoco.mj_id2name(m, JNT, j) or f"joint{j}"
-            body = mujoco.mj_id2name(m, BODY, int(m.jnt_bodyid[j])) or f"body{m.jnt_bodyid[j]}"
-            raise ConfigError(f"{where}.model: <joint name={name!r}> in <body name={body!r}> is not on the chain to "
-                              f"site {robot.tool.name!r}; the dynamic plants simulate the arm alone (remove the "
-                              f"joint, or use plant.kind = 'kinematic')", field=f"{where}.model")
+    BODY = mujoco.mjtObj.mjOBJ_BODY
+    chain_ids = set(robot_model.body_path(m, int(m.site_bodyid[loaded.site_id])))
+    if strict:
+        _check_arm_alone(m, loaded, where)
     n_k = robot.n_k
     children = {}
     for c in range(1, m.nbody):

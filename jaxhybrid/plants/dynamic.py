@@ -2,14 +2,15 @@
 and a contact force, with two backends behind one interface.
 
 * ``chain``: the pure-JAX serial chain of :mod:`jaxhybrid.plants.chain` (CPU-fast);
-* ``mjx``: MuJoCo XLA (:mod:`jaxhybrid.plants.mjx_plant`) on the same MJCF.
+* ``mjx``: MuJoCo XLA (:mod:`jaxhybrid.plants.mjx_plant`, its model :mod:`jaxhybrid.plants.mjx_model`) on
+  the same MJCF.
 
 Both step like ``mj_step`` (sampled data): the joint torque is held over one step. Two contact
 models (``CONTACTS``):
 
 * ``spring`` (both backends): the SPEC §3 spring + friction force at the state being stepped,
   held over the step and applied at the tool (``xfrc_applied`` for MJX, J_p^T f for the chain);
-* ``native`` (mjx only, chosen by the model: :func:`mjx_plant.contact_mode`): MuJoCo's own soft
+* ``native`` (mjx only, chosen by the model: :func:`jaxhybrid.plants.mjx_model.contact_mode`): MuJoCo's own soft
   contact between the ``tool_tip`` sphere and the surface capsule, placed per draw on the TRUE
   cylinder with the draw's k_s and mu (:func:`native_model`; friction is MuJoCo's Coulomb cone,
   sticking below it, where the spring model has a smoothed Coulomb law). Its force is a
@@ -43,7 +44,7 @@ from .contact import ContactState, ContactTruth, SensorTruth, contact_force
 from .friction import JointFriction
 
 BACKENDS = ("chain", "mjx")
-PLANT_INTEGRATORS = ("euler", "rk4")  # MuJoCo integrators of the step (mjx_plant.INTEGRATORS)
+PLANT_INTEGRATORS = ("euler", "rk4")  # MuJoCo integrators of the step (plants.mjx_model.INTEGRATORS)
 CONTACTS = ("spring", "native")
 TOOL_RADIUS = 0.01  # [m] radius of the tool_tip sphere of the native contact (mjcf default)
 
@@ -73,11 +74,11 @@ def init(backend: str, truth: DynamicTruth, mx=None, dyn=None) -> DynamicPlantSt
     z = jnp.zeros_like(truth.theta0)
     data = native = None
     if backend == "mjx":
-        from . import mjx_plant
+        from . import mjx_model, mjx_plant
         data = mjx_plant.init(mx, truth.theta0, z)
-        if mjx_plant.contact_mode(mx) == "native":
+        if mjx_model.contact_mode(mx) == "native":
             m = native_model(truth, mx, dyn)
-            native = {k: getattr(m, k) for k in mjx_plant.DRAW_FIELDS}
+            native = {k: getattr(m, k) for k in mjx_model.DRAW_FIELDS}
             data = mjx_plant.forward(m, data, z)
     return DynamicPlantState(truth.theta0, z, jnp.zeros(3, truth.theta0.dtype), data, native)
 
@@ -105,11 +106,11 @@ def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None, dyn=None):
     return meas, c
 
 
-def mjx_model(truth: DynamicTruth, mx, dyn=None):
+def spring_model(truth: DynamicTruth, mx, dyn=None):
     """The draw's MJX model for the spring contact: the shared model with this draw's lengths
     and masses swapped in. A plain replace is exact here: the smooth path (no constraint rows)
     reads none of the constants mj_setConst derives (tests/test_mjx_plant.py), and it keeps
-    the per-step cost at zero (mjx_plant.with_parameters would redo them every step).
+    the per-step cost at zero (plants.mjx_model.with_parameters would redo them every step).
 
     An arm read from MJCF (``dyn``): its kinematic parameters into body_pos / site_pos, and
     every part of moving body b (the body and its welded parts) with its mass and inertia
@@ -151,7 +152,7 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
     the ``surface`` geom of that kind on the base body (every draw places it) and the contact
     pair (tip, surface), as :func:`mjx_base_mujoco` for the paper's arm."""
     import mujoco
-    from . import mjx_plant
+    from . import mjx_model
     loaded = model.load(*dyn.key)
     start = {"cylinder": ((0.0, 0.0, -10.0), (0.0, 1.0, 0.0), 0.25),
              "sphere": ((0.0, 0.0, -10.0), (1.0, 0.0, 0.0), 0.25),
@@ -159,12 +160,12 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
     spec = model.spec_with(loaded, loaded.a_k, (surface, *start) if contact == "native" else None)
     if contact == "native":
         site = spec.site(loaded.robot.tool.name)
-        old = spec.geom(mjx_plant.TIP)
+        old = spec.geom(mjx_model.TIP)
         if old is not None:  # the model's own tip sphere (the shipped ones have it): ours replaces it
             spec.delete(old)
-        site.parent.add_geom(name=mjx_plant.TIP, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TOOL_RADIUS, 0, 0],
+        site.parent.add_geom(name=mjx_model.TIP, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TOOL_RADIUS, 0, 0],
                              pos=site.pos, contype=1, conaffinity=1)
-        spec.add_pair(geomname1=mjx_plant.TIP, geomname2=mjx_plant.SURFACE)
+        spec.add_pair(geomname1=mjx_model.TIP, geomname2=mjx_model.SURFACE)
     for el in list(spec.actuators) + list(spec.sensors):
         spec.delete(el)
     for key in spec.keys:
@@ -180,30 +181,30 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
 
 
 def native_model(truth: DynamicTruth, mx, dyn=None):
-    """The draw's MJX model for the native contact (``mx`` from mjx_plant.model(contact="native")).
+    """The draw's MJX model for the native contact (``mx`` from plants.mjx_model.model(contact="native")).
 
     Masses and lengths by with_parameters (invweights recomputed: they set the contact's R);
     the surface on the TRUE surface as the tip's centre sees it, so MuJoCo's depth is the
     spring's: a cylinder as a capsule of radius rho - r_tip (depth rho - dist(p, axis)),
     centred on the axis point nearest p(0) with half-length twice the arm's reach (the sum of
     |a_k|), so no reachable tool position is near a cap; a sphere of radius rho - r_tip; a plane
-    moved r_tip into the material (mjx_plant.with_sphere / with_plane). Then k_s (solref from
+    moved r_tip into the material (plants.mjx_model.with_sphere / with_plane). Then k_s (solref from
     the new invweights) and mu. ``dyn``: an arm read from MJCF (None: the paper's)."""
-    from . import mjx_plant
-    swapped = mjx_model(truth, mx, dyn)
-    m = mjx_plant.with_parameters(mx, **{k: getattr(swapped, k) for k in mjx_plant.PARAMETER_FIELDS})
+    from . import mjx_model
+    swapped = spring_model(truth, mx, dyn)
+    m = mjx_model.with_parameters(mx, **{k: getattr(swapped, k) for k in mjx_model.PARAMETER_FIELDS})
     c, srf = truth.contact, truth.contact.surface
     if srf.kind == "cylinder":
         robot = model.paper() if dyn is None else dyn.robot
         p0 = kinematics.tool_position(robot, truth.theta0, truth.a_k)
         center = p0 - radial(srf, p0)
         reach = jnp.sum(truth.a_k) if dyn is None else jnp.sum(jnp.abs(truth.a_k))
-        m = mjx_plant.with_surface(m, center, srf.axis, srf.radius, 2.0 * reach)
+        m = mjx_model.with_surface(m, center, srf.axis, srf.radius, 2.0 * reach)
     elif srf.kind == "sphere":
-        m = mjx_plant.with_sphere(m, srf.center, srf.radius)
+        m = mjx_model.with_sphere(m, srf.center, srf.radius)
     else:
-        m = mjx_plant.with_plane(m, srf.center, srf.axis)
-    return mjx_plant.with_contact(m, c.k_s, 0.0, c.mu)
+        m = mjx_model.with_plane(m, srf.center, srf.axis)
+    return mjx_model.with_contact(m, c.k_s, 0.0, c.mu)
 
 
 
@@ -240,7 +241,7 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
         return state._replace(q=q, qd=qd)
     from . import mjx_plant
     site = {} if dyn is None else {"site": dyn.robot.tool.name}
-    m = mjx_model(truth, mx, dyn) if state.native is None else mx.replace(**state.native)
+    m = spring_model(truth, mx, dyn) if state.native is None else mx.replace(**state.native)
     if damping is not None:
         m = m.replace(dof_damping=damping.astype(m.dof_damping.dtype))
     data = mjx_plant.step(m, state.mjx, tau, None if state.native is not None else -f_on_surface, **site)
@@ -249,11 +250,11 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
 
 
 def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
-    """The MuJoCo C model the shared MJX model is built from (before mjx_plant.configure).
+    """The MuJoCo C model the shared MJX model is built from (before plants.mjx_model.configure).
 
     Native: with the ``surface`` geom of the kind ``surface`` at the paper's placement (each
     draw moves it, sets its radius, k_s and mu: :func:`native_model`) and a contact pair (tip, surface), whose
-    solreffriction gives MuJoCo's friction its slip damping (mjx_plant.configure). Built
+    solreffriction gives MuJoCo's friction its slip damping (plants.mjx_model.configure). Built
     frictional (condim 3, elliptic cone) so that one compiled program serves every mu, 0
     included (MuJoCo's 1e-5 floor)."""
     import mujoco
@@ -273,7 +274,7 @@ def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
     else:
         text = mjcf.arm_mjcf_with(LINKS_PAPER, (surface, *placed), tool_radius=TOOL_RADIUS)
     spec = mujoco.MjSpec.from_string(text)
-    if contact == "native":  # a pair: the friction rows get their own damping (mjx_plant.configure)
+    if contact == "native":  # a pair: the friction rows get their own damping (plants.mjx_model.configure)
         spec.add_pair(geomname1="tool_tip", geomname2="surface")
     return spec.compile()
 
@@ -282,19 +283,19 @@ def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
 def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring", dyn=None,
              surface: str = "cylinder", joint_friction: bool = False):
     """The shared MJX model (paper link lengths, or the model of ``dyn`` with its own numbers;
-    each draw swaps in its own, :func:`mjx_model`); native contact with a ``surface`` geom.
+    each draw swaps in its own, :func:`spring_model`); native contact with a ``surface`` geom.
     ``joint_friction``: each step sets the joints' damping (:func:`step`), so the Euler step keeps
     its implicit damping even where the model has none (as the chain's)."""
     import mujoco
-    from . import mjx_plant
+    from . import mjx_model, mjx_plant
     m = mjx_base_mujoco(contact, surface) if dyn is None else robot_mujoco(dyn, contact, surface)
     m.opt.timestep = dt
     dtype = np.dtype(dtype_name)
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
     with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
         site = {} if dyn is None else {"site": dyn.robot.tool.name}
-        return mjx_plant.astype_floats(mjx_plant.model(m, contact=contact, integrator=integrator,
-                                                       implicit_damping=joint_friction, **extra, **site), dtype)
+        return mjx_plant.astype_floats(mjx_model.model(m, contact=contact, integrator=integrator,
+                                                           implicit_damping=joint_friction, **extra, **site), dtype)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,7 +18,7 @@ only costs a few steps of ringing after a reversal. RK4 steps it explicitly (as 
 damping), held over the step: keep h F_c / (v_s M) small there.
 
 MuJoCo's own ``frictionloss`` is a soft constraint row; the plants replace it by this law at the
-same level (the MJX model carries no friction loss, mjx_plant), so the chain and MJX agree.
+same level (the MJX model carries no friction loss, mjx_model), so the chain and MJX agree.
 """
 from __future__ import annotations
 

@@ -116,6 +116,9 @@ def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01, masses=None) -> st
     ``cylinder``: optional (center (3,), axis (3,), radius) of a static world cylinder
     ``surface`` (viewing / contact with the ``tool_tip`` sphere). ``masses``: the six link
     masses [kg] (default ``LINK_MASSES``); the inertias follow from them.
+
+    A template written top to bottom, one line of MJCF per element (92 lines): splitting it would
+    scatter one file's text over several functions.
     """
     d, a, alpha = dh_table_np(links)
     masses = LINK_MASSES if masses is None else np.asarray(masses, float).reshape(N_JOINTS)

@@ -208,32 +208,49 @@ def body_path(m, body: int, ancestor: int = 0) -> list[int] | None:
     return path[::-1]
 
 
-def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: str = "robot",
-                 where: str = "robot", keyframe: str = KEYFRAME_DEFAULT) -> Loaded:
-    """The serial hinge chain of ``m`` from body ``base`` (None: the world) to the site ``tool``.
-
-    ``parameters``: names of the offsets to adapt ("BODY.x|y|z", the tool site as "SITE.x|y|z");
-    None: every nonzero one. A missing site or body, a chain that is not hinges (a slide, ball
-    or free joint, two joints in one body) or fewer than six joints is a ConfigError that names
-    the MJCF element."""
+def _tool_site(m, tool: str, where: str) -> int:
+    """The id of the tool site ``tool``; else a ConfigError listing the model's sites, with how to
+    put the tool on a body instead."""
     import mujoco
-    BODY, SITE, JNT = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_JOINT
+    SITE, BODY = mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_BODY
     site_id = mujoco.mj_name2id(m, SITE, tool)
-    if site_id < 0:
-        sites = [_name(m, SITE, i) for i in range(m.nsite)]
+    if site_id >= 0:
+        return site_id
+    sites = [_name(m, SITE, i) for i in range(m.nsite)]
+    from ..errors import did_you_mean
+    hint = (f"; it has a <body name={tool!r}>: put the tool on it with {where}.tool_offset = [x, y, z], the "
+            f"tool point in the body's frame [m] (and {where}.tool_quat, its orientation)"
+            if mujoco.mj_name2id(m, BODY, tool) >= 0 else
+            f"; or name a body (a URDF link) with {where}.tool and the tool point in its frame with "
+            f"{where}.tool_offset = [x, y, z]")
+    raise ConfigError(f"{where}.tool = {tool!r}: the model has no <site name={tool!r}>"
+                      + did_you_mean(tool, sites, "{!r}")
+                      + (f"; its sites: {', '.join(sites)}" if sites else "; it has no sites") + hint,
+                      field=f"{where}.tool")
+
+
+def _keyframe(m, keyframe: str, where: str) -> int:
+    """The id of the posture keyframe (-1: the default one, absent); a named one that is missing
+    is a ConfigError listing the model's keyframes."""
+    import mujoco
+    key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe)
+    if key < 0 and keyframe != KEYFRAME_DEFAULT:
+        keys = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_KEY, i) or f"(unnamed {i})" for i in range(m.nkey)]
         from ..errors import did_you_mean
-        hint = (f"; it has a <body name={tool!r}>: put the tool on it with {where}.tool_offset = [x, y, z], the "
-                f"tool point in the body's frame [m] (and {where}.tool_quat, its orientation)"
-                if mujoco.mj_name2id(m, BODY, tool) >= 0 else
-                f"; or name a body (a URDF link) with {where}.tool and the tool point in its frame with "
-                f"{where}.tool_offset = [x, y, z]")
-        raise ConfigError(f"{where}.tool = {tool!r}: the model has no <site name={tool!r}>"
-                          + did_you_mean(tool, sites, "{!r}")
-                          + (f"; its sites: {', '.join(sites)}" if sites else "; it has no sites") + hint,
-                          field=f"{where}.tool")
+        raise ConfigError(f"{where}.keyframe = {keyframe!r}: the model has no <key name={keyframe!r}>"
+                          + did_you_mean(keyframe, keys, "{!r}")
+                          + (f"; its keyframes: {', '.join(keys)}" if keys else "; it has no keyframes"),
+                          field=f"{where}.keyframe")
+    return key
+
+
+def _chain_bodies(m, site_id: int, base: str | None, tool: str, where: str) -> list[int]:
+    """The bodies from ``base`` (None: the world; excluded) to the tool site's body; a base that is
+    missing or not an ancestor of the site is a ConfigError."""
+    import mujoco
     base_id = 0
     if base:
-        base_id = mujoco.mj_name2id(m, BODY, base)
+        base_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, base)
         if base_id < 0:
             raise ConfigError(f"{where}.base = {base!r}: the model has no <body name={base!r}>",
                               field=f"{where}.base")
@@ -241,6 +258,41 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     if chain is None:
         raise ConfigError(f"{where}.base = {base!r}: body {base!r} is not an ancestor of the tool site "
                           f"{tool!r}", field=f"{where}.base")
+    return chain
+
+
+def _hinge_of(m, b: int, bname: str, tool: str, where: str) -> int | None:
+    """The id of body b's joint (None: welded); two joints, or one that is not a hinge, is a
+    ConfigError naming the MJCF element."""
+    import mujoco
+    nj = int(m.body_jntnum[b])
+    if nj > 1:
+        raise ConfigError(f"{where}.model: <body name={bname!r}> has {nj} joints; a serial arm has one hinge "
+                          f"per body", field=f"{where}.model")
+    if nj == 0:
+        return None
+    j = int(m.body_jntadr[b])
+    if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+        kind = {0: "free", 1: "ball", 2: "slide"}.get(int(m.jnt_type[j]), "non-hinge")
+        raise ConfigError(f"{where}.model: <joint name={_name(m, mujoco.mjtObj.mjOBJ_JOINT, j)!r}> in "
+                          f"<body name={bname!r}> is a {kind} joint; the chain from the base to site {tool!r} "
+                          f"must be hinges only", field=f"{where}.model")
+    return j
+
+
+def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: str = "robot",
+                 where: str = "robot", keyframe: str = KEYFRAME_DEFAULT) -> Loaded:
+    """The serial hinge chain of ``m`` from body ``base`` (None: the world) to the site ``tool``.
+
+    ``parameters``: names of the offsets to adapt ("BODY.x|y|z", the tool site as "SITE.x|y|z");
+    None: every nonzero one. A missing site or body, a chain that is not hinges (a slide, ball
+    or free joint, two joints in one body) or fewer than six joints is a ConfigError that names
+    the MJCF element. One walk down the chain builds the links and the parameter list together
+    (the nested ``offset`` rule numbers the parameters as it meets them): 78 lines."""
+    import mujoco
+    BODY = mujoco.mjtObj.mjOBJ_BODY
+    site_id = _tool_site(m, tool, where)
+    chain = _chain_bodies(m, site_id, base, tool, where)
 
     wanted = None if parameters is None else list(parameters)
     names, a_k, links, qpos, moving, joint_ids = [], [], [], [], [], []
@@ -272,21 +324,11 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
         bname = _name(m, BODY, b)
         R = _mat(m.body_quat[b])
         idx, const = offset(bname, m.body_pos[b], before_joint=not joint_ids)
-        nj = int(m.body_jntnum[b])
-        if nj > 1:
-            raise ConfigError(f"{where}.model: <body name={bname!r}> has {nj} joints; a serial arm has one hinge "
-                              f"per body", field=f"{where}.model")
+        j = _hinge_of(m, b, bname, tool, where)
         joint = axis = None
         anchor = (0.0, 0.0, 0.0)
-        if nj == 1:
-            j = int(m.body_jntadr[b])
-            jname = _name(m, JNT, j)
-            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
-                kind = {0: "free", 1: "ball", 2: "slide"}.get(int(m.jnt_type[j]), "non-hinge")
-                raise ConfigError(f"{where}.model: <joint name={jname!r}> in <body name={bname!r}> is a {kind} joint; "
-                                  f"the chain from the base to site {tool!r} must be hinges only",
-                                  field=f"{where}.model")
-            joint, axis = jname, tuple(snap(v) for v in m.jnt_axis[j])
+        if j is not None:
+            joint, axis = _name(m, mujoco.mjtObj.mjOBJ_JOINT, j), tuple(snap(v) for v in m.jnt_axis[j])
             anchor = tuple(snap(v) for v in m.jnt_pos[j])
             qpos.append(int(m.jnt_qposadr[j]))
             moving.append(b)
@@ -312,17 +354,8 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
                           field=f"{where}.model")
     if not names:
         raise ConfigError(f"{where}.parameters: no kinematic parameter to adapt", field=f"{where}.parameters")
-    theta0 = None
-    key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe)
-    if key < 0 and keyframe != KEYFRAME_DEFAULT:
-        keys = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_KEY, i) or f"(unnamed {i})" for i in range(m.nkey)]
-        from ..errors import did_you_mean
-        raise ConfigError(f"{where}.keyframe = {keyframe!r}: the model has no <key name={keyframe!r}>"
-                          + did_you_mean(keyframe, keys, "{!r}")
-                          + (f"; its keyframes: {', '.join(keys)}" if keys else "; it has no keyframes"),
-                          field=f"{where}.keyframe")
-    if key >= 0:
-        theta0 = np.asarray(m.key_qpos[key][qpos], float)
+    key = _keyframe(m, keyframe, where)
+    theta0 = None if key < 0 else np.asarray(m.key_qpos[key][qpos], float)
     robot = Robot(name, tuple(links), tool_link, tuple(names))
     return Loaded(robot, np.asarray(a_k, float), theta0, tuple(qpos), tuple(moving), site_id, name, base or None,
                   limits_of(m, joint_ids))

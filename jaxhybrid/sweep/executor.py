@@ -89,7 +89,10 @@ def execute(sweep_case: Sweep, plan: Plan, store: ChunkStore, chunks: list, prog
     chunk size and the resume point, so its bits are always the same (XLA's vectorised code
     rounds float32 differently in different lanes). The cell's lanes this call does not need
     (draws of other chunks, of other processes, or past the last draw) are padding: copies of a
-    needed draw of the cell (:func:`~jaxhybrid.sweep.block.pad`), dropped after the call."""
+    needed draw of the cell (:func:`~jaxhybrid.sweep.block.pad`), dropped after the call.
+
+    One function (99 lines) because its worker threads share the cells' queue, the chunks' pieces
+    and the progress count through closures: the lock that guards them is this function's."""
     devs = list(devices or jax.local_devices())
     total = sum(b - a for a, b in chunks)
     params = {d: jax.device_put(plan.params, SingleDeviceSharding(d)) for d in devs}

@@ -98,13 +98,31 @@ def _resolve_robot(cfg: dict) -> tuple[dict, robot_model.Loaded, dict]:
 def validate(cfg: dict) -> dict:
     """Check every field and the cross-field rules; returns a normalised copy. The [robot] goes
     first: its model fixes the sizes of the robot-shaped settings (n joints, n_k parameters) and
-    the defaults of scenario.links and scenario.theta0."""
+    the defaults of scenario.links and scenario.theta0. Then, in order: the robot-shaped
+    defaults (:func:`_resolve_defaults`), the surface and the task, the gains and the contact
+    thresholds (:func:`_check_gains_and_thresholds`), the time grid (:func:`_check_time_grid`),
+    the metrics' windows (:func:`_resolve_windows`), and the posture and path check."""
     robot, loaded, dims = _resolve_robot(cfg)
     out = {"robot": robot}
     for sec, fields in SCHEMA.items():
         if sec != "robot":
             out[sec] = {k: f.check(f"{sec}.{k}", cfg[sec][k], dims) for k, f in fields.items()}
-    s = out["scenario"]
+    _resolve_defaults(out, loaded, dims)
+    _check_surface(out)
+    _check_task(out)
+    _check_gains_and_thresholds(out, dims)
+    _check_time_grid(out)
+    _resolve_windows(out)
+    if robot["check_path"]:
+        from .. import posture
+        posture.check(out, loaded)
+    return out
+
+
+def _resolve_defaults(out: dict, loaded, dims: dict) -> None:
+    """The settings whose defaults come from the robot's model: the true links, theta0, the
+    approach, the rest posture, the masses, the joint friction, the rated limits and K_d."""
+    robot, s = out["robot"], out["scenario"]
     if s["links"] is None:
         s["links"] = loaded.a_k.tolist()
     if s["theta0"] is None:
@@ -125,9 +143,12 @@ def validate(cfg: dict) -> dict:
         robot["velocity_limit"] = rated(loaded.limits.velocity)
     if out["gains"]["K_d"] is None:
         out["gains"]["K_d"] = (K_D_PAPER + K_D_PAPER[-1:] * dims["n"])[:dims["n"]]
-    _check_surface(out)
-    _check_task(out)
-    g, c, i, m = out["gains"], out["controller"], out["integrator"], out["metrics"]
+
+
+def _check_gains_and_thresholds(out: dict, dims: dict) -> None:
+    """The matrix gains are PSD; the contact threshold sits below f_d and above the sensor's
+    noise; k_hat_s(0) lies in its projection bounds."""
+    g, c = out["gains"], out["controller"]
     for name in ("Gamma_p", "Gamma_s"):
         G = gain_matrix(g[name], dims["n_k"])
         if not np.allclose(G, G.T) or np.min(np.linalg.eigvalsh(0.5 * (G + G.T))) < 0:
@@ -150,6 +171,13 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"controller.contact_threshold = {c['contact_threshold']!r}: must be >= 3 x "
                           f"scenario.force_noise_std = {3.0 * noise:g} N, or sensor noise alone ends the "
                           f"approach phase (a false contact)", field="controller.contact_threshold")
+
+
+def _check_time_grid(out: dict) -> None:
+    """The plant step, the control period and the horizon: dt within the horizon, the period's
+    rules, the plant's, the filters' step rule, and whole numbers of steps and records within
+    their caps."""
+    c, i = out["controller"], out["integrator"]
     if i["dt"] > i["duration"]:
         raise ConfigError(f"integrator.dt = {i['dt']!r}: must be in (0, integrator.duration = {i['duration']!r}]",
                           field="integrator.dt")
@@ -178,6 +206,11 @@ def validate(cfg: dict) -> dict:
                           f"records over the horizon; allowed: at most {MAX_RECORDS:.0e} (a record holds "
                           f"~60 numbers; raise record_every to >= "
                           f"{-(-n_steps // MAX_RECORDS)})", field="integrator.record_every")
+
+
+def _resolve_windows(out: dict) -> None:
+    """The metrics' windows (unset: from the horizon) inside the horizon."""
+    i, m = out["integrator"], out["metrics"]
     if m["steady_start"] is None:
         m["steady_start"] = 0.5 * i["duration"]
     if m["cost_start"] is None:
@@ -198,10 +231,6 @@ def validate(cfg: dict) -> dict:
     if m["min_window"] > i["duration"] - m["steady_start"]:
         raise ConfigError(f"metrics.min_window = {m['min_window']!r}: must be in [0, integrator.duration - "
                           f"metrics.steady_start = {i['duration'] - m['steady_start']!r}]", field="metrics.min_window")
-    if robot["check_path"]:
-        from .. import posture
-        posture.check(out, loaded)
-    return out
 
 
 def fastest_filter(out: dict) -> tuple[float, str]:
