@@ -168,7 +168,11 @@ def configure(mj_model: mujoco.MjModel, *, contact: str = "spring", integrator: 
     spring alone would give and A the true inverse inertia; 1/(A + R) < d/((1 - d) invweight)
     acts as an added normal mass (0.03 kg for the arm at d = 0.01; exact in statics). Large d
     also takes the contact mode out of reach of the arm's damping (a1 -> aref as d -> 1):
-    :func:`measure_stiffness` settles at d = 0.01 and 0.1, not within 5 s at d = 0.5.
+    ``native_stiffness.measure_stiffness`` settles at d = 0.01 and 0.1, not within 5 s at d = 0.5.
+
+    One linear pass of model edits, in the order MuJoCo reads them (integrator, validation,
+    constraints, the pair's geoms, their solver parameters): 115 lines, kept whole so that the
+    reference MuJoCo C model and the MJX one are visibly the same edits.
     """
     if contact not in ("spring", "native"):
         raise ValueError(f"contact must be 'spring' or 'native', got {contact!r}")
@@ -458,7 +462,7 @@ def _quat_z_to(u):
 def to_mujoco(mj_model: mujoco.MjModel, mx: mjx.Model) -> mujoco.MjModel:
     """Copy of ``mj_model`` (e.g. the :func:`configure` output mx was built from) carrying one
     (unbatched) mx's per-draw fields: parameters, derived constants and surface, so that
-    MuJoCo C (:func:`measure_stiffness`) can check the model MJX actually steps."""
+    MuJoCo C (``native_stiffness.measure_stiffness``) can check the model MJX actually steps."""
     m = copy.deepcopy(mj_model)
     for k in DRAW_FIELDS:
         getattr(m, k)[...] = np.asarray(getattr(mx, k), float).reshape(getattr(m, k).shape)
