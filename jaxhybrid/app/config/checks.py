@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from ...errors import ConfigError
-from ...loop.scenario import dynamics_of, gain_matrix, gain_vector, initial_estimate, robot_of
+from ...loop.scenario import JOINT_FRICTION_NUMBERS, dynamics_of, gain_matrix, gain_vector, initial_estimate, robot_of
 from ...plants.dynamic import TOOL_RADIUS
 from ...robot import model as robot_model
 from ...robot.mjcf import LINK_MASSES
@@ -273,7 +273,7 @@ def _check_robot_plant(out: dict) -> None:
     dynamics_of(out)  # the strict reading: a ConfigError naming a joint off the chain
 
 
-JOINT_FRICTION = ("joint_damping", "joint_friction")  # the [scenario] joint friction (plants.friction)
+JOINT_FRICTION = JOINT_FRICTION_NUMBERS  # the [scenario] joint friction (plants.friction): loop.scenario's names
 
 
 def _resolve_joint_friction(out: dict, n: int) -> None:
