@@ -126,7 +126,7 @@ def _states():
 
 # one compiled program per function, shared by the tests
 _link_frames = jax.jit(jax.vmap(functools.partial(K.link_frames, PAPER)))
-_regressor = jax.jit(jax.vmap(D.regressor))
+_regressor = jax.jit(jax.vmap(functools.partial(D.slotine_li_regressor, PAPER)))
 
 
 @jax.jit
@@ -137,7 +137,7 @@ def _inertia_and_coriolis(q, qd, a_k, a_d):
     qd gives M_dot. (Evaluating the 12 columns under one vmap compiles ~2x faster than
     jacfwd in qdd_r, qd_r plus a jvp of that.)"""
     eye, zero = jnp.eye(6, dtype=q.dtype), jnp.zeros((6, 6), q.dtype)
-    column = lambda v, A: jax.jvp(lambda q_: D.regressor(q_, qd, v, A, a_k, (0.0, 0.0, 0.0)) @ a_d,
+    column = lambda v, A: jax.jvp(lambda q_: D.slotine_li_regressor(PAPER, q_, qd, v, A, a_k, (0.0, 0.0, 0.0)) @ a_d,
                                   (q,), (qd,))
     cols, cols_dot = jax.vmap(column)(jnp.concatenate([zero, eye]), jnp.concatenate([eye, zero]))
     return cols[:6].T, cols[6:].T, cols_dot[:6].T
@@ -147,7 +147,7 @@ def _inertia_and_coriolis(q, qd, a_k, a_d):
 @jax.vmap
 def _static(q, f, a_k):
     Jp = K.geometric_jacobian(PAPER, q, a_k)[0][:3]
-    return D.static_regressor(q, f) @ a_k, D.static_regressor(q, f, a_k) @ a_k, Jp.T @ f
+    return D.static_regressor(q, f, PAPER) @ a_k, D.static_regressor(q, f, PAPER, a_k) @ a_k, Jp.T @ f
 
 
 def test_link_frames_match_mujoco_bodies():
@@ -158,8 +158,8 @@ def test_link_frames_match_mujoco_bodies():
 
 
 def _arm_parameters(links, masses=LINK_MASSES):
-    """a_d of the mjcf arm (plants.arm.dynamic_parameters, the scenario's a_hat_d(0) builder)."""
-    return np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float64), jnp.asarray(masses, jnp.float64)))
+    """a_d of the mjcf arm (plants.arm.parameters_of, the scenario's a_hat_d(0) builder)."""
+    return np.asarray(arm.parameters_of(arm.paper(), jnp.asarray(links, jnp.float64), jnp.asarray(masses, jnp.float64)))
 
 
 def test_arm_parameters_match_the_compiled_mjcf_model():
@@ -265,7 +265,7 @@ def _reference(t, q, qd):
 def _rates(t, x, Gamma):
     q, qd, a_hat = x
     qr_dot, qr_ddot, sigma, _ = _reference(t, q, qd)
-    Y = D.regressor(q, qd, qr_dot, qr_ddot, jnp.asarray(LINKS))
+    Y = D.slotine_li_regressor(PAPER, q, qd, qr_dot, qr_ddot, jnp.asarray(LINKS))
     tau = D.torque(Y, a_hat, K_D, sigma, jnp.zeros((6, 3)), jnp.zeros(3))
     qdd = chain.forward_dynamics(PLANT, q, qd, tau)
     return (qd, qdd, D.dynamic_rate(Gamma, Y, sigma)), sigma @ (K_D * sigma)

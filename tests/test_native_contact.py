@@ -115,9 +115,9 @@ def test_draw_model_places_the_true_surface_with_its_stiffness(x64):
         "stiffness_hat_scale": 0.4, "radius": 0.3, "axis_tilt_deg": [10.0, 5.0], "friction": 0.3}})
     lc, _, draw = scenario.build(cfg)
     tr = draw.truth
-    mx = jax.jit(dynamic.native_model)(tr, cascade_loop.plant(lc).model(jnp.float64))
-    mc = mjx_model.configure(dynamic.mjx_base_mujoco("native"), contact="native", integrator="euler",
-                     mu=mujoco.mjMINMU)
+    mx = jax.jit(lambda t, m: dynamic.native_model(t, m, lc.dynamics))(tr, cascade_loop.plant(lc).model(jnp.float64))
+    mc = mjx_model.configure(dynamic.robot_mujoco(lc.dynamics, "native"), contact="native", integrator="euler",
+                             mu=mujoco.mjMINMU)
     mc = mjx_model.to_mujoco(mc, mx)
     g = mc.geom("tool_tip").id
     assert mc.geom_condim[g] == 3 and mc.geom_friction[g, 0] == pytest.approx(0.3)

@@ -45,21 +45,30 @@ def test_the_ideal_realistic_loop_is_the_euler_loop_bit_for_bit():
         np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
 
 
-def test_the_ideal_realistic_cascade_is_the_cascade_bit_for_bit_in_float64(x64):
+def test_the_ideal_realistic_cascade_is_the_cascade_to_round_off_in_float64(x64):
     """The cascade's realistic path (loop.cascade with LoopConfig.realistic) at period = dt, no
     delay and an ideal sensor: the cascade's own loop, noise and friction on, through contact
-    (6 s), every metric and the series to the bit in float64. (In float32 with one CPU device per
-    core the two programs' fusions round the Slotine-Li law differently: 1e-5 relative after 6000
-    steps, measured; on one device they are bit-identical in float32 too.)"""
+    (6 s), every metric and the series in float64 within what one rounding does: no further from
+    the cascade than the cascade is from itself with theta(0) moved by one ulp (twice that, as
+    both are one rounding amplified by the adaptive force loop). Not to the bit: with one CPU
+    device per core and the project's codegen flag, XLA fuses the two programs' contact terms
+    differently after contact (measured: tau first differs at 4.48 s, by 3e-14 relative);
+    without them the two trajectories are bit-identical."""
     cfg = config.resolve({"plant": {"kind": "chain"}, "integrator": {"duration": 6.0, "dtype": "float64"},
                           "metrics": {"steady_start": 5.0},
                           "scenario": {"force_noise_std": 0.01, "friction": 0.2}})
     lc, params, draw = scenario.build(cfg)
-    run = lambda c: jax.jit(lambda p, d: rollout.rollout_metrics(c, p, d, 10))(params, draw)
-    a, b = run(lc), run(dataclasses.replace(lc, realistic=True))
+    run = jax.jit(lambda c, p, d: rollout.rollout_metrics(c, p, d, 10), static_argnums=0)
+    a, b = run(lc, params, draw), run(dataclasses.replace(lc, realistic=True), params, draw)
+    th = draw.truth.theta0
+    c = run(lc, params, draw._replace(truth=draw.truth._replace(theta0=jnp.nextafter(th, th + 1.0))))
     assert np.isfinite(np.asarray(a[0].t_contact_s))
-    same = jax.tree_util.tree_map(lambda x, y: bool(np.array_equal(x, y, equal_nan=True)), a, b)
-    assert all(jax.tree_util.tree_leaves(same)), same
+    leaves = lambda t: [np.asarray(v, float) for v in jax.tree_util.tree_leaves(t)]
+    for (path, _), x, y, z in zip(jax.tree_util.tree_flatten_with_path(a)[0], leaves(a), leaves(b), leaves(c)):
+        assert np.array_equal(np.isfinite(x), np.isfinite(y)), jax.tree_util.keystr(path)
+        ok = np.isfinite(x)
+        bound = 2.0 * np.abs(x[ok] - z[ok]) + 4 * np.finfo(np.float64).eps * np.abs(x[ok])
+        assert np.all(np.abs(x[ok] - y[ok]) <= bound), jax.tree_util.keystr(path)
 
 
 def _trace(lc, params, draw, steps):

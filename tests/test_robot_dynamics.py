@@ -133,7 +133,7 @@ def test_regressor_of_any_arm_reproduces_mujoco_inverse_dynamics(name):
     m, loaded, dyn = _arm(name)
     s, _ = _states(name)
     g = tuple(float(v) for v in m.opt.gravity)
-    Y_fn = jax.jit(jax.vmap(lambda q, v, vr, A, a: D.regressor_of(loaded.robot, q, v, vr, A, a, g)))
+    Y_fn = jax.jit(jax.vmap(lambda q, v, vr, A, a: D.slotine_li_regressor(loaded.robot, q, v, vr, A, a, g)))
     q, qd, qdd, a_k = (jnp.asarray(s[k]) for k in ("q", "qd", "qdd", "a_k"))
     Y = np.asarray(Y_fn(q, qd, qd, qdd, a_k))
     n = loaded.robot.n
@@ -146,14 +146,6 @@ def test_regressor_of_any_arm_reproduces_mujoco_inverse_dynamics(name):
     x, y = (jnp.asarray(np.random.default_rng(k).normal(size=(N_STATES, n))) for k in (1, 2))
     B = lambda u, v: np.einsum("bij,bj->bi", Y_fn(q, u, v, jnp.zeros_like(qdd), a_k), s["a_d"])
     _close(B(x, y) - B(y, x), np.zeros((N_STATES, n)), "C(q, x) y - C(q, y) x")
-
-
-def test_general_regressor_on_the_paper_arm_is_the_dh_one():
-    rng = np.random.default_rng(3)
-    q, qd, qr, A = (jnp.asarray(rng.normal(size=(3, 6))) for _ in range(4))
-    a_k = jnp.asarray(rng.uniform(0.1, 0.4, (3, 3)))
-    general = jax.vmap(lambda *a: D.regressor_of(model.paper(), *a))(q, qd, qr, A, a_k)
-    _close(general, jax.vmap(D.regressor)(q, qd, qr, A, a_k), "regressor_of(paper) - regressor")
 
 
 @pytest.mark.parametrize("name", ARMS)
@@ -247,7 +239,7 @@ def test_slotine_li_on_the_panda_dissipates_at_sigma_K_sigma():
     def field(t, x):
         q, qd = x
         qr_dot, qr_ddot, sigma = reference(t, q, qd)
-        Y = D.regressor_of(robot, q, qd, qr_dot, qr_ddot, a_k, g)
+        Y = D.slotine_li_regressor(robot, q, qd, qr_dot, qr_ddot, a_k, g)
         tau = Y @ a_d - K_D * sigma
         return (qd, chain.forward_dynamics(I, q, qd, tau, kinematics=kin)), sigma @ (K_D * sigma)
 
@@ -300,7 +292,7 @@ def test_dynamic_plants_on_other_robots_follow_their_sizes():
 def test_a_joint_off_the_chain_is_refused_for_dynamic_plants_only(tmp_path):
     """A gripper finger (a slide joint in a child of the tool body) is not part of the arm the
     dynamic plants simulate: the error names it; the kinematic scheme ignores it."""
-    xml = model.mjcf_text("ur5e").replace(
+    xml = model.model_path("ur5e").read_text().replace(
         '<site name="tool"', '<body name="finger" pos="0 0.02 0"><joint name="finger_joint" type="slide"/>'
         '<inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/></body><site name="tool"', 1)
     # the home keyframe gets the finger's coordinate (last in qpos): a short one is refused
@@ -397,7 +389,7 @@ def test_export_mjcf_writes_the_surface_kind_in_use(tmp_path, capsys):
 def test_a_smooth_force_the_chain_does_not_model_is_refused(tmp_path):
     """A joint spring would make the chain plant and MJX differ from the model: the error names
     the MuJoCo field, for the dynamic plants only."""
-    xml = model.mjcf_text("ur5e").replace('<joint name="elbow"', '<joint name="elbow" stiffness="5"', 1)
+    xml = model.model_path("ur5e").read_text().replace('<joint name="elbow"', '<joint name="elbow" stiffness="5"', 1)
     assert 'stiffness="5"' in xml
     path = tmp_path / "ur5e_spring.xml"
     path.write_text(xml)

@@ -215,8 +215,7 @@ def test_native_surface_of_each_kind_is_the_spring_surface_in_mujoco_c(robot, ki
     lc, _, draw = scenario.build(cfg)
     mx = dynamic.mjx_base("float64", "euler", 1e-3, "native", lc.dynamics, kind)
     m_draw = dynamic.native_model(draw.truth, mx, lc.dynamics)
-    c_model = dynamic.mjx_base_mujoco("native", kind) if lc.dynamics is None else \
-        dynamic.robot_mujoco(lc.dynamics, "native", kind)
+    c_model = dynamic.robot_mujoco(lc.dynamics, "native", kind)
     base = mjx_model.configure(c_model, contact="native", integrator="euler", mu=mujoco.mjMINMU)
     mc = mjx_model.to_mujoco(base, m_draw)
     d = mujoco.MjData(mc)

@@ -51,11 +51,7 @@ def _axes(R) -> str:
 
 def model_at(cfg: dict, loaded):
     """The compiled model with the config's true kinematic parameters (scenario.links)."""
-    import mujoco
     from ..robot.model import compile_loaded, spec_with
-    if cfg["robot"]["model"] == "paper":
-        from ..robot.mjcf import arm_mjcf
-        return mujoco.MjModel.from_xml_string(arm_mjcf(np.asarray(cfg["scenario"]["links"], float)))
     if np.array_equal(cfg["scenario"]["links"], loaded.a_k):
         return compile_loaded(loaded)
     return spec_with(loaded, cfg["scenario"]["links"]).compile()

@@ -150,7 +150,8 @@ def _reproduce_claimed(out: Path, base: dict, cfgs: dict, fmt: str, figures: boo
         sc = base["scenario"]
         lc, _, draw = scenario.build(base)
         surf = jax.tree_util.tree_map(np.asarray, draw.truth.contact.surface)
-        names = None if base["robot"]["model"] == "paper" else list(scenario.robot_of(base).robot.parameters)
+        loaded = scenario.robot_of(base)  # a parameter's label in the model file (the paper's l_j), else its name
+        names = [rf"$\hat {lab}$" if lab else p for p, lab in zip(loaded.robot.parameters, loaded.labels)]
         fig.write_paper_figures(series, out, f_d=sc["f_d"], links_true=np.asarray(sc["links"]),
                                 k_s_true=sc["stiffness"], cylinder=surf,
                                 t_contact=results[next(iter(results))].get("t_contact_s"),

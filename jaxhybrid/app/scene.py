@@ -1,5 +1,6 @@
 """The true scene of a config as a MuJoCo model: the arm with its TRUE kinematic parameters and
-the true contact surface as a static geom named ``surface``. One rule for ``export-mjcf`` (the
+the true contact surface as a static geom named ``surface`` (the masses and inertias are the
+model file's: the scene is for viewing and posing). One rule for ``export-mjcf`` (the
 file) and for ``animate``/``view`` (the compiled model they pose with the recorded angles)."""
 from __future__ import annotations
 
@@ -26,13 +27,9 @@ def surface_of(cfg: dict) -> tuple:
 
 def true_scene(cfg: dict) -> TrueScene:
     """The resolved config's true arm and surface (:class:`TrueScene`)."""
-    from ..robot.mjcf import N_JOINTS, arm_mjcf_with
     from ..robot.model import mjcf_with
     surface = surface_of(cfg)
     links = np.asarray(cfg["scenario"]["links"], float)
-    if cfg["robot"]["model"] == "paper":
-        text = arm_mjcf_with(links, surface, masses=np.asarray(cfg["scenario"]["masses"], float))
-        return TrueScene(text, tuple(range(N_JOINTS)), None, surface)
     loaded = scenario.robot_of(cfg)
     return TrueScene(mjcf_with(loaded, links, surface), tuple(loaded.qpos_index), loaded.base_name, surface)
 
@@ -40,9 +37,6 @@ def true_scene(cfg: dict) -> TrueScene:
 def true_model(cfg: dict):
     """(mujoco.MjModel, :class:`TrueScene`) of the config; a model file's meshes resolve from its
     own folder (compiled from its MjSpec, not from the written text)."""
-    import mujoco
     sc = true_scene(cfg)
-    if cfg["robot"]["model"] == "paper":
-        return mujoco.MjModel.from_xml_string(sc.mjcf), sc
     from ..robot.model import spec_with
     return spec_with(scenario.robot_of(cfg), np.asarray(cfg["scenario"]["links"], float), sc.surface).compile(), sc

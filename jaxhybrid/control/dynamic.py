@@ -1,15 +1,15 @@
 """The adaptive dynamic controller of paper §5: regressors (37), (38), control law (42) and the
 adaptation laws (43), (44), with the signs of SPEC §5.
 
-Parameters. a_d stacks 11 numbers per body, bodies link1..link6 in order (N_D = 66)::
+Parameters. a_d stacks 11 numbers per moving body, base to tool (11 n; N_D = 66 for six joints)::
 
     (m, m c_x, m c_y, m c_z, I_xx, I_xy, I_xz, I_yy, I_yz, I_zz, armature)
 
-c is the centre of mass and I the inertia about the BODY ORIGIN, both in the body frame of
-:func:`jaxhybrid.robot.kinematics.link_frames` (the MuJoCo body, where they are constant). The first
-ten are the standard inertial parameters, in which the rigid-body dynamics are linear; the
-eleventh is the joint's rotor inertia, which adds to M's diagonal, so that Y_d a_d is MuJoCo's
-inverse dynamics exactly and the true a_d is a point of the model class.
+c is the centre of mass and I the inertia about the BODY ORIGIN, both in the body frame (the
+MuJoCo body, where they are constant; its welded parts lumped: jaxhybrid.plants.arm.parameters_of).
+The first ten are the standard inertial parameters, in which the rigid-body dynamics are
+linear; the eleventh is the joint's rotor inertia, which adds to M's diagonal, so that Y_d a_d
+is MuJoCo's inverse dynamics exactly and the true a_d is a point of the model class.
 
 Regressor. Y_d(theta, theta_dot, theta_r_dot, theta_r_ddot) a_d = M theta_r_ddot +
 C(theta, theta_dot) theta_r_dot + G(theta) with the Christoffel C (M_dot - 2C skew), built from a
@@ -22,17 +22,16 @@ polarization of the symmetric Coriolis form B(x, y) = C(theta, x) y,
 Each body's wrench about its origin is linear in its ten parameters through its motion
 (a, omega_dot and the products omega omega^T), so the two forward passes are combined per body
 into one 6x10 map Phi_b, which is projected once onto the joints through the body Jacobian:
-Y_d[i, block b] = J_b[:, i]^T Phi_b for joints i <= b. Everything runs in body frames with the
-DH table's static structure (alpha in {0, +-pi/2}, sparse link offsets), on Python lists of
-scalars where a structural zero is a Python 0.0 that is dropped before XLA sees it (XLA cannot
-fold 0 * x). Under ``vmap`` each scalar is one contiguous (batch,) array. The trig and the
-per-body results of the passes are materialised (:func:`_materialise`) before the ~200 small
-projections, each of which XLA:CPU would otherwise recompute them in (measured at batch 1024,
-float32, one CPU device: 8.7 ms without, 0.55-0.6 ms with, i.e. 1.35-1.5x one
-forward dynamics of the chain plant).
+Y_d[i, block b] = J_b[:, i]^T Phi_b for joints i <= b. The passes run on the folded chain of
+:func:`jaxhybrid.robot.kinematics.chain` (the arm's static structure: the paper's alpha in
+{0, +-pi/2}, its sparse link offsets), on Python lists of scalars where a structural zero is a
+Python 0.0 that is dropped before XLA sees it (XLA cannot fold 0 * x). Under ``vmap`` each
+scalar is one contiguous (batch,) array. The per-body results of the passes are materialised
+(:func:`_materialise`) before the ~200 small projections, each of which XLA:CPU would
+otherwise recompute them in.
 
-The geometry uses the caller's link lengths a_k (the controller's estimate): this module only
-knows the controller's own model and never imports :mod:`jaxhybrid.plants`.
+The geometry uses the caller's kinematic parameters a_k (the controller's estimate): this
+module only knows the controller's own model and never imports :mod:`jaxhybrid.plants`.
 """
 from __future__ import annotations
 
@@ -40,20 +39,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..robot import model
-from ..robot.kinematics import N_JOINTS, dh_row, geometric_jacobian
+from ..robot.kinematics import N_JOINTS, geometric_jacobian
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
 from ..robot.folding import total, vadd as _vadd, vsub as _vsub
 from ..robot.linalg import mtv, mv, parts
 from ..robot.mjcf import GRAVITY
 
 __all__ = [
-    "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "regressor", "regressor_of",
-    "slotine_li_regressor", "static_regressor", "static_offset", "torque", "dynamic_rate", "static_rate",
+    "N_BODY", "N_D", "PARAMETER_NAMES", "body_parameters", "slotine_li_regressor", "static_regressor",
+    "static_offset", "torque", "dynamic_rate", "static_rate",
 ]
 
 N_BODY = 11  # parameters per body
-N_D = N_BODY * N_JOINTS
+N_D = N_BODY * N_JOINTS  # a_d of a six-joint arm (11 n in general)
 PARAMETER_NAMES = ("m", "mc_x", "mc_y", "mc_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz",
                    "armature")
 GRAVITY_VECTOR = (0.0, 0.0, -GRAVITY)
@@ -113,78 +111,6 @@ def _to_array(rows, dtype):
 # the dynamic regressor (37)
 
 
-class _Geometry:
-    """The body-to-body transforms at theta for the controller's link lengths, and gravity.
-
-    Body b+1 sits at r_b = (a_b, 0, d_b) in body b and is turned by Rx(alpha_b) Rz(theta_{b+1});
-    a vector in body b's coordinates is expressed in body b+1's by Rz^T Rx^T.
-    """
-
-    def __init__(self, theta, a_k, gravity, dtype):
-        # Materialise cos/sin once, as ONE array (XLA:CPU otherwise recomputes the trig in
-        # every fusion that uses it; measured 4x on the regressor at batch 1024). A traced
-        # gravity joins that array: read from there it costs nothing, while an unbatched one
-        # broadcast into every fusion under vmap cost 30 % (measured).
-        g = _constant_vector(gravity)
-        held = [jnp.cos(theta).astype(dtype), jnp.sin(theta).astype(dtype)]
-        if g is None:
-            held.append(jnp.asarray(gravity, dtype).reshape(3))
-        flat = parts(jax.lax.optimization_barrier(jnp.concatenate(held)))
-        self.c = [flat[i] for i in range(N_JOINTS)]
-        self.s = [flat[N_JOINTS + i] for i in range(N_JOINTS)]
-        self.gravity = g if g is not None else [flat[2 * N_JOINTS + i] for i in range(3)]
-        self.r, self.alpha = [], []
-        for b in range(N_JOINTS - 1):
-            d, a, ca, sa = dh_row(b, a_k)
-            self.r.append([0.0 if a is None else a, 0.0, 0.0 if d is None else d])
-            self.alpha.append((ca, sa))
-
-    def from_world(self, v):
-        """World (= link1's parent) coordinates -> body 0 (link1): Rz(theta_0)^T v."""
-        c, s = self.c[0], self.s[0]
-        return [_add(_mul(c, v[0]), _mul(s, v[1])), _sub(_mul(c, v[1]), _mul(s, v[0])), v[2]]
-
-    def to_next(self, b, v):
-        """Body b coordinates -> body b+1: Rz(theta_{b+1})^T Rx(alpha_b)^T v."""
-        ca, sa = self.alpha[b]
-        u1 = _add(_mul(ca, v[1]), _mul(sa, v[2]))
-        u2 = _sub(_mul(ca, v[2]), _mul(sa, v[1]))
-        c, s = self.c[b + 1], self.s[b + 1]
-        return [_add(_mul(c, v[0]), _mul(s, u1)), _sub(_mul(c, u1), _mul(s, v[0])), u2]
-
-
-def _motion(geo: _Geometry, v, A, a0):
-    """Forward Newton-Euler pass: per body (a, omega_dot, omega) in body coordinates, a the
-    acceleration of the body origin including the base acceleration a0 (world)."""
-    w = [0.0, 0.0, v[0]]
-    wd = [0.0, 0.0, A[0]]
-    acc = geo.from_world(a0)
-    out = [(acc, wd, w)]
-    for b in range(N_JOINTS - 1):
-        r = geo.r[b]
-        u = _vadd(acc, _vadd(_cross(wd, r), _cross(w, _cross(w, r))))
-        acc = geo.to_next(b, u)
-        w_in, wd_in = geo.to_next(b, w), geo.to_next(b, wd)
-        v1, A1 = v[b + 1], A[b + 1]
-        w = [w_in[0], w_in[1], _add(w_in[2], v1)]
-        wd = [_add(wd_in[0], _mul(w_in[1], v1)), _sub(wd_in[1], _mul(w_in[0], v1)),
-              _add(wd_in[2], A1)]
-        out.append((acc, wd, w))
-    return out
-
-
-def _body_jacobians(geo: _Geometry):
-    """J_b[i] = (linear, angular) velocity of body b's origin per unit rate of joint i <= b, in
-    body b coordinates: [R_b^T (z_i x (o_b - o_i)); R_b^T z_i]."""
-    axis = ([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
-    J = [[axis]]
-    for b in range(N_JOINTS - 1):
-        r = geo.r[b]
-        J.append([(geo.to_next(b, _vadd(lin, _cross(ang, r))), geo.to_next(b, ang))
-                  for lin, ang in J[-1]] + [axis])
-    return J
-
-
 def _wrench_map(acc, wd, P):
     """Phi_b as (a, K, N): the wrench (f; n) about the body origin, in body coordinates, is
 
@@ -238,26 +164,6 @@ def _assemble(plus, minus, jacobians, theta_r_ddot, n, dtype):
     return _to_array(rows, dtype)
 
 
-def regressor(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
-    """Slotine-Li dynamic regressor Y_d (6, 66) of eq. (37)/(42):
-
-        Y_d a_d = M(theta) theta_r_ddot + C(theta, theta_dot) theta_r_dot + G(theta),
-
-    C the Christoffel matrix (M_dot - 2C skew, the property the passivity proof of (42)-(44)
-    needs), for link lengths a_k (the controller's estimate) and world gravity ``gravity`` (3,)
-    (a constant folds its zeros; an array is traced). See the module docstring for the method.
-    """
-    dtype = jnp.result_type(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k)
-    geo = _Geometry(theta, a_k, gravity, dtype)
-    g = geo.gravity
-    split = parts
-    plus = _motion(geo, split(theta_dot + theta_r_dot), split(2.0 * theta_r_ddot),
-                   [_mul(gi, -2.0) for gi in g])
-    minus = _motion(geo, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),
-                    [_mul(gi, 2.0) for gi in g])
-    return _assemble(plus, minus, lambda: _body_jacobians(geo), theta_r_ddot, N_JOINTS, dtype)
-
-
 def _to_body(axes, v):
     """World vector v in the body frame whose world axes (columns) are ``axes``: R^T v."""
     return [_dot(axes[c], v) for c in range(3)]
@@ -301,16 +207,19 @@ def _chain_body_jacobians(robot, ch, pts):
     return J
 
 
-def regressor_of(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
-    """Slotine-Li regressor Y_d (n, 11 n) of eq. (37)/(42) for any arm read from MJCF
-    (:class:`jaxhybrid.robot.model.Robot`): per moving body its ten lumped inertial parameters
-    about its origin in its frame and the joint's armature (jaxhybrid.plants.arm.parameters_of).
+def slotine_li_regressor(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
+    """Slotine-Li dynamic regressor Y_d (n, 11 n) of eq. (37)/(42) for the arm ``robot``
+    (:class:`jaxhybrid.robot.model.Robot`):
 
-    The method of :func:`regressor` (polarization of two Newton-Euler passes, one 6x10 wrench map
-    per body projected through the body Jacobian) on the folded chain of
-    :func:`jaxhybrid.robot.kinematics.chain` at the controller's a_k, in world coordinates
-    projected on each body frame: joint axes anywhere, anchors off the body origin, welded
-    bodies composed."""
+        Y_d a_d = M(theta) theta_r_ddot + C(theta, theta_dot) theta_r_dot + G(theta),
+
+    C the Christoffel matrix (M_dot - 2C skew, the property the passivity proof of (42)-(44)
+    needs), per moving body its ten lumped inertial parameters about its origin in its frame and
+    the joint's armature (jaxhybrid.plants.arm.parameters_of), for the kinematic parameters a_k
+    (the controller's estimate) and world gravity ``gravity`` (3,) (a constant folds its zeros;
+    an array is traced). The method of the module docstring, on the folded chain at a_k in world
+    coordinates projected on each body frame: joint axes anywhere, anchors off the body origin,
+    welded bodies composed."""
     from ..robot import kinematics as K
     dtype = jnp.result_type(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k)
     n = robot.n
@@ -334,7 +243,7 @@ def regressor_of(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravit
 # static regressor (38), control law (42), adaptation (43)-(44)
 
 
-def static_regressor(theta, f, a_k=None, robot=None):
+def static_regressor(theta, f, robot, a_k=None):
     """Y_s (n, n_k) with J_p(theta, a_k)^T f = Y_s(theta, f) a_k + J_c^T f (eq. 38, Property 4;
     J_c = 0 when every offset is a parameter, as for the paper's arm: :func:`static_offset`).
 
@@ -343,7 +252,6 @@ def static_regressor(theta, f, a_k=None, robot=None):
     :func:`jaxhybrid.robot.kinematics.Y_p`: J_p is affine in a_k, so the point ``a_k`` (default ones)
     does not change the result, and the rotations' tangents are symbolic zeros.
     """
-    robot = model.paper() if robot is None else robot
     a0 = jnp.ones(robot.n_k, theta.dtype) if a_k is None else a_k
     return jax.jacfwd(lambda a: mtv(geometric_jacobian(robot, theta, a)[0][:3], f))(a0)
 
@@ -357,14 +265,6 @@ def static_offset(robot, theta, f):
     if all(isinstance(v, float) and v == 0.0 for col in cols for v in col):
         return None
     return jnp.stack([jnp.asarray(total(_mul(col[m], f[m]) for m in range(3)), f.dtype) for col in cols])
-
-
-def slotine_li_regressor(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity=GRAVITY_VECTOR):
-    """Y_d of eq. (37)/(42) for the arm ``robot``: the paper's DH form (:func:`regressor`) for the
-    paper's arm, else :func:`regressor_of` (the two agree to round-off, tests/test_dynamic.py)."""
-    if robot is None or robot == model.paper():
-        return regressor(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity)
-    return regressor_of(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k, gravity)
 
 
 def torque(Y_d, a_hat_d, K_d, sigma, Y_s, a_hat_k, offset=None):

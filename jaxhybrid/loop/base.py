@@ -56,8 +56,8 @@ class LoopConfig:
                                       # clips its joint rates to it, the cascade counts the time above it
     joint_range: tuple | None = None  # ((lo, hi), ...) of the joints [rad] (None: none): leaving it
                                       # flags joint_limit
-    dynamics: Any = None          # dynamic plants: the arm's rigid bodies (plants.arm.Dynamics) when it is
-                                  # read from MJCF; None: the paper's arm (inertias follow its lengths)
+    dynamics: Any = None          # dynamic plants: the arm's rigid bodies (plants.arm.Dynamics); None:
+                                  # the kinematic plant (a dynamic plant built with None: the paper arm's)
     differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
                                   # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
     adjoint: str = "rk4"          # differentiable kinematic RK4 step's reverse mode: "rk4" the discrete

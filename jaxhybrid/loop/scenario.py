@@ -95,7 +95,7 @@ def initial_estimate(scale, drawn, nominal=None):
 
 
 def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
-              nominal: ScenarioNumbers | None = None, key=None, robot=None,
+              nominal: ScenarioNumbers | None = None, key=None, *, robot,
               approach=(1.0, 0.0, 0.0), surface: str = "cylinder", dynamics=None) -> Draw:
     """The truth the plant simulates and the controller's initial estimates, for one draw.
 
@@ -104,9 +104,9 @@ def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
     does not know: jaxhybrid.sweep.uncertainty). For a dynamic plant the controller's a_hat_d(0) is
     the arm's parameter vector at its own initial beliefs: link lengths a_hat_k(0) and masses
     masses_hat_scale * masses. ``key`` (uint32[2]) replaces PRNGKey(noise_seed). ``robot``: the
-    arm's structure (None: the paper's); ``approach``: the static direction from p(0) to the surface;
-    ``dynamics``: the rigid bodies of an arm read from MJCF (plants.arm.Dynamics; None: the paper's)."""
-    p0 = kinematics.tool_position(model.paper() if robot is None else robot, n.theta0, n.links)
+    arm's structure (robot.model.Robot); ``approach``: the static direction from p(0) to the surface;
+    ``dynamics``: the arm's rigid bodies (plants.arm.Dynamics; a dynamic plant's draw needs them)."""
+    p0 = kinematics.tool_position(robot, n.theta0, n.links)
     cyl = surface_ahead_of(surface, p0, n.radius, n.gap, n.axis_offset, n.axis_tilt_deg, approach,
                            tangent_basis(approach)[0])
     contact = ContactTruth(cyl, n.stiffness, n.friction, n.friction_v_eps)
@@ -121,8 +121,7 @@ def make_draw(n: ScenarioNumbers, noise_seed, plant: str = "kinematic",
         truth = DynamicTruth(a_k=n.links, masses=n.masses, contact=contact, noise_std=n.force_noise_std,
                              theta0=n.theta0, sensor=sensor,
                              joint=JointFriction(n.joint_damping, n.joint_friction, n.joint_friction_speed))
-        a_hat_d = dynamic_parameters(dynamics, a_hat,
-                                     initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
+        a_hat_d = arm.parameters_of(dynamics, a_hat, initial_estimate(n.masses_hat_scale, n.masses, nom("masses")))
     est0 = InitialEstimates(a_hat=a_hat, k_hat_s=initial_estimate(n.stiffness_hat_scale, n.stiffness,
                                                                   nom("stiffness")), a_hat_d=a_hat_d)
     return Draw(truth, est0, jax.random.PRNGKey(noise_seed) if key is None else key, Timing(n.period, n.delay))
@@ -153,22 +152,11 @@ def _gain_mat(v, dtype, n: int = 3):
     return jnp.asarray(gain_matrix(v, n), dtype)
 
 
-def dynamic_parameters(dynamics, links, masses):
-    """a_d (11 n,) of an arm at kinematic parameters ``links`` and ``masses``: the paper's arm
-    (``dynamics`` None, its inertias follow its link lengths: plants.arm.dynamic_parameters), or
-    an arm read from MJCF (its lumped inertials scaled by the masses: plants.arm.parameters_of)."""
-    if dynamics is None:
-        return arm.dynamic_parameters(links, masses)
-    return arm.parameters_of(dynamics, links, masses)
-
-
 def dynamics_of(cfg: dict, strict: bool = True):
-    """The rigid bodies of the config's arm for the dynamic plants: None for the paper's arm,
-    else its plants.arm.Dynamics (welded parts lumped; read once per process). ``strict``: a
-    joint off the chain is a ConfigError (the dynamic plants), else its subtree is left out."""
+    """The rigid bodies of the config's arm for the dynamic plants: its plants.arm.Dynamics
+    (welded parts lumped; read once per process). ``strict``: a joint off the chain is a
+    ConfigError (the dynamic plants), else its subtree is left out."""
     r = cfg["robot"]
-    if r["model"] == "paper":
-        return None
     params = r.get("parameters")
     return arm.dynamics((r["model"], tool_of(r), r.get("base"), None if params is None else tuple(params)), strict)
 
@@ -235,14 +223,10 @@ def nominal_beliefs(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
 _SIZE_FLOOR = np.array([0.1, 0.01, 0.01, 0.01, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
 
 
-def parameter_sizes(links, masses, dynamics=None) -> np.ndarray:
+def parameter_sizes(links, masses, dynamics) -> np.ndarray:
     """s_i of Gamma_d = Gamma_d s_i^2: the nominal magnitude of each dynamic parameter, floored
     per kind, so the relative adaptation rate is the same for kilograms and kg m^2."""
-    if dynamics is None:
-        a = np.abs(np.asarray(arm.dynamic_parameters(jnp.asarray(links, jnp.float32),
-                                                     jnp.asarray(masses, jnp.float32)), float))
-    else:
-        a = np.abs(arm.parameters_of(dynamics, np.asarray(links, float), np.asarray(masses, float)))
+    a = np.abs(arm.parameters_of(dynamics, np.asarray(links, float), np.asarray(masses, float)))
     return np.maximum(a, np.tile(_SIZE_FLOOR, len(a) // len(_SIZE_FLOOR)))
 
 
@@ -294,7 +278,7 @@ def joint_friction(cfg: dict) -> bool:
     if cfg["plant"]["kind"] == "kinematic":
         return False
     s, dyn = cfg["scenario"], dynamics_of(cfg)
-    own = dyn is not None and any(dyn.damping)
+    own = any(dyn.damping)
     return bool(own or any(np.any(np.asarray(s.get(k, 0.0)) > 0) for k in JOINT_FRICTION_NUMBERS))
 
 

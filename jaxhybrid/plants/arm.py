@@ -1,11 +1,14 @@
-"""The arm's true rigid-body parameters per draw, in JAX (the MJCF of :mod:`jaxhybrid.robot.mjcf`).
+"""The arm's true rigid-body parameters per draw: any serial arm read from MJCF
+(:mod:`jaxhybrid.robot.model`), its moving bodies with their welded parts lumped.
 
-A Monte-Carlo draw changes the link lengths and the link masses. The structure of the model
-(joint axes, body rotations, which offsets are zero) does not change with them, so it is read
-once from the MuJoCo model at the paper's lengths (numpy leaves: folded into the compiled
-program) and only the fields that vary are traced: ``body_pos``, ``site_pos``, ``mass``,
-``body_ipos`` and ``body_inertia`` -- the same formulas as :func:`jaxhybrid.robot.mjcf.link_inertial`
-(solid cylinders; tests compare them with the compiled MJCF).
+A Monte-Carlo draw changes the kinematic parameters a_k (the chain's offsets) and the link
+masses. The structure of the model (joint axes, body rotations, which offsets are zero) does
+not change with them: it is read once (Python floats, folded into the compiled program) and
+only what varies is traced. A draw's masses scale each moving body's parts (mass and inertia,
+the COM kept); its offsets place the welded parts, and move the COM and inertia of a body the
+model declares a solid cylinder (``<numeric name="solid_cylinder/BODY" data="r"/>``,
+:func:`jaxhybrid.robot.mjcf.solid_cylinder`: from the body's origin to the next link's, so its
+inertia follows its length). The paper's arm (``robot/models/paper.xml``) is made of those.
 """
 from __future__ import annotations
 
@@ -18,64 +21,10 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..robot import folding
-from ..robot import mjcf
 from ..robot import model as robot_model
+from ..robot.kinematics import Point, point
+from ..robot.mjcf import CYLINDER_NUMERIC, _quat_z_to, solid_cylinder
 from ..robot.model import Loaded, Robot
-from ..robot.kinematics import DH_A, DH_D, LINKS_PAPER, N_JOINTS
-from .chain import ChainModel, chain_from_mujoco
-
-# A link whose DH row has no length is a hub (structural, not a numeric test on the draw).
-_HUB = np.array([not (DH_A[i].any() or DH_D[i].any()) for i in range(N_JOINTS)])
-
-
-@functools.lru_cache(maxsize=4)
-def structure(dtype_name: str = "float64") -> ChainModel:
-    """The constant part of the model (numpy leaves) from the MJCF at the paper's lengths."""
-    import mujoco
-    m = mujoco.MjModel.from_xml_string(mjcf.arm_mjcf(LINKS_PAPER))
-    return chain_from_mujoco(m, np.dtype(dtype_name))
-
-
-def offsets(links):
-    """(6, 3) fixed offsets (a_i, 0, d_i) of the DH rows at link lengths ``links``."""
-    a = jnp.asarray(DH_A, links.dtype) @ links
-    d = jnp.asarray(DH_D, links.dtype) @ links
-    return jnp.stack([a, jnp.zeros_like(a), d], axis=1)
-
-
-def chain_model(links, masses) -> ChainModel:
-    """The true ChainModel of a draw: the constant structure with traced lengths and masses."""
-    dtype = links.dtype
-    base = structure(np.dtype(dtype).name)
-    off = offsets(links)
-    r = jnp.asarray(mjcf.LINK_RADII, dtype)
-    L = jnp.where(_HUB, 2.0 * r, jnp.sqrt(jnp.sum(off * off, axis=1)))
-    i_perp = masses * (3.0 * r * r + L * L) / 12.0
-    i_ax = masses * r * r / 2.0
-    ipos = jnp.where(_HUB[:, None], 0.0, 0.5 * off)
-    body_pos = jnp.concatenate([jnp.zeros((1, 3), dtype), off[:-1]], axis=0)
-    return base._replace(body_pos=body_pos, site_pos=off[-1], mass=masses, body_ipos=ipos,
-                         body_inertia=jnp.stack([i_perp, i_perp, i_ax], axis=1))
-
-
-def dynamic_parameters(links, masses):
-    """(66,) the arm's parameter vector a_d of :mod:`jaxhybrid.control.dynamic` (eq. 37) at link
-    lengths ``links`` and masses ``masses``: per body (m, m c, I_o [xx, xy, xz, yy, yz, zz],
-    armature), c the COM and I_o the inertia about the body origin, both in the body frame."""
-    cm = chain_model(links, masses)
-    Ri = jnp.asarray(cm.body_irot, links.dtype)
-    I_com = jnp.einsum("bij,bj,bkj->bik", Ri, cm.body_inertia, Ri)
-    c = cm.body_ipos
-    m = cm.mass
-    eye = jnp.eye(3, dtype=links.dtype)
-    I_o = I_com + m[:, None, None] * (jnp.sum(c * c, axis=1)[:, None, None] * eye - c[:, :, None] * c[:, None, :])
-    upper = jnp.stack([I_o[:, 0, 0], I_o[:, 0, 1], I_o[:, 0, 2], I_o[:, 1, 1], I_o[:, 1, 2], I_o[:, 2, 2]], axis=1)
-    arm_ = jnp.broadcast_to(jnp.asarray(cm.dof_armature, links.dtype), m.shape)
-    return jnp.concatenate([m[:, None], m[:, None] * c, upper, arm_[:, None]], axis=1).reshape(-1)
-
-
-# --------------------------------------------------------------------------------------------
-# any serial arm read from MJCF (robot.model): its moving bodies with their welded parts lumped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +41,18 @@ class Part:
     com: tuple        # (3,)
     inertia: tuple    # 3x3 rows, about the COM, part frame
     body: int         # its body id in the MjModel
+    cylinder: tuple | None = None  # a solid cylinder (radius, tip const (3,), tip unit (n_k, 3)): its COM and
+                                   # inertia follow the tip, the next link's origin in the part's frame
+
+    @property
+    def varies(self) -> bool:
+        """Whether its placement or its inertial depends on a_k."""
+        return bool(np.any(self.unit)) or self.cylinder is not None
+
+    def tip(self, a_k) -> list:
+        """The cylinder's tip at a_k in the part's frame (3 scalars, structural zeros folded)."""
+        _, const, unit = self.cylinder
+        return point(Point(list(const), [list(u) for u in unit]), a_k)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,8 +109,10 @@ def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool 
     way). Bodies welded to the base carry no dynamics. A joint off the chain (a gripper's finger,
     a free object) is a ConfigError naming it (``strict``: the dynamic plants simulate the arm
     alone; else the subtree it moves is left out, for the default masses of a kinematic run).
-    One walk down the chain lumps each moving body's parts as it places them (the placement of a
-    welded part is the running product of the walk): 82 lines."""
+    A body the model declares a solid cylinder (``solid_cylinder/BODY``, :func:`_cylinder_radii`)
+    carries its tip, the next link's origin, so its COM and inertia follow a_k. One walk down the
+    chain lumps each moving body's parts as it places them (the placement of a welded part is the
+    running product of the walk): 84 lines."""
     import mujoco
     robot = loaded.robot
     BODY = mujoco.mjtObj.mjOBJ_BODY
@@ -176,9 +139,10 @@ def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool 
             out += off_chain(c, R_i, p_i)
         return out
 
+    radii = _cylinder_radii(m, robot, where)
     parts, j = [[] for _ in range(robot.n)], -1
     R, const, unit = np.eye(3), np.zeros(3), np.zeros((n_k, 3))
-    for link in robot.links:
+    for at, link in enumerate(robot.links):
         i = by_name[link.name]
         if link.joint is not None:
             j += 1
@@ -194,7 +158,9 @@ def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool 
         if j < 0:
             continue
         mass, com, I = inertial(i)
-        parts[j].append(Part(_tuple(R), _tuple(const), _tuple(unit), mass, _tuple(com), _tuple(I), i))
+        cylinder = None if link.name not in radii else \
+            _cylinder(radii[link.name], (robot.links + (robot.tool,))[at + 1], n_k, where, link.name)
+        parts[j].append(Part(_tuple(R), _tuple(const), _tuple(unit), mass, _tuple(com), _tuple(I), i, cylinder))
         for c in children.get(i, []):
             if c not in chain_ids:
                 for R_c, p_c, u_c, ic in off_chain(c, R, const):
@@ -226,11 +192,52 @@ def dynamics_from_mjmodel(m, loaded: Loaded, where: str = "robot", strict: bool 
                     tuple(0.0 if flag("mjDSBL_FRICTIONLOSS") else float(m.dof_frictionloss[d]) for d in dofs))
 
 
+def _cylinder_radii(m, robot: Robot, where: str) -> dict:
+    """{body: radius} of the model's ``solid_cylinder/BODY`` numerics; one that names no body of
+    the chain after its first joint, or whose radius is not a positive number, is a ConfigError."""
+    import mujoco
+    moving = [lk.name for lk in robot.links[next(i for i, lk in enumerate(robot.links) if lk.joint):]]
+    radii = {}
+    for k in range(m.nnumeric):
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_NUMERIC, k) or ""
+        if not name.startswith(CYLINDER_NUMERIC):
+            continue
+        body, data = name[len(CYLINDER_NUMERIC):], m.numeric_data[m.numeric_adr[k]:][:m.numeric_size[k]]
+        if body not in moving:
+            raise ConfigError(f"{where}.model: <numeric name={name!r}> names no body of the chain that moves (its "
+                              f"bodies: {', '.join(moving)})", field=f"{where}.model")
+        if len(data) != 1 or not np.isfinite(data[0]) or data[0] <= 0:
+            raise ConfigError(f"{where}.model: <numeric name={name!r}> data = {data.tolist()}: the cylinder's radius; "
+                              f"allowed: one number > 0 [m]", field=f"{where}.model")
+        radii[body] = float(data[0])
+    return radii
+
+
+def _cylinder(radius: float, nxt, n_k: int, where: str, body: str) -> tuple:
+    """Part.cylinder of a body whose next link on the chain is ``nxt``: its origin in the body's
+    frame, linear in a_k (a ConfigError where it is structurally the body's own origin)."""
+    unit = np.zeros((n_k, 3))
+    for c, k in enumerate(nxt.offset_index):
+        if k >= 0:
+            unit[k, c] = 1.0
+    const = np.asarray(nxt.offset_const, float)
+    if not np.any(unit) and not np.any(const):
+        raise ConfigError(f"{where}.model: <numeric name={CYLINDER_NUMERIC + body!r}>: the next link "
+                          f"{nxt.name!r} sits at the body's origin, so the cylinder has no length",
+                          field=f"{where}.model")
+    return radius, _tuple(const), _tuple(unit)
+
+
 def dynamics(loaded_key, strict: bool = True) -> Dynamics:
     """The :class:`Dynamics` of a loaded robot (cached like :func:`jaxhybrid.robot.model.load`,
     on the file's size and modification time); ``loaded_key`` = (model, tool, base, parameters)
     as ``load`` takes them."""
     return _dynamics(tuple(loaded_key), robot_model.file_stamp(loaded_key[0]), strict)
+
+
+def paper() -> Dynamics:
+    """The :class:`Dynamics` of the shipped paper arm (``robot/models/paper.xml``, SPEC §2)."""
+    return dynamics(("paper", robot_model.TOOL_DEFAULT, None, None))
 
 
 @functools.lru_cache(maxsize=16)
@@ -258,21 +265,46 @@ def mujoco_model_at(dyn: Dynamics, loaded: Loaded, m, a_k, masses):
     for b, ps in enumerate(dyn.parts):
         s = float(masses[b]) / dyn.mass0[b]
         for p in ps:
+            if p.cylinder is not None:
+                m.body_ipos[p.body], m.body_iquat[p.body], m.body_inertia[p.body] = cylinder_inertial(p, a_k)
             m.body_mass[p.body] *= s
             m.body_inertia[p.body] *= s
     return m
 
 
+def cylinder_inertial(p: Part, a_k):
+    """(ipos, iquat, diaginertia) of a solid-cylinder part at a_k (numpy), at the model's mass: its
+    MJCF ``<inertial>`` (principal axis z along the tip)."""
+    tip = p.tip([float(v) for v in np.asarray(a_k, float)])
+    com, principal, _ = solid_cylinder(tip, p.cylinder[0], p.mass)
+    return np.asarray(com, float), _quat_z_to(np.asarray(tip, float)), np.asarray(principal, float)
+
+
 def _part_terms(p: Part, a_k, xp, dtype):
     """(m, m r, I about b's origin) of one part, r its COM in b's frame at a_k."""
     R = np.asarray(p.rotation)
-    r0 = np.asarray(p.const) + R @ np.asarray(p.com)
-    I = R @ np.asarray(p.inertia) @ R.T
-    if not np.any(p.unit):  # a constant placement: numpy, folded
+    if p.cylinder is not None:  # its COM and inertia at a_k
+        com, _, I_p = solid_cylinder(p.tip(a_k.tolist() if xp is np else a_k), p.cylinder[0], p.mass)
+        Rx = xp.asarray(R, dtype)
+        r0 = xp.asarray(p.const, dtype) + Rx @ xp.stack([xp.asarray(v, dtype) for v in com])
+        I = Rx @ _stack(I_p, xp, dtype) @ Rx.T
+    else:
+        r0 = np.asarray(p.const) + R @ np.asarray(p.com)
+        I = R @ np.asarray(p.inertia) @ R.T
+    if not p.varies:  # a constant placement: numpy, folded
         return p.mass, p.mass * r0, I + p.mass * (r0 @ r0 * np.eye(3) - np.outer(r0, r0))
     r = xp.asarray(r0, dtype) + xp.asarray(np.asarray(p.unit).T, dtype) @ a_k
     return p.mass, p.mass * r, xp.asarray(I, dtype) + p.mass * (xp.dot(r, r) * xp.eye(3, dtype=dtype)
                                                                  - xp.outer(r, r))
+
+
+def _at_origin(p: Part) -> bool:
+    """The part is its moving body itself: no rotation, no offset."""
+    return np.array_equal(p.rotation, np.eye(3)) and not np.any(p.const) and not np.any(p.unit)
+
+
+def _stack(rows, xp, dtype):
+    return xp.stack([xp.stack([xp.asarray(v, dtype) for v in row]) for row in rows])
 
 
 def _body(parts, a_k, xp, dtype):
@@ -311,11 +343,18 @@ def parameters_of(dyn: Dynamics, a_k, masses):
 def inertials(dyn: Dynamics, a_k, masses):
     """Per moving body (mass, COM (3,), inertia about the COM (3x3)) in the body frame, for the
     chain plant: Python floats where the lumped body does not depend on a_k (the COM then is
-    constant and the inertia scales with masses_b), so the plant's algebra folds them."""
+    constant and the inertia scales with masses_b), and a body that is one solid cylinder as
+    the folded lists of :func:`jaxhybrid.robot.mjcf.solid_cylinder` at the draw's mass and tip,
+    so the plant's algebra folds their structural zeros."""
     out = []
     for b, ps in enumerate(dyn.parts):
         s = masses[b] / dyn.mass0[b]
-        if not any(np.any(p.unit) for p in ps):  # numpy: Python floats, folded
+        if len(ps) == 1 and ps[0].cylinder is not None and _at_origin(ps[0]):
+            # the body alone, a solid cylinder: folded lists at the draw's mass
+            com, _, I_c = solid_cylinder(ps[0].tip(a_k), ps[0].cylinder[0], masses[b])
+            out.append((masses[b], com, I_c))
+            continue
+        if not any(p.varies for p in ps):  # numpy: Python floats, folded
             m, mc, I_o = _body(ps, None, np, np.float64)
             c = mc / m
             I_c = I_o - m * (c @ c * np.eye(3) - np.outer(c, c))

@@ -89,10 +89,9 @@ def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None, dyn=None):
     Native contact (needs ``mx``): f is MuJoCo's contact force of the last forward pass (one
     step late, see the module doc); ContactState keeps the geometry of the TRUE cylinder at the
     current state (n_in, depth) and f_n = f . n_in, so the metrics read it like the spring's.
-    ``dyn``: the arm read from MJCF (plants.arm.Dynamics), None: the paper's."""
+    ``dyn``: the arm's rigid bodies (plants.arm.Dynamics)."""
     # One forward-mode pass: the frames and their rate along qd (p_dot = J_p qd, the true one).
-    robot = model.paper() if dyn is None else dyn.robot
-    fr, fr_dot = jax.jvp(lambda q: kinematics.frames(robot, q, truth.a_k), (state.q,), (state.qd,))
+    fr, fr_dot = jax.jvp(lambda q: kinematics.frames(dyn.robot, q, truth.a_k), (state.q,), (state.qd,))
     p = fr.origins[-1]
     if state.native is None:
         c = contact_force(truth.contact, p, fr_dot.origins[-1])
@@ -106,25 +105,15 @@ def observe(truth: DynamicTruth, state: DynamicPlantState, mx=None, dyn=None):
     return meas, c
 
 
-def spring_model(truth: DynamicTruth, mx, dyn=None):
-    """The draw's MJX model for the spring contact: the shared model with this draw's lengths
-    and masses swapped in. A plain replace is exact here: the smooth path (no constraint rows)
-    reads none of the constants mj_setConst derives (tests/test_mjx_plant.py), and it keeps
-    the per-step cost at zero (plants.mjx_model.with_parameters would redo them every step).
-
-    An arm read from MJCF (``dyn``): its kinematic parameters into body_pos / site_pos, and
-    every part of moving body b (the body and its welded parts) with its mass and inertia
-    scaled by masses_b / mass0_b (plants.arm.lumped's rule; the COMs stay)."""
-    if dyn is not None:
-        return _mjx_model_of(truth, mx, dyn)
-    cm = arm.chain_model(truth.a_k, truth.masses)
-    body = lambda old, new: old.at[1:].set(new.astype(old.dtype))  # row 0 is the world body
-    return mx.replace(body_mass=body(mx.body_mass, cm.mass), body_inertia=body(mx.body_inertia, cm.body_inertia),
-                      body_ipos=body(mx.body_ipos, cm.body_ipos), body_pos=body(mx.body_pos, cm.body_pos),
-                      site_pos=mx.site_pos.at[0].set(cm.site_pos.astype(mx.site_pos.dtype)))
-
-
-def _mjx_model_of(truth: DynamicTruth, mx, dyn):
+def spring_model(truth: DynamicTruth, mx, dyn):
+    """The draw's MJX model for the spring contact: the shared model with this draw's kinematic
+    parameters (body_pos / site_pos) and masses swapped in, every part of moving body b (the body
+    and its welded parts) with its mass and inertia scaled by masses_b / mass0_b
+    (plants.arm.lumped's rule; the COMs stay), and a solid-cylinder part's COM, principal
+    inertias and axis at the drawn tip (plants.arm.cylinder_inertial's rule). A plain replace is
+    exact here: the smooth path (no constraint rows) reads none of the constants mj_setConst
+    derives (tests/test_mjx_plant.py), and it keeps the per-step cost at zero
+    (plants.mjx_model.with_parameters would redo them every step)."""
     a = truth.a_k.astype(mx.body_pos.dtype)
     bodies = [(k, b, c) for k, (b, c) in enumerate(dyn.offsets) if b >= 0]
     sites = [(k, c) for k, (b, c) in enumerate(dyn.offsets) if b < 0]
@@ -135,12 +124,31 @@ def _mjx_model_of(truth: DynamicTruth, mx, dyn):
     if sites:
         k, c = map(np.asarray, zip(*sites))
         site_pos = site_pos.at[dyn.site, c].set(a[k])
+    ipos, iquat, inertia = _cylinders_at(mx, dyn, a)
     ids = np.asarray([p.body for ps in dyn.parts for p in ps])
     owner = np.asarray([j for j, ps in enumerate(dyn.parts) for _ in ps])
     scale = (truth.masses / jnp.asarray(dyn.mass0, truth.masses.dtype)).astype(mx.body_mass.dtype)[owner]
-    return mx.replace(body_pos=body_pos, site_pos=site_pos,
+    return mx.replace(body_pos=body_pos, site_pos=site_pos, body_ipos=ipos, body_iquat=iquat,
                       body_mass=mx.body_mass.at[ids].multiply(scale),
-                      body_inertia=mx.body_inertia.at[ids].multiply(scale[:, None]))
+                      body_inertia=inertia.at[ids].multiply(scale[:, None]))
+
+
+def _cylinders_at(mx, dyn, a_k):
+    """(body_ipos, body_iquat, body_inertia) of ``mx`` with each solid-cylinder part's COM, axis
+    and principal inertias (at the model's mass) at a_k (:func:`jaxhybrid.robot.mjcf.solid_cylinder`);
+    a tip along one axis keeps its axis static."""
+    from . import mjx_model
+    ipos, iquat, inertia = mx.body_ipos, mx.body_iquat, mx.body_inertia
+    vec = lambda v: jnp.stack([jnp.asarray(x, ipos.dtype) for x in v])
+    for p in (p for ps in dyn.parts for p in ps if p.cylinder is not None):
+        tip = p.tip(a_k)
+        com, principal, _ = mjcf.solid_cylinder(tip, p.cylinder[0], p.mass)
+        along = [c for c in range(3) if not (isinstance(tip[c], float) and tip[c] == 0.0)]
+        q = mjcf._quat_z_to(np.eye(3)[along[0]]) if len(along) == 1 else \
+            mjx_model._quat_z_to(vec(tip) / jnp.linalg.norm(vec(tip)))
+        ipos, inertia = ipos.at[p.body].set(vec(com)), inertia.at[p.body].set(vec(principal))
+        iquat = iquat.at[p.body].set(jnp.asarray(q, iquat.dtype))
+    return ipos, iquat, inertia
 
 
 def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
@@ -148,9 +156,9 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
     (includes, defaults and meshes as MuJoCo reads them) with the actuators, sensors and
     keyframe controls replaced by one unclamped gear-1 motor per chain joint (tau in N m).
     Native contact: plus a ``tool_tip`` sphere (radius TOOL_RADIUS) centred on the tool site
-    (replacing a geom of that name),
-    the ``surface`` geom of that kind on the base body (every draw places it) and the contact
-    pair (tip, surface), as :func:`mjx_base_mujoco` for the paper's arm."""
+    (replacing a geom of that name), the ``surface`` geom of that kind on the base body (every
+    draw places it) and the contact pair (tip, surface), whose solreffriction gives MuJoCo's
+    friction its slip damping (plants.mjx_model.configure)."""
     import mujoco
     from . import mjx_model
     loaded = model.load(*dyn.key)
@@ -180,7 +188,7 @@ def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
     return spec.compile()
 
 
-def native_model(truth: DynamicTruth, mx, dyn=None):
+def native_model(truth: DynamicTruth, mx, dyn):
     """The draw's MJX model for the native contact (``mx`` from plants.mjx_model.model(contact="native")).
 
     Masses and lengths by with_parameters (invweights recomputed: they set the contact's R);
@@ -189,16 +197,15 @@ def native_model(truth: DynamicTruth, mx, dyn=None):
     centred on the axis point nearest p(0) with half-length twice the arm's reach (the sum of
     |a_k|), so no reachable tool position is near a cap; a sphere of radius rho - r_tip; a plane
     moved r_tip into the material (plants.mjx_model.with_sphere / with_plane). Then k_s (solref from
-    the new invweights) and mu. ``dyn``: an arm read from MJCF (None: the paper's)."""
+    the new invweights) and mu. ``dyn``: the arm's rigid bodies (plants.arm.Dynamics)."""
     from . import mjx_model
     swapped = spring_model(truth, mx, dyn)
     m = mjx_model.with_parameters(mx, **{k: getattr(swapped, k) for k in mjx_model.PARAMETER_FIELDS})
     c, srf = truth.contact, truth.contact.surface
     if srf.kind == "cylinder":
-        robot = model.paper() if dyn is None else dyn.robot
-        p0 = kinematics.tool_position(robot, truth.theta0, truth.a_k)
+        p0 = kinematics.tool_position(dyn.robot, truth.theta0, truth.a_k)
         center = p0 - radial(srf, p0)
-        reach = jnp.sum(truth.a_k) if dyn is None else jnp.sum(jnp.abs(truth.a_k))
+        reach = jnp.sum(jnp.abs(truth.a_k))
         m = mjx_model.with_surface(m, center, srf.axis, srf.radius, 2.0 * reach)
     elif srf.kind == "sphere":
         m = mjx_model.with_sphere(m, srf.center, srf.radius)
@@ -208,14 +215,10 @@ def native_model(truth: DynamicTruth, mx, dyn=None):
 
 
 
-def chain_plant_model(truth: DynamicTruth, dyn=None, damping=None):
-    """(model, kinematics) of the chain plant for a draw: the paper's arm as a ChainModel whose
-    inertias follow the drawn lengths (plants.arm.chain_model), or an arm read from MJCF
-    (``dyn``) as its lumped inertials with the kinematics of its folded chain at the true a_k.
+def chain_plant_model(truth: DynamicTruth, dyn, damping=None):
+    """(model, kinematics) of the chain plant for a draw: the arm's lumped inertials at the true
+    a_k and masses (plants.arm.inertials) with the kinematics of its folded chain at the true a_k.
     ``damping`` (n,): the joint damping of the step (None: the model's own)."""
-    if dyn is None:
-        cm = arm.chain_model(truth.a_k, truth.masses)
-        return (cm if damping is None else cm._replace(dof_damping=damping)), None
     inert = arm.inertials(dyn, truth.a_k, truth.masses)
     dtype = truth.a_k.dtype
     I = chain.Inertials(truth.masses, [x[1] for x in inert], [x[2] for x in inert],
@@ -240,62 +243,38 @@ def step(backend: str, integrator: str, dt: float, truth: DynamicTruth, state: D
                            kinematics=kin)
         return state._replace(q=q, qd=qd)
     from . import mjx_plant
-    site = {} if dyn is None else {"site": dyn.robot.tool.name}
     m = spring_model(truth, mx, dyn) if state.native is None else mx.replace(**state.native)
     if damping is not None:
         m = m.replace(dof_damping=damping.astype(m.dof_damping.dtype))
-    data = mjx_plant.step(m, state.mjx, tau, None if state.native is not None else -f_on_surface, **site)
+    data = mjx_plant.step(m, state.mjx, tau, None if state.native is not None else -f_on_surface,
+                          site=dyn.robot.tool.name)
     data = mjx_plant.astype_floats(data, state.q.dtype)  # a float32 step stays float32 under x64
     return state._replace(q=data.qpos, qd=data.qvel, mjx=data)
-
-
-def mjx_base_mujoco(contact: str = "spring", surface: str = "cylinder"):
-    """The MuJoCo C model the shared MJX model is built from (before plants.mjx_model.configure).
-
-    Native: with the ``surface`` geom of the kind ``surface`` at the paper's placement (each
-    draw moves it, sets its radius, k_s and mu: :func:`native_model`) and a contact pair (tip, surface), whose
-    solreffriction gives MuJoCo's friction its slip damping (plants.mjx_model.configure). Built
-    frictional (condim 3, elliptic cone) so that one compiled program serves every mu, 0
-    included (MuJoCo's 1e-5 floor)."""
-    import mujoco
-    from ..robot.kinematics import LINKS_PAPER, THETA0_PAPER
-    placed = None
-    if contact == "native":
-        with jax.ensure_compile_time_eval():  # may be called while tracing
-            p0 = np.asarray(kinematics.tool_position(model.paper(), jnp.asarray(THETA0_PAPER),
-                                                     jnp.asarray(LINKS_PAPER)))
-        radius = 0.25  # SPEC §3 placement; only a starting point, every draw sets its own
-        x = np.array([1.0, 0.0, 0.0])
-        placed = {"cylinder": (p0 + (0.020 + radius) * x, np.array([0.0, 1.0, 0.0]), radius),
-                  "sphere": (p0 + (0.020 + radius) * x, x, radius),
-                  "plane": (p0 + 0.020 * x, x, radius)}[surface]
-    if placed is None or surface == "cylinder":
-        text = mjcf.arm_mjcf(LINKS_PAPER, cylinder=placed, tool_radius=TOOL_RADIUS)
-    else:
-        text = mjcf.arm_mjcf_with(LINKS_PAPER, (surface, *placed), tool_radius=TOOL_RADIUS)
-    spec = mujoco.MjSpec.from_string(text)
-    if contact == "native":  # a pair: the friction rows get their own damping (plants.mjx_model.configure)
-        spec.add_pair(geomname1="tool_tip", geomname2="surface")
-    return spec.compile()
 
 
 @functools.lru_cache(maxsize=8)
 def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring", dyn=None,
              surface: str = "cylinder", joint_friction: bool = False):
-    """The shared MJX model (paper link lengths, or the model of ``dyn`` with its own numbers;
-    each draw swaps in its own, :func:`spring_model`); native contact with a ``surface`` geom.
+    """The shared MJX model (the model of ``dyn`` with its own numbers; each draw swaps in its
+    own, :func:`spring_model`); native contact with a ``surface`` geom.
     ``joint_friction``: each step sets the joints' damping (:func:`step`), so the Euler step keeps
     its implicit damping even where the model has none (as the chain's)."""
     import mujoco
     from . import mjx_model, mjx_plant
-    m = mjx_base_mujoco(contact, surface) if dyn is None else robot_mujoco(dyn, contact, surface)
+    m = robot_mujoco(dyn, contact, surface)
     m.opt.timestep = dt
     dtype = np.dtype(dtype_name)
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}
     with jax.ensure_compile_time_eval():  # first called while tracing: build concrete constants
-        site = {} if dyn is None else {"site": dyn.robot.tool.name}
         return mjx_plant.astype_floats(mjx_model.model(m, contact=contact, integrator=integrator,
-                                                           implicit_damping=joint_friction, **extra, **site), dtype)
+                                                       implicit_damping=joint_friction, **extra,
+                                                       site=dyn.robot.tool.name), dtype)
+
+
+def _default_arm(plant) -> None:
+    """A plant built without ``dynamics`` simulates the shipped paper arm (plants.arm.paper)."""
+    if plant.dynamics is None:
+        object.__setattr__(plant, "dynamics", arm.paper())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -304,8 +283,11 @@ class ChainPlant:
     the spring contact acts at the tool as J_p^T (-f)."""
 
     integrator: str = "euler"  # MuJoCo's "euler" (semi-implicit) or "rk4"
-    dynamics: Any = None       # plants.arm.Dynamics of an arm read from MJCF; None: the paper's arm
+    dynamics: Any = None       # plants.arm.Dynamics of the arm; None: the shipped paper arm's (arm.paper)
     joint_friction: bool = False  # the draw's joint friction (DynamicTruth.joint); False: the model's damping
+
+    def __post_init__(self):
+        _default_arm(self)
 
     def init(self, truth: DynamicTruth) -> DynamicPlantState:
         return init("chain", truth)
@@ -328,9 +310,12 @@ class MjxPlant:
     integrator: str = "euler"
     dt: float = 1e-3
     contact: str = "spring"
-    dynamics: Any = None  # plants.arm.Dynamics of an arm read from MJCF; None: the paper's arm
+    dynamics: Any = None  # plants.arm.Dynamics of the arm; None: the shipped paper arm's (arm.paper)
     surface: str = "cylinder"  # the native contact's surface geom (surface.KINDS)
     joint_friction: bool = False  # the draw's joint friction (DynamicTruth.joint); False: the model's damping
+
+    def __post_init__(self):
+        _default_arm(self)
 
     def model(self, dtype):
         return mjx_base(np.dtype(dtype).name, self.integrator, float(self.dt), self.contact, self.dynamics,

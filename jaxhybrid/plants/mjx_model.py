@@ -466,6 +466,10 @@ def to_mujoco(mj_model: mujoco.MjModel, mx: mjx.Model) -> mujoco.MjModel:
     m = copy.deepcopy(mj_model)
     for k in DRAW_FIELDS:
         getattr(m, k)[...] = np.asarray(getattr(mx, k), float).reshape(getattr(m, k).shape)
+    # MuJoCo C skips geom_quat (and geom_pos) where the compiler found a geom in its body's frame
+    # (geom_sameframe): a surface that starts unturned would keep that frame. MJX reads neither
+    # flag, and composing with an identity frame is exact, so every geom is composed here.
+    m.geom_sameframe[:] = 0
     return m
 
 

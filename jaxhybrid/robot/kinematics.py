@@ -8,8 +8,8 @@ once per theta as scalars with the model's structural zeros and units folded in 
 (:mod:`jaxhybrid.robot.folding`), each point as the coefficients of a_k: Y_h reads them off,
 Y_p evaluates J_p(theta, e_k) theta_dot (exact, J_p is linear in a_k; tested against autodiff).
 
-The paper's DH table (SPEC §2) stays here for the arm's MJCF (:mod:`jaxhybrid.robot.mjcf`) and
-its Slotine–Li regressor (:mod:`jaxhybrid.control.dynamic`).
+The paper's DH table (SPEC §2) stays here for the generator of its MJCF (:mod:`jaxhybrid.robot.mjcf`,
+which wrote the shipped ``robot/models/paper.xml``).
 """
 from __future__ import annotations
 
@@ -41,28 +41,6 @@ class Frames(NamedTuple):
     origins: jax.Array
     z_axes: jax.Array
     R_be: jax.Array     # (3, 3)
-
-
-def _linear(coef, a_k):
-    """coef . a_k with static coefficients (None when structurally zero)."""
-    terms = [a_k[k] if c == 1.0 else c * a_k[k] for k, c in enumerate(coef) if c != 0.0]
-    return None if not terms else sum(terms[1:], terms[0])
-
-
-def _static_unit(v):
-    v = float(np.round(v, 12))
-    return 0.0 if v == 0.0 else v
-
-
-# (cos alpha_i, sin alpha_i) as static Python floats, exact zeros and units.
-ALPHA_CS = tuple((_static_unit(np.cos(a)), _static_unit(np.sin(a))) for a in DH_ALPHA)
-
-
-def dh_row(i: int, a_k):
-    """(d_i, a_i, cos alpha_i, sin alpha_i) of joint i (0-based) with the table's structure kept:
-    d_i, a_i are None where structurally zero, cos/sin alpha are static Python floats."""
-    return (_linear(DH_D[i], a_k), _linear(DH_A[i], a_k), *ALPHA_CS[i])
-
 
 
 class Point(NamedTuple):

@@ -88,22 +88,53 @@ def dh_table_np(links):
     return DH_D @ links, DH_A @ links, np.asarray(DH_ALPHA, float)
 
 
+# <custom><numeric name="solid_cylinder/BODY" data="r"/>: a body whose inertia follows its length
+# (solid_cylinder; read by plants.arm.dynamics_from_mjmodel)
+CYLINDER_NUMERIC = "solid_cylinder/"
+# <custom><text name="label/BODY.x" data="l_1"/>: the figures' name of a kinematic parameter (TeX)
+LABEL_TEXT = "label/"
+
+
+def solid_cylinder(tip, radius: float, mass):
+    """A solid homogeneous cylinder of ``radius`` [m] and ``mass`` [kg] from its body's origin to
+    the point ``tip`` (3 scalars in the body frame, the algebra of :mod:`jaxhybrid.robot.folding`:
+    a structurally zero component is the Python float 0.0 and stays folded; the mass may be
+    traced): (COM (3,), principal inertias (I_perp, I_perp, I_axial), inertia about the COM (3x3)
+    in the body frame), with L = |tip|, u = tip / L,
+
+        c = tip / 2,   I_perp = m (3 r^2 + L^2) / 12,   I_axial = m r^2 / 2,
+        I = I_perp 1 + (I_axial - I_perp) u u^T.
+
+    A tip along one axis e gives u u^T = e e^T exactly (its sign drops out), whatever the length.
+    The paper's arm (SPEC §2) is made of these: its inertias follow the drawn link lengths."""
+    from .folding import add, isconst, mul, total
+    nz = [i for i in range(3) if not (isconst(tip[i]) and tip[i] == 0.0)]
+    if not nz:
+        raise ValueError("a solid cylinder needs a tip away from its body's origin")
+    L2 = total(mul(tip[i], tip[i]) for i in nz)
+    r2 = float(radius) ** 2
+    i_perp = mul(mass, add(mul(L2, 1.0 / 12.0), r2 / 4.0))
+    i_ax = mul(mass, r2 / 2.0)
+    if len(nz) == 1:
+        I = [[(i_ax if r == nz[0] else i_perp) if r == c else 0.0 for c in range(3)] for r in range(3)]
+    else:
+        w = (i_ax - i_perp) / L2
+        I = [[add(i_perp if r == c else 0.0, mul(w, mul(tip[r], tip[c]))) for c in range(3)] for r in range(3)]
+    return [mul(t, 0.5) for t in tip], (i_perp, i_perp, i_ax), I
+
+
 def link_inertial(i: int, d: float, a: float, mass: float | None = None) -> dict:
     """Mass properties of link i (0-based) in its body frame: pos, quat, mass, diaginertia
-    (``mass`` defaults to ``LINK_MASSES[i]``)."""
+    (``mass`` defaults to ``LINK_MASSES[i]``): a :func:`solid_cylinder` along the link's offset,
+    or for a zero-length link a hub of length 2 r on the joint axis."""
     m, r = float(LINK_MASSES[i] if mass is None else mass), float(LINK_RADII[i])
     offset = np.array([a, 0.0, d])
-    L = float(np.linalg.norm(offset))
-    if L > _LINK_EPS:
-        pos = offset / 2.0
-        quat = _quat_z_to(offset)
-    else:
-        L = 2.0 * r
-        pos = np.zeros(3)
-        quat = np.array([1.0, 0.0, 0.0, 0.0])
-    i_perp = m * (3.0 * r**2 + L**2) / 12.0
-    i_ax = m * r**2 / 2.0
-    return dict(pos=pos, quat=quat, mass=m, diaginertia=np.array([i_perp, i_perp, i_ax]))
+    if float(np.linalg.norm(offset)) > _LINK_EPS:
+        pos, principal, _ = solid_cylinder([float(v) for v in offset], r, m)
+        return dict(pos=np.asarray(pos), quat=_quat_z_to(offset), mass=m, diaginertia=np.asarray(principal))
+    i_perp = m * (3.0 * r**2 + (2.0 * r)**2) / 12.0
+    return dict(pos=np.zeros(3), quat=np.array([1.0, 0.0, 0.0, 0.0]), mass=m,
+                diaginertia=np.array([i_perp, i_perp, m * r**2 / 2.0]))
 
 
 def _rx_quat(alpha: float) -> np.ndarray:
@@ -200,6 +231,16 @@ def arm_mjcf(links, cylinder=None, tool_radius: float = 0.01, masses=None) -> st
     for i in range(N_JOINTS):
         lines.append(f'    <motor name="motor{i + 1}" joint="joint{i + 1}"/>')
     lines.append("  </actuator>")
+    lines.append("  <custom>")  # the links whose inertias follow their lengths (solid_cylinder)
+    for i in range(N_JOINTS):
+        if np.linalg.norm([a[i], d[i]]) > _LINK_EPS:
+            lines.append(f'    <numeric name="{CYLINDER_NUMERIC}link{i + 1}" data="{_fmt(float(LINK_RADII[i]))}"/>')
+    for i in range(N_JOINTS):  # the figures' names of a_k: l_1, l_2, l_3 (SPEC §2)
+        for table, comp in ((DH_A, "x"), (DH_D, "z")):
+            for j in np.flatnonzero(table[i]):
+                owner = f"link{i + 2}" if i < N_JOINTS - 1 else "tool"
+                lines.append(f'    <text name="{LABEL_TEXT}{owner}.{comp}" data="l_{j + 1}"/>')
+    lines.append("  </custom>")
     lines.append("  <keyframe>")
     lines.append(f'    <key name="home" qpos="{_fmt(THETA0_PAPER)}"/>')
     lines.append("  </keyframe>")

@@ -131,6 +131,7 @@ class Loaded:
     base_name: str | None = None  # the base body (None: the world)
     limits: "Limits | None" = None  # the chain joints' rated limits (:func:`limits_of`)
     mount: ToolMount | None = None  # the tool site added to a body ([robot] tool_offset), None: the model's site
+    labels: tuple = ()        # per kinematic parameter its figure label (TeX, robot.mjcf.LABEL_TEXT), or None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,16 +359,17 @@ def from_mjmodel(m, tool: str, base: str | None = None, parameters=None, name: s
     theta0 = None if key < 0 else np.asarray(m.key_qpos[key][qpos], float)
     robot = Robot(name, tuple(links), tool_link, tuple(names))
     return Loaded(robot, np.asarray(a_k, float), theta0, tuple(qpos), tuple(moving), site_id, name, base or None,
-                  limits_of(m, joint_ids))
+                  limits_of(m, joint_ids), labels=tuple(_label(m, p) for p in names))
 
 
-def mjcf_text(model: str) -> str:
-    """The MJCF text of a shipped model ('paper', 'ur5e', 'panda')."""
-    if model == "paper":
-        from .kinematics import LINKS_PAPER
-        from .mjcf import arm_mjcf
-        return arm_mjcf(LINKS_PAPER)
-    return (MODELS / f"{model}.xml").read_text()
+def _label(m, parameter: str) -> str | None:
+    """The model's figure label of a kinematic parameter, ``<text name="label/BODY.x" data="..."/>``."""
+    import mujoco
+    from .mjcf import LABEL_TEXT
+    k = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXT, LABEL_TEXT + parameter)
+    if k < 0:
+        return None
+    return bytes(m.text_data[m.text_adr[k]:m.text_adr[k] + m.text_size[k]]).split(b"\0")[0].decode() or None
 
 
 def compile_model(model: str, where: str = "robot", mount: ToolMount | None = None):
@@ -379,8 +381,7 @@ def compile_model(model: str, where: str = "robot", mount: ToolMount | None = No
     import mujoco
     with mujoco_warnings():
         if model in SHIPPED and mount is None:
-            return mujoco.MjModel.from_xml_string(mjcf_text(model)) if model == "paper" else \
-                mujoco.MjModel.from_xml_path(str(MODELS / f"{model}.xml"))
+            return mujoco.MjModel.from_xml_path(str(MODELS / f"{model}.xml"))
         path = None if model in SHIPPED else _existing(model, where)
         try:
             if path is not None and not is_urdf(path) and mount is None:
@@ -430,9 +431,7 @@ def model_spec(model: str, where: str = "robot", mount: ToolMount | None = None)
     ``package://`` path names (which need ROS to resolve) are left out."""
     import mujoco
     path = model_path(model)
-    if path is None:
-        spec = mujoco.MjSpec.from_string(mjcf_text(model))
-    elif is_urdf(path):
+    if is_urdf(path):
         text, speeds = urdf_for_mujoco(path.read_text(errors="replace"))
         spec = mujoco.MjSpec.from_string(text)
         spec.meshdir = str(path.resolve().parent)
@@ -632,10 +631,8 @@ def paper() -> Robot:
     return load("paper").robot
 
 
-def model_path(model: str) -> Path | None:
-    """The MJCF file of a shipped name or a path (None for 'paper', which is generated)."""
-    if model == "paper":
-        return None
+def model_path(model: str) -> Path:
+    """The model file of a shipped name or a path."""
     return MODELS / f"{model}.xml" if model in SHIPPED else Path(model)
 
 
@@ -651,8 +648,6 @@ def mjcf_with(loaded: Loaded, a_k, surface=None) -> str:
 def spec_with(loaded: Loaded, a_k, surface=None):
     """The mujoco.MjSpec of :func:`mjcf_with`."""
     from .mjcf import add_surface
-    if model_path(loaded.source) is None:
-        raise ValueError("the paper's arm is written by jaxhybrid.robot.mjcf.arm_mjcf")
     spec = model_spec(loaded.source, mount=loaded.mount)
     tool = loaded.robot.tool.name
     for name, v in zip(loaded.robot.parameters, np.asarray(a_k, float)):

@@ -13,7 +13,6 @@ from ...errors import ConfigError
 from ...loop.scenario import JOINT_FRICTION_NUMBERS, dynamics_of, gain_matrix, gain_vector, initial_estimate, robot_of
 from ...plants.dynamic import TOOL_RADIUS
 from ...robot import model as robot_model
-from ...robot.mjcf import LINK_MASSES
 from .schema import K_D_PAPER, SCHEMA, echo, suggest
 from .stability import slotine_li_inertia, slotine_li_k_d_max
 
@@ -59,7 +58,7 @@ def robot_digest(cfg: dict) -> str:
     loaded = load_robot(cfg["robot"])
     home = None if loaded.theta0 is None else loaded.theta0.tolist()
     text = repr((loaded.robot, loaded.a_k.tolist(), home, loaded.limits))
-    if cfg["plant"]["kind"] != "kinematic" and cfg["robot"]["model"] != "paper":
+    if cfg["plant"]["kind"] != "kinematic":
         text += repr(dynamics_of(cfg))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -267,8 +266,7 @@ def _check_robot_plant(out: dict) -> None:
     """The dynamic cascade (§5) runs on any arm, chain or MJX plant: the model must then be the
     arm alone (no joint off the chain, no smooth force the chain does not model:
     plants.arm.dynamics_from_mjmodel names it)."""
-    kind = out["plant"]["kind"]
-    if kind == "kinematic" or out["robot"]["model"] == "paper":
+    if out["plant"]["kind"] == "kinematic":
         return
     dynamics_of(out)  # the strict reading: a ConfigError naming a joint off the chain
 
@@ -290,16 +288,13 @@ def _resolve_joint_friction(out: dict, n: int) -> None:
                                   field=f"scenario.{name}")
             s[name] = [0.0] * n
         return
-    own = (([0.0] * n, [0.0] * n) if out["robot"]["model"] == "paper" else
-           (lambda d: (list(d.damping), list(d.frictionloss)))(dynamics_of(out, strict=False)))
-    for name, model_value in zip(JOINT_FRICTION, own):
+    dyn = dynamics_of(out, strict=False)
+    for name, model_value in zip(JOINT_FRICTION, (list(dyn.damping), list(dyn.frictionloss))):
         s[name] = model_value if s[name] is None else np.broadcast_to(np.asarray(s[name], float), (n,)).tolist()
 
 
 def default_masses(out: dict) -> list:
-    """scenario.masses when unset: the paper's link masses, or the model's lumped moving bodies."""
-    if out["robot"]["model"] == "paper":
-        return LINK_MASSES.tolist()
+    """scenario.masses when unset: the model's lumped moving bodies (the paper's link masses)."""
     return list(dynamics_of(out, strict=False).mass0)
 
 

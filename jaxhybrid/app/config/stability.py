@@ -18,22 +18,12 @@ def slotine_li_k_d_max(dt: float, Lambda_d, M_ii) -> np.ndarray:
 def slotine_li_inertia(cfg: dict) -> np.ndarray:
     """diag M_hat(theta0): the controller's own joint inertias at its initial beliefs (MuJoCo C)."""
     import mujoco
-    from ...robot.mjcf import arm_mjcf
-    s = cfg["scenario"]
     links_hat, masses_hat = nominal_beliefs(cfg)
-    dofs = None
-    if cfg["robot"]["model"] == "paper":
-        m = mujoco.MjModel.from_xml_string(arm_mjcf(links_hat, masses=masses_hat))
-        qpos = list(range(m.nq))
-    else:
-        loaded = robot_of(cfg)
-        m = mujoco_model_at(dynamics_of(cfg), loaded, robot_model.compile_loaded(loaded),
-                            links_hat, masses_hat)
-        qpos = list(loaded.qpos_index)
-        dofs = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]
+    loaded = robot_of(cfg)
+    m = mujoco_model_at(dynamics_of(cfg), loaded, robot_model.compile_loaded(loaded), links_hat, masses_hat)
     d = mujoco.MjData(m)
-    d.qpos[qpos] = s["theta0"]
+    d.qpos[list(loaded.qpos_index)] = cfg["scenario"]["theta0"]
     mujoco.mj_forward(m, d)
     M = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, M)  # MuJoCo 4's signature (the pinned range)
-    return np.diag(M) if dofs is None else np.diag(M)[dofs]
+    return np.diag(M)[[int(m.jnt_dofadr[m.body_jntadr[b]]) for b in loaded.body_ids]]
