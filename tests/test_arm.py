@@ -79,3 +79,15 @@ def test_the_shipped_paper_arm_is_the_generators():
     from jaxhybrid.robot.kinematics import LINKS_PAPER
     assert model.model_path("paper").read_text() == arm_mjcf(LINKS_PAPER)
 
+
+
+def test_parameter_labels_are_read_from_the_model():
+    """<text name="label/NAME"> labels a kinematic parameter (the paper's l_1, l_2, l_3); without
+    one there is none (the figures then use the name)."""
+    assert model.load("paper").labels == ("l_1", "l_2", "l_3")
+    ur5e = model.load("ur5e")
+    assert ur5e.labels == (None,) * ur5e.robot.n_k
+    spec = mujoco.MjSpec.from_file(str(model.model_path("ur5e")))
+    spec.add_text(name=f"label/{ur5e.robot.parameters[1]}", data="a_2")
+    labelled = model.from_mjmodel(spec.compile(), ur5e.robot.tool.name)
+    assert labelled.labels[1] == "a_2" and labelled.labels[0] is None

@@ -37,10 +37,12 @@ def _float64(x64):
     yield
 
 
-def _generic_random_chain():
+def _generic_random_chain(cylinders: bool = False):
     """The random chain of tests/test_robots.py with random masses, COMs, principal frames,
     inertias and armatures (through MjSpec: MuJoCo skips the inertial offset of bodies it
-    compiled as body_sameframe, so compiled-model edits would not do)."""
+    compiled as body_sameframe, so compiled-model edits would not do). ``cylinders``: b1 (alone
+    on its joint), b4 (welded to b3) and b7 (the tool site next) declared solid cylinders, their
+    tips off every axis (robot.mjcf.solid_cylinder's general form)."""
     spec = mujoco.MjSpec.from_string(random_chain_xml(3))
     rng = np.random.default_rng(7)
     for i in range(8):
@@ -52,13 +54,16 @@ def _generic_random_chain():
         body.inertia = second.sum() - second
     for i in (0, 1, 2, 3, 5, 6, 7):
         spec.joint(f"j{i}").armature = rng.uniform(0.005, 0.02)
+    if cylinders:
+        for body, radius in (("b1", 0.03), ("b4", 0.02), ("b7", 0.015)):
+            spec.add_numeric(name=f"solid_cylinder/{body}", data=[radius], size=1)
     return spec.compile()
 
 
 @functools.lru_cache(maxsize=None)
 def _arm(name):
-    if name == "random":
-        m = _generic_random_chain()
+    if name in ("random", "random_cylinders"):
+        m = _generic_random_chain(cylinders=name == "random_cylinders")
         loaded = model.from_mjmodel(m, "tip")
     else:
         m, loaded = model.compile_model(name), model.load(name)
@@ -122,7 +127,7 @@ def _states(name):
     return {k: np.stack(v) for k, v in rows.items()}, float(m0.opt.timestep)
 
 
-ARMS = ["ur5e", "panda", "random"]
+ARMS = ["ur5e", "panda", "random", "random_cylinders"]
 
 
 @pytest.mark.parametrize("name", ARMS)
