@@ -128,9 +128,12 @@ def _states(name):
 
 
 ARMS = ["ur5e", "panda", "random", "random_cylinders"]
+# random_cylinders (the rule on a welded body and off-axis tips) in the slow run; its default-run
+# sibling is tests/test_arm.py (the paper arm's cylinders against the MJCF arm_mjcf writes)
+ARM_CASES = ARMS[:3] + [pytest.param("random_cylinders", marks=pytest.mark.slow)]
 
 
-@pytest.mark.parametrize("name", ARMS)
+@pytest.mark.parametrize("name", ARM_CASES)
 def test_regressor_of_any_arm_reproduces_mujoco_inverse_dynamics(name):
     """Y_d(q, qd, qd, qdd) a_d = qfrc_inverse and Y_d(q, qd, qd, 0) a_d = qfrc_bias, a_d the
     lumped parameters at the drawn a_k and masses; the Coriolis form C(q, x) y is symmetric
@@ -153,7 +156,7 @@ def test_regressor_of_any_arm_reproduces_mujoco_inverse_dynamics(name):
     _close(B(x, y) - B(y, x), np.zeros((N_STATES, n)), "C(q, x) y - C(q, y) x")
 
 
-@pytest.mark.parametrize("name", ARMS)
+@pytest.mark.parametrize("name", ARM_CASES)
 def test_chain_plant_of_any_arm_matches_mujoco(name):
     """The chain plant on the lumped arm (plants.dynamic.chain_plant_model): M = mj_fullM, the
     bias = qfrc_bias, qdd = MuJoCo's qacc under tau and a tool force (mj_applyFT at the site),
