@@ -134,21 +134,45 @@ def spring_model(truth: DynamicTruth, mx, dyn):
 
 
 def _cylinders_at(mx, dyn, a_k):
-    """(body_ipos, body_iquat, body_inertia) of ``mx`` with each solid-cylinder part's COM, axis
-    and principal inertias (at the model's mass) at a_k (:func:`jaxhybrid.robot.mjcf.solid_cylinder`);
-    a tip along one axis keeps its axis static."""
+    """(body_ipos, body_iquat, body_inertia) of ``mx`` with each solid-cylinder part's COM and
+    principal inertias (at the model's mass) at a_k (:func:`jaxhybrid.robot.mjcf.solid_cylinder`),
+    and the axis of a tip off the coordinate axes; a tip along one axis has its static axis in
+    the model already (:func:`_static_cylinder_axes`). One scatter per field (the step's hot path)."""
     from . import mjx_model
-    ipos, iquat, inertia = mx.body_ipos, mx.body_iquat, mx.body_inertia
-    vec = lambda v: jnp.stack([jnp.asarray(x, ipos.dtype) for x in v])
-    for p in (p for ps in dyn.parts for p in ps if p.cylinder is not None):
+    parts = [p for ps in dyn.parts for p in ps if p.cylinder is not None]
+    if not parts:
+        return mx.body_ipos, mx.body_iquat, mx.body_inertia
+    vec = lambda v: jnp.stack([jnp.asarray(x, mx.body_ipos.dtype) for x in v])
+    ids, com, principal, turned, quats = [], [], [], [], []
+    for p in parts:
         tip = p.tip(a_k)
-        com, principal, _ = mjcf.solid_cylinder(tip, p.cylinder[0], p.mass)
-        along = [c for c in range(3) if not (isinstance(tip[c], float) and tip[c] == 0.0)]
-        q = mjcf._quat_z_to(np.eye(3)[along[0]]) if len(along) == 1 else \
-            mjx_model._quat_z_to(vec(tip) / jnp.linalg.norm(vec(tip)))
-        ipos, inertia = ipos.at[p.body].set(vec(com)), inertia.at[p.body].set(vec(principal))
-        iquat = iquat.at[p.body].set(jnp.asarray(q, iquat.dtype))
-    return ipos, iquat, inertia
+        c, pr, _ = mjcf.solid_cylinder(tip, p.cylinder[0], p.mass)
+        ids.append(p.body), com.append(vec(c)), principal.append(vec(pr))
+        if _cylinder_axis(p) is None:
+            turned.append(p.body)
+            quats.append(mjx_model._quat_z_to(vec(tip) / jnp.linalg.norm(vec(tip))).astype(mx.body_iquat.dtype))
+    ids = np.asarray(ids)
+    iquat = mx.body_iquat if not turned else mx.body_iquat.at[np.asarray(turned)].set(jnp.stack(quats))
+    return mx.body_ipos.at[ids].set(jnp.stack(com)), iquat, mx.body_inertia.at[ids].set(jnp.stack(principal))
+
+
+def _cylinder_axis(p):
+    """The one coordinate axis a solid-cylinder part's tip lies on (structurally: for every a_k),
+    else None."""
+    _, const, unit = p.cylinder
+    along = [c for c in range(3) if const[c] != 0.0 or any(u[c] != 0.0 for u in unit)]
+    return along[0] if len(along) == 1 else None
+
+
+def _static_cylinder_axes(m, dyn) -> None:
+    """Set, once in the MuJoCo C model the MJX model is built from, the principal axis (body_iquat,
+    z along the tip) of each solid-cylinder part whose tip lies on one coordinate axis: it does
+    not change with a_k (the sign drops out), so the step does not write it."""
+    for p in (p for ps in dyn.parts for p in ps if p.cylinder is not None):
+        axis = _cylinder_axis(p)
+        if axis is not None:
+            m.body_iquat[p.body] = mjcf._quat_z_to(np.eye(3)[axis])
+            m.body_sameframe[p.body] = 0  # MuJoCo C then composes it (plants.mjx_model.to_mujoco)
 
 
 def robot_mujoco(dyn, contact: str = "spring", surface: str = "cylinder"):
@@ -262,6 +286,7 @@ def mjx_base(dtype_name: str, integrator: str, dt: float, contact: str = "spring
     import mujoco
     from . import mjx_model, mjx_plant
     m = robot_mujoco(dyn, contact, surface)
+    _static_cylinder_axes(m, dyn)
     m.opt.timestep = dt
     dtype = np.dtype(dtype_name)
     extra = dict(mu=mujoco.mjMINMU) if contact == "native" else {}

@@ -40,7 +40,7 @@ __all__ = [
 
 SITE, TIP, SURFACE = "tool", "tool_tip", "surface"
 INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtIntegrator.mjINT_RK4}
-PARAMETER_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_pos", "site_pos")
+PARAMETER_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_iquat", "body_pos", "site_pos")
 # fields :func:`with_parameters` recomputes (what mj_setConst would) or moves along
 DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "geom_pos",
                   "geom_solref", "pair_solref")
@@ -299,7 +299,7 @@ def _invweight0(mx: mjx.Model):
     return iw, jnp.diagonal(minv)
 
 
-def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=None,
+def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=None, body_iquat=None,
                     body_pos=None, site_pos=None, *, tip: str = TIP,
                     surface: str = SURFACE) -> mjx.Model:
     """mx with new physical parameters (MuJoCo layouts: (nbody,), (nbody, 3), (nsite, 3)) and the
@@ -315,7 +315,7 @@ def with_parameters(mx: mjx.Model, body_mass=None, body_inertia=None, body_ipos=
     derive it for a model compiled with these parameters (the pair's solreffriction is a rate,
     independent of the invweight).
     """
-    given = dict(body_mass=body_mass, body_inertia=body_inertia, body_ipos=body_ipos,
+    given = dict(body_mass=body_mass, body_inertia=body_inertia, body_ipos=body_ipos, body_iquat=body_iquat,
                  body_pos=body_pos, site_pos=site_pos)
     new = {}
     for k, v in given.items():
@@ -467,9 +467,11 @@ def to_mujoco(mj_model: mujoco.MjModel, mx: mjx.Model) -> mujoco.MjModel:
     for k in DRAW_FIELDS:
         getattr(m, k)[...] = np.asarray(getattr(mx, k), float).reshape(getattr(m, k).shape)
     # MuJoCo C skips geom_quat (and geom_pos) where the compiler found a geom in its body's frame
-    # (geom_sameframe): a surface that starts unturned would keep that frame. MJX reads neither
-    # flag, and composing with an identity frame is exact, so every geom is composed here.
+    # (geom_sameframe), and body_ipos / body_iquat likewise (body_sameframe): a surface that starts
+    # unturned, or an inertial a draw turns, would keep that frame. MJX reads neither flag, and
+    # composing with an identity frame is exact, so every frame is composed here.
     m.geom_sameframe[:] = 0
+    m.body_sameframe[:] = 0
     return m
 
 
