@@ -35,13 +35,15 @@ module only knows the controller's own model and never imports :mod:`jaxhybrid.p
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..robot.kinematics import N_JOINTS, geometric_jacobian
 from ..robot.folding import add as _add, cross as _cross, dot as _dot, mul as _mul, neg as _neg, sub as _sub
-from ..robot.folding import total, vadd as _vadd, vsub as _vsub
+from ..robot.folding import total, vadd as _vadd
 from ..robot.linalg import mtv, mv, parts
 from ..robot.mjcf import GRAVITY
 
@@ -164,46 +166,123 @@ def _assemble(plus, minus, jacobians, theta_r_ddot, n, dtype):
     return _to_array(rows, dtype)
 
 
-def _to_body(axes, v):
-    """World vector v in the body frame whose world axes (columns) are ``axes``: R^T v."""
-    return [_dot(axes[c], v) for c in range(3)]
+class _Joint(NamedTuple):
+    """Moving body b in the previous moving body (the base for b = 0), static: the columns of the
+    fixed rotation R_f of the links from there to b's hinge (None: the identity; welded bodies
+    composed), the hinge's anchor in the previous body's coordinates (a
+    :class:`~jaxhybrid.robot.kinematics.Point`: constants and a_k), and the hinge's unit axis z
+    and anchor in body b's frame."""
+
+    frame: list | None
+    anchor_in_parent: object
+    axis: tuple
+    anchor: tuple
 
 
-def _chain_motion(robot, ch, pts, v, A, a0):
-    """Forward Newton-Euler pass of any arm in world coordinates, per body (a, omega_dot, omega)
-    in its body frame, a the acceleration of the body origin (base acceleration a0 included).
-    ``pts``: per joint (anchor, body origin) at the controller's a_k (None origin: on the anchor)."""
-    w, wd, acc, prev = [0.0] * 3, [0.0] * 3, list(a0), None
-    out = []
-    for j in range(robot.n):
-        anchor, origin = pts[j]
-        if prev is not None:  # the anchor is fixed on the previous body
-            r = _vsub(anchor, prev)
-            acc = _vadd(acc, _vadd(_cross(wd, r), _cross(w, _cross(w, r))))
-        z = ch.z[j]
-        zq = [_mul(v[j], zi) for zi in z]
-        wd = _vadd(_vadd(wd, _cross(w, zq)), [_mul(A[j], zi) for zi in z])
-        w = _vadd(w, zq)
-        a_o = acc
-        if origin is not None:
-            r = _vsub(origin, anchor)
-            a_o = _vadd(acc, _vadd(_cross(wd, r), _cross(w, _cross(w, r))))
-        axes = ch.body_axes[j]
-        out.append((_to_body(axes, a_o), _to_body(axes, wd), _to_body(axes, w)))
-        prev = anchor
+def _joints(robot) -> list:
+    """Per moving body its :class:`_Joint`, folded from the model's links (the same walk as
+    :func:`jaxhybrid.robot.kinematics.chain`, restarted in each moving body's own frame)."""
+    from ..robot import kinematics as K
+    eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    out, axes, P = [], eye, K.Point([0.0] * 3, [[0.0] * 3 for _ in range(robot.n_k)])
+    for link in robot.links:
+        P = K._translate(P, axes, link)
+        if link.rotation is not None:
+            axes = K._turn(axes, link.rotation)
+        if link.joint is None:
+            continue
+        A = K._shift(P, [total(_mul(link.anchor[r], axes[r][m]) for r in range(3)) for m in range(3)])
+        out.append(_Joint(None if axes == eye else axes, A, tuple(link.axis), tuple(link.anchor)))
+        axes, P = eye, K.Point([0.0] * 3, [[0.0] * 3 for _ in range(robot.n_k)])
     return out
 
 
-def _chain_body_jacobians(robot, ch, pts):
+def _unturn(axis, c, s, v):
+    """H^T v for the hinge rotation H by the angle (cos c, sin s) about the unit ``axis``: the
+    Rz/Rx/Ry patterns for a coordinate axis (the paper's DH chain), else Rodrigues'
+    H^T v = c v + s (v x a) + (1 - c) (a . v) a."""
+    for k in range(3):
+        if abs(axis[k]) == 1.0:  # a unit axis: the others are zero
+            s = s if axis[k] > 0 else _neg(s)
+            i, j = (k + 1) % 3, (k + 2) % 3
+            out = [0.0] * 3
+            out[i] = _add(_mul(c, v[i]), _mul(s, v[j]))
+            out[j] = _sub(_mul(c, v[j]), _mul(s, v[i]))
+            out[k] = v[k]
+            return out
+    a = [float(x) for x in axis]
+    along = _mul(_sub(1.0, c), _dot(a, v))
+    return _vadd(_vadd([_mul(c, x) for x in v], [_mul(s, x) for x in _cross(v, a)]),
+                 [_mul(along, x) for x in a])
+
+
+class _Geometry:
+    """The body-to-body transforms of the arm at theta for the controller's a_k, and gravity:
+    body b's coordinates from the previous body's are H_b^T R_f^T v, and b's hinge sits at the
+    anchor r_b in the previous body."""
+
+    def __init__(self, robot, theta, a_k, gravity, dtype):
+        from ..robot import kinematics as K
+        n = robot.n
+        # cos/sin as ONE materialised array (XLA:CPU otherwise recomputes the trig in every
+        # fusion that uses it; measured 4x on the regressor at batch 1024). A traced gravity
+        # joins that array: read from there it costs nothing, while an unbatched one broadcast
+        # into every fusion under vmap cost 30 % (measured).
+        g = _constant_vector(gravity)
+        held = [jnp.cos(theta).astype(dtype), jnp.sin(theta).astype(dtype)]
+        if g is None:
+            held.append(jnp.asarray(gravity, dtype).reshape(3))
+        flat = parts(jax.lax.optimization_barrier(jnp.concatenate(held)))
+        self.c, self.s = flat[:n], flat[n:2 * n]
+        self.gravity = g if g is not None else flat[2 * n:]
+        self.joints = _joints(robot)
+        a = K._params(a_k, robot.n_k)
+        self.r = [K.point(jt.anchor_in_parent, a) for jt in self.joints]
+
+    def to_body(self, b, v):
+        """The previous body's coordinates (the base's for b = 0) -> body b's: H_b^T R_f^T v."""
+        jt = self.joints[b]
+        u = v if jt.frame is None else [_dot(col, v) for col in jt.frame]
+        return _unturn(jt.axis, self.c[b], self.s[b], u)
+
+
+def _shifted(acc, wd, w, r):
+    """The acceleration at the point r of a body whose origin accelerates with acc."""
+    return _vadd(acc, _vadd(_cross(wd, r), _cross(w, _cross(w, r))))
+
+
+def _motion(geo: _Geometry, v, A, a0):
+    """Forward Newton-Euler pass in body coordinates: per body (a, omega_dot, omega), a the
+    acceleration of the body origin including the base acceleration a0 (world = the base: at
+    rest). Each step moves to the hinge's anchor on the previous body, turns into the body and
+    moves back by the anchor (a structural zero for an anchor at the origin)."""
+    w, wd, acc = [0.0] * 3, [0.0] * 3, list(a0)
+    out = []
+    for b, jt in enumerate(geo.joints):
+        u = geo.to_body(b, _shifted(acc, wd, w, geo.r[b]))
+        w_in, wd_in = geo.to_body(b, w), geo.to_body(b, wd)
+        zq = [_mul(v[b], z) for z in jt.axis]
+        w = _vadd(w_in, zq)
+        wd = _vadd(_vadd(wd_in, _cross(w_in, zq)), [_mul(A[b], z) for z in jt.axis])
+        acc = _shifted(u, wd, w, [_neg(x) for x in jt.anchor])
+        out.append((acc, wd, w))
+    return out
+
+
+def _body_jacobians(geo: _Geometry):
     """J_b[i] = (linear, angular) velocity of body b's origin per unit rate of joint i <= b, in
-    body b's frame: [R_b^T (z_i x (o_b - A_i)); R_b^T z_i]."""
+    body b coordinates: [R_b^T (z_i x (o_b - o_i)); R_b^T z_i], recursively from body b-1's
+    (moved to b's anchor, turned, moved to b's origin)."""
     J = []
-    for b in range(robot.n):
-        anchor, origin = pts[b]
-        o_b = anchor if origin is None else origin
-        axes = ch.body_axes[b]
-        J.append([(_to_body(axes, _cross(ch.z[i], _vsub(o_b, pts[i][0]))) if i < b or origin is not None
-                   else [0.0, 0.0, 0.0], _to_body(axes, ch.z[i])) for i in range(b + 1)])
+    for b, jt in enumerate(geo.joints):
+        back = [_neg(x) for x in jt.anchor]
+        rows = []
+        for lin, ang in (J[-1] if J else []):
+            lin, ang = geo.to_body(b, _vadd(lin, _cross(ang, geo.r[b]))), geo.to_body(b, ang)
+            rows.append((_vadd(lin, _cross(ang, back)), ang))
+        z = [float(x) for x in jt.axis]
+        rows.append((_cross(z, back), z))
+        J.append(rows)
     return J
 
 
@@ -217,26 +296,18 @@ def slotine_li_regressor(robot, theta, theta_dot, theta_r_dot, theta_r_ddot, a_k
     needs), per moving body its ten lumped inertial parameters about its origin in its frame and
     the joint's armature (jaxhybrid.plants.arm.parameters_of), for the kinematic parameters a_k
     (the controller's estimate) and world gravity ``gravity`` (3,) (a constant folds its zeros;
-    an array is traced). The method of the module docstring, on the folded chain at a_k in world
-    coordinates projected on each body frame: joint axes anywhere, anchors off the body origin,
-    welded bodies composed."""
-    from ..robot import kinematics as K
+    an array is traced). The method of the module docstring, body to body in body coordinates
+    (:class:`_Geometry`): joint axes anywhere, anchors off the body origin, welded bodies
+    composed; for the paper's arm the steps are its DH table's Rz Rx with the twists folded."""
     dtype = jnp.result_type(theta, theta_dot, theta_r_dot, theta_r_ddot, a_k)
-    n = robot.n
-    ch = K.chain(robot, theta)
-    a = K._params(a_k, robot.n_k)
-    links = [lk for lk in robot.links if lk.joint is not None]
-    pts = [(K.point(ch.anchors[j], a), None if not any(links[j].anchor) else K.point(ch.body_origins[j], a))
-           for j in range(n)]
-    g = _constant_vector(gravity)
-    g = g if g is not None else parts(jnp.asarray(gravity, dtype).reshape(3))
-    pts = _materialise(pts)
+    geo = _Geometry(robot, theta, a_k, gravity, dtype)
+    g = geo.gravity
     split = parts
-    plus = _chain_motion(robot, ch, pts, split(theta_dot + theta_r_dot), split(2.0 * theta_r_ddot),
-                         [_mul(gi, -2.0) for gi in g])
-    minus = _chain_motion(robot, ch, pts, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),
-                          [_mul(gi, 2.0) for gi in g])
-    return _assemble(plus, minus, lambda: _chain_body_jacobians(robot, ch, pts), theta_r_ddot, n, dtype)
+    plus = _motion(geo, split(theta_dot + theta_r_dot), split(2.0 * theta_r_ddot),
+                   [_mul(gi, -2.0) for gi in g])
+    minus = _motion(geo, split(theta_dot - theta_r_dot), split(-2.0 * theta_r_ddot),
+                    [_mul(gi, 2.0) for gi in g])
+    return _assemble(plus, minus, lambda: _body_jacobians(geo), theta_r_ddot, robot.n, dtype)
 
 
 # --------------------------------------------------------------------------------------------
