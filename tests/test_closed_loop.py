@@ -383,8 +383,9 @@ def _window_run(lc, t_switch, n_steps, f_n_before=0.0, f_n_after=10.0):
         switched = t_switch is not None and abs(k * lc.dt - t_switch) < 1e-9
         contact = NS(n_in=jnp.array([1.0, 0, 0], jnp.float32), depth=jnp.float32(0.0),
                      f_n=jnp.float32(f_n_after if touched else f_n_before))
-        acc = metrics.update(lc, None, acc, t, NS(in_contact=jnp.asarray(touched)), jnp.asarray(switched),
-                             contact, out, jnp.asarray(True), sigma_norm=jnp.float32(jnp.nan))
+        out.f_n = contact.f_n  # the measured normal force: the true one here
+        acc = metrics.update(lc, NS(contact_threshold=1.0), acc, t, NS(in_contact=jnp.asarray(touched)),
+                             jnp.asarray(switched), contact, out, jnp.asarray(True), sigma_norm=jnp.float32(jnp.nan))
     return acc
 
 
@@ -404,6 +405,9 @@ def test_the_steady_window_starts_after_contact_and_a_short_one_is_flagged():
         assert float(s.steady_window_s) == pytest.approx(0.2)
         assert bool(int(s.flags) & metrics.TOO_SHORT) is short, min_window
         assert metrics.status_name(s.flags) == ("too_short" if short else "ok")
+        # the margins: (window - (min_window - dt/2)) / min_window; no_contact (T - t_contact) / T
+        assert float(s.margin_too_short) == pytest.approx((0.2 - min_window + 0.005) / min_window, rel=1e-5)
+        assert (float(s.margin_any) < 0) is short and float(s.margin_no_contact) == pytest.approx(0.4, rel=1e-5)
     # contact before steady_start + settle: the window is steady_start's, as before
     early = _window_run(base, 0.1, 100)
     assert int(early.n_ss) == 50
@@ -413,6 +417,12 @@ def test_the_steady_window_starts_after_contact_and_a_short_one_is_flagged():
     s = metrics.summarize(dataclasses.replace(base, min_window=0.1), never, ode, t, *est)
     assert int(never.n_ss) == 0 and np.isnan(s.peak_force_err_N)
     assert metrics.status_name(s.flags) == "no_contact" and int(s.flags) & metrics.TOO_SHORT
+    # the approach's peak measured force 0 N against a 1-N threshold: 0 / 1 - 1
+    assert float(s.margin_no_contact) == -1.0 and float(s.margin_too_short) == pytest.approx(-0.95, rel=1e-5)
+    assert float(s.margin_contact_lost) == 2.0  # never in contact: nothing lost, the force term at its cap
+    touching = _window_run(base, 0.6, 100, f_n_after=4.0)  # 4 N against f_d = 10 N from the switch on
+    s = metrics.summarize(base, touching, ode, t, *est)
+    assert float(s.margin_contact_lost) == pytest.approx(1.0 + 0.4, rel=1e-6)
     assert metrics.status_name(metrics.TOO_SHORT | metrics.SATURATED) == "too_short"
 
 

@@ -48,9 +48,10 @@ def test_the_ideal_realistic_loop_is_the_euler_loop_bit_for_bit():
 def test_the_ideal_realistic_cascade_is_the_cascade_to_round_off_in_float64(x64):
     """The cascade's realistic path (loop.cascade with LoopConfig.realistic) at period = dt, no
     delay and an ideal sensor: the cascade's own loop, noise and friction on, through contact
-    (6 s), every metric and the series in float64 within what one rounding does: no further from
-    the cascade than the cascade is from itself with theta(0) moved by one ulp (twice that, as
-    both are one rounding amplified by the adaptive force loop). Not to the bit: with one CPU
+    (6 s), every metric and the series in float64 within what one rounding does: relative to its
+    scale, no output further from the cascade than the most sensitive output of the cascade is from
+    itself with theta(0) moved by one ulp (twice that, as both are roundings amplified by the
+    adaptive force loop). Not to the bit: with one CPU
     device per core and the project's codegen flag, XLA fuses the two programs' contact terms
     differently after contact (measured: tau first differs at 4.48 s, by 3e-14 relative);
     without them the two trajectories are bit-identical."""
@@ -64,11 +65,18 @@ def test_the_ideal_realistic_cascade_is_the_cascade_to_round_off_in_float64(x64)
     c = run(lc, params, draw._replace(truth=draw.truth._replace(theta0=jnp.nextafter(th, th + 1.0))))
     assert np.isfinite(np.asarray(a[0].t_contact_s))
     leaves = lambda t: [np.asarray(v, float) for v in jax.tree_util.tree_leaves(t)]
-    for (path, _), x, y, z in zip(jax.tree_util.tree_flatten_with_path(a)[0], leaves(a), leaves(b), leaves(c)):
+    rel = lambda x, y: float(np.max(np.abs(x - y), initial=0.0) / max(np.max(np.abs(x), initial=0.0), 1e-300))
+    paths = [path for path, _ in jax.tree_util.tree_flatten_with_path(a)[0]]
+    finite = [(path, x[np.isfinite(x)], y[np.isfinite(x)], z[np.isfinite(x)])
+              for path, x, y, z in zip(paths, leaves(a), leaves(b), leaves(c))]
+    for path, x, y in zip(paths, leaves(a), leaves(b)):
         assert np.array_equal(np.isfinite(x), np.isfinite(y)), jax.tree_util.keystr(path)
-        ok = np.isfinite(x)
-        bound = 2.0 * np.abs(x[ok] - z[ok]) + 4 * np.finfo(np.float64).eps * np.abs(x[ok])
-        assert np.all(np.abs(x[ok] - y[ok]) <= bound), jax.tree_util.keystr(path)
+    # the closed loop's amplification of one rounding: the largest relative change any output
+    # shows when theta(0) moves by one ulp (a single metric can by chance barely move)
+    floor = max(rel(x, z) for _, x, _, z in finite)
+    assert 0 < floor < 1e-9
+    for path, x, y, _ in finite:
+        assert rel(x, y) <= 2.0 * floor + 4 * np.finfo(np.float64).eps, (jax.tree_util.keystr(path), rel(x, y), floor)
 
 
 def _trace(lc, params, draw, steps):

@@ -247,6 +247,9 @@ def test_outputs_table_summary_and_figures(reference):
     assert s == json.loads(json.dumps(summary))
     flags = ref["m.flags"]
     assert np.all(np.isfinite(ref["m.t_contact_s"])) and np.all(ref["m.t_contact_s"] < 6.0)  # contact reached
+    # the failure margins: negative exactly where the status is not ok (loop.metrics.failure_margins)
+    assert np.array_equal(np.array([float(r["margin_any"]) for r in rows]) < 0, flags != 0)
+    assert all(f"margin_{k}" in rows[0] for _, k in metrics.STATUS_KINDS)
     assert s["failure"] == statistics.failure_summary(flags)
     assert s["metrics"]["rms_xi_m"] == statistics.metric_summary(ref["m.rms_xi_m"])
     for name in ("envelopes.png", "histograms.png", "sensitivity.png", "envelopes.csv", "config.toml"):

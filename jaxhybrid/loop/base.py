@@ -12,6 +12,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..control.cascade import DynamicGains, DynamicSettings
 from ..control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
@@ -174,12 +175,25 @@ def rate_limited(config: LoopConfig, theta_dot):
     return jnp.clip(theta_dot, -lim, lim), jnp.any(jnp.abs(theta_dot) >= lim)
 
 
-def out_of_range(config: LoopConfig, theta):
-    """Whether a joint angle is outside its range (``config.joint_range``); None without ranges."""
+def rate_load(config: LoopConfig, theta_dot):
+    """max_i |theta_dot_i| / rated speed_i (1 at the rated speed); None without rated speeds."""
+    if config.rate_limit is None:
+        return None
+    return jnp.max(jnp.abs(theta_dot) / jnp.asarray(config.rate_limit, theta_dot.dtype))
+
+
+def range_margin(config: LoopConfig, theta):
+    """min_i min(theta_i - lo_i, hi_i - theta_i) / w_i over the limited joints, w_i = hi_i - lo_i
+    (1 rad where one side is unlimited): negative exactly when a joint angle is outside its range
+    (``config.joint_range``; the joint_limit flag and margin, loop.metrics); None without ranges."""
     if config.joint_range is None:
         return None
-    lo, hi = (jnp.asarray([r[k] for r in config.joint_range], theta.dtype) for k in (0, 1))
-    return jnp.any((theta < lo) | (theta > hi))
+    limited = [i for i, r in enumerate(config.joint_range) if np.isfinite(r).any()]
+    lo, hi = (np.asarray([config.joint_range[i][k] for i in limited]) for k in (0, 1))
+    width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    th = theta[np.asarray(limited)]
+    lo, hi, width = (jnp.asarray(x, theta.dtype) for x in (lo, hi, width))
+    return jnp.min(jnp.minimum(th - lo, hi - th) / width)
 
 
 def step_start(config: LoopConfig, draw: Draw, state, dtype):

@@ -30,8 +30,8 @@ from ..plants import dynamic
 from ..plants.base import Plant
 from ..plants.contact import filter_gain, sensor_reading
 from . import metrics, sampling
-from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, out_of_range, probe_from,
-                   rate_limited, select_tree, step_start)
+from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, probe_from, range_margin,
+                   rate_limited, rate_load, select_tree, step_start)
 
 
 class LoopState(NamedTuple):
@@ -118,10 +118,20 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
                          saturated=(jnp.any(jnp.abs(tau) >= params.dsettings.torque_limit)
                                     if config.torque_limit else None),
                          rate_saturated=rate_limited(config, meas.theta_dot)[1],
-                         out_of_range=out_of_range(config, meas.theta))
+                         range_margin=range_margin(config, meas.theta),
+                         load=_load(config, params, tau, meas.theta_dot))
     if config.realistic:
         return LoopState(ps_new, cs_new, state.k + 1, acc, keep(line, state.line), meas.f)
     return LoopState(ps_new, cs_new, state.k + 1, acc)
+
+
+def _load(config: LoopConfig, params: Params, tau, theta_dot):
+    """The actuators' load (loop.metrics.update): max |tau_i| / limit_i (with the torque limit) and
+    the rate load (loop.base.rate_load), or None where neither is compiled in."""
+    loads = [jnp.max(jnp.abs(tau) / params.dsettings.torque_limit)] if config.torque_limit else []
+    rate = rate_load(config, theta_dot)
+    loads += [] if rate is None else [rate]
+    return None if not loads else loads[0] if len(loads) == 1 else jnp.maximum(*loads)
 
 
 def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:

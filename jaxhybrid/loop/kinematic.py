@@ -17,8 +17,8 @@ import numpy as np
 from ..control import controller
 from ..plants.kinematic import KinematicPlant, KinematicPlantState
 from . import integrators, metrics
-from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, out_of_range, probe_from,
-                   rate_limited, step_start)
+from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, probe_from, range_margin,
+                   rate_limited, rate_load, step_start)
 
 
 
@@ -74,7 +74,8 @@ def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps
 
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
                          sigma_norm=jnp.full((), jnp.nan, theta_new.dtype),
-                         rate_saturated=rate_saturated, out_of_range=out_of_range(config, ps.theta))
+                         rate_saturated=rate_saturated, range_margin=range_margin(config, ps.theta),
+                         load=rate_load(config, out.u))
     ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, sampled.v_tool, ps.v_tool))
     return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
 

@@ -46,6 +46,12 @@ class Accumulators(NamedTuple):
     cost: "CostIntegrals"   # the terms of the tuning objective (jaxhybrid.tune.objective)
     torque_saturated_s: jax.Array  # time with a torque at its rated limit [s] (cascade)
     rate_saturated_s: jax.Array    # time with a joint rate at its rated speed [s]
+    # what the failure margins (failure_margins) read besides the above
+    min_force_ratio: jax.Array     # min f_n / f_d while the controller is in contact (inf: never)
+    peak_approach: jax.Array       # max f_n_meas / contact_threshold - 1 before the controller's contact
+    peak_load: jax.Array           # max actuator load in the window (|tau_i| / limit_i, |qd_i| / rated_i)
+    saturated_window_s: jax.Array  # time saturated in the window [s] (what flags saturated)
+    min_range: jax.Array           # min range margin of the joints (loop.base.range_margin; inf: none)
 
 
 class CostIntegrals(NamedTuple):
@@ -65,9 +71,10 @@ class CostIntegrals(NamedTuple):
 
 def init_accumulators(dtype) -> Accumulators:
     z = jnp.zeros((), dtype)
+    inf = jnp.full((), jnp.inf, dtype)
     return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
-                        jnp.full((), jnp.inf, dtype), jnp.zeros((), jnp.int32), z, z, z, z,
-                        CostIntegrals(z, z, z, z, z, z), z, z)
+                        inf, jnp.zeros((), jnp.int32), z, z, z, z,
+                        CostIntegrals(z, z, z, z, z, z), z, z, inf, -inf, z, z, inf)
 
 
 def all_finite(tree) -> jax.Array:
@@ -123,13 +130,16 @@ def _norm_jvp(primals, tangents):
 
 
 def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact, out, ok,
-           sigma_norm, tau_abs_max=None, saturated=None, rate_saturated=None, out_of_range=None) -> Accumulators:
+           sigma_norm, tau_abs_max=None, saturated=None, rate_saturated=None, range_margin=None,
+           load=None) -> Accumulators:
     """Fold the signals at the start of one step into the accumulators.
 
     The steady-state window is t >= max(steady_start, t_contact + settle) (:func:`in_window`).
     ``saturated``: a torque at its limit; ``rate_saturated``: a joint rate at its rated speed
-    (either one in the window flags saturated); ``out_of_range``: a joint outside its range
-    (flags joint_limit); None: not compiled in.
+    (either one in the window flags saturated); ``load``: the actuators' load (max |tau_i| /
+    limit_i, |qd_i| / rated_i); ``range_margin``: the joints' (loop.base.range_margin; negative
+    flags joint_limit); None: not compiled in.
+    ``ctrl_state``: the controller's state after this step's contact switch (``switched``).
     ``sigma_norm`` = |sigma| of the cascade, NaN for the kinematic plant (which has none: its
     NaN peak is reported as null, "not applicable")."""
     t_contact = jnp.where(switched, t, acc.t_contact)
@@ -148,8 +158,10 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
     rate_sat = no if rate_saturated is None else rate_saturated & ok
     sat = tau_sat | rate_sat
     flags = jnp.where(sat & ss, flags | SATURATED, flags)
-    if out_of_range is not None:
-        flags = jnp.where(out_of_range & ok, flags | JOINT_LIMIT, flags)
+    if range_margin is not None:
+        flags = jnp.where((range_margin < 0) & ok, flags | JOINT_LIMIT, flags)
+    before = ~ctrl_state.in_contact | switched  # before the controller's contact (this step's switch included)
+    approach = out.f_n / settings.contact_threshold - 1.0
     c = acc.cost
     dt = jnp.where(t >= config.cost_start, config.dt, 0.0).astype(xi.dtype)
     sep = jnp.maximum(-contact.depth, 0.0)
@@ -181,6 +193,14 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         cost=cost,
         torque_saturated_s=acc.torque_saturated_s + jnp.where(tau_sat, config.dt, 0.0),
         rate_saturated_s=acc.rate_saturated_s + jnp.where(rate_sat, config.dt, 0.0),
+        min_force_ratio=jnp.where(ctrl_state.in_contact & ok, jnp.minimum(acc.min_force_ratio, contact.f_n / out.f_d),
+                                  acc.min_force_ratio),
+        peak_approach=jnp.where(before & ok, jnp.maximum(acc.peak_approach, approach), acc.peak_approach),
+        peak_load=(acc.peak_load if load is None
+                   else jnp.where(ss & ok, jnp.maximum(acc.peak_load, load), acc.peak_load)),
+        saturated_window_s=acc.saturated_window_s + jnp.where(sat & ss, config.dt, 0.0),
+        min_range=(acc.min_range if range_margin is None
+                   else jnp.where(ok, jnp.minimum(acc.min_range, range_margin), acc.min_range)),
     )
 
 
@@ -232,7 +252,61 @@ class Summary(NamedTuple):
     cost_effort2: jax.Array
     cost_separation2: jax.Array
     cost_singular: jax.Array
+    # The failure margins (failure_margins): negative exactly when the draw failed that way.
+    margin_any: jax.Array
+    margin_non_finite: jax.Array
+    margin_singular: jax.Array
+    margin_joint_limit: jax.Array
+    margin_contact_lost: jax.Array
+    margin_no_contact: jax.Array
+    margin_too_short: jax.Array
+    margin_saturated: jax.Array
     flags: jax.Array
+
+
+MARGIN_KINDS = ("any",) + tuple(name for _, name in STATUS_KINDS)  # [rare] margin's choices
+
+
+def failure_margins(config, acc: Accumulators, flags, window) -> dict:
+    """{kind: g}: per failure kind a continuous margin, negative exactly when the draw carries
+    that kind's flag, and ``any``, their minimum (negative exactly when the status is not ok).
+    A draw that went non-finite has every margin -inf (its numbers stopped at the failure).
+
+    - singular: (min sigma_min(J_hat) - sigma_singular) / sigma_singular;
+    - joint_limit: the joints' smallest range margin (loop.base.range_margin; inf without ranges);
+    - contact_lost: (contact_loss_s - time out of contact) / contact_loss_s + min(f_n / f_d, 1)^+
+      (the smallest normal force after first contact, relative, while nothing was lost);
+    - no_contact: (T - t_contact) / T after the controller's contact, else the peak measured
+      normal force of the approach relative to the contact threshold, minus 1 (< 0);
+    - too_short: (window - required) / min_window, required the flag's min_window - dt / 2;
+    - saturated: 1 - the peak actuator load in the window - the time saturated there / the window.
+
+    Each is differentiable where the rollout is, except across the discrete switch (no_contact)
+    and the counted times."""
+    dtype = acc.min_sigma.dtype
+    inf, tiny = jnp.asarray(jnp.inf, dtype), jnp.finfo(dtype).tiny
+    dt = config.dt
+    bad = (flags & NON_FINITE) != 0
+    switched = ~jnp.isnan(acc.t_contact)
+    allowed = max(config.contact_loss_s, dt)
+    g = {
+        "non_finite": jnp.where(bad, -inf, inf),
+        "singular": (acc.min_sigma - config.sigma_singular) / config.sigma_singular,
+        "joint_limit": acc.min_range,
+        "contact_lost": (config.contact_loss_s - acc.lost_time) / allowed + jnp.clip(acc.min_force_ratio, 0.0, 1.0),
+        "no_contact": jnp.where(switched, (config.horizon - jnp.nan_to_num(acc.t_contact)) / config.horizon,
+                                jnp.minimum(acc.peak_approach, -tiny)),
+        "too_short": (window - required_window(config)) / max(config.min_window, dt),
+        "saturated": 1.0 - acc.peak_load - acc.saturated_window_s / jnp.maximum(window, dt),
+    }
+    g = {k: jnp.where(bad, -inf, v.astype(dtype)) for k, v in g.items()}
+    return {"any": jnp.min(jnp.stack(list(g.values()))), **g}
+
+
+def required_window(config) -> float:
+    """The steady-state window below which a draw is too_short: min_window less half a step
+    (n_ss counts steps, min_window is a time)."""
+    return config.min_window - 0.5 * config.dt
 
 
 def cost_integrals(s: Summary) -> CostIntegrals:
@@ -252,8 +326,7 @@ def summarize(config, acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat,
     settle = settle_time(rec_t, params)
     flags = jnp.where(jnp.isnan(acc.t_contact), acc.flags | NO_CONTACT, acc.flags)
     window = acc.n_ss * config.dt
-    # half a step of slack: n_ss counts steps, min_window is a time
-    flags = jnp.where(window < config.min_window - 0.5 * config.dt, flags | TOO_SHORT, flags)
+    flags = jnp.where(window < required_window(config), flags | TOO_SHORT, flags)
     k_hat = 1.0 / final_ode.phi_hat
     return Summary(
         peak_xi_m=ss(acc.peak_xi), rms_xi_m=jnp.sqrt(acc.sum_xi2 / n),
@@ -266,6 +339,7 @@ def summarize(config, acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
         saturated_s=acc.saturated_s, torque_saturated_s=acc.torque_saturated_s,
         rate_saturated_s=acc.rate_saturated_s, steady_window_s=window, flags=flags,
+        **{f"margin_{k}": v for k, v in failure_margins(config, acc, flags, window).items()},
         **{f"cost_{k}": v for k, v in acc.cost._asdict().items()})
 
 

@@ -30,8 +30,8 @@ from ..control import controller
 from ..plants.contact import filter_gain, sensor_reading
 from ..plants.kinematic import KinematicPlantState
 from . import metrics, sampling
-from .base import (Draw, Loop, LoopConfig, Params, Record, make_record, out_of_range, rate_limited, select_tree,
-                   step_start)
+from .base import (Draw, Loop, LoopConfig, Params, Record, make_record, range_margin, rate_limited, rate_load,
+                   select_tree, step_start)
 from . import kinematic
 from .kinematic import plant
 
@@ -79,7 +79,8 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     ode = controller.project(params.settings,
                              jax.tree_util.tree_map(lambda x, dx: x + periods * (config.dt * dx), cs.ode, d_ode))
     line = jnp.where(sample, sampling.push(state.line, out.u, state.k == 0), state.line)
-    u, rate_saturated = rate_limited(config, sampling.applied(line, d))
+    applied = sampling.applied(line, d)
+    u, rate_saturated = rate_limited(config, applied)
     ps_new, rate = plant(config).step_lagged(draw.truth, ps, state.rate, u, config.dt)
 
     ode = select_tree(sample, ode, cs.ode)
@@ -87,7 +88,8 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     keep = lambda new, old: select_tree(ok, new, old)
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
                          sigma_norm=jnp.full((), jnp.nan, dtype), rate_saturated=rate_saturated,
-                         out_of_range=out_of_range(config, ps.theta))
+                         range_margin=range_margin(config, ps.theta),
+                         load=rate_load(config, applied))
     return LoopState(keep(ps_new, ps), cs._replace(ode=keep(ode, cs.ode)), state.k + 1, acc,
                      keep(rate, state.rate), keep(line, state.line), meas.f)
 

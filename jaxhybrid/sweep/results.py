@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..loop.metrics import NON_FINITE, STATUS_KINDS, status_name
+from ..loop.metrics import MARGIN_KINDS, NON_FINITE, STATUS_KINDS, status_name
 from . import statistics
 
+# The failure margins (loop.metrics.failure_margins): negative exactly when the draw failed that way.
+MARGIN_COLUMNS = tuple(f"margin_{k}" for k in MARGIN_KINDS)
 # Scalar metrics of the summary (SPEC §6), in table order; vectors get one column per component.
 SUMMARY_METRICS = ("peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N", "peak_eqv", "rms_eqv",
                    "t_contact_s", "settle_time_s", "k_hat_s_rel_err", "a_hat_rel_err", "min_sigma_jhat",
                    "lost_contact_s", "peak_sigma", "rms_sigma", "peak_tau_Nm", "saturated_s", "steady_window_s")
 TABLE_EXTRA = ("settle_time_per_param_s", "a_hat_final", "k_hat_s_final", "cost_xi2", "cost_force_err2",
-               "cost_eqv2", "cost_effort2", "cost_separation2", "cost_singular")
+               "cost_eqv2", "cost_effort2", "cost_separation2", "cost_singular") + MARGIN_COLUMNS
 
 
 def settle_names(n: int) -> list[str]:
