@@ -114,6 +114,13 @@ def _add_sweep(sub):
                         "value i %% (number of values), the other settings drawn from [uncertainty] as for draw "
                         "i // (number of values); writes DIR/margin.csv and DIR/margin.png (the same as "
                         "[uncertainty.NAME] dist = 'grid', mode = 'absolute', values = [...])")
+    p.add_argument("--method", default=None, choices=("mc", "subset", "ce"),
+                   help="rare.method: mc, the plain Monte-Carlo sweep (default); subset, subset simulation; ce, "
+                        "cross-entropy importance sampling: a failure probability far below 1/draws with its "
+                        "CoV and interval (the [rare] table; docs/rare.md)")
+    p.add_argument("--margin", default=None, metavar="KIND",
+                   help="rare.margin: the failure a rare-event study counts (any, or one kind: non_finite, singular, "
+                        "joint_limit, contact_lost, no_contact, too_short, saturated)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--format", default="csv", metavar="FORMAT",
@@ -204,7 +211,9 @@ def _sweep(args) -> int:
                   memory_budget_mb=args.memory_budget)
     gains = config_mod.load_gains(args.gains) if args.gains else None
     grid = sweep.grid_table(args.grid) if args.grid else None
-    sweep_case = sweep.resolve(args.config, gains, {"sweep": over} if over else None, grid)
+    rare = _given(method=args.method, margin=args.margin)
+    sweep_case = sweep.resolve(args.config, gains, {"sweep": over} if over else None, grid,
+                               {"rare": rare} if rare else None)
     pid, count = 0, 1
     if args.coordinator:
         import jax
@@ -316,7 +325,8 @@ def _config(args) -> int:
     from . import sweep, tune
     if not args.config:
         print(cm.describe())
-        print(cm.describe({"sweep": sweep.SWEEP_SCHEMA, "tune": tune.TUNE_SCHEMA, "tune.cost": tune.COST_SCHEMA}))
+        print(cm.describe({"sweep": sweep.SWEEP_SCHEMA, "rare": sweep.RARE_SCHEMA, "tune": tune.TUNE_SCHEMA,
+                           "tune.cost": tune.COST_SCHEMA}))
         print("# [uncertainty.NAME]: the drawn settings, see docs/sweeps.md; [tune] gains = [...]: "
               "the tuned gains, see docs/tuning.md")
         return 0
@@ -326,10 +336,14 @@ def _config(args) -> int:
         tune_case = tune.resolve(args.config)
         print(tune.snapshot(tune_case))
         print(sweep.format_work(tune.planned_work(tune_case, len(jax.devices())), "planned tuning work"))
-    elif "sweep" in doc or "uncertainty" in doc:
+    elif "sweep" in doc or "uncertainty" in doc or "rare" in doc:
         sweep_case = sweep.resolve(args.config)
         print(sweep.snapshot(sweep_case))
-        print(sweep.format_work(sweep.planned_work(sweep_case, len(jax.devices()))))
+        if sweep.rare_method(sweep_case) != "mc":
+            print(f"# a rare-event study ({sweep.rare_method(sweep_case)}): its simulations depend on the levels it "
+                  f"needs (docs/rare.md)")
+        else:
+            print(sweep.format_work(sweep.planned_work(sweep_case, len(jax.devices()))))
     else:
         cfg = cm.resolve(args.config)
         print(cm.to_toml(cfg))

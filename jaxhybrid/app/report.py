@@ -54,6 +54,7 @@ FIGURES = {
     "sweep": [("envelopes.png", "error envelopes over time (median and 5-95 % of the draws)"),
               ("histograms.png", "metric histograms over the draws"),
               ("sensitivity.png", "headline metrics against the drawn settings (failed draws in red)")],
+    "rare": [("levels.png", "margin quantiles and the running estimate per level (subset) or iteration (ce)")],
     "tune": [("loss.png", "training loss and gains over the iterations"),
              ("heldout_before_after.png", "held-out draws before and after tuning: error envelopes and "
                                           "failures per kind")],
@@ -325,6 +326,45 @@ def write_sweep(out: Path, summary: dict, snapshot: str, default_snapshot: str, 
         ("Provenance", provenance_section(prov, run.get("wall_s"), extra))],
         f"A Monte-Carlo sweep (`jaxhybrid sweep`): {summary['draws']} draws, seed {summary['seed']}, plant "
         f"`{summary['plant']}`, `{summary['dtype']}`, {summary['horizon_s']:g} s at dt = {summary['dt_s']:g} s.")
+
+
+def write_rare(out: Path, summary: dict, snapshot: str, default_snapshot: str, figures: bool) -> Path:
+    """report.md of a rare-event study (``jaxhybrid sweep --method subset | ce``): ``summary``
+    what summary.json holds; the snapshots as :func:`write_sweep`'s."""
+    out = Path(out)
+    r, run = summary["rare"], summary["run"]
+    diffs = differences(tomllib.loads(snapshot), tomllib.loads(default_snapshot))
+    what = (config_section(diffs, "the defaults of the experiment, [sweep], [uncertainty] and [rare]")
+            + f"\n\nThe space: {summary['dimension']} standard normal coordinates ("
+            + ", ".join(f"`{c}`" for c in summary["coordinates"]) + "), each mapped to its drawn setting by "
+            "its distribution's inverse CDF:\n\n"
+            + md_table(["setting", "dist", "mode", "arguments"], _uncertainty_rows(summary["uncertainty"])))
+    lo, hi = r["interval"]
+    rows = [["failure counted", f"`margin_{summary['margin']} < 0`"], ["probability", num(r["probability"])],
+            ["coefficient of variation", num(r["cov"], ".3f")],
+            [f"{100 * r['confidence']:g} % interval (lognormal)", f"{num(lo)} – {num(hi)}"],
+            ["upper bound (nothing failed)", num(r["upper_bound"])], ["simulations", r["simulations"]],
+            ["plain Monte-Carlo draws for the same CoV", num(r["mc_draws_for_the_same_cov"], ".3g")],
+            ["converged", r["converged"]], ["failing samples found", r["failures_found"]],
+            ["sensor noise", summary["sensor_noise"]]]
+    stage = "level" if summary["method"] == "subset" else "iteration"
+    levels = md_table([stage, "threshold", "probability", "delta (Au & Beck)" if stage == "level" else "cov",
+                       "acceptance", "median margin", "simulations"],
+                      [[i, num(lv["threshold"]), num(lv["probability"]), num(lv["cov"], ".3f"),
+                        num(lv["acceptance"], ".2f"), num(lv["quantiles"][2]), lv["simulations"]]
+                       for i, lv in enumerate(r["levels"])])
+    run_rows = [["batches", f"{run['batches']} ({run['batches_computed_now']} computed by this run)"],
+                ["block", run["block"]], ["compute time", f"{run['compute_s']} s"]]
+    prov = summary.get("provenance", {})
+    name = {"subset": "subset simulation", "ce": "cross-entropy importance sampling"}[summary["method"]]
+    return _write(out, "rare", [
+        ("What was run", what), ("Estimate", md_table(["", "value"], rows)),
+        (stage.capitalize() + "s", levels + f"\n\nEvery simulation is a row of {table_link(out, 'draws')}."),
+        ("Figures", figures_section(out, "rare", figures)),
+        ("Run", md_table(["", "value"], run_rows)),
+        ("Provenance", provenance_section(prov, run.get("wall_s"), [["fingerprint", f"`{prov.get('fingerprint')}`"]]))],
+        f"A rare-event study (`jaxhybrid sweep --method {summary['method']}`): the failure probability by {name}, "
+        f"plant `{summary['plant']}`, `{summary['dtype']}`, {summary['horizon_s']:g} s at dt = {summary['dt_s']:g} s.")
 
 
 def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, figures: bool) -> Path:

@@ -23,8 +23,9 @@ from ..sweep.block import Sweep, plan, series_stride
 from ..sweep.store import ChunkStore
 from ..loop.scenario import drawable_settings
 from ..sweep.uncertainty import draw_values
+from ..loop.metrics import MARGIN_KINDS
 from . import config as config_mod
-from . import run_folder, tables, uncertainty
+from . import rare, run_folder, tables, uncertainty
 from .config import Field
 from .progress import Progress
 from .tune_schema import check_tables
@@ -48,8 +49,33 @@ SWEEP_SCHEMA = {
                        0.0, 60.0, lo_open=True),
 }
 
+RARE_SCHEMA = {
+    "method": Field("mc", "the failure-probability estimator (--method): mc, the plain Monte-Carlo sweep of "
+                    "sweep.draws draws; subset, subset simulation; ce, cross-entropy importance sampling "
+                    "(docs/rare.md)", choices=("mc", "subset", "ce"), kind="str"),
+    "margin": Field("any", "the failure the estimate counts: a draw's margin of this kind is negative exactly when "
+                    "it fails that way (any: any kind; draws.csv's margin_* columns)", choices=MARGIN_KINDS,
+                    kind="str"),
+    "samples_per_level": Field(1000, "subset: simulations per level (N)", 10, 10**7, kind="int"),
+    "level_probability": Field(0.1, "subset: the conditional probability of each level (p0); N p0 chains of "
+                               "1/p0 states", 0.0, 0.5, lo_open=True),
+    "chain": Field("pcn", "subset: the Markov chain, pcn (adaptive preconditioned Crank-Nicolson) or metropolis "
+                   "(component-wise modified Metropolis)", choices=("pcn", "metropolis"), kind="str"),
+    "max_levels": Field(12, "subset: levels at most (p0^max_levels is the smallest probability it reaches)",
+                        1, 50, kind="int"),
+    "spread": Field(0.6, "subset: the chains' initial proposal scale (adapted to a 0.44 acceptance)", 0.0, 1.0,
+                    lo_open=True),
+    "ce_samples": Field(1000, "ce: simulations per iteration", 10, 10**7, kind="int"),
+    "elite_fraction": Field(0.1, "ce: the share of each iteration's samples the proposal is refitted to", 0.0, 0.5,
+                            lo_open=True),
+    "ce_iterations": Field(20, "ce: iterations at most", 1, 200, kind="int"),
+    "seed": Field(0, "seed of the estimator's random numbers", 0, 2**31 - 1, kind="int"),
+    "confidence": Field(0.95, "the two-sided confidence of the reported interval", 0.0, 1.0, lo_open=True,
+                        hi_open=True),
+}
+
 # The tables a sweep or tune config has beyond the experiment's (read here and by app.tune).
-OTHER_SECTIONS = ("sweep", "uncertainty", "tune")
+OTHER_SECTIONS = ("sweep", "uncertainty", "tune", "rare")
 
 # Settings that change no result: they may differ between a run and its resume.
 RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb", "results_memory_mb", "peer_timeout_s")
@@ -62,7 +88,7 @@ CHECK_SLICE = 1 << 16
 def resolve(*overrides) -> Sweep:
     """Defaults, then each override (a dict or a TOML path: experiment sections plus [sweep] and
     [uncertainty]) in order; every field validated before anything compiles."""
-    sweep_tab, unc_tab, unc_where, rest = {}, {}, {}, []
+    sweep_tab, unc_tab, unc_where, rare_tab, rest = {}, {}, {}, {}, []
     for ov in overrides:
         if ov is None:
             continue
@@ -76,6 +102,12 @@ def resolve(*overrides) -> Sweep:
                               field="sweep")
         config_mod.check_table(where, "sweep", tab, SWEEP_SCHEMA)  # names the file of a bad setting
         sweep_tab.update(tab)
+        r = d.pop("rare", {})
+        if not isinstance(r, dict):
+            raise ConfigError(f"{where}[rare] must be a table of settings, got rare = {config_mod.echo(r)}",
+                              field="rare")
+        config_mod.check_table(where, "rare", r, RARE_SCHEMA)
+        rare_tab.update(r)
         u = d.pop("uncertainty", None)
         if u is not None:
             if not isinstance(u, dict):
@@ -93,7 +125,13 @@ def resolve(*overrides) -> Sweep:
         raise ConfigError(f"sweep.series_dt = {settings['series_dt']!r}: must be a whole multiple of the "
                           f"record period integrator.dt * integrator.record_every = "
                           f"{cfg['integrator']['dt'] * cfg['integrator']['record_every']:g} s", field="sweep.series_dt")
-    return Sweep(cfg, model, settings)
+    rare = config_mod.check_table("", "rare", rare_tab, RARE_SCHEMA)
+    return Sweep(cfg, model, settings, rare)
+
+
+def rare_method(sweep_case: Sweep) -> str:
+    """The study's estimator: ``[rare] method`` (mc without a [rare] table)."""
+    return (sweep_case.rare or {}).get("method", "mc")
 
 
 def grid_table(text: str) -> dict:
@@ -159,13 +197,18 @@ def snapshot(sweep_case: Sweep) -> str:
 def snapshot_tables(sweep_case: Sweep) -> dict:
     """What config.toml holds, as tables: the experiment's, then [sweep] and [uncertainty] (with
     one [uncertainty.NAME] per drawn setting)."""
-    return {**sweep_case.cfg, "sweep": sweep_case.settings, "uncertainty": sweep_case.model.to_dict()}
+    tabs = {**sweep_case.cfg, "sweep": sweep_case.settings, "uncertainty": sweep_case.model.to_dict()}
+    if rare_method(sweep_case) != "mc":  # a plain sweep's snapshot (and fingerprint) has no [rare]
+        tabs["rare"] = sweep_case.rare
+    return tabs
 
 
 def fingerprint(sweep_case: Sweep) -> str:
     s = {k: v for k, v in sweep_case.settings.items() if k not in RESULT_NEUTRAL}
-    text = json.dumps([sweep_case.cfg, s, sweep_case.model.to_dict(), config_mod.robot_digest(sweep_case.cfg)],
-                      sort_keys=True, default=str)
+    parts = [sweep_case.cfg, s, sweep_case.model.to_dict(), config_mod.robot_digest(sweep_case.cfg)]
+    if rare_method(sweep_case) != "mc":
+        parts.append(sweep_case.rare)
+    text = json.dumps(parts, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -320,6 +363,12 @@ def run(out_dir, sweep_case: Sweep, progress: bool = True, devices=None, process
     envelopes (``--format``)."""
     out = Path(out_dir)
     fmt = tables.table_format(table_format)  # before any work
+    if rare_method(sweep_case) != "mc":
+        if process_count > 1:
+            raise ConfigError(f"--method {rare_method(sweep_case)}: one process only (its levels run in sequence; "
+                              f"each level's batch uses every local device)", field="--method")
+        return rare.run(out, sweep_case, pin, (snapshot(sweep_case), snapshot(resolve())), progress=progress,
+                        figures=figures, table_format=fmt, ignore_provenance=ignore_provenance)
     try:
         return _run(out, sweep_case, progress, devices, process_index, process_count, figures, stop_after_chunks,
                     ignore_provenance, fmt, progress_fn)

@@ -123,3 +123,34 @@ def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Pat
     if "margin" in summary:
         paths.append(fig_margin(out, summary["margin"]))
     return [p for p in paths if p is not None]
+
+
+def levels_figure(path: Path, est, method: str, margin: str) -> Path:
+    """levels.png of a rare-event study: per level (subset) or iteration (ce) the margin quantiles
+    of its samples (median, 25-75 % and 5-95 % bands) and its threshold, with the running estimate
+    of the failure probability (subset: the product of the levels' probabilities; ce: each
+    iteration's importance-sampling estimate) on a log axis beside it."""
+    lv = est.levels
+    k = np.arange(len(lv))
+    q = np.array([[np.nan if not np.isfinite(v) else v for v in x.quantiles] for x in lv], float)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(8.0, 3.2))
+    ax.fill_between(k, q[:, 0], q[:, 4], alpha=0.2, lw=0, color="C0", label="5-95 %")
+    ax.fill_between(k, q[:, 1], q[:, 3], alpha=0.35, lw=0, color="C0", label="25-75 %")
+    ax.plot(k, q[:, 2], "o-", color="C0", label="median")
+    ax.plot(k, [x.threshold for x in lv], "s--", color="C3", ms=4, label="threshold")
+    ax.axhline(0.0, color="k", lw=0.8)
+    stage = "level" if method == "subset" else "iteration"
+    ax.set_xlabel(stage)
+    ax.set_ylabel(f"margin_{margin}")
+    ax.legend(fontsize="small", loc="best")
+    p = np.cumprod([x.probability for x in lv]) if method == "subset" else np.array([x.probability for x in lv])
+    bx.semilogy(k, np.where(p > 0, p, np.nan), "o-", color="C2")
+    bx.set_xlabel(stage)
+    bx.set_ylabel("P(failure) estimate" if method == "ce" else "P(margin < threshold)")
+    lo, hi = est.interval
+    if est.probability > 0:
+        bx.axhspan(lo, hi, color="C2", alpha=0.15, lw=0)
+    bx.set_title(f"{est.probability:.3g} ({100 * est.confidence:g} % interval {lo:.2g}-{hi:.2g}), "
+                 f"{est.simulations} simulations", fontsize="small")
+    fig.tight_layout()
+    return Path(save(fig, path.parent, path.name))

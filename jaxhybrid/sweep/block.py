@@ -36,6 +36,7 @@ class Sweep(NamedTuple):
     cfg: dict                            # the resolved experiment config ([scenario] ... [metrics])
     model: uncertainty.UncertaintyModel
     settings: dict                       # the resolved [sweep] table (seed, draws, block, ...)
+    rare: dict | None = None             # the resolved [rare] table (the estimator: jaxhybrid.app.rare)
 
 
 def series_stride(cfg: dict, settings: dict) -> int:

@@ -179,7 +179,34 @@ def draw_values(model: UncertaintyModel, scenario: dict, seed: int, indices) -> 
         else:
             u = uniforms(seed, shared, stream(d.name), max(nominal.size, 1))
             x = sample(d, u.reshape((len(indices),) + nominal.shape))
-        out[d.name] = nominal * x if d.mode == "relative" else x
+        out[d.name] = _value(d, nominal, x)
+    return out
+
+
+def _value(d: Distribution, nominal, x):
+    return nominal * x if d.mode == "relative" else x
+
+
+def standard_layout(model: UncertaintyModel, scenario: dict) -> tuple:
+    """((name, components), ...): the columns of the standard normal space the rare-event methods
+    search (jaxhybrid.sweep.rare), one per component of each drawn setting in DRAWABLE order. A
+    grid is not a distribution and has none (the rare-event methods refuse it)."""
+    return tuple((d.name, max(np.asarray(scenario[d.name]).size, 1)) for d in model.parameters if d.dist != "grid")
+
+
+def values_from_normals(model: UncertaintyModel, scenario: dict, Z) -> dict[str, np.ndarray]:
+    """{name: float64 (n, *shape)} from standard normals Z (n, d) in the columns of
+    :func:`standard_layout`: u = Phi(z), then each distribution's inverse CDF (:func:`sample`), so
+    that Z ~ N(0, I) gives exactly the sweep's distributions, bounded ones included."""
+    Z = np.asarray(Z, np.float64)
+    out, at = {}, 0
+    for name, size in standard_layout(model, scenario):
+        d = next(p for p in model.parameters if p.name == name)
+        nominal = np.asarray(scenario[name], float)
+        u = _ndtr(Z[:, at:at + size])
+        u = np.clip(u, np.finfo(float).tiny, 1.0 - np.finfo(float).eps / 2)  # the open interval
+        out[name] = _value(d, nominal, sample(d, u.reshape((len(Z),) + nominal.shape)))
+        at += size
     return out
 
 
