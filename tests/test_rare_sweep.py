@@ -125,3 +125,47 @@ def test_normals_map_to_the_sweep_distributions():
     np.testing.assert_allclose(v["links"][0], links * (0.8 + 0.4 * np.array([phi(0.0), phi(1.0), phi(-2.0)])),
                                rtol=1e-12)
     np.testing.assert_allclose(v["friction"][0], 0.1, rtol=1e-9)  # a symmetric truncnormal's median
+
+
+# The simulator case of the comparison: STUDY's with the bound at 0.1100, the ~0.4 % quantile of
+# sigma_min(J_hat) over a first 1e5 plain draws (at 0.1102 it was 1.2 %): a ~1e-3 to 1e-2 event,
+# within reach of 1e5 plain draws.
+COMPARE = {**STUDY, "metrics": {**STUDY["metrics"], "sigma_singular": 0.1100},
+           "sweep": {"draws": 100_000, "series_dt": 0.5}}
+
+
+@pytest.mark.slow
+def test_subset_and_ce_agree_with_plain_monte_carlo_on_the_simulator(tmp_path):
+    """Plain Monte Carlo over 1e5 draws (its Wilson interval) against subset simulation and
+    cross-entropy (N = 1000, their own intervals) on the same failure, `singular`: the intervals
+    overlap. Its numbers are in docs/rare.md."""
+    mc = sweep.run(tmp_path / "mc", sweep.resolve({k: v for k, v in COMPARE.items() if k != "rare"}),
+                   progress=False, figures=False)
+    f = mc["failure"]["singular"]
+    assert 1e-3 <= f["probability"] <= 1e-2, f
+    rare_cfg = {"margin": "singular", "samples_per_level": 1000, "level_probability": 0.1, "max_levels": 6}
+    out = {}
+    for method in ("subset", "ce"):
+        s = sweep.run(tmp_path / method, sweep.resolve(COMPARE, {"rare": {**rare_cfg, "method": method}}),
+                      progress=False, figures=False)
+        r = s["rare"]
+        out[method] = r
+        print(f"{method}: p = {r['probability']:.4g} [{r['interval'][0]:.4g}, {r['interval'][1]:.4g}], "
+              f"CoV {r['cov']:.3f}, {r['simulations']} simulations")
+        assert r["converged"]
+        assert r["interval"][0] <= f["ci95"][1] and f["ci95"][0] <= r["interval"][1], (method, r, f)
+    print(f"mc: p = {f['probability']:.4g} [{f['ci95'][0]:.4g}, {f['ci95'][1]:.4g}] ({f['count']} of 100000)")
+
+
+def test_a_study_batch_is_the_plain_sweep_program_on_the_same_draw(study):
+    """The cheap sibling of the slow comparison: a study's simulation of a point z is the plain
+    sweep's block program on the draw z maps to (the same numbers, the same margin)."""
+    tmp, sw, summary = study
+    rows = _rows(tmp / "full" / "draws.csv")
+    Z = np.array([[float(rows[i][c]) for c in summary["coordinates"]] for i in range(3)])
+    sw = sw._replace(settings={**sw.settings, "block": summary["run"]["block"]})  # the same lanes: the same bits
+    res, values = rare_study.evaluate(sw, rare_app.block.plan(sw), Z)
+    for i in range(3):
+        assert float(rows[i]["margin_singular"]) == float(res["margin_singular"][i])
+        assert float(rows[i]["min_sigma_jhat"]) == float(res["min_sigma_jhat"][i])
+        assert float(rows[i]["links_0"]) == float(values["links"][i, 0])
