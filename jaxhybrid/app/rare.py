@@ -169,8 +169,8 @@ def mc_draws(p: float, cov: float) -> float | None:
     return float((1 - p) / (p * cov * cov))
 
 
-def _stages(method: str, batches) -> np.ndarray:
-    """Each batch's level (subset: 0 for the first batch, L for 'level L step S') or iteration."""
+def _stages(batches) -> np.ndarray:
+    """Each batch's level (subset: 'level L step S' is level L) or iteration (ce: 'iteration K')."""
     return np.array([int(b.tag.split()[1]) for b in batches])
 
 
@@ -183,7 +183,7 @@ def draws_table(sweep_case: block.Sweep, batches) -> dict:
     cols = table(res)
     cols.pop("draw")
     Z = np.concatenate([b.Z for b in batches])
-    stage = np.repeat(_stages(sweep_case.rare["method"], batches), n)
+    stage = np.repeat(_stages(batches), n)
     head = {"sample": np.arange(sum(n)), "batch": np.repeat(np.arange(len(batches)), n), "stage": stage}
     head.update({name: Z[:, i] for i, name in enumerate(rare_study.column_names(sweep_case))})
     return {**head, **cols}
