@@ -27,10 +27,7 @@ def _add_reproduce(sub):
                         "metrics.json records horizon_s)")
     p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
                                                  "applied over --config")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--format", default="csv", metavar="FORMAT",
-                   help="the tables' format (metrics): csv (the default) or parquet (needs pyarrow: "
-                        "pip install 'jaxhybrid[parquet]')")
+    _add_outputs(p, "metrics")
     p.add_argument("--video", action="store_true",
                    help="also render the paper run to paper.mp4 with MuJoCo's offscreen renderer (as `jaxhybrid "
                         "animate`; ~25 s for 30 s of motion on 2 cores)")
@@ -61,6 +58,17 @@ def _add_video(sub):
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder of `jaxhybrid reproduce`")
     p.add_argument("--run", default=None, metavar="NAME", help="which run (default: the first, paper)")
     p.add_argument("--speed", type=float, default=1.0, help="playback speed, times real time (default 1)")
+
+
+def _add_outputs(p, tables: str, quiet: str | None = None) -> None:
+    """--no-figures, --quiet (where the command has progress: its help ``quiet``) and --format (the
+    ``tables`` the command writes), the same on every command that writes a run folder."""
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    if quiet is not None:
+        p.add_argument("--quiet", action="store_true", help=quiet)
+    p.add_argument("--format", default="csv", metavar="FORMAT",
+                   help=f"the tables' format ({tables}): csv (the default) or parquet (needs pyarrow: "
+                        "pip install 'jaxhybrid[parquet]')")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -121,11 +129,7 @@ def _add_sweep(sub):
     p.add_argument("--margin", default=None, metavar="KIND",
                    help="rare.margin: the failure a rare-event study counts (any, or one kind: non_finite, singular, "
                         "joint_limit, contact_lost, no_contact, too_short, saturated)")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--format", default="csv", metavar="FORMAT",
-                   help="the tables' format (draws, envelopes, margin): csv (the default) or parquet (needs pyarrow: "
-                        "pip install 'jaxhybrid[parquet]')")
+    _add_outputs(p, "draws, envelopes, margin", quiet="no progress bar")
     _add_cache(p)
     _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
@@ -167,12 +171,7 @@ def _add_tune(sub):
     p.add_argument("--method", default=None,
                    help="tune.method: gradient (optax on the gradient, the default) or cmaes (CMA-ES, the "
                         "gradient-free baseline over the same log-gains, box and objective)")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--format", default="csv", metavar="FORMAT",
-                   help="the tables' format (history, evaluation and the held-out sweeps'): csv (the default) "
-                        "or parquet (needs pyarrow: "
-                        "pip install 'jaxhybrid[parquet]')")
+    _add_outputs(p, "history, evaluation and the held-out sweeps'", quiet="no progress lines")
     _add_cache(p)
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
 

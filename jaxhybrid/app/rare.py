@@ -24,7 +24,6 @@ from ..errors import ConfigError, RunError
 from ..files import write_atomic, write_text
 from ..sweep import block, rare, rare_study
 from ..sweep.results import table
-from ..sweep.store import chunk_arrays
 from . import run_folder, tables, uncertainty
 
 TAIL_Z = 8.0  # the study's draws are checked at z = +-TAIL_Z per coordinate before it starts
@@ -177,9 +176,9 @@ def _stages(batches) -> np.ndarray:
 def draws_table(sweep_case: block.Sweep, batches) -> dict:
     """draws.csv's columns: sample, batch, stage, the z_* coordinates, then the plain sweep's table."""
     n = [len(b.Z) for b in batches]
-    summ = {k: np.concatenate([b.summary[k] for b in batches]) for k in batches[0].summary}
-    values = {k: np.concatenate([b.values[k] for b in batches]) for k in batches[0].values}
-    res = chunk_arrays(np.arange(sum(n)), _Fields(summ), _Fields({}), values)
+    res = {"index": np.arange(sum(n)),  # the store's layout (sweep.store.chunk_arrays): m.* results, p.* values
+           **{f"m.{k}": np.concatenate([b.summary[k] for b in batches]) for k in batches[0].summary},
+           **{f"p.{k}": np.concatenate([b.values[k] for b in batches]) for k in batches[0].values}}
     cols = table(res)
     cols.pop("draw")
     Z = np.concatenate([b.Z for b in batches])
@@ -187,16 +186,6 @@ def draws_table(sweep_case: block.Sweep, batches) -> dict:
     head = {"sample": np.arange(sum(n)), "batch": np.repeat(np.arange(len(batches)), n), "stage": stage}
     head.update({name: Z[:, i] for i, name in enumerate(rare_study.column_names(sweep_case))})
     return {**head, **cols}
-
-
-class _Fields:
-    """A dict read as a NamedTuple (store.chunk_arrays takes the Summary's ``_asdict``)."""
-
-    def __init__(self, d):
-        self.d = d
-
-    def _asdict(self):
-        return self.d
 
 
 def _finish(out, sweep_case, settings, est, batches, record, plan, fmt, figures, computed, compute_s) -> dict:
