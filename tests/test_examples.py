@@ -28,6 +28,8 @@ def test_the_realistic_cascade_example_has_joint_friction():
     assert cfg["scenario"]["joint_friction"] == [2.0, 2.0, 1.5, 0.5, 0.5, 0.5]
 
 
+@pytest.mark.slow  # the UR5e sweep program: ~45 s; the cheap sibling is test_config's validation of every
+# example and test_robots' UR5e closed loop
 def test_ur5e_sphere_sweep_reaches_contact_on_every_draw(tmp_path):
     """6 s (contact at ~4 s), 4 draws of the example's uncertainty."""
     sw = sweep.resolve(UR5E_SWEEP, {"integrator": {"duration": 6.0}, "metrics": {"steady_start": 5.0},

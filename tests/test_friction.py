@@ -53,8 +53,8 @@ def _law(law, normal_filter="second_order"):
     return _batch(json.dumps({"controller": {"hybrid_law": law, "normal_filter": normal_filter}}, sort_keys=True))
 
 
-@pytest.mark.parametrize("law", ["orientation", "classical"])
-def test_friction_costs_at_most_the_stated_factor(law):
+@pytest.mark.parametrize("law", ["orientation", pytest.param("classical", marks=pytest.mark.slow)])
+def test_friction_costs_at_most_the_stated_factor(law):  # the classical law's program: -m slow (CI time)
     xi, df, angle = _law(law)
     assert np.all(xi[1:] <= FACTOR * xi[0]), (law, xi)
     assert np.all(df[1:] <= FACTOR * df[0]), (law, df)

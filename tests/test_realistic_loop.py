@@ -45,6 +45,8 @@ def test_the_ideal_realistic_loop_is_the_euler_loop_bit_for_bit():
         np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
 
 
+@pytest.mark.slow  # two float64 cascades through contact: ~1 min; the cheap sibling is the kinematic loop's
+# bit-for-bit test above, the same realistic path with period = dt
 def test_the_ideal_realistic_cascade_is_the_cascade_to_round_off_in_float64(x64):
     """The cascade's realistic path (loop.cascade with LoopConfig.realistic) at period = dt, no
     delay and an ideal sensor: the cascade's own loop, noise and friction on, through contact
@@ -234,6 +236,8 @@ def test_the_margin_counts_failures_per_grid_value_with_its_bounds():
         assert m["upper95"][i] == st.clopper_pearson_upper(k, 4)
 
 
+@pytest.mark.slow  # the UR5e's realistic sweep program: ~45 s; the cheap siblings are the grid tests below and
+# test_a_delay_of_d_periods_applies_the_command_of_d_samples_before
 def test_the_realistic_example_holds_contact_at_one_period_of_delay_and_loses_it_at_sixty_four(tmp_path):
     """experiments/ur5e_realistic_sweep.toml on a 6-s horizon, its grid cut to delays of 1 and 64
     periods (2 and 128 ms), 2 robots each: at one period of delay (the example's) every draw is

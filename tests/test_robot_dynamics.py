@@ -224,6 +224,7 @@ H = 1e-3
 LAMBDA, K_D = 5.0, 2.0
 
 
+@pytest.mark.slow  # a 7-joint RK4 program: ~1 min; the cheap sibling is test_dynamic's paper-arm identity
 def test_slotine_li_on_the_panda_dissipates_at_sigma_K_sigma():
     """With the exact a_d, V = sigma^T M sigma / 2 has dV/dt = -sigma^T K_d sigma along the
     closed loop's vector field (the jvp identity: it needs Y_d a_d = M qdd_r + C qd_r + G with the

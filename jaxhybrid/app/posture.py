@@ -12,6 +12,7 @@ what to change:
 """
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -40,6 +41,11 @@ def site_pose_and_jacobian(m, d, loaded, theta):
     return d.site_xpos[loaded.site_id].copy(), d.site_xmat[loaded.site_id].reshape(3, 3).copy(), J
 
 
+def _cross(a, b) -> np.ndarray:
+    """a x b of two 3-vectors (numpy's cross handles any axes and costs ~20x this in the Newton loop)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _sigma_min(J) -> float:
     return float(np.linalg.svd(J, compute_uv=False)[-1])
 
@@ -57,8 +63,29 @@ def model_at(cfg: dict, loaded):
     return spec_with(loaded, cfg["scenario"]["links"]).compile()
 
 
+_PASSED: set = set()  # the configs (and models) that passed, by key: a resolve repeats the check
+
+
+def _key(cfg: dict, loaded) -> str:
+    """What the checks read: the resolved config and the arm as loaded (its chain, parameters, home
+    posture and limits; the model's file is read into ``loaded``)."""
+    home = None if loaded.theta0 is None else loaded.theta0.tolist()
+    return json.dumps(cfg, sort_keys=True, default=str) + repr((loaded.robot, loaded.a_k.tolist(), home,
+                                                                loaded.limits, loaded.site_id, loaded.qpos_index,
+                                                                loaded.body_ids, loaded.mount, loaded.source))
+
+
 def check(cfg: dict, loaded) -> None:
-    """The three checks of this module on a resolved config (a ConfigError naming the setting)."""
+    """The three checks of this module on a resolved config (a ConfigError naming the setting). A
+    config that passed once in this process is not checked again (the same key: :func:`_key`)."""
+    key = _key(cfg, loaded)
+    if key in _PASSED:
+        return
+    _check(cfg, loaded)
+    _PASSED.add(key)
+
+
+def _check(cfg: dict, loaded) -> None:
     import mujoco
     s, m_cfg = cfg["scenario"], cfg["metrics"]
     m = model_at(cfg, loaded)
@@ -122,8 +149,8 @@ def _check_path(cfg, loaded, m, d, theta0, p0, R0, bound) -> None:
     for t, target in zip(times, targets):
         for _ in range(NEWTON_STEPS):
             p, R, J = site_pose_and_jacobian(m, d, loaded, theta)
-            err = np.concatenate([target - p, 0.5 * (np.cross(R[:, 0], R0[:, 0]) + np.cross(R[:, 1], R0[:, 1])
-                                                     + np.cross(R[:, 2], R0[:, 2]))])
+            err = np.concatenate([target - p, 0.5 * (_cross(R[:, 0], R0[:, 0]) + _cross(R[:, 1], R0[:, 1])
+                                                     + _cross(R[:, 2], R0[:, 2]))])
             if np.linalg.norm(err[:3]) < 1e-6 and np.linalg.norm(err[3:]) < 1e-6:
                 break
             J_pinv = J.T @ np.linalg.inv(J @ J.T + DLS_DAMPING ** 2 * np.eye(6))

@@ -37,6 +37,7 @@ class Sweep(NamedTuple):
     model: uncertainty.UncertaintyModel
     settings: dict                       # the resolved [sweep] table (seed, draws, block, ...)
     rare: dict | None = None             # the resolved [rare] table (the estimator: jaxhybrid.app.rare)
+    falsify: dict | None = None          # the resolved [falsify] table (the search: jaxhybrid.app.falsify)
 
 
 def series_stride(cfg: dict, settings: dict) -> int:
@@ -147,10 +148,26 @@ def results_memory(plan: Plan, draws: int) -> int:
     return RESULT_COPIES * plan.result_bytes * draws
 
 
+_LANE_BYTES: dict = {}  # lane_bytes by (lc, stride, the inputs' shapes): tracing the rollout takes seconds
+
+
+def _shapes(tree):
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves)
+
+
 def lane_bytes(lc, params, nominal, basis, stride) -> tuple[int, int]:
     """(memory of one lane in flight, bytes of its results), from shapes only (nothing compiled).
     A lane holds the loop state, the probed estimates at the record rate (twice: the scan's
-    stacked output and its reshaped copy) and the outputs; its results are the outputs."""
+    stacked output and its reshaped copy) and the outputs; its results are the outputs. A
+    function of the static config and the inputs' shapes, so computed once per process for each."""
+    key = (lc, stride, _shapes((params, nominal, basis)))
+    if key not in _LANE_BYTES:
+        _LANE_BYTES[key] = _lane_bytes(lc, params, nominal, basis, stride)
+    return _LANE_BYTES[key]
+
+
+def _lane_bytes(lc, params, nominal, basis, stride) -> tuple[int, int]:
     loop = rollout.select(lc)
 
     def one(n):
@@ -198,6 +215,24 @@ def batched(plan: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.S
     return scenario.ScenarioNumbers(**{
         k: (v if k in plan.drawn else np.broadcast_to(np.asarray(v), (n,) + np.shape(v)))
         for k, v in numbers._asdict().items()})
+
+
+def run_values(plan: Plan, values: dict, keys) -> dict:
+    """The per-draw results (host arrays by Summary field) of draws given by their drawn values
+    ({name: (n, *shape)}, every field of ``plan.drawn``) and noise keys ((n, 2), or one (2,) for
+    all): the block program over cells of ``plan.block`` lanes, the last one padded (:func:`pad`)."""
+    n = len(next(iter(values.values())))
+    keys = np.asarray(keys, np.uint32)
+    keys = np.tile(keys, (n, 1)) if keys.ndim == 1 else keys
+    out = []
+    for at in range(0, n, plan.block):
+        m = min(plan.block, n - at)
+        fields = {name: (np.asarray(values[name][at:at + m]).astype(plan.dtype) if name in plan.drawn
+                         else getattr(plan.nominal, name)) for name in scenario.ScenarioNumbers._fields}
+        nums, k = pad(plan, scenario.ScenarioNumbers(**fields), keys[at:at + m], plan.block)
+        summ, _ = block_program(plan.config, plan.stride, plan.drawn, plan.params, plan.basis, nums, k)
+        out.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], summ._asdict()))
+    return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
 
 
 def pad(plan: Plan, numbers: scenario.ScenarioNumbers, keys: np.ndarray, width: int, lanes=None):

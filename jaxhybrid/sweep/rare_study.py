@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-import jax
 import numpy as np
 
 from ..errors import ConfigError
@@ -93,17 +92,8 @@ def evaluate(sweep_case: block.Sweep, plan: block.Plan, Z, check: Callable | Non
     values = values_of(sweep_case, Z)
     if check is not None:
         check(values)
-    n = len(Z)
     key = uncertainty.noise_keys(sweep_case.settings["seed"], [0], sweep_case.model)[0]
-    out = []
-    for at in range(0, n, plan.block):
-        m = min(plan.block, n - at)
-        fields = {name: (values[name][at:at + m].astype(plan.dtype) if name in plan.drawn
-                         else getattr(plan.nominal, name)) for name in scenario.ScenarioNumbers._fields}
-        nums, keys = block.pad(plan, scenario.ScenarioNumbers(**fields), np.tile(key, (m, 1)), plan.block)
-        summ, _ = block.block_program(plan.config, plan.stride, plan.drawn, plan.params, plan.basis, nums, keys)
-        out.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], summ._asdict()))
-    return {k: np.concatenate([o[k] for o in out]) for k in out[0]}, values
+    return block.run_values(plan, values, key), values
 
 
 def study(sweep_case: block.Sweep, plan: block.Plan, settings: RareSettings, cache=None, check: Callable | None = None,
