@@ -171,8 +171,12 @@ def test_every_experiment_config_validates():
     files = sorted((Path(__file__).parent.parent / "experiments").glob("*.toml"))
     assert len(files) >= 4
     from jaxhybrid.app import sweep, tune
-    for f in files:
-        if f.name.startswith("tune_"):
+    import tomllib
+    for f in files:  # read as `jaxhybrid config --config` reads them: by the tables they hold
+        doc = tomllib.loads(f.read_text())
+        if "tune" in doc:
             tune.resolve(f)
+        elif {"sweep", "uncertainty", "rare", "falsify"} & set(doc):
+            sweep.resolve(f)
         else:
-            sweep.resolve(f) if f.name.endswith("_sweep.toml") else config.resolve(f)
+            config.resolve(f)

@@ -45,6 +45,8 @@ USER_FILES = {
 COMPOSED = {
     "paper.mp4": ("app/video.py", 'f"{rec.name}.mp4"'),  # animate / reproduce --video: RUN.mp4
     "classical.mp4": ("app/video.py", 'f"{rec.name}.mp4"'),
+    "worst_1.toml": ("app/falsify.py", 'f"worst_{rank}.toml"'),  # falsify: worst_1.toml .. worst_K.toml
+    "worst_K.toml": ("app/falsify.py", 'f"worst_{rank}.toml"'),
 }
 FILE_EXT = r"(?:json|csv|npz|png|toml|md|mp4|gif|parquet|xml|py)"
 

@@ -14,6 +14,7 @@ from conftest import EAGER_HELPERS, CompileWatch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from jaxhybrid.tune import falsify as falsify_search
 from jaxhybrid.app import cli, config, reproduce, sweep, tune
 from jaxhybrid.sweep import uncertainty as unc
 
@@ -127,7 +128,7 @@ def _check_document(text, needle, command, tmp_path, capsys, compiles):
     capsys.readouterr()
     with pytest.MonkeyPatch.context() as mp:  # a document that were valid must not start a run
         for mod, name in ((sweep.executor, "execute"), (tune, "train"), (reproduce, "run_case"),
-                          (sweep, "planned_work")):
+                          (sweep, "planned_work"), (falsify_search, "falsify")):
             mp.setattr(mod, name, _would_run)
         code = cli.main(argv)
     assert code == 2, text
@@ -249,11 +250,25 @@ def faulty_task_lists(draw):
     return f"[task]\n{head}\n{key} = {toml_value(value)}\n", f"task.{key}"
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(doc=st.one_of(faulty_uncertainty(), faulty_task_lists()),
-       command=st.sampled_from(["config", "reproduce", "sweep", "tune"]))
+_FAULTY_TABLES = dict(doc=st.one_of(faulty_uncertainty(), faulty_task_lists()),
+                      command=st.sampled_from(["config", "reproduce", "sweep", "tune", "falsify"]))
+
+
+# ~0.7 s an example (a sweep's draws are checked): 40 in the default run, 300 with -m slow
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(**_FAULTY_TABLES)
 def test_a_faulty_uncertainty_table_or_task_list_gets_exit_2_naming_it(doc, command, tmp_path, capsys, compiles):
-    """[uncertainty.*] tables (read by sweep, tune and config; an unknown section to reproduce) and
-    the [task] point and step lists (read by every command)."""
+    """[uncertainty.*] tables (read by sweep, tune, falsify and config; an unknown section to
+    reproduce) and the [task] point and step lists (read by every command)."""
+    text, needle = doc
+    _check_document(text, needle, command, tmp_path, capsys, compiles)
+
+
+@pytest.mark.slow
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(**_FAULTY_TABLES)
+def test_many_faulty_uncertainty_tables_and_task_lists_get_exit_2_naming_them(doc, command, tmp_path, capsys,
+                                                                               compiles):
+    """The default run's property test over more examples."""
     text, needle = doc
     _check_document(text, needle, command, tmp_path, capsys, compiles)

@@ -139,6 +139,43 @@ def _add_sweep(sub):
     g.add_argument("--process-id", type=int, default=None)
 
 
+def _add_falsify(sub):
+    p = sub.add_parser("falsify", help="find the worst robot in the uncertainty box by gradient descent through "
+                                       "the rollout; write worst_1.toml for reproduce",
+                       description="Minimise a draw's failure margin (negative = failed) over the box of the "
+                                   "config's [uncertainty] distributions: projected gradient descent (optax Adam, "
+                                   "forward-mode gradient through the whole rollout) from the worst draws of a small "
+                                   "screen, with CMA-ES where the gradient is zero or not finite. Writes "
+                                   "DIR/worst.csv, history.csv, worst_1.toml .. worst_K.toml (each a config that "
+                                   "`jaxhybrid reproduce` runs as is), summary.json and report.md. Interrupted, the "
+                                   "same command resumes to the identical result (docs/rare.md).")
+    p.add_argument("--config", help="TOML: a sweep config ([uncertainty.NAME], [sweep], any experiment section) "
+                                    "with an optional [falsify] table (see `jaxhybrid config`)")
+    p.add_argument("--out", default="runs/falsify", help="run folder (default: runs/falsify)")
+    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
+                                                 "applied over --config")
+    p.add_argument("--margin", default=None, metavar="KIND",
+                   help="falsify.margin: the failure to find (any, or one kind: non_finite, singular, joint_limit, "
+                        "contact_lost, no_contact, too_short, saturated)")
+    p.add_argument("--starts", type=int, default=None, help="falsify.starts: searches, from the screen's worst draws")
+    p.add_argument("--screen", type=int, default=None, help="falsify.screen: the sweep's draws that pick the starts")
+    p.add_argument("--iterations", type=int, default=None, help="falsify.iterations: gradient steps per start")
+    _add_outputs(p, "worst, history", quiet="no progress lines")
+    _add_cache(p)
+    _add_ignore_provenance(p, "falsify.json", "CPU instruction set")
+
+
+def _falsify(args) -> int:
+    from . import config as config_mod
+    from . import falsify, sweep
+    over = _given(margin=args.margin, starts=args.starts, screen=args.screen, iterations=args.iterations)
+    gains = config_mod.load_gains(args.gains) if args.gains else None
+    sweep_case = sweep.resolve(args.config, gains, {"falsify": over} if over else None)
+    falsify.run(args.out, sweep_case, progress=not args.quiet, figures=not args.no_figures,
+                table_format=args.format, ignore_provenance=args.ignore_provenance)
+    return 0
+
+
 def _add_cache(p):
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="JAX's persistent compilation cache: a repeat run loads its compiled programs from here "
@@ -231,6 +268,7 @@ def main(argv=None) -> int:
     _add_bench(sub)
     _add_sweep(sub)
     _add_tune(sub)
+    _add_falsify(sub)
     _add_video(sub)
     p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true parameters) with the surface, for MuJoCo's "
                                            "viewer",
@@ -324,7 +362,8 @@ def _config(args) -> int:
     from . import sweep, tune
     if not args.config:
         print(cm.describe())
-        print(cm.describe({"sweep": sweep.SWEEP_SCHEMA, "rare": sweep.RARE_SCHEMA, "tune": tune.TUNE_SCHEMA,
+        print(cm.describe({"sweep": sweep.SWEEP_SCHEMA, "rare": sweep.RARE_SCHEMA, "falsify": sweep.FALSIFY_SCHEMA,
+                           "tune": tune.TUNE_SCHEMA,
                            "tune.cost": tune.COST_SCHEMA}))
         print("# [uncertainty.NAME]: the drawn settings, see docs/sweeps.md; [tune] gains = [...]: "
               "the tuned gains, see docs/tuning.md")
@@ -335,7 +374,7 @@ def _config(args) -> int:
         tune_case = tune.resolve(args.config)
         print(tune.snapshot(tune_case))
         print(sweep.format_work(tune.planned_work(tune_case, len(jax.devices())), "planned tuning work"))
-    elif "sweep" in doc or "uncertainty" in doc or "rare" in doc:
+    elif "sweep" in doc or "uncertainty" in doc or "rare" in doc or "falsify" in doc:
         sweep_case = sweep.resolve(args.config)
         print(sweep.snapshot(sweep_case))
         if sweep.rare_method(sweep_case) != "mc":
@@ -392,6 +431,8 @@ def _dispatch(args) -> int:
         return _sweep(args)
     if args.command == "tune":
         return _tune(args)
+    if args.command == "falsify":
+        return _falsify(args)
     if args.command == "animate":
         from .video import animate
         path = animate(args.run_dir, args.run, args.out, _size(args.size), args.fps, args.speed, args.still)

@@ -55,6 +55,7 @@ FIGURES = {
               ("histograms.png", "metric histograms over the draws"),
               ("sensitivity.png", "headline metrics against the drawn settings (failed draws in red)")],
     "rare": [("levels.png", "margin quantiles and the running estimate per level (subset) or iteration (ce)")],
+    "falsify": [("falsify.png", "each start's margin per evaluation (thin) and the lowest so far (thick)")],
     "tune": [("loss.png", "training loss and gains over the iterations"),
              ("heldout_before_after.png", "held-out draws before and after tuning: error envelopes and "
                                           "failures per kind")],
@@ -365,6 +366,48 @@ def write_rare(out: Path, summary: dict, snapshot: str, default_snapshot: str, f
         ("Provenance", provenance_section(prov, run.get("wall_s"), [["fingerprint", f"`{prov.get('fingerprint')}`"]]))],
         f"A rare-event study (`jaxhybrid sweep --method {summary['method']}`): the failure probability by {name}, "
         f"plant `{summary['plant']}`, `{summary['dtype']}`, {summary['horizon_s']:g} s at dt = {summary['dt_s']:g} s.")
+
+
+def write_falsify(out: Path, summary: dict, snapshot: str, default_snapshot: str, figures: bool) -> Path:
+    """report.md of ``jaxhybrid falsify``: ``summary`` what summary.json holds; the snapshots as
+    :func:`write_sweep`'s."""
+    out = Path(out)
+    run, box = summary["run"], summary["box"]
+    diffs = differences(tomllib.loads(snapshot), tomllib.loads(default_snapshot))
+    what = (config_section(diffs, "the defaults of the experiment, [sweep], [uncertainty] and [falsify]")
+            + "\n\nThe box searched (the drawn settings in their own units):\n\n"
+            + md_table(["component", "low", "high"], [[f"`{c}`", num(a), num(b)]
+                                                     for c, a, b in zip(box["components"], box["lo"], box["hi"])]))
+    margin = f"margin_{summary['margin']}"
+    worst = md_table(["rank", margin, "status", "found by", "config"] + [f"`{c}`" for c in box["components"]],
+                     [[w["rank"], num(w["margin"]), f"`{w['status']}`", w["found_by"],
+                       f"[{w['config']}]({w['config']})"] + [num(v) for v in _flat_values(w["values"])]
+                      for w in summary["worst"]])
+    first = summary["worst"][0]
+    verdict = (f"The worst point found fails (`{first['status']}`, {margin} = {num(first['margin'])})."
+               if first["failed"] else
+               f"Nothing failed: the lowest {margin} found is {num(first['margin'])} (a lower bound on how close the "
+               f"box comes to failing, as far as the search saw).")
+    look = (f"`jaxhybrid reproduce --config {out / first['config']} --runs paper --out runs/{out.name}_worst_1` "
+            f"runs it (figures, `--video`). Every point is a row of {table_link(out, 'worst')}; every evaluation "
+            f"of {table_link(out, 'history')}.")
+    run_rows = [["simulations", summary["simulations"]], ["of them with the gradient (forward mode)",
+                                                          summary["gradient_evaluations"]],
+                ["batches", f"{run['batches']} ({run['batches_computed_now']} computed by this run)"],
+                ["block", run["block"]], ["compute time", f"{run['compute_s']} s"]]
+    prov = summary.get("provenance", {})
+    return _write(out, "falsify", [
+        ("What was run", what), ("Worst points", verdict + "\n\n" + worst + "\n\n" + look),
+        ("Figures", figures_section(out, "falsify", figures)),
+        ("Run", md_table(["", "value"], run_rows)),
+        ("Provenance", provenance_section(prov, run.get("wall_s"), [["fingerprint", f"`{prov.get('fingerprint')}`"]]))],
+        f"The worst robot in the uncertainty box (`jaxhybrid falsify`): the lowest `{margin}` by projected gradient "
+        f"descent from the worst of {summary['settings']['screen']} draws, with CMA-ES where the gradient is flat; "
+        f"plant `{summary['plant']}`, `{summary['dtype']}`, {summary['horizon_s']:g} s at dt = {summary['dt_s']:g} s.")
+
+
+def _flat_values(values: dict) -> list[float]:
+    return [float(x) for v in values.values() for x in np.ravel(v)]
 
 
 def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, figures: bool) -> Path:

@@ -74,8 +74,24 @@ RARE_SCHEMA = {
                         hi_open=True),
 }
 
+FALSIFY_SCHEMA = {
+    "margin": Field("any", "the failure falsify maximises: it minimises the draws' margin of this kind (any: the "
+                    "smallest of all kinds; negative = failed)", choices=MARGIN_KINDS, kind="str"),
+    "starts": Field(4, "searches from the worst draws of the screen (multi-start)", 1, 1024, kind="int"),
+    "screen": Field(64, "draws of the sweep (0 .. screen-1) whose margins pick the starts", 1, 65536, kind="int"),
+    "iterations": Field(20, "projected-gradient (Adam) iterations per start", 0, 10000, kind="int"),
+    "learning_rate": Field(0.05, "Adam's step in the box's unit coordinates (the box is [0, 1] per component)",
+                           0.0, 1.0, lo_open=True),
+    "z_box": Field(3.0, "the box of an unbounded distribution: a normal's mean +- z_box std, a lognormal's median "
+                   "exp(+-z_box sigma) (bounded ones: their [low, high])", 0.0, 10.0, lo_open=True),
+    "cma_generations": Field(10, "CMA-ES generations for a start whose gradient was zero or not finite (0: none)",
+                             0, 10000, kind="int"),
+    "cma_sigma": Field(0.2, "CMA-ES's initial step in the box's unit coordinates", 0.0, 1.0, lo_open=True),
+    "seed": Field(0, "seed of CMA-ES's random numbers", 0, 2**31 - 1, kind="int"),
+}
+
 # The tables a sweep or tune config has beyond the experiment's (read here and by app.tune).
-OTHER_SECTIONS = ("sweep", "uncertainty", "tune", "rare")
+OTHER_SECTIONS = ("sweep", "uncertainty", "tune", "rare", "falsify")
 
 # Settings that change no result: they may differ between a run and its resume.
 RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb", "results_memory_mb", "peer_timeout_s")
@@ -88,7 +104,7 @@ CHECK_SLICE = 1 << 16
 def resolve(*overrides) -> Sweep:
     """Defaults, then each override (a dict or a TOML path: experiment sections plus [sweep] and
     [uncertainty]) in order; every field validated before anything compiles."""
-    sweep_tab, unc_tab, unc_where, rare_tab, rest = {}, {}, {}, {}, []
+    sweep_tab, unc_tab, unc_where, rare_tab, falsify_tab, rest = {}, {}, {}, {}, {}, []
     for ov in overrides:
         if ov is None:
             continue
@@ -108,6 +124,12 @@ def resolve(*overrides) -> Sweep:
                               field="rare")
         config_mod.check_table(where, "rare", r, RARE_SCHEMA)
         rare_tab.update(r)
+        f = d.pop("falsify", {})
+        if not isinstance(f, dict):
+            raise ConfigError(f"{where}[falsify] must be a table of settings, got falsify = {config_mod.echo(f)}",
+                              field="falsify")
+        config_mod.check_table(where, "falsify", f, FALSIFY_SCHEMA)
+        falsify_tab.update(f)
         u = d.pop("uncertainty", None)
         if u is not None:
             if not isinstance(u, dict):
@@ -126,7 +148,7 @@ def resolve(*overrides) -> Sweep:
                           f"record period integrator.dt * integrator.record_every = "
                           f"{cfg['integrator']['dt'] * cfg['integrator']['record_every']:g} s", field="sweep.series_dt")
     rare = config_mod.check_table("", "rare", rare_tab, RARE_SCHEMA)
-    return Sweep(cfg, model, settings, rare)
+    return Sweep(cfg, model, settings, rare, config_mod.check_table("", "falsify", falsify_tab, FALSIFY_SCHEMA))
 
 
 def rare_method(sweep_case: Sweep) -> str:
@@ -189,25 +211,28 @@ def format_work(work: dict, title: str = "planned work") -> str:
     return "\n".join(lines)
 
 
-def snapshot(sweep_case: Sweep) -> str:
+def snapshot(sweep_case: Sweep, extra: dict | None = None) -> str:
     """The run folder's config.toml: everything that defines the results."""
-    return config_mod.to_toml(snapshot_tables(sweep_case))
+    return config_mod.to_toml(snapshot_tables(sweep_case, extra))
 
 
-def snapshot_tables(sweep_case: Sweep) -> dict:
+def snapshot_tables(sweep_case: Sweep, extra: dict | None = None) -> dict:
     """What config.toml holds, as tables: the experiment's, then [sweep] and [uncertainty] (with
-    one [uncertainty.NAME] per drawn setting)."""
+    one [uncertainty.NAME] per drawn setting), and ``extra``: the tables of another command on
+    the sweep (falsify's [falsify])."""
     tabs = {**sweep_case.cfg, "sweep": sweep_case.settings, "uncertainty": sweep_case.model.to_dict()}
     if rare_method(sweep_case) != "mc":  # a plain sweep's snapshot (and fingerprint) has no [rare]
         tabs["rare"] = sweep_case.rare
-    return tabs
+    return {**tabs, **(extra or {})}
 
 
-def fingerprint(sweep_case: Sweep) -> str:
+def fingerprint(sweep_case: Sweep, extra: dict | None = None) -> str:
     s = {k: v for k, v in sweep_case.settings.items() if k not in RESULT_NEUTRAL}
     parts = [sweep_case.cfg, s, sweep_case.model.to_dict(), config_mod.robot_digest(sweep_case.cfg)]
     if rare_method(sweep_case) != "mc":
         parts.append(sweep_case.rare)
+    if extra:
+        parts.append(extra)
     text = json.dumps(parts, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -223,9 +248,10 @@ def check(sweep_case: Sweep, indices) -> None:
                                     sweep_case.model.estimates, part)
 
 
-def read_record(out: Path) -> dict | None:
-    """The folder's sweep.json, or None; a damaged one is a RunError naming it."""
-    meta = Path(out) / "sweep.json"
+def read_record(out: Path, name: str = "sweep.json") -> dict | None:
+    """The folder's sweep.json (or the record ``name`` of another command), or None; a damaged one
+    is a RunError naming it."""
+    meta = Path(out) / name
     if not meta.exists():
         return None
     try:
@@ -272,36 +298,38 @@ def changed_settings(snapshot_path: Path, new_snapshot: str, ignore: tuple = (),
     return "; ".join(found[:limit]) + more
 
 
-def pin(out: Path, sweep_case: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0) -> dict:
+def pin(out: Path, sweep_case: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0,
+        extra: dict | None = None, record_name: str = "sweep.json") -> dict:
     """config.toml + sweep.json pin what the folder holds: a different sweep is refused, and so
     is a resume under other versions, flags or CPU (:func:`jaxhybrid.provenance.check`) unless
     ``ignore_provenance`` (``--ignore-provenance``; sweep.json then keeps the earlier ones).
     Process 0 writes them; the other processes wait up to ``wait_s`` for process 0's and are
     checked against it, so every process of a run is compared with the same record. Returns
-    what sweep.json holds."""
-    fp = fingerprint(sweep_case)
+    what sweep.json holds. ``extra`` and ``record_name``: another command's tables in the snapshot
+    and the fingerprint (:func:`snapshot_tables`), and its record file (falsify.json)."""
+    fp = fingerprint(sweep_case, extra)
     prov = provenance.provenance(block=sweep_case.settings["block"])
-    old = read_record(out)
+    old = read_record(out, record_name)
     t0 = time.monotonic()
     while process_index != 0 and old is None:
         if time.monotonic() - t0 > wait_s:
             raise RunError(f"{out}: process 0 did not write sweep.json within {wait_s:g} s "
                            f"(sweep.peer_timeout_s); start it with the same command", field="sweep.peer_timeout_s")
         time.sleep(0.2)
-        old = read_record(out)
+        old = read_record(out, record_name)
     record = {"fingerprint": fp, "block": sweep_case.settings["block"], "provenance": prov, "earlier_provenance": []}
     if old is not None:
         if old["fingerprint"] != fp:
-            changed = changed_settings(out / "config.toml", snapshot(sweep_case),
+            changed = changed_settings(out / "config.toml", snapshot(sweep_case, extra),
                                        ignore=tuple(f"sweep.{k}" for k in RESULT_NEUTRAL))
             raise RunError(f"{out}: holds a sweep of another configuration ({changed}); use another --out, or "
                            f"the same config (only " + ", ".join(f"sweep.{k}" for k in RESULT_NEUTRAL) + " may change)",
                            field="--out")
-        record["earlier_provenance"] = provenance.check(old.get("provenance"), prov, str(out / "sweep.json"),
+        record["earlier_provenance"] = provenance.check(old.get("provenance"), prov, str(out / record_name),
                                                         old.get("earlier_provenance", []), ignore_provenance)
     if process_index == 0:
-        write_text(out / "config.toml", snapshot(sweep_case))
-        write_text(out / "sweep.json", json.dumps(record, indent=1))
+        write_text(out / "config.toml", snapshot(sweep_case, extra))
+        write_text(out / record_name, json.dumps(record, indent=1))
     return record
 
 

@@ -154,3 +154,29 @@ def levels_figure(path: Path, est, method: str, margin: str) -> Path:
                  f"{est.simulations} simulations", fontsize="small")
     fig.tight_layout()
     return Path(save(fig, path.parent, path.name))
+
+
+def falsify_figure(path: Path, history: list[dict], margin: str) -> Path:
+    """falsify.png: each start's margin at every evaluation of its path (thin) and the best so far
+    (thick), over the steps of the screen (0), the projected gradient and the CMA-ES fallback
+    (shaded), with the failure line at 0."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    starts = sorted({r["start"] for r in history})
+    cma_from = None
+    for k in starts:
+        rows = [r for r in history if r["start"] == k]
+        x = np.arange(len(rows))
+        clean = lambda v: np.array([np.nan if not np.isfinite(r[v]) else r[v] for r in rows], float)
+        ax.plot(x, clean("margin"), lw=0.7, alpha=0.5, color=f"C{k % 10}")
+        ax.plot(x, clean("best"), lw=1.8, color=f"C{k % 10}", label=f"start {k}")
+        first_cma = next((i for i, r in enumerate(rows) if r["stage"] == "cma"), None)
+        if first_cma is not None:
+            cma_from = first_cma if cma_from is None else min(cma_from, first_cma)
+    if cma_from is not None:
+        ax.axvspan(cma_from - 0.5, ax.get_xlim()[1], color="0.9", lw=0, zorder=0, label="CMA-ES")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("evaluation (0: the screen's draw, then gradient steps)")
+    ax.set_ylabel(f"margin_{margin}")
+    ax.legend(fontsize="small", loc="best", ncol=2)
+    fig.tight_layout()
+    return Path(save(fig, path.parent, path.name))

@@ -179,11 +179,12 @@ def draw_values(model: UncertaintyModel, scenario: dict, seed: int, indices) -> 
         else:
             u = uniforms(seed, shared, stream(d.name), max(nominal.size, 1))
             x = sample(d, u.reshape((len(indices),) + nominal.shape))
-        out[d.name] = _value(d, nominal, x)
+        out[d.name] = setting_value(d, nominal, x)
     return out
 
 
-def _value(d: Distribution, nominal, x):
+def setting_value(d: Distribution, nominal, x):
+    """A drawn x as the setting's value: nominal * x (mode relative) or x itself (absolute)."""
     return nominal * x if d.mode == "relative" else x
 
 
@@ -205,7 +206,7 @@ def values_from_normals(model: UncertaintyModel, scenario: dict, Z) -> dict[str,
         nominal = np.asarray(scenario[name], float)
         u = _ndtr(Z[:, at:at + size])
         u = np.clip(u, np.finfo(float).tiny, 1.0 - np.finfo(float).eps / 2)  # the open interval
-        out[name] = _value(d, nominal, sample(d, u.reshape((len(Z),) + nominal.shape)))
+        out[name] = setting_value(d, nominal, sample(d, u.reshape((len(Z),) + nominal.shape)))
         at += size
     return out
 

@@ -308,7 +308,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                       "[rad/s] (a joint loaded at r F_c creeps at v_s r / sqrt(1 - r^2))", 0.0, 10.0,
                                       lo_open=True),
         "noise_seed": Field(0, "seed of the sensor noise", 0, 2**31 - 1, kind="int"),
-        "links_hat_scale": Field(0.8, "a_hat_k(0) = scale * links", 0.0, 10.0, lo_open=True),
+        "links_hat_scale": Field(0.8, "a_hat_k(0) = scale * links, one or one per entry of links", 0.0, 10.0,
+                                 lo_open=True, shapes=((), ("n_k",))),
         "stiffness_hat_scale": Field(0.5, "k_hat_s(0) = scale * stiffness", 0.0, 100.0, lo_open=True),
         "nominal_radius": Field(0.25, "controller's nominal radius of the cylinder or sphere [m]", 0.0, 10.0,
                                 lo_open=True),
@@ -322,7 +323,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
                         "their masses and inertias scaled by masses / the model's (unset: the model's masses)",
                         0.0, 1e3, lo_open=True, shapes=N_VEC),
         "masses_hat_scale": Field(0.8, "the cascade's a_hat_d(0): the arm's parameters at masses_hat_scale * "
-                                  "masses and the link lengths a_hat_k(0)", 0.0, 10.0, lo_open=True),
+                                  "masses (one or one per link) and the link lengths a_hat_k(0)", 0.0, 10.0,
+                                  lo_open=True, shapes=((), ("n",))),
     },
     "plant": {
         "kind": Field("kinematic", "the plant: the kinematic scheme (eq. 5) or the dynamic cascade (§5) on "
