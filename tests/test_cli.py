@@ -17,10 +17,17 @@ from jaxhybrid.app.reproduce import TABLE_COLUMNS
 def test_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "jaxhybrid.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
-    for cmd in ["reproduce", "bench", "export-mjcf", "config"]:
+    for cmd in ["reproduce", "bench", "sweep", "tune", "falsify", "export-mjcf", "config"]:
         assert cmd in out.stdout
     out = subprocess.run([sys.executable, "-m", "jaxhybrid", "reproduce", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--config" in out.stdout and "--out" in out.stdout
+
+
+def test_the_margin_flag_names_every_failure_kind():
+    """--margin's help names the kinds the config checks (metrics.MARGIN_KINDS; the parser imports no JAX)."""
+    from jaxhybrid.app.cli import MARGIN_NAMES
+    from jaxhybrid.loop.metrics import MARGIN_KINDS
+    assert ("any",) + MARGIN_NAMES == MARGIN_KINDS
 
 
 def test_config_error_exits_2_with_the_field_name(tmp_path, capsys):

@@ -25,8 +25,7 @@ def _add_reproduce(sub):
     p.add_argument("--duration", type=float, default=None,
                    help="integrator.duration [s] (a shorter horizon, e.g. for --plant mjx on a CPU; "
                         "metrics.json records horizon_s)")
-    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
-                                                 "applied over --config")
+    _add_gains(p)
     _add_outputs(p, "metrics")
     p.add_argument("--video", action="store_true",
                    help="also render the paper run to paper.mp4 with MuJoCo's offscreen renderer (as `jaxhybrid "
@@ -115,8 +114,7 @@ def _add_sweep(sub):
     p.add_argument("--block", type=int, default=None, help="sweep.block: draws per device per compiled call")
     p.add_argument("--memory-budget", type=float, default=None, metavar="MIB",
                    help="sweep.memory_budget_mb: device memory for the blocks in flight, per device")
-    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
-                                                 "applied over --config")
+    _add_gains(p)
     p.add_argument("--grid", metavar="NAME=V1,V2,...",
                    help="a stability-margin sweep over one drawable setting (e.g. delay=0,1,2,4,8): draw i runs "
                         "value i %% (number of values), the other settings drawn from [uncertainty] as for draw "
@@ -126,9 +124,7 @@ def _add_sweep(sub):
                    help="rare.method: mc, the plain Monte-Carlo sweep (default); subset, subset simulation; ce, "
                         "cross-entropy importance sampling: a failure probability far below 1/draws with its "
                         "CoV and interval (the [rare] table; docs/rare.md)")
-    p.add_argument("--margin", default=None, metavar="KIND",
-                   help="rare.margin: the failure a rare-event study counts (any, or one kind: non_finite, singular, "
-                        "joint_limit, contact_lost, no_contact, too_short, saturated)")
+    _add_margin(p, "rare.margin: the failure a rare-event study counts")
     _add_outputs(p, "draws, envelopes, margin", quiet="no progress bar")
     _add_cache(p)
     _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
@@ -139,24 +135,22 @@ def _add_sweep(sub):
     g.add_argument("--process-id", type=int, default=None)
 
 
+FALSIFY_HELP = ("Minimise a draw's failure margin (negative = failed) over the box of the config's [uncertainty] "
+                "distributions: projected gradient descent (optax Adam, forward-mode gradient through the whole "
+                "rollout) from the worst draws of a small screen, with CMA-ES where the gradient is zero or not "
+                "finite. Writes DIR/worst.csv, history.csv, worst_1.toml .. worst_K.toml (each a config that "
+                "`jaxhybrid reproduce` runs as is), summary.json and report.md. Interrupted, the same command "
+                "resumes to the identical result (docs/rare.md).")
+
+
 def _add_falsify(sub):
-    p = sub.add_parser("falsify", help="find the worst robot in the uncertainty box by gradient descent through "
-                                       "the rollout; write worst_1.toml for reproduce",
-                       description="Minimise a draw's failure margin (negative = failed) over the box of the "
-                                   "config's [uncertainty] distributions: projected gradient descent (optax Adam, "
-                                   "forward-mode gradient through the whole rollout) from the worst draws of a small "
-                                   "screen, with CMA-ES where the gradient is zero or not finite. Writes "
-                                   "DIR/worst.csv, history.csv, worst_1.toml .. worst_K.toml (each a config that "
-                                   "`jaxhybrid reproduce` runs as is), summary.json and report.md. Interrupted, the "
-                                   "same command resumes to the identical result (docs/rare.md).")
+    p = sub.add_parser("falsify", description=FALSIFY_HELP, help="find the worst robot in the uncertainty box by "
+                       "gradient descent through the rollout; write worst_1.toml for reproduce")
     p.add_argument("--config", help="TOML: a sweep config ([uncertainty.NAME], [sweep], any experiment section) "
                                     "with an optional [falsify] table (see `jaxhybrid config`)")
     p.add_argument("--out", default="runs/falsify", help="run folder (default: runs/falsify)")
-    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
-                                                 "applied over --config")
-    p.add_argument("--margin", default=None, metavar="KIND",
-                   help="falsify.margin: the failure to find (any, or one kind: non_finite, singular, joint_limit, "
-                        "contact_lost, no_contact, too_short, saturated)")
+    _add_gains(p)
+    _add_margin(p, "falsify.margin: the failure to find")
     p.add_argument("--starts", type=int, default=None, help="falsify.starts: searches, from the screen's worst draws")
     p.add_argument("--screen", type=int, default=None, help="falsify.screen: the sweep's draws that pick the starts")
     p.add_argument("--iterations", type=int, default=None, help="falsify.iterations: gradient steps per start")
@@ -174,6 +168,21 @@ def _falsify(args) -> int:
     falsify.run(args.out, sweep_case, progress=not args.quiet, figures=not args.no_figures,
                 table_format=args.format, ignore_provenance=args.ignore_provenance)
     return 0
+
+
+def _add_gains(p):
+    p.add_argument("--gains", metavar="FILE", help="a [gains] TOML (e.g. DIR/gains.toml of `jaxhybrid tune`) "
+                                                 "applied over --config")
+
+
+def _add_margin(p, what: str):
+    # the kinds of jaxhybrid.loop.metrics.MARGIN_KINDS (named here: the parser imports no JAX; tests/test_cli.py
+    # checks the two agree); the config's check names them too
+    p.add_argument("--margin", default=None, metavar="KIND",
+                   help=f"{what} (any, or one kind: {', '.join(MARGIN_NAMES)})")
+
+
+MARGIN_NAMES = ("non_finite", "singular", "joint_limit", "contact_lost", "no_contact", "too_short", "saturated")
 
 
 def _add_cache(p):

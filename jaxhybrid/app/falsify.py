@@ -23,14 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, RunError
-from ..files import write_atomic, write_text
+from ..errors import ConfigError
+from ..files import write_text
 from ..loop import metrics
 from ..loop.scenario import drawable_settings, number_section
 from ..sweep import block
 from ..tune import falsify as search
 from . import config as config_mod
 from . import run_folder, tables, uncertainty
+from .batch_store import BatchStore
 from .sweep import pin, snapshot
 
 RECORD = "falsify.json"
@@ -43,43 +44,20 @@ def settings_of(sweep_case: block.Sweep) -> search.FalsifySettings:
     return search.FalsifySettings(**{k: sweep_case.falsify[k] for k in search.FalsifySettings._fields})
 
 
-class FolderCache:
-    """The run folder's ``evaluations/`` (the search's cache): batch k is ``evaluations/KKKK.npz``
-    with its tag and the run's fingerprint; a file of another run is refused."""
+class FolderCache(BatchStore):
+    """The run folder's ``evaluations/`` (the search's cache, :class:`~jaxhybrid.app.batch_store.BatchStore`):
+    the unit coordinates S, the margins, the flags and the gradients of each batch."""
+
+    what = "search"
 
     def __init__(self, folder: Path, fingerprint: str):
-        self.dir, self.fingerprint, self.count = Path(folder) / "evaluations", fingerprint, 0
-        self.dir.mkdir(parents=True, exist_ok=True)
+        super().__init__(folder, "evaluations", fingerprint)
 
-    def _path(self, k: int) -> Path:
-        return self.dir / f"{k:04d}.npz"
+    def to_arrays(self, batch) -> dict:
+        return {"S": batch.S, "margin": batch.margin, "flags": batch.flags, "grad": batch.grad}
 
-    def get(self, tag: str):
-        path = self._path(self.count)
-        if not path.exists():
-            return None
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                meta = json.loads(str(f["meta"]))
-                batch = search.Batch(meta["tag"], f["S"], f["margin"], f["flags"], f["grad"])
-        except (OSError, ValueError, KeyError) as exc:
-            raise RunError(f"{path}: unreadable ({exc}); remove it to recompute it", field="--out") from None
-        if meta.get("fingerprint") != self.fingerprint:
-            raise RunError(f"{path}: an evaluation of another search (fingerprint {meta.get('fingerprint')}); use "
-                           f"another --out", field="--out")
-        if batch.tag != tag:
-            return None
-        self.count += 1
-        return batch
-
-    def put(self, tag: str, batch) -> None:
-        arrays = {"meta": np.asarray(json.dumps({"tag": tag, "fingerprint": self.fingerprint})), "S": batch.S,
-                  "margin": batch.margin, "flags": batch.flags, "grad": batch.grad}
-        write_atomic(self._path(self.count), lambda fh: np.savez(fh, **arrays))
-        self.count += 1
-
-    def stored(self) -> int:
-        return len(list(self.dir.glob("*.npz")))
+    def from_arrays(self, tag: str, f):
+        return search.Batch(tag, f["S"], f["margin"], f["flags"], f["grad"])
 
 
 def worst_config(sweep_case: block.Sweep, values: dict) -> dict:

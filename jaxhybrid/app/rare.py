@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, RunError
-from ..files import write_atomic, write_text
+from ..errors import ConfigError
+from ..files import write_text
 from ..sweep import block, rare, rare_study
 from ..sweep.results import table
 from . import run_folder, tables, uncertainty
+from .batch_store import BatchStore
 
 TAIL_Z = 8.0  # the study's draws are checked at z = +-TAIL_Z per coordinate before it starts
 
@@ -49,45 +50,22 @@ def batch_width(settings: rare_study.RareSettings) -> int:
     return int(min(n, block.MAX_AUTO_BLOCK))
 
 
-class FolderCache:
-    """The run folder's ``rare/`` batches (rare_study's cache): batch k of the study is
-    ``rare/KKK.npz`` with its tag and the run's fingerprint; a file of another run is refused."""
+class FolderCache(BatchStore):
+    """The run folder's ``rare/`` batches (rare_study's cache, :class:`~jaxhybrid.app.batch_store.BatchStore`):
+    the points Z, the drawn values (``p.*``) and the results (``m.*``)."""
+
+    what = "study"
 
     def __init__(self, folder: Path, fingerprint: str):
-        self.dir, self.fingerprint, self.count = Path(folder) / "rare", fingerprint, 0
-        self.dir.mkdir(parents=True, exist_ok=True)
+        super().__init__(folder, "rare", fingerprint)
 
-    def _path(self, k: int) -> Path:
-        return self.dir / f"{k:04d}.npz"
+    def to_arrays(self, batch) -> dict:
+        return {"Z": batch.Z, **{f"p.{k}": np.asarray(v) for k, v in batch.values.items()},
+                **{f"m.{k}": np.asarray(v) for k, v in batch.summary.items()}}
 
-    def get(self, tag: str):
-        path = self._path(self.count)
-        if not path.exists():
-            return None
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                meta = json.loads(str(f["meta"]))
-                batch = rare_study.Batch(meta["tag"], f["Z"], {k[2:]: f[k] for k in f.files if k.startswith("p.")},
-                                         {k[2:]: f[k] for k in f.files if k.startswith("m.")})
-        except (OSError, ValueError, KeyError) as exc:
-            raise RunError(f"{path}: unreadable ({exc}); remove it to recompute it", field="--out") from None
-        if meta.get("fingerprint") != self.fingerprint:
-            raise RunError(f"{path}: a batch of another study (fingerprint {meta.get('fingerprint')}); use another "
-                           f"--out", field="--out")
-        if batch.tag != tag:
-            return None
-        self.count += 1
-        return batch
-
-    def put(self, tag: str, batch) -> None:
-        arrays = {"meta": np.asarray(json.dumps({"tag": tag, "fingerprint": self.fingerprint})), "Z": batch.Z,
-                  **{f"p.{k}": np.asarray(v) for k, v in batch.values.items()},
-                  **{f"m.{k}": np.asarray(v) for k, v in batch.summary.items()}}
-        write_atomic(self._path(self.count), lambda fh: np.savez(fh, **arrays))
-        self.count += 1
-
-    def stored(self) -> int:
-        return len(list(self.dir.glob("*.npz")))
+    def from_arrays(self, tag: str, f):
+        return rare_study.Batch(tag, f["Z"], {k[2:]: f[k] for k in f.files if k.startswith("p.")},
+                                {k[2:]: f[k] for k in f.files if k.startswith("m.")})
 
 
 def check_tails(sweep_case: block.Sweep) -> None:

@@ -112,24 +112,9 @@ def resolve(*overrides) -> Sweep:
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         if "tune" in d:  # a tuning config is a sweep config plus [tune]: checked, then left to the tuner
             check_tables(where, d.pop("tune"))
-        tab = d.pop("sweep", {})  # not `or {}`: sweep = 0 or false is an error, not an empty table
-        if not isinstance(tab, dict):
-            raise ConfigError(f"{where}[sweep] must be a table of settings, got sweep = {config_mod.echo(tab)}",
-                              field="sweep")
-        config_mod.check_table(where, "sweep", tab, SWEEP_SCHEMA)  # names the file of a bad setting
-        sweep_tab.update(tab)
-        r = d.pop("rare", {})
-        if not isinstance(r, dict):
-            raise ConfigError(f"{where}[rare] must be a table of settings, got rare = {config_mod.echo(r)}",
-                              field="rare")
-        config_mod.check_table(where, "rare", r, RARE_SCHEMA)
-        rare_tab.update(r)
-        f = d.pop("falsify", {})
-        if not isinstance(f, dict):
-            raise ConfigError(f"{where}[falsify] must be a table of settings, got falsify = {config_mod.echo(f)}",
-                              field="falsify")
-        config_mod.check_table(where, "falsify", f, FALSIFY_SCHEMA)
-        falsify_tab.update(f)
+        for name, schema, tab in (("sweep", SWEEP_SCHEMA, sweep_tab), ("rare", RARE_SCHEMA, rare_tab),
+                                  ("falsify", FALSIFY_SCHEMA, falsify_tab)):
+            tab.update(_settings_table(d, name, schema, where))
         u = d.pop("uncertainty", None)
         if u is not None:
             if not isinstance(u, dict):
@@ -149,6 +134,16 @@ def resolve(*overrides) -> Sweep:
                           f"{cfg['integrator']['dt'] * cfg['integrator']['record_every']:g} s", field="sweep.series_dt")
     rare = config_mod.check_table("", "rare", rare_tab, RARE_SCHEMA)
     return Sweep(cfg, model, settings, rare, config_mod.check_table("", "falsify", falsify_tab, FALSIFY_SCHEMA))
+
+
+def _settings_table(d: dict, name: str, schema: dict, where: str) -> dict:
+    """``d``'s [name] table, popped and checked against ``schema`` (naming the file of a bad setting)."""
+    tab = d.pop(name, {})  # not `or {}`: sweep = 0 or false is an error, not an empty table
+    if not isinstance(tab, dict):
+        raise ConfigError(f"{where}[{name}] must be a table of settings, got {name} = {config_mod.echo(tab)}",
+                          field=name)
+    config_mod.check_table(where, name, tab, schema)
+    return tab
 
 
 def rare_method(sweep_case: Sweep) -> str:
