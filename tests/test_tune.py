@@ -431,12 +431,24 @@ def test_cmaes_is_deterministic_respects_the_box_and_resumes(tiny, tmp_path):
         assert not np.allclose(z["opt.0000"][0], X[0])
 
 
-def _cli_tune(tmp_path, capsys):
+# The held-out rare-event study of the CLI round trip: 10 simulations at level 0 (and 9 more at level 1
+# where fewer than one fails), in blocks of 2: the held-out sweeps' compiled program.
+RARE_TOML = """
+[sweep]
+block = 2
+[rare]
+samples_per_level = 10
+level_probability = 0.1
+max_levels = 1
+"""
+
+
+def _cli_tune(tmp_path, capsys, extra_toml="", flags=()):
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY_TOML)
+    cfg.write_text(TINY_TOML + extra_toml)
     out = tmp_path / "t"
     assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--iterations", "2",
-                     "--heldout-draws", "4", "--no-figures"]) == 0
+                     "--heldout-draws", "4", "--no-figures", *flags]) == 0
     return cfg, out, capsys.readouterr().err
 
 
@@ -444,10 +456,22 @@ def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
     """The CLI round trip: tune writes gains.toml, and the sweep with --gains on the same
     held-out draws reproduces the tuner's "after" evaluation (a tuning config is a sweep config
     plus [tune]); the held-out sweeps and this one share one compiled block program."""
-    cfg, out, err = _cli_tune(tmp_path, capsys)
+    cfg, out, err = _cli_tune(tmp_path, capsys, RARE_TOML, ["--heldout-method", "subset"])
     assert "[1/2] loss" in err and "|g|" in err and "held-out evaluation" in err
     res = json.loads((out / "tune.json").read_text())
     ev = res["heldout"]
+    # --heldout-method subset: a subset study of the tuned gains (their [gains] in its snapshot), its
+    # estimate the product of its levels, every simulation a row of its draws.csv
+    study = json.loads((out / "heldout" / "rare" / "summary.json").read_text())
+    assert ev["rare"]["method"] == study["method"] == "subset" and ev["rare"]["margin"] == "any"
+    assert ev["rare"]["probability"] == study["rare"]["probability"] == pytest.approx(
+        np.prod([lv["probability"] for lv in study["rare"]["levels"]]), rel=1e-12)
+    assert ev["rare"]["simulations"] in (10, 19) and len(_rows(out / "heldout" / "rare" / "draws.csv")) == \
+        ev["rare"]["simulations"]
+    snap = config.load_toml(out / "heldout" / "rare" / "config.toml")
+    assert {k: snap["gains"][k] for k in config.load_gains(out / "gains.toml")["gains"]} == \
+        config.load_gains(out / "gains.toml")["gains"]
+    assert "subset simulation" in err and "heldout/rare/report.md" in (out / "report.md").read_text()
     assert set(ev) >= {"before", "after", "cvar_J_change", "failure_probability_change"}
     for name in ("before", "after"):  # the exact one-sided bound beside the Wilson interval (4 draws)
         k = ev[name]["failures"]
@@ -468,7 +492,7 @@ def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
     # The finished folder again with --format parquet (nothing to compute): the tables as Parquet
     import pyarrow.parquet as pq
     assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--iterations", "2", "--heldout-draws", "4",
-                     "--no-figures", "--quiet", "--format", "parquet"]) == 0
+                     "--no-figures", "--quiet", "--format", "parquet", "--heldout-method", "subset"]) == 0
     with open(out / "history.csv", newline="") as fh:
         assert [{k: cell(v) for k, v in r.items()} for r in pq.read_table(out / "history.parquet").to_pylist()] \
             == list(csv.DictReader(fh))

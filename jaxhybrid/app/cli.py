@@ -214,6 +214,9 @@ def _add_tune(sub):
     p.add_argument("--iterations", type=int, default=None, help="tune.iterations")
     p.add_argument("--batch", type=int, default=None, help="tune.batch: training draws per iteration")
     p.add_argument("--heldout-draws", type=int, default=None, help="tune.heldout_draws (0: no evaluation)")
+    p.add_argument("--heldout-method", default=None, choices=("mc", "subset", "ce"),
+                   help="tune.heldout_method: subset or ce adds a rare-event study of the tuned gains' failure "
+                        "probability to the held-out evaluation (the [rare] settings; docs/rare.md)")
     p.add_argument("--method", default=None,
                    help="tune.method: gradient (optax on the gradient, the default) or cmaes (CMA-ES, the "
                         "gradient-free baseline over the same log-gains, box and objective)")
@@ -231,7 +234,8 @@ def _add_ignore_provenance(p, where, what):
 
 def _tune(args) -> int:
     from . import tune
-    over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws, method=args.method)
+    over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws, method=args.method,
+                  heldout_method=args.heldout_method)
     tune_case = tune.resolve(args.config, {"tune": over} if over else None)
     tune.run(args.out, tune_case, progress=not args.quiet, figures=not args.no_figures,
              ignore_provenance=args.ignore_provenance, table_format=args.format)

@@ -83,6 +83,14 @@ def check_tails(sweep_case: block.Sweep) -> None:
                           f"setting a bounded distribution, e.g. truncnormal)", field=exc.field) from None
 
 
+def preflight(sweep_case: block.Sweep) -> rare_study.RareSettings:
+    """A study's checks before anything compiles (the settings, the space, the tails); its settings."""
+    settings = settings_of(sweep_case)
+    rare_study.check_study(sweep_case, settings)
+    check_tails(sweep_case)
+    return settings
+
+
 def run(out_dir, sweep_case: block.Sweep, pin, snapshots: tuple, progress: bool = True, figures: bool = True,
         table_format: str = "csv", progress_fn=None, ignore_provenance: bool = False) -> dict:
     """Run (or resume) the study into ``out_dir``; returns what summary.json holds. ``pin``: the
@@ -92,9 +100,7 @@ def run(out_dir, sweep_case: block.Sweep, pin, snapshots: tuple, progress: bool 
     out = Path(out_dir)
     fmt = tables.table_format(table_format)
     t_start = time.perf_counter()
-    settings = settings_of(sweep_case)
-    rare_study.check_study(sweep_case, settings)
-    check_tails(sweep_case)
+    settings = preflight(sweep_case)
     if not sweep_case.settings["block"]:
         sweep_case = sweep_case._replace(settings={**sweep_case.settings, "block": batch_width(settings)})
     plan = block.plan(sweep_case)

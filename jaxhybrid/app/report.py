@@ -410,6 +410,19 @@ def _flat_values(values: dict) -> list[float]:
     return [float(x) for v in values.values() for x in np.ravel(v)]
 
 
+def rare_line(r: dict) -> str:
+    """The held-out rare-event study in words: the estimate with its CoV and interval, or the upper
+    bound where nothing failed, and the simulations it took."""
+    name = {"subset": "subset simulation", "ce": "cross-entropy"}[r["method"]]
+    conf = f"{100 * r['confidence']:g} %"
+    if r["probability"]:
+        lo, hi = r["interval"]
+        return (f"{name}: P[margin_{r['margin']} < 0] = {r['probability']:.3g} (CoV {r['cov']:.2f}, {conf} interval "
+                f"{lo:.3g}-{hi:.3g}; {r['simulations']} simulations)")
+    bound = "" if r["upper_bound"] is None else f"; {conf} upper bound {r['upper_bound']:.3g}"
+    return f"{name}: no failure found in {r['simulations']} simulations{bound}"
+
+
 def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, figures: bool) -> Path:
     """``result``: what tune.json holds; ``snapshot`` / ``default_snapshot``: the run's
     config.toml text and the defaults' (compared). Draws ``heldout_before_after.png`` first
@@ -450,7 +463,10 @@ def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, fi
                          f"tuned ones (after); both in {table_link(out, 'evaluation')}.\n\n{table}\n\n"
                          f"CVaR change {num(100 * ev['cvar_J_change'], '+.1f')} %, failure probability change "
                          f"{num(ev['failure_probability_change'], '+.4g')}."
-                         + (f" The held-out sweeps' own reports: {links}." if links else "")))
+                         + (f" The held-out sweeps' own reports: {links}." if links else "")
+                         + (f"\n\nThe tuned gains' failure probability by a rare-event study "
+                            f"([heldout/rare/report.md](heldout/rare/report.md)): {rare_line(ev['rare'])}."
+                            if "rare" in ev else "")))
         counts = [ev["before"]["status_counts"], ev["after"]["status_counts"]]
         names = list(dict.fromkeys(list(counts[0]) + list(counts[1])))
         sections.append(("Status", "Held-out draws per status:\n\n" + md_table(

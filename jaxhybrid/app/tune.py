@@ -278,6 +278,9 @@ def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None 
                                              tuple(f"sweep.{k}" for k in sweep.RESULT_NEUTRAL))
             raise RunError(f"{before}: holds a held-out sweep of other settings ({changed}; e.g. another "
                            f"tune.heldout_seed); use another --out", field="--out")
+        if s["heldout_method"] != "mc":  # the held-out rare-event study's checks too
+            from . import rare
+            rare.preflight(heldout_sweep(tune_case, None, s["heldout_method"]))
     # Claimed once the run is known to be valid: a tune folder, locked until the run ends.
     with run_folder.claim(out, "tune"):
         return _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evaluate, figures,
@@ -401,12 +404,14 @@ def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list,
 
 # ----------------------------------------------------------------------------- held-out evaluation
 
-def heldout_sweep(tune_case: Tune, gains: dict | None) -> Sweep:
-    """The sweep of the held-out draws with the initial gains (None) or the given [gains]."""
+def heldout_sweep(tune_case: Tune, gains: dict | None, method: str = "mc") -> Sweep:
+    """The sweep of the held-out draws with the initial gains (None) or the given [gains]: a plain
+    sweep (``method`` mc, whatever the config's [rare] method), or a rare-event study of them."""
     extra = [{"gains": gains}] if gains else []
     sweep_case = sweep.resolve(*[_strip_tune(o) for o in tune_case.overrides], *extra)
     return sweep_case._replace(settings={**sweep_case.settings, "seed": tune_case.settings["heldout_seed"],
-                                         "draws": tune_case.settings["heldout_draws"]})
+                                         "draws": tune_case.settings["heldout_draws"]},
+                               rare={**sweep_case.rare, "method": method})
 
 
 def _strip_tune(ov):
@@ -451,6 +456,13 @@ def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, fig
     ev = {"draws": tune_case.settings["heldout_draws"], "seed": tune_case.settings["heldout_seed"], "cvar_alpha": alpha,
           **rows, "cvar_J_change": a["cvar_J"] / b["cvar_J"] - 1.0 if b["cvar_J"] else float("nan"),
           "failure_probability_change": a["failure_probability"] - b["failure_probability"]}
+    method = tune_case.settings["heldout_method"]
+    if method != "mc":  # the tuned gains' failure probability far below 1 / heldout_draws
+        rs = sweep.run(out / "heldout" / "rare", heldout_sweep(tune_case, table, method), progress=progress,
+                       figures=figures, ignore_provenance=ignore_provenance, table_format=fmt)
+        ev["rare"] = {"method": method, "margin": rs["margin"],
+                      **{k: rs["rare"][k] for k in ("probability", "cov", "interval", "confidence", "upper_bound",
+                                                     "simulations", "converged", "failures_found")}}
     cols = [k for k, v in b.items() if not isinstance(v, (dict, list))]
     write_rows(out / "evaluation", {name: {k: rows[name][k] for k in cols} for name in ("before", "after")},
                index="gains", fmt=fmt)
@@ -468,4 +480,7 @@ def format_evaluation(ev: dict) -> str:
                      f"  [{r['failure_ci95'][0]:.4f}, {r['failure_ci95'][1]:.4f}]  {r['failure_upper95']:15.4f}")
     lines.append(f"  CVaR change {100 * ev['cvar_J_change']:+.1f} %, failure probability change "
                  f"{ev['failure_probability_change']:+.4f}")
+    if "rare" in ev:
+        from .report import rare_line
+        lines.append(f"  the tuned gains by {rare_line(ev['rare'])}")
     return "\n".join(lines)

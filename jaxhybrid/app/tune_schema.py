@@ -23,6 +23,10 @@ TUNE_SCHEMA = {
     "seed": Field(0, "seed of the training draws", 0, 2**31 - 1, kind="int"),
     "heldout_seed": Field(1, "seed of the held-out draws (must differ from tune.seed)", 0, 2**31 - 1, kind="int"),
     "heldout_draws": Field(1024, "held-out draws of the before/after evaluation (0: skip it)", 0, 10**7, kind="int"),
+    "heldout_method": Field("mc", "the held-out evaluation's failure probability of the tuned gains: mc, the "
+                            "before/after sweeps' counts alone; subset or ce, also a rare-event study of the tuned "
+                            "gains with the config's [rare] settings (heldout/rare/, docs/rare.md)",
+                            choices=("mc", "subset", "ce"), kind="str"),
     "aggregate": Field("cvar", "what is minimised over the batch: the mean of J or its CVaR_alpha",
                        choices=objective.AGGREGATES),
     "cvar_alpha": Field(0.9, "alpha of CVaR_alpha (the mean of the worst 1 - alpha of the draws); also the "
