@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxhybrid.app import cli, config, sweep
-from jaxhybrid.loop import scenario
+from jaxhybrid.loop import metrics, scenario
 from jaxhybrid.app import falsify as falsify_app
 from jaxhybrid.sweep import block
 from jaxhybrid.tune import falsify
@@ -175,6 +175,21 @@ def test_the_box_of_unbounded_and_bounded_distributions():
     S = np.random.default_rng(0).uniform(size=(5, b.dimension))
     np.testing.assert_allclose(b.coordinates(b.values(S)), S, rtol=1e-12, atol=1e-15)
     assert b.column_names() == ["links_0", "links_1", "links_2", "stiffness", "gap"]
+
+
+def test_a_flat_margin_ends_the_gradient_phase_and_cma_es_searches(searched):
+    """margin no_contact over 1 s, before any contact: the approach's peak force over the threshold
+    minus 1 is -1 wherever the tool is in the air, so every gradient is zero; the gradient phase ends
+    after its first iteration and every start runs its CMA-ES generations (the same compiled programs:
+    the gradient program computes every kind's margin)."""
+    tmp, sw, plan, summary = searched
+    flat = sw._replace(falsify={**sw.falsify, "margin": "no_contact"})
+    result = falsify.falsify(flat, plan, falsify_app.settings_of(flat))
+    stages = [r["stage"] for r in result.history]
+    assert stages.count("gradient") == 2 and stages.count("cma") == 2 * 2  # 2 starts, 1 iteration; 2 generations
+    assert all(r["grad_norm"] == 0.0 for r in result.history if r["stage"] == "gradient")
+    assert result.simulations == 4 + 2 + 2 * 2 * falsify.cma_popsize(1)
+    assert all(p.margin == -1.0 and metrics.status_name(p.flags) != "ok" for p in result.points)
 
 
 def test_a_flat_margin_falls_back_to_cma_es():

@@ -17,7 +17,8 @@ where the projection onto the box is a clip:
 3. **gradient-free fallback**: a start whose gradient was zero or not finite at some iteration
    (a margin flat there, a counted time, a discrete switch, a rollout that went non-finite)
    continues with CMA-ES (the ``cma`` package, bounded to the unit box) from its best point
-   for ``cma_generations`` generations; the populations of all such starts form one batch.
+   for ``cma_generations`` generations; the populations of all such starts form one batch. The
+   gradient phase ends early once every start has fallen back.
 
 Each start keeps its best point (the lowest margin evaluated on its path, with its flags and how
 it was found). Every rollout uses one noise realisation, ``PRNGKey(scenario.noise_seed)``: the
@@ -179,25 +180,26 @@ def _numbers(nominal, layout, lo, hi, s):
     return scenario.ScenarioNumbers(**fields)
 
 
-def margin_at(config, stride, field, layout, params, basis, nominal, lo, hi, s, key):
-    """(g, flags) of one draw at unit coordinates s: the sweep's rollout (:func:`block.make_draw`,
-    :func:`rollout.rollout_metrics`) and the Summary's ``field`` (margin_KIND)."""
+def margins_at(config, stride, layout, params, basis, nominal, lo, hi, s, key):
+    """(g of every kind in MARGIN_KINDS' order (K,), flags) of one draw at unit coordinates s: the
+    sweep's rollout (:func:`block.make_draw`, :func:`rollout.rollout_metrics`) and its Summary's
+    margin_* fields (every kind at once: one program whichever kind the search minimises)."""
     numbers = _numbers(nominal, layout, lo, hi, s)
     summ, _ = rollout.rollout_metrics(config, params, block.make_draw(config, basis, numbers, key), stride)
-    return getattr(summ, field), summ.flags
+    return jnp.stack([getattr(summ, f"margin_{k}") for k in MARGIN_KINDS]), summ.flags
 
 
-def _batch_value_and_grad(config, stride, field, layout, params, basis, nominal, lo, hi, S, key):
+def _batch_value_and_grad(config, stride, layout, params, basis, nominal, lo, hi, S, key):
     def one(s):
-        f = lambda s: (lambda g, flags: (g, (g, flags)))(*margin_at(config, stride, field, layout, params, basis,
-                                                                    nominal, lo, hi, s, key))
+        f = lambda s: (lambda g, flags: (g, (g, flags)))(*margins_at(config, stride, layout, params, basis,
+                                                                     nominal, lo, hi, s, key))
         grad, (g, flags) = jax.jacfwd(f, has_aux=True)(s)
         return g, flags, grad
     return jax.vmap(one)(S)
 
 
-# (config, stride, field, layout) static: one compiled program per search.
-batch_value_and_grad = jax.jit(_batch_value_and_grad, static_argnums=(0, 1, 2, 3))
+# (config, stride, layout) static: one compiled program per search.
+batch_value_and_grad = jax.jit(_batch_value_and_grad, static_argnums=(0, 1, 2))
 
 
 def gradient_config(config):
@@ -209,12 +211,11 @@ def gradient_config(config):
 
 def gradients(plan: block.Plan, b: Box, field: str, S, key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(g (n,), flags (n,), dg/ds (n, d)) at unit coordinates S (n, d), forward mode."""
-    dtype = plan.dtype
-    g, flags, G = batch_value_and_grad(gradient_config(plan.config), plan.stride, field, b.layout, plan.params,
-                                       plan.basis,
+    dtype, k = plan.dtype, MARGIN_KINDS.index(field.removeprefix("margin_"))
+    g, flags, G = batch_value_and_grad(gradient_config(plan.config), plan.stride, b.layout, plan.params, plan.basis,
                                        plan.nominal, jnp.asarray(b.lo, dtype), jnp.asarray(b.hi, dtype),
                                        jnp.asarray(S, dtype), jnp.asarray(key, jnp.uint32))
-    return np.asarray(g, np.float64), np.asarray(flags), np.asarray(G, np.float64)
+    return np.asarray(g, np.float64)[:, k], np.asarray(flags), np.asarray(G, np.float64)[:, k]
 
 
 def _worst_first(g: np.ndarray) -> np.ndarray:
@@ -293,6 +294,8 @@ def falsify(sweep_case: block.Sweep, plan: block.Plan, settings: FalsifySettings
         S = np.clip(np.asarray(optax.apply_updates(jnp.asarray(S), updates), np.float64), 0.0, 1.0)
         if progress is not None:
             progress("gradient", it, min(p.margin for p in best))
+        if fallback.all():  # no start has a gradient to follow: on to CMA-ES
+            break
 
     # 3. CMA-ES where the gradient could not go on
     stalled = [k for k in range(len(best)) if fallback[k] and not np.isneginf(best[k].margin)]
