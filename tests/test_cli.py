@@ -23,6 +23,15 @@ def test_help_lists_subcommands():
     assert out.returncode == 0 and "--config" in out.stdout and "--out" in out.stdout
 
 
+def test_a_reader_that_leaves_the_pipe_early_is_no_error():
+    """`jaxhybrid config | head`, at its sharpest: a reader that closes the pipe before the first line
+    (`true` reads nothing and exits while Python starts); the command ends with 0 and says nothing on
+    stderr (no "Broken pipe", no traceback)."""
+    out = subprocess.run(f"{sys.executable} -m jaxhybrid config | true; exit ${{PIPESTATUS[0]}}", shell=True,
+                         executable="/bin/bash", capture_output=True, text=True)
+    assert out.returncode == 0 and out.stderr == "", (out.returncode, out.stderr)
+
+
 def test_the_margin_flag_names_every_failure_kind():
     """--margin's help names the kinds the config checks (metrics.MARGIN_KINDS; the parser imports no JAX)."""
     from jaxhybrid.app.cli import MARGIN_NAMES

@@ -311,6 +311,8 @@ def main(argv=None) -> int:
                 else "configuration error")
         print(f"jaxhybrid {args.command}: {kind}: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # stdout's reader left (`| head`): not a file-system error (entry() ends quietly)
+        raise
     except OSError as e:  # the disk is full, the folder became read-only, ...: what is written is kept
         print(f"jaxhybrid {args.command}: {write_error(e, getattr(args, 'out', None))}", file=sys.stderr)
         return 2
@@ -342,11 +344,22 @@ def entry() -> None:
         print("jaxhybrid: interrupted; what was finished is kept: rerun the same command to resume",
               file=sys.stderr)
         rc = 130
+    except BrokenPipeError:  # `jaxhybrid config | head`: the reader left; nothing more to say
+        _quiet_stdout()
+        rc = 0
     if threading.active_count() > 1:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(rc)
     sys.exit(rc)
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush into a closed pipe raises
+    nothing (the Python documentation's recipe for SIGPIPE)."""
+    import os
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
 
 
 def _check_paths(args) -> None:
