@@ -89,6 +89,8 @@ def run(out_dir, sweep_case: block.Sweep, progress: bool = True, figures: bool =
     out = Path(out_dir)
     fmt = tables.table_format(table_format)
     t_start = time.perf_counter()
+    # the config's [rare] estimator is not part of a search (nor of its snapshot and fingerprint)
+    sweep_case = sweep_case._replace(rare={**(sweep_case.rare or {}), "method": "mc"})
     settings = settings_of(sweep_case)
     search.check_search(sweep_case, settings)
     b = search.box(sweep_case, settings.z_box)
@@ -194,8 +196,8 @@ def _finish(out, sweep_case, settings, result, record, plan, fmt, figures, compu
 
 def headline(summary: dict, out, fmt: str = "csv") -> str:
     w = summary["worst"][0]
-    what = (f"fails ({w['status']})" if w["failed"] else "nothing failed: the largest failure found is the "
-            "smallest margin")
+    what = (f"fails ({w['status']})" if w["failed"] else "nothing failed (every margin found is positive; this "
+            "is the closest the search came)")
     return (f"wrote {out}/worst.{fmt}, history.{fmt}, worst_1.toml .. worst_{len(summary['worst'])}.toml, "
             f"summary.json and report.md ({summary['run']['wall_s']:.1f} s, {summary['simulations']} simulations)\n"
             f"worst margin_{summary['margin']} = {w['margin']:.4g}: {what}; found by {w['found_by']}\n"
