@@ -77,3 +77,20 @@ def kinematics_tool(loaded, q):
     from jaxhybrid.robot import kinematics
     return np.asarray(kinematics.tool_position(loaded.robot, jnp.asarray(q, jnp.float32),
                                                jnp.asarray(loaded.a_k, jnp.float32)))
+
+
+def test_a_config_that_passed_is_not_checked_again_and_any_changed_digit_is(monkeypatch):
+    """posture.check remembers the configs that passed (a resolve repeats it): the same resolved
+    config and arm skip the Newton path, a config with one number changed in its last digits (or
+    given as a numpy array) is checked."""
+    import numpy as np
+    cfg = config.resolve()
+    loaded = config.load_robot(cfg["robot"])
+    posture.check(cfg, loaded)  # passed (the default config is valid)
+    calls = []
+    monkeypatch.setattr(posture, "_check", lambda c, arm: calls.append(c))
+    posture.check(cfg, loaded)
+    assert calls == []
+    other = {**cfg, "scenario": {**cfg["scenario"], "links": np.asarray(cfg["scenario"]["links"]) * (1 + 1e-13)}}
+    posture.check(other, loaded)
+    assert len(calls) == 1

@@ -70,7 +70,8 @@ def _key(cfg: dict, loaded) -> str:
     """What the checks read: the resolved config and the arm as loaded (its chain, parameters, home
     posture and limits; the model's file is read into ``loaded``)."""
     home = None if loaded.theta0 is None else loaded.theta0.tolist()
-    return json.dumps(cfg, sort_keys=True, default=str) + repr((loaded.robot, loaded.a_k.tolist(), home,
+    whole = lambda x: np.asarray(x).tolist() if isinstance(x, (np.ndarray, np.generic)) else repr(x)  # every digit
+    return json.dumps(cfg, sort_keys=True, default=whole) + repr((loaded.robot, loaded.a_k.tolist(), home,
                                                                 loaded.limits, loaded.site_id, loaded.qpos_index,
                                                                 loaded.body_ids, loaded.mount, loaded.source))
 
