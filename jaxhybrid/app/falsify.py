@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..files import write_text
-from ..loop import metrics
+from ..loop.metrics import status_name
 from ..loop.scenario import drawable_settings, number_section
 from ..sweep import block
 from ..tune import falsify as search
@@ -76,10 +76,6 @@ def worst_config(sweep_case: block.Sweep, values: dict) -> dict:
                 ratio = np.divide(s * nom, drawn, out=np.broadcast_to(s, drawn.shape).copy(), where=drawn != 0)
                 cfg["scenario"][scale] = ratio.tolist() if ratio.ndim else float(ratio)
     return cfg
-
-
-def _status(flags: int) -> str:
-    return metrics.status_name(flags)
 
 
 def run(out_dir, sweep_case: block.Sweep, progress: bool = True, figures: bool = True, table_format: str = "csv",
@@ -155,7 +151,7 @@ def worst_table(result: search.Result) -> dict:
     S = np.stack([p.s for p in result.points])
     X = result.box.lo + S * (result.box.hi - result.box.lo)
     cols = {"rank": np.arange(1, len(result.points) + 1), "start": [p.start for p in result.points],
-            "margin": [p.margin for p in result.points], "status": [_status(p.flags) for p in result.points],
+            "margin": [p.margin for p in result.points], "status": [status_name(p.flags) for p in result.points],
             "found_by": [p.found_by for p in result.points], "batch": [p.tag for p in result.points]}
     cols.update({name: X[:, i] for i, name in enumerate(names)})
     return cols
@@ -168,12 +164,13 @@ def _finish(out, sweep_case, settings, result, record, plan, fmt, figures, compu
     for rank, p in enumerate(result.points, 1):
         name = f"worst_{rank}.toml"
         head = (f"# jaxhybrid falsify {out.name}: worst point {rank} of {len(result.points)} (start {p.start}, "
-                f"found by {p.found_by}): margin_{settings.margin} = {p.margin:.6g}, status {_status(p.flags)}\n"
+                f"found by {p.found_by}): margin_{settings.margin} = {p.margin:.6g}, status {status_name(p.flags)}\n"
                 f"# run it: jaxhybrid reproduce --config {out / name} --runs paper "
                 f"--out runs/{out.name}_worst_{rank}\n")
         write_text(out / name, head + config_mod.to_toml(worst_config(sweep_case, p.values)))
-        worst.append({"rank": rank, "config": name, "start": p.start, "margin": p.margin, "status": _status(p.flags),
-                      "failed": bool(p.margin < 0), "found_by": p.found_by, "batch": p.tag,
+        worst.append({"rank": rank, "config": name, "start": p.start, "margin": p.margin,
+                      "status": status_name(p.flags), "failed": bool(p.margin < 0), "found_by": p.found_by,
+                      "batch": p.tag,
                       "values": {k: np.asarray(v).tolist() for k, v in p.values.items()}})
     cfg = sweep_case.cfg
     summary = {

@@ -44,6 +44,7 @@ from ..errors import ConfigError
 from ..loop import rollout, scenario
 from ..loop.metrics import MARGIN_KINDS
 from ..sweep import block, uncertainty
+from .cmaes import default_popsize as cma_popsize  # CMA-ES's default population
 
 
 class FalsifySettings(NamedTuple):
@@ -307,11 +308,6 @@ def falsify(sweep_case: block.Sweep, plan: block.Plan, settings: FalsifySettings
     points = [p._replace(values={k: v[j] for k, v in values.items()}) for j, p in enumerate(points)]
     n_grad = sum(len(x.S) for x in batches if x.grad.shape[1])
     return Result(points, history, b, sum(len(x.S) for x in batches), n_grad, batches)
-
-
-def cma_popsize(d: int) -> int:
-    """CMA-ES's default population, 4 + floor(3 ln d) (Hansen 2016, Table 1)."""
-    return 4 + int(3 * np.log(max(d, 1)))
 
 
 def _cma(settings, b, stalled, best, run, keep, history, progress):
