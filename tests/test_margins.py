@@ -9,6 +9,7 @@ from types import SimpleNamespace as NS
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxhybrid.loop import metrics
 from jaxhybrid.loop.base import LoopConfig
@@ -36,7 +37,9 @@ def _run(key):
         touched, switched = k >= k_switch, k == k_switch  # the controller's contact from step k_switch on
         f_n = jnp.where(touched, 10.0 * (1.0 - dip * jnp.sin(w * t) ** 2), approach * THRESHOLD * jnp.sin(t))
         out = NS(e_p=z3, f_d=jnp.asarray(10.0), e_q=jnp.array([1.0, 0, 0, 0]), u=z3, f_n=f_n)
-        contact = NS(n_in=jnp.array([1.0, 0, 0]), depth=jnp.asarray(0.0), f_n=jnp.where(touched, f_n, 0.0))
+        # the penetration of a 1e4-N/m spring: a separation (d < 0) exactly where the force dips below 0
+        contact = NS(n_in=jnp.array([1.0, 0, 0]), depth=jnp.where(touched, f_n / 1e4, -0.01),
+                     f_n=jnp.where(touched, f_n, 0.0))
         raw = load0 * (1.0 + 0.2 * jnp.sin(1.7 * t + 3 * u[7]))
         load = jnp.minimum(raw, 1.0)  # a clipped torque sits at its limit
         range_margin = r0 + 0.05 * jnp.sin(2.3 * t + 3 * u[8])
@@ -53,8 +56,15 @@ def _run(key):
     return metrics.summarize(LC, acc, ode, t, jnp.ones((5, 3)), jnp.ones(5) * 1e4, jnp.ones(3), jnp.asarray(1e4))
 
 
-def test_each_margin_is_negative_exactly_when_its_kind_is_flagged(x64):
-    s = jax.jit(jax.vmap(_run))(jax.random.split(jax.random.PRNGKey(0), 512))
+@pytest.fixture(scope="module")
+def runs():
+    """The 512 runs, float64 (x64 stays on for the tests that use them: conftest's _precision)."""
+    jax.config.update("jax_enable_x64", True)
+    return jax.jit(jax.vmap(_run))(jax.random.split(jax.random.PRNGKey(0), 512))
+
+
+def test_each_margin_is_negative_exactly_when_its_kind_is_flagged(runs):
+    s = runs
     flags = np.asarray(s.flags)
     for bit, kind in metrics.STATUS_KINDS:
         g = np.asarray(getattr(s, f"margin_{kind}"))
@@ -74,3 +84,28 @@ def test_a_non_finite_draw_has_every_margin_at_minus_inf(x64):
                                   jnp.asarray(0.0))
     assert all(float(v) == -np.inf for v in bad.values())
     assert np.isfinite(float(s.margin_any))
+
+
+def test_the_contact_lost_margin_ranks_whole_steps_lost_then_the_separation(runs):
+    """Below its first step the counted margin b = 1 - lost / contact_loss_s would tie every run
+    that lost the same whole steps (subset simulation's levels then stall on a step: docs/rare.md).
+    The refined margin ranks runs by (steps lost, deepest separation h), lexicographically, and
+    stays in its step's band: (b, b + delta / 2] while b >= 0, [b - delta / 2, b) below, delta =
+    dt / contact_loss_s, with the closed form of failure_margins' docstring."""
+    k = np.rint(np.asarray(runs.lost_contact_s) / LC.dt).astype(int)
+    h, g = np.asarray(runs.peak_separation_m), np.asarray(runs.margin_contact_lost)
+    lost = k > 0
+    assert len(set(k[lost])) >= 4 and np.all(h[lost] > 0)  # several bands, each with separations
+    assert np.all(g[~lost] > g[lost].max())  # nothing lost ranks above any loss
+    order = np.lexsort((h[lost], k[lost]))
+    ranked = g[lost][order]
+    assert np.all(np.diff(ranked) < 0)  # strictly decreasing in (k, h): no ties left
+    delta = LC.dt / LC.contact_loss_s
+    b = (LC.contact_loss_s - k * LC.dt) / LC.contact_loss_s
+    s = h / (h + metrics.SEPARATION_SCALE)
+    expect = np.where(b >= 0, b + 0.5 * delta * (1 - s), b - 0.5 * delta * s)
+    np.testing.assert_allclose(g[lost], expect[lost], rtol=0, atol=1e-12)
+    above, below = lost & (b >= 0), lost & (b < 0)
+    assert above.any() and below.any()
+    assert np.all((g[above] > b[above]) & (g[above] <= b[above] + delta / 2))
+    assert np.all((g[below] < b[below]) & (g[below] >= b[below] - delta / 2))

@@ -84,8 +84,11 @@ FALSIFY_SCHEMA = {
                            0.0, 1.0, lo_open=True),
     "z_box": Field(3.0, "the box of an unbounded distribution: a normal's mean +- z_box std, a lognormal's median "
                    "exp(+-z_box sigma) (bounded ones: their [low, high])", 0.0, 10.0, lo_open=True),
-    "cma_generations": Field(10, "CMA-ES generations for a start whose gradient was zero or not finite (0: none)",
-                             0, 10000, kind="int"),
+    "patience": Field(5, "a start whose lowest margin has not gone down for this many gradient iterations falls "
+                      "back to CMA-ES (a margin that steps, such as contact_lost's whole milliseconds, can stall "
+                      "the gradient inside one step)", 1, 10000, kind="int"),
+    "cma_generations": Field(10, "CMA-ES generations for a start whose gradient was zero or not finite, or that "
+                             "stalled (patience) (0: none)", 0, 10000, kind="int"),
     "cma_sigma": Field(0.2, "CMA-ES's initial step in the box's unit coordinates", 0.0, 1.0, lo_open=True),
     "seed": Field(0, "seed of CMA-ES's random numbers", 0, 2**31 - 1, kind="int"),
 }

@@ -52,6 +52,7 @@ class Accumulators(NamedTuple):
     peak_load: jax.Array           # max actuator load in the window (|tau_i| / limit_i, |qd_i| / rated_i)
     saturated_window_s: jax.Array  # time saturated in the window [s] (what flags saturated)
     min_range: jax.Array           # min range margin of the joints (loop.base.range_margin; inf: none)
+    peak_separation: jax.Array     # max -d while the controller is in contact, d the true penetration [m]
 
 
 class CostIntegrals(NamedTuple):
@@ -74,7 +75,7 @@ def init_accumulators(dtype) -> Accumulators:
     inf = jnp.full((), jnp.inf, dtype)
     return Accumulators(z, z, z, z, z, z, z, jnp.full((), jnp.nan, dtype), z,
                         inf, jnp.zeros((), jnp.int32), z, z, z, z,
-                        CostIntegrals(z, z, z, z, z, z), z, z, inf, -inf, z, z, inf)
+                        CostIntegrals(z, z, z, z, z, z), z, z, inf, -inf, z, z, inf, z)
 
 
 def all_finite(tree) -> jax.Array:
@@ -201,6 +202,8 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
         saturated_window_s=acc.saturated_window_s + jnp.where(sat & ss, config.dt, 0.0),
         min_range=(acc.min_range if range_margin is None
                    else jnp.where(ok, jnp.minimum(acc.min_range, range_margin), acc.min_range)),
+        peak_separation=jnp.where(ctrl_state.in_contact & ok, jnp.maximum(acc.peak_separation, sep),
+                                  acc.peak_separation),
     )
 
 
@@ -238,6 +241,7 @@ class Summary(NamedTuple):
     k_hat_s_rel_err: jax.Array
     min_sigma_jhat: jax.Array
     lost_contact_s: jax.Array
+    peak_separation_m: jax.Array        # the deepest separation while in contact [m] (0: none)
     peak_sigma: jax.Array               # steady-state peak |sigma| [rad/s] (cascade only)
     rms_sigma: jax.Array
     peak_tau_Nm: jax.Array              # peak |tau_i| over the run (cascade only)
@@ -264,6 +268,7 @@ class Summary(NamedTuple):
     flags: jax.Array
 
 
+SEPARATION_SCALE = 1e-3  # [m] the contact_lost margin's separation h enters as h / (h + this)
 MARGIN_KINDS = ("any",) + tuple(name for _, name in STATUS_KINDS)  # [rare] margin's choices
 
 
@@ -274,8 +279,13 @@ def failure_margins(config, acc: Accumulators, flags, window) -> dict:
 
     - singular: (min sigma_min(J_hat) - sigma_singular) / sigma_singular;
     - joint_limit: the joints' smallest range margin (loop.base.range_margin; inf without ranges);
-    - contact_lost: (contact_loss_s - time out of contact) / contact_loss_s + min(f_n / f_d, 1)^+
-      (the smallest normal force after first contact, relative, while nothing was lost);
+    - contact_lost: b = (contact_loss_s - time out of contact) / contact_loss_s, which steps by
+      delta = dt / contact_loss_s, refined inside a step: + min(f_n / f_d, 1)^+ (the smallest normal
+      force after first contact, relative) while nothing was lost; + delta (1 - s) / 2 once
+      something was (b >= 0); b - delta s / 2 once too much was (b < 0); s = h / (h + SEPARATION_SCALE)
+      in [0, 1), h the deepest separation while in contact. So draws that lose the same whole steps
+      are ranked by how far the tool left the surface (subset simulation's levels read the ranking,
+      which does not depend on SEPARATION_SCALE), no band reaches the next and the sign is b's;
     - no_contact: (T - t_contact) / T after the controller's contact, else the peak measured
       normal force of the approach relative to the contact threshold, minus 1 (< 0);
     - too_short: (window - required) / min_window, required the flag's min_window - dt / 2;
@@ -288,12 +298,11 @@ def failure_margins(config, acc: Accumulators, flags, window) -> dict:
     dt = config.dt
     bad = (flags & NON_FINITE) != 0
     switched = ~jnp.isnan(acc.t_contact)
-    allowed = max(config.contact_loss_s, dt)
     g = {
         "non_finite": jnp.where(bad, -inf, inf),
         "singular": (acc.min_sigma - config.sigma_singular) / config.sigma_singular,
         "joint_limit": acc.min_range,
-        "contact_lost": (config.contact_loss_s - acc.lost_time) / allowed + jnp.clip(acc.min_force_ratio, 0.0, 1.0),
+        "contact_lost": _contact_lost_margin(config, acc),
         "no_contact": jnp.where(switched, (config.horizon - jnp.nan_to_num(acc.t_contact)) / config.horizon,
                                 jnp.minimum(acc.peak_approach, -tiny)),
         "too_short": (window - required_window(config)) / max(config.min_window, dt),
@@ -301,6 +310,18 @@ def failure_margins(config, acc: Accumulators, flags, window) -> dict:
     }
     g = {k: jnp.where(bad, -inf, v.astype(dtype)) for k, v in g.items()}
     return {"any": jnp.min(jnp.stack(list(g.values()))), **g}
+
+
+def _contact_lost_margin(config, acc: Accumulators):
+    """The contact_lost margin of :func:`failure_margins`: the counted time out of contact, refined
+    inside one step by the smallest force (nothing lost) or the deepest separation (something lost)."""
+    allowed = max(config.contact_loss_s, config.dt)
+    delta = config.dt / allowed
+    b = (config.contact_loss_s - acc.lost_time) / allowed
+    h = acc.peak_separation
+    s = h / (h + SEPARATION_SCALE)
+    kept = jnp.where(acc.lost_time > 0, 0.5 * delta * (1.0 - s), jnp.clip(acc.min_force_ratio, 0.0, 1.0))
+    return jnp.where(b >= 0, b + kept, b - 0.5 * delta * s)
 
 
 def required_window(config) -> float:
@@ -335,7 +356,7 @@ def summarize(config, acc: Accumulators, final_ode, rec_t, rec_a_hat, rec_k_hat,
         t_contact_s=acc.t_contact, settle_time_s=jnp.max(settle), settle_time_per_param_s=settle,
         a_hat_final=final_ode.a_hat, k_hat_s_final=k_hat, a_true=a_true, k_s_true=k_s_true,
         a_hat_rel_err=(final_ode.a_hat - a_true) / a_true, k_hat_s_rel_err=(k_hat - k_s_true) / k_s_true,
-        min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time,
+        min_sigma_jhat=acc.min_sigma, lost_contact_s=acc.lost_time, peak_separation_m=acc.peak_separation,
         peak_sigma=ss(acc.peak_sigma), rms_sigma=jnp.sqrt(acc.sum_sigma2 / n), peak_tau_Nm=acc.peak_tau,
         saturated_s=acc.saturated_s, torque_saturated_s=acc.torque_saturated_s,
         rate_saturated_s=acc.rate_saturated_s, steady_window_s=window, flags=flags,

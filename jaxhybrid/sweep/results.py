@@ -14,7 +14,7 @@ SUMMARY_METRICS = ("peak_xi_m", "rms_xi_m", "peak_force_err_N", "rms_force_err_N
                    "t_contact_s", "settle_time_s", "k_hat_s_rel_err", "a_hat_rel_err", "min_sigma_jhat",
                    "lost_contact_s", "peak_sigma", "rms_sigma", "peak_tau_Nm", "saturated_s", "steady_window_s")
 TABLE_EXTRA = ("settle_time_per_param_s", "a_hat_final", "k_hat_s_final", "cost_xi2", "cost_force_err2",
-               "cost_eqv2", "cost_effort2", "cost_separation2", "cost_singular") + MARGIN_COLUMNS
+               "cost_eqv2", "cost_effort2", "cost_separation2", "cost_singular", "peak_separation_m") + MARGIN_COLUMNS
 
 
 def settle_names(n: int) -> list[str]:

@@ -15,10 +15,12 @@ where the projection onto the box is a clip:
    one rollout: no residual is kept, so the memory is the forward pass's at any horizon)
    through the sweep's rollout (:func:`jaxhybrid.loop.rollout.rollout_metrics`);
 3. **gradient-free fallback**: a start whose gradient was zero or not finite at some iteration
-   (a margin flat there, a counted time, a discrete switch, a rollout that went non-finite)
-   continues with CMA-ES (the ``cma`` package, bounded to the unit box) from its best point
-   for ``cma_generations`` generations; the populations of all such starts form one batch. The
-   gradient phase ends early once every start has fallen back.
+   (a margin flat there, a counted time, a discrete switch, a rollout that went non-finite), or
+   whose lowest margin has not gone down for ``patience`` iterations (the gradient inside one
+   step of a margin that steps, such as contact_lost's whole milliseconds: it ranks the points of
+   a step, but cannot see the next one), continues with CMA-ES (the ``cma`` package, bounded to
+   the unit box) from its best point for ``cma_generations`` generations; the populations of all
+   such starts form one batch. The gradient phase ends early once every start has fallen back.
 
 Each start keeps its best point (the lowest margin evaluated on its path, with its flags and how
 it was found). Every rollout uses one noise realisation, ``PRNGKey(scenario.noise_seed)``: the
@@ -56,6 +58,7 @@ class FalsifySettings(NamedTuple):
     iterations: int = 20
     learning_rate: float = 0.05
     z_box: float = 3.0
+    patience: int = 5
     cma_generations: int = 10
     cma_sigma: float = 0.2
     seed: int = 0
@@ -282,14 +285,18 @@ def falsify(sweep_case: block.Sweep, plan: block.Plan, settings: FalsifySettings
     opt = optax.adam(settings.learning_rate)
     state = opt.init(jnp.asarray(S))
     fallback = np.zeros(len(S), bool)
+    since = np.zeros(len(S), int)  # gradient iterations since a start's lowest margin last went down
     for it in range(1, settings.iterations + 1):
         batch = run(f"gradient {it}", S, True)
         usable = _usable(batch.margin, batch.grad)
         fallback |= ~usable
         for k in range(len(S)):
+            was = best[k].margin
             keep(k, S[k], batch.margin[k], batch.flags[k], "gradient", batch.tag)
+            since[k] = 0 if best[k].margin < was else since[k] + 1
             history.append({"stage": "gradient", "step": it, "start": k, "margin": float(batch.margin[k]),
                             "best": best[k].margin, "grad_norm": float(np.linalg.norm(batch.grad[k]))})
+        fallback |= since >= settings.patience
         G = np.where(usable[:, None], batch.grad, 0.0)
         updates, state = opt.update(jnp.asarray(G), state)
         S = np.clip(np.asarray(optax.apply_updates(jnp.asarray(S), updates), np.float64), 0.0, 1.0)
