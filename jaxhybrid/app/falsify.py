@@ -85,26 +85,7 @@ def run(out_dir, sweep_case: block.Sweep, progress: bool = True, figures: bool =
     out = Path(out_dir)
     fmt = tables.table_format(table_format)
     t_start = time.perf_counter()
-    # the config's [rare] estimator is not part of a search (nor of its snapshot and fingerprint)
-    sweep_case = sweep_case._replace(rare={**(sweep_case.rare or {}), "method": "mc"})
-    settings = settings_of(sweep_case)
-    search.check_search(sweep_case, settings)
-    b = search.box(sweep_case, settings.z_box)
-
-    def check(values):
-        n = np.arange(len(next(iter(values.values()))))
-        uncertainty.check_values(values, sweep_case.cfg, n)
-        uncertainty.check_estimates(values, sweep_case.cfg["scenario"], sweep_case.cfg["controller"],
-                                    sweep_case.model.estimates, n)
-
-    try:  # the box's corners, before anything compiles
-        check(b.values(np.stack([np.zeros(b.dimension), np.ones(b.dimension)])))
-    except ConfigError as exc:
-        raise ConfigError(f"{exc} (falsify searches the box's corners, draw 0 the lower one and draw 1 the upper "
-                          f"one; narrow the distribution, or falsify.z_box for an unbounded one)",
-                          field=exc.field) from None
-    if not sweep_case.settings["block"]:
-        sweep_case = sweep_case._replace(settings={**sweep_case.settings, "block": settings.screen})
+    sweep_case, settings, b = preflight(sweep_case)
     plan = block.plan(sweep_case)
     extra = {"falsify": sweep_case.falsify}
     with run_folder.claim(out, "falsify", exclusive=True):
@@ -137,6 +118,33 @@ def run(out_dir, sweep_case: block.Sweep, progress: bool = True, figures: bool =
     if progress:
         print(headline(summary, out, fmt))
     return summary
+
+
+def preflight(sweep_case: block.Sweep) -> tuple[block.Sweep, search.FalsifySettings, search.Box]:
+    """The search's checks, before anything compiles (the settings, the box and its corners'
+    values): (the sweep as searched, the settings, the box). The config's [rare] estimator is not
+    part of a search (nor of its snapshot and fingerprint); the block defaults to half the screen
+    in whole vector lanes (:func:`jaxhybrid.sweep.block.split_width`)."""
+    sweep_case = sweep_case._replace(rare={**(sweep_case.rare or {}), "method": "mc"})
+    settings = settings_of(sweep_case)
+    search.check_search(sweep_case, settings)
+    b = search.box(sweep_case, settings.z_box)
+
+    def check(values):
+        n = np.arange(len(next(iter(values.values()))))
+        uncertainty.check_values(values, sweep_case.cfg, n)
+        uncertainty.check_estimates(values, sweep_case.cfg["scenario"], sweep_case.cfg["controller"],
+                                    sweep_case.model.estimates, n)
+
+    try:  # the box's corners
+        check(b.values(np.stack([np.zeros(b.dimension), np.ones(b.dimension)])))
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (falsify searches the box's corners, draw 0 the lower one and draw 1 the upper "
+                          f"one; narrow the distribution, or falsify.z_box for an unbounded one)",
+                          field=exc.field) from None
+    if not sweep_case.settings["block"]:  # the screen in two cells (two devices at once)
+        sweep_case = sweep_case._replace(settings={**sweep_case.settings, "block": block.split_width(settings.screen)})
+    return sweep_case, settings, b
 
 
 def _defaults_like(sweep_case: block.Sweep) -> block.Sweep:

@@ -43,11 +43,12 @@ def settings_of(sweep_case: block.Sweep) -> rare_study.RareSettings:
 
 
 def batch_width(settings: rare_study.RareSettings) -> int:
-    """The block width of a study: subset's chains per step (N p0: every chain step fills it), or
-    CE's samples per iteration, at most block.MAX_AUTO_BLOCK."""
+    """The block width of a study: subset's chains per step (N p0) or CE's samples per iteration,
+    split in two cells of whole vector lanes (:func:`jaxhybrid.sweep.block.split_width`: two
+    devices run a chain step at once)."""
     s = settings.subset
     n = round(s.samples_per_level * s.level_probability) if settings.method == "subset" else settings.ce.samples
-    return int(min(n, block.MAX_AUTO_BLOCK))
+    return block.split_width(n)
 
 
 class FolderCache(BatchStore):

@@ -19,14 +19,16 @@ numbers with a leading axis and every other scenario number once, unbatched.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import SingleDeviceSharding
 
 from ..errors import ConfigError
-from ..loop import rollout, scenario
+from ..loop import devices, rollout, scenario
 from . import uncertainty
 
 
@@ -73,6 +75,16 @@ block_program = jax.jit(_block, static_argnums=(0, 1, 2))
 
 IN_FLIGHT_PER_DEVICE = 1  # blocks in flight per device (sweep.executor: one worker thread each)
 MAX_AUTO_BLOCK = 1024
+SPLIT_CELLS = 2  # the cells a study's or a search's batch is cut into (split_width)
+
+
+def split_width(n: int, cells: int = SPLIT_CELLS) -> int:
+    """The block width of the batches of n draws a rare-event study or falsify runs (through
+    :func:`run_values`): ``cells`` cells of whole vector lanes (``devices.LANES``), at most
+    MAX_AUTO_BLOCK, so that two devices run a batch at once. It does not depend on the device
+    count (a draw's bits depend on its lane: module docstring)."""
+    per = -(-n // cells)
+    return int(min(-(-per // devices.LANES) * devices.LANES, MAX_AUTO_BLOCK))
 # Copies of the per-draw results held at once while a finished sweep's report is built (the
 # chunks, their concatenation, the table's columns).
 RESULT_COPIES = 3
@@ -203,10 +215,16 @@ def numbers_for(sweep_case: Sweep, plan: Plan, indices) -> tuple[scenario.Scenar
     The drawn fields have a leading draw axis; the others are the plan's nominal, unbatched."""
     values = uncertainty.draw_values(sweep_case.model, scenario.drawable_settings(sweep_case.cfg),
                                      sweep_case.settings["seed"], indices)
-    fields = {name: (values[name].astype(plan.dtype) if name in plan.drawn else getattr(plan.nominal, name))
-              for name in scenario.ScenarioNumbers._fields}
-    return (scenario.ScenarioNumbers(**fields), uncertainty.noise_keys(sweep_case.settings["seed"], indices,
-                                                                       sweep_case.model), values)
+    return (numbers_of(plan, values), uncertainty.noise_keys(sweep_case.settings["seed"], indices, sweep_case.model),
+            values)
+
+
+def numbers_of(plan: Plan, values: dict) -> scenario.ScenarioNumbers:
+    """The numbers of draws given by their drawn values ({name: (n, *shape)}, every field of
+    ``plan.drawn``): those in the plan's dtype with their draw axis, the rest the plan's nominal."""
+    return scenario.ScenarioNumbers(**{name: (np.asarray(values[name]).astype(plan.dtype) if name in plan.drawn
+                                              else getattr(plan.nominal, name))
+                                       for name in scenario.ScenarioNumbers._fields})
 
 
 def batched(plan: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.ScenarioNumbers:
@@ -217,21 +235,47 @@ def batched(plan: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.S
         for k, v in numbers._asdict().items()})
 
 
-def run_values(plan: Plan, values: dict, keys) -> dict:
+def run_values(plan: Plan, values: dict, keys, devices=None) -> dict:
     """The per-draw results (host arrays by Summary field) of draws given by their drawn values
     ({name: (n, *shape)}, every field of ``plan.drawn``) and noise keys ((n, 2), or one (2,) for
-    all): the block program over cells of ``plan.block`` lanes, the last one padded (:func:`pad`)."""
+    all): the block program over cells of ``plan.block`` lanes, the last one padded (:func:`pad`),
+    draw k in lane k mod block of cell k // block. The cells run on the local devices at once
+    (``devices``; default all), one cell in flight per device, as the sweep's executor runs them:
+    the bits do not depend on the device count (a draw's lane does not move)."""
     n = len(next(iter(values.values())))
     keys = np.asarray(keys, np.uint32)
     keys = np.tile(keys, (n, 1)) if keys.ndim == 1 else keys
-    out = []
-    for at in range(0, n, plan.block):
+    starts = list(range(0, n, plan.block))
+    devs = list(devices or jax.local_devices())[:len(starts)]
+    placed = {d: (jax.device_put(plan.params, SingleDeviceSharding(d)),
+                  jax.device_put(plan.basis, SingleDeviceSharding(d))) for d in devs}
+
+    def run_cell(dev, at):
         m = min(plan.block, n - at)
-        fields = {name: (np.asarray(values[name][at:at + m]).astype(plan.dtype) if name in plan.drawn
-                         else getattr(plan.nominal, name)) for name in scenario.ScenarioNumbers._fields}
-        nums, k = pad(plan, scenario.ScenarioNumbers(**fields), keys[at:at + m], plan.block)
-        summ, _ = block_program(plan.config, plan.stride, plan.drawn, plan.params, plan.basis, nums, k)
-        out.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], summ._asdict()))
+        cell = {name: values[name][at:at + m] for name in plan.drawn}
+        nums, k = pad(plan, numbers_of(plan, cell), keys[at:at + m], plan.block)
+        put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
+        summ, _ = block_program(plan.config, plan.stride, plan.drawn, *placed[dev], put(nums), put(k))
+        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], summ._asdict())
+
+    if len(devs) == 1:
+        out = [run_cell(devs[0], at) for at in starts]
+    else:  # one worker thread per device takes the next cell (XLA releases the GIL while it runs)
+        from concurrent.futures import ThreadPoolExecutor
+        todo, lock = iter(starts), threading.Lock()
+
+        def worker(dev):
+            got = []
+            while True:
+                with lock:
+                    at = next(todo, None)
+                if at is None:
+                    return got
+                got.append((at, run_cell(dev, at)))
+
+        with ThreadPoolExecutor(len(devs)) as pool:
+            done = [r for f in [pool.submit(worker, d) for d in devs] for r in f.result()]
+        out = [r for _, r in sorted(done, key=lambda x: x[0])]
     return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
 
 
