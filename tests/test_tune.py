@@ -22,7 +22,7 @@ from jaxhybrid.app import cli, config, tune
 from jaxhybrid.app.tables import cell
 from jaxhybrid.loop import devices, rollout
 from jaxhybrid.sweep import block, statistics
-from jaxhybrid.tune import gain_space, objective, optimizer
+from jaxhybrid.tune import cmaes, gain_space, objective, optimizer
 from jaxhybrid.errors import ConfigError
 
 # The paper's step start (task.start = "step"): the Lissajous' 0.1-m offset excites the tangential
@@ -431,6 +431,102 @@ def test_cmaes_is_deterministic_respects_the_box_and_resumes(tiny, tmp_path):
         assert not np.allclose(z["opt.0000"][0], X[0])
 
 
+# One adversarial round on the tiny scenario: 2 iterations per phase; falsify from the 2 worst of 4
+# screened draws, 2 gradient steps, one CMA-ES generation for a start that stalls.
+ADVERSARIAL = {"tune": {"iterations": 2, "adversarial_rounds": 1, "adversarial_points": 2},
+               "falsify": {"starts": 2, "screen": 4, "iterations": 2, "patience": 1, "cma_generations": 1}}
+
+
+def test_an_adversarial_round_trains_on_the_worst_points_found_and_resumes(tiny, tmp_path):
+    """tune.adversarial_rounds = 1: phase 0 is the plain run's (the same rows); round 1's falsify
+    searches the training box with phase 0's selected gains (its snapshot holds them) and its 2
+    worst points join every batch of phase 1 (2 + 2 draws: the recorded loss is the aggregate over
+    the training draws and those points' values), which starts from those gains; a run cut
+    inside phase 1 resumes to the identical history and gains."""
+    tn = tune.resolve(TINY, ADVERSARIAL)
+    res = tune.run(tmp_path / "whole", tn, progress=False, evaluate=False, figures=False)
+    rows = _rows(tmp_path / "whole" / "history.csv")
+    assert [(r["iteration"], r["round"], r["draws"]) for r in rows] == \
+        [("1", "0", "2"), ("2", "0", "2"), ("3", "1", "4"), ("4", "1", "4")]
+    plain = tune.resolve(TINY, {"tune": {"iterations": 2}})
+    tune.run(tmp_path / "plain", plain, progress=False, evaluate=False, figures=False)
+    assert _rows(tmp_path / "plain" / "history.csv") == rows[:2]
+    (adv,) = res["adversarial"]
+    folder = tmp_path / "whole" / adv["folder"]
+    assert adv["round"] == 1 and folder == tmp_path / "whole" / "adversarial" / "round_1"
+    snap = config.load_toml(folder / "config.toml")
+    assert {k: snap["gains"][k] for k in adv["gains"]} == adv["gains"]
+    labels = tn.space.labels()
+    best = min(rows[:2], key=lambda r: float(r["loss"]))  # select = "best" over phase 0
+    assert adv["from_iteration"] == int(best["iteration"])
+    assert [float(rows[2][k]) for k in labels] == pytest.approx([float(best[k]) for k in labels], rel=1e-12)
+    worst = json.loads((folder / "summary.json").read_text())["worst"][:2]
+    assert [p["margin"] for p in adv["points"]] == [w["margin"] for w in worst]
+    # the extra draws -1, -2 are the points (their values, the search's noise key), after the sweep's
+    values = {k: np.array([w["values"][k] for w in worst]) for k in worst[0]["values"]}
+    key = np.asarray(jax.random.PRNGKey(tn.sweep.cfg["scenario"]["noise_seed"]), np.uint32)
+    st = optimizer.with_extra(tune.setup_of(tn), values, key)
+    assert optimizer.phase_indices(st, 2).tolist() == [0, 1, -1, -2]
+    nums, keys = optimizer.training_numbers(st, [0, 1, -1, -2])
+    own, own_keys, _ = block.numbers_for(st.train, st.plan, np.arange(2))
+    for k in values:
+        np.testing.assert_array_equal(np.asarray(getattr(nums, k))[2:], values[k])
+        np.testing.assert_array_equal(np.asarray(getattr(nums, k))[:2], np.asarray(getattr(own, k)))
+    np.testing.assert_array_equal(keys, np.concatenate([own_keys, [key, key]]))
+    theta = gain_space.from_entries(tn.space, [float(rows[2][k]) for k in labels], tn.sweep.cfg["gains"],
+                                    jnp.float64)
+    assert optimizer.evaluate(st, theta, [0, 1, -1, -2]).loss == pytest.approx(float(rows[2]["loss"]), rel=1e-9)
+    assert optimizer.evaluate(st, theta, [0, 1]).loss != pytest.approx(float(rows[2]["loss"]), rel=1e-6)
+    # cut inside round 1, resumed: the same rows and gains (the round's start is in the checkpoint)
+    assert tune.run(tmp_path / "cut", tn, progress=False, stop_after=3, evaluate=False, figures=False) is None
+    tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False)
+    assert _rows(tmp_path / "cut" / "history.csv") == rows
+    assert (tmp_path / "cut" / "gains.toml").read_text() == (tmp_path / "whole" / "gains.toml").read_text()
+    # the finished folder again (nothing to compute): tune.json keeps its rounds, replayed from their folders
+    again = tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False)
+    assert again["adversarial"] == json.loads((tmp_path / "whole" / "tune.json").read_text())["adversarial"]
+    best1 = min(rows[2:], key=lambda r: float(r["loss"]))  # the written gains: round 1's best row
+    assert res["selected_iteration"] == int(best1["iteration"])
+    assert f"iteration {best1['iteration']} of 4" in (tmp_path / "whole" / "gains.toml").read_text()
+
+
+def test_cmaes_phase_starts_at_its_gains_with_the_extra_draws_and_resumes(tiny):
+    """CMA-ES in an adversarial phase (the library's part; the command's is the gradient test
+    above): the strategy is centred at the phase's start, every batch holds the extra draws, and
+    a phase cut after one generation resumes (replaying that generation from the start) to the
+    uncut phase's rows."""
+    tn = tune.resolve(TINY, {"tune": {"method": "cmaes", "iterations": 2, "popsize": 5, "adversarial_rounds": 1}})
+    st = tune.setup_of(tn)
+    extra_values = {k: v for k, v in block.numbers_for(st.train, st.plan, np.arange(5, 7))[2].items()}
+    st1 = optimizer.with_extra(st, extra_values, np.zeros(2, np.uint32))
+    x0 = np.full(tn.space.size(), 0.05)
+    theta0 = optimizer.unflatten(tn.space, x0, gain_space.initial(tn.space, jnp.float64))
+    begin = optimizer.TrainState(2, theta0, cmaes.start(st1).opt_state, [])
+    assert np.array_equal(cmaes.replay(st1, begin, x0).mean, x0)
+    whole = cmaes.train(st1, begin, tn.sweep.cfg["gains"], x0=x0)
+    assert [(r["iteration"], r["round"], r["draws"]) for r in whole.history] == [(3, 1, 4), (4, 1, 4)]
+    cut = cmaes.train(st1, begin, tn.sweep.cfg["gains"], lambda state: False, x0=x0)
+    assert cut.iteration == 3
+    resumed = cmaes.train(st1, cut, tn.sweep.cfg["gains"], x0=x0)
+    strip = lambda h: json.dumps([{k: v for k, v in r.items() if k != "seconds"} for r in h])  # NaN as NaN
+    assert strip(resumed.history) == strip(whole.history)
+
+
+def test_gain_entries_round_trip_a_factor_on_a_vector_gain():
+    """per_axis = false: one factor scales a vector gain; history.csv's column for it is the
+    largest entry (as the box's bound), and the selected iterate comes back from the row (an
+    earlier version zipped the whole vector onto the labels and could not select a best row)."""
+    sp = gain_space.GainSpace(("K_p", "gamma_f"), per_axis=False)
+    start = {"K_p": [1.0, 2.0, 3.0], "gamma_f": 0.5}
+    theta = {"K_p": jnp.asarray(0.1, jnp.float32), "gamma_f": jnp.asarray(-0.2, jnp.float32)}
+    table = gain_space.to_config(sp, theta, start)
+    entries = gain_space.entries(sp, table)
+    assert sp.labels() == ["K_p", "gamma_f"] and entries == pytest.approx([3.0 * np.exp(0.1), 0.5 * np.exp(-0.2)])
+    row = {"iteration": 7, "loss": 1.0, **dict(zip(sp.labels(), entries.tolist()))}
+    back, it = optimizer.chosen_theta(sp, "best", [{**row, "iteration": 6, "loss": 2.0}, row], theta, start)
+    assert it == 7 and {k: float(v) for k, v in back.items()} == pytest.approx({"K_p": 0.1, "gamma_f": -0.2})
+
+
 # The held-out rare-event study of the CLI round trip: 10 simulations at level 0 (and 9 more at level 1
 # where fewer than one fails), in blocks of 2: the held-out sweeps' compiled program.
 RARE_TOML = """
@@ -595,6 +691,9 @@ def tn_names(tiny):
     ({"tune": {"sigma0": 0.0}}, r"tune.sigma0 = 0.0: out of range"),
     ({"tune": {"gradient_memory_gb": -1.0}}, r"tune.gradient_memory_gb = -1.0: out of range"),
     ({"gains": {"Gamma_p": 0.0}}, "a tuned gain must be > 0"),
+    ({"tune": {"adversarial_rounds": 1, "adversarial_points": 5}},
+     r"tune.adversarial_points = 5: .*allowed: <= falsify.starts = 4"),
+    ({"tune": {"adversarial_rounds": -1}}, r"tune.adversarial_rounds = -1: out of range"),
 ])
 def test_bad_tune_settings_are_refused_before_compiling(over, match):
     with pytest.raises(ConfigError, match=match):

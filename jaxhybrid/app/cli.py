@@ -220,6 +220,10 @@ def _add_tune(sub):
     p.add_argument("--method", default=None,
                    help="tune.method: gradient (optax on the gradient, the default) or cmaes (CMA-ES, the "
                         "gradient-free baseline over the same log-gains, box and objective)")
+    p.add_argument("--adversarial-rounds", type=int, default=None,
+                   help="tune.adversarial_rounds: after training, this many rounds of falsify (the [falsify] "
+                        "table), adding its tune.adversarial_points worst points to every batch, and training "
+                        "tune.iterations more (DIR/adversarial/round_R; docs/tuning.md)")
     _add_outputs(p, "history, evaluation and the held-out sweeps'", quiet="no progress lines")
     _add_cache(p)
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
@@ -235,7 +239,7 @@ def _add_ignore_provenance(p, where, what):
 def _tune(args) -> int:
     from . import tune
     over = _given(iterations=args.iterations, batch=args.batch, heldout_draws=args.heldout_draws, method=args.method,
-                  heldout_method=args.heldout_method)
+                  heldout_method=args.heldout_method, adversarial_rounds=args.adversarial_rounds)
     tune_case = tune.resolve(args.config, {"tune": over} if over else None)
     tune.run(args.out, tune_case, progress=not args.quiet, figures=not args.no_figures,
              ignore_provenance=args.ignore_provenance, table_format=args.format)

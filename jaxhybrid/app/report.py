@@ -447,6 +447,17 @@ def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, fi
                 ("Tuned gains", f"Written to [gains.toml](gains.toml) (use with `--gains`; its values are exact, these "
                                 f"rounded): {chosen}.\n\n{gains}"),
                 ("Training", loss + f"\n\nEvery iteration in {table_link(out, 'history')}.")]
+    if result.get("adversarial"):
+        rows = [[r["round"], f"[{r['folder']}]({r['folder']}/report.md)",
+                 f"iteration {r['from_iteration']}" if r["from_iteration"] else "the last step",
+                 num(r["worst_margin"], ".6g"), f"{r['failed']} of {len(r['points'])}", r["simulations"]]
+                for r in result["adversarial"]]
+        lowest = f"lowest margin_{result['adversarial'][0]['margin']}"
+        sections.append(("Adversarial rounds", (
+            "Each round searched the box with the gains so far (`jaxhybrid falsify`) and added its worst points "
+            "to every later training batch; the training losses above are the last round's (over its own "
+            "batch).\n\n" + md_table(["round", "falsify", "gains of", lowest, "points failing", "simulations"],
+                                       rows))))
     if ev is None:
         sections.append(("Held-out evaluation", "None (`tune.heldout_draws = 0`, or the evaluation was skipped)."))
     else:

@@ -26,8 +26,8 @@ from ..loop.metrics import cost_integrals
 from ..loop.scenario import gain_vector, make_config
 from ..sweep.block import Sweep
 from ..tune import cmaes, gain_space, objective
-from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, setup,
-                              start, train, training_draws)
+from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, phase_bounds, phase_history,
+                              phase_of, setup, start, total_iterations, train, training_draws, with_extra)
 from . import config as config_mod
 from . import run_folder, sweep, tables
 from .config import SCHEMA, slotine_li_inertia, slotine_li_k_d_max
@@ -77,6 +77,10 @@ def resolve(*overrides) -> Tune:
         raise ConfigError(f"tune.warmup_iterations = {settings['warmup_iterations']}: must be < tune.iterations "
                           f"= {settings['iterations']}")
     bounds(space, sweep_case.cfg, settings["max_ratio"])
+    if settings["adversarial_rounds"] and settings["adversarial_points"] > sweep_case.falsify["starts"]:
+        raise ConfigError(f"tune.adversarial_points = {settings['adversarial_points']}: a round adds the best point "
+                          f"of each of falsify's starts; allowed: <= falsify.starts = {sweep_case.falsify['starts']}",
+                          field="tune.adversarial_points")
     return Tune(sweep_case, settings, weights, space, tuple(o for o in overrides if o is not None))
 
 
@@ -163,7 +167,8 @@ def planned_work(tune_case: Tune, devices: int) -> dict:
     the held-out sweeps' plans, from shapes only."""
     s = tune_case.settings
     train = sweep.planned_work(training_sweep(tune_case, training_draws(s)), devices)
-    work = {"iterations": s["iterations"], "batch": s["batch"], "training_draws": train["draws"],
+    work = {"iterations": total_iterations(s), "batch": s["batch"], "training_draws": train["draws"],
+            "adversarial_rounds": s["adversarial_rounds"],
             "gains": list(tune_case.space.names),
             "forward_env_steps_per_iteration": s["batch"] * train["steps_per_draw"]}
     if s["heldout_draws"] > 0:
@@ -177,9 +182,15 @@ def planned_work(tune_case: Tune, devices: int) -> dict:
 # ----------------------------------------------------------------------------- run folder
 
 def snapshot(tune_case: Tune) -> str:
-    """The run folder's config.toml: the sweep's tables, then [tune] and [tune.cost]."""
+    """The run folder's config.toml: the sweep's tables ([falsify] too with adversarial rounds),
+    then [tune] and [tune.cost]."""
     tab = {"gains": list(tune_case.space.names), **tune_case.settings, "cost": tune_case.weights}
-    return config_mod.to_toml({**sweep.snapshot_tables(tune_case.sweep), "tune": tab})
+    return config_mod.to_toml({**sweep.snapshot_tables(tune_case.sweep, _falsify_table(tune_case)), "tune": tab})
+
+
+def _falsify_table(tune_case: Tune) -> dict | None:
+    """{"falsify": the [falsify] table} when the adversarial rounds run the search, else None."""
+    return {"falsify": tune_case.sweep.falsify} if tune_case.settings["adversarial_rounds"] else None
 
 
 # The [tune] settings a resume may change (the training does not depend on them).
@@ -191,20 +202,31 @@ FOLDER_NEUTRAL = ("sweep", *(f"tune.{k}" for k in NEUTRAL))
 
 def fingerprint(tune_case: Tune) -> str:
     s = {k: v for k, v in tune_case.settings.items() if k not in NEUTRAL}
-    text = json.dumps([tune_case.sweep.cfg, tune_case.sweep.model.to_dict(), s, tune_case.weights,
-                       tune_case.space.names, config_mod.robot_digest(tune_case.sweep.cfg)],
-                      sort_keys=True, default=str)
+    parts = [tune_case.sweep.cfg, tune_case.sweep.model.to_dict(), s, tune_case.weights, tune_case.space.names,
+             config_mod.robot_digest(tune_case.sweep.cfg)]
+    if _falsify_table(tune_case):
+        parts.append(_falsify_table(tune_case))
+    text = json.dumps(parts, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def save_checkpoint(path: Path, ck: TrainState, fp: str, prov: dict | None = None, earlier: list = ()) -> None:
+def save_checkpoint(path: Path, ck: TrainState, fp: str, prov: dict | None = None, earlier: list = (),
+                    phase_starts: dict | None = None) -> None:
+    """``phase_starts``: the adversarial rounds' starts so far ({round: :func:`phase_start`})."""
     leaves = jax.tree_util.tree_leaves(ck.opt_state)
     arrays = {f"theta.{k}": np.asarray(v) for k, v in ck.theta.items()}
     arrays.update({f"opt.{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
     arrays["meta"] = np.frombuffer(json.dumps({"iteration": ck.iteration, "fingerprint": fp,
                                                "history": ck.history, "provenance": prov,
-                                               "earlier_provenance": list(earlier)}).encode(), np.uint8)
+                                               "earlier_provenance": list(earlier),
+                                               "phase_starts": phase_starts or {}}).encode(), np.uint8)
     write_atomic(path, lambda fh: np.savez(fh, **arrays))
+
+
+def checkpoint_phase_starts(path: Path) -> dict:
+    """The adversarial rounds' starts a checkpoint (read by :func:`load_checkpoint` first) holds."""
+    with np.load(path) as z:
+        return json.loads(bytes(z["meta"]).decode()).get("phase_starts", {})
 
 
 def load_checkpoint(path: Path, fp: str, theta0: dict, opt_state0, prov: dict | None = None,
@@ -259,9 +281,10 @@ def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None 
     ``progress``: the per-iteration lines on stderr (and the held-out sweeps' bars).
     ``progress_fn(done, total, metrics)`` is called as well (say, by a notebook) after each
     iteration, once its checkpoint is written: ``done`` of ``total`` iterations (a resume goes
-    on from the checkpoint's), ``metrics`` = the iteration's row of history.csv (iteration,
-    loss, mean_J, grad_norm, clipped, skipped, dropped_draws, gradient_draws, failures, learning_rate, seconds,
-    then every gain entry by its label). ``table_format``: "csv" or "parquet", the format of
+    on from the checkpoint's, and ``total`` counts the adversarial rounds' iterations),
+    ``metrics`` = the iteration's row of history.csv (iteration, draws, loss, mean_J, grad_norm,
+    clipped, skipped, dropped_draws, gradient_draws, failures, learning_rate, seconds, round, then
+    every gain entry by its label). ``table_format``: "csv" or "parquet", the format of
     history, evaluation and the held-out sweeps' tables (``--format``)."""
     fmt = tables.table_format(table_format)  # before any work
     t_start = time.perf_counter()
@@ -281,6 +304,9 @@ def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None 
         if s["heldout_method"] != "mc":  # the held-out rare-event study's checks too
             from . import rare
             rare.preflight(heldout_sweep(tune_case, None, s["heldout_method"]))
+    if s["adversarial_rounds"]:  # and the adversarial rounds' search's
+        from . import falsify
+        falsify.preflight(adversarial_sweep(tune_case, None))
     # Claimed once the run is known to be valid: a tune folder, locked until the run ends.
     with run_folder.claim(out, "tune"):
         return _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evaluate, figures,
@@ -299,13 +325,17 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
                          ignore_provenance, snapshot(tune_case))  # refuses another run's folder
     write_text(out / "config.toml", snapshot(tune_case))  # only once the folder is known to be this run's
     earlier = []
+    total = total_iterations(s)
+    starts = {}  # the adversarial rounds' starts (round -> phase_start), kept in the checkpoint
     if ck is not None:
         state, earlier = ck
-        _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {s['iterations']} "
-                       f"from checkpoint.npz")
+        starts = checkpoint_phase_starts(out / "checkpoint.npz")
+        _log(progress, f"tune {out.name}: resuming at iteration {state.iteration} of {total} from checkpoint.npz")
     else:
         how = s["optimizer"] if gradient else f"CMA-ES, {cmaes.popsize(s, tune_case.space.size())} candidates"
-        _log(progress, f"tune {out.name}: {s['iterations']} iterations, {s['batch']} draws each, "
+        rounds = (f", then {s['adversarial_rounds']} adversarial round(s) of {s['iterations']}"
+                  if s["adversarial_rounds"] else "")
+        _log(progress, f"tune {out.name}: {s['iterations']} iterations{rounds}, {s['batch']} draws each, "
                        f"{s['aggregate']}" + (f" {s['cvar_alpha']}" if s["aggregate"] == "cvar" else "")
                        + f", {how}, gains {', '.join(tune_case.space.names)} (the first compiles: minutes)")
     tail = cvar_tail(s)
@@ -316,24 +346,46 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
     labels = tune_case.space.labels()
 
     def on_iteration(state: TrainState) -> bool:
-        _log(progress, _line(state.history[-1], s["iterations"], labels))
+        _log(progress, _line(state.history[-1], total, labels))
         done = state.iteration
-        if done % s["checkpoint_every"] == 0 or done == s["iterations"]:
-            save_checkpoint(out / "checkpoint.npz", state, fp, prov, earlier)
+        if done % s["checkpoint_every"] == 0 or done % s["iterations"] == 0:  # and at each phase's end
+            save_checkpoint(out / "checkpoint.npz", state, fp, prov, earlier, starts)
             write_history(out / "history", state.history, fmt)
         if progress_fn is not None:
-            progress_fn(done, s["iterations"], dict(state.history[-1]))
-        return stop_after is None or done < stop_after or done >= s["iterations"]
+            progress_fn(done, total, dict(state.history[-1]))
+        return stop_after is None or done < stop_after or done >= total
 
-    if gradient:
-        state = train(setup, state, opt, sched, tune_case.sweep.cfg["gains"], on_iteration)
-    else:
-        state = cmaes.train(setup, state, tune_case.sweep.cfg["gains"], on_iteration)
-    if state.iteration < s["iterations"]:
-        return None
+    start_gains = tune_case.sweep.cfg["gains"]
+    rounds = []  # the adversarial rounds so far (tune.json's "adversarial")
+    while state.iteration < total:
+        phase = phase_of(s, state.iteration)
+        first, end = phase_bounds(s, phase)
+        x0 = None
+        if phase > 0:  # the worst points of rounds 1 .. phase join every batch
+            if str(phase) not in starts:  # the phase begins now: from the last one's selected gains
+                starts[str(phase)] = phase_start(tune_case, state.history, phase, state.theta)
+            rounds = adversarial_rounds(out, tune_case, starts, phase, rounds, progress, figures,
+                                        ignore_provenance, fmt)
+            setup = with_extra(setup, *adversarial_draws(rounds))
+            theta0 = gain_space.from_entries(tune_case.space, gain_space.entries(tune_case.space,
+                                                                                 starts[str(phase)]["gains"]),
+                                             start_gains, setup.plan.dtype)
+            x0 = gain_space.flatten(tune_case.space, theta0)
+            if state.iteration == first:  # a fresh optimiser
+                fresh = opt.init(theta0) if gradient else cmaes.start(setup).opt_state
+                state = TrainState(first, theta0, fresh, state.history)
+        if gradient:
+            state = train(setup, state, opt, sched, start_gains, on_iteration)
+        else:
+            state = cmaes.train(setup, state, start_gains, on_iteration, x0=x0)
+        if state.iteration < end:
+            return None
+    if len(rounds) < s["adversarial_rounds"]:  # a finished run again: its rounds from their folders
+        rounds = adversarial_rounds(out, tune_case, starts, s["adversarial_rounds"], rounds, progress, figures,
+                                    ignore_provenance, fmt)
     return finish(out, tune_case, setup, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
                   figures=figures, provenance_record={**prov, "fingerprint": fp, "earlier": earlier},
-                  ignore_provenance=ignore_provenance, fmt=fmt)
+                  ignore_provenance=ignore_provenance, fmt=fmt, rounds=rounds)
 
 
 CVAR_TAIL_MIN = 30  # fewer tail draws than this: the run warns (issue 15)
@@ -371,8 +423,10 @@ def gains_toml(table: dict, note: str) -> str:
 
 def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list, t_start: float, progress=True,
            evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False,
-           fmt: str = "csv") -> dict:
-    th, it = chosen_theta(tune_case.space, tune_case.settings["select"], history, theta, tune_case.sweep.cfg["gains"])
+           fmt: str = "csv", rounds: list = ()) -> dict:
+    s = tune_case.settings
+    last = phase_history(s, history, s["adversarial_rounds"])
+    th, it = chosen_theta(tune_case.space, s["select"], last, theta, tune_case.sweep.cfg["gains"])
     table = gain_space.to_config(tune_case.space, th, tune_case.sweep.cfg["gains"])
     which = ("the gains after the last step" if it == 0 else
              f"the gains of iteration {it} of {len(history)}, the lowest training loss")
@@ -383,8 +437,10 @@ def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list,
         tune_figures.loss_curve(out, history, tune_case.space.labels())
     result = {"gains": table, "initial_gains": {k: tune_case.sweep.cfg["gains"][k] for k in tune_case.space.names},
               "selected_iteration": it, "iterations": len(history),
-              "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in history),
+              "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in last),
               "initial_training_loss": history[0]["loss"]}
+    if rounds:
+        result["adversarial"] = [{k: v for k, v in r.items() if k != "draws"} for r in rounds]
     if evaluate and tune_case.settings["heldout_draws"] > 0:
         result["heldout"] = evaluate_heldout(out, tune_case, table, progress=progress, figures=figures,
                                              ignore_provenance=ignore_provenance, fmt=fmt)
@@ -402,16 +458,80 @@ def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list,
     return result
 
 
+# ----------------------------------------------------------------------------- adversarial rounds
+
+def adversarial_sweep(tune_case: Tune, gains: dict | None) -> Sweep:
+    """What an adversarial round's falsify searches: the training distribution (tune.seed: the
+    screen is training draws 0 .. falsify.screen - 1) with the given [gains] (None: the config's)."""
+    sweep_case = _sweep_with(tune_case, gains)
+    return sweep_case._replace(settings={**sweep_case.settings, "seed": tune_case.settings["seed"]})
+
+
+def phase_start(tune_case: Tune, history: list, phase: int, theta_last: dict) -> dict:
+    """Where adversarial round ``phase`` starts: {"gains": the [gains] of phase - 1's selected
+    iterate (tune.select), "iteration": its iteration (0: the gains after that phase's last step,
+    ``theta_last``)}."""
+    s = tune_case.settings
+    theta, it = chosen_theta(tune_case.space, s["select"], phase_history(s, history, phase - 1), theta_last,
+                             tune_case.sweep.cfg["gains"])
+    return {"gains": gain_space.to_config(tune_case.space, theta, tune_case.sweep.cfg["gains"]), "iteration": it}
+
+
+def adversarial_rounds(out: Path, tune_case: Tune, starts: dict, phase: int, done: list, progress=True,
+                       figures=True, ignore_provenance=False, fmt="csv") -> list:
+    """Rounds 1 .. ``phase``, each a falsify run in ``out/adversarial/round_R`` with the gains
+    ``starts[R]`` (:func:`phase_start`) on :func:`adversarial_sweep`; a round already run in this
+    process (``done``) is kept, another is run or replayed from its folder. Returns per round
+    {round, folder, gains, from_iteration, worst_margin, failed, simulations, points, draws}:
+    ``points`` the tune.adversarial_points lowest margins found (margin, status, values),
+    ``draws`` their drawn values and the noise key (:func:`adversarial_draws`)."""
+    from . import falsify
+    k = tune_case.settings["adversarial_points"]
+    rounds = list(done)
+    for r in range(len(rounds) + 1, phase + 1):
+        start = starts[str(r)]
+        folder = out / "adversarial" / f"round_{r}"
+        at = (f"iteration {start['iteration']}" if start["iteration"] else f"the end of phase {r - 1}")
+        _log(progress, f"adversarial round {r} of {tune_case.settings['adversarial_rounds']}: falsify with the "
+                       f"gains of {at}, into {folder}")
+        sweep_case = adversarial_sweep(tune_case, start["gains"])
+        summary = falsify.run(folder, sweep_case, progress=progress, figures=figures, table_format=fmt,
+                              ignore_provenance=ignore_provenance)
+        worst = summary["worst"][:k]
+        rounds.append({"round": r, "folder": str(folder.relative_to(out)), "gains": start["gains"],
+                       "from_iteration": start["iteration"], "margin": summary["margin"],
+                       "worst_margin": worst[0]["margin"], "failed": sum(w["failed"] for w in worst),
+                       "simulations": summary["simulations"],
+                       "points": [{key: w[key] for key in ("margin", "status", "values")} for w in worst],
+                       "draws": ({name: np.asarray([w["values"][name] for w in worst], float)
+                                  for name in worst[0]["values"]},
+                                 np.asarray(falsify.search.noise_key(sweep_case), np.uint32))})
+    return rounds
+
+
+def adversarial_draws(rounds: list) -> tuple[dict, np.ndarray]:
+    """The extra training draws of the rounds: (drawn values {name: (m, *shape)}, noise keys (m, 2)),
+    every round's points in round order."""
+    values = {name: np.concatenate([r["draws"][0][name] for r in rounds]) for name in rounds[0]["draws"][0]}
+    keys = np.concatenate([np.tile(r["draws"][1], (len(r["points"]), 1)) for r in rounds])
+    return values, keys
+
+
 # ----------------------------------------------------------------------------- held-out evaluation
 
 def heldout_sweep(tune_case: Tune, gains: dict | None, method: str = "mc") -> Sweep:
     """The sweep of the held-out draws with the initial gains (None) or the given [gains]: a plain
     sweep (``method`` mc, whatever the config's [rare] method), or a rare-event study of them."""
-    extra = [{"gains": gains}] if gains else []
-    sweep_case = sweep.resolve(*[_strip_tune(o) for o in tune_case.overrides], *extra)
+    sweep_case = _sweep_with(tune_case, gains)
     return sweep_case._replace(settings={**sweep_case.settings, "seed": tune_case.settings["heldout_seed"],
                                          "draws": tune_case.settings["heldout_draws"]},
                                rare={**sweep_case.rare, "method": method})
+
+
+def _sweep_with(tune_case: Tune, gains: dict | None) -> Sweep:
+    """The experiment's sweep, resolved again with the given [gains] (None: the config's)."""
+    extra = [{"gains": gains}] if gains else []
+    return sweep.resolve(*[_strip_tune(o) for o in tune_case.overrides], *extra)
 
 
 def _strip_tune(ov):

@@ -52,7 +52,14 @@ TUNE_SCHEMA = {
                                 "kept input of its draws fits, the record periods are not checkpointed (and "
                                 "the kinematic scheme's RK4 step, which has its own adjoint, is not "
                                 "recomputed); else segment_records applies (0: always checkpoint)", 0.0, 1e6),
-    "select": Field("best", "the gains written: the iterate with the lowest training loss, or the last",
+    "adversarial_rounds": Field(0, "adversarial rounds after the first training: each runs falsify (the [falsify] "
+                                "table) with the gains so far on the training distribution, adds its "
+                                "adversarial_points worst points to every training batch, and trains iterations "
+                                "more from those gains (docs/tuning.md, Adversarial rounds)", 0, 100, kind="int"),
+    "adversarial_points": Field(4, "the worst points each adversarial round adds (the lowest margins falsify "
+                                "found; at most falsify.starts)", 1, 10**4, kind="int"),
+    "select": Field("best", "the gains written: the iterate with the lowest training loss (of the last "
+                    "adversarial round's iterations), or the last",
                     choices=("best", "last")),
 }
 

@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from . import gain_space, objective
-from .optimizer import Setup, TrainState, batch_indices, evaluate, history_row, unflatten
+from .optimizer import Setup, TrainState, evaluate, history_row, phase_bounds, phase_indices, phase_of, unflatten
 
 def default_popsize(n: int) -> int:
     """CMA-ES's default population, 4 + floor(3 ln n) (Hansen 2016, Table 1)."""
@@ -38,18 +38,19 @@ def _flat_box(setup: Setup) -> tuple[np.ndarray, np.ndarray]:
     return gain_space.flatten(setup.space, setup.lo), gain_space.flatten(setup.space, setup.hi)
 
 
-def strategy(setup: Setup):
-    """A fresh ``cma.CMAEvolutionStrategy`` at theta = 0 (the config's gains)."""
+def strategy(setup: Setup, x0=None, phase: int = 0):
+    """A fresh ``cma.CMAEvolutionStrategy`` at the flat theta ``x0`` (None: 0, the config's
+    gains); an adversarial round's ``phase`` p >= 1 draws its candidates from the seed (seed, p)."""
     import cma
     s = setup.settings
     n = setup.space.size()
     lo, hi = _flat_box(setup)
-    rng = np.random.default_rng(s["seed"])
+    rng = np.random.default_rng(s["seed"] if phase == 0 else [s["seed"], phase])
     opts = {"bounds": [lo.tolist(), hi.tolist()], "popsize": popsize(s, n),
             "randn": lambda *shape: rng.standard_normal(shape), "seed": np.nan, "verbose": -9,
             "verb_disp": 0, "verb_log": 0, "maxiter": s["iterations"], "tolfun": 0.0, "tolx": 0.0,
             "tolfunhist": 0.0, "tolstagnation": 10**9, "CMA_stds": None}
-    return cma.CMAEvolutionStrategy(np.zeros(n), s["sigma0"], opts)
+    return cma.CMAEvolutionStrategy(np.zeros(n) if x0 is None else np.asarray(x0, float), s["sigma0"], opts)
 
 
 def start(setup: Setup) -> TrainState:
@@ -61,13 +62,15 @@ def start(setup: Setup) -> TrainState:
     return TrainState(0, theta, (np.zeros((0, lam, n)), np.zeros((0, lam))), [])
 
 
-def replay(setup: Setup, state: TrainState):
-    """The strategy after ``state.iteration`` generations, rebuilt by asking and telling again;
+def replay(setup: Setup, state: TrainState, x0=None):
+    """The strategy after the generations of ``state``'s phase done so far (``opt_state`` holds
+    them), rebuilt from ``x0`` (the phase's start, flat; None: 0) by asking and telling again;
     a generation that does not ask the stored candidates is a RuntimeError (another library
     version or seed: the run would not be the one checkpointed)."""
-    es = strategy(setup)
+    phase = phase_of(setup.settings, state.iteration)
+    es = strategy(setup, x0, phase)
     X, F = (np.asarray(a, float) for a in state.opt_state)
-    for g in range(state.iteration):
+    for g in range(len(X)):
         asked = np.asarray(es.ask())
         if not np.allclose(asked, X[g], rtol=1e-12, atol=1e-12):
             raise RuntimeError(f"CMA-ES replay: generation {g + 1} asks other candidates than the checkpoint's")
@@ -91,29 +94,33 @@ def _fitness(losses: list[float]) -> list[float]:
 
 
 def train(setup: Setup, state: TrainState, start_gains: dict,
-          on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
-    """Run the generations from ``state`` to ``settings["iterations"]``. After each, the history
-    gets a row for the generation's best candidate (its loss, mean J and gains: the rows the
-    gradient tuner writes, ``grad_norm`` NaN, ``learning_rate`` the step size sigma) and
-    ``on_iteration(state)`` is called; it returns False to stop early."""
+          on_iteration: Callable[[TrainState], bool] | None = None, x0=None) -> TrainState:
+    """Run the generations from ``state`` to the end of its phase (without adversarial rounds,
+    ``settings["iterations"]``), the strategy centred at ``x0`` (the phase's start, flat; None:
+    0) when the phase began. After each, the history gets a row for the generation's best
+    candidate (its loss, mean J and gains: the rows the gradient tuner writes, ``grad_norm``
+    NaN, ``learning_rate`` the step size sigma) and ``on_iteration(state)`` is called; it
+    returns False to stop early."""
     s = setup.settings
-    es = replay(setup, state)
+    phase = phase_of(s, state.iteration)
+    _, end = phase_bounds(s, phase)
+    es = replay(setup, state, x0)
     X, F = (np.asarray(a, float) for a in state.opt_state)
     history = list(state.history)
     like = gain_space.initial(setup.space, setup.plan.dtype)
     theta = state.theta
-    for it in range(state.iteration, s["iterations"]):
+    for it in range(state.iteration, end):
         t0 = time.perf_counter()
         sigma = float(es.sigma)
         cand = np.asarray(es.ask())
-        evals = population_losses(setup, cand, batch_indices(s, it))
+        evals = population_losses(setup, cand, phase_indices(setup, it))
         fit = _fitness([e.loss for e in evals])
         es.tell(list(cand), fit)
         best = int(np.argmin(fit))
         bg = evals[best]
         theta = unflatten(setup.space, cand[best], like)
         row = history_row(setup, it, bg, theta, start_gains, grad_norm=float("nan"), skipped=not np.isfinite(bg.loss),
-                          learning_rate=sigma, evaluations=len(cand))
+                          learning_rate=sigma, round=phase, evaluations=len(cand))
         row["seconds"] = round(time.perf_counter() - t0, 3)
         history.append(row)
         X, F = np.concatenate([X, cand[None]]), np.concatenate([F, np.asarray(fit)[None]])

@@ -91,3 +91,26 @@ def to_config(space: GainSpace, theta: dict, start_gains: dict) -> dict:
 
 def flatten(space: GainSpace, tree: dict) -> np.ndarray:
     return np.concatenate([np.ravel(np.asarray(tree[k], float)) for k in space.names])
+
+
+def entries(space: GainSpace, table: dict) -> np.ndarray:
+    """One value per label (:meth:`GainSpace.labels`) of a [gains] table: each entry of a gain
+    tuned per axis; for one factor on a vector gain its largest entry (the factor scales every
+    entry alike; the box bounds the largest: jaxhybrid.app.tune.bounds)."""
+    out = []
+    for k in space.names:
+        v = config_form(k, table[k])
+        out.append(np.ravel(np.broadcast_to(v, space.shape(k))) if space.shape(k) else [np.max(v)])
+    return np.concatenate(out).astype(float)
+
+
+def from_entries(space: GainSpace, values, start_gains: dict, dtype) -> dict:
+    """theta of gains given by their :func:`entries` (the inverse of :func:`to_config` up to
+    rounding): log(value / the start's)."""
+    flat = np.log(np.asarray(values, float) / entries(space, start_gains))
+    out, at = {}, 0
+    for k in space.names:
+        n = int(np.prod(space.shape(k)))
+        out[k] = jnp.asarray(np.reshape(flat[at:at + n], space.shape(k)), dtype)
+        at += n
+    return out

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..loop import devices
-from ..sweep.block import Plan, Sweep, batched, numbers_for, plan
+from ..sweep.block import Plan, Sweep, batched, numbers_for, numbers_of, plan
 from . import gain_space, objective
 
 METHODS = ("gradient", "cmaes")
@@ -46,9 +46,23 @@ def make_optimizer(s: dict):
     return optax.chain(*parts, opt), sched
 
 
+class Extra(NamedTuple):
+    """Training draws besides the sweep's (an adversarial round's: the worst points ``falsify``
+    found): their drawn values {name: (m, *shape)} and noise keys (m, 2). A batch names row j by
+    the index -1 - j (:func:`training_numbers`)."""
+
+    values: dict
+    keys: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.keys)
+
+
 class Setup(NamedTuple):
     """What the tuning loop needs: the training sweep and its plan (the tuner's differentiable
-    program), the space, the cost weights, the box and the [tune] settings."""
+    program), the space, the cost weights, the box, the [tune] settings, and the explicit draws
+    every batch adds (:class:`Extra`; None: none)."""
 
     plan: Plan
     train: Sweep
@@ -57,11 +71,51 @@ class Setup(NamedTuple):
     lo: dict
     hi: dict
     settings: dict
+    extra: Extra | None = None
 
 
 def training_draws(settings: dict) -> int:
     """Draws the whole run trains on: one batch, or a fresh batch per iteration (resample)."""
     return (settings["iterations"] if settings["resample"] else 1) * settings["batch"]
+
+
+# ----------------------------------------------------------------------------- adversarial rounds
+# A run is ``adversarial_rounds + 1`` phases of ``iterations`` iterations each: phase 0 trains on
+# the sweep's draws; before phase p >= 1 the caller adds the worst points it found with the gains
+# of phase p - 1 (:func:`with_extra`), and the phase starts again from those gains with a fresh
+# optimiser state, its schedule and training draws those of phase 0.
+
+def total_iterations(settings: dict) -> int:
+    return (settings["adversarial_rounds"] + 1) * settings["iterations"]
+
+
+def phase_of(settings: dict, iteration: int) -> int:
+    """The phase that iteration ``iteration`` (0-based; the total: the last phase's end) is in."""
+    return min(iteration // settings["iterations"], settings["adversarial_rounds"])
+
+
+def phase_bounds(settings: dict, phase: int) -> tuple[int, int]:
+    """(first, end) iterations of ``phase`` (end exclusive)."""
+    n = settings["iterations"]
+    return phase * n, (phase + 1) * n
+
+
+def phase_history(settings: dict, history: list, phase: int) -> list:
+    """The history rows of ``phase``'s iterations."""
+    first, end = phase_bounds(settings, phase)
+    return history[first:end]
+
+
+def with_extra(setup: Setup, values: dict, keys) -> Setup:
+    """The setup whose every batch also holds the draws of ``values`` (every drawn field of the
+    plan) with noise keys ``keys`` ((m, 2), or one (2,) for all)."""
+    missing = [k for k in setup.plan.drawn if k not in values]
+    if missing:
+        raise ValueError(f"optimizer.with_extra: the extra draws lack the drawn settings {missing}")
+    m = len(next(iter(values.values())))
+    keys = np.asarray(keys, np.uint32)
+    keys = np.tile(keys, (m, 1)) if keys.ndim == 1 else keys
+    return setup._replace(extra=Extra({k: np.asarray(values[k], np.float64) for k in setup.plan.drawn}, keys))
 
 
 def setup(train: Sweep, space: gain_space.GainSpace, settings: dict, weights: dict, lo: dict, hi: dict) -> Setup:
@@ -102,16 +156,49 @@ def gradient_segment(setup: Setup, n: int) -> int:
 
 
 def batch_indices(settings: dict, iteration: int) -> np.ndarray:
+    """The sweep's draws of iteration ``iteration`` of a phase (0-based within it)."""
     b = settings["batch"]
     start = iteration * b if settings["resample"] else 0
     return np.arange(start, start + b)
+
+
+def phase_indices(setup: Setup, iteration: int) -> np.ndarray:
+    """The training batch of global iteration ``iteration``: the sweep's draws of its place in its
+    phase, then every extra draw (-1, -2, ...)."""
+    first, _ = phase_bounds(setup.settings, phase_of(setup.settings, iteration))
+    own = batch_indices(setup.settings, iteration - first)
+    m = 0 if setup.extra is None else setup.extra.count
+    return np.concatenate([own, -1 - np.arange(m)])
+
+
+def training_numbers(setup: Setup, indices) -> tuple:
+    """(numbers, noise keys) of the training draws ``indices``: i >= 0 the training sweep's draw
+    i, i < 0 row -1 - i of ``setup.extra``, in the given order."""
+    plan, indices = setup.plan, np.asarray(indices, np.int64)
+    own = indices >= 0
+    if own.all():
+        nums, keys, _ = numbers_for(setup.train, plan, indices)
+        return nums, keys
+    if setup.extra is None or np.any(-1 - indices[~own] >= setup.extra.count):
+        raise ValueError(f"optimizer.training_numbers: no extra draw {indices[~own].tolist()}")
+    rows = -1 - indices[~own]
+    keys = np.zeros((len(indices), 2), np.uint32)
+    keys[~own] = setup.extra.keys[rows]
+    values = {k: np.zeros((len(indices),) + v.shape[1:]) for k, v in setup.extra.values.items()}
+    for k, v in setup.extra.values.items():
+        values[k][~own] = v[rows]
+    if own.any():
+        _, keys[own], drawn = numbers_for(setup.train, plan, indices[own])
+        for k in values:
+            values[k][own] = drawn[k]
+    return numbers_of(plan, values), keys
 
 
 def _batch(setup: Setup, indices):
     """The training draws ``indices`` as the batch programs take them (sharded over the devices):
     (numbers, keys, the padded batch size)."""
     plan, n = setup.plan, len(indices)
-    nums, keys, _ = numbers_for(setup.train, plan, indices)
+    nums, keys = training_numbers(setup, indices)
     (nums, keys), padded = devices.shard_batch((batched(plan, nums, n), keys), n)
     return nums, keys, padded
 
@@ -186,29 +273,34 @@ def history_row(setup: Setup, it: int, bg: objective.BatchGradient, theta: dict,
     over the finite draws, dropped draws, failures, and every gain entry in config units)."""
     finite = np.isfinite(bg.J)
     gains_now = gain_space.to_config(setup.space, theta, start_gains)
-    return {"iteration": it + 1, "loss": bg.loss, "mean_J": float(np.mean(bg.J[finite])) if finite.any()
-            else float("nan"), "grad_norm": grad_norm, "clipped": clipped, "skipped": skipped,
+    return {"iteration": it + 1, "draws": len(bg.J), "loss": bg.loss,
+            "mean_J": float(np.mean(bg.J[finite])) if finite.any() else float("nan"),
+            "grad_norm": grad_norm, "clipped": clipped, "skipped": skipped,
             "dropped_draws": bg.dropped, "gradient_draws": bg.gradient_draws,
             "failures": int(np.count_nonzero(bg.flags)),
             "learning_rate": learning_rate, "seconds": 0.0, **extra,
-            **dict(zip(setup.space.labels(), gain_space.flatten(setup.space, gains_now).tolist()))}
+            **dict(zip(setup.space.labels(), gain_space.entries(setup.space, gains_now).tolist()))}
 
 
 def train(setup: Setup, state: TrainState, opt, sched, start_gains: dict,
           on_iteration: Callable[[TrainState], bool] | None = None) -> TrainState:
-    """Run the iterations from ``state`` to ``settings["iterations"]``. After each, the history
-    gets a row (loss, mean J, |g|, the gains it was measured at, ...) and ``on_iteration(state)``
-    is called; it returns False to stop early. ``start_gains``: the config's [gains] (theta = 0)."""
+    """Run the iterations from ``state`` to the end of its phase (:func:`phase_of`; without
+    adversarial rounds, to ``settings["iterations"]``). After each, the history gets a row (loss,
+    mean J, |g|, the gains it was measured at, ...) and ``on_iteration(state)`` is called; it
+    returns False to stop early. ``start_gains``: the config's [gains] (theta = 0)."""
     s = setup.settings
+    phase = phase_of(s, state.iteration)
+    first, end = phase_bounds(s, phase)
     theta, opt_state, history = state.theta, state.opt_state, list(state.history)
-    for it in range(state.iteration, s["iterations"]):
+    for it in range(state.iteration, end):
         t0 = time.perf_counter()
-        bg = batch_gradient(setup, theta, batch_indices(s, it))
+        indices = phase_indices(setup, it)
+        bg = batch_gradient(setup, theta, indices)
         gnorm = float(np.linalg.norm(bg.grad))
         usable = np.isfinite(bg.loss) and np.all(np.isfinite(bg.grad)) and bg.dropped < len(bg.J)
         row = history_row(setup, it, bg, theta, start_gains, grad_norm=gnorm, skipped=not usable,
                           clipped=bool(s["clip_norm"] > 0 and gnorm > s["clip_norm"]),
-                          learning_rate=float(sched(it)))
+                          learning_rate=float(sched(it - first)), round=phase)
         if usable:
             theta, opt_state = step(opt, theta, opt_state, unflatten(setup.space, bg.grad, theta), setup.lo, setup.hi)
         row["seconds"] = round(time.perf_counter() - t0, 3)
@@ -231,14 +323,14 @@ def unflatten(space: gain_space.GainSpace, flat: np.ndarray, like: dict) -> dict
 def chosen_theta(space: gain_space.GainSpace, select: str, history: list, theta_last: dict,
                  start_gains: dict) -> tuple[dict, int]:
     """The gains to write: the last iterate, or the iterate with the lowest training loss (the
-    history holds each iterate's gains next to the loss measured at them). Returns (theta, its
-    history iteration, 1-based; 0 for the gains after the last step, never evaluated)."""
+    history holds each iterate's gains next to the loss measured at them; with adversarial
+    rounds, pass the last phase's rows, :func:`phase_history`: the phases' losses are over other
+    batches). Returns (theta, its iteration, 1-based; 0 for the gains after the last step, never
+    evaluated)."""
     if select == "last":
         return theta_last, 0
     losses = np.array([r["loss"] if np.isfinite(r["loss"]) else np.inf for r in history])
     best = int(np.argmin(losses))
-    labels = space.labels()
-    flat = np.array([history[best][lab] for lab in labels], float)
-    zero = {k: np.zeros(space.shape(k)) for k in space.names}
-    start = gain_space.flatten(space, gain_space.to_config(space, zero, start_gains))
-    return unflatten(space, np.log(flat / start), theta_last), best + 1
+    flat = [history[best][lab] for lab in space.labels()]
+    dtype = jax.tree_util.tree_leaves(theta_last)[0].dtype
+    return gain_space.from_entries(space, flat, start_gains, dtype), int(history[best]["iteration"])
