@@ -10,7 +10,6 @@ import json
 import shutil
 import tomllib
 
-import jax
 import numpy as np
 import pytest
 
@@ -51,21 +50,6 @@ def searched(tmp_path_factory):
     sw = sweep.resolve(cfg)
     sw = sw._replace(settings={**sw.settings, "block": block.split_width(sw.falsify["screen"])})  # the command's plan
     return tmp, sw, block.plan(sw), json.loads((tmp / "run" / "summary.json").read_text())
-
-
-def test_cells_on_two_devices_give_the_one_device_bits(searched):
-    """block.run_values runs its cells on every local device at once (a study's and the search's
-    batches); a draw keeps its lane, so the bits are those of one device running every cell."""
-    _, sw, plan, _ = searched
-    if len(jax.devices()) < 2:
-        pytest.skip("one local device (conftest asks for one per CPU core)")
-    b = falsify.box(sw, 3.0)
-    values = b.values(np.linspace(0.0, 1.0, plan.block + 3)[:, None])  # two cells, the second padded
-    one = block.run_values(plan, values, falsify.noise_key(sw), devices=jax.devices()[:1])
-    both = block.run_values(plan, values, falsify.noise_key(sw))
-    assert set(one) == set(both)
-    for k in one:
-        np.testing.assert_array_equal(one[k], both[k], err_msg=k)
 
 
 def test_the_search_finds_the_known_worst_corner(searched):

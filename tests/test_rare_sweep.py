@@ -169,3 +169,23 @@ def test_a_study_batch_is_the_plain_sweep_program_on_the_same_draw(study):
         assert float(rows[i]["margin_singular"]) == float(res["margin_singular"][i])
         assert float(rows[i]["min_sigma_jhat"]) == float(res["min_sigma_jhat"][i])
         assert float(rows[i]["links_0"]) == float(values["links"][i, 0])
+
+
+def test_cells_on_two_devices_give_the_one_device_bits(study):
+    """block.run_values runs a batch's cells on every local device at once (the study's and
+    falsify's batches); a draw keeps its lane, so the bits are those of one device running every
+    cell (the study compiled the program on both devices)."""
+    import jax
+    if len(jax.devices()) < 2:
+        pytest.skip("one local device (conftest asks for one per CPU core)")
+    tmp, sw, summary = study
+    sw = sw._replace(settings={**sw.settings, "block": summary["run"]["block"]})
+    plan = rare_app.block.plan(sw)
+    Z = np.random.default_rng(3).standard_normal((plan.block + 3, len(summary["coordinates"])))  # 2 cells
+    values = rare_study.values_of(sw, Z)
+    key = np.asarray(jax.random.PRNGKey(0), np.uint32)
+    one = rare_app.block.run_values(plan, values, key, devices=jax.devices()[:1])
+    both = rare_app.block.run_values(plan, values, key)
+    assert set(one) == set(both)
+    for k in one:
+        np.testing.assert_array_equal(one[k], both[k], err_msg=k)

@@ -431,24 +431,27 @@ def test_cmaes_is_deterministic_respects_the_box_and_resumes(tiny, tmp_path):
         assert not np.allclose(z["opt.0000"][0], X[0])
 
 
-# One adversarial round on the tiny scenario: 2 iterations per phase; falsify from the 2 worst of 4
-# screened draws, 2 gradient steps, one CMA-ES generation for a start that stalls.
-ADVERSARIAL = {"tune": {"iterations": 2, "adversarial_rounds": 1, "adversarial_points": 2},
-               "falsify": {"starts": 2, "screen": 4, "iterations": 2, "patience": 1, "cma_generations": 1}}
+# One adversarial round on the tiny scenario: 2 iterations per phase of 1 training draw, so that with
+# the round's 1 point every batch pads to the 2 lanes of the programs the other tests compile (2
+# devices); falsify's point the worst of 4 screened draws in blocks of 2, the CLI round trip's sweep
+# program (no gradient step: the search itself is tests/test_falsify.py's).
+ADVERSARIAL = {"sweep": {"block": 2},
+               "tune": {"iterations": 2, "batch": 1, "adversarial_rounds": 1, "adversarial_points": 1},
+               "falsify": {"starts": 1, "screen": 4, "iterations": 0, "cma_generations": 0}}
 
 
 def test_an_adversarial_round_trains_on_the_worst_points_found_and_resumes(tiny, tmp_path):
     """tune.adversarial_rounds = 1: phase 0 is the plain run's (the same rows); round 1's falsify
-    searches the training box with phase 0's selected gains (its snapshot holds them) and its 2
-    worst points join every batch of phase 1 (2 + 2 draws: the recorded loss is the aggregate over
-    the training draws and those points' values), which starts from those gains; a run cut
-    inside phase 1 resumes to the identical history and gains."""
+    searches the training box with phase 0's selected gains (its snapshot holds them) and its
+    worst point joins every batch of phase 1 (1 + 1 draws: the recorded loss is the aggregate over
+    the training draw and that point's values), which starts from those gains; a run cut inside
+    phase 1 resumes to the identical history and gains."""
     tn = tune.resolve(TINY, ADVERSARIAL)
     res = tune.run(tmp_path / "whole", tn, progress=False, evaluate=False, figures=False)
     rows = _rows(tmp_path / "whole" / "history.csv")
     assert [(r["iteration"], r["round"], r["draws"]) for r in rows] == \
-        [("1", "0", "2"), ("2", "0", "2"), ("3", "1", "4"), ("4", "1", "4")]
-    plain = tune.resolve(TINY, {"tune": {"iterations": 2}})
+        [("1", "0", "1"), ("2", "0", "1"), ("3", "1", "2"), ("4", "1", "2")]
+    plain = tune.resolve(TINY, {"tune": {"iterations": 2, "batch": 1}})
     tune.run(tmp_path / "plain", plain, progress=False, evaluate=False, figures=False)
     assert _rows(tmp_path / "plain" / "history.csv") == rows[:2]
     (adv,) = res["adversarial"]
@@ -460,23 +463,23 @@ def test_an_adversarial_round_trains_on_the_worst_points_found_and_resumes(tiny,
     best = min(rows[:2], key=lambda r: float(r["loss"]))  # select = "best" over phase 0
     assert adv["from_iteration"] == int(best["iteration"])
     assert [float(rows[2][k]) for k in labels] == pytest.approx([float(best[k]) for k in labels], rel=1e-12)
-    worst = json.loads((folder / "summary.json").read_text())["worst"][:2]
+    worst = json.loads((folder / "summary.json").read_text())["worst"][:1]
     assert [p["margin"] for p in adv["points"]] == [w["margin"] for w in worst]
-    # the extra draws -1, -2 are the points (their values, the search's noise key), after the sweep's
+    # the extra draw -1 is the point (its values, the search's noise key), after the sweep's
     values = {k: np.array([w["values"][k] for w in worst]) for k in worst[0]["values"]}
     key = np.asarray(jax.random.PRNGKey(tn.sweep.cfg["scenario"]["noise_seed"]), np.uint32)
     st = optimizer.with_extra(tune.setup_of(tn), values, key)
-    assert optimizer.phase_indices(st, 2).tolist() == [0, 1, -1, -2]
-    nums, keys = optimizer.training_numbers(st, [0, 1, -1, -2])
-    own, own_keys, _ = block.numbers_for(st.train, st.plan, np.arange(2))
+    assert optimizer.phase_indices(st, 2).tolist() == [0, -1]
+    nums, keys = optimizer.training_numbers(st, [0, -1])
+    own, own_keys, _ = block.numbers_for(st.train, st.plan, np.arange(1))
     for k in values:
-        np.testing.assert_array_equal(np.asarray(getattr(nums, k))[2:], values[k])
-        np.testing.assert_array_equal(np.asarray(getattr(nums, k))[:2], np.asarray(getattr(own, k)))
-    np.testing.assert_array_equal(keys, np.concatenate([own_keys, [key, key]]))
+        np.testing.assert_array_equal(np.asarray(getattr(nums, k))[1:], values[k])
+        np.testing.assert_array_equal(np.asarray(getattr(nums, k))[:1], np.asarray(getattr(own, k)))
+    np.testing.assert_array_equal(keys, np.concatenate([own_keys, [key]]))
     theta = gain_space.from_entries(tn.space, [float(rows[2][k]) for k in labels], tn.sweep.cfg["gains"],
                                     jnp.float64)
-    assert optimizer.evaluate(st, theta, [0, 1, -1, -2]).loss == pytest.approx(float(rows[2]["loss"]), rel=1e-9)
-    assert optimizer.evaluate(st, theta, [0, 1]).loss != pytest.approx(float(rows[2]["loss"]), rel=1e-6)
+    assert optimizer.evaluate(st, theta, [0, -1]).loss == pytest.approx(float(rows[2]["loss"]), rel=1e-9)
+    assert optimizer.evaluate(st, theta, [0]).loss != pytest.approx(float(rows[2]["loss"]), rel=1e-6)
     # cut inside round 1, resumed: the same rows and gains (the round's start is in the checkpoint)
     assert tune.run(tmp_path / "cut", tn, progress=False, stop_after=3, evaluate=False, figures=False) is None
     tune.run(tmp_path / "cut", tn, progress=False, evaluate=False, figures=False)
@@ -495,16 +498,17 @@ def test_cmaes_phase_starts_at_its_gains_with_the_extra_draws_and_resumes(tiny):
     above): the strategy is centred at the phase's start, every batch holds the extra draws, and
     a phase cut after one generation resumes (replaying that generation from the start) to the
     uncut phase's rows."""
-    tn = tune.resolve(TINY, {"tune": {"method": "cmaes", "iterations": 2, "popsize": 5, "adversarial_rounds": 1}})
+    tn = tune.resolve(TINY, {"tune": {"method": "cmaes", "iterations": 2, "popsize": 5, "adversarial_rounds": 1,
+                                      "batch": 1}})  # 1 + 1 extra draw: the 2 lanes the other tests compiled
     st = tune.setup_of(tn)
-    extra_values = {k: v for k, v in block.numbers_for(st.train, st.plan, np.arange(5, 7))[2].items()}
+    extra_values = {k: v for k, v in block.numbers_for(st.train, st.plan, np.arange(5, 6))[2].items()}
     st1 = optimizer.with_extra(st, extra_values, np.zeros(2, np.uint32))
     x0 = np.full(tn.space.size(), 0.05)
     theta0 = optimizer.unflatten(tn.space, x0, gain_space.initial(tn.space, jnp.float64))
     begin = optimizer.TrainState(2, theta0, cmaes.start(st1).opt_state, [])
     assert np.array_equal(cmaes.replay(st1, begin, x0).mean, x0)
     whole = cmaes.train(st1, begin, tn.sweep.cfg["gains"], x0=x0)
-    assert [(r["iteration"], r["round"], r["draws"]) for r in whole.history] == [(3, 1, 4), (4, 1, 4)]
+    assert [(r["iteration"], r["round"], r["draws"]) for r in whole.history] == [(3, 1, 2), (4, 1, 2)]
     cut = cmaes.train(st1, begin, tn.sweep.cfg["gains"], lambda state: False, x0=x0)
     assert cut.iteration == 3
     resumed = cmaes.train(st1, cut, tn.sweep.cfg["gains"], x0=x0)
