@@ -10,6 +10,7 @@ file name to a temporary name that :func:`commit` then puts in place. (The run f
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 
@@ -18,7 +19,7 @@ def write_atomic(path: Path, write) -> None:
     kill -9) sees the old state or the whole new file, never a part. ``write(fh)`` gets a binary
     file; :func:`write_text` is the text form."""
     path = Path(path)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    tmp = _tmp(path)
     try:
         with open(tmp, "wb") as fh:
             write(fh)
@@ -26,6 +27,32 @@ def write_atomic(path: Path, write) -> None:
     except BaseException:  # an error or Ctrl-C mid-write: the old file stays, the part goes
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _tmp(path: Path) -> Path:
+    """A private temporary name beside ``path`` (per process and thread)."""
+    return path.with_name(f".tmp-{os.getpid()}-{threading.get_ident()}-{path.name}")
+
+
+def create_exclusive(path: Path, text: str) -> bool:
+    """Create ``path`` with ``text`` unless it exists, atomically: the whole file is written under
+    a private name and hard-linked to ``path`` (``os.link`` fails where the name exists, on a
+    local disk and over NFS), so of several writers exactly one wins and no reader sees a part.
+    Returns whether this call created it."""
+    path = Path(path)
+    tmp = _tmp(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(text.encode())
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def commit(tmp: Path, path: Path) -> None:

@@ -21,11 +21,12 @@ import jax
 import numpy as np
 import pytest
 
-from jaxhybrid.app import config, sweep
+from jaxhybrid.app import cli, config, status, sweep
 from jaxhybrid.app import uncertainty as uncertainty_table
 from jaxhybrid.loop import metrics
 from jaxhybrid.loop import rollout as runner
 from jaxhybrid.sweep import block, statistics, store, uncertainty
+from jaxhybrid.sweep.claims import ClaimStore
 from jaxhybrid.errors import ConfigError
 
 # 6 s: contact comes at ~4.4 s (the approach at f_d Lambda phi_hat(0) = 4 mm/s from an 18-mm
@@ -194,6 +195,56 @@ def test_two_processes_over_loopback_match_one(reference, tmp_path):
         assert p.wait(timeout=400) == 0, p.stderr.read().decode()[-2000:]
     _same(sweep.load(out, 14), ref)
     assert (out / "draws.csv").exists() and (out / "summary.json").exists()
+
+
+def test_queue_workers_a_stopped_one_among_them_match_one_process(reference, tmp_path, capsys):
+    """The work queue with real processes: worker A (a CLI process, leases of 4 s) is stopped
+    (SIGSTOP) as soon as it holds a claim, before that chunk is on disk (it is compiling); worker
+    B (a CLI process) and worker C (this process) then start together, take A's chunk over once
+    its lease ends, and finish the run: one of them writes the table and the report, exactly
+    once, and the other says so; draws.csv is the one-process run's, byte for byte. A, continued,
+    finds nothing left to do and ends cleanly."""
+    tmp, sw, _, ref = reference
+    cfg = _toml(tmp_path, TINY)
+    out = tmp_path / "queue"
+    reader = ClaimStore(out, "reader", 4.0)
+    argv, env = _sweep_cli(cfg, out, 1, "--worker", "--lease", "4")
+    a = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.monotonic()
+    while not reader.leases():
+        assert a.poll() is None, a.stderr.read().decode()[-2000:]
+        assert time.monotonic() - t0 < 300
+        time.sleep(0.005)
+    a.send_signal(signal.SIGSTOP)
+    try:
+        on_disk = {store.CHUNK_RE.match(f.name).group(0)[:-4] for f in (out / "chunks").glob("*.npz")}
+        held = [t for t, lease in reader.leases().items() if not lease.done and t not in on_disk]
+        assert held, "A wrote its chunk before the stop: nothing was tested"
+        live = status.read(out)  # `jaxhybrid status` of the live run: A holds its chunk, its lease running
+        (a_id,) = live["workers"]
+        assert live["workers"][a_id]["holding"] == held == live["chunks_claimed_live"] and not live["finished"]
+        assert 0 < live["lease_s_left"][held[0]] <= 4.0 and live["draws_done"] == 4 * len(on_disk)
+        argv_b, env_b = _sweep_cli(cfg, out, 1, "--worker", "--lease", "4")
+        argv_b.remove("--quiet")  # B's lines say whether it finished the run
+        b = subprocess.Popen(argv_b, env=env_b, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        c = sweep.run(out, sweep.resolve(TINY), progress=False, figures=False,
+                      worker=sweep.Worker(lease_s=4.0, worker_id="C", poll_s=0.2))
+        b_out, b_err = b.communicate(timeout=400)
+        assert b.returncode == 0, b_err[-2000:]
+        _same(sweep.load(out, 14), ref)
+        assert (out / "draws.csv").read_text() == (tmp / "ref" / "draws.csv").read_text()
+        leases = reader.leases()
+        assert all(leases[t].generation >= 1 and leases[t].done for t in held)  # taken over from A
+        finisher = leases["finish"]
+        assert finisher.done and finisher.generation == 0  # finished once, by B or by C
+        assert (c is not None) == (finisher.worker == "C") == ("another worker finished the run" in b_out)
+    finally:
+        a.send_signal(signal.SIGCONT)
+    assert a.wait(timeout=400) == 0, a.stderr.read().decode()[-2000:]
+    assert (out / "draws.csv").read_text() == (tmp / "ref" / "draws.csv").read_text()
+    assert cli.main(["status", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"{out}: 14 of 14 draws on disk" in said and "finished" in said and f"worker {a_id}" in said
 
 
 def test_the_sweep_program_equals_the_full_recorded_rollout(reference):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from ..errors import ConfigError, DisplayError, RunError
@@ -128,6 +129,17 @@ def _add_sweep(sub):
     _add_outputs(p, "draws, envelopes, margin", quiet="no progress bar")
     _add_cache(p)
     _add_ignore_provenance(p, "sweep.json", "CPU instruction set")
+    q = p.add_argument_group("work queue (any number of independent workers on one run folder; docs/sweeps.md)")
+    q.add_argument("--worker", action="store_true",
+                   help="join the folder's work queue: claim chunks until none is missing, alongside any other "
+                        "workers of the same command on any machine that sees the folder; a worker that dies "
+                        "leaves its chunks to the others once its lease ends; whichever worker finds every chunk "
+                        "present writes the table and the report, once")
+    q.add_argument("--shard", default=None, metavar="K/N",
+                   help="with --worker: task K of N of a job array (e.g. K=$SLURM_ARRAY_TASK_ID): try the chunks "
+                        "k mod N = K first, then help with the rest (implies --worker)")
+    q.add_argument("--lease", type=float, default=None, metavar="S",
+                   help="with --worker: seconds a claim holds without renewal (default 120; renewed every third)")
     g = p.add_argument_group("multi-process (jax.distributed; every process runs the same command)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="address of process 0's coordination service")
@@ -273,8 +285,28 @@ def _sweep(args) -> int:
         pid, count = jax.process_index(), jax.process_count()
     sweep.run(args.out, sweep_case, progress=not args.quiet, process_index=pid, process_count=count,
               figures=not args.no_figures, ignore_provenance=args.ignore_provenance,
-              table_format=args.format)
+              table_format=args.format, worker=_worker(args))
     return 0
+
+
+def _worker(args):
+    """The --worker, --shard K/N and --lease flags as an app.sweep.Worker (None: no queue)."""
+    from .sweep import Worker
+    if not (args.worker or args.shard is not None or args.lease is not None):
+        return None
+    if args.lease is not None and not args.lease > 0:
+        raise ConfigError(f"--lease {args.lease:g}: must be > 0 seconds", field="--lease")
+    shard = (0, 1)
+    if args.shard is not None:
+        try:
+            k, n = (int(x) for x in args.shard.split("/"))
+        except ValueError:
+            raise ConfigError(f"--shard {args.shard!r}: must be K/N, two integers (e.g. 3/8)",
+                              field="--shard") from None
+        if not (n >= 1 and 0 <= k < n):
+            raise ConfigError(f"--shard {args.shard}: K must be in [0, N) and N >= 1", field="--shard")
+        shard = (k, n)
+    return Worker(shard=shard, **({"lease_s": args.lease} if args.lease is not None else {}))
 
 
 def main(argv=None) -> int:
@@ -294,6 +326,14 @@ def main(argv=None) -> int:
                                    "plane geom named 'surface').")
     p.add_argument("path", help="output .xml path")
     p.add_argument("--config", help="TOML config (for the robot, its true parameters and the surface)")
+    p = sub.add_parser("status", help="what a sweep's run folder holds: draws done, chunks claimed by which "
+                                      "worker, leases ended, time left",
+                       description="Read a sweep's run folder without touching the run (no lock, no write): "
+                                   "the draws on disk, the work queue's claims (which worker holds which chunk, "
+                                   "for how long), the leases that ended (the next worker takes them over), "
+                                   "whether the run was finished, and the time left from the chunk files' times.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a sweep's run folder")
+    p.add_argument("--json", action="store_true", help="print the state as JSON")
     p = sub.add_parser("config", help="print every setting with its default and allowed range",
                        description="Print all settings, or with --config the resolved configuration. A "
                                    "sweep or tune file (one with [sweep], [uncertainty] or [tune]) is a dry "
@@ -378,7 +418,8 @@ def _check_paths(args) -> None:
                               f"with --still)", field="--out")
         return
     if out is not None and args.command in RUN_KINDS:  # the path, the folder's kind, its lock, writable
-        precheck(out, args.command)
+        worker = args.command == "sweep" and (args.worker or args.shard is not None or args.lease is not None)
+        precheck(out, args.command, shared=worker)  # queue workers share the folder
     elif out is not None:
         check_path(out)  # empty, a file, a dangling symlink, a loop, under a file
     if args.command == "export-mjcf" and Path(args.path).is_dir():
@@ -463,6 +504,11 @@ def _dispatch(args) -> int:
         return _tune(args)
     if args.command == "falsify":
         return _falsify(args)
+    if args.command == "status":
+        from . import status
+        state = status.read(args.run_dir)
+        print(json.dumps(state, indent=1) if args.json else status.format_status(state))
+        return 0
     if args.command == "animate":
         from .video import animate
         path = animate(args.run_dir, args.run, args.out, _size(args.size), args.fps, args.speed, args.still)

@@ -126,6 +126,12 @@ def _read_record(fd: int) -> dict | None:
         return None
 
 
+def _holder_of(fd: int) -> str:
+    """Who holds a busy lock: its record, or (none: shared holders write none) what it can be."""
+    rec = _read_record(fd)
+    return describe_holder(rec) if rec else "another process (a run starting, or a sweep's `--worker`s)"
+
+
 def describe_holder(rec: dict | None) -> str:
     if not rec:
         return "another process"
@@ -133,7 +139,7 @@ def describe_holder(rec: dict | None) -> str:
             f"since {rec.get('started', '?')}: {rec.get('argv', '')})")
 
 
-def precheck(out, kind: str, field: str = "--out") -> Path:
+def precheck(out, kind: str, field: str = "--out", shared: bool = False) -> Path:
     """What :func:`claim` will refuse, checked at once and without writing anything, so a
     command says it before its validation and tracing (seconds) rather than after: the path, the
     folder's kind, a lock held by a running process, and a folder (or the nearest existing folder
@@ -145,9 +151,9 @@ def precheck(out, kind: str, field: str = "--out") -> Path:
         with contextlib.suppress(OSError):
             fd = os.open(lock, os.O_RDONLY | os.O_CLOEXEC)
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
             except BlockingIOError:
-                raise RunError(f"{folder}: in use by {describe_holder(_read_record(fd))}; one run per folder: "
+                raise RunError(f"{folder}: in use by {_holder_of(fd)}; one run per folder: "
                                f"wait until it ends, or use another --out", field=field) from None
             finally:
                 os.close(fd)
@@ -168,27 +174,41 @@ def _read_only(path: Path) -> bool:
 
 
 @contextlib.contextmanager
-def claim(out, kind: str, exclusive: bool = True, field: str = "--out"):
+def claim(out, kind: str, exclusive: bool = True, field: str = "--out", shared: bool = False):
     """Hold ``out`` as a ``kind`` run folder for the ``with`` block (see the module docstring):
     the folder is created, its kind checked and recorded, and (``exclusive``) its lock taken;
-    the lock is released when the block ends, however it ends. Yields a :class:`Claim`."""
+    the lock is released when the block ends, however it ends. ``shared``: the lock shared
+    instead (``flock``'s LOCK_SH: the workers of one sweep's queue hold it together, and a run
+    that wants the folder alone is refused while any of them runs, as they are while it runs).
+    Yields a :class:`Claim`."""
     assert kind in KINDS, kind
     folder = check_path(out, field)
     _check_kind(folder, kind, field)  # before the folder is touched
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644) if exclusive else None
+        fd = (os.open(folder / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644) if exclusive or shared
+              else None)
     except OSError as exc:
         raise RunError(f"{field} {folder}: cannot write there ({_reason(exc)}); give a folder you can write",
                        field=field) from None
     stale, locked = None, False
     try:
-        if fd is not None:
+        if fd is not None and shared:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise RunError(f"{folder}: in use by {describe_holder(_read_record(fd))}, a run that holds the "
+                               f"folder alone; a queue worker joins only workers: wait until it ends, or use "
+                               f"another --out", field=field) from None
+            except OSError as exc:
+                raise RunError(f"{field} {folder}: cannot lock {LOCK} there ({_reason(exc)}; a filesystem "
+                               f"without file locks); use a folder on a local disk", field=field) from None
+        elif fd is not None:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 locked = True
             except BlockingIOError:
-                raise RunError(f"{folder}: in use by {describe_holder(_read_record(fd))}; one run per folder: wait "
+                raise RunError(f"{folder}: in use by {_holder_of(fd)}; one run per folder: wait "
                                f"until it ends, or use another --out", field=field) from None
             except OSError as exc:
                 raise RunError(f"{field} {folder}: cannot lock {LOCK} there ({_reason(exc)}; a filesystem "

@@ -10,13 +10,14 @@ import json
 import time
 import tomllib
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from .. import provenance
 from ..errors import ConfigError, RunError
-from ..files import write_text
+from ..files import create_exclusive, write_text
 from ..sweep import executor
 from ..sweep import block
 from ..sweep.block import Sweep, plan, series_stride
@@ -297,14 +298,16 @@ def changed_settings(snapshot_path: Path, new_snapshot: str, ignore: tuple = (),
 
 
 def pin(out: Path, sweep_case: Sweep, process_index: int, ignore_provenance: bool = False, wait_s: float = 0.0,
-        extra: dict | None = None, record_name: str = "sweep.json") -> dict:
+        extra: dict | None = None, record_name: str = "sweep.json", first_writer: bool = False) -> dict:
     """config.toml + sweep.json pin what the folder holds: a different sweep is refused, and so
     is a resume under other versions, flags or CPU (:func:`jaxhybrid.provenance.check`) unless
     ``ignore_provenance`` (``--ignore-provenance``; sweep.json then keeps the earlier ones).
     Process 0 writes them; the other processes wait up to ``wait_s`` for process 0's and are
     checked against it, so every process of a run is compared with the same record. Returns
     what sweep.json holds. ``extra`` and ``record_name``: another command's tables in the snapshot
-    and the fingerprint (:func:`snapshot_tables`), and its record file (falsify.json)."""
+    and the fingerprint (:func:`snapshot_tables`), and its record file (falsify.json).
+    ``first_writer``: the queue's workers, which start in any order: the first to pin a new
+    folder creates the record exclusively, and every other is checked against it."""
     fp = fingerprint(sweep_case, extra)
     prov = provenance.provenance(block=sweep_case.settings["block"])
     old = read_record(out, record_name)
@@ -326,6 +329,12 @@ def pin(out: Path, sweep_case: Sweep, process_index: int, ignore_provenance: boo
         record["earlier_provenance"] = provenance.check(old.get("provenance"), prov, str(out / record_name),
                                                         old.get("earlier_provenance", []), ignore_provenance)
     if process_index == 0:
+        if first_writer and old is None:
+            out.mkdir(parents=True, exist_ok=True)
+            if not create_exclusive(out / record_name, json.dumps(record, indent=1)):  # another worker was first
+                return pin(out, sweep_case, process_index, ignore_provenance, wait_s, extra, record_name, first_writer)
+            write_text(out / "config.toml", snapshot(sweep_case, extra))
+            return record
         write_text(out / "config.toml", snapshot(sweep_case, extra))
         write_text(out / record_name, json.dumps(record, indent=1))
     return record
@@ -376,7 +385,7 @@ def preflight(out: Path, sweep_case: Sweep) -> tuple[Sweep, object]:
 def run(out_dir, sweep_case: Sweep, progress: bool = True, devices=None, process_index: int = 0,
         process_count: int = 1, figures: bool = True, stop_after_chunks: int | None = None,
         ignore_provenance: bool = False, table_format: str = "csv",
-        progress_fn: executor.ProgressFn | None = None) -> dict | None:
+        progress_fn: executor.ProgressFn | None = None, worker: "Worker | None" = None) -> dict | None:
     """Run (or resume) the sweep into ``out_dir``; returns the summary dict (process 0), or None
     from the other processes of a multi-process run and when stopped early. A process other
     than 0 that stops with an error leaves its message for process 0, which then stops too.
@@ -386,9 +395,20 @@ def run(out_dir, sweep_case: Sweep, progress: bool = True, devices=None, process
     this call computes (a resume skips the stored ones), ``metrics`` = {"draws_per_s": this
     call's rate, "failures": draws of this call whose status is not ok, "done_before": draws
     stored before this call}. ``table_format``: "csv" or "parquet", the format of draws and
-    envelopes (``--format``)."""
+    envelopes (``--format``).
+
+    ``worker``: run as one worker of the folder's work queue (:class:`Worker`, ``--worker``):
+    claim chunks until none is missing, alongside any other workers of the same run; the worker
+    that then claims the ``finish`` task writes the table and the report and returns the summary,
+    the others return None."""
     out = Path(out_dir)
     fmt = tables.table_format(table_format)  # before any work
+    if worker is not None and (process_count > 1 or rare_method(sweep_case) != "mc"):
+        raise ConfigError("--worker: a plain sweep's queue (not with --coordinator, nor with --method subset|ce)",
+                          field="--worker")
+    if worker is not None:
+        return _run_worker(out, sweep_case, worker, progress, devices, figures, stop_after_chunks, ignore_provenance,
+                           fmt, progress_fn)
     if rare_method(sweep_case) != "mc":
         if process_count > 1:
             raise ConfigError(f"--method {rare_method(sweep_case)}: one process only (its levels run in sequence; "
@@ -414,6 +434,63 @@ def _run(out, sweep_case, progress, devices, process_index, process_count, figur
     with run_folder.claim(out, "sweep", exclusive=process_index == 0):
         return _run_claimed(out, sweep_case, plan, t_start, progress, devices, process_index, process_count, figures,
                             stop_after_chunks, ignore_provenance, fmt, progress_fn)
+
+
+class Worker(NamedTuple):
+    """A worker of a sweep's work queue (``--worker``, ``--shard K/N``, ``--lease S``)."""
+
+    shard: tuple = (0, 1)        # (K, N): try grid cells k mod N = K first (a job array's task K of N)
+    lease_s: float = 120.0       # a claim holds this long without renewal (the heartbeat renews it every third)
+    worker_id: str | None = None  # None: HOST:PID
+    poll_s: float = 1.0          # the wait between looks when every missing chunk is held by a live lease
+
+
+def _run_worker(out, sweep_case, w: Worker, progress, devices, figures, stop_after_chunks, ignore_provenance, fmt,
+                progress_fn):
+    from . import sweep_report
+    from ..sweep import worker as queue
+    from ..sweep.claims import ClaimStore, default_worker_id
+    t_start = time.perf_counter()
+    sweep_case, sweep_plan = preflight(out, sweep_case)
+    n = sweep_case.settings["draws"]
+    with run_folder.claim(out, "sweep", shared=True):
+        record = pin(out, sweep_case, 0, ignore_provenance, first_writer=True)
+        store = ChunkStore(out, record["fingerprint"], provenance.digest(record["provenance"])).create()
+        worker_id = w.worker_id or default_worker_id()
+        claims = ClaimStore(out, worker_id, w.lease_s).create()
+        devs = list(devices or jax.local_devices())
+        before = n - sum(b - a for a, b in store.missing(n))
+        bar = Progress(n - before, n_done=before, n_all=n, enabled=progress,
+                       label=f"sweep {out.name} [worker {worker_id}]")
+
+        def on_block(done, total_now, metrics):
+            bar.progress_fn(done, total_now, metrics)
+            if progress_fn is not None:
+                progress_fn(done, total_now, {**metrics, "done_before": before})
+
+        try:
+            worked = queue.work(sweep_case, sweep_plan, store, claims, w.shard, on_block, devs, w.poll_s,
+                                stop_after_chunks)
+        finally:
+            bar.close()
+        if not worked.complete:
+            return None
+        lease = queue.finish_claim(claims, w.poll_s)
+        if lease is None:
+            if progress:
+                print(f"sweep {out.name}: every chunk is on disk; another worker finished the run", flush=True)
+            return None
+        with queue.heartbeat(claims, [lease]):
+            summary = sweep_report.finish(out, sweep_case, sweep_plan, store, record, devices=len(devs),
+                                          process_count=1, wall_s=time.perf_counter() - t_start,
+                                          computed=worked.computed, compute_s=worked.compute_s, figures=figures,
+                                          fmt=fmt)
+            from .report import write_sweep
+            write_sweep(out, summary, snapshot(sweep_case), snapshot(resolve()), figures)
+        claims.done(lease)
+    if progress:
+        print(sweep_report.headline(summary, out, fmt))
+    return summary
 
 
 def _run_claimed(out, sweep_case, plan, t_start, progress, devices, process_index, process_count, figures,
