@@ -120,3 +120,19 @@ def test_workers_share_the_folder_and_a_run_alone_is_refused_beside_them(tmp_pat
         with pytest.raises(RunError, match="a queue worker joins only workers"):
             with run_folder.claim(out, "sweep", shared=True):
                 pass
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--shard", "2/2"], r"--shard 2/2: K must be in \[0, N\)"),
+    (["--shard", "one/2"], r"--shard 'one/2': must be K/N"),
+    (["--worker", "--lease", "0"], r"--lease 0: must be > 0"),
+    (["--worker", "--method", "subset"], r"--worker: a plain sweep's queue"),
+])
+def test_bad_queue_flags_exit_2_naming_them(tmp_path, capsys, flags, match):
+    import re
+
+    from jaxhybrid.app import cli
+    assert cli.main(["sweep", "--out", str(tmp_path / "run"), "--quiet", *flags]) == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err), err
+    assert not (tmp_path / "run" / "chunks").exists()

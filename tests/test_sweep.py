@@ -200,7 +200,7 @@ def test_two_processes_over_loopback_match_one(reference, tmp_path):
 def test_queue_workers_a_stopped_one_among_them_match_one_process(reference, tmp_path, capsys):
     """The work queue with real processes: worker A (a CLI process, leases of 4 s) is stopped
     (SIGSTOP) as soon as it holds a claim, before that chunk is on disk (it is compiling); worker
-    B (a CLI process) and worker C (this process) then start together, take A's chunk over once
+    B (a CLI process, ``--shard 1/2``) and worker C (this process) then join, together, take A's chunk over once
     its lease ends, and finish the run: one of them writes the table and the report, exactly
     once, and the other says so; draws.csv is the one-process run's, byte for byte. A, continued,
     finds nothing left to do and ends cleanly."""
@@ -224,7 +224,7 @@ def test_queue_workers_a_stopped_one_among_them_match_one_process(reference, tmp
         (a_id,) = live["workers"]
         assert live["workers"][a_id]["holding"] == held == live["chunks_claimed_live"] and not live["finished"]
         assert 0 < live["lease_s_left"][held[0]] <= 4.0 and live["draws_done"] == 4 * len(on_disk)
-        argv_b, env_b = _sweep_cli(cfg, out, 1, "--worker", "--lease", "4")
+        argv_b, env_b = _sweep_cli(cfg, out, 1, "--shard", "1/2", "--lease", "4")  # a job array's task 1 of 2
         argv_b.remove("--quiet")  # B's lines say whether it finished the run
         b = subprocess.Popen(argv_b, env=env_b, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         c = sweep.run(out, sweep.resolve(TINY), progress=False, figures=False,
