@@ -200,3 +200,16 @@ def no_compile(compiled):
     """Nothing of the closed loop is compiled in the test body (only EAGER_HELPERS)."""
     yield
     assert set(compiled) <= EAGER_HELPERS, compiled
+
+
+@pytest.fixture
+def ray_tmpdir(monkeypatch):
+    """A Ray session folder of this test's own, removed after it: a short path under /tmp (Ray's
+    AF_UNIX sockets live under it, at most 107 bytes), set as RAY_TMPDIR for this process and the
+    CLI processes it starts."""
+    import shutil
+    import tempfile
+    folder = tempfile.mkdtemp(prefix="jhray-", dir="/tmp")
+    monkeypatch.setenv("RAY_TMPDIR", folder)
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)

@@ -171,6 +171,16 @@ def test_a_study_batch_is_the_plain_sweep_program_on_the_same_draw(study):
         assert float(rows[i]["links_0"]) == float(values["links"][i, 0])
 
 
+def _two_cells(study, seed):
+    """The study's sweep at its block, its plan, and a batch of two cells (block + 3 random points)."""
+    import jax
+    _, sw, summary = study
+    sw = sw._replace(settings={**sw.settings, "block": summary["run"]["block"]})
+    plan = rare_app.block.plan(sw)
+    Z = np.random.default_rng(seed).standard_normal((plan.block + 3, len(summary["coordinates"])))
+    return sw, plan, rare_study.values_of(sw, Z), np.asarray(jax.random.PRNGKey(0), np.uint32)
+
+
 def test_cells_on_two_devices_give_the_one_device_bits(study):
     """block.run_values runs a batch's cells on every local device at once (the study's and
     falsify's batches); a draw keeps its lane, so the bits are those of one device running every
@@ -178,14 +188,39 @@ def test_cells_on_two_devices_give_the_one_device_bits(study):
     import jax
     if len(jax.devices()) < 2:
         pytest.skip("one local device (conftest asks for one per CPU core)")
-    tmp, sw, summary = study
-    sw = sw._replace(settings={**sw.settings, "block": summary["run"]["block"]})
-    plan = rare_app.block.plan(sw)
-    Z = np.random.default_rng(3).standard_normal((plan.block + 3, len(summary["coordinates"])))  # 2 cells
-    values = rare_study.values_of(sw, Z)
-    key = np.asarray(jax.random.PRNGKey(0), np.uint32)
+    sw, plan, values, key = _two_cells(study, 3)
     one = rare_app.block.run_values(plan, values, key, devices=jax.devices()[:1])
     both = rare_app.block.run_values(plan, values, key)
     assert set(one) == set(both)
     for k in one:
         np.testing.assert_array_equal(one[k], both[k], err_msg=k)
+
+
+def test_a_cluster_task_of_a_level_computes_what_the_local_threads_do(study):
+    """``sweep --method subset --executor ray`` sends each block cell of a level to a Ray task,
+    app.cluster.values_cell_task: run in this process (the Ray worker's function, without Ray),
+    it builds the sweep's plan once and returns the local threads' bits for its cell; the cells
+    put together are block.run_values' (the Ray scheduling itself: the slow
+    test_rare_study_on_ray_matches_the_local_one)."""
+    from jaxhybrid.app import cluster, config
+    sw, plan, values, key = _two_cells(study, 4)
+    jobs = rare_app.block.values_cells(plan, values, key)
+    assert [j.at for j in jobs] == [0, plan.block] and len(jobs[1].keys) == 3
+    got = [cluster.values_cell_task(sw, config.robot_digest(sw.cfg), job, None) for job in jobs]
+    local = rare_app.block.run_values(plan, values, key)
+    for k in local:
+        np.testing.assert_array_equal(np.concatenate([g[0][1][k] for g in got]), local[k], err_msg=k)
+    assert [g[0][0] for g in got] == [0, plan.block]
+
+
+@pytest.mark.slow  # ~60 s (a local Ray instance, its workers compile). The default run's sibling:
+# test_a_cluster_task_of_a_level_computes_what_the_local_threads_do (the task's function, without Ray)
+def test_rare_study_on_ray_matches_the_local_one(study, ray_tmpdir):
+    """``sweep --method subset --executor ray``: each level's block cells are Ray tasks (a local
+    instance, workers of one device); the estimator stays in this process. The study equals the
+    local one: the same draws.csv byte for byte, the same estimate."""
+    from jaxhybrid.app.cluster import RaySettings
+    tmp, sw, summary = study
+    got = sweep.run(tmp / "ray", sw, progress=False, figures=False, ray=RaySettings(retries=1))
+    assert (tmp / "ray" / "draws.csv").read_bytes() == (tmp / "full" / "draws.csv").read_bytes()
+    assert got["rare"] == summary["rare"] and got["run"]["executor"] == "ray"

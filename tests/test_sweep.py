@@ -15,7 +15,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -240,7 +239,7 @@ def _ray_workers_running(name: str = "ray::cell_task") -> list[int]:
     return [int(line.split(None, 1)[0]) for line in ps.splitlines() if name in line and "ps -eo" not in line]
 
 
-def test_ray_executor_a_killed_worker_is_retried_and_matches_one_process(reference, tmp_path):
+def test_ray_executor_a_killed_worker_is_retried_and_matches_one_process(reference, tmp_path, ray_tmpdir):
     """``--executor ray`` on a local Ray instance (one worker per core): a worker process is
     killed (SIGKILL) while it runs a cell's task; Ray reruns that task on another worker, the run
     finishes, and draws.csv is the one-process run's, byte for byte (the workers have one device
@@ -249,8 +248,7 @@ def test_ray_executor_a_killed_worker_is_retried_and_matches_one_process(referen
     cfg = _toml(tmp_path, TINY)
     out = tmp_path / "ray"
     argv, env = _sweep_cli(cfg, out, None, "--executor", "ray", "--retries", "2")
-    # This test's Ray session files, removed after it (a short path: Ray's sockets live under it).
-    env["RAY_TMPDIR"] = ray_tmp = tempfile.mkdtemp(prefix="jhray-", dir="/tmp")
+    env["RAY_TMPDIR"] = ray_tmpdir  # this test's Ray session files, removed after it
     driver = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0, killed = time.monotonic(), None
     try:
@@ -266,7 +264,6 @@ def test_ray_executor_a_killed_worker_is_retried_and_matches_one_process(referen
     finally:
         if driver.poll() is None:
             driver.kill()
-        shutil.rmtree(ray_tmp, ignore_errors=True)
     assert (out / "draws.csv").read_text() == (tmp / "ref" / "draws.csv").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["draws_computed_now"] == 14
@@ -275,7 +272,7 @@ def test_ray_executor_a_killed_worker_is_retried_and_matches_one_process(referen
 def test_ray_executor_flags_are_checked_before_any_work(tmp_path, capsys):
     """The cluster flags: --address and --retries belong to --executor ray, --retries has a
     range, and --executor ray does not go with --worker; jaxhybrid 0.2's --coordinator, --num-processes and
-    --process-id say what replaced them; exit 2 naming them."""
+    --process-id say what replaced them; exit 2 naming them. tune's cluster flags are the same."""
     cfg = _toml(tmp_path, TINY)
     base = ["sweep", "--config", str(cfg), "--out", str(tmp_path / "x"), "--quiet"]
     cases = [(["--address", "auto"], "--address: goes with --executor ray"),
@@ -286,8 +283,11 @@ def test_ray_executor_flags_are_checked_before_any_work(tmp_path, capsys):
               "--coordinator: removed in jaxhybrid 0.3 with the jax.distributed processes: the work queue replaces "
               "them; run `jaxhybrid sweep ... --shard K/P`"),
              (["--process-id", "1"], "--process-id: removed in jaxhybrid 0.3")]
-    for extra, said in cases:
-        assert cli.main(base + extra) == 2, extra
+    tune = ["tune", "--config", str(cfg), "--out", str(tmp_path / "x"), "--quiet"]  # tune has the same flags
+    cases += [(["--address", "auto"], "--address: goes with --executor ray"),
+              (["--executor", "ray", "--retries", "101"], "--retries 101: must be in [0, 100]")]
+    for i, (extra, said) in enumerate(cases):
+        assert cli.main((base if i < len(cases) - 2 else tune) + extra) == 2, extra
         err = capsys.readouterr().err
         assert said in err and err.count("\n") == 1, err
     assert not (tmp_path / "x").exists()
@@ -358,7 +358,6 @@ def test_outputs_table_summary_and_figures(reference):
 
 def _copy_run(reference, to: Path, drop: slice = slice(0)) -> Path:
     """A copy of the reference run folder without its tables, less the chunk files ``drop`` picks."""
-    import shutil
     shutil.copytree(reference[0] / "ref", to, ignore=shutil.ignore_patterns("*.csv", "*.parquet"))
     for f in sorted((to / "chunks").glob("*.npz"))[drop]:
         f.unlink()
@@ -427,7 +426,6 @@ def test_report_md_and_a_rerun_of_the_finished_folder_rewrites_it(reference, tmp
     """report.md: the changed settings, the headline metrics and failure bounds as summary.json
     holds them, the status counts and the figures; a rerun of the finished folder (nothing to
     compute) writes it again, saying that it drew no figures."""
-    import shutil
 
     from report_checks import check_report, close, interval, section, table
 

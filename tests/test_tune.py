@@ -431,6 +431,75 @@ def test_cmaes_is_deterministic_respects_the_box_and_resumes(tiny, tmp_path):
         assert not np.allclose(z["opt.0000"][0], X[0])
 
 
+def test_cmaes_generation_is_one_program_per_group_with_each_candidates_own_loss(tiny):
+    """CMA-ES evaluates a generation as calls of population_block candidates x the batch (one
+    vmapped program per group, the last group padded with copies): each candidate gets the J and
+    aggregate of its own forward batch (optimizer.evaluate, one program per candidate), and a
+    group's bits do not depend on how many devices run the groups (each group runs whole on one).
+    float64; the tolerance: the two programs fuse the same arithmetic differently, so they differ
+    by reassociation only, ~eps per operation over the ~1,200 RK4 stages of the 0.3-s horizon
+    (1e-10 relative leaves a factor of ~400 over 1,200 eps)."""
+    tn, st = tiny
+    cand = np.random.default_rng(0).normal(0.0, 0.3, (5, tn.space.size()))
+    idx = np.arange(2)
+    groups = cmaes.groups(st, cand, idx, 3)
+    assert [g.count for g in groups] == [3, 2] and np.array_equal(groups[1].candidates[2], cand[4])
+    both = cmaes.population_losses(st, cand, idx, 3)
+    like = gain_space.initial(tn.space, st.plan.dtype)
+    for got, x in zip(both, cand):
+        alone = optimizer.evaluate(st, optimizer.unflatten(tn.space, x, like), idx)
+        np.testing.assert_allclose(got.J, alone.J, rtol=1e-10)
+        assert got.loss == pytest.approx(alone.loss, rel=1e-10) and np.array_equal(got.flags, alone.flags)
+    one = jax.devices()[:1]
+    on_one = cmaes.population_losses(st, cand, idx, 3, runner=lambda js: devices.DeviceThreads(
+        js, lambda job, dev: cmaes.group_values(st, job, dev), one))
+    assert all(np.array_equal(a.J, b.J) for a, b in zip(both, on_one))
+    assert cmaes.population_block(tn.settings, 5, 2) == 3 and cmaes.population_block(
+        {**tn.settings, "population_block": 4}, 5, 2) == 4
+
+
+def test_a_cluster_task_of_a_generation_computes_what_the_local_threads_do(tiny):
+    """``tune --executor ray`` sends each group of a generation to a Ray task,
+    app.tune.population_task: run in this process (the Ray worker's function, without Ray), it
+    builds the setup from the tune case once, runs the same group program and returns the local
+    threads' bits, with this process's provenance digest; a node whose robot model file differs
+    from the run's is refused, naming the node. The Ray scheduling itself: the slow
+    test_tune_on_ray_matches_the_local_run."""
+    from jaxhybrid import provenance
+    from jaxhybrid.errors import RunError
+    tn, st = tiny
+    cand = np.random.default_rng(1).normal(0.0, 0.3, (5, tn.space.size()))
+    jobs = cmaes.groups(st, cand, np.arange(2), 3)
+    digest = config.robot_digest(tn.sweep.cfg)
+    for job in jobs:
+        (g, J, flags), prov, node = tune.population_task(tn, digest, job, None)
+        want = cmaes.group_values(st, job)
+        assert g == want[0] and np.array_equal(J, want[1]) and np.array_equal(flags, want[2])
+        assert prov == provenance.digest(provenance.provenance(block=st.plan.block)) and node
+    with pytest.raises(RunError, match=r"node .*: the robot's model file .* differs here from the run's"):
+        tune.population_task(tn, "0" * 16, jobs[0], None)
+
+
+@pytest.mark.slow  # ~150 s (two tuning runs, a local Ray instance whose workers compile). The default run's
+# siblings: test_a_cluster_task_of_a_generation_computes_what_the_local_threads_do (the task's function) and
+# tests/test_sweep.py's Ray test (the scheduling, a killed worker)
+def test_tune_on_ray_matches_the_local_run(tmp_path, ray_tmpdir):
+    """``tune --method cmaes --executor ray``: each generation's candidate groups and the held-out
+    sweeps' blocks are Ray tasks (a local instance of this machine's cores: the groups of the
+    local run's two devices). The history, the gains and the held-out draws equal the local run's."""
+    from jaxhybrid.app.cluster import RaySettings
+    jax.config.update("jax_enable_x64", True)
+    tn = tune.resolve(TINY, {"tune": {"method": "cmaes", "iterations": 2, "popsize": 5, "heldout_draws": 4}})
+    local = tune.run(tmp_path / "local", tn, progress=False, figures=False)
+    on_ray = tune.run(tmp_path / "ray", tn, progress=False, figures=False, ray=RaySettings(retries=1))
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+    assert strip(_rows(tmp_path / "ray" / "history.csv")) == strip(_rows(tmp_path / "local" / "history.csv"))
+    assert on_ray["gains"] == local["gains"] and on_ray["run"]["executor"] == "ray"
+    for name in ("before", "after"):
+        assert ((tmp_path / "ray" / "heldout" / name / "draws.csv").read_bytes()
+                == (tmp_path / "local" / "heldout" / name / "draws.csv").read_bytes()), name
+
+
 # One adversarial round on the tiny scenario: 2 iterations per phase of 1 training draw, so that with
 # the round's 1 point every batch pads to the 2 lanes of the programs the other tests compile (2
 # devices); falsify's point the worst of 4 screened draws in blocks of 2, the CLI round trip's sweep

@@ -51,7 +51,7 @@ from ..sweep import block
 from . import config, run_folder
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad",
-           "tune-grad-chain", "tune-step", "queue")
+           "tune-grad-chain", "tune-step", "tune-cmaes", "queue")
 # tune-grad-chain: the cascade tuner's plant and tuned gains (experiments/tune_cascade.toml), at their
 # default values, which that file restates for its reader
 TUNE_CASCADE = {"plant": {"kind": "chain"}, "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d", "Lambda"]}}
@@ -165,10 +165,43 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
             "gradient_segment": seg}
 
 
+def bench_tune_cmaes(dtype: str, batch: int, repeats: int = 3) -> dict:
+    """One CMA-ES generation's evaluation (the default population of the paper's tuned entries,
+    ``batch`` training draws, 2 s): as the tuner runs it (calls of population_block candidates x
+    the draws, one per device at once) against one forward batch per candidate (jaxhybrid 0.3's
+    way), interleaved."""
+    from ..tune import cmaes, gain_space, optimizer
+    from . import tune
+    tune_case = tune.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+                              "tune": {"batch": batch, "method": "cmaes"}})
+    setup = tune.setup_of(tune_case)
+    lam = cmaes.popsize(tune_case.settings, tune_case.space.size())
+    es = cmaes.strategy(setup)
+    cand, idx = np.asarray(es.ask()), np.arange(batch)
+    group = cmaes.population_block(tune_case.settings, lam, len(jax.devices()))
+    like = gain_space.initial(tune_case.space, setup.plan.dtype)
+    per_candidate = lambda: [optimizer.evaluate(setup, optimizer.unflatten(tune_case.space, x, like), idx)
+                             for x in cand]
+    timed = _interleaved_times({"population": lambda: cmaes.population_losses(setup, cand, idx, group),
+                                "per_candidate": per_candidate}, repeats)
+    med, times, compile_s = timed["population"]
+    old, old_times, old_compile = timed["per_candidate"]
+    n = setup.plan.config.n_steps
+    return {"scheme": "tune-cmaes", "integrator": setup.plan.config.integrator, "dt": setup.plan.config.dt,
+            "dtype": dtype, "batch": batch, "candidates": lam, "population_block": group,
+            "devices": len(jax.devices()), "env_steps_per_s": lam * batch * n / med,
+            "per_candidate_env_steps_per_s": lam * batch * n / old,
+            "speedup_over_per_candidate": paired_ratio(old_times, times), "compile_s": compile_s,
+            "per_candidate_compile_s": old_compile, "steps_per_repeat": n, "repeats": repeats, "median_s": med,
+            "times_s": times, "per_candidate_median_s": old, "per_candidate_times_s": old_times}
+
+
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
                 scheme: str = "kinematic") -> dict:
     if scheme == "sweep-block":
         return bench_sweep_block(dtype, batch, repeats)
+    if scheme == "tune-cmaes":
+        return bench_tune_cmaes(dtype, batch, repeats)
     if scheme.startswith("tune-"):
         return bench_tune_grad(dtype, batch, repeats, scheme)
     plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
@@ -314,7 +347,9 @@ def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, 
                 r["robot"] = robot or "paper"
                 r["machine"] = info
                 records.append(r)
-                extra = (f", {r['grad_over_forward']:.1f}x the forward pass" if "grad_over_forward" in r else "")
+                extra = (f", {r['grad_over_forward']:.1f}x the forward pass" if "grad_over_forward" in r else
+                         f", {r['speedup_over_per_candidate']:.2f}x one batch per candidate"
+                         if "speedup_over_per_candidate" in r else "")
                 log(f"{robot or 'paper':6s} {scheme:13s}  {dtype}  batch {b:5d}: "
                     f"{r['env_steps_per_s']:12,.0f} env-steps/s  "
                     f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps{extra})")

@@ -95,7 +95,7 @@ def _add_bench(sub):
                         "or an MJCF file")
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
-                        "tune-grad-chain tune-step queue (default: all)")
+                        "tune-grad-chain tune-step tune-cmaes queue (default: all)")
 
 
 def _add_sweep(sub):
@@ -140,19 +140,23 @@ def _add_sweep(sub):
                         "k mod N = K first, then help with the rest (implies --worker)")
     q.add_argument("--lease", type=float, default=None, metavar="S",
                    help="with --worker: seconds a claim holds without renewal (default 120; renewed every third)")
+    _add_cluster(p, "each block of draws (each level's, with --method subset|ce) is a task")
+    # jaxhybrid 0.2's jax.distributed processes: the work queue replaced them; said so if given
+    for flag in REMOVED_SWEEP_FLAGS:
+        p.add_argument(flag, default=None, help=argparse.SUPPRESS)
+
+
+def _add_cluster(p, what: str) -> None:
     r = p.add_argument_group("cluster (a task engine; docs/sweeps.md)")
     r.add_argument("--executor", default="local", choices=("local", "ray"),
-                   help="local: this process's devices (default); ray: each block of draws is a task on a Ray "
-                        "cluster (retried elsewhere when its worker dies; this command writes the folder; needs "
-                        "pip install 'jaxhybrid[ray]')")
+                   help=f"local: this process's devices (default); ray: {what} on a Ray cluster (retried "
+                        f"elsewhere when its worker dies; this command writes the folder; needs "
+                        f"pip install 'jaxhybrid[ray]')")
     r.add_argument("--address", default=None, metavar="ADDR",
                    help="with --executor ray: the cluster (auto: the one `ray start` runs on this machine; "
                         "HOST:6379; ray://HOST:10001); default $RAY_ADDRESS, else a local Ray instance")
     r.add_argument("--retries", type=int, default=None, metavar="N",
                    help="with --executor ray: reruns of a task whose worker process or node died (default 3)")
-    # jaxhybrid 0.2's jax.distributed processes: the work queue replaced them; said so if given
-    for flag in REMOVED_SWEEP_FLAGS:
-        p.add_argument(flag, default=None, help=argparse.SUPPRESS)
 
 
 FALSIFY_HELP = ("Minimise a draw's failure margin (negative = failed) over the box of the config's [uncertainty] "
@@ -247,6 +251,8 @@ def _add_tune(sub):
     _add_outputs(p, "history, evaluation and the held-out sweeps'", quiet="no progress lines")
     _add_cache(p)
     _add_ignore_provenance(p, "checkpoint.npz and tune.json", "CPU instruction set or device count")
+    _add_cluster(p, "the held-out sweeps' blocks and CMA-ES's candidate groups are tasks (the gradient steps stay "
+                    "here)")
 
 
 def _add_ignore_provenance(p, where, what):
@@ -262,7 +268,7 @@ def _tune(args) -> int:
                   heldout_method=args.heldout_method, adversarial_rounds=args.adversarial_rounds)
     tune_case = tune.resolve(args.config, {"tune": over} if over else None)
     tune.run(args.out, tune_case, progress=not args.quiet, figures=not args.no_figures,
-             ignore_provenance=args.ignore_provenance, table_format=args.format)
+             ignore_provenance=args.ignore_provenance, table_format=args.format, ray=args.ray_settings)
     return 0
 
 
@@ -305,7 +311,8 @@ def _ray(args):
         return None
     if args.retries is not None and not 0 <= args.retries <= 100:
         raise ConfigError(f"--retries {args.retries}: must be in [0, 100]", field="--retries")
-    if args.worker or args.shard is not None or args.lease is not None:
+    if getattr(args, "worker", False) or getattr(args, "shard", None) is not None \
+            or getattr(args, "lease", None) is not None:
         raise ConfigError("--executor ray and --worker: one or the other (Ray schedules the blocks itself)",
                           field="--executor")
     import_ray()  # not installed: say so now, before any work
@@ -370,6 +377,7 @@ def main(argv=None) -> int:
     try:
         if args.command == "sweep":
             _removed_flags(args)
+        if args.command in ("sweep", "tune"):
             args.ray_settings = _ray(args)  # the cluster flags, before any work
         setup_devices()  # one JAX CPU device per usable core, before any computation
         if hasattr(args, "compile_cache"):  # bench times compiles: it never reads the cache

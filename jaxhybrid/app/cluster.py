@@ -95,50 +95,75 @@ def session(settings: RaySettings):
         ray.shutdown()
 
 
-# ----------------------------------------------------------------------------- the task
+# ----------------------------------------------------------------------------- the tasks
 
-_PLANS: dict = {}  # (robot digest, the sweep case) -> (its plan, this process's provenance digest)
+_PREPARED: dict = {}  # (robot digest, the case) -> (its plan or setup, this process's provenance digest)
 
 
-def cell_task(sweep_case, robot_digest: str, job, compile_cache: str | None):
-    """One block cell in a Ray worker: ``(CellResult, provenance digest, node name)``. The plan is
-    built once per process and run, and refused when this node's robot model file is not the
-    run's (``robot_digest``: the driver's :func:`~jaxhybrid.app.config.robot_digest`)."""
+def prepared(case, cfg: dict, robot_digest: str, compile_cache: str | None, build):
+    """``(what build(case) built, this process's provenance digest)``: ``build`` returns that and
+    the block width its programs run at (part of the provenance), built once per process for the
+    latest case (a worker serves one run at a time), and refused when this node's robot model
+    file is not the run's (``robot_digest``: the driver's :func:`~jaxhybrid.app.config.robot_digest`
+    of ``cfg``)."""
     from .. import provenance
-    from ..sweep import block, executor
     from .config import robot_digest as digest_of
     from .xla_flags import use_compile_cache
-    key = (robot_digest, hashlib.sha256(pickle.dumps(sweep_case)).hexdigest())
-    if key not in _PLANS:
-        here = digest_of(sweep_case.cfg)
+    key = (robot_digest, hashlib.sha256(pickle.dumps(case)).hexdigest())
+    if key not in _PREPARED:
+        here = digest_of(cfg)
         if here != robot_digest:
-            raise RunError(f"node {socket.gethostname()}: the robot's model file {sweep_case.cfg['robot']['model']} "
+            raise RunError(f"node {socket.gethostname()}: the robot's model file {cfg['robot']['model']} "
                            f"differs here from the run's (digest {here}, the run's {robot_digest}); give every "
                            f"node the same files", field="--executor")
         try:
             use_compile_cache(compile_cache)
         except ConfigError:
             pass  # no cache on this node: compile
-        _PLANS.clear()
-        sweep_plan = block.plan(sweep_case)  # first: a float64 plan turns x64 on, which the provenance records
-        _PLANS[key] = (sweep_plan, provenance.digest(provenance.provenance(block=sweep_case.settings["block"])))
-    sweep_plan, digest = _PLANS[key]
-    return executor.compute_cell(sweep_case, sweep_plan, job), digest, socket.gethostname()
+        _PREPARED.clear()
+        built, block = build(case)  # first: a float64 plan turns x64 on, which the provenance records
+        _PREPARED[key] = (built, provenance.digest(provenance.provenance(block=block)))
+    return _PREPARED[key]
 
 
-class RayCells:
-    """The runner of :func:`jaxhybrid.sweep.executor.execute` on Ray: one task per cell, at most
+def _sweep_plan(sweep_case):
+    from ..sweep import block
+    plan = block.plan(sweep_case)
+    return plan, plan.block
+
+
+def cell_task(sweep_case, robot_digest: str, job, compile_cache: str | None):
+    """One block cell of a sweep in a Ray worker: ``(CellResult, provenance digest, node name)``
+    (:func:`jaxhybrid.sweep.executor.compute_cell`, the function the local threads run)."""
+    from ..sweep import executor
+    plan, digest = prepared(sweep_case, sweep_case.cfg, robot_digest, compile_cache, _sweep_plan)
+    return executor.compute_cell(sweep_case, plan, job), digest, socket.gethostname()
+
+
+def values_cell_task(sweep_case, robot_digest: str, job, compile_cache: str | None):
+    """One block cell of draws given by their values (a rare-event study's level) in a Ray worker:
+    ``((at, summary arrays), provenance digest, node name)``
+    (:func:`jaxhybrid.sweep.block.compute_values_cell`, the function the local threads run)."""
+    from ..sweep import block
+    plan, digest = prepared(sweep_case, sweep_case.cfg, robot_digest, compile_cache, _sweep_plan)
+    return block.compute_values_cell(plan, job), digest, socket.gethostname()
+
+
+class RayTasks:
+    """A runner (:class:`jaxhybrid.loop.devices.DeviceThreads`'s ``devices``, ``results()``,
+    ``close()``) on Ray: ``task(case, robot digest, job, compile cache)`` for each job, at most
     ``in_flight`` x the cluster's CPUs submitted at once, results yielded as they come back
-    (checked against the run's provenance ``digest``)."""
+    (checked against the run's provenance ``digest``). ``cfg``: the case's experiment config (its
+    robot), ``what(job)``: the job in an error message."""
 
-    def __init__(self, ray, settings: RaySettings, sweep_case, digest: str, jobs: list):
-        self.ray, self.digest = ray, digest
+    def __init__(self, ray, settings: RaySettings, task, case, cfg: dict, digest: str, jobs: list, what=repr):
+        self.ray, self.digest, self._what = ray, digest, what
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.devices = max(1, cpus)
-        self._task = ray.remote(num_cpus=1, max_retries=settings.retries, retry_exceptions=False)(cell_task)
-        self._case = ray.put(sweep_case)
+        self._task = ray.remote(num_cpus=1, max_retries=settings.retries, retry_exceptions=False)(task)
+        self._case = ray.put(case)
         from .config import robot_digest
-        self._robot, self._cache = robot_digest(sweep_case.cfg), settings.compile_cache
+        self._robot, self._cache = robot_digest(cfg), settings.compile_cache
         self._todo = collections.deque(jobs)
         self._window = max(1, settings.in_flight * self.devices)
         self._pending: dict = {}
@@ -155,33 +180,45 @@ class RayCells:
             ready, _ = ray.wait(list(self._pending), num_returns=1)
             job = self._pending.pop(ready[0])
             try:
-                cell, digest, node = ray.get(ready[0])
+                result, digest, node = ray.get(ready[0])
             except ray.exceptions.RayTaskError as exc:  # the task's own error: its message, as it is
                 cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
                 if isinstance(cause, ConfigError):
                     raise cause from None
-                raise RunError(f"--executor ray: the task of draws {_span(job)} failed: "
+                raise RunError(f"--executor ray: the task of {self._what(job)} failed: "
                                f"{type(cause).__name__}: {cause}", field="--executor") from None
             except ray.exceptions.RayError as exc:  # its worker died more often than --retries
-                raise RunError(f"--executor ray: the task of draws {_span(job)} was lost ({type(exc).__name__}: "
-                               f"{str(exc).splitlines()[0] if str(exc) else ''}) after --retries; the finished "
-                               f"chunks are kept: rerun the same command", field="--retries") from None
+                raise RunError(f"--executor ray: the task of {self._what(job)} was lost ({type(exc).__name__}: "
+                               f"{str(exc).splitlines()[0] if str(exc) else ''}) after --retries; what is "
+                               f"finished is kept: rerun the same command", field="--retries") from None
             if digest != self.digest:
                 raise RunError(f"--executor ray: node {node} computes with other versions, XLA flags or CPU "
                                f"instruction set than this run (provenance {digest}, the run's {self.digest}); "
                                f"its numbers would differ in round-off: give every node the same environment",
                                field="--executor")
             self._submit()
-            yield cell
+            yield result
 
     def close(self, wait: bool) -> None:
-        """Cancel the tasks that have not come back (their cells are not written; a rerun computes
+        """Cancel the tasks that have not come back (their results are not kept; a rerun computes
         them), whether the run stopped early (``wait``) or on an error."""
-        del wait  # nothing of this process runs a cell: there is nothing to wait for
+        del wait  # nothing of this process runs a task: there is nothing to wait for
         for ref in list(self._pending):
             self.ray.cancel(ref)
         self._pending.clear()
         self._todo.clear()
+
+
+def sweep_cells(ray, settings: RaySettings, sweep_case, digest: str):
+    """The runner of :func:`jaxhybrid.sweep.executor.execute`: each block cell a task."""
+    return lambda jobs: RayTasks(ray, settings, cell_task, sweep_case, sweep_case.cfg, digest, jobs,
+                                 what=lambda job: f"draws {_span(job)}")
+
+
+def values_cells(ray, settings: RaySettings, sweep_case, digest: str):
+    """The runner of :func:`jaxhybrid.sweep.block.run_values` (a rare-event study's levels)."""
+    return lambda jobs: RayTasks(ray, settings, values_cell_task, sweep_case, sweep_case.cfg, digest, jobs,
+                                 what=lambda job: f"the batch's draws {job.at}..{job.at + len(job.keys) - 1}")
 
 
 def _span(job) -> str:

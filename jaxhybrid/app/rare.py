@@ -14,12 +14,14 @@
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .. import provenance
 from ..errors import ConfigError
 from ..files import write_text
 from ..sweep import block, rare, rare_study
@@ -93,11 +95,13 @@ def preflight(sweep_case: block.Sweep) -> rare_study.RareSettings:
 
 
 def run(out_dir, sweep_case: block.Sweep, pin, snapshots: tuple, progress: bool = True, figures: bool = True,
-        table_format: str = "csv", progress_fn=None, ignore_provenance: bool = False) -> dict:
+        table_format: str = "csv", progress_fn=None, ignore_provenance: bool = False, ray=None) -> dict:
     """Run (or resume) the study into ``out_dir``; returns what summary.json holds. ``pin``: the
     sweep command's folder pin (:func:`jaxhybrid.app.sweep.pin`), ``snapshots``: this run's and the
     defaults' config.toml texts (the report compares them); ``jaxhybrid.app.sweep.run`` passes both.
-    ``progress_fn(stage, simulations, level)`` after each batch (a notebook's callback)."""
+    ``progress_fn(stage, simulations, level)`` after each batch (a notebook's callback). ``ray``
+    (:class:`~jaxhybrid.app.cluster.RaySettings`): each level's block cells are tasks on a Ray
+    cluster; the estimator, the cache and every file stay in this process."""
     out = Path(out_dir)
     fmt = tables.table_format(table_format)
     t_start = time.perf_counter()
@@ -105,8 +109,16 @@ def run(out_dir, sweep_case: block.Sweep, pin, snapshots: tuple, progress: bool 
     if not sweep_case.settings["block"]:
         sweep_case = sweep_case._replace(settings={**sweep_case.settings, "block": batch_width(settings)})
     plan = block.plan(sweep_case)
-    with run_folder.claim(out, "sweep"):
+    with contextlib.ExitStack() as stack:
+        ray_mod = None
+        if ray is not None:  # connected before the folder is touched: an unreachable cluster changes nothing
+            from . import cluster
+            ray_mod = stack.enter_context(cluster.session(ray))
+        stack.enter_context(run_folder.claim(out, "sweep"))
         record = pin(out, sweep_case, ignore_provenance)
+        runner = None
+        if ray_mod is not None:
+            runner = cluster.values_cells(ray_mod, ray, sweep_case, provenance.digest(record["provenance"]))
         cache = FolderCache(out, record["fingerprint"])
         before = cache.stored()
         seen = {"sims": 0, "stage": None, "t": time.perf_counter()}
@@ -129,11 +141,12 @@ def run(out_dir, sweep_case: block.Sweep, pin, snapshots: tuple, progress: bool 
             uncertainty.check_values(values, sweep_case.cfg, np.arange(n))
 
         t0 = time.perf_counter()
-        est, batches = rare_study.study(sweep_case, plan, settings, cache=cache, check=check, progress=on_batch)
+        est, batches = rare_study.study(sweep_case, plan, settings, cache=cache, check=check, progress=on_batch,
+                                        runner=runner)
         compute_s = time.perf_counter() - t0
         summary = _finish(out, sweep_case, settings, est, batches, record, plan, fmt, figures,
                           computed=cache.count - before, compute_s=compute_s)
-        summary["run"]["wall_s"] = round(time.perf_counter() - t_start, 3)
+        summary["run"].update(wall_s=round(time.perf_counter() - t_start, 3), executor="ray" if runner else "local")
         write_text(out / "summary.json", json.dumps(summary, indent=1))
         from .report import write_rare
         write_rare(out, summary, *snapshots, figures)

@@ -388,22 +388,22 @@ def run(out_dir, sweep_case: Sweep, progress: bool = True, devices=None, figures
     ``worker``: run as one worker of the folder's work queue (:class:`Worker`, ``--worker``):
     claim chunks until none is missing, alongside any other workers of the same run; the worker
     that then claims the ``finish`` task writes the table and the report and returns the summary,
-    the others return None. ``ray``: compute the blocks as tasks on a Ray cluster
+    the others return None. ``ray``: compute the blocks (a rare-event study's levels) as tasks on a Ray cluster
     (:class:`~jaxhybrid.app.cluster.RaySettings`, ``--executor ray``); this process still owns
     the folder and writes every file."""
     out = Path(out_dir)
     fmt = tables.table_format(table_format)  # before any work
     if worker is not None and rare_method(sweep_case) != "mc":
         raise ConfigError("--worker: a plain sweep's queue (not with --method subset|ce)", field="--worker")
-    if ray is not None and (worker is not None or rare_method(sweep_case) != "mc"):
-        raise ConfigError("--executor ray: a plain sweep's blocks (not with --worker, nor with --method subset|ce)",
+    if ray is not None and worker is not None:
+        raise ConfigError("--executor ray and --worker: one or the other (Ray schedules the blocks itself)",
                           field="--executor")
     if worker is not None:
         return _run_worker(out, sweep_case, worker, progress, devices, figures, stop_after_chunks, ignore_provenance,
                            fmt, progress_fn)
     if rare_method(sweep_case) != "mc":
         return rare.run(out, sweep_case, pin, (snapshot(sweep_case), snapshot(resolve())), progress=progress,
-                        figures=figures, table_format=fmt, ignore_provenance=ignore_provenance)
+                        figures=figures, table_format=fmt, ignore_provenance=ignore_provenance, ray=ray)
     return _run(out, sweep_case, progress, devices, figures, stop_after_chunks, ignore_provenance, fmt, progress_fn,
                 ray)
 
@@ -417,8 +417,8 @@ def _run(out, sweep_case, progress, devices, figures, stop_after_chunks, ignore_
         if ray is not None:  # connected before the folder is touched: an unreachable cluster changes nothing
             from . import cluster
             ray_mod = stack.enter_context(cluster.session(ray))
-            runner = lambda record: lambda jobs: cluster.RayCells(ray_mod, ray, sweep_case,
-                                                                  provenance.digest(record["provenance"]), jobs)
+            runner = lambda record: cluster.sweep_cells(ray_mod, ray, sweep_case,
+                                                        provenance.digest(record["provenance"]))
         # The folder is claimed only once the run is known to be valid: its kind checked, and its lock
         # held until the run ends, so no second run ever writes into it meanwhile.
         with run_folder.claim(out, "sweep"):

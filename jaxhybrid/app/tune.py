@@ -6,6 +6,7 @@ sweep. An interrupted run resumes where the checkpoint left it and follows the s
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
@@ -275,7 +276,7 @@ def setup_of(tune_case: Tune) -> Setup:
 
 def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None = None,
         evaluate: bool = True, figures: bool = True, ignore_provenance: bool = False,
-        table_format: str = "csv", progress_fn=None) -> dict | None:
+        table_format: str = "csv", progress_fn=None, ray=None) -> dict | None:
     """Tune (or resume tuning) into ``out_dir``; returns the result dict, or None when stopped
     early by ``stop_after`` iterations (for tests: what an interruption leaves).
 
@@ -286,7 +287,12 @@ def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None 
     ``metrics`` = the iteration's row of history.csv (iteration, draws, loss, mean_J, grad_norm,
     clipped, skipped, dropped_draws, gradient_draws, failures, learning_rate, seconds, round, then
     every gain entry by its label). ``table_format``: "csv" or "parquet", the format of
-    history, evaluation and the held-out sweeps' tables (``--format``)."""
+    history, evaluation and the held-out sweeps' tables (``--format``).
+
+    ``ray`` (:class:`~jaxhybrid.app.cluster.RaySettings`, ``--executor ray``): the held-out
+    sweeps' blocks (and a held-out rare-event study's levels) and CMA-ES's candidate groups are
+    tasks on a Ray cluster; the optimiser, the gradient steps (one sequential batch each) and the
+    adversarial rounds' searches stay in this process, which writes every file."""
     fmt = tables.table_format(table_format)  # before any work
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -308,20 +314,62 @@ def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None 
     if s["adversarial_rounds"]:  # and the adversarial rounds' search's
         from . import falsify
         falsify.preflight(adversarial_sweep(tune_case, None))
-    # Claimed once the run is known to be valid: a tune folder, locked until the run ends.
-    with run_folder.claim(out, "tune"):
+    with contextlib.ExitStack() as stack:
+        cluster = None
+        if ray is not None:  # connected before the folder is touched: an unreachable cluster changes nothing
+            from . import cluster as cluster_mod
+            cluster = Cluster(ray, stack.enter_context(cluster_mod.session(ray)))
+        # Claimed once the run is known to be valid: a tune folder, locked until the run ends.
+        stack.enter_context(run_folder.claim(out, "tune"))
         return _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evaluate, figures,
-                            ignore_provenance, fmt, progress_fn)
+                            ignore_provenance, fmt, progress_fn, cluster)
+
+
+class Cluster(NamedTuple):
+    settings: object   # app.cluster.RaySettings
+    ray: object        # the connected ray module
+
+
+def _setup_and_block(tune_case: Tune):
+    setup = setup_of(tune_case)
+    return setup, setup.plan.block
+
+
+def population_task(tune_case: Tune, robot_digest: str, job, compile_cache: str | None):
+    """One group of a CMA-ES generation's candidates in a Ray worker (``tune --executor ray``):
+    ``((group, J, flags), provenance digest, node name)``, by
+    :func:`jaxhybrid.tune.cmaes.group_values`, the function the local threads run, on the setup
+    built once per worker process (:func:`jaxhybrid.app.cluster.prepared`) with the job's extra
+    draws."""
+    import socket
+    from .cluster import prepared
+    setup, digest = prepared(tune_case, tune_case.sweep.cfg, robot_digest, compile_cache, _setup_and_block)
+    return cmaes.group_values(setup._replace(extra=job.extra), job), digest, socket.gethostname()
+
+
+def population_groups(cluster: Cluster, tune_case: Tune, digest: str):
+    """The runner of :func:`jaxhybrid.tune.cmaes.population_losses` on Ray: each group a task."""
+    from .cluster import RayTasks
+    return lambda jobs: RayTasks(cluster.ray, cluster.settings, population_task, tune_case, tune_case.sweep.cfg,
+                                 digest, jobs, what=lambda job: f"candidates group {job.group}")
 
 
 def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evaluate, figures, ignore_provenance, fmt,
-                 progress_fn):
+                 progress_fn, cluster=None):
     s = tune_case.settings
     gradient = s["method"] == "gradient"
     opt, sched = make_optimizer(s)
     state = start(setup, opt) if gradient else cmaes.start(setup)
-    # The gradient is sharded over the devices: their count is part of the round-off.
-    prov = provenance.provenance(devices=len(jax.devices()))
+    # The gradient is sharded over the devices: their count is part of the round-off; CMA-ES's
+    # generations are calls of population_block candidates (over the local devices or the cluster).
+    runner, workers = None, len(jax.devices())
+    if not gradient:
+        if cluster is not None:
+            workers = int(cluster.ray.cluster_resources().get("CPU", 1))
+            runner = population_groups(cluster, tune_case, provenance.digest(provenance.provenance(
+                block=setup.plan.block)))
+        block = cmaes.population_block(s, cmaes.popsize(s, tune_case.space.size()), workers)
+    prov = provenance.provenance(devices=len(jax.devices()), **({} if gradient else {"population_block": block}))
     ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
                          ignore_provenance, snapshot(tune_case))  # refuses another run's folder
     write_text(out / "config.toml", snapshot(tune_case))  # only once the folder is known to be this run's
@@ -378,7 +426,7 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
         if gradient:
             state = train(setup, state, opt, sched, start_gains, on_iteration)
         else:
-            state = cmaes.train(setup, state, start_gains, on_iteration, x0=x0)
+            state = cmaes.train(setup, state, start_gains, on_iteration, x0=x0, runner=runner, devices=workers)
         if state.iteration < end:
             return None
     if len(rounds) < s["adversarial_rounds"]:  # a finished run again: its rounds from their folders
@@ -386,7 +434,8 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
                                     ignore_provenance, fmt)
     return finish(out, tune_case, setup, state.theta, state.history, t_start, progress=progress, evaluate=evaluate,
                   figures=figures, provenance_record={**prov, "fingerprint": fp, "earlier": earlier},
-                  ignore_provenance=ignore_provenance, fmt=fmt, rounds=rounds)
+                  ignore_provenance=ignore_provenance, fmt=fmt, rounds=rounds,
+                  ray=cluster.settings if cluster is not None else None)
 
 
 CVAR_TAIL_MIN = 30  # fewer tail draws than this: the run warns (issue 15)
@@ -424,7 +473,7 @@ def gains_toml(table: dict, note: str) -> str:
 
 def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list, t_start: float, progress=True,
            evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False,
-           fmt: str = "csv", rounds: list = ()) -> dict:
+           fmt: str = "csv", rounds: list = (), ray=None) -> dict:
     s = tune_case.settings
     last = phase_history(s, history, s["adversarial_rounds"])
     th, it = chosen_theta(tune_case.space, s["select"], last, theta, tune_case.sweep.cfg["gains"])
@@ -444,8 +493,8 @@ def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list,
         result["adversarial"] = [{k: v for k, v in r.items() if k != "draws"} for r in rounds]
     if evaluate and tune_case.settings["heldout_draws"] > 0:
         result["heldout"] = evaluate_heldout(out, tune_case, table, progress=progress, figures=figures,
-                                             ignore_provenance=ignore_provenance, fmt=fmt)
-    result["run"] = {"wall_s": round(time.perf_counter() - t_start, 3),
+                                             ignore_provenance=ignore_provenance, fmt=fmt, ray=ray)
+    result["run"] = {"wall_s": round(time.perf_counter() - t_start, 3), "executor": "ray" if ray else "local",
                      "median_iteration_s": float(np.median([r["seconds"] for r in history])),
                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
                      "devices": len(jax.devices())}
@@ -550,15 +599,15 @@ def draw_costs(tune_case: Tune, res: dict) -> np.ndarray:
 
 
 def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, figures=True,
-                     ignore_provenance: bool = False, fmt: str = "csv") -> dict:
+                     ignore_provenance: bool = False, fmt: str = "csv", ray=None) -> dict:
     """Run the held-out sweep with the initial and the tuned gains; J, its CVaR and the sweep's
-    failure statistics for both."""
+    failure statistics for both (``ray``: their blocks as tasks on a cluster)."""
     rows = {}
     alpha = tune_case.settings["cvar_alpha"]
     for name, gains in (("before", None), ("after", table)):
         sweep_case = heldout_sweep(tune_case, gains)
         summ = sweep.run(out / "heldout" / name, sweep_case, progress=progress, figures=figures,
-                         ignore_provenance=ignore_provenance, table_format=fmt)
+                         ignore_provenance=ignore_provenance, table_format=fmt, ray=ray)
         res = sweep.load(out / "heldout" / name, sweep_case.settings["draws"])
         J = draw_costs(tune_case, res)
         fin = np.isfinite(J)
@@ -580,7 +629,7 @@ def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, fig
     method = tune_case.settings["heldout_method"]
     if method != "mc":  # the tuned gains' failure probability far below 1 / heldout_draws
         rs = sweep.run(out / "heldout" / "rare", heldout_sweep(tune_case, table, method), progress=progress,
-                       figures=figures, ignore_provenance=ignore_provenance, table_format=fmt)
+                       figures=figures, ignore_provenance=ignore_provenance, table_format=fmt, ray=ray)
         ev["rare"] = {"method": method, "margin": rs["margin"],
                       **{k: rs["rare"][k] for k in ("probability", "cov", "interval", "confidence", "upper_bound",
                                                      "simulations", "converged", "failures_found")}}

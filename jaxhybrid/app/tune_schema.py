@@ -35,6 +35,11 @@ TUNE_SCHEMA = {
                     "package) on the aggregate alone, popsize forward batches per iteration", choices=METHODS),
     "popsize": Field(0, "cmaes: candidates per iteration (0: 4 + floor(3 ln P), P the tuned entries)", 0, 10**4,
                      kind="int"),
+    "population_block": Field(0, "cmaes: candidates per vmapped call (candidates x batch draws in one program, "
+                              "on one device or one cluster task); 0: the population split evenly over this "
+                              "process's devices (over the cluster's CPUs with --executor ray). The numbers "
+                              "depend on it at round-off: give it to reproduce a run on another machine",
+                              0, 10**4, kind="int"),
     "sigma0": Field(0.1, "cmaes: initial step size in log-gain (0.1: ~10 % per gain)", 0.0, 10.0, lo_open=True),
     "optimizer": Field("adam", "optax optimiser", choices=OPTIMIZERS),
     "learning_rate": Field(0.05, "peak step size in log-gain (0.05: ~5 % per step)", 0.0, 10.0, lo_open=True),

@@ -144,3 +144,66 @@ def lane_batch(n: int, cap: int) -> int:
     d = len(jax.devices())
     up = lambda m, q: -(-m // q) * q
     return min(up(n, LANES * d), up(cap, d))
+
+
+class DeviceThreads:
+    """Jobs over the local devices: one worker thread per device takes the next job and runs
+    ``compute(job, device)`` (XLA releases the GIL while a program runs), so one program is in
+    flight per device (the CPU client runs every dispatched program at once, so more in flight
+    only time-shares the cores and leaves a lone tail). :meth:`results` yields each job's result
+    as it is back, in completion order (a thread's error is raised there); :meth:`close` stops
+    handing out jobs. This is the local runner of every batch of independent calls (a sweep's
+    block cells, a rare-event level's cells, a CMA-ES generation's candidate groups); a cluster's
+    runner (:mod:`jaxhybrid.app.cluster`) has the same ``devices``, ``results()`` and ``close()``."""
+
+    def __init__(self, jobs, compute, devices=None):
+        import queue
+        import threading
+        jobs = list(jobs)
+        devs = list(devices or jax.local_devices())
+        self.devices = len(devs)
+        job_iter, lock, self._stop = iter(jobs), threading.Lock(), threading.Event()
+        self._done: queue.Queue = queue.Queue()
+
+        def worker(dev):
+            try:
+                while not self._stop.is_set():
+                    with lock:
+                        job = next(job_iter, None)
+                    if job is None:
+                        break
+                    self._done.put((compute(job, dev),))
+            except BaseException as exc:  # reported by the consuming thread
+                self._done.put(exc)
+            finally:
+                self._done.put(None)
+
+        self._threads = [threading.Thread(target=worker, args=(d,), daemon=True) for d in devs[:max(1, len(jobs))]]
+        for t in self._threads:
+            t.start()
+
+    def results(self):
+        alive = len(self._threads)
+        while alive:
+            item = self._done.get()
+            if item is None:
+                alive -= 1
+            elif isinstance(item, BaseException):
+                raise item
+            else:
+                yield item[0]
+
+    def close(self, wait: bool) -> None:
+        """Stop; ``wait``: let the programs in flight end (an early stop), else leave at once (an
+        error or Ctrl-C: what is back is kept by the caller, the rest reruns)."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=None if wait else 0)
+
+
+def run_all(runner) -> list:
+    """Every result of ``runner`` (a :class:`DeviceThreads` or a cluster's runner), then closed."""
+    try:
+        return list(runner.results())
+    finally:
+        runner.close(wait=False)

@@ -19,7 +19,6 @@ numbers with a leading axis and every other scenario number once, unbatched.
 from __future__ import annotations
 
 import dataclasses
-import threading
 from typing import NamedTuple
 
 import jax
@@ -29,6 +28,7 @@ from jax.sharding import SingleDeviceSharding
 
 from ..errors import ConfigError
 from ..loop import devices, rollout, scenario
+from ..loop.devices import DeviceThreads, run_all
 from . import uncertainty
 
 
@@ -235,47 +235,58 @@ def batched(plan: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.S
         for k, v in numbers._asdict().items()})
 
 
-def run_values(plan: Plan, values: dict, keys, devices=None) -> dict:
-    """The per-draw results (host arrays by Summary field) of draws given by their drawn values
-    ({name: (n, *shape)}, every field of ``plan.drawn``) and noise keys ((n, 2), or one (2,) for
-    all): the block program over cells of ``plan.block`` lanes, the last one padded (:func:`pad`),
-    draw k in lane k mod block of cell k // block. The cells run on the local devices at once
-    (``devices``; default all), one cell in flight per device, as the sweep's executor runs them:
-    the bits do not depend on the device count (a draw's lane does not move)."""
+def placed(plan: Plan, devices=None) -> dict:
+    """{device: (the plan's params, its basis) on that device}, for ``devices`` (default: all local)."""
+    put = lambda x, d: jax.device_put(x, SingleDeviceSharding(d))
+    return {d: (put(plan.params, d), put(plan.basis, d)) for d in (devices or jax.local_devices())}
+
+
+class ValuesCell(NamedTuple):
+    """One block cell of :func:`run_values`: draws ``at .. at + m - 1`` of the batch, given by
+    their drawn values ({name: (m, *shape)}) and noise keys ((m, 2))."""
+    at: int
+    values: dict
+    keys: np.ndarray
+
+
+def values_cells(plan: Plan, values: dict, keys) -> list[ValuesCell]:
+    """The cells of :func:`run_values`: ``plan.block`` draws each (the last one shorter), draw k
+    in lane k mod block of cell k // block. ``keys``: (n, 2), or one (2,) for all."""
     n = len(next(iter(values.values())))
     keys = np.asarray(keys, np.uint32)
     keys = np.tile(keys, (n, 1)) if keys.ndim == 1 else keys
-    starts = list(range(0, n, plan.block))
-    devs = list(devices or jax.local_devices())[:len(starts)]
-    placed = {d: (jax.device_put(plan.params, SingleDeviceSharding(d)),
-                  jax.device_put(plan.basis, SingleDeviceSharding(d))) for d in devs}
+    return [ValuesCell(at, {name: np.asarray(values[name][at:at + plan.block]) for name in plan.drawn},
+                       keys[at:at + plan.block]) for at in range(0, n, plan.block)]
 
-    def run_cell(dev, at):
-        m = min(plan.block, n - at)
-        cell = {name: values[name][at:at + m] for name in plan.drawn}
-        nums, k = pad(plan, numbers_of(plan, cell), keys[at:at + m], plan.block)
-        put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
-        summ, _ = block_program(plan.config, plan.stride, plan.drawn, *placed[dev], put(nums), put(k))
-        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], summ._asdict())
 
-    if len(devs) == 1:
-        out = [run_cell(devs[0], at) for at in starts]
-    else:  # one worker thread per device takes the next cell (XLA releases the GIL while it runs)
-        from concurrent.futures import ThreadPoolExecutor
-        todo, lock = iter(starts), threading.Lock()
+def compute_values_cell(plan: Plan, job: ValuesCell, device=None, params=None, basis=None) -> tuple[int, dict]:
+    """``(job.at, the cell's Summary fields as host arrays)``: the block program on one
+    :class:`ValuesCell`, padded to ``plan.block`` lanes (:func:`pad`), on ``device`` (default the
+    first local one) with ``params`` and ``basis`` placed there (default: the plan's). The local
+    threads and a cluster's tasks run this same function, so a draw's bits do not depend on who
+    runs it."""
+    dev = device or jax.local_devices()[0]
+    put = lambda x: jax.device_put(x, SingleDeviceSharding(dev))
+    m = len(job.keys)
+    nums, k = pad(plan, numbers_of(plan, job.values), job.keys, plan.block)
+    summ, _ = block_program(plan.config, plan.stride, plan.drawn, put(plan.params) if params is None else params,
+                            put(plan.basis) if basis is None else basis, put(nums), put(k))
+    return job.at, jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], summ._asdict())
 
-        def worker(dev):
-            got = []
-            while True:
-                with lock:
-                    at = next(todo, None)
-                if at is None:
-                    return got
-                got.append((at, run_cell(dev, at)))
 
-        with ThreadPoolExecutor(len(devs)) as pool:
-            done = [r for f in [pool.submit(worker, d) for d in devs] for r in f.result()]
-        out = [r for _, r in sorted(done, key=lambda x: x[0])]
+def run_values(plan: Plan, values: dict, keys, devices=None, runner=None) -> dict:
+    """The per-draw results (host arrays by Summary field) of draws given by their drawn values
+    ({name: (n, *shape)}, every field of ``plan.drawn``) and noise keys ((n, 2), or one (2,) for
+    all): the block program over the cells of :func:`values_cells`, the last one padded. The
+    cells run on the local devices at once (``devices``; default all), one cell in flight per
+    device, as the sweep's executor runs them (the bits do not depend on the device count: a
+    draw's lane does not move), or on ``runner(cells)`` (a cluster's runner,
+    :mod:`jaxhybrid.app.cluster`, yielding :func:`compute_values_cell`'s results)."""
+    jobs = values_cells(plan, values, keys)
+    if runner is None:
+        on = placed(plan, devices)
+        runner = lambda js: DeviceThreads(js, lambda job, dev: compute_values_cell(plan, job, dev, *on[dev]), list(on))
+    out = [r for _, r in sorted(run_all(runner(jobs)), key=lambda x: x[0])]
     return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
 
 

@@ -16,8 +16,6 @@ stream.
 """
 from __future__ import annotations
 
-import queue
-import threading
 import time
 from typing import Callable, NamedTuple
 
@@ -25,6 +23,7 @@ import jax
 import numpy as np
 from jax.sharding import SingleDeviceSharding
 
+from ..loop.devices import DeviceThreads
 from . import block
 from .block import Plan, Sweep
 from .store import ChunkStore, chunk_arrays, chunk_grid
@@ -104,55 +103,11 @@ def compute_cell(sweep_case: Sweep, plan: Plan, job, device=None, params=None, b
     return CellResult(pieces, summ, series, values)
 
 
-class DeviceThreads:
-    """The local runner of :func:`execute`: one worker thread per device takes the next cell,
-    runs it and waits for it, so one block is in flight per device (the CPU client runs every
-    dispatched program at once, so more in flight only time-shares the cores and leaves a lone
-    tail). :meth:`results` yields each cell's :class:`CellResult` as it is back (a thread's
-    error is raised there); :meth:`close` stops handing out cells."""
-
-    def __init__(self, sweep_case: Sweep, plan: Plan, jobs: list, devices=None):
-        devs = list(devices or jax.local_devices())
-        self.devices = len(devs)
-        params = {d: jax.device_put(plan.params, SingleDeviceSharding(d)) for d in devs}
-        basis = {d: jax.device_put(plan.basis, SingleDeviceSharding(d)) for d in devs}
-        job_iter, lock, self._stop = iter(jobs), threading.Lock(), threading.Event()
-        self._done: queue.Queue = queue.Queue()
-
-        def worker(dev):
-            try:
-                while not self._stop.is_set():
-                    with lock:
-                        job = next(job_iter, None)
-                    if job is None:
-                        break
-                    self._done.put(compute_cell(sweep_case, plan, job, dev, params[dev], basis[dev]))
-            except BaseException as exc:  # reported by the consuming thread
-                self._done.put(exc)
-            finally:
-                self._done.put(None)
-
-        self._threads = [threading.Thread(target=worker, args=(d,), daemon=True) for d in devs[:max(1, len(jobs))]]
-        for t in self._threads:
-            t.start()
-
-    def results(self):
-        alive = len(self._threads)
-        while alive:
-            item = self._done.get()
-            if item is None:
-                alive -= 1
-            elif isinstance(item, BaseException):
-                raise item
-            else:
-                yield item
-
-    def close(self, wait: bool) -> None:
-        """Stop; ``wait``: let the blocks in flight end (an early stop), else leave at once (an
-        error or Ctrl-C: the finished chunks are on disk, the rest reruns)."""
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=None if wait else 0)
+def local_cells(sweep_case: Sweep, plan: Plan, jobs: list, devices=None) -> DeviceThreads:
+    """The local runner of :func:`execute`: :class:`~jaxhybrid.loop.devices.DeviceThreads` over
+    the cells, the plan's parameters and basis placed on each device once."""
+    placed = block.placed(plan, devices)
+    return DeviceThreads(jobs, lambda job, dev: compute_cell(sweep_case, plan, job, dev, *placed[dev]), list(placed))
 
 
 def execute(sweep_case: Sweep, plan: Plan, store: ChunkStore, chunks: list, progress_fn: ProgressFn | None = None,
@@ -168,10 +123,10 @@ def execute(sweep_case: Sweep, plan: Plan, store: ChunkStore, chunks: list, prog
 
     ``runner(jobs)``: what computes the cells, an object with ``devices`` (a count),
     ``results()`` (each cell's :class:`CellResult`, in any order) and ``close(wait)``; default
-    :class:`DeviceThreads` on ``devices`` (a cluster's tasks: :mod:`jaxhybrid.app.cluster`)."""
+    :func:`local_cells` on ``devices`` (a cluster's tasks: :mod:`jaxhybrid.app.cluster`)."""
     total = sum(b - a for a, b in chunks)
     jobs = cells(chunks, plan.block)
-    cells_of = runner or (lambda js: DeviceThreads(sweep_case, plan, js, devices))
+    cells_of = runner or (lambda js: local_cells(sweep_case, plan, js, devices))
     parts: dict[int, list] = {}                   # chunk position -> its pieces back so far
     owed = {ci: b - a for ci, (a, b) in enumerate(chunks)}  # draws of each chunk not back yet
     written, computed, failures = 0, 0, 0

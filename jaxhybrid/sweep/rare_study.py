@@ -85,22 +85,25 @@ def values_of(sweep_case: block.Sweep, Z) -> dict:
     return uncertainty.values_from_normals(sweep_case.model, scenario.drawable_settings(sweep_case.cfg), Z)
 
 
-def evaluate(sweep_case: block.Sweep, plan: block.Plan, Z, check: Callable | None = None) -> tuple[dict, dict]:
+def evaluate(sweep_case: block.Sweep, plan: block.Plan, Z, check: Callable | None = None,
+             runner=None) -> tuple[dict, dict]:
     """(per-draw results as host arrays by Summary field, drawn values) of the draws at standard
     normals Z (n, d): the sweep's block program over cells of its width, the last one padded.
-    ``check(values)``: the caller's check of the drawn values (raises on a value out of range)."""
+    ``check(values)``: the caller's check of the drawn values (raises on a value out of range);
+    ``runner``: what runs the cells (:func:`jaxhybrid.sweep.block.run_values`; default the local devices)."""
     values = values_of(sweep_case, Z)
     if check is not None:
         check(values)
     key = uncertainty.noise_keys(sweep_case.settings["seed"], [0], sweep_case.model)[0]
-    return block.run_values(plan, values, key), values
+    return block.run_values(plan, values, key, runner=runner), values
 
 
 def study(sweep_case: block.Sweep, plan: block.Plan, settings: RareSettings, cache=None, check: Callable | None = None,
-          progress: Callable | None = None) -> tuple[rare.Estimate, list[Batch]]:
+          progress: Callable | None = None, runner=None) -> tuple[rare.Estimate, list[Batch]]:
     """Run the study: (the estimate, every batch evaluated, in order). ``progress(stage,
     simulations, level)`` after each batch (the estimator's callback); ``cache`` and ``check``
-    as in the module docstring and :func:`evaluate`."""
+    as in the module docstring and :func:`evaluate`; ``runner`` runs each level's cells
+    (:func:`evaluate`: a cluster's tasks; the estimator stays here)."""
     check_study(sweep_case, settings)
     batches: list[Batch] = []
     field = f"margin_{settings.margin}"
@@ -110,7 +113,7 @@ def study(sweep_case: block.Sweep, plan: block.Plan, settings: RareSettings, cac
         if got is not None and got.Z.shape == Z.shape and np.array_equal(got.Z, Z):
             batch = got
         else:
-            summary, values = evaluate(sweep_case, plan, Z, check)
+            summary, values = evaluate(sweep_case, plan, Z, check, runner)
             batch = Batch(tag, np.asarray(Z, np.float64), values, summary)
             if cache is not None:
                 cache.put(tag, batch)

@@ -17,12 +17,17 @@ prints or writes (``verb_log = 0``).
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
 
+import jax
 import numpy as np
+from jax.sharding import SingleDeviceSharding
 
 from . import gain_space, objective
-from .optimizer import Setup, TrainState, evaluate, history_row, phase_bounds, phase_indices, phase_of, unflatten
+from ..loop.devices import DeviceThreads, run_all
+from ..sweep.block import batched
+from .optimizer import (Setup, TrainState, history_row, phase_bounds, phase_indices, phase_of, training_numbers,
+                        unflatten)
 
 def default_popsize(n: int) -> int:
     """CMA-ES's default population, 4 + floor(3 ln n) (Hansen 2016, Table 1)."""
@@ -78,11 +83,67 @@ def replay(setup: Setup, state: TrainState, x0=None):
     return es
 
 
-def population_losses(setup: Setup, candidates: np.ndarray, indices) -> list[objective.BatchGradient]:
+class Group(NamedTuple):
+    """Candidates ``group * block ..`` of a generation, as one vmapped call over candidates x
+    draws: ``candidates`` (block, P) flat thetas (a short last group padded with copies of its
+    last candidate, so every call has one shape), ``count`` of them real, on the training draws
+    ``indices`` and with the run's ``extra`` draws (:class:`~jaxhybrid.tune.optimizer.Extra`)."""
+    group: int
+    candidates: np.ndarray
+    count: int
+    indices: np.ndarray
+    extra: object = None
+
+
+def population_block(settings: dict, lam: int, devices: int) -> int:
+    """Candidates per call: ``tune.population_block``, or (0) the ``lam`` candidates split evenly
+    over ``devices`` (the local devices, or a cluster's CPUs)."""
+    return min(settings["population_block"] or -(-lam // max(1, devices)), lam)
+
+
+def groups(setup: Setup, candidates: np.ndarray, indices, block: int) -> list[Group]:
+    """The calls of one generation: ``block`` candidates each (:class:`Group`)."""
+    candidates, indices = np.asarray(candidates, float), np.asarray(indices)
+    out = []
+    for g, at in enumerate(range(0, len(candidates), block)):
+        part = candidates[at:at + block]
+        pad = np.repeat(part[-1:], block - len(part), axis=0)
+        out.append(Group(g, np.concatenate([part, pad]), len(part), indices, setup.extra))
+    return out
+
+
+def group_values(setup: Setup, job: Group, device=None) -> tuple[int, np.ndarray, np.ndarray]:
+    """``(group, J, flags)``, J and flags (count, n): the group's candidates on its draws, one
+    program over candidates x draws (:data:`jaxhybrid.tune.objective.population_value`) on
+    ``device`` (default the first local one). The local threads and a cluster's tasks
+    (:mod:`jaxhybrid.app.cluster`) run this same function, so a candidate's loss does not depend
+    on who computes it."""
+    plan, n = setup.plan, len(job.indices)
+    put = lambda x: jax.device_put(x, SingleDeviceSharding(device or jax.local_devices()[0]))
+    like = gain_space.initial(setup.space, plan.dtype)
+    thetas = [unflatten(setup.space, x, like) for x in job.candidates]
+    stacked = {k: np.stack([np.asarray(t[k]) for t in thetas]) for k in setup.space.names}
+    nums, keys = training_numbers(setup, job.indices)
+    J, flags = objective.population_value(plan.config, setup.settings["segment_records"], setup.space, setup.weights,
+                                          put(stacked), put(plan.params), put(plan.basis),
+                                          put(batched(plan, nums, n)), put(keys))
+    return job.group, np.asarray(J)[:job.count], np.asarray(flags)[:job.count]
+
+
+def population_losses(setup: Setup, candidates: np.ndarray, indices, block: int,
+                      runner=None) -> list[objective.BatchGradient]:
     """Each candidate's aggregate and per-draw J on the training draws ``indices`` (the
-    gradient's slot holds zeros: none is computed)."""
-    return [evaluate(setup, unflatten(setup.space, x, gain_space.initial(setup.space, setup.plan.dtype)), indices)
-            for x in candidates]
+    gradient's slot holds zeros: none is computed): the generation in calls of ``block``
+    candidates x the draws (:func:`groups`), one call per local device at once, or on
+    ``runner(groups)`` (a cluster's, yielding :func:`group_values`'s results)."""
+    if runner is None:
+        devs = jax.local_devices()
+        runner = lambda js: DeviceThreads(js, lambda job, dev: group_values(setup, job, dev), devs)
+    got = sorted(run_all(runner(groups(setup, candidates, indices, block))), key=lambda r: r[0])
+    J, flags = np.concatenate([r[1] for r in got]), np.concatenate([r[2] for r in got])
+    s, P = setup.settings, setup.space.size()
+    return [objective.combine(J[c], flags[c], np.zeros((J.shape[1], P)), s["aggregate"], s["cvar_alpha"])
+            for c in range(len(candidates))]
 
 
 def _fitness(losses: list[float]) -> list[float]:
@@ -94,13 +155,16 @@ def _fitness(losses: list[float]) -> list[float]:
 
 
 def train(setup: Setup, state: TrainState, start_gains: dict,
-          on_iteration: Callable[[TrainState], bool] | None = None, x0=None) -> TrainState:
+          on_iteration: Callable[[TrainState], bool] | None = None, x0=None, runner=None,
+          devices: int | None = None) -> TrainState:
     """Run the generations from ``state`` to the end of its phase (without adversarial rounds,
     ``settings["iterations"]``), the strategy centred at ``x0`` (the phase's start, flat; None:
     0) when the phase began. After each, the history gets a row for the generation's best
     candidate (its loss, mean J and gains: the rows the gradient tuner writes, ``grad_norm``
     NaN, ``learning_rate`` the step size sigma) and ``on_iteration(state)`` is called; it
-    returns False to stop early."""
+    returns False to stop early. A generation's candidates run in calls of
+    :func:`population_block` candidates x the batch (``devices``: the local devices, or a
+    cluster's CPUs), on the local devices or on ``runner`` (:func:`population_losses`)."""
     s = setup.settings
     phase = phase_of(s, state.iteration)
     _, end = phase_bounds(s, phase)
@@ -109,11 +173,12 @@ def train(setup: Setup, state: TrainState, start_gains: dict,
     history = list(state.history)
     like = gain_space.initial(setup.space, setup.plan.dtype)
     theta = state.theta
+    block = population_block(s, popsize(s, setup.space.size()), devices or len(jax.local_devices()))
     for it in range(state.iteration, end):
         t0 = time.perf_counter()
         sigma = float(es.sigma)
         cand = np.asarray(es.ask())
-        evals = population_losses(setup, cand, phase_indices(setup, it))
+        evals = population_losses(setup, cand, phase_indices(setup, it), block, runner)
         fit = _fitness([e.loss for e in evals])
         es.tell(list(cand), fit)
         best = int(np.argmin(fit))

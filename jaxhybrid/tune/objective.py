@@ -82,9 +82,18 @@ def _batch_value(config, segment, space, weights, theta, base_params, basis, num
     return jax.vmap(one)(numbers, keys)
 
 
+def _population_value(config, segment, space, weights, thetas, base_params, basis, numbers, keys):
+    """(J, flags), each (C, B): C candidates (a leading axis on every leaf of ``thetas``) times
+    the same B draws (common random numbers: every candidate meets the same robots and noise)."""
+    one = lambda theta: _batch_value(config, segment, space, weights, theta, base_params, basis, numbers, keys)
+    return jax.vmap(one)(thetas)
+
+
 # Per-draw J, flags and gradient for a batch of draws (leading axis on numbers and keys).
 batch_value_and_grad = jax.jit(_batch_value_and_grad, static_argnums=(0, 1, 2))
 batch_value = jax.jit(_batch_value, static_argnums=(0, 1, 2))
+# Per-candidate, per-draw J and flags of C candidates x B draws in one program (CMA-ES's generations).
+population_value = jax.jit(_population_value, static_argnums=(0, 1, 2))
 
 
 def aggregate_weights(J: np.ndarray, kind: str, alpha: float) -> np.ndarray:
