@@ -182,13 +182,16 @@ def _two_cells(study, seed):
 
 
 def test_cells_on_two_devices_give_the_one_device_bits(study):
-    """block.run_values runs a batch's cells on every local device at once (the study's and
-    falsify's batches); a draw keeps its lane, so the bits are those of one device running every
-    cell (the study compiled the program on both devices)."""
+    """block.run_values runs a batch's cells one thread per local device at once (the study's and
+    falsify's batches), every thread on the first CPU device (one compile: loop.devices.run_devices);
+    a draw keeps its lane, so the bits are those of one thread running every cell."""
+    from jaxhybrid.loop import devices
     import jax
     if len(jax.devices()) < 2:
         pytest.skip("one local device (conftest asks for one per CPU core)")
     sw, plan, values, key = _two_cells(study, 3)
+    assert devices.run_devices(jax.devices()) == [jax.devices()[0]] * len(jax.devices())
+    assert list(rare_app.block.placed(plan)) == [jax.devices()[0]]  # the params placed where they run
     one = rare_app.block.run_values(plan, values, key, devices=jax.devices()[:1])
     both = rare_app.block.run_values(plan, values, key)
     assert set(one) == set(both)

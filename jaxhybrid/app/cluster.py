@@ -1,4 +1,6 @@
-"""``jaxhybrid sweep --executor ray``: a sweep's block cells as tasks on a Ray cluster (issue 34).
+"""``--executor ray``: a sweep's block cells as tasks on a Ray cluster (issue 34), and the same for
+a rare-event study's levels (:func:`level_cells`) and ``tune``'s CMA-ES groups
+(:func:`jaxhybrid.app.tune.population_groups`): :class:`RayTasks` is the one runner.
 
 The command (the *driver*) owns the run folder exactly as a one-process run does: it checks the
 config, pins ``config.toml`` and ``sweep.json``, holds the folder's lock, and writes every chunk
@@ -215,7 +217,7 @@ def sweep_cells(ray, settings: RaySettings, sweep_case, digest: str):
                                  what=lambda job: f"draws {_span(job)}")
 
 
-def values_cells(ray, settings: RaySettings, sweep_case, digest: str):
+def level_cells(ray, settings: RaySettings, sweep_case, digest: str):
     """The runner of :func:`jaxhybrid.sweep.block.run_values` (a rare-event study's levels)."""
     return lambda jobs: RayTasks(ray, settings, values_cell_task, sweep_case, sweep_case.cfg, digest, jobs,
                                  what=lambda job: f"the batch's draws {job.at}..{job.at + len(job.keys) - 1}")

@@ -118,7 +118,7 @@ def run(out_dir, sweep_case: block.Sweep, pin, snapshots: tuple, progress: bool 
         record = pin(out, sweep_case, ignore_provenance)
         runner = None
         if ray_mod is not None:
-            runner = cluster.values_cells(ray_mod, ray, sweep_case, provenance.digest(record["provenance"]))
+            runner = cluster.level_cells(ray_mod, ray, sweep_case, provenance.digest(record["provenance"]))
         cache = FolderCache(out, record["fingerprint"])
         before = cache.stored()
         seen = {"sims": 0, "stage": None, "t": time.perf_counter()}

@@ -146,15 +146,29 @@ def lane_batch(n: int, cap: int) -> int:
     return min(up(n, LANES * d), up(cap, d))
 
 
+def run_devices(devices) -> list:
+    """The device each of :class:`DeviceThreads`' threads runs its programs on, one thread per
+    given device: on CPU every thread runs on the first device. An XLA:CPU executable carries its
+    device assignment, so a program run on two CPU devices is compiled twice (measured: 21 s
+    more for a sweep's block program, the persistent cache does not share it), while the CPU
+    client runs concurrent executions of one device's program side by side (two threads on one
+    device: the throughput of two devices, measured; docs/performance.md). Other platforms'
+    devices are distinct chips: each thread gets its own."""
+    devices = list(devices)
+    return [devices[0]] * len(devices) if devices and all(d.platform == "cpu" for d in devices) else devices
+
+
 class DeviceThreads:
     """Jobs over the local devices: one worker thread per device takes the next job and runs
     ``compute(job, device)`` (XLA releases the GIL while a program runs), so one program is in
     flight per device (the CPU client runs every dispatched program at once, so more in flight
-    only time-shares the cores and leaves a lone tail). :meth:`results` yields each job's result
-    as it is back, in completion order (a thread's error is raised there); :meth:`close` stops
-    handing out jobs. This is the local runner of every batch of independent calls (a sweep's
-    block cells, a rare-event level's cells, a CMA-ES generation's candidate groups); a cluster's
-    runner (:mod:`jaxhybrid.app.cluster`) has the same ``devices``, ``results()`` and ``close()``."""
+    only time-shares the cores and leaves a lone tail); the device a thread computes on is
+    :func:`run_devices`' (on CPU the first, for every thread: one compile). :meth:`results`
+    yields each job's result as it is back, in completion order (a thread's error is raised
+    there); :meth:`close` stops handing out jobs. This is the local runner of every batch of
+    independent calls (a sweep's block cells, a rare-event level's cells, a CMA-ES generation's
+    candidate groups); a cluster's runner (:mod:`jaxhybrid.app.cluster`) has the same ``devices``,
+    ``results()`` and ``close()``."""
 
     def __init__(self, jobs, compute, devices=None):
         import queue
@@ -178,7 +192,8 @@ class DeviceThreads:
             finally:
                 self._done.put(None)
 
-        self._threads = [threading.Thread(target=worker, args=(d,), daemon=True) for d in devs[:max(1, len(jobs))]]
+        self._threads = [threading.Thread(target=worker, args=(d,), daemon=True)
+                         for d in run_devices(devs)[:max(1, len(jobs))]]
         for t in self._threads:
             t.start()
 

@@ -28,7 +28,7 @@ from jax.sharding import SingleDeviceSharding
 
 from ..errors import ConfigError
 from ..loop import devices, rollout, scenario
-from ..loop.devices import DeviceThreads, run_all
+from ..loop.devices import DeviceThreads, run_all, run_devices
 from . import uncertainty
 
 
@@ -236,9 +236,11 @@ def batched(plan: Plan, numbers: scenario.ScenarioNumbers, n: int) -> scenario.S
 
 
 def placed(plan: Plan, devices=None) -> dict:
-    """{device: (the plan's params, its basis) on that device}, for ``devices`` (default: all local)."""
+    """{device: (the plan's params, its basis) on that device}, for the devices the threads of
+    :class:`~jaxhybrid.loop.devices.DeviceThreads` over ``devices`` (default: all local) run on."""
     put = lambda x, d: jax.device_put(x, SingleDeviceSharding(d))
-    return {d: (put(plan.params, d), put(plan.basis, d)) for d in (devices or jax.local_devices())}
+    return {d: (put(plan.params, d), put(plan.basis, d))
+            for d in dict.fromkeys(run_devices(devices or jax.local_devices()))}
 
 
 class ValuesCell(NamedTuple):
@@ -284,8 +286,9 @@ def run_values(plan: Plan, values: dict, keys, devices=None, runner=None) -> dic
     :mod:`jaxhybrid.app.cluster`, yielding :func:`compute_values_cell`'s results)."""
     jobs = values_cells(plan, values, keys)
     if runner is None:
-        on = placed(plan, devices)
-        runner = lambda js: DeviceThreads(js, lambda job, dev: compute_values_cell(plan, job, dev, *on[dev]), list(on))
+        devs = list(devices or jax.local_devices())
+        on = placed(plan, devs)
+        runner = lambda js: DeviceThreads(js, lambda job, dev: compute_values_cell(plan, job, dev, *on[dev]), devs)
     out = [r for _, r in sorted(run_all(runner(jobs)), key=lambda x: x[0])]
     return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
 

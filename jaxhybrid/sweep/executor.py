@@ -106,8 +106,9 @@ def compute_cell(sweep_case: Sweep, plan: Plan, job, device=None, params=None, b
 def local_cells(sweep_case: Sweep, plan: Plan, jobs: list, devices=None) -> DeviceThreads:
     """The local runner of :func:`execute`: :class:`~jaxhybrid.loop.devices.DeviceThreads` over
     the cells, the plan's parameters and basis placed on each device once."""
-    placed = block.placed(plan, devices)
-    return DeviceThreads(jobs, lambda job, dev: compute_cell(sweep_case, plan, job, dev, *placed[dev]), list(placed))
+    devs = list(devices or jax.local_devices())
+    placed = block.placed(plan, devs)
+    return DeviceThreads(jobs, lambda job, dev: compute_cell(sweep_case, plan, job, dev, *placed[dev]), devs)
 
 
 def execute(sweep_case: Sweep, plan: Plan, store: ChunkStore, chunks: list, progress_fn: ProgressFn | None = None,

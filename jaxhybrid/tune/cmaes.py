@@ -2,8 +2,10 @@
 
 The same search space as the gradient tuner (the log-gains theta of
 :mod:`jaxhybrid.tune.gain_space`, the same box), the same objective (the aggregate, mean or
-CVaR_alpha, of the per-draw cost J over the same training draws), batched over the draws as the
-sweep is (:func:`jaxhybrid.tune.objective.batch_value`, forward passes only). CMA-ES is Hansen's
+CVaR_alpha, of the per-draw cost J over the same training draws), forward passes only: a
+generation's candidates in groups of ``tune.population_block``, each group one program over its
+candidates x the draws (:data:`jaxhybrid.tune.objective.population_value`), one group per device
+at once or per cluster task (:func:`population_losses`). CMA-ES is Hansen's
 reference implementation, the ``cma`` package: its box handling (``bounds``, a transformation
 into the box) keeps every candidate valid, and its normal draws come from a NumPy generator
 seeded by ``tune.seed``, so a run is deterministic.
