@@ -525,3 +525,37 @@ def test_initial_estimates_scale_the_nominal_robot_or_the_drawn_truth():
         np.testing.assert_allclose(d.est0.a_hat, s["links_hat_scale"] * links, rtol=1e-6)
         np.testing.assert_allclose(d.est0.k_hat_s, s["stiffness_hat_scale"] * k_s, rtol=1e-6)
         np.testing.assert_allclose(d.truth.a_k, values["links"], rtol=1e-6)
+
+
+def test_load_gives_the_folder_in_memory_as_dataframes(reference, tmp_path):
+    """jaxhybrid.load(DIR): a sweep folder's summary.json as a dict and its tables as DataFrames,
+    with draws.csv's columns and values exactly (the floats round-trip), equal to the table built
+    from the chunks; a table written again as Parquet is read from the newer file; a folder that
+    holds no finished run is refused naming it."""
+    import jaxhybrid
+    from jaxhybrid.errors import RunError
+    from jaxhybrid.sweep.results import table
+    tmp, _, summary, res = reference
+    run = jaxhybrid.load(tmp / "ref")
+    assert run.kind == "sweep" and run.summary == json.loads(json.dumps(summary)) and set(run.tables) == {
+        "draws", "envelopes"}
+    with open(tmp / "ref" / "draws.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(run.draws.columns) == list(rows[0]) and len(run.draws) == len(rows) == 14
+    for name, col in table(res).items():  # every column, as the chunks hold it
+        got = run.draws[name].to_numpy()
+        assert (list(got) == list(col)) if col.dtype.kind in "OUS" else np.array_equal(got, col, equal_nan=True), name
+    assert np.array_equal(run.envelopes["t_s"], np.arange(len(run.envelopes)) * TINY["sweep"]["series_dt"])
+    with pytest.raises(AttributeError, match="has no table 'history'; it has: draws, envelopes"):
+        run.history
+    import shutil
+    copy = tmp_path / "copy"
+    shutil.copytree(tmp / "ref", copy)
+    from jaxhybrid.app import tables
+    tables.write_columns(copy / "draws", {"draw": np.arange(3)}, "parquet")  # newer than draws.csv
+    assert list(jaxhybrid.load(copy).draws["draw"]) == [0, 1, 2]
+    (copy / "summary.json").unlink()
+    with pytest.raises(RunError, match="without summary.json: the run has not finished"):
+        jaxhybrid.load(copy)
+    with pytest.raises(RunError, match="not a jaxhybrid run folder"):
+        jaxhybrid.load(tmp_path)

@@ -658,6 +658,12 @@ def test_cli_tune_gains_file_feeds_sweep(tiny, tmp_path, capsys):
     a = (out / "heldout" / "after" / "draws.csv").read_text()
     assert (sw_out / "draws.csv").read_text() == a
     _check_report(out, res)  # report.md
+    import jaxhybrid  # the folder in memory: tune.json and the history and evaluation tables
+    run = jaxhybrid.load(out)
+    assert run.kind == "tune" and run.summary == res and set(run.tables) == {"history", "evaluation"}
+    assert list(run.evaluation["gains"]) == ["before", "after"] and run.evaluation["cvar_J"][1] == ev["after"]["cvar_J"]
+    with open(out / "history.csv", newline="") as fh:
+        assert len(run.history) == len(list(csv.DictReader(fh))) == 2
     # The finished folder again with --format parquet (nothing to compute): the tables as Parquet
     import pyarrow.parquet as pq
     assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--iterations", "2", "--heldout-draws", "4",
