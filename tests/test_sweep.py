@@ -559,3 +559,28 @@ def test_load_gives_the_folder_in_memory_as_dataframes(reference, tmp_path):
         jaxhybrid.load(copy)
     with pytest.raises(RunError, match="not a jaxhybrid run folder"):
         jaxhybrid.load(tmp_path)
+
+
+def test_the_sweep_figures_say_what_they_show(reference):
+    """envelopes.png and sensitivity.png by content: a title with the draw counts, units on every
+    axis, a legend entry for every band, line and marker (the figures before had none of it)."""
+    from jaxhybrid.app import sweep_figures
+    from jaxhybrid.sweep.results import envelopes
+    tmp, sw, summary, res = reference
+    flags = res["m.flags"].astype(np.int64)
+    fig = sweep_figures.envelopes_figure(envelopes(res, TINY["sweep"]["series_dt"]), summary["steady_start_s"],
+                                         14, 14)
+    assert fig._suptitle.get_text() == "Tracking errors over time, 14 draws"
+    axes = fig.axes
+    assert [a.get_ylabel() for a in axes] == ["|xi| [mm]", "|f_n - f_d| [N]", "|e_qv| [-]"]
+    assert axes[-1].get_xlabel() == "t [s]"
+    assert [t.get_text() for t in axes[0].get_legend().get_texts()] == [
+        "5-95 % of the draws", "median", "steady window starts"]
+    lines = [ln for ln in axes[0].get_lines() if ln.get_label() == "median"]
+    np.testing.assert_allclose(lines[0].get_ydata(), envelopes(res, 0.5)["xi_m_p50"] * 1e3)
+    fig = sweep_figures.sensitivity_figure(res, sw.model.names, flags)
+    assert fig._suptitle.get_text() == (f"Peak errors against the drawn parameters: 14 draws, "
+                                        f"{int(np.count_nonzero(flags))} with a status flag")
+    assert all("[" in a.get_xlabel() for a in fig.axes[-len(fig.axes) // 3:])  # the bottom row: units
+    assert all("[" in a.get_ylabel() for a in fig.axes if a.get_ylabel())
+    assert fig.axes[0].get_legend() is not None

@@ -11,25 +11,38 @@ from ..sweep.results import HEADLINE, SERIES
 
 LABELS = {"peak_xi_m": ("peak |xi| [mm]", 1e3), "rms_xi_m": ("rms |xi| [mm]", 1e3),
           "peak_force_err_N": ("peak |f_n - f_d| [N]", 1.0), "rms_force_err_N": ("rms |f_n - f_d| [N]", 1.0),
-          "peak_eqv": ("peak |e_qv|", 1.0), "rms_eqv": ("rms |e_qv|", 1.0), "t_contact_s": ("contact time [s]", 1.0),
-          "settle_time_s": ("settle time [s]", 1.0)}
+          "peak_eqv": ("peak |e_qv| [-]", 1.0), "rms_eqv": ("rms |e_qv| [-]", 1.0),
+          "t_contact_s": ("contact time [s]", 1.0), "settle_time_s": ("settle time [s]", 1.0)}
 
 
 @styled
-def fig_envelopes(out: Path, env: dict, steady_start: float | None = None) -> Path:
+def envelopes_figure(env: dict, steady_start: float | None = None, draws: int | None = None,
+                     finite: int | None = None):
+    """The envelopes figure: per error series, the median and the 5-95 % band over the finite
+    draws against time (log scale), the steady window's start marked; titled with the draw
+    counts (``finite`` of ``draws``)."""
     fig, axes = plt.subplots(3, 1, figsize=(6.5, 6.0), sharex=True)
     t = env["t_s"]
     for ax, (key, label, scale) in zip(axes, SERIES):
         ax.fill_between(t, env[f"{key}_p5"] * scale, env[f"{key}_p95"] * scale, alpha=0.3, lw=0,
-                        label="5-95 %")
+                        label="5-95 % of the draws")
         ax.plot(t, env[f"{key}_p50"] * scale, label="median")
-        ax.set_ylabel(label)
+        ax.set_ylabel(label if "[" in label else f"{label} [-]")
         ax.set_yscale("log")
         if steady_start is not None:
-            ax.axvline(steady_start, color="0.5", lw=0.8, ls=":")
-    axes[0].legend(loc="upper right")
+            ax.axvline(steady_start, color="0.5", lw=0.8, ls=":", label="steady window starts")
+    axes[0].legend(loc="upper right", fontsize="small")
     axes[-1].set_xlabel("t [s]")
-    return Path(save(fig, out, "envelopes.png"))
+    counts = "" if draws is None else (f", {draws} draws" if finite in (None, draws) else
+                                       f", the {finite} finite of {draws} draws")
+    fig.suptitle(f"Tracking errors over time{counts}", fontsize="medium")
+    return fig
+
+
+@styled
+def fig_envelopes(out: Path, env: dict, steady_start: float | None = None, draws: int | None = None,
+                  finite: int | None = None) -> Path:
+    return Path(save(envelopes_figure(env, steady_start, draws, finite), out, "envelopes.png"))
 
 
 @styled
@@ -61,13 +74,28 @@ def _param_columns(res: dict, names) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+UNITS = {"delay": "control periods", "period": "s", "velocity_lag": "s", "force_filter_tau": "s", "force_bias": "N",
+         "joint_damping": "N m s/rad", "joint_friction": "N m"}
+
+# The units of the drawable settings a sensitivity axis shows (drawn relative or absolute: the value as run).
+DRAWN_UNITS = {"links": "m", "stiffness": "N/m", "masses": "kg", "friction": "-", "links_hat_scale": "-",
+               "masses_hat_scale": "-", "stiffness_hat_scale": "-", "gap": "m", "nominal_gap": "m", "radius": "m",
+               "nominal_radius": "m", "axis_tilt_deg": "deg", "nominal_axis_tilt_deg": "deg", "axis_offset": "m",
+               "f_d": "N", "force_noise_std": "N", "force_filter_tau": "s", "friction_v_eps": "m/s",
+               "task_radius": "m", "task_omega": "rad/s", "joint_friction_speed": "rad/s",
+               **UNITS}
+
+
 @styled
-def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | None:
+def sensitivity_figure(res: dict, names, flags: np.ndarray):
+    """The sensitivity figure (None without a drawn parameter): each headline peak against each
+    drawn parameter, one dot per draw, the draws with a status flag in red; titled with the
+    counts."""
     params = _param_columns(res, names)
     if not params:
         return None
     fail = flags != 0
-    fig, axes = plt.subplots(len(HEADLINE), len(params), figsize=(2.2 * len(params), 1.9 * len(HEADLINE)),
+    fig, axes = plt.subplots(len(HEADLINE), len(params), figsize=(2.2 * len(params), 1.9 * len(HEADLINE) + 0.4),
                              squeeze=False, sharex="col", sharey="row")
     for r, k in enumerate(HEADLINE):
         label, scale = LABELS[k]
@@ -76,19 +104,24 @@ def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | No
             ax = axes[r, c]
             ax.scatter(x[~fail], y[~fail], s=2, alpha=0.4, lw=0, label="ok")
             if fail.any():
-                ax.scatter(x[fail], y[fail], s=4, color="C3", lw=0, label="failed")
+                ax.scatter(x[fail], y[fail], s=4, color="C3", lw=0, label="a status flag")
             if c == 0:
                 ax.set_ylabel(label)
             if r == len(HEADLINE) - 1:
-                ax.set_xlabel(pname)
-    if fail.any():
-        axes[0, 0].legend(loc="best", markerscale=3)
+                unit = DRAWN_UNITS.get(pname.split("[")[0])
+                ax.set_xlabel(f"{pname} [{unit}]" if unit else pname)
+    axes[0, 0].legend(loc="best", markerscale=3, fontsize="small")
+    fig.suptitle(f"Peak errors against the drawn parameters: {len(flags)} draws, {int(fail.sum())} with a "
+                 f"status flag", fontsize="medium")
     fig.tight_layout()
-    return Path(save(fig, out, "sensitivity.png"))
+    return fig
 
 
-UNITS = {"delay": "control periods", "period": "s", "velocity_lag": "s", "force_filter_tau": "s", "force_bias": "N",
-         "joint_damping": "N m s/rad", "joint_friction": "N m"}
+@styled
+def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | None:
+    fig = sensitivity_figure(res, names, flags)
+    return None if fig is None else Path(save(fig, out, "sensitivity.png"))
+
 
 
 @styled
@@ -117,7 +150,8 @@ def fig_margin(out: Path, margin: dict) -> Path:
 
 def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:
     flags = res["m.flags"].astype(np.int64)
-    paths = [fig_envelopes(out, env, summary.get("steady_start_s")),
+    finite = int(np.count_nonzero((flags & NON_FINITE) == 0))
+    paths = [fig_envelopes(out, env, summary.get("steady_start_s"), len(flags), finite),
              fig_histograms(out, res, (flags & NON_FINITE) == 0),
              fig_sensitivity(out, res, names, flags)]
     if "margin" in summary:
