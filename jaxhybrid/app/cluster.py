@@ -151,6 +151,11 @@ def values_cell_task(sweep_case, robot_digest: str, job, compile_cache: str | No
     return block.compute_values_cell(plan, job), digest, socket.gethostname()
 
 
+def cluster_cpus(ray) -> int:
+    """The CPUs of the connected Ray cluster (at least 1): one task each at a time."""
+    return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+
 class RayTasks:
     """A runner (:class:`jaxhybrid.loop.devices.DeviceThreads`'s ``devices``, ``results()``,
     ``close()``) on Ray: ``task(case, robot digest, job, compile cache)`` for each job, at most
@@ -160,8 +165,7 @@ class RayTasks:
 
     def __init__(self, ray, settings: RaySettings, task, case, cfg: dict, digest: str, jobs: list, what=repr):
         self.ray, self.digest, self._what = ray, digest, what
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        self.devices = max(1, cpus)
+        self.devices = cluster_cpus(ray)
         self._task = ray.remote(num_cpus=1, max_retries=settings.retries, retry_exceptions=False)(task)
         self._case = ray.put(case)
         from .config import robot_digest

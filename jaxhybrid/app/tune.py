@@ -362,12 +362,14 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
     state = start(setup, opt) if gradient else cmaes.start(setup)
     # The gradient is sharded over the devices: their count is part of the round-off; CMA-ES's
     # generations are calls of population_block candidates (over the local devices or the cluster).
-    runner, workers = None, len(jax.devices())
+    runner, block = None, None
     if not gradient:
+        workers = len(jax.devices())
         if cluster is not None:
-            workers = int(cluster.ray.cluster_resources().get("CPU", 1))
             runner = population_groups(cluster, tune_case, provenance.digest(provenance.provenance(
                 block=setup.plan.block)))
+            from .cluster import cluster_cpus
+            workers = cluster_cpus(cluster.ray)
         block = cmaes.population_block(s, cmaes.popsize(s, tune_case.space.size()), workers)
     prov = provenance.provenance(devices=len(jax.devices()), **({} if gradient else {"population_block": block}))
     ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
@@ -426,7 +428,7 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
         if gradient:
             state = train(setup, state, opt, sched, start_gains, on_iteration)
         else:
-            state = cmaes.train(setup, state, start_gains, on_iteration, x0=x0, runner=runner, devices=workers)
+            state = cmaes.train(setup, state, start_gains, on_iteration, x0=x0, runner=runner, block=block)
         if state.iteration < end:
             return None
     if len(rounds) < s["adversarial_rounds"]:  # a finished run again: its rounds from their folders

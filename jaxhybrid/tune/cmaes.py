@@ -158,15 +158,15 @@ def _fitness(losses: list[float]) -> list[float]:
 
 def train(setup: Setup, state: TrainState, start_gains: dict,
           on_iteration: Callable[[TrainState], bool] | None = None, x0=None, runner=None,
-          devices: int | None = None) -> TrainState:
+          block: int | None = None) -> TrainState:
     """Run the generations from ``state`` to the end of its phase (without adversarial rounds,
     ``settings["iterations"]``), the strategy centred at ``x0`` (the phase's start, flat; None:
     0) when the phase began. After each, the history gets a row for the generation's best
     candidate (its loss, mean J and gains: the rows the gradient tuner writes, ``grad_norm``
     NaN, ``learning_rate`` the step size sigma) and ``on_iteration(state)`` is called; it
-    returns False to stop early. A generation's candidates run in calls of
-    :func:`population_block` candidates x the batch (``devices``: the local devices, or a
-    cluster's CPUs), on the local devices or on ``runner`` (:func:`population_losses`)."""
+    returns False to stop early. A generation's candidates run in calls of ``block`` candidates x
+    the batch (default :func:`population_block` over the local devices), on the local devices or
+    on ``runner`` (:func:`population_losses`)."""
     s = setup.settings
     phase = phase_of(s, state.iteration)
     _, end = phase_bounds(s, phase)
@@ -175,7 +175,7 @@ def train(setup: Setup, state: TrainState, start_gains: dict,
     history = list(state.history)
     like = gain_space.initial(setup.space, setup.plan.dtype)
     theta = state.theta
-    block = population_block(s, popsize(s, setup.space.size()), devices or len(jax.local_devices()))
+    block = block or population_block(s, popsize(s, setup.space.size()), len(jax.local_devices()))
     for it in range(state.iteration, end):
         t0 = time.perf_counter()
         sigma = float(es.sigma)
