@@ -8,4 +8,5 @@ if __name__ == "__main__":
     ap.add_argument("--config", default=None, help="TOML overrides (default: the paper case)")
     ap.add_argument("--out", default="runs/reproduce")
     args = ap.parse_args()
-    jaxhybrid.reproduce(args.out, args.config)
+    result = jaxhybrid.reproduce(args.config, out=args.out, progress=True)
+    print(result.metrics[["run", "status", "peak_xi_m", "peak_force_err_N", "peak_eqv"]].to_string(index=False))

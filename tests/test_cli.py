@@ -3,6 +3,7 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -200,3 +201,42 @@ def test_format_parquet_without_pyarrow_exits_2_before_any_work(command, extra, 
                       "--format parquet: needs pyarrow", "pip install 'jaxhybrid[parquet]'")
     assert set(compiled) <= EAGER_HELPERS, compiled
     assert not out.exists()  # nothing ran
+
+
+def test_reproduce_in_memory_is_the_run_folders_and_saves_to_it(tmp_path):
+    """jaxhybrid.reproduce(config) without out=: the runs in memory, nothing written; its metrics
+    are the CLI's metrics.json, and .save(DIR) writes the folder jaxhybrid.load reads back equal
+    (the metrics DataFrame, the JSON record, every time series)."""
+    import pandas as pd
+    import jaxhybrid
+    from jaxhybrid.app import run_folder
+    from jaxhybrid.errors import ConfigError, RunError
+    runs = ["paper", "no_force_adaptation"]
+    before = set(Path.cwd().iterdir())
+    r = jaxhybrid.reproduce(SHORT, runs=runs)
+    assert set(Path.cwd().iterdir()) == before  # nothing written
+    assert list(r.metrics["run"]) == runs and r.metrics.loc[0, "status"] == "ok"
+    assert r.metrics.loc[1, "k_hat_s_final"] == pytest.approx(5000.0, rel=1e-5)  # gamma_f = 0 freezes it
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(config.to_toml(config.resolve(SHORT)))
+    assert cli.main(["reproduce", "--config", str(cfg), "--out", str(tmp_path / "cli"), "--runs", *runs,
+                     "--no-figures"]) == 0
+    assert json.loads((tmp_path / "cli" / "metrics.json").read_text()) == json.loads(json.dumps(r.summary))
+    r.save(tmp_path / "saved", figures=False)
+    back = jaxhybrid.load(tmp_path / "saved")
+    assert type(back).__name__ == "ReproduceResult" and back.summary == json.loads(json.dumps(r.summary))
+    pd.testing.assert_frame_equal(back.metrics, r.metrics)
+    pd.testing.assert_frame_equal(back.metrics, jaxhybrid.load(tmp_path / "cli").metrics)
+    for run in runs:
+        assert set(back.timeseries[run]) == set(r.timeseries[run])
+        for k, v in r.timeseries[run].items():
+            assert np.array_equal(back.timeseries[run][k], v), (run, k)
+    assert [f.get_label() for f in back.plot()] == ["fig1_errors", "fig2_controls", "fig3_trajectory"]
+    with run_folder.claim(tmp_path / "tuned", "tune"):
+        pass
+    with pytest.raises(RunError, match="tune"):  # a folder of another command is refused
+        r.save(tmp_path / "tuned")
+    with pytest.raises(ConfigError, match="--runs 'papr': unknown run"):
+        jaxhybrid.reproduce(SHORT, runs=["papr"])
+    with pytest.raises(ConfigError, match="config: int 3: not a config"):
+        jaxhybrid.reproduce(3)

@@ -561,6 +561,43 @@ def test_load_gives_the_folder_in_memory_as_dataframes(reference, tmp_path):
         jaxhybrid.load(tmp_path)
 
 
+def test_a_sweep_in_memory_is_the_run_folders_and_saves_to_it(reference, tmp_path):
+    """jaxhybrid.sweep(config) without out=: the same draws as the run folder's, bit for bit (the
+    executor's cells and lanes), as DataFrames, with nothing written; .save(DIR) writes the folder
+    the command would (jaxhybrid.load reads it back equal), and a folder of another sweep is
+    refused; what needs a folder says so."""
+    import pandas as pd
+    import jaxhybrid
+    from jaxhybrid.errors import ConfigError, RunError
+    tmp, _, summary, res = reference
+    before = set(Path.cwd().iterdir())
+    r = jaxhybrid.sweep(TINY, progress=False)
+    assert set(Path.cwd().iterdir()) == before and r.folder is None
+    ref = jaxhybrid.load(tmp / "ref")
+    pd.testing.assert_frame_equal(r.draws, ref.draws)
+    pd.testing.assert_frame_equal(r.envelopes, ref.envelopes)
+    strip = lambda d: {k: v for k, v in json.loads(json.dumps(d)).items() if k not in ("run", "provenance")}
+    assert strip(r.summary) == strip(summary)
+    assert r.summary["provenance"]["fingerprint"] == summary["provenance"]["fingerprint"]
+    for k, v in res.items():
+        assert np.array_equal(r.results[k], v, equal_nan=v.dtype.kind in "fc"), k
+    ts = r.timeseries
+    assert ts["xi_m"].shape == (14, len(ts["t_s"])) and np.array_equal(ts["t_s"], ref.envelopes["t_s"])
+    r.save(tmp_path / "saved", figures=False)
+    back = jaxhybrid.load(tmp_path / "saved")
+    assert type(back).__name__ == "SweepResult"
+    pd.testing.assert_frame_equal(back.draws, r.draws)
+    assert (tmp_path / "saved" / "draws.csv").read_bytes() == (tmp / "ref" / "draws.csv").read_bytes()
+    assert [f.get_label() for f in r.plot()] == ["envelopes", "histograms", "sensitivity"]
+    other = jaxhybrid.sweep(TINY, draws=4, seed=3, progress=False)
+    with pytest.raises(RunError, match="holds a sweep of another configuration"):
+        other.save(tmp_path / "saved")
+    with pytest.raises(ConfigError, match="rare.method = 'subset': a rare-event study runs in a run folder"):
+        jaxhybrid.sweep([TINY, {"rare": {"method": "subset"}}])
+    with pytest.raises(ConfigError, match="progress = 'yes'"):
+        jaxhybrid.sweep(TINY, progress="yes")
+
+
 def test_the_sweep_figures_say_what_they_show(reference):
     """envelopes.png and sensitivity.png by content: a title with the draw counts, units on every
     axis, a legend entry for every band, line and marker (the figures before had none of it)."""

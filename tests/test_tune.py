@@ -849,3 +849,31 @@ def test_cascade_gains_directional_derivative_matches_central_differences(x64):
     assert np.isfinite(float(dJ)) and float(J0) > 0
     assert abs(float(dJ) - float(fd)) <= 1e-6 * abs(float(fd)), (float(dJ), float(fd))
     assert abs(float(fd)) > 10.0  # the gains act within the 3 steps (the test is not vacuous)
+
+
+def test_tuning_in_memory_is_the_run_folders_and_saves_to_it(tiny, tmp_path):
+    """jaxhybrid.tune(config) without out=: the training and the held-out before/after in memory,
+    the history (less its seconds), the gains and the held-out draws equal to the run folder's of
+    ``jaxhybrid.tune(config, out=DIR)``; .save(DIR) writes a folder that jaxhybrid.load reads back
+    equal and that the command treats as finished; what needs a folder says so."""
+    import pandas as pd
+    import jaxhybrid
+    cfg = {**TINY, "tune": {**TINY["tune"], "iterations": 2, "heldout_draws": 2}}
+    r = jaxhybrid.tune(cfg, progress=False)
+    assert r.folder is None and list(r.history["iteration"]) == [1, 2] and set(r.heldout) == {"before", "after"}
+    on_disk = jaxhybrid.tune(cfg, out=tmp_path / "cli", progress=False, figures=False)
+    no_seconds = lambda df: df.drop(columns="seconds")
+    pd.testing.assert_frame_equal(no_seconds(r.history), no_seconds(on_disk.history))
+    assert r.gains == on_disk.gains
+    pd.testing.assert_frame_equal(r.evaluation, on_disk.evaluation)
+    for name in ("before", "after"):
+        pd.testing.assert_frame_equal(r.heldout[name].draws, on_disk.heldout[name].draws)
+    r.save(tmp_path / "saved", figures=False)
+    back = jaxhybrid.load(tmp_path / "saved")
+    assert type(back).__name__ == "TuneResult" and back.gains == r.gains
+    pd.testing.assert_frame_equal(back.history, r.history)  # the seconds too: the checkpoint's rows
+    pd.testing.assert_frame_equal(back.evaluation, r.evaluation)
+    assert (tmp_path / "saved" / "gains.toml").read_text() == (tmp_path / "cli" / "gains.toml").read_text()
+    assert [f.get_label() for f in back.plot()] == ["loss", "heldout_before_after"]
+    with pytest.raises(ConfigError, match="tune.adversarial_rounds = 1: runs in a run folder"):
+        jaxhybrid.tune([TINY, {"tune": {"adversarial_rounds": 1}}])

@@ -324,8 +324,14 @@ def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float
     schemes = check_request(batches, repeats, seconds, schemes, robot)
     over = None if robot is None else {"robot": {"model": robot}}
     out = Path(out_dir)
-    with run_folder.claim(out, "bench"):  # a bench folder, locked until the bench ends
-        return _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over)
+    from .xla_flags import compile_cache_setting, set_compile_cache
+    kept = compile_cache_setting()
+    set_compile_cache("off")  # bench times compiles: it never reads the persistent cache
+    try:
+        with run_folder.claim(out, "bench"):  # a bench folder, locked until the bench ends
+            return _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over)
+    finally:
+        set_compile_cache(kept)
 
 
 def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over) -> list[dict]:

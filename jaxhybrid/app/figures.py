@@ -107,9 +107,13 @@ def _vline(ax, t_c):
         ax.axvline(t_c, color="k", ls="--", lw=0.8, alpha=0.7)
 
 
-def save(fig, out_dir, name) -> str:
+def save(fig, out_dir, name):
     """Save and close a figure as ``out_dir/name`` (the one place figures are written); returns
-    the path as a string."""
+    the path as a string. ``out_dir=None``: nothing is written, and the open Figure is returned
+    (a result's ``plot()`` in a notebook)."""
+    if out_dir is None:
+        fig.set_label(os.path.splitext(name)[0])  # its file name's stem, to find it by
+        return fig
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, name)
     fmt = os.path.splitext(name)[1].lstrip(".") or "png"

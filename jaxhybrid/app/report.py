@@ -516,21 +516,30 @@ def read_columns(path: Path) -> dict[str, np.ndarray] | None:
 
 def _heldout_figure(out: Path, ev: dict) -> None:
     """heldout_before_after.png from the held-out sweeps' envelopes and summary.json."""
-    from . import tune_figures
-    env, fails, steady = {}, {}, None
+    env, summaries = {}, {}
     for name in ("before", "after"):
         d = out / "heldout" / name
         e = read_columns(d / "envelopes")
         if e is not None:
             env[name] = e
         try:
-            s = json.loads((d / "summary.json").read_text())
+            summaries[name] = json.loads((d / "summary.json").read_text())
         except (OSError, ValueError):
-            s = None
+            summaries[name] = None
+    heldout_figure(out, ev, env, summaries)
+
+
+def heldout_figure(out: Path | None, ev: dict, env: dict, summaries: dict):
+    """heldout_before_after.png (``out=None``: the open Figure) from the held-out sweeps' envelope
+    columns and summaries ({"before"/"after": ...}; a summary None: the counts tune.json holds)."""
+    from . import tune_figures
+    fails, steady = {}, None
+    for name in ("before", "after"):
+        s = summaries.get(name)
         if s is not None:
             fails[name] = {k: s["failure"][k]["count"] for k in ["any"] + [n for _, n in STATUS_KINDS]
                            if k in s["failure"]}
             steady = s.get("steady_start_s", steady)
         else:  # the counts tune.json holds (per status)
             fails[name] = {k: v for k, v in ev[name]["status_counts"].items() if k != "ok"}
-    tune_figures.heldout_before_after(out, env, fails, ev["draws"], steady)
+    return tune_figures.heldout_before_after(out, env, fails, ev["draws"], steady)

@@ -106,6 +106,16 @@ def check_runs(runs) -> None:
         raise ConfigError(f"--runs {bad[0]!r}: unknown run; allowed: {', '.join(ALL_RUNS)}", field="--runs")
 
 
+def run_configs(base: dict, runs=None) -> dict:
+    """{run name: its resolved config}: each run of ``runs`` (None: :func:`default_runs`) as its
+    ablation's override of the resolved ``base``; checked before any compilation."""
+    check_runs(runs)
+    runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)
+    if base["plant"]["kind"] == "kinematic" and any(r in DYNAMIC_ABLATIONS for r in runs):
+        raise ConfigError("run 'no_dynamic_adaptation' needs a dynamic plant (--plant chain or mjx)", field="--runs")
+    return {name: config_mod.resolve(base, ALL_RUNS[name]) for name in runs}
+
+
 def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | None = None,
               overrides: dict | None = None, runs=None, figures: bool = True,
               log=print, gains_file: str | Path | None = None, table_format: str = "csv",
@@ -124,10 +134,7 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
         render.check_can_render()  # a machine that cannot render says so before any compilation
     gains = config_mod.load_gains(gains_file) if gains_file else None
     base = config_mod.resolve(config_file, gains, overrides)  # validation before any compilation
-    runs = default_runs(base["plant"]["kind"]) if runs is None else list(runs)
-    if base["plant"]["kind"] == "kinematic" and any(r in DYNAMIC_ABLATIONS for r in runs):
-        raise ConfigError("run 'no_dynamic_adaptation' needs a dynamic plant (--plant chain or mjx)", field="--runs")
-    cfgs = {name: config_mod.resolve(base, ALL_RUNS[name]) for name in runs}
+    cfgs = run_configs(base, runs)
     out = Path(out_dir)
     with run_folder.claim(out, "reproduce"):  # a reproduce folder, locked until the run ends
         return _reproduce_claimed(out, base, cfgs, fmt, figures, video, log)
@@ -135,27 +142,37 @@ def reproduce(out_dir: str | Path = "runs/reproduce", config_file: str | Path | 
 
 def _reproduce_claimed(out: Path, base: dict, cfgs: dict, fmt: str, figures: bool, video: bool, log) -> dict:
     write_text(out / "config.toml", config_mod.to_toml(base))
-    results, series = {}, {}
     t_all = time.perf_counter()
+    results, series = compute(cfgs, log)
+    write_folder(out, base, cfgs, results, series, fmt, figures, video, log, t_all)
+    return results
+
+
+def compute(cfgs: dict, log=None) -> tuple[dict, dict]:
+    """Simulate every run of ``cfgs`` {name: resolved config}: ({name: metrics dict}, {name: its
+    time series}) (:func:`run_case`); ``log``: a line per run (None: silent). Writes nothing."""
+    results, series = {}, {}
     for i, (name, cfg) in enumerate(cfgs.items()):
         t0 = time.perf_counter()
         results[name], series[name] = run_case(cfg)
-        log(f"[{i + 1}/{len(cfgs)}] {name}: {results[name]['status']} ({time.perf_counter() - t0:.1f} s)")
+        if log is not None:
+            log(f"[{i + 1}/{len(cfgs)}] {name}: {results[name]['status']} ({time.perf_counter() - t0:.1f} s)")
+    return results, series
+
+
+def write_folder(out: Path, base: dict, cfgs: dict, results: dict, series: dict, fmt: str = "csv",
+                 figures: bool = True, video: bool = False, log=print, t_all: float | None = None) -> None:
+    """Write a reproduce run folder from computed runs (the command's and ``ReproduceResult.save``'s
+    one writer; config.toml is the caller's, written first): metrics.json, the metrics table,
+    timeseries.npz, the figures (and the video), report.md. The caller holds the folder's claim."""
+    t_all = time.perf_counter() if t_all is None else t_all
+    log = log or (lambda line: None)
     write_text(out / "metrics.json", json.dumps(results, indent=2))
-    write_rows(out / "metrics", {name: flat_columns(m) for name, m in results.items()}, index="run", fmt=fmt)
+    write_rows(out / "metrics", metric_rows(results), index="run", fmt=fmt)
     write_atomic(out / "timeseries.npz", lambda fh: np.savez_compressed(
         fh, **{f"{run}/{k}": v for run, s in series.items() for k, v in s.items()}))
     if figures:
-        from . import figures as fig
-        sc = base["scenario"]
-        lc, _, draw = scenario.build(base)
-        surf = jax.tree_util.tree_map(np.asarray, draw.truth.contact.surface)
-        loaded = scenario.robot_of(base)  # a parameter's label in the model file (the paper's l_j), else its name
-        names = [rf"$\hat {lab}$" if lab else p for p, lab in zip(loaded.robot.parameters, loaded.labels)]
-        fig.write_paper_figures(series, out, f_d=sc["f_d"], links_true=np.asarray(sc["links"]),
-                                k_s_true=sc["stiffness"], cylinder=surf,
-                                t_contact=results[next(iter(results))].get("t_contact_s"),
-                                basis=tangent_basis(lc.controller.approach), parameter_names=names)
+        paper_figures(base, results, series, out)
     if video:
         from . import video as video_mod
         shown = "paper" if "paper" in results else next(iter(results))
@@ -166,7 +183,26 @@ def _reproduce_claimed(out: Path, base: dict, cfgs: dict, fmt: str, figures: boo
     log(format_table(results))
     log(f"wrote {out}/ (metrics.json, metrics.{fmt}, timeseries.npz, config.toml, figures, report.md) "
         f"in {time.perf_counter() - t_all:.1f} s")
-    return results
+
+
+def metric_rows(results: dict) -> dict:
+    """{run: its metrics as flat table columns} (the metrics table's rows, :func:`flat_columns`)."""
+    return {name: flat_columns(m) for name, m in results.items()}
+
+
+def paper_figures(base: dict, results: dict, series: dict, out: Path | None = None) -> list:
+    """Figs. 1-3 (and 4 for a dynamic plant) of the runs: written into ``out`` (their paths), or,
+    with ``out=None``, returned as open matplotlib Figures (a notebook's ``result.plot()``)."""
+    from . import figures as fig
+    sc = base["scenario"]
+    lc, _, draw = scenario.build(base)
+    surf = jax.tree_util.tree_map(np.asarray, draw.truth.contact.surface)
+    loaded = scenario.robot_of(base)  # a parameter's label in the model file (the paper's l_j), else its name
+    names = [rf"$\hat {lab}$" if lab else p for p, lab in zip(loaded.robot.parameters, loaded.labels)]
+    return fig.write_paper_figures(series, out, f_d=sc["f_d"], links_true=np.asarray(sc["links"]),
+                                   k_s_true=sc["stiffness"], cylinder=surf,
+                                   t_contact=results[next(iter(results))].get("t_contact_s"),
+                                   basis=tangent_basis(lc.controller.approach), parameter_names=names)
 
 
 def flat_columns(m: dict) -> dict:

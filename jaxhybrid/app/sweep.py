@@ -359,11 +359,11 @@ def load(out_dir, n: int | None = None) -> dict[str, np.ndarray]:
     return ChunkStore(out, rec["fingerprint"]).load(n)
 
 
-def preflight(out: Path, sweep_case: Sweep) -> tuple[Sweep, object]:
+def preflight(out: Path | None, sweep_case: Sweep) -> tuple[Sweep, object]:
     """What a run checks before it touches the folder: the block it keeps (a resume keeps the
-    folder's), the plan's bounds on memory (instant), every draw's values (in slices). Returns
-    (the sweep with its block, the plan)."""
-    if not sweep_case.settings["block"] and pinned_block(out):
+    folder's; ``out=None``: a sweep in memory), the plan's bounds on memory (instant), every
+    draw's values (in slices). Returns (the sweep with its block, the plan)."""
+    if not sweep_case.settings["block"] and out is not None and pinned_block(out):
         sweep_case = sweep_case._replace(settings={**sweep_case.settings, "block": pinned_block(out)})
     sweep_plan = plan(sweep_case)
     check(sweep_case, range(sweep_case.settings["draws"]))

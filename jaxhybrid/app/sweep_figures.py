@@ -15,6 +15,12 @@ LABELS = {"peak_xi_m": ("peak |xi| [mm]", 1e3), "rms_xi_m": ("rms |xi| [mm]", 1e
           "t_contact_s": ("contact time [s]", 1.0), "settle_time_s": ("settle time [s]", 1.0)}
 
 
+def _saved(fig, out: Path | None, name: str):
+    """The figure written as ``out/name`` (its Path), or kept open and returned (``out=None``)."""
+    kept = save(fig, out, name)
+    return kept if out is None else Path(kept)
+
+
 @styled
 def envelopes_figure(env: dict, steady_start: float | None = None, draws: int | None = None,
                      finite: int | None = None):
@@ -42,7 +48,7 @@ def envelopes_figure(env: dict, steady_start: float | None = None, draws: int | 
 @styled
 def fig_envelopes(out: Path, env: dict, steady_start: float | None = None, draws: int | None = None,
                   finite: int | None = None) -> Path:
-    return Path(save(envelopes_figure(env, steady_start, draws, finite), out, "envelopes.png"))
+    return _saved(envelopes_figure(env, steady_start, draws, finite), out, "envelopes.png")
 
 
 @styled
@@ -60,8 +66,13 @@ def fig_histograms(out: Path, res: dict, ok: np.ndarray) -> Path:
         ax.set_xlabel(label)
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
+    for row in axes:
+        row[0].set_ylabel("draws")
+    n_ok = int(np.count_nonzero(ok))
+    fig.suptitle(f"Metrics of the {n_ok} finite draws" + (f" of {len(ok)}" if n_ok != len(ok) else ""),
+                 fontsize="medium")
     fig.tight_layout()
-    return Path(save(fig, out, "histograms.png"))
+    return _saved(fig, out, "histograms.png")
 
 
 def _param_columns(res: dict, names) -> list[tuple[str, np.ndarray]]:
@@ -120,7 +131,7 @@ def sensitivity_figure(res: dict, names, flags: np.ndarray):
 @styled
 def fig_sensitivity(out: Path, res: dict, names, flags: np.ndarray) -> Path | None:
     fig = sensitivity_figure(res, names, flags)
-    return None if fig is None else Path(save(fig, out, "sensitivity.png"))
+    return None if fig is None else _saved(fig, out, "sensitivity.png")
 
 
 
@@ -145,7 +156,7 @@ def fig_margin(out: Path, margin: dict) -> Path:
                  fontsize="small")
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
-    return Path(save(fig, out, "margin.png"))
+    return _saved(fig, out, "margin.png")
 
 
 def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:

@@ -20,20 +20,35 @@ def finish(out: Path, sweep_case, plan, store, record: dict, devices: int, wall_
     """``store``: the run's verified ChunkStore; ``record``: what sweep.json holds (the provenance);
     ``fmt``: the tables' format (:func:`jaxhybrid.app.tables.table_format`). ``executor``: local,
     queue or ray, with ``workers`` (processes, or Ray's CPUs) of ``devices`` each."""
-    n = sweep_case.settings["draws"]
     t0 = time.perf_counter()
-    res = store.load(n)
-    write_columns(out / "draws", table(res), fmt)
-    env = envelopes(res, sweep_case.settings["series_dt"])
+    res = store.load(sweep_case.settings["draws"])
+    cols, env, summary = outputs(sweep_case, plan, res, record, devices, computed, compute_s, executor, workers,
+                                 len(store.provenances()))
+    write_columns(out / "draws", cols, fmt)
     write_columns(out / "envelopes", env, fmt)
+    if "margin" in summary:
+        write_columns(out / "margin", summary["margin"], fmt)
+    if figures:
+        from . import sweep_figures
+        sweep_figures.write_all(out, res, env, summary, sweep_case.model.names)
+    summary["run"]["wall_s"] = round(wall_s + time.perf_counter() - t0, 3)
+    write_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
+
+
+def outputs(sweep_case, plan, res: dict, record: dict, devices: int = 1, computed: int = 0, compute_s: float = 0.0,
+            executor: str = "local", workers: int = 1, chunk_provenances: int = 1) -> tuple[dict, dict, dict]:
+    """A finished sweep's (draws table, envelopes, summary) from its per-draw results ``res``
+    (:meth:`ChunkStore.load`'s dict): what draws.csv, envelopes.csv and summary.json hold (the
+    summary's ``run.wall_s`` still None). Writes nothing: the run folder's :func:`finish` and the
+    in-memory ``jaxhybrid.sweep`` share it."""
     summary = summarize(res)
     grid = sweep_case.model.grid
     if grid is not None:  # a stability-margin sweep: failure probability per grid value
         summary["margin"] = margin_table(res, grid)
-        write_columns(out / "margin", summary["margin"], fmt)
     cfg = sweep_case.cfg
     summary = {
-        "draws": n, "seed": sweep_case.settings["seed"], "plant": cfg["plant"]["kind"],
+        "draws": sweep_case.settings["draws"], "seed": sweep_case.settings["seed"], "plant": cfg["plant"]["kind"],
         "dtype": cfg["integrator"]["dtype"], "horizon_s": cfg["integrator"]["duration"],
         "dt_s": cfg["integrator"]["dt"], "steady_start_s": cfg["metrics"]["steady_start"],
         "uncertainty": sweep_case.model.to_dict(), **summary,
@@ -43,15 +58,9 @@ def finish(out: Path, sweep_case, plan, store, record: dict, devices: int, wall_
                 "draws_per_s": round(computed / compute_s, 3) if computed and compute_s > 0 else None,
                 "wall_s": None, "machine": record["provenance"]["machine"]["cpu"]},
         "provenance": {**record["provenance"], "fingerprint": record["fingerprint"],
-                       "earlier": record["earlier_provenance"],
-                       "chunk_provenances": len(store.provenances())},
+                       "earlier": record["earlier_provenance"], "chunk_provenances": chunk_provenances},
     }
-    if figures:
-        from . import sweep_figures
-        sweep_figures.write_all(out, res, env, summary, sweep_case.model.names)
-    summary["run"]["wall_s"] = round(wall_s + time.perf_counter() - t0, 3)
-    write_text(out / "summary.json", json.dumps(summary, indent=1))
-    return summary
+    return table(res), envelopes(res, sweep_case.settings["series_dt"]), summary
 
 
 def margin_table(res: dict, grid) -> dict:

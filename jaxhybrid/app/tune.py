@@ -325,6 +325,24 @@ def run(out_dir, tune_case: Tune, progress: bool = True, stop_after: int | None 
                             ignore_provenance, fmt, progress_fn, cluster)
 
 
+def run_provenance(tune_case: Tune, setup: Setup, cluster=None) -> tuple[dict, int | None, object]:
+    """(the run's provenance record, CMA-ES's population_block, its group runner): the gradient is
+    sharded over the devices, so their count is part of the round-off; CMA-ES's generations are
+    calls of population_block candidates (over the local devices, or the cluster's CPUs with a
+    :class:`Cluster`, whose tasks are the runner; None: the local threads)."""
+    s = tune_case.settings
+    if s["method"] == "gradient":
+        return provenance.provenance(devices=len(jax.devices())), None, None
+    runner, workers = None, len(jax.devices())
+    if cluster is not None:
+        runner = population_groups(cluster, tune_case, provenance.digest(provenance.provenance(
+            block=setup.plan.block)))
+        from .cluster import cluster_cpus
+        workers = cluster_cpus(cluster.ray)
+    block = cmaes.population_block(s, cmaes.popsize(s, tune_case.space.size()), workers)
+    return provenance.provenance(devices=len(jax.devices()), population_block=block), block, runner
+
+
 class Cluster(NamedTuple):
     settings: object   # app.cluster.RaySettings
     ray: object        # the connected ray module
@@ -360,18 +378,7 @@ def _run_claimed(out, tune_case, fp, setup, t_start, progress, stop_after, evalu
     gradient = s["method"] == "gradient"
     opt, sched = make_optimizer(s)
     state = start(setup, opt) if gradient else cmaes.start(setup)
-    # The gradient is sharded over the devices: their count is part of the round-off; CMA-ES's
-    # generations are calls of population_block candidates (over the local devices or the cluster).
-    runner, block = None, None
-    if not gradient:
-        workers = len(jax.devices())
-        if cluster is not None:
-            runner = population_groups(cluster, tune_case, provenance.digest(provenance.provenance(
-                block=setup.plan.block)))
-            from .cluster import cluster_cpus
-            workers = cluster_cpus(cluster.ray)
-        block = cmaes.population_block(s, cmaes.popsize(s, tune_case.space.size()), workers)
-    prov = provenance.provenance(devices=len(jax.devices()), **({} if gradient else {"population_block": block}))
+    prov, block, runner = run_provenance(tune_case, setup, cluster)
     ck = load_checkpoint(out / "checkpoint.npz", fp, state.theta, state.opt_state, prov,
                          ignore_provenance, snapshot(tune_case))  # refuses another run's folder
     write_text(out / "config.toml", snapshot(tune_case))  # only once the folder is known to be this run's
@@ -476,23 +483,13 @@ def gains_toml(table: dict, note: str) -> str:
 def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list, t_start: float, progress=True,
            evaluate=True, figures=True, provenance_record: dict | None = None, ignore_provenance: bool = False,
            fmt: str = "csv", rounds: list = (), ray=None) -> dict:
-    s = tune_case.settings
-    last = phase_history(s, history, s["adversarial_rounds"])
-    th, it = chosen_theta(tune_case.space, s["select"], last, theta, tune_case.sweep.cfg["gains"])
-    table = gain_space.to_config(tune_case.space, th, tune_case.sweep.cfg["gains"])
-    which = ("the gains after the last step" if it == 0 else
-             f"the gains of iteration {it} of {len(history)}, the lowest training loss")
-    write_text(out / "gains.toml", gains_toml(table, f"jaxhybrid tune: tuned gains ({which}); use with --gains"))
+    result, note = selected(tune_case, theta, history, rounds)
+    table = result["gains"]
+    write_text(out / "gains.toml", gains_toml(table, note))
     write_history(out / "history", history, fmt)
     if figures:
         from . import tune_figures
         tune_figures.loss_curve(out, history, tune_case.space.labels())
-    result = {"gains": table, "initial_gains": {k: tune_case.sweep.cfg["gains"][k] for k in tune_case.space.names},
-              "selected_iteration": it, "iterations": len(history),
-              "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in last),
-              "initial_training_loss": history[0]["loss"]}
-    if rounds:
-        result["adversarial"] = [{k: v for k, v in r.items() if k != "draws"} for r in rounds]
     if evaluate and tune_case.settings["heldout_draws"] > 0:
         result["heldout"] = evaluate_heldout(out, tune_case, table, progress=progress, figures=figures,
                                              ignore_provenance=ignore_provenance, fmt=fmt, ray=ray)
@@ -508,6 +505,24 @@ def finish(out: Path, tune_case: Tune, setup: Setup, theta: dict, history: list,
     if "heldout" in result:
         _log(progress, format_evaluation(result["heldout"]))
     return result
+
+
+def selected(tune_case: Tune, theta: dict, history: list, rounds: list = ()) -> tuple[dict, str]:
+    """(the start of tune.json: the selected gains by ``tune.select`` and the training losses; the
+    note gains.toml opens with) of a finished training. Writes nothing."""
+    s = tune_case.settings
+    last = phase_history(s, history, s["adversarial_rounds"])
+    th, it = chosen_theta(tune_case.space, s["select"], last, theta, tune_case.sweep.cfg["gains"])
+    table = gain_space.to_config(tune_case.space, th, tune_case.sweep.cfg["gains"])
+    which = ("the gains after the last step" if it == 0 else
+             f"the gains of iteration {it} of {len(history)}, the lowest training loss")
+    result = {"gains": table, "initial_gains": {k: tune_case.sweep.cfg["gains"][k] for k in tune_case.space.names},
+              "selected_iteration": it, "iterations": len(history),
+              "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in last),
+              "initial_training_loss": history[0]["loss"]}
+    if rounds:
+        result["adversarial"] = [{k: v for k, v in r.items() if k != "draws"} for r in rounds]
+    return result, f"jaxhybrid tune: tuned gains ({which}); use with --gains"
 
 
 # ----------------------------------------------------------------------------- adversarial rounds
@@ -605,29 +620,12 @@ def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, fig
     """Run the held-out sweep with the initial and the tuned gains; J, its CVaR and the sweep's
     failure statistics for both (``ray``: their blocks as tasks on a cluster)."""
     rows = {}
-    alpha = tune_case.settings["cvar_alpha"]
     for name, gains in (("before", None), ("after", table)):
         sweep_case = heldout_sweep(tune_case, gains)
         summ = sweep.run(out / "heldout" / name, sweep_case, progress=progress, figures=figures,
                          ignore_provenance=ignore_provenance, table_format=fmt, ray=ray)
-        res = sweep.load(out / "heldout" / name, sweep_case.settings["draws"])
-        J = draw_costs(tune_case, res)
-        fin = np.isfinite(J)
-        rows[name] = {"cvar_J": objective.aggregate(J, "cvar", alpha), "mean_J": float(np.mean(J[fin])),
-                      "p50_J": float(np.percentile(J[fin], 50)), "p95_J": float(np.percentile(J[fin], 95)),
-                      "non_finite_J": int((~fin).sum()),
-                      "failure_probability": summ["failure"]["any"]["probability"],
-                      "failure_ci95": summ["failure"]["any"]["ci95"],
-                      "failure_upper95": summ["failure"]["any"]["upper95"],
-                      "failures": summ["failure"]["any"]["count"],
-                      "status_counts": summ["status_counts"],
-                      "p95_peak_xi_m": summ["metrics"]["peak_xi_m"]["p95"],
-                      "p95_peak_force_err_N": summ["metrics"]["peak_force_err_N"]["p95"],
-                      "p95_peak_eqv": summ["metrics"]["peak_eqv"]["p95"]}
-    b, a = rows["before"], rows["after"]
-    ev = {"draws": tune_case.settings["heldout_draws"], "seed": tune_case.settings["heldout_seed"], "cvar_alpha": alpha,
-          **rows, "cvar_J_change": a["cvar_J"] / b["cvar_J"] - 1.0 if b["cvar_J"] else float("nan"),
-          "failure_probability_change": a["failure_probability"] - b["failure_probability"]}
+        rows[name] = heldout_row(tune_case, summ, sweep.load(out / "heldout" / name, sweep_case.settings["draws"]))
+    ev = evaluation(tune_case, rows)
     method = tune_case.settings["heldout_method"]
     if method != "mc":  # the tuned gains' failure probability far below 1 / heldout_draws
         rs = sweep.run(out / "heldout" / "rare", heldout_sweep(tune_case, table, method), progress=progress,
@@ -635,10 +633,43 @@ def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, fig
         ev["rare"] = {"method": method, "margin": rs["margin"],
                       **{k: rs["rare"][k] for k in ("probability", "cov", "interval", "confidence", "upper_bound",
                                                      "simulations", "converged", "failures_found")}}
-    cols = [k for k, v in b.items() if not isinstance(v, (dict, list))]
-    write_rows(out / "evaluation", {name: {k: rows[name][k] for k in cols} for name in ("before", "after")},
-               index="gains", fmt=fmt)
+    write_rows(out / "evaluation", evaluation_rows(rows), index="gains", fmt=fmt)
     return ev
+
+
+def heldout_row(tune_case: Tune, summ: dict, res: dict) -> dict:
+    """One row of the before/after evaluation: J's CVaR, mean and quantiles over a held-out
+    sweep's draws (``res``, the per-draw results; ``summ``, its summary) and its failure
+    statistics."""
+    J = draw_costs(tune_case, res)
+    fin = np.isfinite(J)
+    return {"cvar_J": objective.aggregate(J, "cvar", tune_case.settings["cvar_alpha"]),
+            "mean_J": float(np.mean(J[fin])),
+            "p50_J": float(np.percentile(J[fin], 50)), "p95_J": float(np.percentile(J[fin], 95)),
+            "non_finite_J": int((~fin).sum()),
+            "failure_probability": summ["failure"]["any"]["probability"],
+            "failure_ci95": summ["failure"]["any"]["ci95"],
+            "failure_upper95": summ["failure"]["any"]["upper95"],
+            "failures": summ["failure"]["any"]["count"],
+            "status_counts": summ["status_counts"],
+            "p95_peak_xi_m": summ["metrics"]["peak_xi_m"]["p95"],
+            "p95_peak_force_err_N": summ["metrics"]["peak_force_err_N"]["p95"],
+            "p95_peak_eqv": summ["metrics"]["peak_eqv"]["p95"]}
+
+
+def evaluation(tune_case: Tune, rows: dict) -> dict:
+    """tune.json's ``heldout`` from the before and after rows (:func:`heldout_row`)."""
+    b, a = rows["before"], rows["after"]
+    return {"draws": tune_case.settings["heldout_draws"], "seed": tune_case.settings["heldout_seed"],
+            "cvar_alpha": tune_case.settings["cvar_alpha"], **rows,
+            "cvar_J_change": a["cvar_J"] / b["cvar_J"] - 1.0 if b["cvar_J"] else float("nan"),
+            "failure_probability_change": a["failure_probability"] - b["failure_probability"]}
+
+
+def evaluation_rows(rows: dict) -> dict:
+    """evaluation.csv's rows {before, after: the scalar columns of :func:`heldout_row`}."""
+    cols = [k for k, v in rows["before"].items() if not isinstance(v, (dict, list))]
+    return {name: {k: rows[name][k] for k in cols} for name in ("before", "after")}
 
 
 def format_evaluation(ev: dict) -> str:

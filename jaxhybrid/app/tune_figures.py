@@ -8,7 +8,8 @@ import numpy as np
 
 from matplotlib.ticker import MaxNLocator
 
-from .figures import plt, save, styled
+from .figures import plt, styled
+from .sweep_figures import _saved
 from ..sweep.results import SERIES
 
 
@@ -31,7 +32,7 @@ def loss_curve(out: Path, history: list, labels: list[str]) -> Path:
     bx.set_yscale("log")
     bx.set_xlabel("iteration")
     bx.legend(loc="best", fontsize=7, ncol=2)
-    return Path(save(fig, out, "loss.png"))
+    return _saved(fig, out, "loss.png")
 
 
 @styled
@@ -79,4 +80,4 @@ def heldout_before_after(out: Path, env: dict, failures: dict, draws: int, stead
     bx.yaxis.set_major_locator(MaxNLocator(integer=True))
     bx.legend(loc="upper right")
     fig.tight_layout()
-    return Path(save(fig, out, "heldout_before_after.png"))
+    return _saved(fig, out, "heldout_before_after.png")

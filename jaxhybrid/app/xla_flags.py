@@ -146,3 +146,37 @@ def use_compile_cache(setting: str | Path | None = None) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     return path
+
+
+def set_compile_cache(setting: str | Path | None = None) -> Path | None:
+    """``jaxhybrid.set_compile_cache``: JAX's persistent compilation cache in the folder
+    ``setting`` (None: the default of :func:`compile_cache_dir`; "off": no cache), at any time:
+    JAX decides at its first compile whether the cache is used, so this also resets that
+    decision. On by default from ``import jaxhybrid`` (``$JAXHYBRID_COMPILE_CACHE=off`` or
+    ``set_compile_cache("off")`` turn it off). Returns the folder, or None when off."""
+    path = use_compile_cache(setting)
+    try:
+        from jax._src import compilation_cache
+        compilation_cache.reset_cache()
+    except (ImportError, AttributeError):  # a JAX without it: the setting holds from the next process on
+        pass
+    return path
+
+
+def compile_cache_setting() -> str:
+    """The cache's current setting, for :func:`set_compile_cache` to restore (its folder, or "off")."""
+    import jax
+    if not jax.config.jax_enable_compilation_cache or not jax.config.jax_compilation_cache_dir:
+        return "off"
+    return str(jax.config.jax_compilation_cache_dir)
+
+
+def default_compile_cache() -> Path | None:
+    """``import jaxhybrid``'s default: the cache on in :func:`compile_cache_dir` (the environment's
+    setting, else the user's cache folder); a folder that cannot be made leaves it off, quietly
+    (importing never fails for the cache)."""
+    from ..errors import ConfigError
+    try:
+        return use_compile_cache()
+    except ConfigError:
+        return None

@@ -193,3 +193,36 @@ class ChunkStore:
         return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
+
+
+class MemoryStore:
+    """:class:`ChunkStore`'s interface in memory, for a sweep whose results stay in the process
+    (``jaxhybrid.sweep(config)`` without ``out=``): the executor writes its chunks here, and
+    nothing touches a file. ``chunks()``: (start, stop, arrays) in draw order (what a run folder's
+    chunk files would hold)."""
+
+    def __init__(self):
+        self._chunks: dict[tuple[int, int], dict] = {}
+
+    def covered(self) -> list[tuple[int, int]]:
+        return sorted(self._chunks)
+
+    def missing(self, n: int, verify: bool = True) -> list[tuple[int, int]]:
+        return missing_ranges(self.covered(), n)
+
+    def provenances(self) -> list[str]:
+        return [""] if self._chunks else []
+
+    def write(self, start: int, stop: int, arrays: dict) -> None:
+        self._chunks[(int(start), int(stop))] = dict(arrays)
+
+    def chunks(self) -> list[tuple[int, int, dict]]:
+        return [(a, b, self._chunks[(a, b)]) for a, b in self.covered()]
+
+    def load(self, n: int) -> dict[str, np.ndarray]:
+        """Every chunk's arrays, concatenated in draw order, for draws 0..n-1."""
+        todo = self.missing(n)
+        if todo:
+            raise ValueError(f"draws {todo[0][0]}..{todo[0][1] - 1} were not computed")
+        parts = [{k: v[:min(b, n) - a] for k, v in d.items()} for a, b, d in self.chunks() if a < n]
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
