@@ -27,6 +27,8 @@ NOT_OUR_FLAGS = {
     "--head": "`ray start --head`'s (docs/sweeps.md, Cluster recipes)",
     "--port": "`ray start --head --port`'s (docs/sweeps.md, Cluster recipes)",
     "--array": "SLURM's `#SBATCH --array` (docs/sweeps.md, Cluster recipes)",
+    "--strict": "`mkdocs build --strict`'s (README.md, the docs site)",
+    "--nbmake": "nbmake's pytest flag (pyproject's addopts: the notebooks run as tests)",
     "--cpus-per-task": "SLURM's `#SBATCH --cpus-per-task` (docs/sweeps.md, Cluster recipes)",
     "--time": "SLURM's `#SBATCH --time` (docs/sweeps.md, Cluster recipes)",
     **{f: "jaxhybrid 0.2's sweep flag, removed in 0.3 (docs/sweeps.md says what replaced it; the CLI too)"

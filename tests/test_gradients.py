@@ -26,6 +26,8 @@ def _cases():
     return loop, params, draw, other
 
 
+@pytest.mark.slow  # its default-run sibling: docs/notebooks/gradient_study.ipynb, executed in CI, makes
+# the same check (the same loss, case and tolerance) in the notebook
 def test_value_and_grad_matches_central_differences():
     loop, params, draw, _ = _cases()
     vg = jh.value_and_grad(loss, wrt="gains")

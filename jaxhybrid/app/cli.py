@@ -341,6 +341,13 @@ def _worker(args):
 
 
 def main(argv=None) -> int:
+    ap = parser()
+    args = ap.parse_args(argv)
+    return _main(args)
+
+
+def parser() -> argparse.ArgumentParser:
+    """The whole command line (every subcommand and flag; the docs site's CLI page is its help)."""
     ap = argparse.ArgumentParser(prog="jaxhybrid", description="Adaptive hybrid pose/force control "
                                  "(Leite, Cruz, Lizarralde) as a batched, differentiable JAX simulator.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -372,7 +379,10 @@ def main(argv=None) -> int:
                                    "estimated time), nothing compiled.")
     p.add_argument("--config", help="resolve and print this TOML config (validates it; a dry run for sweep and "
                                     "tune files)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _main(args) -> int:
     from .xla_flags import setup_devices, use_compile_cache
     try:
         if args.command == "sweep":
@@ -459,16 +469,25 @@ def _check_paths(args) -> None:
         raise ConfigError(f"{args.path}: is a directory; give the .xml file to write", field="path")
 
 
+def schemas() -> tuple[dict, dict]:
+    """(the experiment's sections, the sweep's and the tuner's: [sweep], [rare], [falsify], [tune],
+    [tune.cost]), each {section: {name: Field}}: every setting a config file may hold (``jaxhybrid
+    config`` and the docs site's configuration page print these)."""
+    from . import config as cm
+    from . import sweep, tune
+    return cm.SCHEMA, {"sweep": sweep.SWEEP_SCHEMA, "rare": sweep.RARE_SCHEMA, "falsify": sweep.FALSIFY_SCHEMA,
+                       "tune": tune.TUNE_SCHEMA, "tune.cost": tune.COST_SCHEMA}
+
+
 def _config(args) -> int:
     """``jaxhybrid config``: every setting, or the resolved --config; for a sweep or tune file a
     dry run with the planned work."""
     from . import config as cm
     from . import sweep, tune
     if not args.config:
-        print(cm.describe())
-        print(cm.describe({"sweep": sweep.SWEEP_SCHEMA, "rare": sweep.RARE_SCHEMA, "falsify": sweep.FALSIFY_SCHEMA,
-                           "tune": tune.TUNE_SCHEMA,
-                           "tune.cost": tune.COST_SCHEMA}))
+        experiment, others = schemas()
+        print(cm.describe(experiment))
+        print(cm.describe(others))
         print("# [uncertainty.NAME]: the drawn settings, see docs/sweeps.md; [tune] gains = [...]: "
               "the tuned gains, see docs/tuning.md")
         return 0

@@ -4,10 +4,11 @@
 gradient)``: ``loss(final)`` is any scalar JAX function of the final loop state (the kinematic
 :class:`~jaxhybrid.loop.kinematic.LoopState` or the cascade's), typically of its accumulators
 ``final.acc`` (:class:`~jaxhybrid.loop.metrics.Accumulators`: ``final.acc.cost.force_err2`` is
-int (f_n - f_d)^2 dt [N^2 s], ``final.acc.sum_xi2`` ...) or its estimates (``final.a_hat``,
-``final.phi_hat``). The rollout is :func:`jaxhybrid.loop.rollout.rollout_final` of the tuner:
-with the step's own adjoint where the loop has one (the kinematic RK4 step), its record periods
-checkpointed by ``segment``, nothing recorded, so the gradient costs a few forward passes
+int (f_n - f_d)^2 dt [N^2 s], ``final.acc.sum_xi2`` ...) or the controller's final estimates
+(``final.ctrl.ode``: a_hat, phi_hat = 1 / k_hat_s). The rollout is the tuner's,
+:func:`jaxhybrid.loop.rollout.rollout_final`: with the step's own adjoint where the loop has one
+(the kinematic RK4 step), its record periods checkpointed by ``segment``, nothing recorded, so
+the gradient costs a few forward passes
 (docs/performance.md) where JAX's plain reverse mode through :func:`~jaxhybrid.loop.rollout.rollout`
 keeps every record and every stage.
 
@@ -71,13 +72,19 @@ def value_and_grad(loss: Callable, wrt: str = "gains", *, batched: bool = False,
             return jax.vmap(lambda d: one(config, seg, params, d))(draw)
         return one(config, seg, params, draw)
 
+    chosen = {}  # (config, the shapes) -> segment: kept_bytes traces the rollout, so once per shape
+
     def call(config: LoopConfig, params: Params, draw: Draw):
         config = dataclasses.replace(config, differentiable=True)
         seg = segment
         if seg is None:
-            single = jax.tree_util.tree_map(lambda x: x[0], draw) if batched else draw
-            n = int(np.shape(jax.tree_util.tree_leaves(draw)[0])[0]) if batched else 1
-            seg = 0 if n * kept_bytes(config, params, single) <= memory_gb * 2 ** 30 else 1
+            key = (config, tuple((np.shape(x), str(np.result_type(x))) for x in
+                                 jax.tree_util.tree_leaves((params, draw))))
+            if key not in chosen:
+                single = jax.tree_util.tree_map(lambda x: x[0], draw) if batched else draw
+                n = int(np.shape(jax.tree_util.tree_leaves(draw)[0])[0]) if batched else 1
+                chosen[key] = 0 if n * kept_bytes(config, params, single) <= memory_gb * 2 ** 30 else 1
+            seg = chosen[key]
         if not batched:
             return program(config, seg, params, draw)
         check_draws(config, draw)

@@ -28,12 +28,16 @@ STATUS_KINDS = ((NON_FINITE, "non_finite"), (SINGULAR, "singular"), (JOINT_LIMIT
 
 
 class Accumulators(NamedTuple):
-    peak_xi: jax.Array
-    sum_xi2: jax.Array
-    peak_ferr: jax.Array
-    sum_ferr2: jax.Array
-    peak_eqv: jax.Array
-    sum_eqv2: jax.Array
+    """What the loop accumulates over the run, carried in the loop state (``final.acc``): the
+    metrics' running peaks and sums, the status flags and the tuning cost's integrals. The
+    steady-state window is t >= metrics.steady_start, from metrics.settle after first contact."""
+
+    peak_xi: jax.Array     # steady-state peak of |xi|, the tangential error [m]
+    sum_xi2: jax.Array     # steady-state sum of |xi|^2 over the steps [m^2] (rms: sqrt(sum / n_ss))
+    peak_ferr: jax.Array   # steady-state peak of |f_n - f_d| [N]
+    sum_ferr2: jax.Array   # steady-state sum of (f_n - f_d)^2 over the steps [N^2]
+    peak_eqv: jax.Array    # steady-state peak of |e_qv|, the attitude error's vector part [-]
+    sum_eqv2: jax.Array    # steady-state sum of |e_qv|^2 over the steps [-]
     n_ss: jax.Array        # steps in the steady-state window
     t_contact: jax.Array   # first contact time (NaN: none yet)
     lost_time: jax.Array   # time out of contact after first contact [s]
