@@ -109,3 +109,92 @@ def test_cascade_figure_only_for_dynamic_runs(tmp_path):
     paths = figures.write_paper_figures({"paper": dyn}, tmp_path, F_D, LINKS, K_S, CYL)
     assert [p.split("/")[-1] for p in paths][-1] == "fig4_cascade.png"
     assert (tmp_path / "fig4_cascade.png").read_bytes()[:8] == PNG_SIG
+
+
+def _lines(ax):
+    return [ln for ln in ax.get_lines() if len(ln.get_xdata())]
+
+
+def _legend_texts(ax):
+    leg = ax.get_legend()
+    return [t.get_text() for t in leg.get_texts()] if leg is not None else []
+
+
+def test_the_paper_figures_say_what_they_show():
+    """Figs. 1-3 by content (issue 35): the desired path drawn where the controller tracks it (p_d
+    on the true cylinder, labelled so: the synthetic p_d lies GAP in front of it), every panel
+    letter once, the contact line and the steady window in a legend, a start spike clipped and
+    said, and the true values in a line style that no run uses."""
+    run = make_run()
+    run["v_h"] = run["v_h"].copy()
+    run["v_h"][1] = [2.0, -2.0, 2.0]  # a 2000 mm/s start spike, as the paper's step start gives
+    runs = {"paper": run, "classical": make_run(scale=1.5)}
+    fig1, fig2, fig3 = figures.write_paper_figures(runs, None, F_D, LINKS, K_S, cylinder=CYL, t_contact=5.0)
+    assert [f.get_label() for f in (fig1, fig2, fig3)] == ["fig1_errors", "fig2_controls", "fig3_trajectory"]
+
+    letters = [ax.get_title()[:3] for f in (fig1, fig2, fig3) for ax in f.axes if ax.get_title().startswith("(")]
+    for f in (fig1, fig2, fig3):
+        own = [ax.get_title()[:3] for ax in f.axes if ax.get_title().startswith("(")]
+        assert len(own) == len(set(own)), own  # no "(a)" twice
+    assert letters
+    ax_a = next(ax for ax in fig1.axes if ax.get_title().startswith("(a)"))
+    texts = _legend_texts(ax_a)
+    assert {"paper", "classical", "first contact, t = 5.00 s", "steady state (zoomed at right)"} <= set(texts)
+    assert all(ax.get_ylabel() for ax in fig1.axes + fig2.axes)  # units on every panel
+    assert all("[" in ax.get_ylabel() for ax in fig1.axes + fig2.axes)
+
+    v_h = next(ax for ax in fig2.axes if ax.get_title().startswith("(a)"))
+    assert "clipped: peak 2e+03 mm/s at t = " in v_h.get_title()
+    lo, hi = v_h.get_ylim()
+    assert hi < 1000.0 and lo > -1000.0  # the spike does not set the range
+    steady = 1e3 * run["v_h"][50:]
+    assert lo <= steady.min() and steady.max() <= hi  # the rest of the signal is inside it
+
+    a = next(ax for ax in fig3.axes if ax.get_title().startswith("(a)"))
+    (pd,) = [ln for ln in _lines(a) if ln.get_label() == figures.PD_LABEL]
+    assert figures.PD_LABEL in _legend_texts(a)
+    b3 = next(ax for ax in fig3.axes if ax.get_title().startswith("(b)"))
+    (pd3,) = [ln for ln in b3.get_lines() if ln.get_label() == figures.PD_LABEL]
+    x, y, z = (np.asarray(v, float) / 1e3 for v in pd3.get_data_3d())
+    c, axis, r = CYL
+    q = np.stack([x, y, z], 1) - c
+    radial = np.linalg.norm(q - np.outer(q @ axis, axis), axis=1)
+    np.testing.assert_allclose(radial, r, atol=1e-9)  # on the surface ...
+    raw = run["p_d"] - c
+    assert np.all(np.abs(np.linalg.norm(raw - np.outer(raw @ axis, axis), axis=1) - r) > 0.5 * GAP)  # p_d is not
+    # (a): the projected path's excursion equals the measured path's in contact (to the decaying error)
+    pa = np.stack(pd.get_data(), 1)
+    assert np.ptp(pa[:, 1]) == pytest.approx(1e3 * np.ptp(figures.on_surface(CYL, run["p_d"]) @ [0, 0, 1]),
+                                             rel=1e-9)
+
+    c3 = next(ax for ax in fig3.axes if ax.get_title().startswith("(c)"))
+    dashes = lambda ln: (ln.get_linestyle(), str(ln._unscaled_dash_pattern))  # the drawn dash pattern
+    run_styles = {dashes(ln) for ln in _lines(c3) if len(ln.get_xdata()) > 2}
+    level = lambda ln: len(ln.get_ydata()) == 2 and ln.get_ydata()[0] == ln.get_ydata()[1]
+    true_lines = [ln for ln in c3.get_lines() if level(ln)]  # axhline: the true values
+    assert len(run_styles) == 2 and len(true_lines) == len(LINKS)
+    assert all(dashes(ln) not in run_styles for ln in true_lines)
+    assert {"true value", "paper", "classical"} <= set(_legend_texts(c3))
+    import matplotlib.pyplot as plt
+    for f in (fig1, fig2, fig3):
+        plt.close(f)
+
+
+def test_on_surface_is_the_closest_point_of_each_kind():
+    """figures.on_surface against the closed forms: a cylinder's, a sphere's and a plane's closest
+    point (the distance to the surface is 0 after it, and the move is along the normal)."""
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(20, 3))
+    c, axis, r = np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.6, 0.8]), 0.4
+    on = figures.on_surface((c, axis, r), pts)
+    q = on - c
+    np.testing.assert_allclose(np.linalg.norm(q - np.outer(q @ axis, axis), axis=1), r, atol=1e-12)
+    np.testing.assert_allclose((on - pts) @ axis, 0.0, atol=1e-12)  # moved radially only
+    sphere = types.SimpleNamespace(kind="sphere", center=c, axis=axis, radius=r)
+    on = figures.on_surface(sphere, pts)
+    np.testing.assert_allclose(np.linalg.norm(on - c, axis=1), r, atol=1e-12)
+    np.testing.assert_allclose(np.cross(on - c, pts - c), 0.0, atol=1e-12)  # along the ray from the centre
+    plane = types.SimpleNamespace(kind="plane", center=c, axis=axis, radius=r)
+    on = figures.on_surface(plane, pts)
+    np.testing.assert_allclose((on - c) @ axis, 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.cross(on - pts, axis), 0.0, atol=1e-12)

@@ -90,8 +90,10 @@ def test_view_without_a_display_says_so(run_dir, monkeypatch, capsys):
 
 
 def test_decorations_path_trace_and_force_arrow(run_dir):
-    """The drawn overlay: the desired path's segments, the path so far up to the instant, and
-    an arrow at the tool tip along the measured force, of FORCE_SCALE m per largest f_d."""
+    """The drawn overlay: the desired path's segments on the true surface (p_d projected: the
+    paper's p_d lies 20 mm in front of it), the path so far up to the instant, and an arrow
+    outside the surface along the measured force that ends at the tool tip (beside it, across the
+    line of sight, once a camera is chosen), FORCE_SCALE m at the largest f_d."""
     import mujoco
     rec = recording.load_recording(run_dir)
     painter = render.Painter(rec)
@@ -110,15 +112,29 @@ def test_decorations_path_trace_and_force_arrow(run_dir):
     geoms = drawn(k)
     (a,) = [g for g in geoms if g.type == arrow]
     f_w = rec.f[k]  # the paper's base frame is the world
-    np.testing.assert_allclose(a.pos, rec.p[k], atol=1e-6)  # from the tool tip ...
-    np.testing.assert_allclose(a.mat.reshape(3, 3)[:, 2], f_w / np.linalg.norm(f_w), atol=1e-5)  # ... along f
-    assert a.size[2] == pytest.approx(render.FORCE_SCALE * np.linalg.norm(f_w) / np.abs(rec.f_d).max(), rel=1e-5)
+    length = render.FORCE_SCALE * np.linalg.norm(f_w) / np.abs(rec.f_d).max()
+    np.testing.assert_allclose(a.mat.reshape(3, 3)[:, 2], f_w / np.linalg.norm(f_w), atol=1e-5)  # along f ...
+    np.testing.assert_allclose(a.pos + length * a.mat.reshape(3, 3)[:, 2], rec.p[k], atol=1e-6)  # ... to the tip
+    assert a.size[2] == pytest.approx(length, rel=1e-5)
+    from jaxhybrid.app.scene import surface_of
+    kind, c, axis, r = surface_of(rec.cfg)  # the true cylinder in b (the paper's b is the world)
+    c, axis, r = np.asarray(c, float), np.asarray(axis, float) / np.linalg.norm(axis), float(r)
+    radial = lambda q: np.linalg.norm((q - c) - np.outer((q - c) @ axis, axis), axis=1)
+    assert np.all(radial(a.pos[None]) > r + 0.5 * length)  # its tail outside the cylinder
+    painter.camera()  # with a camera, the arrow stands beside the tool (which would hide it), across the view
+    (b,) = [g for g in drawn(k) if g.type == arrow]
+    shift = b.pos - a.pos
+    assert np.linalg.norm(shift) == pytest.approx(render.ARROW_OFFSET, rel=1e-5)
+    assert abs(shift @ f_w) < 1e-6 * np.linalg.norm(f_w) and abs(shift @ (painter.eye - rec.p[k])) < 1e-5
     def lines(gs, color):
         return [g for g in gs if g.type == mujoco.mjtGeom.mjGEOM_LINE and tuple(g.rgba) == pytest.approx(color)]
 
     path = lines(geoms, render.PATH_COLOR)  # the whole desired path, at every instant
     assert len(path) == len(lines(before, render.PATH_COLOR))
     assert render.PATH_SEGMENTS - 1 <= len(path) <= 2 * render.PATH_SEGMENTS
+    starts = np.array([g.pos for g in path])  # on the true cylinder (to float32 round-off), p_d is not
+    np.testing.assert_allclose(radial(starts), r, atol=1e-5)
+    assert np.min(np.abs(radial(rec.p_d) - r)) > 1e-3
     # the path so far: its segments end at the recorded tool positions, up to the instant
     trace = lines(geoms, render.TRACE_COLOR)
     assert len(lines(before, render.TRACE_COLOR)) < len(trace) < len(lines(drawn(k + 99), render.TRACE_COLOR))

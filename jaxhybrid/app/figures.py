@@ -27,7 +27,7 @@ from ..files import write_atomic  # noqa: E402
 
 DPI = 200
 ZOOM = (15.0, 30.0)  # steady-state window [s]
-RUN_STYLES = ["-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1))]
+RUN_STYLES = ["-", "--", "-.", (0, (6, 1.5, 1, 1.5, 1, 1.5)), (0, (8, 2))]  # none is TRUE_STYLE's dots
 XYZ = ["x", "y", "z"]
 
 _RC = {"font.size": 9, "axes.titlesize": 9, "axes.labelsize": 9, "legend.fontsize": 7.5,
@@ -102,9 +102,40 @@ def _zoom_window(runs):
     return (0.5 * t_end, t_end) if t_end > 0 else None
 
 
+CONTACT_STYLE = dict(color="k", ls=(0, (2, 2)), lw=0.8, alpha=0.7)  # the first-contact line
+
+
 def _vline(ax, t_c):
     if t_c is not None and np.isfinite(t_c):
-        ax.axvline(t_c, color="k", ls="--", lw=0.8, alpha=0.7)
+        ax.axvline(t_c, **CONTACT_STYLE)
+
+
+def _marks(t_c, win=None) -> list:
+    """Legend entries for the first-contact line and the shaded steady-state window."""
+    from matplotlib.patches import Patch
+    out = []
+    if t_c is not None and np.isfinite(t_c):
+        out.append(Line2D([], [], **CONTACT_STYLE, label=f"first contact, t = {t_c:.2f} s"))
+    if win is not None:
+        out.append(Patch(color="0.85", alpha=0.5, lw=0, label="steady state (zoomed at right)"))
+    return out
+
+
+def _clip_transient(ax, t, a, unit: str) -> str:
+    """Limit the y axis to the signal after its start transient where a spike (the step start,
+    the contact) would flatten it: the 0.5-99.5 % range of the samples (widened 15 %) when the
+    peak is over 3x that range; returns the title's note of what was clipped ('' if nothing)."""
+    v = a[np.isfinite(a)]
+    if v.size < 10:
+        return ""
+    lo, hi = np.percentile(v, [0.5, 99.5])
+    span = max(hi - lo, 1e-12)
+    peak = float(np.max(np.abs(v)))
+    if peak <= max(abs(lo), abs(hi)) + 3.0 * span:
+        return ""
+    ax.set_ylim(lo - 0.15 * span, hi + 0.15 * span)
+    at = float(t[np.nanargmax(np.max(np.abs(np.nan_to_num(a)).reshape(len(a), -1), axis=1))])
+    return f"; clipped: peak {peak:.3g} {unit} at t = {at:.2f} s"
 
 
 def save(fig, out_dir, name):
@@ -178,8 +209,11 @@ def fig_errors(runs, out_dir, f_d, t_contact=None):
             m = (t >= win[0]) & (t <= win[1])
             az.plot(t[m], fn(a)[m], color=f"C{i}", lw=1.3 if i == 0 else 0.9, zorder=3 if i == 0 else 2)
         az.set(ylabel=ylab, xlabel="t [s]", xlim=win)
-        az.set_title(rf"{title[:3]} steady state, $t \in$ [{win[0]:.0f}, {win[1]:.0f}] s", loc="right")
-    _legend(axd["a"], loc="upper right")
+        az.set_title(rf"{title[4:]}: steady state, $t \in$ [{win[0]:.0f}, {win[1]:.0f}] s", loc="right")
+    marks = _marks(t_contact, win)
+    handles, _ = axd["a"].get_legend_handles_labels()
+    if handles:
+        axd["a"].legend(handles=handles + marks, loc="upper right")
 
     # (d) orientation error components, reference run
     ax = axd["d"]
@@ -206,13 +240,17 @@ def fig_controls(runs, out_dir, t_contact=None):
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 9), sharex=True, layout="constrained")
     for ax, (title, key, scale, names, unit) in zip(axes, panels):
         t, a = _t(run0, key)
+        note = ""
         if t is not None:
             a = a.reshape(len(a), -1)
             _components(ax, t, a, names[: a.shape[1]], scale)
-            _legend(ax, loc="upper left", bbox_to_anchor=(1.005, 1.0))
+            note = _clip_transient(ax, t, scale * a, unit.strip("[]"))
         _vline(ax, t_contact)
+        handles, _ = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(handles=handles + _marks(t_contact), loc="upper left", bbox_to_anchor=(1.005, 1.0))
         sym = {"v_h": r"$v_h$", "v_f": r"$v_f$", "v_o": r"$\omega_o$", "u": r"$u$"}[key]
-        ax.set(title=f"{title} ({_label(name0)})", ylabel=f"{sym} {unit}")
+        ax.set(title=f"{title} ({_label(name0)}){note}", ylabel=f"{sym} {unit}")
     axes[-1].set_xlabel("t [s]")
     return [save(fig, out_dir, "fig2_controls.png")]
 
@@ -292,6 +330,35 @@ def _draw_surface(ax, surface, pts):
     return _draw_patch(ax, c + rad * D / np.linalg.norm(D, axis=-1, keepdims=True), "sphere surface")
 
 
+def on_surface(surface, pts) -> np.ndarray:
+    """The points ``pts`` (N, 3) [m] moved along the surface normal onto the surface (the closest
+    point of a cylinder, sphere or plane; ``surface``: a Surface, or (center, axis, radius) for the
+    cylinder). The desired path p_d may lie off the surface (the paper's lies 20 mm in front of it);
+    along the normal the controller tracks force, not p_d, so what it tracks of p_d is its
+    tangential part: p_d projected on the surface (Fig. 3, the video)."""
+    P = np.asarray(pts, float)
+    kind = getattr(surface, "kind", "cylinder")
+    if kind == "cylinder":
+        c, a, r = _cyl_parts(surface)
+        q = P - c
+        along = np.outer(q @ a, a)
+        radial = q - along
+        norm = np.linalg.norm(radial, axis=-1, keepdims=True)
+        return c + along + r * radial / np.where(norm > 0, norm, 1.0)
+    c = np.asarray(surface.center, float)
+    if kind == "plane":
+        n = np.asarray(surface.axis, float)
+        n = n / np.linalg.norm(n)
+        return P - np.outer((P - c) @ n, n)
+    d = P - c
+    norm = np.linalg.norm(d, axis=-1, keepdims=True)
+    return c + float(np.asarray(surface.radius)) * d / np.where(norm > 0, norm, 1.0)
+
+
+PD_LABEL = r"desired $p_d$ on the surface"  # the part of p_d the controller tracks (on_surface)
+TRUE_STYLE = (0, (1, 1.5))  # a true value's line: densely dotted, a style no run uses (RUN_STYLES)
+
+
 @styled
 def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact=None,
                    basis=((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), parameter_names=None):
@@ -309,6 +376,8 @@ def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact
     # (a) Lissajous in the y-z plane, mm relative to the mean of p_d
     ax = fig.add_subplot(gs[0, 0])
     p, pd = _get(run0, "p"), _get(run0, "p_d")
+    if pd is not None and cylinder is not None:
+        pd = on_surface(cylinder, pd)  # the tangential part: along the normal the controller tracks force
     ref = np.nanmean(pd, axis=0) if pd is not None and np.isfinite(pd).any() else np.zeros(3)
     uv = lambda q: (1e3 * ((q - ref) @ b1), 1e3 * ((q - ref) @ b2))
     if p is not None:
@@ -316,7 +385,8 @@ def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact
         if np.isfinite(p[0]).all():
             ax.plot(*uv(p[:1]), "o", color="C0", ms=4, label="start")
     if pd is not None:  # on top, so it stays visible where tracking is tight
-        ax.plot(*uv(pd), "k--", lw=0.9, label=r"desired $p_d$")
+        ax.plot(*uv(pd), color="k", ls=(0, (4, 2)), lw=0.9, label=PD_LABEL if cylinder is not None else
+                r"desired $p_d$")
     plane = "y-z plane" if paper_plane else "task plane $(t_1, t_2)$"
     ax.set(title=f"(a) reference tracking in the {plane} ({_label(name0)})",
            xlabel=rf"${lab1} - \bar {lab1}_d$ [mm]", ylabel=rf"${lab2} - \bar {lab2}_d$ [mm]")
@@ -335,6 +405,8 @@ def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact
         ax.plot(*Pa.T, color="0.5", lw=0.9, label="free motion")
         ax.plot(*Pf.T, color="C0", lw=1.2, label="in contact")
         extent.append(p)
+    if pd is not None and cylinder is not None:
+        ax.plot(*(1e3 * pd).T, color="k", ls=(0, (4, 2)), lw=0.8, label=PD_LABEL)
     if cylinder is not None:
         sel = p[np.asarray(run0.get("in_contact", np.ones(len(p))), bool)[: len(p)]] if p is not None else None
         extent.append(_draw_surface(ax, cylinder, sel if sel is not None and len(sel) else p))
@@ -368,14 +440,14 @@ def fig_trajectory(runs, out_dir, links_true, k_s_true, cylinder=None, t_contact
         run_handles.append(Line2D([], [], color="k", ls=ls, label=_label(name)))
     lt = np.atleast_1d(np.asarray(links_true, float))
     for j, l in enumerate(lt):
-        axc.axhline(1e3 * l, color=f"C{j % 10}", ls=(0, (6, 3)), lw=0.8, alpha=0.8)
-    axd.axhline(1e-3 * float(k_s_true), color="k", ls=(0, (6, 3)), lw=0.9)
+        axc.axhline(1e3 * l, color=f"C{j % 10}", ls=TRUE_STYLE, lw=1.0, alpha=0.9)
+    axd.axhline(1e-3 * float(k_s_true), color="k", ls=TRUE_STYLE, lw=1.0)
     for ax in (axc, axd):
         _vline(ax, t_contact)
         ax.set_xlabel("t [s]")
     names = parameter_names or [rf"$\hat l_{j + 1}$" for j in range(len(lt))]
     comp = [Line2D([], [], color=f"C{j % 10}", label=names[j]) for j in range(len(lt))]
-    true = [Line2D([], [], color="0.3", ls=(0, (6, 3)), lw=0.8, label="true value")]
+    true = [Line2D([], [], color="0.3", ls=TRUE_STYLE, lw=1.0, label="true value")]
     axc.legend(handles=comp + true + run_handles, loc="best", ncol=2)
     axd.legend(handles=[Line2D([], [], color="C3", label=r"$\hat k_s$")] + true + run_handles, loc="best")
     axc.set(title="(c) kinematic-parameter estimates", ylabel=r"$\hat a_k$ [mm]")

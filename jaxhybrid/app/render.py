@@ -2,9 +2,11 @@
 
 The true scene (:mod:`jaxhybrid.app.scene`: the arm with its true parameters, the true surface) is
 posed with the recorded joint angles and drawn by MuJoCo's own renderer, offscreen; on top of
-MuJoCo's scene each frame adds the desired path (green), the path so far (orange) and the measured
-contact force as an arrow (red, pointing into the surface at the tool tip, ``FORCE_SCALE`` m
-per newton of the run's largest desired force), and the time and the errors as text.
+MuJoCo's scene each frame adds the desired path on the surface (green: p_d projected onto the true
+surface, the tangential part the controller tracks; along the normal it tracks force), the path so
+far (orange) and the measured contact force as an opaque arrow outside the surface, beside the tool
+tip (the tool would hide it: ``ARROW_OFFSET`` across the line of sight), pointing into the surface
+(red, ``FORCE_SCALE`` m at the run's largest desired force), and the time and the errors as text.
 
 On a machine without a display, MuJoCo renders with EGL (``MUJOCO_GL=egl``, set by ``import jaxhybrid``
 when no display is there and libEGL is found) or with OSMesa (``MUJOCO_GL=osmesa``).
@@ -25,6 +27,7 @@ FORCE_SCALE = 0.12                    # arrow length [m] at the run's largest de
 PATH_SEGMENTS = 160                   # segments of each drawn path (MuJoCo's scene holds 10,000 geoms)
 PATH_WIDTH = 3.0                      # width of the path lines [px]
 ARROW_WIDTH = 0.012                   # thickness of the force arrow [m]
+ARROW_OFFSET = 0.05                   # the arrow beside the tool tip, across the line of sight [m]
 VIEW_ELEVATIONS = (-25.0, -40.0, -10.0, -55.0)  # [deg] the camera's candidate elevations, in order
 VIEW_POSES = (0.4, 0.6, 0.8, 1.0)  # the fractions of the run whose arm poses may hide the path
 VIEW_LIFT = 0.005  # [m] off the surface: the path points the camera must see
@@ -54,7 +57,11 @@ class Painter:
         else:
             b = self.model.body(sc.base).id
             self.R_wb, self.p_wb = self.data.xmat[b].reshape(3, 3).copy(), self.data.xpos[b].copy()
-        self.path_w = self.world(rec.p_d)
+        from types import SimpleNamespace
+        from .figures import on_surface
+        kind, center, axis, radius = sc.surface
+        self.path_w = self.world(on_surface(SimpleNamespace(kind=kind, center=center, axis=axis, radius=radius),
+                                            rec.p_d))
         self.trace_w = self.world(rec.p)
         self.force_scale = FORCE_SCALE / max(float(np.max(np.abs(rec.f_d))), 1e-9)
 
@@ -101,6 +108,8 @@ class Painter:
                 if seen > best[0]:
                     best = (seen, az, el)
         cam.azimuth, cam.elevation = float(best[1]), float(best[2])
+        e, a = np.radians(cam.elevation), np.radians(cam.azimuth)
+        self.eye = cam.lookat - cam.distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
         return cam
 
     def _segment(self, scn, a, b, rgba, width=PATH_WIDTH, kind=None) -> None:
@@ -125,18 +134,31 @@ class Painter:
         for a, b in zip(tr[:-1], tr[1:]):
             if np.linalg.norm(b - a) > 1e-9:
                 self._segment(scn, a, b, TRACE_COLOR)
-        f_w = self.rec.f[k] @ self.R_wb.T
+        f_w = self.rec.f[k] @ self.R_wb.T  # the force the tool exerts on the surface: into it
         if np.linalg.norm(f_w) * self.force_scale > 1e-3:
-            tip = self.trace_w[k]
-            self._segment(scn, tip, tip + self.force_scale * f_w, FORCE_COLOR, ARROW_WIDTH,
+            end = self.trace_w[k] + self.arrow_offset(k, f_w)
+            self._segment(scn, end - self.force_scale * f_w, end, FORCE_COLOR, ARROW_WIDTH,
                           kind=self.mj.mjtGeom.mjGEOM_ARROW)
+
+    def arrow_offset(self, k: int, f_w: np.ndarray) -> np.ndarray:
+        """Where the force arrow stands beside the tool tip: the force is along the tool's axis, so
+        an arrow at the tip would be hidden inside the tool; it is moved ARROW_OFFSET sideways, across
+        the camera's line of sight (:meth:`camera`; none before a camera was chosen), and stays
+        outside the surface (-f points out of it) with its head at the surface."""
+        eye = getattr(self, "eye", None)
+        if eye is None:
+            return np.zeros(3)
+        side = np.cross(f_w, eye - self.trace_w[k])
+        n = np.linalg.norm(side)
+        return ARROW_OFFSET * side / n if n > 1e-12 else np.zeros(3)
 
     def caption(self, k: int) -> list[str]:
         r = self.rec
         return [f"{r.name}   t = {r.t[k]:6.2f} s",
                 f"|xi| = {1e3 * np.linalg.norm(r.xi[k]):6.3f} mm   f_n - f_d = {r.f_n[k] - r.f_d[k]:+7.3f} N   "
                 f"|e_qv| = {r.e_qv[k]:.1e}",
-                "green: desired path   orange: path so far   red: measured force"]
+                f"green: desired path on the surface   orange: path so far   red: measured force "
+                f"({self.force_scale:.3g} m/N)"]
 
 
 def _font(size: int):
