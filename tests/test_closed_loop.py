@@ -130,6 +130,9 @@ def test_xi_decays_at_rate_Kp_after_contact_with_exact_kinematics():
     assert 18.0 < rate < 22.0  # K_p = 20 /s
 
 
+@pytest.mark.slow  # a third 8-s program (float32 traced with x64 on), ~40 s: CI time (issue 35). Its
+# default-run siblings: test_default_path's float32 run against the float64 one (the same case and floor,
+# x64 off as users get it) and test_precision's keying of compiled programs on x64.
 def test_float32_matches_float64(x64):
     """float32 built and run with x64 enabled (as after any float64 run) stays float32."""
     m64, s64, _ = run_cached(SHORT, {"integrator": {"dtype": "float64"}})
