@@ -8,7 +8,7 @@ time, never by hand, so each fact lives once.
 - ``reference/fields.md``: every field of the pytrees a user reads (the loop state's accumulators, the
   metrics, the records, the gains and settings), with the comment the source gives it (its units);
 - ``notebooks/NAME.md``: each example notebook of docs/notebooks/, its markdown and code cells
-  (CI executes the notebooks themselves: pytest --nbmake).
+  (the tests execute the notebooks' cells: tests/notebooks.py; in fresh kernels: pytest --nbmake).
 """
 from __future__ import annotations
 
@@ -104,7 +104,8 @@ def fields_page() -> str:
 def notebook_page(path: Path) -> str:
     nb = json.loads(path.read_text())
     out = [f"!!! note \"docs/notebooks/{path.name}\"",
-           "    This page is the notebook's source; CI executes the notebook itself (`pytest --nbmake`). "
+           "    This page is the notebook's source; the tests execute its cells (tests/notebooks.py; in fresh "
+           "kernels: `pytest --nbmake docs/notebooks`). "
            "Open it in Jupyter to run it and see its tables and figures.", ""]
     for cell in nb["cells"]:
         text = "".join(cell["source"])

@@ -240,3 +240,11 @@ def test_reproduce_in_memory_is_the_run_folders_and_saves_to_it(tmp_path):
         jaxhybrid.reproduce(SHORT, runs=["papr"])
     with pytest.raises(ConfigError, match="config: int 3: not a config"):
         jaxhybrid.reproduce(3)
+
+
+def test_the_paper_case_notebook_runs():
+    """docs/notebooks/paper_case.ipynb (the paper case and its figures): every code cell executed, its asserts
+    its checks, in this process, where its programs are compiled already (this file's SHORT reproduce;
+    tests/notebooks.py)."""
+    from notebooks import run_notebook
+    run_notebook("paper_case")

@@ -79,3 +79,11 @@ def test_value_and_grad_refuses_what_it_cannot_differentiate():
         jh.value_and_grad("force_err2")
     with pytest.raises(ConfigError, match="segment = -1"):
         jh.value_and_grad(loss, segment=-1)
+
+
+def test_the_gradient_study_notebook_runs():
+    """docs/notebooks/gradient_study.ipynb (value_and_grad against finite differences): every
+    code cell executed, its asserts its checks (tests/notebooks.py); its slow twin is
+    test_value_and_grad_matches_central_differences."""
+    from notebooks import run_notebook
+    run_notebook("gradient_study")

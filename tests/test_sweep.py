@@ -621,3 +621,11 @@ def test_the_sweep_figures_say_what_they_show(reference):
     assert all("[" in a.get_xlabel() for a in fig.axes[-len(fig.axes) // 3:])  # the bottom row: units
     assert all("[" in a.get_ylabel() for a in fig.axes if a.get_ylabel())
     assert fig.axes[0].get_legend() is not None
+
+
+def test_the_your_robot_notebook_runs(reference):
+    """docs/notebooks/your_robot.ipynb (a model file to a sweep's DataFrame): every code cell
+    executed, its asserts its checks, in this process, where the reference fixture compiled its
+    program (a model-file path gives the same LoopConfig; tests/notebooks.py)."""
+    from notebooks import run_notebook
+    run_notebook("your_robot")

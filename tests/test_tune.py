@@ -877,3 +877,11 @@ def test_tuning_in_memory_is_the_run_folders_and_saves_to_it(tiny, tmp_path):
     assert [f.get_label() for f in back.plot()] == ["loss", "heldout_before_after"]
     with pytest.raises(ConfigError, match="tune.adversarial_rounds = 1: runs in a run folder"):
         jaxhybrid.tune([TINY, {"tune": {"adversarial_rounds": 1}}])
+
+
+def test_the_tuning_notebook_runs(tiny):
+    """docs/notebooks/tuning.ipynb (tuning and the before/after): every code cell executed, its asserts
+    its checks, in this process, where its programs are compiled already (the TINY CMA-ES and held-out programs;
+    tests/notebooks.py)."""
+    from notebooks import run_notebook
+    run_notebook("tuning")

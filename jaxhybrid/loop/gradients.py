@@ -78,7 +78,7 @@ def value_and_grad(loss: Callable, wrt: str = "gains", *, batched: bool = False,
         config = dataclasses.replace(config, differentiable=True)
         seg = segment
         if seg is None:
-            key = (config, tuple((np.shape(x), str(np.result_type(x))) for x in
+            key = (config, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in
                                  jax.tree_util.tree_leaves((params, draw))))
             if key not in chosen:
                 single = jax.tree_util.tree_map(lambda x: x[0], draw) if batched else draw
