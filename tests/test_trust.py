@@ -395,6 +395,14 @@ def test_the_probe_refuses_an_unknown_flag_and_accepts_the_codegen_flag():
     assert xla_flags.probe(xla_flags.CPU_CODEGEN_FLAGS)  # the pinned jaxlib still knows it
 
 
+def test_the_small_loop_threshold_joins_a_users_extra_options_and_keeps_theirs():
+    from jaxhybrid.loop.devices import SMALL_LOOP_BYTES as B, SMALL_LOOP_OPTION as O, with_small_loops as small
+    assert small("") == f"--xla_backend_extra_options={O}={B}"
+    assert small("--a=1 --xla_backend_extra_options=k=v") == f"--a=1 --xla_backend_extra_options=k=v,{O}={B}"
+    assert small(small("--a=1")) == small("--a=1")  # once
+    assert small(f"--xla_backend_extra_options={O}=5") == f"--xla_backend_extra_options={O}=5"  # the user's
+
+
 def test_the_fixed_parallelism_pass_joins_a_users_disabled_passes():
     from jaxhybrid.loop.devices import FIXED_PARALLELISM_PASS as P, with_fixed_parallelism as fix
     assert fix("") == f"--xla_disable_hlo_passes={P}"
@@ -404,25 +412,32 @@ def test_the_fixed_parallelism_pass_joins_a_users_disabled_passes():
 
 _PARTITIONS = ("import os, sys, json; import jaxhybrid\n"
                "if sys.argv[1] == 'on': jaxhybrid.use_cpu_cores()\n"
+               "if sys.argv[1] == 'small': jaxhybrid.use_cpu_cores(small_loop_bytes=1 << 20)\n"
                "import jax, jax.numpy as jnp\n"
                "f = jax.jit(lambda x: jnp.sin(x) * 2 + jnp.cos(x))\n"
                "text = f.lower(jnp.ones((1024, 1024), jnp.float32)).compile().as_text()\n"
-               "print(json.dumps(['outer_dimension_partitions' in text, os.environ.get('XLA_FLAGS', '')]))")
+               "g = jax.jit(lambda x: jax.lax.fori_loop(0, 10, lambda i, x: jnp.sin(x) * 2 + x[::-1], x))\n"
+               "small = g.lower(jnp.ones(4096, jnp.float32)).compile().as_text()\n"
+               "print(json.dumps(['outer_dimension_partitions' in text, 'xla_cpu_small_call' in small,\n"
+               "                  os.environ.get('XLA_FLAGS', '')]))")
 
 
-@pytest.mark.parametrize("setup", ["on", "off"])
+@pytest.mark.parametrize("setup", ["on", "off", "small"])
 def test_no_loop_is_cut_by_the_thread_count_once_cores_are_set_up(setup):
     """XLA:CPU cuts a large loop into parallel tasks by the process's thread count (NPROC, else
     the usable cores), which changes float32 round-off with the machine. After
     ``use_cpu_cores`` (what the CLI and the tests run) no loop of a compiled program is cut, with
-    four threads asked for; without it, the same program is (so the check can fail)."""
+    four threads asked for; without it, the same program is (so the check can fail). And a loop
+    over 16 KiB of buffers runs as one kernel (an ``xla_cpu_small_call``) with
+    ``small_loop_bytes`` = 1 MiB, as thunks without it (XLA's own threshold is 1 KiB)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["NPROC"] = "4"
     r = subprocess.run([sys.executable, "-c", _PARTITIONS, setup], env=env, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    cut, flags = json.loads(r.stdout.strip().splitlines()[-1])
+    cut, one_kernel, flags = json.loads(r.stdout.strip().splitlines()[-1])
     assert cut == (setup == "off"), flags
+    assert one_kernel == (setup == "small"), flags
 
 
 def test_a_rejected_flag_is_left_out_and_said_once(tmp_path, monkeypatch):

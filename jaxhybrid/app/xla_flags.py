@@ -81,10 +81,11 @@ def accepted(flag: str, probe_fn=None) -> bool:
     return ok
 
 
-def setup_devices(n: int | None = None, log=lambda text: print(text, file=sys.stderr)) -> int:
-    """:func:`~jaxhybrid.loop.devices.use_cpu_cores` (``n`` devices, default one per usable core)
-    with the codegen flag only where XLA takes it (left alone when ``XLA_FLAGS`` already names
-    it). Call before the first JAX computation. Returns the device count."""
+def setup_devices(n: int | None = None, log=lambda text: print(text, file=sys.stderr),
+                  small_loop_bytes: int | None = None) -> int:
+    """:func:`~jaxhybrid.loop.devices.use_cpu_cores` (``n`` devices, default one per usable core,
+    ``small_loop_bytes`` as there) with the codegen flag only where XLA takes it (left alone when
+    ``XLA_FLAGS`` already names it). Call before the first JAX computation. Returns the device count."""
     from jax._src import xla_bridge
     if xla_bridge.backends_are_initialized():
         return devices.use_cpu_cores(n)
@@ -92,13 +93,18 @@ def setup_devices(n: int | None = None, log=lambda text: print(text, file=sys.st
     if not use:
         log(f"jaxhybrid: this XLA (jaxlib {_jaxlib_version()}) does not accept {CPU_CODEGEN_FLAGS}; running "
             f"without it (the closed loop may be ~1.4x slower, docs/performance.md)")
-    return devices.use_cpu_cores(n, codegen_flags=use)
+    return devices.use_cpu_cores(n, codegen_flags=use, small_loop_bytes=small_loop_bytes)
 
 
-def use_cpu_cores(n: int | None = None, codegen_flags: bool = True) -> int:
+def use_cpu_cores(n: int | None = None, codegen_flags: bool = True, small_loop_bytes: int | None = None) -> int:
     """The public form (``jaxhybrid.use_cpu_cores``): ``n`` CPU devices (default: one per usable
-    core) and, with ``codegen_flags``, the codegen flag where XLA accepts it (:func:`setup_devices`)."""
-    return setup_devices(n) if codegen_flags else devices.use_cpu_cores(n)
+    core), with ``codegen_flags`` the codegen flag where XLA accepts it (:func:`setup_devices`),
+    and with ``small_loop_bytes`` (e.g. ``1 << 20``) every loop over at most that many bytes of
+    buffers run as one kernel: one draw or a small batch 3-12x faster, its compile longer
+    (:data:`~jaxhybrid.loop.devices.SMALL_LOOP_BYTES`, docs/performance.md)."""
+    if codegen_flags:
+        return setup_devices(n, small_loop_bytes=small_loop_bytes)
+    return devices.use_cpu_cores(n, small_loop_bytes=small_loop_bytes)
 
 
 # ----------------------------------------------------------------------------- compile cache

@@ -82,12 +82,43 @@ def with_fixed_parallelism(flags: str) -> str:
     return " ".join(parts + [f"--xla_disable_hlo_passes={FIXED_PARALLELISM_PASS}"])
 
 
-def use_cpu_cores(n: int | None = None, codegen_flags: bool = False) -> int:
+# XLA:CPU runs each fused op of a program as a thunk, ~25-80 ns of dispatch each at this loop's
+# sizes (a step of one draw is ~700 of them forward, ~2000 with its gradient), except a while loop
+# whose buffers total at most a threshold of bytes: that loop is compiled as ONE kernel (XLA's
+# SmallWhileLoopHoistingPass, an ``xla_cpu_small_call``). XLA's threshold is 1 KiB, which no loop
+# here meets. At :data:`SMALL_LOOP_BYTES` the record periods, RK4 stages and step loops of one draw
+# or a small batch are such loops: batch 1 runs 3-12x faster, the tuner's gradient 1.5-8x; but the
+# small programs of short work compile longer (one draw's rollout up to +7 s; the test suite took
+# 21 % longer) and float32 round-off changes (docs/performance.md, "Small loops as one kernel"). So
+# it is a choice, ``use_cpu_cores(small_loop_bytes=...)``, not yet the default.
+SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+SMALL_LOOP_BYTES = 1 << 20
+
+
+def with_small_loops(flags: str, nbytes: int = SMALL_LOOP_BYTES) -> str:
+    """``XLA_FLAGS`` with :data:`SMALL_LOOP_OPTION` = ``nbytes`` among XLA's backend extra options
+    (added to a user's ``--xla_backend_extra_options`` list, or as that flag); a user's own
+    threshold is kept."""
+    if SMALL_LOOP_OPTION in flags:
+        return flags
+    parts = flags.split()
+    option = f"{SMALL_LOOP_OPTION}={int(nbytes)}"
+    for i, f in enumerate(parts):
+        name, _, value = f.partition("=")
+        if name.lstrip("-") == "xla_backend_extra_options":
+            parts[i] = f"{name}={value},{option}" if value else f"{name}={option}"
+            return " ".join(parts)
+    return " ".join(parts + [f"--xla_backend_extra_options={option}"])
+
+
+def use_cpu_cores(n: int | None = None, codegen_flags: bool = False, small_loop_bytes: int | None = None) -> int:
     """Ask JAX for ``n`` CPU devices (default: :func:`available_cpus`) and, with ``codegen_flags``
     and unless XLA_FLAGS already says otherwise, the faster CPU code generator (an XLA that no
     longer knows the flag aborts at start-up: :func:`jaxhybrid.app.xla_flags.setup_devices`
     checks first). Always turns XLA's parallel task assignment off (:data:`FIXED_PARALLELISM_PASS`:
-    the numbers then do not depend on the core count). Call before the first JAX computation;
+    the numbers then do not depend on the core count). ``small_loop_bytes``: XLA runs a loop
+    over at most this many bytes of buffers as one kernel (:func:`with_small_loops`; e.g.
+    :data:`SMALL_LOOP_BYTES`; None: XLA's own 1 KiB). Call before the first JAX computation;
     afterwards it changes nothing. Returns the number of devices JAX will use."""
     from jax._src import xla_bridge
 
@@ -95,6 +126,8 @@ def use_cpu_cores(n: int | None = None, codegen_flags: bool = False) -> int:
         return len(jax.devices())
     flags = os.environ.get("XLA_FLAGS", "")
     new = with_fixed_parallelism(flags)
+    if small_loop_bytes is not None:
+        new = with_small_loops(new, small_loop_bytes)
     if codegen_flags and not codegen_flag_given():
         new = (new + " " + CPU_CODEGEN_FLAGS).strip()
     os.environ["XLA_FLAGS"] = new
