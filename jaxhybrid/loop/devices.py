@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import jax
 import numpy as np
@@ -68,18 +69,25 @@ def available_cpus() -> int:
 FIXED_PARALLELISM_PASS = "cpu-parallel-task-assigner"
 
 
-def with_fixed_parallelism(flags: str) -> str:
-    """``XLA_FLAGS`` with :data:`FIXED_PARALLELISM_PASS` among its disabled passes (added to a
-    user's ``--xla_disable_hlo_passes`` list, or as that flag)."""
+def _with_list_item(flags: str, flag: str, item: str, present: Callable[[list[str]], bool]) -> str:
+    """``XLA_FLAGS`` with ``item`` in the comma-separated list of ``--flag`` (added to the user's
+    list, or as that flag), unless ``present(the list)`` says it is already there."""
     parts = flags.split()
     for i, f in enumerate(parts):
         name, _, value = f.partition("=")
-        if name.lstrip("-") == "xla_disable_hlo_passes":
-            passes = [x for x in value.split(",") if x]
-            if FIXED_PARALLELISM_PASS not in passes:
-                parts[i] = f"{name}={','.join(passes + [FIXED_PARALLELISM_PASS])}"
+        if name.lstrip("-") == flag:
+            items = [x for x in value.split(",") if x]
+            if not present(items):
+                parts[i] = f"{name}={','.join(items + [item])}"
             return " ".join(parts)
-    return " ".join(parts + [f"--xla_disable_hlo_passes={FIXED_PARALLELISM_PASS}"])
+    return " ".join(parts + [f"--{flag}={item}"])
+
+
+def with_fixed_parallelism(flags: str) -> str:
+    """``XLA_FLAGS`` with :data:`FIXED_PARALLELISM_PASS` among its disabled passes (added to a
+    user's ``--xla_disable_hlo_passes`` list, or as that flag)."""
+    return _with_list_item(flags, "xla_disable_hlo_passes", FIXED_PARALLELISM_PASS,
+                           lambda passes: FIXED_PARALLELISM_PASS in passes)
 
 
 # XLA:CPU runs each fused op of a program as a thunk, ~25-80 ns of dispatch each at this loop's
@@ -99,16 +107,8 @@ def with_small_loops(flags: str, nbytes: int = SMALL_LOOP_BYTES) -> str:
     """``XLA_FLAGS`` with :data:`SMALL_LOOP_OPTION` = ``nbytes`` among XLA's backend extra options
     (added to a user's ``--xla_backend_extra_options`` list, or as that flag); a user's own
     threshold is kept."""
-    if SMALL_LOOP_OPTION in flags:
-        return flags
-    parts = flags.split()
-    option = f"{SMALL_LOOP_OPTION}={int(nbytes)}"
-    for i, f in enumerate(parts):
-        name, _, value = f.partition("=")
-        if name.lstrip("-") == "xla_backend_extra_options":
-            parts[i] = f"{name}={value},{option}" if value else f"{name}={option}"
-            return " ".join(parts)
-    return " ".join(parts + [f"--xla_backend_extra_options={option}"])
+    return _with_list_item(flags, "xla_backend_extra_options", f"{SMALL_LOOP_OPTION}={int(nbytes)}",
+                           lambda options: any(o.partition("=")[0] == SMALL_LOOP_OPTION for o in options))
 
 
 def use_cpu_cores(n: int | None = None, codegen_flags: bool = False, small_loop_bytes: int | None = None) -> int:
