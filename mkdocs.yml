@@ -41,6 +41,7 @@ nav:
   - Home: index.md
   - How-to:
       - Robots, surfaces, tasks: robots.md
+      - Control laws, baselines and your own: laws.md
       - Monte-Carlo sweeps: sweeps.md
       - Rare failures and worst cases: rare.md
       - Gain tuning: tuning.md

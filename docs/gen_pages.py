@@ -28,6 +28,7 @@ FIELDS = [
     ("jaxhybrid/loop/kinematic.py", ("LoopState",)),
     ("jaxhybrid/control/controller.py", ("Gains", "ControllerSettings", "InitialEstimates", "ControllerState",
                                          "ControllerODE")),
+    ("jaxhybrid/control/law.py", ("Known",)),
 ]
 
 
@@ -50,7 +51,21 @@ def config_page() -> str:
             out += [f"| `{k}` | `{_cell(repr(f.default))}` | {_cell(f.range_text())} | {_cell(f.doc)} |"
                     for k, f in fields.items()]
             out.append("")
+        if group is experiment:
+            out += _law_gains()
     return "\n".join(out)
+
+
+def _law_gains() -> list[str]:
+    """The [gains.<law>] tables of the built-in baselines, from the laws themselves (control.law)."""
+    from jaxhybrid.control.law import BASELINES
+    out = ["### [gains.&lt;law&gt;]", "",
+           "The gains of `controller.law` when it is a baseline or a law from a file (docs/laws.md): positive and "
+           "finite, each shaped as its default.", "", "| table | gains (defaults) | the law |", "|---|---|---|"]
+    for name, law in BASELINES.items():
+        gains = ", ".join(f"`{k} = {v!r}`" for k, v in law.gains.items())
+        out.append(f"| `[gains.{name}]` | {gains} | {_cell(law.doc)} |")
+    return out + [""]
 
 
 def cli_page() -> str:

@@ -33,7 +33,9 @@ from .app.results import ReproduceResult, RunResult, SweepResult, TuneResult, lo
 from .app.sweep import load as load_sweep, resolve as resolve_sweep, run as run_sweep
 from .app.tune import resolve as resolve_tune, run as run_tune
 from .app.xla_flags import default_compile_cache as _default_compile_cache, set_compile_cache, use_cpu_cores
+from .control import law
 from .control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
+from .control.law import Known, Law
 from .errors import ConfigError
 from .loop.base import Draw, Loop, LoopConfig, Params, Record
 from .loop.gradients import value_and_grad
@@ -67,7 +69,7 @@ __all__ = [
     "ControllerOptions", "ControllerSettings", "Gains", "InitialEstimates", "ConfigError", "Draw", "Loop",
     "LoopConfig", "Params", "Record", "LoopState", "init", "step", "Summary", "status_name",
     "summary_to_dict", "rollout", "simulate", "simulate_batch", "build", "make_draw", "make_params",
-    "set_precision", "Plant", "arm_mjcf", "write_mjcf",
+    "set_precision", "Plant", "arm_mjcf", "write_mjcf", "law", "Law", "Known",
 ]
 __version__ = "0.2.0"
 

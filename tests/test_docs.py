@@ -45,6 +45,7 @@ USER_FILES = {
     "my_case.toml": "the user's own config in examples",
     "arm.xml": "`path/to/arm.xml`, the user's own MJCF",
     "my_arm.xml": "the user's own MJCF (docs/robots.md)",
+    "your_law.py": "the user's own control law file (docs/laws.md)",
     "out.xml": "export-mjcf's output path in an example",
     "fig.png": "animate --still's output path in an example",
     "classical.mp4": "animate's default name for the run `classical`: RUN.mp4, see COMPOSED",

@@ -12,6 +12,7 @@ from ..control.task import tangent_basis
 from ..errors import ConfigError
 from ..files import write_atomic, write_text
 from ..loop import metrics, scenario
+from ..control.law import BASELINES
 from ..loop.rollout import simulate
 from . import config as config_mod
 from . import report, run_folder
@@ -25,9 +26,11 @@ ABLATIONS = {
     "no_kinematic_adaptation": {"gains": {"Gamma_p": 0.0}},
     "no_force_adaptation": {"gains": {"gamma_f": 0.0}},
 }
+# The baselines (control.law, docs/laws.md) on the same case: --runs admittance pi_force.
+BASELINE_RUNS = {name: {"controller": {"law": name}} for name in BASELINES}
 # With a dynamic plant (the cascade, §5) the Slotine–Li adaptation can be switched off too.
 DYNAMIC_ABLATIONS = {"no_dynamic_adaptation": {"gains": {"Gamma_d": 0.0}}}
-ALL_RUNS = {**ABLATIONS, **DYNAMIC_ABLATIONS}
+ALL_RUNS = {**ABLATIONS, **DYNAMIC_ABLATIONS, **BASELINE_RUNS}
 
 TABLE_COLUMNS = [("status", "status", "{}"), ("t_contact_s", "t_contact [s]", "{:.3f}"),
                  ("peak_xi_m", "peak xi [mm]", "{:.3f}", 1e3), ("rms_xi_m", "rms xi [mm]", "{:.3f}", 1e3),

@@ -8,7 +8,7 @@ plant, and applies the discrete contact switch with :func:`detect_contact`.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +40,7 @@ class ControllerOptions:
     approach: tuple = (1.0, 0.0, 0.0)  # unit direction from p(0) to the surface: placement and task plane
     surface: str = "cylinder"          # the surface's kind (surface.KINDS), nominal and true
     task: task.TaskSpec = task.TaskSpec()  # the path and the force profile (control.task)
+    law: Any = None  # None: the paper's law (hybrid_law, force_law); else a control.law.Law (issue 37)
 
 
 class Gains(NamedTuple):
@@ -51,6 +52,7 @@ class Gains(NamedTuple):
     Gamma_p: jax.Array  # (3, 3) kinematic adaptation gain (18), SPD
     gamma_f: jax.Array  # () compliance adaptation gain (28) [m N^-3]
     Lambda: jax.Array   # () force reference model rate (23) [1/s]
+    law: Any = ()       # the gains of ControllerOptions.law (a dict of arrays; () for the paper's law)
 
 
 class ControllerSettings(NamedTuple):
@@ -90,6 +92,7 @@ class ControllerODE(NamedTuple):
     z_v: jax.Array    # (3,) filtered-derivative state of the measured p
     n_f: jax.Array    # (3,) normal filter state, estimator (a)
     n_r: jax.Array    # (3,) its rate state n_f' (the second-order filter's), estimator (a); 0 otherwise
+    law: Any = ()     # the continuous state of ControllerOptions.law (control.law); () for the paper's law
 
 
 class ControllerState(NamedTuple):
@@ -131,8 +134,15 @@ def desired_attitude_in_frame(R_bs0, R0):
 
 def init(settings: ControllerSettings, est0: InitialEstimates, meas0: Measurement,
          options: ControllerOptions | None = None) -> ControllerState:
-    dtype = meas0.p.dtype
     options = ControllerOptions() if options is None else options
+    state = _common_init(settings, est0, meas0, options)
+    return state if options.law is None else options.law.init_state(options, settings, state, meas0)
+
+
+def _common_init(settings, est0, meas0, options) -> ControllerState:
+    """What every law's state starts from (:func:`init`): the nominal surface and frames from the
+    measured p(0) and R_be(0), the estimates at their initial values."""
+    dtype = meas0.p.dtype
     # The nominal surface is placed from the MEASURED p(0) (the position sensor), per draw.
     cyl = surface_ahead_of(options.surface, meas0.p, settings.nominal_radius, settings.nominal_gap,
                            jnp.zeros(3, dtype), settings.nominal_axis_tilt_deg, options.approach,
@@ -175,6 +185,52 @@ def constraint_frame_estimate(options, settings, state, meas, p_dot):
     return R_bs, omega_s, n_f_dot, n_r_dot
 
 
+class Signals(NamedTuple):
+    """What every law computes first from the measurement, its state and t (:func:`signals`)."""
+
+    p_dot: jax.Array    # (3,) the filtered measured tool velocity (p - z_v) / tau_v [m/s]
+    R_bs: jax.Array     # (3, 3) the constraint frame in use [t1, t2, n_in] (§4.5; the approach frame before contact)
+    omega_s: jax.Array  # (3,) its body rate, R_bs_dot = R_bs Q(omega_s) [rad/s]
+    n_f_dot: jax.Array  # (3,) estimator (a)'s filter rates (0 for the nominal estimator)
+    n_r_dot: jax.Array
+    f_n: jax.Array      # () the measured normal force along n_in [N]
+    f_d: jax.Array      # () the desired normal force at t and its rate (§6) [N], [N/s]
+    f_d_dot: jax.Array
+    p_d: jax.Array      # (3,) the desired path at t and its velocity (§6) [m], [m/s]
+    p_d_dot: jax.Array
+
+
+def signals(options: ControllerOptions, settings: ControllerSettings, state: ControllerState, meas: Measurement,
+            t) -> Signals:
+    """The velocity filter, the constraint frame (§4.5), the measured normal force and the task's
+    references (§6) at (state, meas, t): the part of :func:`rates` that is the same for every law."""
+    with jax.named_scope("velocity_filter"):  # lagged measured velocity (breaks the c_p loop)
+        p_dot = (meas.p - state.ode.z_v) / settings.tau_v
+    with jax.named_scope("constraint_frame_sec4.5"):
+        R_bs, omega_s, n_f_dot, n_r_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
+        f_n = dot(R_bs[:, 2], meas.f)
+    with jax.named_scope("task_sec6"):
+        f_d, f_d_dot = task.desired_force(options.task, settings.f_d, t)
+        p_d, p_d_dot = task.reference(options.task, state.p0, t, settings.task_radius, settings.task_omega,
+                                      options.approach)
+    return Signals(p_dot, R_bs, omega_s, n_f_dot, n_r_dot, f_n, f_d, f_d_dot, p_d, p_d_dot)
+
+
+def desired_attitude(state: ControllerState, R_bs):
+    """R_d: the tool attitude R_bs R_se in the constraint frame after contact, R_be(0) before (§6)."""
+    return jnp.where(state.in_contact, mm(R_bs, state.R_se), state.R0)
+
+
+def joint_rates(options: ControllerOptions, settings: ControllerSettings, J_hat, v_k, theta):
+    """Eq. (29): the joint rates u of the twist v_k = (v, omega) in b through J_hat (6 x n): its
+    inverse, or damped least squares (``options.ik``); for n > 6 the minimum-norm solution plus
+    the null-space posture term k_0 (theta_rest - theta) (:func:`ik.redundant_joint_velocity`)."""
+    damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), J_hat.dtype)
+    if options.robot.n == 6:
+        return ik.joint_velocity(J_hat, v_k, damping)
+    return ik.redundant_joint_velocity(J_hat, v_k, damping, settings.null_gain * (settings.theta_rest - theta))
+
+
 def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings,
           state: ControllerState, meas: Measurement, t, joint_rate=None):
     """The controller's vector field and its commands at (state, meas, t): one call per law of
@@ -182,19 +238,13 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
 
     ``joint_rate``: the theta_dot in the regressor Y_p of (18)/(43). None: u, exact for the
     kinematic plant (theta_dot = u); the cascade passes the measured theta_dot."""
+    if options.law is not None:
+        return options.law.rates(options, gains, settings, state, meas, t, joint_rate)
     ode = state.ode
     contact = state.in_contact
     dtype = meas.p.dtype
-    with jax.named_scope("velocity_filter"):  # lagged measured velocity (breaks the c_p loop)
-        p_dot = (meas.p - ode.z_v) / settings.tau_v
-    with jax.named_scope("constraint_frame_sec4.5"):
-        R_bs, omega_s, n_f_dot, n_r_dot = constraint_frame_estimate(options, settings, state, meas, p_dot)
-        n_in = R_bs[:, 2]
-        f_n = dot(n_in, meas.f)
-    with jax.named_scope("task_sec6"):
-        f_d, f_d_dot = task.desired_force(options.task, settings.f_d, t)
-        p_d, p_d_dot = task.reference(options.task, state.p0, t, settings.task_radius, settings.task_omega,
-                                      options.approach)
+    p_dot, R_bs, omega_s, n_f_dot, n_r_dot, f_n, f_d, f_d_dot, p_d, p_d_dot = signals(options, settings, state, meas, t)
+    n_in = R_bs[:, 2]
     with jax.named_scope("force_eq22-28"):
         v_f, phi_dot, f_m_dot, eps_f = force.force_law(
             options.force_law, gains.Lambda, gains.gamma_f, gains.K_f, ode.phi_hat, ode.f_m, f_n, f_d,
@@ -206,18 +256,12 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
         v_h = hybrid.hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, ode.f_m * n_in - meas.f, ode.phi_hat,
                                      orientation_terms=options.hybrid_law == "orientation")
     with jax.named_scope("orientation_eq10"):
-        R_d = jnp.where(contact, mm(R_bs, state.R_se), state.R0)
+        R_d = desired_attitude(state, R_bs)
         v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, mv(R_bs, omega_s))
     with jax.named_scope("inverse_kinematics_eq29"):  # with the estimated Jacobian J(theta, a_hat_k)
         chain = kinematics.chain(options.robot, meas.theta)  # one chain for J_hat and Y_p
         J_hat = kinematics.jacobian(chain, ode.a_hat, dtype)
-        damping = settings.dls_damping if options.ik == "dls" else jnp.zeros((), dtype)
-        v_k = jnp.concatenate([v_h, mv(meas.R_be, v_o)])
-        if options.robot.n == 6:
-            u = ik.joint_velocity(J_hat, v_k, damping)
-        else:  # redundant: the minimum-norm solution plus the null-space posture term
-            u = ik.redundant_joint_velocity(J_hat, v_k, damping,
-                                            settings.null_gain * (settings.theta_rest - meas.theta))
+        u = joint_rates(options, settings, J_hat, jnp.concatenate([v_h, mv(meas.R_be, v_o)]), meas.theta)
     with jax.named_scope("kinematic_adaptation_eq18"):
         Y_p = kinematics.velocity_regressor(chain, u if joint_rate is None else joint_rate, dtype)
         a_dot = adaptation.kinematic_adaptation(options.e_h, gains.Gamma_p, Y_p, R_bs, e_p, ode.phi_hat, eps_f,

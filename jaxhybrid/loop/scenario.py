@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..control.cascade import DynamicGains, DynamicSettings
+from ..control import law as control_law
 from ..control.controller import ControllerOptions, ControllerSettings, Gains, InitialEstimates
 from ..plants import arm
 from ..plants.contact import ContactTruth, SensorTruth
@@ -183,9 +184,11 @@ def make_params(cfg: dict, dtype) -> Params:
     g, c, s = cfg["gains"], cfg["controller"], cfg["scenario"]
     f = lambda v: jnp.asarray(v, dtype)
     robot = robot_of(cfg).robot
+    law = control_law.of(c["law"])
     gains = Gains(K_p=_gain_vec(g["K_p"], dtype), K_o=_gain_vec(g["K_o"], dtype), K_f=f(g["K_f"]),
                   Gamma_p=_gain_mat(g["Gamma_p"], dtype, robot.n_k), gamma_f=f(g["gamma_f"]),
-                  Lambda=f(g["Lambda"]))
+                  Lambda=f(g["Lambda"]),
+                  law=() if law is None else {k: f(v) for k, v in g[law.name].items()})  # [gains.<law>], validated
     redundant = robot.n > 6  # the null-space term's settings (None, not in the pytree, for n = 6)
     settings = ControllerSettings(
         f_d=f(s["f_d"]), phi_min=f(1.0 / c["k_hat_max"]), phi_max=f(1.0 / c["k_hat_min"]),
@@ -232,7 +235,8 @@ def parameter_sizes(links, masses, dynamics) -> np.ndarray:
 
 def make_config(cfg: dict) -> LoopConfig:
     c, i, m, s = cfg["controller"], cfg["integrator"], cfg["metrics"], cfg["scenario"]
-    opts = ControllerOptions(hybrid_law=c["hybrid_law"], force_law=c["force_law"], e_h=c["e_h"],
+    opts = ControllerOptions(hybrid_law="classical" if c["law"] == "classical" else c["hybrid_law"],
+                             force_law=c["force_law"], e_h=c["e_h"], law=control_law.of(c["law"]),
                              estimator=c["estimator"], normal_filter=c["normal_filter"], ik=c["ik"],
                              robot=robot_of(cfg).robot, approach=tuple(s["approach"]),
                              surface=cfg["surface"]["kind"], task=task_spec(cfg["task"]))

@@ -6,14 +6,16 @@ model-dependent defaults."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
+from ...control import law as control_law
 from ...errors import ConfigError
 from ...loop.scenario import JOINT_FRICTION_NUMBERS, dynamics_of, gain_matrix, gain_vector, initial_estimate, robot_of
 from ...plants.dynamic import TOOL_RADIUS
 from ...robot import model as robot_model
-from .schema import K_D_PAPER, SCHEMA, echo, suggest
+from .schema import K_D_PAPER, SCHEMA, as_numbers, echo, suggest
 from .stability import slotine_li_inertia, slotine_li_k_d_max
 
 # Bounds on the work one run may ask for, checked before anything is built: 1e8 steps is ~2 min
@@ -52,7 +54,8 @@ def approach_direction(approach, loaded: robot_model.Loaded, theta0) -> list:
 
 def robot_digest(cfg: dict) -> str:
     """A digest of what the run reads from the robot's model file (the chain's structure, the
-    model's parameter values and keyframe, and for a dynamic plant the rigid bodies): part of a
+    model's parameter values and keyframe, and for a dynamic plant the rigid bodies) and from a
+    user's law file (controller.law = "FILE.py:FUNCTION", its text): part of a
     sweep's and a tuning run's fingerprint, so an edited model file is another run, not a resume."""
     import hashlib
     loaded = load_robot(cfg["robot"])
@@ -60,6 +63,9 @@ def robot_digest(cfg: dict) -> str:
     text = repr((loaded.robot, loaded.a_k.tolist(), home, loaded.limits))
     if cfg["plant"]["kind"] != "kinematic":
         text += repr(dynamics_of(cfg))
+    spec = cfg["controller"].get("law", "paper")
+    if control_law.is_file_spec(spec):  # a user's law: its file's text is part of the run too
+        text += spec.rpartition(":")[0] + Path(spec.rpartition(":")[0]).expanduser().read_text()
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -110,11 +116,58 @@ def validate(cfg: dict) -> dict:
     _check_surface(out)
     _check_task(out)
     _check_gains_and_thresholds(out, dims)
+    law = _check_law(out, cfg)
     _check_time_grid(out)
     _resolve_windows(out)
     if robot["check_path"]:
         from .. import posture
         posture.check(out, loaded)
+    if law is not None and control_law.is_file_spec(out["controller"]["law"]):
+        from .law_check import check_behaviour
+        check_behaviour(out, law)
+    return out
+
+
+def _check_law(out: dict, cfg: dict):
+    """controller.law names a law (control.law.of: a user's file is loaded here, and its form
+    checked); every [gains.<law>] table is a law's (a baseline's, or the user law's Law.name) with
+    its gains (:func:`check_law_gains`); the law in use gets its table with the defaults filled in.
+    Returns the law (None: the paper's)."""
+    law = control_law.of(out["controller"]["law"])
+    laws = {**control_law.BASELINES, **({} if law is None else {law.name: law})}
+    for name, tab in cfg["gains"].items():
+        if not isinstance(tab, dict):
+            continue
+        if name not in laws:
+            raise ConfigError(f"unknown table [gains.{echo(name, name=True)}]" + suggest(name, laws, "[gains.{}]")
+                              + f"; the tables of the laws' gains: {', '.join(f'[gains.{k}]' for k in laws)} (a "
+                              f"law from a file: its Law.name)", field=f"gains.{name}")
+        out["gains"][name] = check_law_gains(name, laws[name].gains, tab)
+    if law is not None and law.name not in out["gains"]:
+        out["gains"][law.name] = check_law_gains(law.name, law.gains, {})
+    return law
+
+
+def check_law_gains(name: str, defaults: dict, table: dict) -> dict:
+    """A [gains.<name>] table against its law's default gains: known names, each a positive finite
+    number or list shaped as its default; returns every gain, the defaults filled in."""
+    out = {}
+    for k in table:
+        if k not in defaults:
+            raise ConfigError(f"unknown setting gains.{name}.{echo(k, name=True)}" + suggest(k, defaults, "{}")
+                              + f"; gains of the law {name}: {', '.join(defaults)}", field=f"gains.{name}.{k}")
+    for k, default in defaults.items():
+        value = table.get(k, default)
+        arr, why = as_numbers(value)
+        shape = np.shape(default)
+        where = f"gains.{name}.{k} = {echo(value)}: "
+        if arr is None:
+            raise ConfigError(where + why, field=f"gains.{name}.{k}")
+        if arr.shape != shape or not np.all(np.isfinite(arr)) or not np.all(arr > 0):
+            form = "a number" if shape == () else f"a list of {shape[0]} numbers" if len(shape) == 1 else f"{shape}"
+            raise ConfigError(where + f"allowed: {form}, positive and finite (the law's default: {default!r})",
+                              field=f"gains.{name}.{k}")
+        out[k] = arr.tolist() if arr.ndim else float(arr)
     return out
 
 

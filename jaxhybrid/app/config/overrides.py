@@ -26,8 +26,11 @@ def merge(base: dict, overrides: dict, where: str = "", other_sections: tuple = 
                               + f"; sections: {', '.join(known)}", field=sec)
         if not isinstance(body, dict):
             raise ConfigError(f"{where}[{sec}] must be a table of settings, got {sec} = {echo(body)}", field=sec)
-        check_names(where, sec, body, SCHEMA[sec])
-        out[sec].update(body)
+        tables = {k: v for k, v in body.items() if sec == "gains" and isinstance(v, dict)}  # [gains.<law>]
+        check_names(where, sec, {k: v for k, v in body.items() if k not in tables}, SCHEMA[sec])
+        out[sec].update({k: v for k, v in body.items() if k not in tables})
+        for k, v in tables.items():
+            out[sec][k] = {**out[sec].get(k, {}), **v}
     return out
 
 
@@ -43,6 +46,8 @@ def resolve(*overrides: dict | str | Path | None, other_sections: tuple = ()) ->
             ov = load_toml(ov)
         cfg = merge(cfg, ov, where, other_sections)
         origin.update({f"{sec}.{k}": where for sec, body in ov.items() for k in body})
+        origin.update({f"gains.{t}.{k}": where for t, tab in ov.get("gains", {}).items() if isinstance(tab, dict)
+                       for k in tab})
     try:
         return validate(cfg)
     except ConfigError as e:

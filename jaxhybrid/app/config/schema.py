@@ -358,6 +358,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
                          "s_i the nominal size of parameter i (0 disables)", 0.0, 1e6),
     },
     "controller": {
+        "law": Field("paper", "the control law: 'paper' (the adaptive law of §4, hybrid_law and force_law below), "
+                     "'classical' (the same with hybrid_law = 'classical'), the baselines 'admittance' and "
+                     "'pi_force' (docs/laws.md), or FILE.py:FUNCTION, a function returning a jaxhybrid.Law; a "
+                     "law's gains are the table [gains.<its name>] (unset: its defaults)", kind="str"),
         "hybrid_law": Field("orientation", "eqs. (30)-(32) or classical (19)-(20)", choices=HYBRID_LAWS),
         "force_law": Field("mrac", "MRAC (23)-(28) or fixed (22)", choices=FORCE_LAWS),
         "e_h": Field("decoupled", "error fed to the kinematic adaptation", choices=ERROR_FEEDS),

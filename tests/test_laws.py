@@ -1,0 +1,193 @@
+"""The controller interface and the baselines (issue 37): each baseline's force loop against the
+closed form of its 1-DOF contact, a user's law from a file run and rejected in its bad forms, and
+the paper's law untouched by the interface.
+
+The 1-DOF case: the paper arm on a plane with everything known (exact link lengths, the nominal
+plane on the true one, no friction, no noise) and the path held at p(0) (task_radius 0). The
+kinematic plant realises the commanded twist exactly (theta_dot = u through the true Jacobian, the
+one the law inverts), so along the normal the tool moves at the law's v_n and presses f_n = k_s x:
+a linear second-order system whose response from any state after the contact switch is a closed
+form. RK4 at dt = 1 ms integrates it with a global error below (omega T)(omega dt)^4 / 120 of the
+amplitude (the method's error constant for the harmonic oscillator), which bounds the comparison.
+"""
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from conftest import run_cached
+
+from jaxhybrid.app import config
+from jaxhybrid.control import law as control_law
+from jaxhybrid.control.controller import ControllerOptions
+
+K_S, F_D, DT = 1e4, 10.0, 1e-3
+ONE_DOF = {"surface": {"kind": "plane"}, "scenario": {"links_hat_scale": 1.0, "task_radius": 0.0},
+           "integrator": {"duration": 1.5, "dtype": "float64"}, "metrics": {"steady_start": 1.2}}
+USER_LAW = "experiments/laws/proportional_force.py:make_controller"
+
+
+def _second_order(t, y0, v0, omega, zeta):
+    """y(t) of y'' + 2 zeta omega y' + omega^2 y = 0 from y(0) = y0, y'(0) = v0 (0 < zeta < 1)."""
+    wd = omega * np.sqrt(1.0 - zeta ** 2)
+    return np.exp(-zeta * omega * t) * (y0 * np.cos(wd * t) + (v0 + zeta * omega * y0) / wd * np.sin(wd * t))
+
+
+def _check_force_response(rec, omega, zeta):
+    """f_n after the contact switch against f_d + k_s y(t), y from the first record after it."""
+    i1 = int(np.argmax(rec.in_contact)) + 2  # 20 ms past the switch (record_every 10): the kink behind
+    t = rec.t[i1:] - rec.t[i1]
+    y0 = (rec.f_n[i1] - F_D) / K_S           # x - x_ss [m]
+    v0 = rec.v_f[i1]                          # the tool's normal velocity = the law's v_n [m/s]
+    expected = F_D + K_S * _second_order(t, y0, v0, omega, zeta)
+    amplitude = K_S * max(abs(y0), abs(v0) / omega)
+    bound = omega * t[-1] * (omega * DT) ** 4 / 120 * amplitude + 1e-9 * F_D
+    assert np.max(np.abs(rec.f_n[i1:] - expected)) <= bound
+    assert abs(rec.f_n[i1] - F_D) > 100 * bound  # the comparison starts inside the transient, not after it
+
+
+def test_admittance_force_loop_is_the_mass_damper_closed_form(x64):
+    """Admittance: M v_n' + D v_n = f_d - f_n with v_n = x', f_n = k_s x: omega^2 = k_s / M,
+    2 zeta omega = D / M; zero steady error."""
+    gains = {"M": 5.0, "D": 200.0}
+    m, _, rec = run_cached(ONE_DOF, {"controller": {"law": "admittance"}, "gains": {"admittance": gains}})
+    assert m["status"] == "ok"
+    omega = np.sqrt(K_S / gains["M"])
+    _check_force_response(rec, omega, gains["D"] / (2 * gains["M"] * omega))  # zeta = 0.45
+
+
+def test_pi_force_loop_is_its_second_order_closed_form(x64):
+    """PI force: x' = K_fp (f_d - k_s x) + K_fi z, z' = f_d - k_s x: y'' + k_s K_fp y' + k_s K_fi y = 0,
+    omega^2 = k_s K_fi, 2 zeta omega = k_s K_fp; zero steady error (the integral)."""
+    m, _, rec = run_cached(ONE_DOF, {"controller": {"law": "pi_force"}})
+    assert m["status"] == "ok"
+    g = control_law.PI_FORCE.gains
+    omega = np.sqrt(K_S * g["K_fi"])
+    _check_force_response(rec, omega, K_S * g["K_fp"] / (2 * omega))  # zeta = 0.58
+
+
+def test_baselines_track_the_paper_case_without_adapting():
+    """The paper case (k_s = 1e4, a_hat_k(0) = 0.8 a_k): each baseline makes contact and holds f_d
+    (its force loop has integral action: the error at the window is the sensor's and the path's
+    disturbance, far below the paper's 1 N), its estimates stay at their initial values."""
+    short = {"integrator": {"duration": 3.0}, "metrics": {"steady_start": 2.0}}
+    for name in control_law.BASELINES:
+        m, _, rec = run_cached(short, {"controller": {"law": name}})
+        assert m["status"] == "ok", name
+        assert m["peak_force_err_N"] < 1.0, name
+        np.testing.assert_array_equal(rec.a_hat, np.broadcast_to(rec.a_hat[0], rec.a_hat.shape))
+        np.testing.assert_array_equal(rec.k_hat_s, rec.k_hat_s[0])
+
+
+def test_the_paper_law_is_not_a_law_object_and_classical_names_its_hybrid_law():
+    """The paper's law runs the controller of control.controller (ControllerOptions.law None), so its
+    program is the one from before the interface; 'classical' is it with eqs. (19)-(20)."""
+    from jaxhybrid.loop import scenario
+    assert ControllerOptions().law is None
+    for name, hybrid in (("paper", "orientation"), ("classical", "classical")):
+        lc = scenario.make_config(config.resolve({"controller": {"law": name}}))
+        assert lc.controller.law is None and lc.controller.hybrid_law == hybrid
+    assert scenario.make_config(config.resolve({"controller": {"law": "admittance"}})).controller.law \
+        is control_law.ADMITTANCE
+
+
+def test_law_gains_tables_are_checked_by_name_shape_and_sign():
+    cfg = config.resolve({"controller": {"law": "admittance"}, "gains": {"admittance": {"M": 2}}})
+    assert cfg["gains"]["admittance"] == {**control_law.ADMITTANCE.gains, "M": 2.0}
+    bad = [({"controller": {"law": "admitance"}}, "did you mean 'admittance'"),
+           ({"gains": {"pi_force": {"K_fq": 1.0}}}, "gains.pi_force.K_fq (did you mean K_fp?)"),
+           ({"gains": {"pi_force": {"K_fp": -1.0}}}, "gains.pi_force.K_fp = -1.0: allowed: a number, positive"),
+           ({"gains": {"pi_force": {"K_fp": [1.0, 2.0]}}}, "gains.pi_force.K_fp = [1.0, 2.0]: allowed: a number"),
+           ({"gains": {"impedanse": {"K": 1.0}}}, "unknown table [gains.impedanse]")]
+    for ov, text in bad:
+        with pytest.raises(config.ConfigError) as e:
+            config.resolve(ov)
+        assert text in str(e.value), str(e.value)
+
+
+def test_a_users_law_from_a_file_runs_like_a_built_in_one():
+    """experiments/laws/proportional_force.py: loaded once per file version, its gains table filled
+    with its defaults, and on the paper case it makes contact and holds f_d."""
+    assert control_law.load(USER_LAW) is control_law.load(USER_LAW)
+    m, _, rec = run_cached({"integrator": {"duration": 3.0}, "metrics": {"steady_start": 2.0}},
+                           {"controller": {"law": USER_LAW}, "gains": {"proportional_force": {"K_v": 0.25}}})
+    assert m["status"] == "ok" and m["peak_force_err_N"] < 1.0
+    cfg = config.resolve({"controller": {"law": USER_LAW}})
+    assert cfg["gains"]["proportional_force"] == {"K_p": 20.0, "K_o": 10.0, "K_f": 4e-3, "K_v": 0.5}
+
+
+_GOOD = """
+import jax.numpy as jnp
+import jaxhybrid as jh
+
+def init(meas, known):
+    return {"z": jnp.zeros((), meas.p.dtype)}
+
+def step(gains, state, meas, known):
+    v, w = jh.law.hybrid_twist(known, meas, 20.0, 10.0, gains["K"] * (known.f_d - known.f_n))
+    return {"z": known.f_n}, jh.law.joint_rates(known, v, w)
+"""
+_BAD = {
+    "no function": ("", "make", "has no function make"),
+    "an import error": ("import not_a_module_anywhere\n", "make", "raised ModuleNotFoundError on import"),
+    "not a Law": ("def make():\n    return {'init': 1}\n", "make", "make() returned dict; must return a jaxhybrid.Law"),
+    "a wrong output shape": (_GOOD + "def make():\n    return jh.Law('mine', init, lambda g, s, m, k: "
+                             "(step(g, s, m, k)[0], step(g, s, m, k)[1][:3]), {'K': 1e-3})\n",
+                             "make", "step's u has shape (3,) and dtype float32; must be a float array of shape (6,)"),
+    "a state_dot of another shape": (_GOOD + "def make():\n    return jh.Law('mine', init, lambda g, s, m, k: "
+                                     "({'z': jnp.zeros(2)}, step(g, s, m, k)[1]), {'K': 1e-3})\n",
+                                     "make", "is not shaped as the state"),
+    "a print under jit": (_GOOD + "def noisy(g, s, m, k):\n    print('u is', s)\n    return step(g, s, m, k)\n"
+                          "def make():\n    return jh.Law('mine', init, noisy, {'K': 1e-3})\n",
+                          "make", "step writes output (\"u is"),
+    "Python state in the step": (_GOOD + "calls = [0]\ndef counting(g, s, m, k):\n    calls[0] += 1\n"
+                                 "    d, u = step(g, s, m, k)\n    return d, u * calls[0]\n"
+                                 "def make():\n    return jh.Law('mine', init, counting, {'K': 1e-3})\n",
+                                 "make", "step is not pure: two traces of it differ"),
+    "a negative gain": (_GOOD + "def make():\n    return jh.Law('mine', init, step, {'K': -1.0})\n",
+                        "make", "Law.gains['K'] = -1.0: must be a positive finite number"),
+    "a built-in name": (_GOOD + "def make():\n    return jh.Law('admittance', init, step, {'K': 1.0})\n",
+                        "make", "Law.name = 'admittance': must be an identifier"),
+}
+
+
+@pytest.mark.parametrize("case", list(_BAD))
+def test_a_users_law_in_a_bad_form_is_one_line_naming_the_file_and_function(tmp_path, case):
+    body, fn, text = _BAD[case]
+    path = tmp_path / "my_law.py"
+    path.write_text(textwrap.dedent(body))
+    with pytest.raises(config.ConfigError) as e:
+        config.resolve({"controller": {"law": f"{path}:{fn}"}})
+    message = str(e.value)
+    assert text in message and "my_law.py" in message and e.value.field == "controller.law", message
+    assert "\n" not in message
+
+
+def test_a_good_users_law_passes_the_checks(tmp_path):
+    """The same file with a valid make(): resolved (its behaviour checked on the config's first
+    state), its table named by its Law.name."""
+    path = tmp_path / "my_law.py"
+    path.write_text(_GOOD + "def make():\n    return jh.Law('mine', init, step, {'K': 1e-3})\n")
+    cfg = config.resolve({"controller": {"law": f"{path}:make"}, "gains": {"mine": {"K": 2e-3}}})
+    assert cfg["gains"]["mine"] == {"K": 2e-3}
+
+
+def test_the_cli_reports_a_bad_law_file_in_one_line_with_exit_2(tmp_path):
+    path = tmp_path / "broken.py"
+    path.write_text("def make():\n    return 1\n")
+    cfg = tmp_path / "case.toml"
+    cfg.write_text(f'[controller]\nlaw = "{path}:make"\n')
+    r = subprocess.run([sys.executable, "-m", "jaxhybrid", "reproduce", "--config", str(cfg), "--no-figures",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "broken.py:make() returned int" in lines[0], r.stderr
+
+
+def test_the_law_table_merges_over_a_file_and_keeps_the_others(tmp_path):
+    """[gains.<law>] from a TOML file, then a dict override of one of its gains: the rest kept."""
+    f = tmp_path / "case.toml"
+    f.write_text('[controller]\nlaw = "pi_force"\n[gains.pi_force]\nK_fp = 1e-3\nK_fi = 0.02\n')
+    cfg = config.resolve(str(f), {"gains": {"pi_force": {"K_fi": 0.04}}})
+    assert cfg["gains"]["pi_force"] == {**control_law.PI_FORCE.gains, "K_fp": 1e-3, "K_fi": 0.04}
