@@ -191,3 +191,76 @@ def test_the_law_table_merges_over_a_file_and_keeps_the_others(tmp_path):
     f.write_text('[controller]\nlaw = "pi_force"\n[gains.pi_force]\nK_fp = 1e-3\nK_fi = 0.02\n')
     cfg = config.resolve(str(f), {"gains": {"pi_force": {"K_fi": 0.04}}})
     assert cfg["gains"]["pi_force"] == {**control_law.PI_FORCE.gains, "K_fp": 1e-3, "K_fi": 0.04}
+
+
+# The tuner's tiny case (tests/test_tune.py): 0.3 s, contact within ~15 ms (gap 0.3 mm), float64.
+TUNE_TINY = {"integrator": {"duration": 0.3, "dtype": "float64"}, "scenario": {"gap": 0.0003},
+             "task": {"start": "step"}, "controller": {"law": USER_LAW},
+             "tune": {"iterations": 2, "batch": 2, "heldout_draws": 0, "checkpoint_every": 1,
+                      "learning_rate": 0.2}}
+
+
+def test_a_users_law_is_tuned_over_its_gains_with_the_gradient_of_differences(x64, tmp_path):
+    """`tune` on a law from a file: its [gains.<name>] are the tuned gains (all by default); the
+    batch gradient (the rollout's own adjoint) matches central differences of the same program's
+    value; two iterations write gains.toml as [gains.proportional_force], which resolves again."""
+    import jax
+    import tomllib
+
+    from jaxhybrid.app import tune
+    from jaxhybrid.loop import devices
+    from jaxhybrid.sweep import block
+    from jaxhybrid.tune import gain_space, objective
+    tn = tune.resolve(TUNE_TINY)
+    assert tn.space.law == "proportional_force" and tn.space.names == ("K_p", "K_o", "K_f", "K_v")
+    st = tune.setup_of(tn)
+    p = st.plan
+    nums, keys, _ = block.numbers_for(st.train, p, np.asarray([0, 1]))
+    (nums, keys), _ = devices.shard_batch((block.batched(p, nums, 2), keys), 2)
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
+    from jaxhybrid.tune import optimizer
+    J, _, g = objective.batch_value_and_grad(p.config, optimizer.gradient_segment(st, 2), tn.space, st.weights,
+                                             theta, p.params, p.basis, nums, keys)
+    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
+                                                        nums, keys)[0])
+    h = 1e-5  # as tests/test_tune.py: truncation ~1e-10 relative, J's round-off ~1e-12 absolute
+    for k in tn.space.names:
+        fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
+        assert np.all(np.abs(np.asarray(g[k]) - fd) <= 1e-3 * np.abs(fd) + 1e-7 * np.asarray(J)), (k, g[k], fd)
+        if k in ("K_f", "K_p"):  # the force gain and the tangential one act on this horizon (not vacuous)
+            assert np.all(np.abs(np.asarray(g[k])) > 1e-6 * np.asarray(J)), k
+    jax.block_until_ready(J)
+    tune.run(tmp_path / "run", tn, progress=False, evaluate=False, figures=False)
+    gains = tomllib.loads((tmp_path / "run" / "gains.toml").read_text())["gains"]
+    assert set(gains) == {"proportional_force"} and set(gains["proportional_force"]) == set(tn.space.names)
+    assert gains["proportional_force"] != config.resolve(TUNE_TINY_EXPERIMENT)["gains"]["proportional_force"]
+    cfg = config.resolve(TUNE_TINY_EXPERIMENT, config.load_gains(tmp_path / "run" / "gains.toml"))
+    assert cfg["gains"]["proportional_force"] == gains["proportional_force"]
+
+
+TUNE_TINY_EXPERIMENT = {k: v for k, v in TUNE_TINY.items() if k != "tune"}
+
+
+def test_a_laws_gain_space_scales_its_table_and_round_trips(x64):
+    """gain_space with GainSpace.law: theta scales gains.law entry by entry; to_config writes
+    [gains.<law>]; entries and from_entries invert it (a vector gain per axis, or one factor)."""
+    import jax.numpy as jnp
+
+    from jaxhybrid.loop import scenario
+    from jaxhybrid.tune import gain_space
+    table = {"M": 5.0, "D": [100.0, 200.0]}
+    for per_axis in (True, False):
+        space = gain_space.GainSpace(("M", "D"), per_axis, law="mine", law_shapes=(("M", ()), ("D", (2,))))
+        theta = {"M": jnp.asarray(np.log(2.0)), "D": jnp.asarray(np.log([3.0, 0.5]) if per_axis else np.log(3.0))}
+        params = scenario.make_params(config.resolve({}), jnp.float64)
+        params = params._replace(gains=params.gains._replace(law={k: jnp.asarray(v) for k, v in table.items()}))
+        scaled = gain_space.from_unconstrained(space, theta, params).gains.law
+        d = [300.0, 100.0] if per_axis else [300.0, 600.0]
+        np.testing.assert_allclose(scaled["M"], 10.0, rtol=1e-12)
+        np.testing.assert_allclose(scaled["D"], d, rtol=1e-12)
+        out = gain_space.to_config(space, theta, {"mine": table})
+        assert list(out) == ["mine"]
+        np.testing.assert_allclose(out["mine"]["D"], d, rtol=1e-12)
+        back = gain_space.from_entries(space, gain_space.entries(space, out), {"mine": table}, jnp.float64)
+        for k in theta:
+            np.testing.assert_allclose(back[k], theta[k], atol=1e-12)

@@ -78,3 +78,47 @@ def test_clopper_pearson_upper_bound_against_its_definition():
     assert statistics.clopper_pearson_upper(7, 7) == 1.0
     s = statistics.failure_summary(np.zeros(1024, np.int64))
     assert s["any"]["upper95"] == pytest.approx(1.0 - 0.05 ** (1.0 / 1024), rel=1e-12)
+
+
+def test_paired_bootstrap_of_a_constant_shift_is_that_shift_exactly():
+    """b = a + c on every draw: every resample's mean difference is c (the interval collapses on it);
+    NaN pairs are dropped from both samples."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=200)
+    b = a + 0.25
+    a[7], b[11] = np.nan, np.nan
+    d = statistics.paired_bootstrap(a, b)
+    assert d["n"] == 198
+    assert d["difference"] == pytest.approx(0.25, abs=1e-14)
+    assert d["ci"] == pytest.approx([0.25, 0.25], abs=1e-14)
+
+
+def test_paired_bootstrap_interval_covers_like_the_normal_theory_one():
+    """Independent pairs with differences ~ N(mu, 1), n = 400: the percentile interval of the mean
+    difference is mu_hat -+ 1.96 s / sqrt(n) to within the bootstrap's own error (a few % of its
+    half-width at 2000 resamples), and the same numbers with the same seed."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=400)
+    b = a + 0.1 + rng.normal(size=400)
+    d = statistics.paired_bootstrap(a, b)
+    half = 1.959964 * np.std(b - a, ddof=1) / np.sqrt(400)
+    assert d["ci"][0] == pytest.approx(np.mean(b - a) - half, abs=0.1 * half)
+    assert d["ci"][1] == pytest.approx(np.mean(b - a) + half, abs=0.1 * half)
+    assert statistics.paired_bootstrap(a, b) == d
+
+
+def test_sign_and_mcnemar_tests_are_the_exact_binomial_ones():
+    """10 differing pairs all higher: p = 2 / 2^10; ties carry no sign. McNemar on 0 vs 6
+    discordant draws: p = 2 / 2^6; with no discordant draw nothing is tested (p = 1)."""
+    a = np.arange(12.0)
+    b = a.copy()
+    b[:10] += 1.0
+    s = statistics.sign_test(a, b)
+    assert (s["pairs"], s["b_greater"]) == (10, 10)
+    assert s["p_value"] == pytest.approx(2 / 2 ** 10, rel=1e-12)
+    fa = np.zeros(20, bool)
+    fb = fa.copy()
+    fb[:6] = True
+    m = statistics.mcnemar(fa, fb)
+    assert (m["only_a"], m["only_b"]) == (0, 6) and m["p_value"] == pytest.approx(2 / 2 ** 6, rel=1e-12)
+    assert statistics.mcnemar(fb, fb)["p_value"] == 1.0

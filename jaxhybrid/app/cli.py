@@ -256,6 +256,38 @@ def _add_tune(sub):
                     "here)")
 
 
+def _add_compare(sub):
+    from .compare import DEFAULT_LAWS
+    p = sub.add_parser("compare", help="control laws on the same uncertain robots: paired tables and figures",
+                       description="Run each law of --laws on the same draws of [uncertainty] (a sweep per law; "
+                                   "with --tuned each law first tuned on the same training draws, then evaluated "
+                                   "on the same held-out draws) and compare them: failure probability with its "
+                                   "bounds, CVaR of the cost J, peak errors p50/p95/p99, time to contact, and the "
+                                   "paired differences against the first law with their bootstrap intervals and "
+                                   "exact sign / McNemar tests. Writes DIR/comparison.csv, paired.csv, "
+                                   "compare.json, report.md, compare_envelopes.png and laws/<law>/ (docs/laws.md).")
+    p.add_argument("--config", help="TOML: the experiment, [uncertainty.NAME], [sweep], [tune], [tune.cost]")
+    p.add_argument("--laws", nargs="+", default=list(DEFAULT_LAWS), metavar="LAW",
+                   help="controller.law values, the first the reference: paper classical admittance pi_force or "
+                        "FILE.py:FUNCTION (default: " + " ".join(DEFAULT_LAWS) + ")")
+    p.add_argument("--out", default="runs/compare", help="run folder (default: runs/compare)")
+    p.add_argument("--draws", type=int, default=None, help="the compared draws (sweep.draws; with --tuned "
+                                                            "tune.heldout_draws)")
+    p.add_argument("--tuned", action="store_true", help="tune each law first (its own gains; [tune])")
+    _add_outputs(p, "comparison, paired and the sweeps'", quiet="no progress bars")
+    _add_cache(p)
+
+
+def _compare(args) -> int:
+    from . import compare
+    cmp = compare.resolve(args.config, laws=args.laws, tuned=args.tuned, draws=args.draws)
+    result = compare.run(args.out, cmp, progress=not args.quiet, figures=not args.no_figures,
+                         table_format=args.format)
+    print(compare.format_table(result))
+    print(f"wrote {args.out}/ (comparison, paired, compare.json, report.md, laws/)")
+    return 0
+
+
 def _add_ignore_provenance(p, where, what):
     p.add_argument("--ignore-provenance", action="store_true",
                    help="resume a run folder although it was started with other library versions, XLA_FLAGS, "
@@ -356,6 +388,7 @@ def parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_sweep(sub)
     _add_tune(sub)
+    _add_compare(sub)
     _add_falsify(sub)
     _add_video(sub)
     p = sub.add_parser("export-mjcf", help="write the arm's MJCF (true parameters) with the surface, for MuJoCo's "
@@ -555,6 +588,8 @@ def _dispatch(args) -> int:
         return _sweep(args)
     if args.command == "tune":
         return _tune(args)
+    if args.command == "compare":
+        return _compare(args)
     if args.command == "falsify":
         return _falsify(args)
     if args.command == "status":

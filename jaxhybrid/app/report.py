@@ -424,6 +424,12 @@ def rare_line(r: dict) -> str:
     return f"{name}: no failure found in {r['simulations']} simulations{bound}"
 
 
+def _flat_gains(table: dict) -> dict:
+    """A [gains] table's gains by name, a law's [gains.<law>] ones as "law.name"."""
+    return {f"{k}.{kk}" if isinstance(v, dict) else k: vv for k, v in table.items()
+            for kk, vv in (v.items() if isinstance(v, dict) else [(None, v)])}
+
+
 def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, figures: bool) -> Path:
     """``result``: what tune.json holds; ``snapshot`` / ``default_snapshot``: the run's
     config.toml text and the defaults' (compared). Draws ``heldout_before_after.png`` first
@@ -436,8 +442,9 @@ def write_tune(out: Path, result: dict, snapshot: str, default_snapshot: str, fi
         _heldout_figure(out, ev)
     what = config_section(differences(snap, tomllib.loads(default_snapshot)),
                           "the defaults of the experiment, [sweep], [uncertainty], [tune] and [tune.cost]")
-    gains = md_table(["gain", "initial", "tuned"], [[f"`{k}`", f"`{value(result['initial_gains'].get(k), 5)}`",
-                                                     f"`{value(v, 5)}`"] for k, v in result["gains"].items()])
+    initial = _flat_gains(result["initial_gains"])
+    gains = md_table(["gain", "initial", "tuned"], [[f"`{k}`", f"`{value(initial.get(k), 5)}`", f"`{value(v, 5)}`"]
+                                                    for k, v in _flat_gains(result["gains"]).items()])
     it = result["selected_iteration"]
     chosen = (f"iteration {it} of {result['iterations']} (the lowest training loss)" if it
               else f"the last step (iteration {result['iterations']})")

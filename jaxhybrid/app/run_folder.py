@@ -41,7 +41,7 @@ from ..files import write_text
 
 MARKER = ".jaxhybrid-run.json"
 LOCK = ".jaxhybrid-lock"
-KINDS = ("reproduce", "sweep", "tune", "bench", "falsify")
+KINDS = ("reproduce", "sweep", "tune", "bench", "falsify", "compare")
 # What a folder of an earlier version (no marker) holds that only one command writes.
 LEGACY = (("sweep.json", "sweep"), ("tune.json", "tune"), ("checkpoint.npz", "tune"),
           ("metrics.json", "reproduce"), ("timeseries.npz", "reproduce"), ("bench.json", "bench"))

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import provenance
+from ..control import law as control_law
 from ..errors import ConfigError, RunError, did_you_mean
 from ..files import write_atomic, write_text
 from ..loop.metrics import cost_integrals
@@ -59,10 +60,10 @@ def resolve(*overrides) -> Tune:
         tune_tab.update(t)
         cost_tab.update(c)
         rest.append(d)
-    names = tune_tab.pop("gains", list(DEFAULT_GAINS))
-    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+    names = tune_tab.pop("gains", None)
+    if names is not None and (not isinstance(names, list) or not all(isinstance(x, str) for x in names)):
         raise ConfigError(f"tune.gains = {names!r}: must be a list of gain names; allowed: "
-                          f"{', '.join(gain_space.TUNABLE)}")
+                          f"{', '.join(gain_space.TUNABLE)} (or a law's, [gains.<law>])")
     settings = config_mod.check_table(where, "tune", tune_tab, TUNE_SCHEMA)
     weights = config_mod.check_table(where, "tune.cost", cost_tab, COST_SCHEMA)
     if not any(weights.values()):
@@ -70,7 +71,14 @@ def resolve(*overrides) -> Tune:
                           f"tune; allowed: at least one of {', '.join(COST_SCHEMA)} > 0", field="tune.cost")
     sweep_case = sweep.resolve(*rest)
     dims = config_mod.robot_dims(config_mod.load_robot(sweep_case.cfg["robot"]))
-    space = gain_space.GainSpace(tuple(names), settings["per_axis"], dims["n_k"], dims["n"])
+    law = control_law.of(sweep_case.cfg["controller"]["law"])
+    if law is None:
+        space = gain_space.GainSpace(tuple(DEFAULT_GAINS if names is None else names), settings["per_axis"],
+                                     dims["n_k"], dims["n"])
+    else:  # a baseline's or a user's law: its [gains.<law>] (all of them by default)
+        table = sweep_case.cfg["gains"][law.name]
+        space = gain_space.GainSpace(tuple(table if names is None else names), settings["per_axis"], dims["n_k"],
+                                     dims["n"], law.name, tuple((k, np.shape(v)) for k, v in table.items()))
     check(space, sweep_case.cfg)
     if settings["heldout_seed"] == settings["seed"]:
         raise ConfigError(f"tune.heldout_seed = {settings['heldout_seed']}: must differ from tune.seed "
@@ -95,8 +103,18 @@ def check(space: gain_space.GainSpace, cfg: dict) -> None:
     """Every tuned gain exists for this plant and law, and is positive (log space): before any
     compilation."""
     plant, law = cfg["plant"]["kind"], cfg["controller"]["force_law"]
+    allowed = gain_space.TUNABLE if space.law is None else cfg["gains"][space.law]
     if not space.names:
-        raise ConfigError("tune.gains = []: name at least one gain; allowed: " + ", ".join(gain_space.TUNABLE))
+        raise ConfigError("tune.gains = []: name at least one gain; allowed: " + ", ".join(allowed))
+    if space.law is not None:  # a law's gains: checked positive by validation ([gains.<law>])
+        for k in space.names:
+            if k not in allowed:
+                raise ConfigError(f"tune.gains: {k!r} is not a gain of controller.law = "
+                                  f"{cfg['controller']['law']!r}" + did_you_mean(k, allowed, "{!r}")
+                                  + f"; allowed: {', '.join(allowed)} ([gains.{space.law}])", field="tune.gains")
+        if len(set(space.names)) < len(space.names):
+            raise ConfigError(f"tune.gains: {space.names!r} lists a gain twice")
+        return
     seen = set()
     for k in space.names:
         if k not in gain_space.TUNABLE:
@@ -129,7 +147,7 @@ def bounds(space: gain_space.GainSpace, cfg: dict, max_ratio: float) -> tuple[di
     that config validation enforces (checked with the largest Lambda_d the box allows)."""
     lo, hi = {}, {}
     for k in space.names:
-        f = SCHEMA["gains"][k]
+        f = SCHEMA["gains"][k] if space.law is None else config_mod.Field(None, "a law's gain", 0.0, None)
         g0 = _start(space, cfg, k)
         top = np.full_like(g0, np.inf if f.hi is None else f.hi * (1 - 1e-9))
         bottom = np.full_like(g0, 0.0 if f.lo is None else f.lo)
@@ -139,14 +157,15 @@ def bounds(space: gain_space.GainSpace, cfg: dict, max_ratio: float) -> tuple[di
         lo[k] = np.log(np.maximum(g0 / max_ratio, np.maximum(bottom, 1e-300)) / g0)
         hi[k] = np.log(np.minimum(g0 * max_ratio, top) / g0)
         if np.any(hi[k] < 0):
-            raise ConfigError(f"gains.{k} = {cfg['gains'][k]!r}: already above the largest value tuning allows")
+            raise ConfigError(f"gains.{k} = {gain_space.raw(space, cfg['gains'], k)!r}: already above the largest "
+                              f"value tuning allows")
     return lo, hi
 
 
 def _start(space, cfg, k) -> np.ndarray:
     """The start value in theta's shape: the per-axis entries, or the factor's reference (the
     largest entry, so the box bounds the largest)."""
-    v = gain_space.config_form(k, cfg["gains"][k])
+    v = gain_space.value(space, cfg["gains"], k)
     if space.shape(k):
         return np.broadcast_to(v, space.shape(k)).astype(float).copy()
     return np.asarray(np.max(v), float)
@@ -516,7 +535,8 @@ def selected(tune_case: Tune, theta: dict, history: list, rounds: list = ()) -> 
     table = gain_space.to_config(tune_case.space, th, tune_case.sweep.cfg["gains"])
     which = ("the gains after the last step" if it == 0 else
              f"the gains of iteration {it} of {len(history)}, the lowest training loss")
-    result = {"gains": table, "initial_gains": {k: tune_case.sweep.cfg["gains"][k] for k in tune_case.space.names},
+    result = {"gains": table, "initial_gains": gain_space.table_of(tune_case.space, {
+                  k: gain_space.raw(tune_case.space, tune_case.sweep.cfg["gains"], k) for k in tune_case.space.names}),
               "selected_iteration": it, "iterations": len(history),
               "final_training_loss": history[-1]["loss"], "best_training_loss": min(r["loss"] for r in last),
               "initial_training_loss": history[0]["loss"]}

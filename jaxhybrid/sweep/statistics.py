@@ -104,3 +104,53 @@ def margin(points, flags, n_points: int) -> dict[str, np.ndarray]:
         for key, x in zip(rows, (n, k, k / n if n else np.nan, lo, hi, clopper_pearson_upper(k, n) if n else np.nan)):
             rows[key].append(x)
     return {key: np.asarray(x) for key, x in rows.items()}
+
+
+# -- paired comparisons (issue 37: two laws on the same draws) -------------------------------------
+
+BOOTSTRAP = 2000  # resamples of the paired bootstrap
+
+
+def paired_bootstrap(a, b, stat=np.mean, n_boot: int = BOOTSTRAP, seed: int = 0, level: float = 0.95) -> dict:
+    """The paired difference stat(b) - stat(a) of two per-draw samples on the same draws (a[i],
+    b[i] from draw i), with its percentile bootstrap interval: the draws resampled with
+    replacement as pairs, ``n_boot`` times (numpy's PCG64 with ``seed``: the same numbers each
+    run). Draws where either value is NaN are dropped (``n``: the pairs kept). JSON-ready (None
+    where there is no pair)."""
+    a, b = np.asarray(a, float).ravel(), np.asarray(b, float).ravel()
+    keep = np.isfinite(a) & np.isfinite(b)
+    a, b = a[keep], b[keep]
+    n = int(a.size)
+    if n == 0:
+        return {"n": 0, "difference": None, "ci": [None, None]}
+    idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+    diffs = np.array([stat(b[i]) - stat(a[i]) for i in idx])
+    lo, hi = np.percentile(diffs, [50 * (1 - level), 50 * (1 + level)])
+    return {"n": n, "difference": float(stat(b) - stat(a)), "ci": [float(lo), float(hi)]}
+
+
+def sign_test(a, b) -> dict:
+    """The exact two-sided sign test of paired samples: among the pairs that differ, how many
+    have b > a, and the binomial p-value of that count under P(b > a) = 1/2 (no assumption on the
+    distribution of the differences). NaN pairs dropped; ties (b = a) carry no sign."""
+    a, b = np.asarray(a, float).ravel(), np.asarray(b, float).ravel()
+    keep = np.isfinite(a) & np.isfinite(b) & (a != b)
+    up = int(np.count_nonzero(b[keep] > a[keep]))
+    n = int(np.count_nonzero(keep))
+    return {"pairs": n, "b_greater": up, "p_value": _binomial_two_sided(up, n)}
+
+
+def mcnemar(fail_a, fail_b) -> dict:
+    """Exact McNemar test of two paired failure indicators: the discordant draws (only a failed,
+    only b failed) and the binomial two-sided p-value of their split under no difference."""
+    fa, fb = np.asarray(fail_a, bool).ravel(), np.asarray(fail_b, bool).ravel()
+    only_a, only_b = int(np.count_nonzero(fa & ~fb)), int(np.count_nonzero(fb & ~fa))
+    return {"only_a": only_a, "only_b": only_b, "p_value": _binomial_two_sided(only_b, only_a + only_b)}
+
+
+def _binomial_two_sided(k: int, n: int) -> float:
+    """P-value of k successes in n fair trials, two-sided (1 for n = 0: nothing to test)."""
+    if n == 0:
+        return 1.0
+    from scipy.stats import binomtest
+    return float(binomtest(k, n, 0.5).pvalue)

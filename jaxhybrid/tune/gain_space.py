@@ -9,7 +9,8 @@ always a valid config) and within ``max_ratio`` of the start (:func:`jaxhybrid.a
 
 Names are the [gains] settings of the config. Gamma_p is tuned through its diagonal, and so must
 start diagonal; Gamma_d (the cascade's relative dynamic adaptation gain) is one factor on every
-parameter's rate.
+parameter's rate. With ``controller.law`` a baseline or a user's law (control.law), the names are
+that law's gains, the table ``[gains.<law>]`` (``GainSpace.law``), each scaled entry by entry.
 """
 from __future__ import annotations
 
@@ -34,8 +35,13 @@ class GainSpace:
     per_axis: bool = True
     n_k: int = 3  # the robot's number of kinematic parameters (Gamma_p's diagonal)
     n: int = 6    # the robot's number of joints (K_d's and Lambda_d's diagonals)
+    law: str | None = None    # the law whose [gains.<law>] table is tuned (None: the paper's [gains])
+    law_shapes: tuple = ()    # its gains' (name, shape of the default) pairs
 
     def shape(self, name: str) -> tuple[int, ...]:
+        if self.law is not None:
+            shape = dict(self.law_shapes)[name]
+            return tuple(shape) if self.per_axis else ()
         n = TUNABLE[name][1]
         n = {"n_k": self.n_k, "n": self.n}.get(n, n)
         return (n,) if (self.per_axis and n) else ()
@@ -58,6 +64,24 @@ def config_form(name, v):
     return np.diag(v) if (name == "Gamma_p" and v.ndim == 2) else v
 
 
+def raw(space: GainSpace, table: dict, name: str):
+    """The gain ``name`` of a [gains] table (a config's, gains.toml's) as it is written there:
+    ``table[name]``, or for a law's gains ``table[law][name]``."""
+    return table[name] if space.law is None else table[space.law][name]
+
+
+def value(space: GainSpace, table: dict, name: str):
+    """:func:`raw` as theta scales it (:func:`config_form`; a law's gains entry by entry)."""
+    return config_form(name, raw(space, table, name)) if space.law is None else np.asarray(raw(space, table, name),
+                                                                                          float)
+
+
+def table_of(space: GainSpace, flat: dict) -> dict:
+    """The [gains] table of the tuned gains ``{name: value}``: as is, or ``{law: {...}}`` for a law's
+    gains (gains.toml's ``[gains.<law>]``, which ``--gains`` applies)."""
+    return flat if space.law is None else {space.law: flat}
+
+
 def initial(space: GainSpace, dtype) -> dict:
     """theta = 0: the config's gains."""
     return {k: jnp.zeros(space.shape(k), dtype) for k in space.names}
@@ -66,6 +90,11 @@ def initial(space: GainSpace, dtype) -> dict:
 def from_unconstrained(space: GainSpace, theta: dict, params):
     """Params with each tuned gain = its value in ``params`` times exp(theta)."""
     gains, dgains = params.gains, params.dgains
+    if space.law is not None:  # a law's gains, entry by entry
+        law = dict(gains.law)
+        for k in space.names:
+            law[k] = law[k] * jnp.exp(theta[k])
+        return params._replace(gains=gains._replace(law=law))
     for k in space.names:
         s = jnp.exp(theta[k])
         if TUNABLE[k][0] == "gains":
@@ -83,10 +112,10 @@ def to_config(space: GainSpace, theta: dict, start_gains: dict) -> dict:
     out = {}
     for k in space.names:
         s = np.exp(np.asarray(theta[k], float))
-        v = config_form(k, start_gains[k])
+        v = value(space, start_gains, k)
         g = (np.broadcast_to(v, space.shape(k)) if space.shape(k) else v) * s
         out[k] = g.tolist() if np.ndim(g) else float(g)
-    return out
+    return table_of(space, out)
 
 
 def flatten(space: GainSpace, tree: dict) -> np.ndarray:
@@ -99,7 +128,7 @@ def entries(space: GainSpace, table: dict) -> np.ndarray:
     entry alike; the box bounds the largest: jaxhybrid.app.tune.bounds)."""
     out = []
     for k in space.names:
-        v = config_form(k, table[k])
+        v = value(space, table, k)
         out.append(np.ravel(np.broadcast_to(v, space.shape(k))) if space.shape(k) else [np.max(v)])
     return np.concatenate(out).astype(float)
 

@@ -100,7 +100,8 @@ def load_gains(path: str | Path) -> dict:
     if other or not isinstance(d.get("gains"), dict):
         raise ConfigError(f"{path}: a gains file holds one [gains] table and nothing else"
                           + (f" (found [{other[0]}])" if other else ""), field="--gains")
-    check_names(source(d), "gains", d["gains"], SCHEMA["gains"])
+    check_names(source(d), "gains", {k: v for k, v in d["gains"].items() if not isinstance(v, dict)},
+                SCHEMA["gains"])  # a [gains.<law>] table is checked with the config (checks._check_law)
     out = TomlDocument({"gains": d["gains"]})
     out.path = d.path
     return out

@@ -1,0 +1,118 @@
+"""`jaxhybrid compare` (issue 37): laws on the same draws, paired. The tables are checked against
+the laws' own draws tables (the pairing: the same draw indices and drawn values; the statistics
+recomputed from draws.csv), a rerun resumes to the same result, and bad input is one line."""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxhybrid.app import cli, compare
+from jaxhybrid.errors import ConfigError
+
+USER_LAW = "experiments/laws/proportional_force.py:make_controller"  # its Law.name: proportional_force
+LAWS = ("admittance", "pi_force", "proportional_force")
+# 0.3 s, the surface 0.3 mm ahead: contact within ~15 ms for both baselines; two drawn numbers.
+TOML = """
+[integrator]
+duration = 0.3
+[scenario]
+gap = 0.0003
+[task]
+start = "step"
+[sweep]
+draws = 6
+[uncertainty.stiffness]
+dist = "uniform"
+low = 0.5
+high = 2.0
+[uncertainty.friction]
+dist = "uniform"
+low = 0.0
+high = 0.3
+"""
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    d = tmp_path_factory.mktemp("compare")
+    (d / "case.toml").write_text(TOML)
+    args = ["compare", "--config", str(d / "case.toml"), "--laws", "admittance", "pi_force", USER_LAW, "--out",
+            str(d / "run"), "--quiet", "--no-figures"]
+    assert cli.main(args) == 0
+    return d, args
+
+
+def test_every_law_ran_on_the_same_draws_and_the_tables_say_so(compared):
+    d, _ = compared
+    tabs = {law: pd.read_csv(d / "run" / "laws" / law / "draws.csv") for law in LAWS}
+    drawn = [c for c in tabs["admittance"].columns if c.startswith(("stiffness", "friction"))]
+    assert drawn
+    for law in LAWS[1:]:  # a user's law from a file is swept like the built-in ones
+        assert drawn == [c for c in tabs[law].columns if c.startswith(("stiffness", "friction"))]
+        pd.testing.assert_frame_equal(tabs["admittance"][["draw", *drawn]], tabs[law][["draw", *drawn]])
+    assert tabs["admittance"]["stiffness"].nunique() == 6  # six robots, not one repeated
+
+
+def test_the_comparison_is_the_statistics_of_the_laws_draws_tables(compared):
+    """comparison.csv and paired.csv from the draws tables, recomputed independently: the
+    failure probability, the p95 peak force error over the ok draws, the paired difference of the
+    failure probability and McNemar's discordant counts."""
+    d, _ = compared
+    rows = pd.read_csv(d / "run" / "comparison.csv").set_index("law")
+    paired = pd.read_csv(d / "run" / "paired.csv")
+    tabs = {law: pd.read_csv(d / "run" / "laws" / law / "draws.csv") for law in rows.index}
+    fail = {law: (t["status"] != "ok").to_numpy() for law, t in tabs.items()}
+    for law, t in tabs.items():
+        assert rows.loc[law, "draws"] == 6
+        assert rows.loc[law, "failure_probability"] == pytest.approx(fail[law].mean(), abs=1e-12)
+        ok = t.loc[~fail[law], "peak_force_err_N"]
+        if len(ok):
+            assert rows.loc[law, "p95_peak_force_err_N"] == pytest.approx(np.percentile(ok, 95), rel=1e-6)
+    p = paired[paired["law"] == "pi_force"].set_index("statistic").loc["failure_probability"]
+    assert p["law"] == "pi_force" and p["against"] == "admittance"
+    assert p["difference"] == pytest.approx(fail["pi_force"].mean() - fail["admittance"].mean(), abs=1e-12)
+    only_a = int(np.sum(fail["admittance"] & ~fail["pi_force"]))
+    only_b = int(np.sum(fail["pi_force"] & ~fail["admittance"]))
+    assert p["detail"] == f"{only_a} failed only under admittance, {only_b} only under pi_force"
+    result = json.loads((d / "run" / "compare.json").read_text())
+    assert result["laws_compared"] == list(LAWS) and result["draws"] == 6
+    assert (d / "run" / "report.md").read_text().startswith("# Comparison of admittance, pi_force, proportional_force")
+
+
+def test_a_rerun_resumes_to_the_same_result(compared, capsys):
+    d, args = compared
+    before = (d / "run" / "compare.json").read_text()
+    assert cli.main(args) == 0
+    assert (d / "run" / "compare.json").read_text() == before
+    assert "6 draws, the same for every law" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("laws, text", [(["admittance", "admittance"], "listed twice"),
+                                        (["admitance"], "did you mean 'admittance'"),
+                                        ([], "name at least one law")])
+def test_bad_laws_are_one_line(laws, text):
+    with pytest.raises(ConfigError, match=text):
+        compare.resolve({"integrator": {"duration": 0.3}}, laws=laws)
+
+
+def test_the_cli_refuses_another_commands_folder(compared, capsys):
+    d, _ = compared
+    assert cli.main(["compare", "--config", str(d / "case.toml"), "--laws", "pi_force", "--out",
+                     str(d / "run" / "laws" / "pi_force"), "--quiet"]) == 2
+    assert "holds a `jaxhybrid sweep` run" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # two more gradient programs (~1 min each): its default-run siblings are the user law's
+# tuning in test_laws (the same tune.run on a law's [gains.<law>]) and the untuned comparison above.
+def test_tuned_comparison_tunes_each_law_on_the_same_training_draws(tmp_path):
+    (tmp_path / "case.toml").write_text(TOML + "[tune]\niterations = 2\nbatch = 2\nheldout_draws = 4\n")
+    assert cli.main(["compare", "--config", str(tmp_path / "case.toml"), "--laws", "admittance", "pi_force",
+                     "--tuned", "--out", str(tmp_path / "run"), "--quiet", "--no-figures"]) == 0
+    for law in ("admittance", "pi_force"):
+        hist = pd.read_csv(tmp_path / "run" / "tuned" / law / "history.csv")
+        assert len(hist) == 2
+        held = pd.read_csv(tmp_path / "run" / "laws" / law / "draws.csv")
+        assert len(held) == 4
+    result = json.loads((tmp_path / "run" / "compare.json").read_text())
+    assert result["tuned"] is True and result["draws"] == 4
