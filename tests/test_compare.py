@@ -116,3 +116,25 @@ def test_tuned_comparison_tunes_each_law_on_the_same_training_draws(tmp_path):
         assert len(held) == 4
     result = json.loads((tmp_path / "run" / "compare.json").read_text())
     assert result["tuned"] is True and result["draws"] == 4
+
+
+def test_the_figures_show_each_law_on_the_same_axes(compared):
+    """compare_envelopes: one median line per law on each error's axis, labelled; the failure map:
+    one panel per law over the two drawn parameters, titled with the law's failures as its draws
+    table counts them, every draw drawn once."""
+    from jaxhybrid.app import sweep
+    from jaxhybrid.sweep.results import envelopes
+    d, _ = compared
+    res = {law: sweep.load(d / "run" / "laws" / law) for law in LAWS}
+    cmp = compare.resolve(str(d / "case.toml"), laws=["admittance", "pi_force", USER_LAW])
+    case = cmp.cases["admittance"].sweep
+    fig = compare.compare_figure(None, {k: envelopes(v, case.settings["series_dt"]) for k, v in res.items()}, case)
+    for ax in fig.axes:
+        assert [ln.get_label() for ln in ax.get_lines()] == [f"{k} (median, 5-95 % band)" for k in LAWS]
+    assert "3 laws on the same 6 draws" in fig._suptitle.get_text()
+    fmap = compare.failure_map(None, res, case.model.names)
+    assert fmap.axes[0].get_xlabel().split(" [")[0].split("[")[0] in case.model.names
+    for ax, law in zip(fmap.axes, LAWS):
+        failed = int((pd.read_csv(d / "run" / "laws" / law / "draws.csv")["status"] != "ok").sum())
+        assert ax.get_title() == f"{law}: {failed} of 6 failed"
+        assert sum(len(c.get_offsets()) for c in ax.collections) == 6

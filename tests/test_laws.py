@@ -68,11 +68,11 @@ def test_pi_force_loop_is_its_second_order_closed_form(x64):
 
 
 def test_baselines_track_the_paper_case_without_adapting():
-    """The paper case (k_s = 1e4, a_hat_k(0) = 0.8 a_k): each baseline makes contact and holds f_d
+    """The paper case (k_s = 1e4, a_hat_k(0) = 0.8 a_k): each kinematic-level baseline makes contact and holds f_d
     (its force loop has integral action: the error at the window is the sensor's and the path's
     disturbance, far below the paper's 1 N), its estimates stay at their initial values."""
     short = {"integrator": {"duration": 3.0}, "metrics": {"steady_start": 2.0}}
-    for name in control_law.BASELINES:
+    for name in [k for k, v in control_law.BASELINES.items() if v.level == "kinematic"]:
         m, _, rec = run_cached(short, {"controller": {"law": name}})
         assert m["status"] == "ok", name
         assert m["peak_force_err_N"] < 1.0, name
@@ -99,7 +99,8 @@ def test_law_gains_tables_are_checked_by_name_shape_and_sign():
            ({"gains": {"pi_force": {"K_fq": 1.0}}}, "gains.pi_force.K_fq (did you mean K_fp?)"),
            ({"gains": {"pi_force": {"K_fp": -1.0}}}, "gains.pi_force.K_fp = -1.0: allowed: a number, positive"),
            ({"gains": {"pi_force": {"K_fp": [1.0, 2.0]}}}, "gains.pi_force.K_fp = [1.0, 2.0]: allowed: a number"),
-           ({"gains": {"impedanse": {"K": 1.0}}}, "unknown table [gains.impedanse]")]
+           ({"gains": {"impedanse": {"K": 1.0}}}, "unknown table [gains.impedanse]"),
+           ({"controller": {"law": "impedance"}}, "a torque-level law, it needs a dynamic plant")]
     for ov, text in bad:
         with pytest.raises(config.ConfigError) as e:
             config.resolve(ov)
@@ -264,3 +265,90 @@ def test_a_laws_gain_space_scales_its_table_and_round_trips(x64):
         back = gain_space.from_entries(space, gain_space.entries(space, out), {"mine": table}, jnp.float64)
         for k in theta:
             np.testing.assert_allclose(back[k], theta[k], atol=1e-12)
+
+
+IMPEDANCE_REST = {"controller": {"law": "impedance"}, "plant": {"kind": "chain"}, "surface": {"kind": "plane"},
+                  "scenario": {"links_hat_scale": 1.0, "task_radius": 0.0},
+                  "integrator": {"duration": 3.0, "dtype": "float64"}, "metrics": {"steady_start": 2.5}}
+
+
+def test_impedance_steady_force_error_is_its_gravity_mismatch_closed_form(x64):
+    """Impedance control with a force feed-forward has no integral action: at rest in contact its
+    torque J^T (F, M) + G_hat balances G + J^T (f_n n, 0), so f_n = f_d - n . [J^-T (G - G_hat)]_p.
+    The paper arm on the chain plant with the links known and the masses believed at 0.8 x (so
+    G_hat = 0.8 G: gravity is linear in the masses, the centres of mass fixed), G and J from MuJoCo C
+    at the final posture (the arm's MJCF). The transient left at T is bounded by the last 0.2 s's
+    change (the force settles monotonically there: each record is closer than the one before)."""
+    import mujoco
+
+    from jaxhybrid.robot.mjcf import arm_mjcf
+    m, _, rec = run_cached(IMPEDANCE_REST)
+    assert m["status"] == "ok"
+    cfg = config.resolve(IMPEDANCE_REST)
+    assert cfg["scenario"]["masses_hat_scale"] == 0.8
+    model = mujoco.MjModel.from_xml_string(arm_mjcf(cfg["scenario"]["links"], masses=cfg["scenario"]["masses"]))
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    data = mujoco.MjData(model)
+    data.qpos[:] = rec.theta[-1]
+    mujoco.mj_forward(model, data)
+    jp, jr = np.zeros((3, 6)), np.zeros((3, 6))
+    mujoco.mj_jacSite(model, data, jp, jr, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tool"))
+    wrench = np.linalg.solve(np.vstack([jp, jr]).T, (1.0 - 0.8) * data.qfrc_bias)  # J^-T (G - G_hat), qvel = 0
+    expected = F_D - rec.n_true[-1] @ wrench[:3]
+    tail = np.abs(np.diff(rec.f_n[-21:]))
+    assert np.all(tail[1:] <= tail[:-1] + 1e-12)  # settling monotonically
+    assert abs(rec.f_n[-1] - expected) <= np.sum(tail) + 1e-9 * F_D
+    assert abs(expected - F_D) > 1.0  # a 2.5-N error: the closed form is not f_d itself
+
+
+def _impedance_energy_residual(dt):
+    """max_t |E(t) - E(0) + int_0^t P_d| of the impedance law on the chain plant away from the
+    surface, with the gravity known: E = 1/2 theta_dot^T M theta_dot + 1/2 K_t |P e_p|^2
+    - f_d n . (p - p(0)) + 2 K_r (1 - e_qs), P_d = D_t |P v|^2 + D_n (n . v)^2 + D_r |omega|^2 (P the
+    tangent projector, v, omega the tool's twist): M, J from MuJoCo C at each step (record_every 1),
+    the dissipation by the trapezoid rule. Returns (residual, dissipated energy)."""
+    import mujoco
+
+    from jaxhybrid.robot.mjcf import arm_mjcf
+    g = control_law.IMPEDANCE.gains
+    ov = {"controller": {"law": "impedance"}, "plant": {"kind": "chain"}, "surface": {"kind": "plane"},
+          "scenario": {"links_hat_scale": 1.0, "masses_hat_scale": 1.0, "task_radius": 0.0, "gap": 0.1,
+                       "nominal_gap": 0.1, "joint_damping": 0.0, "joint_friction": 0.0},
+          "integrator": {"duration": 1.0, "dt": dt, "record_every": 1, "dtype": "float64"},
+          "metrics": {"steady_start": 0.5}}
+    _, _, rec = run_cached(ov)
+    assert np.max(rec.f_n) == 0.0  # the tool never reaches the surface: no contact work
+    cfg = config.resolve(ov)
+    model = mujoco.MjModel.from_xml_string(arm_mjcf(cfg["scenario"]["links"], masses=cfg["scenario"]["masses"]))
+    data, M = mujoco.MjData(model), np.zeros((6, 6))
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tool")
+    n = rec.n_hat[0]
+    P = np.eye(3) - np.outer(n, n)
+    E, power = [], []
+    for k in range(len(rec.t)):  # the torque law reports the measured joint rates as u
+        data.qpos[:], data.qvel[:] = rec.theta[k], rec.u[k]
+        mujoco.mj_forward(model, data)
+        mujoco.mj_fullM(model, data, M)
+        jp, jr = np.zeros((3, 6)), np.zeros((3, 6))
+        mujoco.mj_jacSite(model, data, jp, jr, site)
+        v, w, e = jp @ rec.u[k], jr @ rec.u[k], P @ (rec.p_d[k] - rec.p[k])
+        E.append(0.5 * rec.u[k] @ M @ rec.u[k] + 0.5 * g["K_t"] * e @ e - F_D * n @ (rec.p[k] - rec.p[0])
+                 + 2 * g["K_r"] * (1 - rec.e_q[k][0]))
+        power.append(g["D_t"] * (P @ v) @ (P @ v) + g["D_n"] * (n @ v) ** 2 + g["D_r"] * w @ w)
+    E, power = np.asarray(E), np.asarray(power)
+    dissipated = np.concatenate([[0.0], np.cumsum(0.5 * (power[1:] + power[:-1]) * dt)])
+    return np.max(np.abs(E - E[0] + dissipated)), dissipated[-1]
+
+
+@pytest.mark.slow  # two chain-plant programs and 3000 MuJoCo evaluations, ~45 s; its default-run sibling is
+# the steady-force closed form above (the same law and plant, the balance at rest)
+def test_impedance_law_is_passive_its_energy_balance_closes_to_first_order_in_dt(x64):
+    """Passivity of impedance control with exact gravity compensation: dE/dt = -P_d along the
+    closed loop (M_dot - 2C skew; the feed-forward f_d is the potential -f_d n . p). The loop holds
+    the torque over each step (sampled data), which breaks the balance by O(dt): the residual
+    halves with dt (first order, ratio 2 +- 15 %) and is far below the energy dissipated."""
+    r1, d1 = _impedance_energy_residual(1e-3)
+    r2, _ = _impedance_energy_residual(5e-4)
+    assert d1 > 0.1  # J: the feed-forward did work, the dampers took it
+    assert r1 < 1e-3 * d1
+    assert 1.7 < r1 / r2 < 2.3

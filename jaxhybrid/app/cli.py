@@ -20,7 +20,8 @@ def _add_reproduce(sub):
     p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
                    help="subset of: paper classical no_kinematic_adaptation no_force_adaptation "
                         "no_dynamic_adaptation (the last needs a dynamic plant; default: all that apply), and "
-                        "the baselines admittance pi_force (docs/laws.md; not run by default)")
+                        "the baselines admittance pi_force and impedance (a dynamic plant's; docs/laws.md; not "
+                        "run by default)")
     p.add_argument("--plant", choices=["kinematic", "chain", "mjx"], default=None,
                    help="plant.kind: the kinematic scheme (eq. 5, default) or the dynamic cascade (§5) "
                         "on the pure-JAX chain or on MuJoCo MJX")

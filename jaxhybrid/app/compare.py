@@ -10,7 +10,7 @@ draws (``tune.seed``), then evaluated on the same held-out draws (``tune.heldout
 The run folder: ``laws/<law>/`` (each law's sweep run folder, resumable), ``tuned/<law>/`` (each
 law's tuning run, ``tuned``), ``comparison.csv`` (one row per law), ``paired.csv`` (each law
 against the first, per statistic), ``compare.json`` (both, and the settings), ``report.md`` and
-``compare_envelopes.png``.
+``compare_envelopes.png`` and ``compare_failure_map.png``.
 
 Statistics: failure probability with its Wilson interval and exact upper bound; CVaR_alpha and the
 mean of the tuning cost J of each draw (``[tune.cost]``'s weights); p50/p95/p99 of the peak
@@ -118,6 +118,7 @@ def run(out_dir, cmp: Compare, progress: bool = True, figures: bool = True, tabl
         if figures:
             compare_figure(out, {k: envelopes(v, cases[k].settings["series_dt"]) for k, v in res.items()},
                            cases[cmp.laws[0]])
+            failure_map(out, res, cases[cmp.laws[0]].model.names)
         write_text(out / "report.md", report(result))
     return result
 
@@ -268,4 +269,52 @@ def compare_figure(out: Path, envs: dict, case):
         fig.suptitle(f"Tracking errors of {len(envs)} laws on the same {case.settings['draws']} draws",
                      fontsize="medium")
         return save(fig, out, "compare_envelopes.png")
+    return draw()
+
+
+def sensitive_parameters(res: dict, names, k: int = 2) -> list[tuple[str, str]]:
+    """The ``k`` drawn parameters (an entry of a vector one counts as one) whose values go most with
+    failure, over every law's draws: the largest |correlation| between the parameter and the
+    failure indicator (pooled: the draws are the same robots for every law). (label, column of res)
+    pairs; fewer where fewer were drawn, or none varied."""
+    from .sweep_figures import _param_columns
+    fails = np.concatenate([r["m.flags"] != 0 for r in res.values()]).astype(float)
+    first = next(iter(res.values()))
+    scores = []
+    for label, x in _param_columns(first, names):
+        xs = np.tile(x, len(res))
+        ok = np.std(xs) > 0 and np.std(fails) > 0
+        scores.append((abs(np.corrcoef(xs, fails)[0, 1]) if ok else 0.0, label, x))
+    scores.sort(key=lambda r: -r[0])
+    return [(label, x) for _, label, x in scores[:k] if np.std(x) > 0]
+
+
+def failure_map(out: Path | None, res: dict, names):
+    """compare_failure_map.png: per law, its draws over the two drawn parameters that go most with
+    failure (:func:`sensitive_parameters`), ok draws grey, failed ones red; None where fewer than
+    two parameters vary."""
+    from .figures import plt, save, styled
+    from .sweep_figures import DRAWN_UNITS
+    params = sensitive_parameters(res, names)
+    if len(params) < 2:
+        return None
+    (nx, x), (ny, y) = params
+    unit = lambda n: f"{n} [{DRAWN_UNITS[n.split('[')[0]]}]" if n.split("[")[0] in DRAWN_UNITS else n
+
+    @styled
+    def draw():
+        fig, axes = plt.subplots(1, len(res), figsize=(3.0 * len(res) + 0.4, 3.2), squeeze=False, sharex=True,
+                                 sharey=True)
+        for ax, (name, r) in zip(axes[0], res.items()):
+            fail = r["m.flags"] != 0
+            ax.scatter(x[~fail], y[~fail], s=6, color="0.6", lw=0, label="ok")
+            ax.scatter(x[fail], y[fail], s=8, color="C3", lw=0, label="failed")
+            ax.set_title(f"{name}: {int(fail.sum())} of {fail.size} failed", fontsize="small")
+            ax.set_xlabel(unit(nx))
+        axes[0, 0].set_ylabel(unit(ny))
+        axes[0, 0].legend(loc="best", fontsize="small", markerscale=2)
+        fig.suptitle("Failures over the two drawn parameters that go most with them (the same draws for every law)",
+                     fontsize="medium")
+        fig.tight_layout()
+        return save(fig, out, "compare_failure_map.png")
     return draw()

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from ..robot.linalg import mm, mv, skew
 from ..robot.measurement import Measurement
 from . import controller, dynamic
+from . import law as law_mod
 from .controller import ControllerOptions, ControllerSettings, ControllerState, Gains
 
 REFERENCE_ACCELS = ("jvp", "filtered")
@@ -87,7 +88,8 @@ def init(options: CascadeOptions, gains: Gains, settings: ControllerSettings,
     the first step sees no artificial rate."""
     kin = controller.init(settings, est0, meas0, options.kinematic)
     dtype = meas0.p.dtype
-    u0 = _kinematic_law(options, gains, settings, kin, meas0, jnp.zeros((), dtype))[1].u
+    u0 = (jnp.zeros_like(meas0.theta) if _torque_law(options) is not None
+          else _kinematic_law(options, gains, settings, kin, meas0, jnp.zeros((), dtype))[1].u)
     dyn = CascadeODE(theta_d=meas0.theta, a_hat_d=jnp.asarray(est0.a_hat_d, dtype), z_f=meas0.f, z_u=u0)
     return CascadeState(kin, dyn)
 
@@ -122,7 +124,10 @@ def reference_acceleration(u_dot, Lambda_d, theta_dot, u):
 def rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings: ControllerSettings,
           dsettings: DynamicSettings, state: CascadeState, meas: Measurement, t):
     """The cascade's vector field and its torque at (state, meas, t): one call per law of §5,
-    each under a ``jax.named_scope`` with its equation numbers."""
+    each under a ``jax.named_scope`` with its equation numbers. A torque-level law of
+    ``options.kinematic.law`` (control.law) sets the torque itself instead (:func:`torque_law_rates`)."""
+    if _torque_law(options) is not None:
+        return torque_law_rates(options, gains, dgains, settings, dsettings, state, meas, t)
     kin, dyn = state.kin, state.dyn
     with jax.named_scope("force_rate_filter"):
         f_dot = (meas.f - dyn.z_f) / settings.tau_v
@@ -175,6 +180,43 @@ def rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings:
             d_kin = d_kin._replace(a_hat=jnp.where(clipped, d_kin.a_hat - static, d_kin.a_hat))
     d_dyn = CascadeODE(theta_d=u, a_hat_d=a_d_dot, z_f=f_dot, z_u=z_u_dot)
     return (d_kin, d_dyn), CascadeOutput(out, tau, sigma, theta_r_dot, theta_r_ddot)
+
+
+def _torque_law(options: CascadeOptions):
+    law = options.kinematic.law
+    return law if law is not None and law.level == "torque" else None
+
+
+def torque_law_rates(options: CascadeOptions, gains: Gains, dgains: DynamicGains, settings: ControllerSettings,
+                     dsettings: DynamicSettings, state: CascadeState, meas: Measurement, t):
+    """:func:`rates` of a torque-level law (control.law): its torque with :class:`~jaxhybrid.control.law.Known`'s
+    ``gravity`` the nominal G(theta) (the Slotine–Li regressor at theta_r_dot = theta_r_ddot = 0
+    times a_hat_d(0)), clipped to the torque limit where it is on; the cascade's own states hold
+    (theta_d, a_hat_d; sigma = 0), and the loop reads the measured theta_dot as the joint rates u."""
+    del dgains  # Unused: the Slotine–Li gains belong to the paper's cascade.
+    law = _torque_law(options)
+    kin, dyn = state.kin, state.dyn
+    k, s = known_with_gravity(options, settings, dsettings, state, meas, t)
+    zero = jnp.zeros_like(meas.theta)
+    law_dot, tau = law.step(gains.law, kin.ode.law, meas, k)
+    if options.torque_limit:
+        tau = jnp.clip(tau, -dsettings.torque_limit, dsettings.torque_limit)
+    d_kin, out = law_mod.outputs(kin, meas, k, s, meas.theta_dot, law_dot)
+    d_dyn = jax.tree_util.tree_map(jnp.zeros_like, dyn)
+    return (d_kin, d_dyn), CascadeOutput(out, tau, zero, zero, zero)
+
+
+def known_with_gravity(options: CascadeOptions, settings: ControllerSettings, dsettings: DynamicSettings,
+                       state: CascadeState, meas: Measurement, t):
+    """(:class:`~jaxhybrid.control.law.Known` with its ``gravity``, the Signals): what a torque-level
+    law reads, the nominal G(theta) = Y_d(theta, theta_dot, 0, 0) a_hat_d(0) (the Slotine–Li
+    regressor at the controller's a_hat_k; eq. 37 with theta_r_dot = theta_r_ddot = 0)."""
+    k, s = law_mod._known(options.kinematic, settings, state.kin, meas, t)
+    zero = jnp.zeros_like(meas.theta)
+    with jax.named_scope("nominal_gravity"):
+        Y = dynamic.slotine_li_regressor(options.kinematic.robot, meas.theta, meas.theta_dot, zero, zero,
+                                         state.kin.ode.a_hat, dsettings.gravity)
+    return k._replace(gravity=mv(Y, state.dyn.a_hat_d)), s
 
 
 def project(settings: ControllerSettings, state: CascadeState) -> CascadeState:

@@ -38,7 +38,7 @@ from ..robot.linalg import dot, mtv, mv
 from ..robot.measurement import Measurement
 from . import controller, ik, pose
 
-LEVELS = ("kinematic",)
+LEVELS = ("kinematic", "torque")  # a joint-rate command u [rad/s], or a joint torque tau [N m] (dynamic plants)
 
 
 class Known(NamedTuple):
@@ -60,6 +60,7 @@ class Known(NamedTuple):
     damping: jax.Array     # () the IK's damping (controller.ik = "dls"; 0: the inverse)
     posture: jax.Array     # (n,) the null-space posture term k_0 (theta_rest - theta) of a redundant arm (0 for n = 6)
     settings: controller.ControllerSettings  # the controller's numeric settings (contact_threshold, tau_v, ...)
+    gravity: Any = None    # (n,) a torque-level law's nominal gravity torque G(theta) [N m] (None: kinematic level)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -87,17 +88,26 @@ class Law:
         the loop's reading of the command, the same for every law: v_h = J_p u, v_o = R_be^T J_o u,
         v_f = n_in . v_h, e_p = p_d - p, e_q of R_be against R_d, eps_f = f_n - f_d."""
         del joint_rate  # Unused: a baseline has no regressor.
+        if self.level != "kinematic":
+            raise ValueError(f"law {self.name!r} is a {self.level}-level law: it runs on a dynamic plant only")
         k, s = _known(options, settings, state, meas, t)
         law_dot, u = self.step(gains.law, state.ode.law, meas, k)
-        ode = state.ode
-        zeros = lambda x: jnp.zeros_like(x)
-        d_ode = ode._replace(a_hat=zeros(ode.a_hat), phi_hat=zeros(ode.phi_hat), f_m=zeros(ode.f_m), z_v=s.p_dot,
-                             n_f=s.n_f_dot, n_r=s.n_r_dot, law=law_dot)
-        v_h = mv(k.J[:3], u)
-        out = controller.ControlOutput(u=u, v_h=v_h, v_o=mtv(meas.R_be, mv(k.J[3:], u)), v_f=dot(k.R_bs[:, 2], v_h),
-                                       e_p=k.p_d - meas.p, e_q=pose.orientation_error(meas.R_be, k.R_d), p_d=k.p_d,
-                                       R_bs=k.R_bs, f_n=k.f_n, eps_f=k.f_n - k.f_d, J_hat=k.J, f_d=k.f_d)
-        return d_ode, out
+        return outputs(state, meas, k, s, u, law_dot)
+
+
+def outputs(state: controller.ControllerState, meas: Measurement, k: Known, s: controller.Signals, u, law_dot):
+    """(ControllerODE rates, ControlOutput) of a law (not the paper's) whose joint rates are u: the
+    estimates and f_m hold, the filters run, the law's state moves at law_dot; the outputs are the
+    loop's reading of u, the same for every law (:meth:`Law.rates`)."""
+    ode = state.ode
+    zeros = lambda x: jnp.zeros_like(x)
+    d_ode = ode._replace(a_hat=zeros(ode.a_hat), phi_hat=zeros(ode.phi_hat), f_m=zeros(ode.f_m), z_v=s.p_dot,
+                         n_f=s.n_f_dot, n_r=s.n_r_dot, law=law_dot)
+    v_h = mv(k.J[:3], u)
+    out = controller.ControlOutput(u=u, v_h=v_h, v_o=mtv(meas.R_be, mv(k.J[3:], u)), v_f=dot(k.R_bs[:, 2], v_h),
+                                   e_p=k.p_d - meas.p, e_q=pose.orientation_error(meas.R_be, k.R_d), p_d=k.p_d,
+                                   R_bs=k.R_bs, f_n=k.f_n, eps_f=k.f_n - k.f_d, J_hat=k.J, f_d=k.f_d)
+    return d_ode, out
 
 
 def known(options, settings, state: controller.ControllerState, meas: Measurement, t) -> Known:
@@ -106,6 +116,7 @@ def known(options, settings, state: controller.ControllerState, meas: Measuremen
 
 
 def _known(options, settings, state, meas, t):
+    """(:class:`Known`, the controller.Signals it came from) at (state, meas, t)."""
     dtype = meas.p.dtype
     s = controller.signals(options, settings, state, meas, t)
     J = kinematics.jacobian(kinematics.chain(options.robot, meas.theta), state.ode.a_hat, dtype)
@@ -182,7 +193,38 @@ PI_FORCE = Law(
         "(f_d - f_n) + K_fi int (f_d - f_n) dt (after contact), position control (9) in the tangent plane, "
         "attitude (10); K_fp [m/(N s)], K_fi [m/(N s^2)], K_p, K_o [1/s]")
 
-BASELINES = {law.name: law for law in (ADMITTANCE, PI_FORCE)}
+def _impedance_init(meas, known):
+    del meas, known  # Unused: the law keeps no state.
+    return ()
+
+
+def _impedance_step(gains, state, meas, known):
+    """Cartesian impedance control with a force feed-forward, at the torque level: the wrench
+    F = R_bs [K_t e_1 + D_t e_1', K_t e_2 + D_t e_2', f_d - D_n v_n] (e = R_bs^T (p_d - p) in the
+    nominal frame, e' its rate from the measured joint rates through the nominal Jacobian, v_n the
+    tool's normal velocity), the moment M = K_r R_be e_qv + D_r (omega_d - omega), and
+    tau = J^T (F, M) + G_hat(theta), the nominal gravity torque."""
+    del state  # Unused: no state.
+    J, R = known.J, known.R_bs
+    v, w = mv(J[:3], meas.theta_dot), mv(J[3:], meas.theta_dot)
+    e, e_dot = mtv(R, known.p_d - meas.p), mtv(R, known.p_d_dot - v)
+    f_s = jnp.stack([gains["K_t"] * e[0] + gains["D_t"] * e_dot[0], gains["K_t"] * e[1] + gains["D_t"] * e_dot[1],
+                     known.f_d - gains["D_n"] * dot(R[:, 2], v)])
+    e_q = pose.orientation_error(meas.R_be, known.R_d)
+    m = gains["K_r"] * mv(meas.R_be, e_q[1:]) + gains["D_r"] * (mv(R, known.omega_s) - w)
+    return (), mtv(J, jnp.concatenate([mv(R, f_s), m])) + known.gravity
+
+
+IMPEDANCE = Law(
+    "impedance", _impedance_init, _impedance_step, {"K_t": 2000.0, "D_t": 150.0, "D_n": 400.0, "K_r": 30.0,
+                                                    "D_r": 3.0},
+    level="torque",
+    doc="Cartesian impedance control with a force feed-forward (Hogan 1985), torque level, dynamic plants only: "
+        "tau = J^T (F, M) + G_hat, F a spring-damper K_t, D_t in the tangent plane and f_d - D_n v_n along n_in, "
+        "M = K_r R_be e_qv + D_r (omega_d - omega); nominal kinematics and gravity; K_t [N/m], D_t, D_n [N s/m], "
+        "K_r [N m], D_r [N m s/rad]")
+
+BASELINES = {law.name: law for law in (ADMITTANCE, PI_FORCE, IMPEDANCE)}
 
 
 # -- names and files ------------------------------------------------------------------------------

@@ -134,6 +134,10 @@ def _check_law(out: dict, cfg: dict):
     its gains (:func:`check_law_gains`); the law in use gets its table with the defaults filled in.
     Returns the law (None: the paper's)."""
     law = control_law.of(out["controller"]["law"])
+    if law is not None and law.level == "torque" and out["plant"]["kind"] == "kinematic":
+        raise ConfigError(f"controller.law = {out['controller']['law']!r}: a torque-level law, it needs a dynamic "
+                          f"plant; allowed: plant.kind = 'chain' or 'mjx' (--plant), or a kinematic-level law",
+                          field="controller.law")
     laws = {**control_law.BASELINES, **({} if law is None else {law.name: law})}
     for name, tab in cfg["gains"].items():
         if not isinstance(tab, dict):

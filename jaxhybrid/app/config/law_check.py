@@ -38,7 +38,14 @@ def check_behaviour(cfg: dict, law: control_law.Law) -> None:
     law_state = ctrl.ode.law
     _float_tree(law_state, where + "init returned a state")
     meas, _ = loop_plant_reading(lc, params, draw, state)
-    known = control_law.known(lc.controller, params.settings, ctrl, meas, jnp.zeros((), meas.p.dtype))
+    t0 = jnp.zeros((), meas.p.dtype)
+    if law.level == "torque":  # with the nominal gravity torque, as the cascade gives it
+        from ...control import cascade as control_cascade
+        from ...loop import cascade as loop_cascade
+        known = control_cascade.known_with_gravity(loop_cascade.options(lc), params.settings, params.dsettings,
+                                                   state.ctrl, meas, t0)[0]
+    else:
+        known = control_law.known(lc.controller, params.settings, ctrl, meas, t0)
     args = (params.gains.law, law_state, meas, known)
     try:
         with _quiet(where + "step"):
@@ -53,8 +60,9 @@ def check_behaviour(cfg: dict, law: control_law.Law) -> None:
     state_dot, u = first
     n = lc.robot.n
     if np.shape(u) != (n,) or not jnp.issubdtype(jnp.result_type(u), jnp.floating):
+        what = "the joint torques [N m]" if law.level == "torque" else "the joint rates [rad/s]"
         raise ConfigError(f"{where}step's u has shape {np.shape(u)} and dtype {jnp.result_type(u)}; must be a float "
-                          f"array of shape ({n},), the joint rates [rad/s]", field=_FIELD)
+                          f"array of shape ({n},), {what}", field=_FIELD)
     if jax.tree_util.tree_structure(state_dot) != jax.tree_util.tree_structure(law_state) or any(
             np.shape(a) != np.shape(b) for a, b in zip(jax.tree_util.tree_leaves(state_dot),
                                                        jax.tree_util.tree_leaves(law_state))):
