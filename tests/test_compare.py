@@ -138,3 +138,16 @@ def test_the_figures_show_each_law_on_the_same_axes(compared):
         failed = int((pd.read_csv(d / "run" / "laws" / law / "draws.csv")["status"] != "ok").sum())
         assert ax.get_title() == f"{law}: {failed} of 6 failed"
         assert sum(len(c.get_offsets()) for c in ax.collections) == 6
+
+
+def test_the_example_study_config_resolves_for_every_law_untuned_and_tuned():
+    """experiments/compare_paper.toml: each law tunes its own gains (the paper's five, a baseline's
+    [gains.<law>]); untuned they share the [sweep] draws, tuned the held-out ones."""
+    for tuned in (False, True):
+        cmp = compare.resolve("experiments/compare_paper.toml", tuned=tuned)
+        assert cmp.laws == compare.DEFAULT_LAWS
+        assert cmp.cases["paper"].space.names == ("K_p", "K_o", "Gamma_p", "gamma_f", "Lambda")
+        assert cmp.cases["admittance"].space.law == "admittance"
+        assert cmp.cases["pi_force"].space.names == ("K_p", "K_o", "K_fp", "K_fi")
+        seeds = {compare.evaluation_sweep(cmp, k).settings["seed"] for k in cmp.laws}
+        assert seeds == {1 if tuned else 0}

@@ -34,9 +34,12 @@ def _second_order(t, y0, v0, omega, zeta):
     return np.exp(-zeta * omega * t) * (y0 * np.cos(wd * t) + (v0 + zeta * omega * y0) / wd * np.sin(wd * t))
 
 
-def _check_force_response(rec, omega, zeta):
-    """f_n after the contact switch against f_d + k_s y(t), y from the first record after it."""
-    i1 = int(np.argmax(rec.in_contact)) + 2  # 20 ms past the switch (record_every 10): the kink behind
+def _check_force_response(rec, omega, zeta, f_on=0.0):
+    """f_n after the contact switch against f_d + k_s y(t), y from the first record after it; with
+    ``f_on``, from the first record with f_n above it (the law is the linear system above f_on only,
+    checked over the whole window)."""
+    i1 = int(np.argmax(rec.in_contact & (rec.f_n >= f_on))) + 2  # 20 ms on (record_every 10): the kink behind
+    assert np.all(rec.f_n[i1:] >= f_on)
     t = rec.t[i1:] - rec.t[i1]
     y0 = (rec.f_n[i1] - F_D) / K_S           # x - x_ss [m]
     v0 = rec.v_f[i1]                          # the tool's normal velocity = the law's v_n [m/s]
@@ -58,13 +61,14 @@ def test_admittance_force_loop_is_the_mass_damper_closed_form(x64):
 
 
 def test_pi_force_loop_is_its_second_order_closed_form(x64):
-    """PI force: x' = K_fp (f_d - k_s x) + K_fi z, z' = f_d - k_s x: y'' + k_s K_fp y' + k_s K_fi y = 0,
-    omega^2 = k_s K_fi, 2 zeta omega = k_s K_fp; zero steady error (the integral)."""
+    """PI force, once its integral runs fully (f_n >= 0.1 f_d): x' = K_fp (f_d - k_s x) + K_fi z,
+    z' = f_d - k_s x: y'' + k_s K_fp y' + k_s K_fi y = 0, omega^2 = k_s K_fi, 2 zeta omega = k_s K_fp;
+    zero steady error (the integral)."""
     m, _, rec = run_cached(ONE_DOF, {"controller": {"law": "pi_force"}})
     assert m["status"] == "ok"
     g = control_law.PI_FORCE.gains
     omega = np.sqrt(K_S * g["K_fi"])
-    _check_force_response(rec, omega, K_S * g["K_fp"] / (2 * omega))  # zeta = 0.58
+    _check_force_response(rec, omega, K_S * g["K_fp"] / (2 * omega), f_on=control_law.PI_FADE * F_D)  # zeta 0.58
 
 
 def test_baselines_track_the_paper_case_without_adapting():

@@ -179,19 +179,26 @@ def _pi_init(meas, known):
     return {"z": jnp.zeros((), meas.p.dtype)}
 
 
+PI_FADE = 0.1  # the PI law's integral runs fully once f_n >= PI_FADE f_d (faded in from f_n = 0)
+
+
 def _pi_step(gains, state, meas, known):
     """Explicit PI force control with a position loop (hybrid force/position): v_n = K_fp (f_d - f_n)
-    + K_fi z, z_dot = f_d - f_n after the contact switch (0 before: no wind-up over the approach)."""
+    + K_fi z, z_dot = w (f_d - f_n) with w = clip(f_n / (0.1 f_d), 0, 1): no integration in free
+    space (no wind-up over the approach or a lost contact), the full integral once the tool presses
+    with a tenth of f_d. The fade is continuous in the state, where a switch would make z jump by
+    ~f_d per unit shift of the contact instant, a jump the tuner's pathwise gradient does not see."""
     err = known.f_d - known.f_n
+    w = jnp.clip(known.f_n / (PI_FADE * known.f_d), 0.0, 1.0)
     v, omega = hybrid_twist(known, meas, gains["K_p"], gains["K_o"], gains["K_fp"] * err + gains["K_fi"] * state["z"])
-    return {"z": jnp.where(known.in_contact, err, jnp.zeros_like(err))}, joint_rates(known, v, omega)
+    return {"z": w * err}, joint_rates(known, v, omega)
 
 
 PI_FORCE = Law(
     "pi_force", _pi_init, _pi_step, {"K_p": 20.0, "K_o": 10.0, "K_fp": 2e-3, "K_fi": 0.03},
     doc="explicit PI force control in a hybrid force/position law (Raibert & Craig 1981): v_n = K_fp "
-        "(f_d - f_n) + K_fi int (f_d - f_n) dt (after contact), position control (9) in the tangent plane, "
-        "attitude (10); K_fp [m/(N s)], K_fi [m/(N s^2)], K_p, K_o [1/s]")
+        "(f_d - f_n) + K_fi int w (f_d - f_n) dt, w = clip(f_n / (0.1 f_d), 0, 1) (no integration in free space), "
+        "position control (9) in the tangent plane, attitude (10); K_fp [m/(N s)], K_fi [m/(N s^2)], K_p, K_o [1/s]")
 
 def _impedance_init(meas, known):
     del meas, known  # Unused: the law keeps no state.
