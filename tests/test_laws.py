@@ -356,3 +356,35 @@ def test_impedance_law_is_passive_its_energy_balance_closes_to_first_order_in_dt
     assert d1 > 0.1  # J: the feed-forward did work, the dampers took it
     assert r1 < 1e-3 * d1
     assert 1.7 < r1 / r2 < 2.3
+
+
+_TORQUE = """
+import jax.numpy as jnp
+import jaxhybrid as jh
+
+def init(meas, known):
+    return ()
+
+def step(gains, state, meas, known):  # a joint damper on top of the nominal gravity torque
+    return (), known.gravity - gains["D"] * meas.theta_dot
+
+def make():
+    return jh.Law("joint_damper", init, step, {"D": 2.0}, level="torque")
+
+def wrong():
+    return jh.Law("joint_damper", init, lambda g, s, m, k: ((), k.gravity[:3]), {"D": 2.0}, level="torque")
+"""
+
+
+def test_a_torque_level_law_from_a_file_is_checked_with_its_gravity_on_a_dynamic_plant(tmp_path):
+    """A torque-level user law reads known.gravity (the nominal G(theta)) in the resolve-time check
+    on the chain plant's first state; a wrong torque shape names the joint torques; on the
+    kinematic plant it is refused before anything runs."""
+    path = tmp_path / "torque_law.py"
+    path.write_text(_TORQUE)
+    cfg = config.resolve({"controller": {"law": f"{path}:make"}, "plant": {"kind": "chain"}})
+    assert cfg["gains"]["joint_damper"] == {"D": 2.0}
+    with pytest.raises(config.ConfigError, match=r"must be a float array of shape \(6,\), the joint torques"):
+        config.resolve({"controller": {"law": f"{path}:wrong"}, "plant": {"kind": "chain"}})
+    with pytest.raises(config.ConfigError, match="a torque-level law, it needs a dynamic plant"):
+        config.resolve({"controller": {"law": f"{path}:make"}})
