@@ -111,9 +111,9 @@ def run(out_dir, cmp: Compare, progress: bool = True, figures: bool = True, tabl
             sweep.run(out / "laws" / name, cases[name], progress=progress, figures=figures, table_format=fmt)
             res[name] = sweep.load(out / "laws" / name, n)
         result = compare(cmp, res, cases)
-        write_rows = tables.write_rows
-        write_rows(out / "comparison", result["laws"], index="law", fmt=fmt)
-        write_rows(out / "paired", result["paired"], fmt=fmt) if result["paired"] else None
+        tables.write_rows(out / "comparison", result["laws"], index="law", fmt=fmt)
+        if result["paired"]:
+            tables.write_rows(out / "paired", result["paired"], fmt=fmt)
         write_text(out / "compare.json", json.dumps(result, indent=2, allow_nan=False, default=_plain) + "\n")
         if figures:
             compare_figure(out, {k: envelopes(v, cases[k].settings["series_dt"]) for k, v in res.items()},
@@ -145,20 +145,16 @@ def check_paired(res: dict) -> None:
                 raise RunError(f"laws {first} and {name} differ in the drawn {c}: not the same draws", field="--laws")
 
 
-def costs(case, res: dict) -> np.ndarray:
-    """J of each draw (the tuner's cost with [tune.cost]'s weights) from a sweep's cost columns."""
-    return tune.draw_costs(case, res)
-
-
 def compare(cmp: Compare, res: dict, cases: dict) -> dict:
     """compare.json's dict from each law's per-draw results ``res`` (sweep.load) and sweeps."""
     check_paired(res)
     alpha = cmp.cases[cmp.laws[0]].settings["cvar_alpha"]
+    costs = {name: tune.draw_costs(cmp.cases[name], res[name]) for name in cmp.laws}
     per = {}
     for name in cmp.laws:
         r = res[name]
         fail = r["m.flags"].astype(np.int64) != 0
-        J = costs(cmp.cases[name], r)
+        J = costs[name]
         fs = statistics.failure_summary(r["m.flags"])["any"]
         row = {"draws": int(fail.size), "failures": fs["count"], "failure_probability": fs["probability"],
                "failure_ci95_low": fs["ci95"][0], "failure_ci95_high": fs["ci95"][1], "failure_upper95": fs["upper95"],
@@ -173,7 +169,7 @@ def compare(cmp: Compare, res: dict, cases: dict) -> dict:
     for name in cmp.laws[1:]:
         a, b = res[ref], res[name]
         fa, fb = a["m.flags"] != 0, b["m.flags"] != 0
-        Ja, Jb = costs(cmp.cases[ref], a), costs(cmp.cases[name], b)
+        Ja, Jb = costs[ref], costs[name]
         mc = statistics.mcnemar(fa, fb)
         stats = {"failure_probability": (fa.astype(float), fb.astype(float), np.mean, None),
                  f"cvar{alpha:g}_J": (Ja, Jb, lambda x: objective.aggregate(x, "cvar", alpha), (Ja, Jb)),
