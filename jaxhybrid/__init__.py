@@ -9,6 +9,7 @@ The Python API mirrors the CLI, with the results in memory::
     paper = jh.reproduce()                           # the paper case and its ablations: .metrics (DataFrame)
     swept = jh.sweep("my_sweep.toml", draws=256)     # .draws, .envelopes (DataFrames), .summary, .plot()
     tuned = jh.tune("my_tune.toml")                  # .gains, .history, .evaluation, .heldout
+    laws = jh.compare("my_sweep.toml", laws=["paper", "admittance"])  # .comparison, .paired, .sweeps
     swept.save("runs/my_sweep")                      # the CLI's run folder; jh.load(DIR) reads any back
     jh.bench("runs/bench")
 
@@ -28,8 +29,8 @@ import types as _types
 from .app.bench import bench
 from .app import api as _api
 from .app.config import describe as describe_config, resolve as resolve_config
-from .app.api import reproduce
-from .app.results import ReproduceResult, RunResult, SweepResult, TuneResult, load
+from .app.api import compare, reproduce
+from .app.results import CompareResult, ReproduceResult, RunResult, SweepResult, TuneResult, load
 from .app.sweep import load as load_sweep, resolve as resolve_sweep, run as run_sweep
 from .app.tune import resolve as resolve_tune, run as run_tune
 from .app.xla_flags import default_compile_cache as _default_compile_cache, set_compile_cache, use_cpu_cores
@@ -64,7 +65,8 @@ for _name, _fn in (("sweep", _api.sweep), ("tune", _api.tune)):
 
 __all__ = [
     "bench", "load", "value_and_grad", "set_compile_cache", "Accumulators", "CostIntegrals", "RunResult",
-    "ReproduceResult", "SweepResult", "TuneResult", "sweep", "tune", "describe_config", "resolve_config",
+    "ReproduceResult", "SweepResult", "TuneResult", "CompareResult", "compare", "sweep", "tune",
+    "describe_config", "resolve_config",
     "reproduce", "load_sweep", "resolve_sweep", "run_sweep", "resolve_tune", "run_tune", "use_cpu_cores",
     "ControllerOptions", "ControllerSettings", "Gains", "InitialEstimates", "ConfigError", "Draw", "Loop",
     "LoopConfig", "Params", "Record", "LoopState", "init", "step", "Summary", "status_name",

@@ -88,6 +88,27 @@ def test_a_rerun_resumes_to_the_same_result(compared, capsys):
     assert "6 draws, the same for every law" in capsys.readouterr().out
 
 
+def test_compare_in_memory_is_the_run_folders_and_saves_to_it(compared, tmp_path):
+    """jaxhybrid.compare without out= computes what the command wrote (the same compare.json,
+    tables and per-law draws: the same programs on the same draws), in memory; .save(DIR) writes
+    the command's folder (the same compare.json), and load(DIR) reads a compare folder back."""
+    import jaxhybrid as jh
+    d, _ = compared
+    mem = jh.compare(str(d / "case.toml"), laws=["admittance", "pi_force", USER_LAW], progress=False)
+    disk = jh.load(d / "run")
+    assert isinstance(mem, jh.CompareResult) and isinstance(disk, jh.CompareResult) and mem.folder is None
+    assert json.loads(json.dumps(mem.summary, default=compare._plain)) == disk.summary
+    pd.testing.assert_frame_equal(mem.comparison, disk.comparison)
+    pd.testing.assert_frame_equal(mem.paired, disk.paired)
+    assert list(mem.sweeps) == list(disk.sweeps) == list(LAWS) and mem.tuning == disk.tuning == {}
+    for law in LAWS:
+        pd.testing.assert_frame_equal(mem.sweeps[law].draws, disk.sweeps[law].draws)
+    assert [f.get_label() for f in mem.plot()] == ["compare_envelopes", "compare_failure_map"]
+    mem.save(tmp_path / "saved", figures=False)
+    assert (tmp_path / "saved" / "compare.json").read_text() == (d / "run" / "compare.json").read_text()
+    assert (tmp_path / "saved" / "laws" / "pi_force" / "draws.csv").is_file()
+
+
 @pytest.mark.parametrize("laws, text", [(["admittance", "admittance"], "listed twice"),
                                         (["admitance"], "did you mean 'admittance'"),
                                         ([], "name at least one law")])

@@ -1,5 +1,5 @@
-"""Runs in memory, for notebooks (issue 35): ``jaxhybrid.reproduce``, ``jaxhybrid.sweep`` and
-``jaxhybrid.tune``.
+"""Runs in memory, for notebooks (issue 35): ``jaxhybrid.reproduce``, ``jaxhybrid.sweep``,
+``jaxhybrid.tune`` and ``jaxhybrid.compare``.
 
 Each takes a config (None: the paper case; a TOML path; a dict of sections; or a list of them,
 applied in order), runs the command's computation and returns its result object
@@ -28,13 +28,14 @@ from .. import provenance
 from ..errors import ConfigError
 from ..sweep import executor
 from ..sweep.store import MemoryStore
+from . import compare as compare_mod
 from . import config as config_mod
 from . import reproduce as reproduce_mod
 from . import sweep as sweep_mod
 from . import sweep_report, tables
 from . import tune as tune_mod
 from .progress import Progress
-from .results import ReproduceResult, SweepResult, TuneResult, load
+from .results import CompareResult, ReproduceResult, SweepResult, TuneResult, load
 
 
 def overrides(config, gains=None) -> list:
@@ -195,7 +196,9 @@ def tune(config=None, *, iterations: int | None = None, batch: int | None = None
     return tune_in_memory(case, show, fn)
 
 
-def tune_in_memory(case, show: bool = True, fn=None) -> TuneResult:
+def tune_in_memory(case, show: bool = True, fn=None, evaluate: bool = True) -> TuneResult:
+    """Tune ``case`` (:func:`jaxhybrid.app.tune.resolve`) in memory; ``evaluate``: then the
+    before/after held-out sweeps (``tune.heldout_draws`` > 0)."""
     from ..tune import cmaes
     from ..tune.optimizer import make_optimizer, start, train
     t_start = time.perf_counter()
@@ -222,7 +225,7 @@ def tune_in_memory(case, show: bool = True, fn=None) -> TuneResult:
         state = cmaes.train(setup, state, start_gains, on_iteration, block=block)
     result, note = tune_mod.selected(case, state.theta, state.history)
     heldout = {}
-    if s["heldout_draws"] > 0:
+    if evaluate and s["heldout_draws"] > 0:
         rows = {}
         for name, gains in (("before", None), ("after", result["gains"])):
             heldout[name] = run_in_memory(tune_mod.heldout_sweep(case, gains), show, None,
@@ -236,3 +239,35 @@ def tune_in_memory(case, show: bool = True, fn=None) -> TuneResult:
                      "devices": len(jax.devices())}
     result["provenance"] = {**prov, "fingerprint": tune_mod.fingerprint(case), "earlier": []}
     return TuneResult(case, result, state.history, heldout, state=state, prov=prov, note=note)
+
+
+# ----------------------------------------------------------------------------- compare
+
+def compare(config=None, laws=compare_mod.DEFAULT_LAWS, *, tuned: bool = False, draws: int | None = None, out=None,
+            figures: bool = True, table_format: str = "csv", progress=True) -> CompareResult:
+    """Control laws on the same draws, paired (``jaxhybrid compare``, docs/laws.md), in memory:
+    ``laws`` (names of ``[controller] law`` values or ``"FILE.py:FUNCTION"``; the first is the
+    reference of the paired differences), each swept on the config's draws or, ``tuned``, first
+    tuned on the same training draws and swept on the same held-out draws (``draws``: their
+    number).
+
+    Returns a :class:`~jaxhybrid.app.results.CompareResult`: ``.comparison`` (one row per law),
+    ``.paired`` (each law against the first), ``.summary`` (compare.json's dict), ``.sweeps``
+    ({law: SweepResult}), ``.tuning`` ({law: TuneResult}), ``.plot()``, ``.save(DIR)``. ``out``:
+    run into that folder instead, as ``jaxhybrid compare --out`` does (resumable)."""
+    fmt = tables.table_format(table_format)
+    show, fn = _progress(progress)
+    cmp = compare_mod.resolve(*overrides(config), laws=laws, tuned=tuned, draws=draws)
+    if out is not None:
+        compare_mod.run(out, cmp, progress=show, figures=figures, table_format=fmt, progress_fn=fn)
+        return load(out)
+    tuning, sweeps = {}, {}
+    for name in cmp.laws:
+        gains = None
+        if cmp.tuned:
+            tuning[name] = tune_in_memory(cmp.cases[name], show, fn, evaluate=False)
+            gains = tuning[name].gains
+        sweeps[name] = run_in_memory(compare_mod.evaluation_sweep(cmp, name, gains), show, fn,
+                                     label=f"{name} (in memory)")
+    result = compare_mod.compare(cmp, {k: r.results for k, r in sweeps.items()}, {k: r.case for k, r in sweeps.items()})
+    return CompareResult(cmp, result, sweeps, tuning)

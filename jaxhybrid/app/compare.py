@@ -93,9 +93,11 @@ def evaluation_sweep(cmp: Compare, name: str, gains: dict | None = None):
     return tune.heldout_sweep(case, gains) if cmp.tuned else case.sweep
 
 
-def run(out_dir, cmp: Compare, progress: bool = True, figures: bool = True, table_format: str = "csv") -> dict:
+def run(out_dir, cmp: Compare, progress: bool = True, figures: bool = True, table_format: str = "csv",
+        progress_fn=None) -> dict:
     """Run (or resume) the comparison into ``out_dir``: each law's tuning (``tuned``) and sweep in
-    its sub-folder, then the tables, compare.json and report.md. Returns compare.json's dict."""
+    its sub-folder, then the tables, compare.json and report.md. Returns compare.json's dict.
+    ``progress_fn``: the tunings' and sweeps' ``progress_fn`` (each law's in turn)."""
     fmt = tables.table_format(table_format)
     out = Path(out_dir)
     with run_folder.claim(out, "compare"):
@@ -104,11 +106,12 @@ def run(out_dir, cmp: Compare, progress: bool = True, figures: bool = True, tabl
             gains = None
             if cmp.tuned:
                 tuned = tune.run(out / "tuned" / name, cmp.cases[name], progress=progress, evaluate=False,
-                                 figures=figures, table_format=fmt)
+                                 figures=figures, table_format=fmt, progress_fn=progress_fn)
                 gains = tuned["gains"]
             cases[name] = evaluation_sweep(cmp, name, gains)
             n = cases[name].settings["draws"]
-            sweep.run(out / "laws" / name, cases[name], progress=progress, figures=figures, table_format=fmt)
+            sweep.run(out / "laws" / name, cases[name], progress=progress, figures=figures, table_format=fmt,
+                      progress_fn=progress_fn)
             res[name] = sweep.load(out / "laws" / name, n)
         result = compare(cmp, res, cases)
         tables.write_rows(out / "comparison", result["laws"], index="law", fmt=fmt)

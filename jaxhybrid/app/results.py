@@ -30,12 +30,13 @@ CONTENTS = {
     "reproduce": ("metrics.json", ("metrics",)),
     "falsify": ("summary.json", ("worst", "history")),
     "bench": ("bench.json", ()),
+    "compare": ("compare.json", ("comparison", "paired")),
 }
 
 
 class RunResult:
-    """A finished run folder: ``kind`` (sweep, tune, reproduce, falsify, bench), ``folder``, the
-    JSON record ``summary`` (summary.json, tune.json, metrics.json or bench.json as a dict or
+    """A finished run folder: ``kind`` (sweep, tune, reproduce, falsify, bench, compare), ``folder``,
+    the JSON record ``summary`` (summary.json, tune.json, metrics.json, bench.json or compare.json as a dict or
     list), and ``tables`` {name: DataFrame}; each table is also an attribute (``result.draws``)."""
 
     def __init__(self, kind: str, folder: Path, summary, frames: dict):
@@ -272,14 +273,24 @@ class TuneResult(RunResult):
 
     def save(self, folder, figures: bool = True, table_format: str = "csv") -> Path:
         """Write the run folder: the final checkpoint and the held-out sweeps' chunks, then the
-        tune command's own finish (gains.toml, history, tune.json, the evaluation, the figures,
-        report.md), with nothing left to compute."""
+        tune command's own finish (gains.toml, history, tune.json, the evaluation if it was
+        computed, the figures, report.md), with nothing left to compute."""
+        from . import tune as tune_mod
+        fmt = tables.table_format(table_format)
+        out = Path(folder)
+        self.write_checkpoint(out)
+        tune_mod.run(out, self.case, progress=False, evaluate="heldout" in self.summary, figures=figures,
+                     table_format=fmt)
+        return out
+
+    def write_checkpoint(self, out: Path) -> None:
+        """Pin the folder to this tuning run and write its final checkpoint and the held-out
+        sweeps' chunks (the folder claimed meanwhile); a later ``jaxhybrid tune`` run into it
+        then finishes at once."""
         from . import tune as tune_mod
         if self._state is None:
             raise RunError(f"{self.folder}: a loaded tuning run is saved where it is; copy the folder instead",
                            field="folder")
-        out = Path(folder)
-        fmt = tables.table_format(table_format)
         fp = tune_mod.fingerprint(self.case)
         with run_folder.claim(out, "tune"):
             old = tune_mod.load_checkpoint(out / "checkpoint.npz", fp, self._state.theta, self._state.opt_state,
@@ -289,17 +300,75 @@ class TuneResult(RunResult):
                 tune_mod.save_checkpoint(out / "checkpoint.npz", self._state, fp, self._prov)
         for name, r in self.heldout.items():
             r.write_chunks(out / "heldout" / name)
-        tune_mod.run(out, self.case, progress=False, figures=figures, table_format=fmt)
+
+
+class CompareResult(RunResult):
+    """``jaxhybrid.compare``'s comparison of laws on the same draws (or a compare folder, :func:`load`).
+
+    - ``comparison``: DataFrame, one row per law (column ``law``): draws, failures, the failure
+      probability with its Wilson interval and exact upper bound, CVaR and mean of J, the
+      p50/p95/p99 peak errors over the draws that did not fail, the median contact time
+      (comparison.csv);
+    - ``paired``: DataFrame, each law against the first, one row per statistic: the difference,
+      its 95 % paired-bootstrap interval, the test and its p-value (paired.csv; absent with one law);
+    - ``summary``: compare.json's dict (both tables as records, and the settings);
+    - ``sweeps``: {law: :class:`SweepResult`}, each law's draws (with ``tuned``: the held-out ones);
+    - ``tuning``: {law: :class:`TuneResult`} with ``tuned`` (each law's tuning), else {};
+    - ``plot()``: compare_envelopes and compare_failure_map as open Figures;
+    - ``save(DIR)``: the run folder ``jaxhybrid compare --out DIR`` writes."""
+
+    def __init__(self, cmp, result: dict, sweeps: dict, tuning: dict, folder: Path | None = None):
+        frames = {"comparison": frame([{"law": k, **v} for k, v in result["laws"].items()])}
+        if result["paired"]:
+            frames["paired"] = frame(result["paired"])
+        super().__init__("compare", folder, result, frames)
+        self.cmp, self.sweeps, self.tuning = cmp, sweeps, tuning
+
+    @classmethod
+    def from_folder(cls, out: Path, summary: dict, frames: dict) -> "CompareResult":
+        laws = summary["laws_compared"]
+        sweeps = {name: load(out / "laws" / name) for name in laws}
+        tuning = {name: load(out / "tuned" / name) for name in laws} if summary["tuned"] else {}
+        obj = cls.__new__(cls)
+        RunResult.__init__(obj, "compare", out, summary, frames)
+        obj.cmp, obj.sweeps, obj.tuning = None, sweeps, tuning
+        return obj
+
+    def plot(self) -> list:
+        from .compare import compare_figure, failure_map
+        from ..sweep.results import envelopes
+        first = next(iter(self.sweeps.values())).case
+        envs = {k: envelopes(r.results, r.case.settings["series_dt"]) for k, r in self.sweeps.items()}
+        fmap = failure_map(None, {k: r.results for k, r in self.sweeps.items()}, first.model.names)
+        return [compare_figure(None, envs, first)] + ([fmap] if fmap is not None else [])
+
+    def save(self, folder, figures: bool = True, table_format: str = "csv") -> Path:
+        """Write the run folder: each law's tuning checkpoint and sweep chunks, then the compare
+        command's own finish (each law's folder, the tables, compare.json, the figures,
+        report.md), with nothing left to compute."""
+        from . import compare as compare_mod
+        if self.cmp is None:
+            raise RunError(f"{self.folder}: a loaded comparison is saved where it is; copy the folder instead",
+                           field="folder")
+        out = Path(folder)
+        fmt = tables.table_format(table_format)
+        with run_folder.claim(out, "compare"):  # its kind recorded before the laws' folders are written
+            pass
+        for name, t in self.tuning.items():
+            t.write_checkpoint(out / "tuned" / name)
+        for name, r in self.sweeps.items():
+            r.write_chunks(out / "laws" / name)
+        compare_mod.run(out, self.cmp, progress=False, figures=figures, table_format=fmt)
         return out
 
 
-KINDS = {"reproduce": ReproduceResult, "sweep": SweepResult, "tune": TuneResult}
+KINDS = {"reproduce": ReproduceResult, "sweep": SweepResult, "tune": TuneResult, "compare": CompareResult}
 
 
 def load(folder) -> RunResult:
     """The run folder ``folder`` in memory (see the module docstring): a
-    :class:`ReproduceResult`, :class:`SweepResult` or :class:`TuneResult` for those commands'
-    folders (a rare-event study's, falsify's and bench's: a :class:`RunResult`). A folder that
+    :class:`ReproduceResult`, :class:`SweepResult`, :class:`TuneResult` or :class:`CompareResult` for
+    those commands' folders (a rare-event study's, falsify's and bench's: a :class:`RunResult`). A folder that
     holds no finished run (no marker, or no record yet: an interrupted run) is a RunError naming
     it."""
     out = Path(folder)
