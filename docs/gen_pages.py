@@ -44,7 +44,8 @@ def config_page() -> str:
            "(generated from the schema the validator checks against; `jaxhybrid config` prints the same). A "
            "mistyped or out-of-range setting stops a run before anything compiles, naming the field, the file "
            "and this range.", ""]
-    for title, group in (("The experiment", experiment), ("Sweeps, rare-event studies, falsify and tuning", others)):
+    for title, group in (("The experiment", experiment),
+                         ("Sweeps, rare-event studies, falsify, tuning and comparisons", others)):
         out += [f"## {title}", ""]
         for sec, fields in group.items():
             out += [f"### [{sec}]", "", "| setting | default | allowed | meaning |", "|---|---|---|---|"]
@@ -53,7 +54,16 @@ def config_page() -> str:
             out.append("")
         if group is experiment:
             out += _law_gains()
+    out += ["### [compare.tune.&lt;law&gt;]", "",
+            "How one law of `jaxhybrid compare --tuned` is tuned (docs/laws.md): any [tune] setting but those that are "
+            "the same for every law (" + ", ".join(f"`{k}`" for k in _shared()) + "), over [tune], for that law alone "
+            "(e.g. `method = \"cmaes\"`).", ""]
     return "\n".join(out)
+
+
+def _shared() -> tuple:
+    from jaxhybrid.app.compare_schema import SHARED
+    return SHARED
 
 
 def _law_gains() -> list[str]:

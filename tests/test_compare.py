@@ -172,3 +172,42 @@ def test_the_example_study_config_resolves_for_every_law_untuned_and_tuned():
         assert cmp.cases["pi_force"].space.names == ("K_p", "K_o", "K_fp", "K_fi")
         seeds = {compare.evaluation_sweep(cmp, k).settings["seed"] for k in cmp.laws}
         assert seeds == {1 if tuned else 0}
+        assert cmp.cases["pi_force"].settings["method"] == "cmaes"  # [compare.tune.pi_force]
+        assert cmp.cases["paper"].settings["method"] == "gradient"
+    ur5e = compare.resolve("experiments/compare_ur5e.toml", tuned=True)
+    assert ur5e.cases["paper"].sweep.cfg["robot"]["model"] == "ur5e" and ur5e.laws == compare.DEFAULT_LAWS
+    casc = compare.resolve("experiments/compare_ur5e_cascade.toml", tuned=True)
+    assert casc.laws == ("paper", "admittance", "pi_force", "impedance")  # its [compare] laws
+    assert {c.sweep.cfg["plant"]["kind"] for c in casc.cases.values()} == {"chain"}
+    assert casc.cases["impedance"].space.names == ("K_t", "D_t", "D_n", "K_r", "D_r")
+
+
+def test_the_compare_table_picks_the_laws_and_how_each_is_tuned(tmp_path):
+    """[compare] laws is the default of --laws (an explicit list wins); [compare.tune.<law>] sets
+    that law's tuning over [tune] and no other law's, and a sweep of the same file checks the table."""
+    f = tmp_path / "c.toml"
+    f.write_text('[compare]\nlaws = ["pi_force", "paper"]\n[compare.tune.pi_force]\nmethod = "cmaes"\n'
+                 'iterations = 3\n[tune]\niterations = 7\n')
+    cmp = compare.resolve(str(f), tuned=True)
+    assert cmp.laws == ("pi_force", "paper")
+    assert cmp.cases["pi_force"].settings["method"] == "cmaes" and cmp.cases["pi_force"].settings["iterations"] == 3
+    assert cmp.cases["paper"].settings["method"] == "gradient" and cmp.cases["paper"].settings["iterations"] == 7
+    assert compare.resolve(str(f), laws=["admittance", "pi_force"]).laws == ("admittance", "pi_force")
+    from jaxhybrid.app import sweep
+    assert sweep.resolve(str(f)).settings["draws"] > 0  # a comparison file is also a sweep file
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[compare]\nlaw = ["paper"]\n', r"c.toml: unknown setting compare.law \(did you mean compare.laws\?\)"),
+    ('[compare]\nlaws = "paper"\n', r"c.toml: compare.laws = 'paper': not a non-empty list of names"),
+    ('[compare.tune.pi_force]\nmethd = "cmaes"\n', r"unknown setting compare.tune.pi_force.methd \(did you mean "
+                                               r"compare.tune.pi_force.method\?\)"),
+    ('[compare.tune.pi_force]\nmethod = "cma"\n', r"compare.tune.pi_force.method = 'cma': unknown option"),
+    ('[compare.tune.pi_force]\nheldout_seed = 5\n', r"sets heldout_seed: the same for every law"),
+    ('[compare.tune.pid]\nmethod = "cmaes"\n', r"\[compare.tune.pid\]: 'pid' is not among the compared laws"),
+    ('[compare.tune]\nmethod = "cmaes"\n', r"\[compare.tune\] must hold one table per law"),
+])
+def test_a_bad_compare_table_is_one_line_naming_the_file(tmp_path, text, match):
+    (tmp_path / "c.toml").write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        compare.resolve(str(tmp_path / "c.toml"), laws=["paper", "pi_force"], tuned=True)

@@ -27,7 +27,8 @@ def test_the_docs_site_builds_strict_with_every_setting_and_subcommand(tmp_path)
     for name in sub.choices:
         assert f"jaxhybrid {name}" in cli_page, name
     api = (tmp_path / "site" / "reference" / "api" / "index.html").read_text()
-    for name in ("reproduce", "sweep", "tune", "load", "value_and_grad", "SweepResult", "set_compile_cache"):
+    for name in ("reproduce", "sweep", "tune", "compare", "load", "value_and_grad", "SweepResult", "CompareResult",
+                 "set_compile_cache"):
         assert name in api, name
     for nb in (ROOT / "docs" / "notebooks").glob("*.ipynb"):
         assert (tmp_path / "site" / "notebooks" / nb.stem / "index.html").is_file(), nb.name

@@ -388,3 +388,72 @@ def test_a_torque_level_law_from_a_file_is_checked_with_its_gravity_on_a_dynamic
         config.resolve({"controller": {"law": f"{path}:wrong"}, "plant": {"kind": "chain"}})
     with pytest.raises(config.ConfigError, match="a torque-level law, it needs a dynamic plant"):
         config.resolve({"controller": {"law": f"{path}:make"}})
+
+
+# The impedance law's tuning case: the chain plant, the surface 0.3 mm ahead, float64.
+IMPEDANCE_TUNE = {"controller": {"law": "impedance"}, "plant": {"kind": "chain"}, "scenario": {"gap": 0.0003},
+                  "task": {"start": "step"}, "tune": {"per_axis": False, "batch": 2}}
+
+
+def test_impedance_gains_directional_derivative_matches_central_differences(x64):
+    """`tune` on the torque-level law: its [gains.impedance] are the tuned gains, and the tuner's
+    cost J of one draw (3 steps of the chain plant, cost from t = 0) differentiated in forward
+    mode along d = 1 in each log-gain, op by op (jax.disable_jit: nothing to compile), matches
+    central differences of J: the path from the gains through the torque to the plant's state
+    that the tuner's reverse mode transposes (the sibling of the slow reverse-mode test below).
+
+    Tolerance as tests/test_tune.py's cascade sibling: h = 1e-5 in log-gain, truncation ~h^2 of
+    J's third derivative and float64 round-off over h, ~1e-7 absolute at J ~ 1e4 (measured: 2.5e-7
+    for K_t alone): 1e-6 of the derivative (-35). Not vacuous: K_t acts on the first torque through
+    the start offset (-38 of it), D_t and D_r on the first motion (+1.1, +1.6); D_n and K_r barely
+    within 3 steps (the slow reverse-mode test below checks each gain over 0.1 s)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxhybrid.app import tune
+    from jaxhybrid.sweep import block
+    from jaxhybrid.tune import gain_space, objective
+    tn = tune.resolve(IMPEDANCE_TUNE, {"integrator": {"duration": 0.003, "record_every": 1, "dtype": "float64"},
+                                       "metrics": {"cost_start": 0.0}})
+    assert tn.space.law == "impedance" and tn.space.names == ("K_t", "D_t", "D_n", "K_r", "D_r")
+    st = tune.setup_of(tn)
+    p = st.plan
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
+    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
+    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
+
+    def J(th):
+        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    h = 1e-5
+    with jax.disable_jit():
+        J0, dJ = jax.jvp(J, (theta,), ({k: jnp.ones_like(v) for k, v in theta.items()},))
+        fd = (J({k: v + h for k, v in theta.items()}) - J({k: v - h for k, v in theta.items()})) / (2 * h)
+    assert np.isfinite(float(dJ)) and float(J0) > 0
+    assert abs(float(dJ) - float(fd)) <= 1e-6 * abs(float(fd)) + 1e-7, (float(dJ), float(fd))
+    assert abs(float(fd)) > 1e-3 * float(J0), (float(fd), float(J0))
+
+
+@pytest.mark.slow  # the torque law's gradient program through the chain plant compiles for minutes
+def test_impedance_gains_gradient_matches_central_differences(x64):
+    """The tuner's own reverse-mode batch gradient of the impedance law's five gains (chain plant,
+    float64, 0.1 s: contact within it) against central differences of the same program's value,
+    per gain and draw, to the tolerance of tests/test_tune.py's cascade test."""
+    from jaxhybrid.app import tune
+    from jaxhybrid.loop import devices
+    from jaxhybrid.sweep import block
+    from jaxhybrid.tune import gain_space, objective, optimizer
+    tn = tune.resolve(IMPEDANCE_TUNE, {"integrator": {"duration": 0.1, "dtype": "float64"}})
+    st = tune.setup_of(tn)
+    p = st.plan
+    nums, keys, _ = block.numbers_for(st.train, p, np.asarray([0, 1]))
+    (nums, keys), _ = devices.shard_batch((block.batched(p, nums, 2), keys), 2)
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
+    J, _, g = objective.batch_value_and_grad(p.config, optimizer.gradient_segment(st, 2), tn.space, st.weights,
+                                             theta, p.params, p.basis, nums, keys)
+    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
+                                                        nums, keys)[0])
+    h = 1e-5
+    for k in tn.space.names:
+        fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
+        assert np.all(np.abs(np.asarray(g[k]) - fd) <= 1e-3 * np.abs(fd) + 1e-7 * np.asarray(J)), (k, g[k], fd)
+        assert np.all(np.abs(np.asarray(g[k])) > 1e-6 * np.asarray(J)), k

@@ -243,11 +243,12 @@ def tune_in_memory(case, show: bool = True, fn=None, evaluate: bool = True) -> T
 
 # ----------------------------------------------------------------------------- compare
 
-def compare(config=None, laws=compare_mod.DEFAULT_LAWS, *, tuned: bool = False, draws: int | None = None, out=None,
+def compare(config=None, laws=None, *, tuned: bool = False, draws: int | None = None, out=None,
             figures: bool = True, table_format: str = "csv", progress=True) -> CompareResult:
     """Control laws on the same draws, paired (``jaxhybrid compare``, docs/laws.md), in memory:
-    ``laws`` (names of ``[controller] law`` values or ``"FILE.py:FUNCTION"``; the first is the
-    reference of the paired differences), each swept on the config's draws or, ``tuned``, first
+    ``laws`` (``[controller] law`` values or ``"FILE.py:FUNCTION"``; the first is the reference of
+    the paired differences; None: the config's ``[compare] laws``, else paper, classical,
+    admittance, pi_force), each swept on the config's draws or, ``tuned``, first
     tuned on the same training draws and swept on the same held-out draws (``draws``: their
     number).
 

@@ -267,10 +267,12 @@ def _add_compare(sub):
                                    "paired differences against the first law with their bootstrap intervals and "
                                    "exact sign / McNemar tests. Writes DIR/comparison.csv, paired.csv, "
                                    "compare.json, report.md, compare_envelopes.png and laws/<law>/ (docs/laws.md).")
-    p.add_argument("--config", help="TOML: the experiment, [uncertainty.NAME], [sweep], [tune], [tune.cost]")
-    p.add_argument("--laws", nargs="+", default=list(DEFAULT_LAWS), metavar="LAW",
-                   help="controller.law values, the first the reference: paper classical admittance pi_force or "
-                        "FILE.py:FUNCTION (default: " + " ".join(DEFAULT_LAWS) + ")")
+    p.add_argument("--config", help="TOML: the experiment, [uncertainty.NAME], [sweep], [tune], [tune.cost], "
+                                    "[compare] (laws; [compare.tune.<law>]: that law's [tune] settings)")
+    p.add_argument("--laws", nargs="+", default=None, metavar="LAW",
+                   help="controller.law values, the first the reference: paper classical admittance pi_force "
+                        "impedance or FILE.py:FUNCTION (default: the config's [compare] laws, else "
+                        + " ".join(DEFAULT_LAWS) + ")")
     p.add_argument("--out", default="runs/compare", help="run folder (default: runs/compare)")
     p.add_argument("--draws", type=int, default=None, help="the compared draws (sweep.draws; with --tuned "
                                                             "tune.heldout_draws)")
@@ -505,13 +507,14 @@ def _check_paths(args) -> None:
 
 
 def schemas() -> tuple[dict, dict]:
-    """(the experiment's sections, the sweep's and the tuner's: [sweep], [rare], [falsify], [tune],
-    [tune.cost]), each {section: {name: Field}}: every setting a config file may hold (``jaxhybrid
-    config`` and the docs site's configuration page print these)."""
+    """(the experiment's sections, the sweep's, the tuner's and the comparison's: [sweep], [rare],
+    [falsify], [tune], [tune.cost], [compare]), each {section: {name: Field}}: every setting a config
+    file may hold (``jaxhybrid config`` and the docs site's configuration page print these)."""
     from . import config as cm
     from . import sweep, tune
+    from .compare_schema import COMPARE_SCHEMA
     return cm.SCHEMA, {"sweep": sweep.SWEEP_SCHEMA, "rare": sweep.RARE_SCHEMA, "falsify": sweep.FALSIFY_SCHEMA,
-                       "tune": tune.TUNE_SCHEMA, "tune.cost": tune.COST_SCHEMA}
+                       "tune": tune.TUNE_SCHEMA, "tune.cost": tune.COST_SCHEMA, "compare": COMPARE_SCHEMA}
 
 
 def _config(args) -> int:
@@ -524,7 +527,8 @@ def _config(args) -> int:
         print(cm.describe(experiment))
         print(cm.describe(others))
         print("# [uncertainty.NAME]: the drawn settings, see docs/sweeps.md; [tune] gains = [...]: "
-              "the tuned gains, see docs/tuning.md")
+              "the tuned gains, see docs/tuning.md; [compare.tune.<law>]: that law's [tune] settings, see "
+              "docs/laws.md")
         return 0
     import jax
     doc = cm.load_toml(args.config)

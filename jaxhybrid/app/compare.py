@@ -34,9 +34,9 @@ from ..files import write_text
 from ..sweep import statistics
 from ..sweep.results import envelopes
 from ..tune import objective
-from . import run_folder, sweep, tables, tune
+from . import compare_schema, run_folder, sweep, tables, tune
+from .compare_schema import DEFAULT_LAWS
 
-DEFAULT_LAWS = ("paper", "classical", "admittance", "pi_force")
 PEAKS = ("peak_xi_m", "peak_force_err_N", "peak_eqv")
 QUANTILES = (50, 95, 99)
 
@@ -52,11 +52,13 @@ def name_of(spec: str) -> str:
     return control_law.of(spec).name if control_law.is_file_spec(spec) else spec
 
 
-def resolve(*overrides, laws=DEFAULT_LAWS, tuned: bool = False, draws: int | None = None) -> Compare:
+def resolve(*overrides, laws=None, tuned: bool = False, draws: int | None = None) -> Compare:
     """The comparison of ``laws`` on the config (a dict or TOML path: the experiment, [sweep],
-    [uncertainty], [tune], [tune.cost]); ``draws``: the compared draws (the sweep's, or with
-    ``tuned`` the held-out ones). Every law and setting checked before anything compiles."""
-    specs = tuple(laws)
+    [uncertainty], [tune], [tune.cost], [compare]); ``laws`` None: [compare] laws, else
+    DEFAULT_LAWS; ``draws``: the compared draws (the sweep's, or with ``tuned`` the held-out
+    ones). Every law and setting checked before anything compiles."""
+    file_laws, per_law = compare_tables(overrides)
+    specs = tuple(laws if laws is not None else file_laws if file_laws is not None else DEFAULT_LAWS)
     if not specs:
         raise ConfigError("--laws: name at least one law", field="--laws")
     names = tuple(name_of(x) for x in specs)  # a one-line error for an unknown name or a bad file
@@ -64,16 +66,35 @@ def resolve(*overrides, laws=DEFAULT_LAWS, tuned: bool = False, draws: int | Non
         raise ConfigError(f"--laws {' '.join(specs)}: a law is listed twice", field="--laws")
     if draws is not None and (not isinstance(draws, int) or draws < 1):
         raise ConfigError(f"--draws {draws!r}: allowed: an integer >= 1", field="--draws")
+    for law in per_law:
+        if law not in names:
+            raise ConfigError(f"[compare.tune.{law}]: {law!r} is not among the compared laws ({', '.join(names)}); "
+                              f"a law's table is named by its name in the tables", field=f"compare.tune.{law}")
     cases = {}
     for name, spec in zip(names, specs):
         extra = {"controller": {"law": spec}}
         if draws is not None:
             extra = {**extra, ("tune" if tuned else "sweep"): {("heldout_draws" if tuned else "draws"): draws}}
-        cases[name] = tune.resolve(*[_without_tuned_gains(o) for o in overrides], extra)
+        own = {"tune": per_law[name]} if name in per_law else None  # how this law is tuned, over [tune]
+        cases[name] = tune.resolve(*[_without_tuned_gains(o) for o in overrides], own, extra)
     if tuned and cases[names[0]].settings["heldout_draws"] < 1:
         raise ConfigError("tune.heldout_draws = 0: a tuned comparison evaluates the laws on the held-out draws; "
                           "allowed: >= 1 (or --draws N)", field="tune.heldout_draws")
     return Compare(names, cases, bool(tuned))
+
+
+def compare_tables(overrides) -> tuple[list | None, dict]:
+    """The [compare] tables of the overrides, in order (a later file's laws replace an earlier's; its
+    [compare.tune.<law>] settings go over the earlier's): (laws or None, {law: [tune] settings})."""
+    laws, per_law = None, {}
+    for ov in overrides:
+        d = tune.config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else ov
+        if isinstance(d, dict) and "compare" in d:
+            file_laws, file_per_law = compare_schema.check_table(tune.config_mod.source(ov), d["compare"])
+            laws = file_laws if file_laws is not None else laws
+            for law, t in file_per_law.items():
+                per_law[law] = {**per_law.get(law, {}), **t}
+    return laws, per_law
 
 
 def _without_tuned_gains(ov):

@@ -27,7 +27,7 @@ from ..loop.scenario import drawable_settings
 from ..sweep.uncertainty import draw_values
 from ..loop.metrics import MARGIN_KINDS
 from . import config as config_mod
-from . import rare, run_folder, tables, uncertainty
+from . import compare_schema, rare, run_folder, tables, uncertainty
 from .config import Field
 from .progress import Progress
 from .tune_schema import check_tables
@@ -97,7 +97,7 @@ FALSIFY_SCHEMA = {
 }
 
 # The tables a sweep or tune config has beyond the experiment's (read here and by app.tune).
-OTHER_SECTIONS = ("sweep", "uncertainty", "tune", "rare", "falsify")
+OTHER_SECTIONS = ("sweep", "uncertainty", "tune", "rare", "falsify", "compare")
 
 # Settings that change no result: they may differ between a run and its resume.
 RESULT_NEUTRAL = ("draws", "chunk", "memory_budget_mb", "results_memory_mb")
@@ -124,6 +124,8 @@ def resolve(*overrides) -> Sweep:
         d = config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else copy.deepcopy(ov)
         if "tune" in d:  # a tuning config is a sweep config plus [tune]: checked, then left to the tuner
             check_tables(where, d.pop("tune"))
+        if "compare" in d:  # a comparison's config: [compare] checked, then left to jaxhybrid compare
+            compare_schema.check_table(where, d.pop("compare"))
         for name, schema, tab in (("sweep", SWEEP_SCHEMA, sweep_tab), ("rare", RARE_SCHEMA, rare_tab),
                                   ("falsify", FALSIFY_SCHEMA, falsify_tab)):
             tab.update(_settings_table(d, name, schema, where))

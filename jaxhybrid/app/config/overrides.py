@@ -19,8 +19,9 @@ def merge(base: dict, overrides: dict, where: str = "", other_sections: tuple = 
     known = (*SCHEMA, *other_sections)
     for sec, body in overrides.items():
         if sec not in SCHEMA:
-            elsewhere = {"sweep": "jaxhybrid sweep and tune", "uncertainty": "jaxhybrid sweep and tune",
-                         "tune": "jaxhybrid tune"}.get(sec) if not other_sections else None
+            elsewhere = None if other_sections else {
+                "sweep": "jaxhybrid sweep and tune", "uncertainty": "jaxhybrid sweep and tune",
+                "tune": "jaxhybrid tune", "compare": "jaxhybrid compare"}.get(sec)
             raise ConfigError(f"{where}unknown section [{echo(sec, name=True)}]" + suggest(sec, known, "[{}]")
                               + (f" (a table of {elsewhere}, not of this command)" if elsewhere else "")
                               + f"; sections: {', '.join(known)}", field=sec)
