@@ -196,13 +196,12 @@ class SweepResult(RunResult):
         """Pin the folder to this sweep and write the chunk files it lacks (the folder claimed
         meanwhile); a later ``jaxhybrid sweep`` run into it then finishes at once."""
         from . import sweep as sweep_mod
-        from ..sweep.store import ChunkStore
         if self._store is None:
             raise RunError(f"{self.folder}: a loaded sweep is saved where it is; copy the folder instead",
                            field="folder")
         with run_folder.claim(out, "sweep"):
             record = sweep_mod.pin(out, self.case)
-            store = ChunkStore(out, record["fingerprint"], provenance_digest(record)).create()
+            store = sweep_mod.chunk_store(out, record)
             missing = store.missing(self.case.settings["draws"])
             inside = lambda a, b: any(lo <= a and b <= hi for lo, hi in missing)
             for a, b, arrays in self._store.chunks():
@@ -218,11 +217,6 @@ class SweepResult(RunResult):
         self.write_chunks(out)
         sweep_mod.run(out, self.case, progress=False, figures=figures, table_format=fmt)
         return out
-
-
-def provenance_digest(record: dict) -> str:
-    from .. import provenance
-    return provenance.digest(record["provenance"])
 
 
 class TuneResult(RunResult):

@@ -343,6 +343,12 @@ def pin(out: Path, sweep_case: Sweep, ignore_provenance: bool = False, extra: di
     return record
 
 
+def chunk_store(out: Path, record: dict) -> ChunkStore:
+    """The chunk files of the folder ``out`` pinned to ``record`` (:func:`pin`), created if new:
+    a chunk of another fingerprint or provenance is not this run's."""
+    return ChunkStore(out, record["fingerprint"], provenance.digest(record["provenance"])).create()
+
+
 def pinned_block(out_dir) -> int | None:
     """The block size a run folder was started with (a resume must keep it)."""
     rec = read_record(Path(out_dir))
@@ -447,7 +453,7 @@ def _run_worker(out, sweep_case, w: Worker, progress, devices, figures, stop_aft
     n = sweep_case.settings["draws"]
     with run_folder.claim(out, "sweep", shared=True):
         record = pin(out, sweep_case, ignore_provenance, first_writer=True)
-        store = ChunkStore(out, record["fingerprint"], provenance.digest(record["provenance"])).create()
+        store = chunk_store(out, record)
         worker_id = w.worker_id or default_worker_id()
         claims = ClaimStore(out, worker_id, w.lease_s).create()
         devs = list(devices or jax.local_devices())
@@ -491,7 +497,7 @@ def _run_claimed(out, sweep_case, plan, t_start, progress, devices, figures, sto
     from . import sweep_report
     n = sweep_case.settings["draws"]
     record = pin(out, sweep_case, ignore_provenance)
-    store = ChunkStore(out, record["fingerprint"], provenance.digest(record["provenance"])).create()
+    store = chunk_store(out, record)
 
     devs = list(devices or jax.local_devices())
     sched = executor.schedule(sweep_case, plan, store)
