@@ -193,6 +193,7 @@ def test_the_compare_table_picks_the_laws_and_how_each_is_tuned(tmp_path):
     assert cmp.cases["pi_force"].settings["method"] == "cmaes" and cmp.cases["pi_force"].settings["iterations"] == 3
     assert cmp.cases["paper"].settings["method"] == "gradient" and cmp.cases["paper"].settings["iterations"] == 7
     assert compare.resolve(str(f), laws=["admittance", "pi_force"]).laws == ("admittance", "pi_force")
+    assert compare.resolve(str(f), laws=["paper"], tuned=True).cases["paper"].settings["method"] == "gradient"
     from jaxhybrid.app import sweep
     assert sweep.resolve(str(f)).settings["draws"] > 0  # a comparison file is also a sweep file
 
@@ -204,7 +205,9 @@ def test_the_compare_table_picks_the_laws_and_how_each_is_tuned(tmp_path):
                                                r"compare.tune.pi_force.method\?\)"),
     ('[compare.tune.pi_force]\nmethod = "cma"\n', r"compare.tune.pi_force.method = 'cma': unknown option"),
     ('[compare.tune.pi_force]\nheldout_seed = 5\n', r"sets heldout_seed: the same for every law"),
-    ('[compare.tune.pid]\nmethod = "cmaes"\n', r"\[compare.tune.pid\]: 'pid' is not among the compared laws"),
+    ('[compare.tune.pi_forc]\nmethod = "cmaes"\n',
+     r"c.toml: \[compare.tune.pi_forc\]: 'pi_forc' is neither a compared law \(paper, pi_force\) nor a built-in one "
+     r"\(did you mean pi_force\?\)"),
     ('[compare.tune]\nmethod = "cmaes"\n', r"\[compare.tune\] must hold one table per law"),
 ])
 def test_a_bad_compare_table_is_one_line_naming_the_file(tmp_path, text, match):

@@ -46,7 +46,7 @@ def test_ur5e_sphere_tune_lowers_the_cost(tmp_path):
     """Three Adam steps on the example, contact within a 0.4-s horizon (gap 0.3 mm), float32:
     the tuned gains are a valid config and the training loss does not rise (the first run of the
     cost on a sphere: an exact zero xi during the symmetric approach gave a NaN gradient before
-    metrics._norm)."""
+    metrics.norm)."""
     tn = tune.resolve(UR5E_SWEEP, {"integrator": {"duration": 0.4}, "metrics": {"cost_start": 0.1},
                                    "scenario": {"gap": 0.0003, "nominal_gap": 0.0003},
                                    "tune": {"iterations": 3, "batch": 2, "heldout_draws": 0, "learning_rate": 0.1}})

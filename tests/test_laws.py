@@ -104,6 +104,8 @@ def test_law_gains_tables_are_checked_by_name_shape_and_sign():
            ({"gains": {"pi_force": {"K_fp": -1.0}}}, "gains.pi_force.K_fp = -1.0: allowed: a number, positive"),
            ({"gains": {"pi_force": {"K_fp": [1.0, 2.0]}}}, "gains.pi_force.K_fp = [1.0, 2.0]: allowed: a number"),
            ({"gains": {"impedanse": {"K": 1.0}}}, "unknown table [gains.impedanse]"),
+           ({"gains": {"K_p": {"a": 0}}}, "gains.K_p = {'a': 0}: not a number but a table; allowed: scalar or "
+                                           "3-vector"),  # found by tests/test_properties.py: was a TypeError
            ({"controller": {"law": "impedance"}}, "a torque-level law, it needs a dynamic plant")]
     for ov, text in bad:
         with pytest.raises(config.ConfigError) as e:
@@ -457,3 +459,31 @@ def test_impedance_gains_gradient_matches_central_differences(x64):
         fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
         assert np.all(np.abs(np.asarray(g[k]) - fd) <= 1e-3 * np.abs(fd) + 1e-7 * np.asarray(J)), (k, g[k], fd)
         assert np.all(np.abs(np.asarray(g[k])) > 1e-6 * np.asarray(J)), k
+
+
+def test_a_kinematic_law_starting_at_rest_has_a_finite_gradient_through_the_cascade(x64):
+    """A baseline that commands u = 0 from rest (the smooth start: p_d(0) = p(0), the attitude held,
+    v_n(0) = 0) makes the cascade's sigma exactly 0 on its first steps. |sigma| feeds only metrics J
+    does not read, but its plain sqrt's derivative (0 * inf) made every gain's gradient NaN in the
+    tuner's reverse pass (the UR5e cascade study's admittance tuning: all 32 draws dropped).
+    Reverse mode of J over 1 step of the chain plant (sigma = 0 there): every gain's entry finite
+    (NaN before the fix; the gradient itself is ~1e-31 here: one step from rest)."""
+    import jax
+
+    from jaxhybrid.app import tune
+    from jaxhybrid.sweep import block
+    from jaxhybrid.tune import gain_space, objective
+    tn = tune.resolve({"controller": {"law": "admittance"}, "plant": {"kind": "chain"}, "task": {"start": "smooth"},
+                       "integrator": {"duration": 0.001, "record_every": 1, "dtype": "float64"},
+                       "metrics": {"cost_start": 0.0}, "tune": {"per_axis": False, "batch": 2}})
+    st = tune.setup_of(tn)
+    p = st.plan
+    theta = gain_space.initial(tn.space, p.dtype)
+    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
+    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
+
+    def J(th):
+        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    with jax.disable_jit():  # op by op: ~15 s here, where compiling the one-step gradient takes ~65 s
+        g = jax.grad(J)(theta)
+    assert set(g) == {"K_p", "K_o", "M", "D"} and all(np.isfinite(np.asarray(v)) for v in g.values()), g

@@ -189,13 +189,13 @@ def test_xi_decays_at_rate_Kp_on_planes_and_spheres_with_exact_kinematics(kind):
 
 
 def test_the_metrics_norm_has_a_zero_derivative_at_zero_and_sqrts_value(x64):
-    """The tuner differentiates |xi|^2 through metrics._norm: at an exact zero error (a symmetric
+    """The tuner differentiates |xi|^2 through metrics.norm: at an exact zero error (a symmetric
     approach) the derivative is 0, not sqrt's 0 * inf; elsewhere it is v / |v|."""
-    from jaxhybrid.loop.metrics import _norm
-    np.testing.assert_array_equal(jax.grad(lambda v: _norm(v) ** 2)(jnp.zeros(3)), 0.0)
+    from jaxhybrid.loop.metrics import norm
+    np.testing.assert_array_equal(jax.grad(lambda v: norm(v) ** 2)(jnp.zeros(3)), 0.0)
     v = jnp.asarray([0.3, -0.4, 1.2])
-    assert float(_norm(v)) == float(jnp.sqrt(jnp.sum(v ** 2)))
-    np.testing.assert_allclose(jax.grad(_norm)(v), v / 1.3, rtol=4 * EPS)
+    assert float(norm(v)) == float(jnp.sqrt(jnp.sum(v ** 2)))
+    np.testing.assert_allclose(jax.grad(norm)(v), v / 1.3, rtol=4 * EPS)
 
 
 @pytest.mark.parametrize("robot,kind", [("paper", "plane"), ("paper", "sphere"), ("ur5e", "sphere")])

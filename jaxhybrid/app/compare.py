@@ -29,7 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..control import law as control_law
-from ..errors import ConfigError, RunError
+from ..errors import ConfigError, RunError, did_you_mean
 from ..files import write_text
 from ..sweep import statistics
 from ..sweep.results import envelopes
@@ -57,7 +57,7 @@ def resolve(*overrides, laws=None, tuned: bool = False, draws: int | None = None
     [uncertainty], [tune], [tune.cost], [compare]); ``laws`` None: [compare] laws, else
     DEFAULT_LAWS; ``draws``: the compared draws (the sweep's, or with ``tuned`` the held-out
     ones). Every law and setting checked before anything compiles."""
-    file_laws, per_law = compare_tables(overrides)
+    file_laws, per_law, origin = compare_tables(overrides)
     specs = tuple(laws if laws is not None else file_laws if file_laws is not None else DEFAULT_LAWS)
     if not specs:
         raise ConfigError("--laws: name at least one law", field="--laws")
@@ -66,10 +66,12 @@ def resolve(*overrides, laws=None, tuned: bool = False, draws: int | None = None
         raise ConfigError(f"--laws {' '.join(specs)}: a law is listed twice", field="--laws")
     if draws is not None and (not isinstance(draws, int) or draws < 1):
         raise ConfigError(f"--draws {draws!r}: allowed: an integer >= 1", field="--draws")
-    for law in per_law:
-        if law not in names:
-            raise ConfigError(f"[compare.tune.{law}]: {law!r} is not among the compared laws ({', '.join(names)}); "
-                              f"a law's table is named by its name in the tables", field=f"compare.tune.{law}")
+    for law in per_law:  # a built-in law's table applies when that law is compared (a file may serve several runs)
+        if law not in names and law not in control_law.NAMES:
+            raise ConfigError(f"{origin[law]}[compare.tune.{law}]: {law!r} is neither a compared law "
+                              f"({', '.join(names)}) nor a built-in one"
+                              + did_you_mean(law, (*names, *control_law.NAMES))
+                              + "; a law's table is named by its name in the tables", field=f"compare.tune.{law}")
     cases = {}
     for name, spec in zip(names, specs):
         extra = {"controller": {"law": spec}}
@@ -83,18 +85,20 @@ def resolve(*overrides, laws=None, tuned: bool = False, draws: int | None = None
     return Compare(names, cases, bool(tuned))
 
 
-def compare_tables(overrides) -> tuple[list | None, dict]:
+def compare_tables(overrides) -> tuple[list | None, dict, dict]:
     """The [compare] tables of the overrides, in order (a later file's laws replace an earlier's; its
-    [compare.tune.<law>] settings go over the earlier's): (laws or None, {law: [tune] settings})."""
-    laws, per_law = None, {}
+    [compare.tune.<law>] settings go over the earlier's): (laws or None, {law: [tune] settings},
+    {law: the file that set its table last, as error messages prefix it})."""
+    laws, per_law, origin = None, {}, {}
     for ov in overrides:
         d = tune.config_mod.load_toml(ov) if isinstance(ov, (str, Path)) else ov
         if isinstance(d, dict) and "compare" in d:
-            file_laws, file_per_law = compare_schema.check_table(tune.config_mod.source(ov), d["compare"])
+            where = tune.config_mod.source(ov)
+            file_laws, file_per_law = compare_schema.check_table(where, d["compare"])
             laws = file_laws if file_laws is not None else laws
             for law, t in file_per_law.items():
-                per_law[law] = {**per_law.get(law, {}), **t}
-    return laws, per_law
+                per_law[law], origin[law] = {**per_law.get(law, {}), **t}, where
+    return laws, per_law, origin
 
 
 def _without_tuned_gains(ov):

@@ -8,9 +8,10 @@ comparison file's [compare] too, so that a typo there is never silently ignored)
     method = "cmaes"
 
 ``[compare.tune.<law>]`` (a law by its name in the tables: a built-in's, or a file law's
-``Law.name``) changes how that law is tuned with ``--tuned`` (its method, steps, which of its
-gains), never what is measured: ``[tune.cost]``, the draws and the held-out evaluation stay the
-same for every law, so a per-law table may not set them.
+``Law.name``; a built-in law's table is unused when that law is not compared) changes how that law
+is tuned with ``--tuned`` (its method, steps, which of its gains), never what is measured:
+``[tune.cost]``, the draws and the held-out evaluation stay the same for every law, so a per-law
+table may not set them.
 """
 from __future__ import annotations
 

@@ -112,7 +112,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     ps_new = keep(ps_new, ps)
     cs_new = cs_new._replace(kin=cs_new.kin._replace(ode=keep(cs_new.kin.ode, cs.kin.ode)),
                              dyn=keep(cs_new.dyn, cs.dyn))
-    sigma_norm = jnp.sqrt(jnp.sum(out.sigma * out.sigma))
+    sigma_norm = metrics.norm(out.sigma)  # a zero derivative at sigma = 0 (a law at rest commands u = 0)
     acc = metrics.update(config, params.settings, state.acc, t, cs.kin, switched, contact, out.kin, ok,
                          sigma_norm=sigma_norm, tau_abs_max=jnp.max(jnp.abs(tau)),
                          saturated=(jnp.any(jnp.abs(tau) >= params.dsettings.torque_limit)

@@ -117,19 +117,21 @@ def observe_sigma(config, acc: Accumulators, s, t) -> Accumulators:
 
 
 @jax.custom_jvp
-def _norm(v):
-    """|v|, with a zero (not NaN) derivative at v = 0: the tuner differentiates xi^2 and |e_qv|^2
-    through it, and an exact zero error (a symmetric approach on a sphere, the orientation held
-    before contact) gives 0 * inf in sqrt's derivative. A custom JVP, so that the forward program
+def norm(v):
+    """|v|, with a zero (not NaN) derivative at v = 0: the tuner differentiates xi^2, |e_qv|^2 and
+    the cascade's |sigma| through it, and an exact zero (a symmetric approach on a sphere, the
+    orientation held before contact, sigma = 0 while a law commands u = 0 from rest) gives 0 * inf
+    in sqrt's derivative; one such step poisons the whole gradient, even of a quantity J does not
+    read (its zero cotangent times inf is NaN). A custom JVP, so that the forward program
     is the plain sqrt(sum(v^2)) (a double-where form changed XLA's code for the whole step and
     the paper case's float64 numbers by an ulp)."""
     return jnp.sqrt(jnp.sum(v ** 2))
 
 
-@_norm.defjvp
+@norm.defjvp
 def _norm_jvp(primals, tangents):
     (v,), (dv,) = primals, tangents
-    n = _norm(v)
+    n = norm(v)
     pos = n > 0
     return n, jnp.where(pos, jnp.sum(v * dv) / jnp.where(pos, n, 1.0), 0.0)
 
@@ -149,9 +151,9 @@ def update(config, settings, acc: Accumulators, t, ctrl_state, switched, contact
     NaN peak is reported as null, "not applicable")."""
     t_contact = jnp.where(switched, t, acc.t_contact)
     ss = in_window(config, t, t_contact)
-    xi = _norm(tangential_error(contact, out))
+    xi = norm(tangential_error(contact, out))
     ferr = jnp.abs(contact.f_n - out.f_d)
-    eqv = _norm(out.e_q[1:])
+    eqv = norm(out.e_q[1:])
     w = jnp.where(ss, 1.0, 0.0).astype(xi.dtype)
     lost = ctrl_state.in_contact & (contact.f_n <= 0.0)
     lost_time = acc.lost_time + jnp.where(lost, config.dt, 0.0)

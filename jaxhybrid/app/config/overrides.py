@@ -28,6 +28,11 @@ def merge(base: dict, overrides: dict, where: str = "", other_sections: tuple = 
         if not isinstance(body, dict):
             raise ConfigError(f"{where}[{sec}] must be a table of settings, got {sec} = {echo(body)}", field=sec)
         tables = {k: v for k, v in body.items() if sec == "gains" and isinstance(v, dict)}  # [gains.<law>]
+        for k in tables:
+            if k in SCHEMA[sec]:  # K_p = {a = 0}: a gain of [gains] given as a table
+                raise ConfigError(f"{where}gains.{k} = {echo(body[k])}: not a number but a table; allowed: "
+                                  f"{SCHEMA[sec][k].range_text()} (a table [gains.<law>] is named by its law)",
+                                  field=f"gains.{k}")
         check_names(where, sec, {k: v for k, v in body.items() if k not in tables}, SCHEMA[sec])
         out[sec].update({k: v for k, v in body.items() if k not in tables})
         for k, v in tables.items():
