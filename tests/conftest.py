@@ -213,3 +213,57 @@ def ray_tmpdir(monkeypatch):
     monkeypatch.setenv("RAY_TMPDIR", folder)
     yield folder
     shutil.rmtree(folder, ignore_errors=True)
+
+
+# The tuner's programs as the gradient tests call them (tests/test_tune.py, tests/test_laws.py):
+# one set-up, so that each test's assertions are all it says.
+
+def tuner_batch(st, indices=(0, 1)):
+    """(nums, keys): the training draws ``indices`` as the tuner places them (sharded over the
+    devices), so the tests and ``tune.run`` share one compiled gradient program."""
+    from jaxhybrid.loop import devices
+    from jaxhybrid.sweep import block
+    nums, keys, _ = block.numbers_for(st.train, st.plan, np.asarray(indices))
+    (nums, keys), padded = devices.shard_batch((block.batched(st.plan, nums, len(indices)), keys), len(indices))
+    assert padded == len(indices)
+    return nums, keys
+
+
+def tuner_gradient(tn, st, theta, segment=None, adjoint=None, indices=(0, 1)):
+    """(J, g): per-draw costs and their gradient per gain from the tuner's batch program
+    (``segment``: its checkpoint segment, the tuner's own by default; ``adjoint``: the step's
+    reverse mode, LoopConfig.adjoint)."""
+    import dataclasses
+
+    from jaxhybrid.tune import objective, optimizer
+    p = st.plan
+    nums, keys = tuner_batch(st, indices)
+    seg = optimizer.gradient_segment(st, len(keys)) if segment is None else segment
+    cfg = p.config if adjoint is None else dataclasses.replace(p.config, adjoint=adjoint)
+    J, _, g = objective.batch_value_and_grad(cfg, seg, tn.space, st.weights, theta, p.params, p.basis, nums, keys)
+    return np.asarray(J), g
+
+
+def tuner_value(tn, st, indices=(0, 1)):
+    """theta -> per-draw J of the same batch, by the tuner's value program (for differences)."""
+    from jaxhybrid.tune import objective
+    p = st.plan
+    nums, keys = tuner_batch(st, indices)
+    return lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
+                                                       nums, keys)[0])
+
+
+def one_draw_loss(tn):
+    """(J, theta): J(theta), the tuner's cost of training draw 0 alone (objective.draw_loss, no
+    batch axis: for forward mode or jax.disable_jit), and the initial log-gains."""
+    from jaxhybrid.app import tune
+    from jaxhybrid.sweep import block
+    from jaxhybrid.tune import gain_space, objective
+    st = tune.setup_of(tn)
+    p = st.plan
+    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
+    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
+
+    def J(th):
+        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    return J, gain_space.initial(tn.space, p.dtype)

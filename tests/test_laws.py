@@ -16,7 +16,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from conftest import run_cached
+from conftest import one_draw_loss, run_cached, tuner_gradient, tuner_value
 
 from jaxhybrid.app import config
 from jaxhybrid.control import law as control_law
@@ -215,21 +215,13 @@ def test_a_users_law_is_tuned_over_its_gains_with_the_gradient_of_differences(x6
     import tomllib
 
     from jaxhybrid.app import tune
-    from jaxhybrid.loop import devices
-    from jaxhybrid.sweep import block
-    from jaxhybrid.tune import gain_space, objective
+    from jaxhybrid.tune import gain_space
     tn = tune.resolve(TUNE_TINY)
     assert tn.space.law == "proportional_force" and tn.space.names == ("K_p", "K_o", "K_f", "K_v")
     st = tune.setup_of(tn)
-    p = st.plan
-    nums, keys, _ = block.numbers_for(st.train, p, np.asarray([0, 1]))
-    (nums, keys), _ = devices.shard_batch((block.batched(p, nums, 2), keys), 2)
-    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
-    from jaxhybrid.tune import optimizer
-    J, _, g = objective.batch_value_and_grad(p.config, optimizer.gradient_segment(st, 2), tn.space, st.weights,
-                                             theta, p.params, p.basis, nums, keys)
-    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
-                                                        nums, keys)[0])
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
+    J, g = tuner_gradient(tn, st, theta)
+    value = tuner_value(tn, st)
     h = 1e-5  # as tests/test_tune.py: truncation ~1e-10 relative, J's round-off ~1e-12 absolute
     for k in tn.space.names:
         fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
@@ -413,19 +405,11 @@ def test_impedance_gains_directional_derivative_matches_central_differences(x64)
     import jax.numpy as jnp
 
     from jaxhybrid.app import tune
-    from jaxhybrid.sweep import block
-    from jaxhybrid.tune import gain_space, objective
     tn = tune.resolve(IMPEDANCE_TUNE, {"integrator": {"duration": 0.003, "record_every": 1, "dtype": "float64"},
                                        "metrics": {"cost_start": 0.0}})
     assert tn.space.law == "impedance" and tn.space.names == ("K_t", "D_t", "D_n", "K_r", "D_r")
-    st = tune.setup_of(tn)
-    p = st.plan
-    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
-    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
-    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
-
-    def J(th):
-        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    J, theta = one_draw_loss(tn)
+    theta = {k: v + 0.05 for k, v in theta.items()}
     h = 1e-5
     with jax.disable_jit():
         J0, dJ = jax.jvp(J, (theta,), ({k: jnp.ones_like(v) for k, v in theta.items()},))
@@ -441,19 +425,12 @@ def test_impedance_gains_gradient_matches_central_differences(x64):
     float64, 0.1 s: contact within it) against central differences of the same program's value,
     per gain and draw, to the tolerance of tests/test_tune.py's cascade test."""
     from jaxhybrid.app import tune
-    from jaxhybrid.loop import devices
-    from jaxhybrid.sweep import block
-    from jaxhybrid.tune import gain_space, objective, optimizer
+    from jaxhybrid.tune import gain_space
     tn = tune.resolve(IMPEDANCE_TUNE, {"integrator": {"duration": 0.1, "dtype": "float64"}})
     st = tune.setup_of(tn)
-    p = st.plan
-    nums, keys, _ = block.numbers_for(st.train, p, np.asarray([0, 1]))
-    (nums, keys), _ = devices.shard_batch((block.batched(p, nums, 2), keys), 2)
-    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
-    J, _, g = objective.batch_value_and_grad(p.config, optimizer.gradient_segment(st, 2), tn.space, st.weights,
-                                             theta, p.params, p.basis, nums, keys)
-    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
-                                                        nums, keys)[0])
+    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, st.plan.dtype).items()}
+    J, g = tuner_gradient(tn, st, theta)
+    value = tuner_value(tn, st)
     h = 1e-5
     for k in tn.space.names:
         fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
@@ -471,19 +448,10 @@ def test_a_kinematic_law_starting_at_rest_has_a_finite_gradient_through_the_casc
     import jax
 
     from jaxhybrid.app import tune
-    from jaxhybrid.sweep import block
-    from jaxhybrid.tune import gain_space, objective
     tn = tune.resolve({"controller": {"law": "admittance"}, "plant": {"kind": "chain"}, "task": {"start": "smooth"},
                        "integrator": {"duration": 0.001, "record_every": 1, "dtype": "float64"},
                        "metrics": {"cost_start": 0.0}, "tune": {"per_axis": False, "batch": 2}})
-    st = tune.setup_of(tn)
-    p = st.plan
-    theta = gain_space.initial(tn.space, p.dtype)
-    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
-    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
-
-    def J(th):
-        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    J, theta = one_draw_loss(tn)
     with jax.disable_jit():  # op by op: ~15 s here, where compiling the one-step gradient takes ~65 s
         g = jax.grad(J)(theta)
     assert set(g) == {"K_p", "K_o", "M", "D"} and all(np.isfinite(np.asarray(v)) for v in g.values()), g

@@ -7,7 +7,6 @@ the per-draw gradient program once."""
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import re
 
@@ -16,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
+from conftest import one_draw_loss, tuner_batch, tuner_gradient, tuner_value
 from hypothesis import strategies as hs
 
 from jaxhybrid.app import cli, config, tune
@@ -55,26 +55,11 @@ def tiny():
     return tn, tune.setup_of(tn)
 
 
-def _inputs(tn, st, indices=(0, 1)):
-    """The batch as the tuner places it (sharded over the devices), so the tests and
-    ``tune.run`` share one compiled gradient program."""
-    nums, keys, _ = block.numbers_for(st.train, st.plan, np.asarray(indices))
-    (nums, keys), padded = devices.shard_batch((block.batched(st.plan, nums, len(indices)), keys), len(indices))
-    assert padded == len(indices)
-    return nums, keys
-
-
 def _per_draw(tn, st, theta, segment=None, adjoint=None):
-    """(J, G): per-draw costs and flat gradients from the batch program (``adjoint``: the step's
-    reverse mode, LoopConfig.adjoint)."""
-    p = st.plan
-    nums, keys = _inputs(tn, st)
-    seg = optimizer.gradient_segment(st, len(keys)) if segment is None else segment  # the tuner's program
-    cfg = p.config if adjoint is None else dataclasses.replace(p.config, adjoint=adjoint)
-    J, _, g = objective.batch_value_and_grad(cfg, seg, tn.space, st.weights, theta, p.params, p.basis,
-                                             nums, keys)
-    G = np.concatenate([np.asarray(g[k]).reshape(len(J), -1) for k in tn.space.names], axis=1)
-    return np.asarray(J), G
+    """(J, G): per-draw costs and their flat gradients (a row per draw, the gains' columns in
+    ``tn.space.names`` order) from the tuner's batch program (conftest.tuner_gradient)."""
+    J, g = tuner_gradient(tn, st, theta, segment, adjoint)
+    return J, np.concatenate([np.asarray(g[k]).reshape(len(J), -1) for k in tn.space.names], axis=1)
 
 
 def test_gradient_matches_central_differences(tiny):
@@ -85,9 +70,7 @@ def test_gradient_matches_central_differences(tiny):
     theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
     J, G = _per_draw(tn, st, theta)
     assert np.all(np.isfinite(G)) and np.all(J > 0)
-    nums, keys = _inputs(tn, st)
-    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
-                                                        nums, keys)[0])
+    value = tuner_value(tn, st)
     # h = 1e-5 in log-gain. Truncation is ~1e-10 relative; J's round-off (~1e-12 absolute,
     # measured) makes the differences good to ~1e-7 absolute. The contact switch is an event: the
     # gradient is the pathwise one with the switch step held (docs/tuning.md), and differences
@@ -133,7 +116,7 @@ def test_perturbed_state_of_the_tuned_gains(tiny):
     not the measured p(0), the nominal surface or the step counter."""
     tn, st = tiny
     p = st.plan
-    nums, keys = _inputs(tn, st)
+    nums, keys = tuner_batch(st)
     draw = block.make_draw(p.config, p.basis, jax.tree_util.tree_map(lambda x: x[0], nums), keys[0])
     state = rollout.select(p.config).init(p.config, p.params, draw)
     gains = [jax.tree_util.keystr(k).startswith(".gains") for k, _ in jax.tree_util.tree_flatten_with_path(p.params)[0]]
@@ -167,7 +150,7 @@ def test_gradient_memory_picks_the_checkpointing(tiny):
     gradient_memory_gb."""
     tn, st = tiny
     p = st.plan
-    nums, keys = _inputs(tn, st)
+    nums, keys = tuner_batch(st)
     one = jax.tree_util.tree_map(lambda x: x[0], nums)
     draw = block.make_draw(p.config, p.basis, one, keys[0])
     state = jax.eval_shape(lambda: rollout.select(p.config).init(p.config, p.params, draw))
@@ -240,7 +223,7 @@ def test_batch_gradient_is_the_mean_of_per_draw_gradients(tiny):
     theta = gain_space.initial(tn.space, p.dtype)
     J, G = _per_draw(tn, st, theta)
     bg = objective.combine(J, np.zeros(len(J), np.int32), G, "mean", 0.9)
-    nums, keys = _inputs(tn, st)
+    nums, keys = tuner_batch(st)
 
     def mean_loss(th):
         J, _ = objective._batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis, nums, keys)
@@ -806,9 +789,7 @@ def test_cascade_gains_gradient_matches_central_differences(plant):
     p = st.plan
     theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
     J, G = _per_draw(tn, st, theta)
-    nums, keys = _inputs(tn, st)
-    value = lambda th: np.asarray(objective.batch_value(p.config, 1, tn.space, st.weights, th, p.params, p.basis,
-                                                        nums, keys)[0])
+    value = tuner_value(tn, st)
     h = 1e-5
     for col, k in enumerate(tn.space.names):
         fd = (value({**theta, k: theta[k] + h}) - value({**theta, k: theta[k] - h})) / (2 * h)
@@ -834,14 +815,8 @@ def test_cascade_gains_directional_derivative_matches_central_differences(x64):
                                                                   "dtype": "float64"},
                        "scenario": {"gap": 0.0003}, "metrics": {"cost_start": 0.0}, "task": {"start": "step"},
                        "tune": {"gains": ["K_d", "Lambda_d", "Gamma_d"], "per_axis": False, "batch": 2}})
-    st = tune.setup_of(tn)
-    p = st.plan
-    theta = {k: v + 0.05 for k, v in gain_space.initial(tn.space, p.dtype).items()}
-    nums, keys, _ = block.numbers_for(st.train, p, np.arange(1))
-    one = jax.tree_util.tree_map(lambda x: x[0], block.batched(p, nums, 1))
-
-    def J(th):
-        return objective.draw_loss(p.config, 0, tn.space, st.weights, th, p.params, p.basis, one, keys[0])[0]
+    J, theta = one_draw_loss(tn)
+    theta = {k: v + 0.05 for k, v in theta.items()}
     h = 1e-5
     with jax.disable_jit():
         J0, dJ = jax.jvp(J, (theta,), ({k: jnp.ones_like(v) for k, v in theta.items()},))
