@@ -30,6 +30,9 @@ An env-step is one time step of one draw. Schemes:
 
 The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
 value, so one compile serves the pilot and every repeat.
+
+``--roofline`` and ``--profile`` (:mod:`jaxhybrid.app.roofline`): the machine's roofs, each step
+scheme's XLA cost per env-step and ``roofline.png``; its kernels by time in ``kernels.csv``.
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ from ..loop import cascade, devices, rollout, scenario
 from ..plants.contact import no_contact
 from ..sweep import block
 from . import config, run_folder
+from . import roofline as roofline_cost
 
 SCHEMES = ("kinematic", "plant-chain", "cascade-chain", "plant-mjx", "cascade-mjx", "sweep-block", "tune-grad",
            "tune-grad-chain", "tune-step", "tune-cmaes", "queue")
@@ -197,7 +201,10 @@ def bench_tune_cmaes(dtype: str, batch: int, repeats: int = 3) -> dict:
 
 
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
-                scheme: str = "kinematic") -> dict:
+                scheme: str = "kinematic", roofline: bool = False, profile: bool = False) -> dict:
+    """One scheme at one batch and dtype. ``roofline`` (the step schemes: kinematic, plant-*,
+    cascade-*): also XLA's cost of one step (:func:`roofline.step_cost`) and the rates it
+    implies; ``profile``: also the step program's kernels by time (:func:`roofline.top_kernels`)."""
     if scheme == "sweep-block":
         return bench_sweep_block(dtype, batch, repeats)
     if scheme == "tune-cmaes":
@@ -246,9 +253,22 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     med = statistics.median(times)
     n_dev = len(jax.devices()) if batch % len(jax.devices()) == 0 else 1
     integ = lc.integrator if plant == "kinematic" else f"sampled+mj_step({lc.plant_integrator})"
-    return {"scheme": scheme, "integrator": integ, "dt": lc.dt, "dtype": dtype, "batch": batch, "devices": n_dev,
-            "env_steps_per_s": batch * n / med, "compile_s": compile_s, "steps_per_repeat": n,
-            "repeats": repeats, "median_s": med, "times_s": times}
+    out = {"scheme": scheme, "integrator": integ, "dt": lc.dt, "dtype": dtype, "batch": batch, "devices": n_dev,
+           "env_steps_per_s": batch * n / med, "compile_s": compile_s, "steps_per_repeat": n,
+           "repeats": repeats, "median_s": med, "times_s": times}
+    if roofline:  # one device's step: its share of the batch
+        shard = lambda t: jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct((batch // n_dev,) + x.shape[1:], x.dtype), t)
+        out.update(roofline_cost.step_cost(jax.jit(vstep).lower(shard(draws), shard(state)).compile(),
+                                           batch // n_dev))
+        out["gflops_s"] = out["flops_per_env_step"] * out["env_steps_per_s"] / 1e9
+        out["gbytes_s"] = out["bytes_per_env_step"] * out["env_steps_per_s"] / 1e9
+    if profile:
+        k = min(n, 20)
+        text = run.lower(draws, state, k).compile().as_text()
+        out["top_kernels"], totals = roofline_cost.top_kernels(lambda: run(draws, state, k), text, k)
+        out.update(totals)
+    return out
 
 
 def bench_queue(folder: Path, repeats: int = 3) -> dict:
@@ -293,6 +313,55 @@ def bench_queue(folder: Path, repeats: int = 3) -> dict:
             "repeats": repeats}
 
 
+def _kernels_csv(records) -> str:
+    """kernels.csv: one row per kernel of each profiled record (:func:`roofline.top_kernels`)."""
+    import csv
+    import io
+    buf = io.StringIO()
+    cols = ["robot", "scheme", "dtype", "batch", "rank", "kernel", "op_name", "traced_us_per_step", "share",
+            "calls_per_step"]
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in records:
+        for i, k in enumerate(r.get("top_kernels", []), 1):
+            w.writerow([r.get("robot"), r["scheme"], r["dtype"], r["batch"], i, k["kernel"], k["op_name"],
+                        f"{k['traced_us']:.4g}", f"{k['share']:.4g}", f"{k['calls']:.4g}"])
+    return buf.getvalue()
+
+
+def roofline_figure(records):
+    """The roofline: GFLOP/s against arithmetic intensity (flops per byte its kernels move), the
+    machine's roofs (per dtype: the multiply-add roof and the L2, L3 and memory slopes) and each
+    costed record as a point."""
+    import matplotlib.pyplot as plt
+
+    from .figures import _RC
+    with plt.rc_context(_RC):
+        fig, ax = plt.subplots(figsize=(6.0, 4.2))
+        roofs = [r for r in records if r["scheme"] == "roofline"]
+        points = [r for r in records if "gflops_s" in r]
+        intensity = [r["flops_per_env_step"] / r["bytes_per_env_step"] for r in points if r["bytes_per_env_step"]]
+        lo, hi = min(intensity + [0.05]) / 4, max(intensity + [50.0]) * 4
+        xs = np.geomspace(lo, hi, 200)
+        for roof, style in zip(roofs, ["-", "--"]):
+            for level, color in (("l2", "0.15"), ("l3", "0.45"), ("dram", "0.7")):  # roofs in greys
+                bw = roof[f"{level}_gbytes_s"]
+                peak = roof["dot_gflops_s"]
+                ax.plot(xs, np.minimum(peak, bw * xs), style, color=color, lw=1.0,
+                        label=f"{roof['dtype']}: {level.upper()} {bw:.0f} GB/s, roof {peak:.0f} GFLOP/s")
+        for r in points:
+            ai = r["flops_per_env_step"] / r["bytes_per_env_step"]
+            ax.plot(ai, r["gflops_s"], "o" if r["dtype"] == "float32" else "s", ms=5,
+                    label=f"{r['scheme']} {r['dtype']} batch {r['batch']}: {r['gflops_s']:.1f} GFLOP/s")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("arithmetic intensity [flop / byte moved by the kernels]")
+        ax.set_ylabel("GFLOP/s (XLA's flop count)")
+        ax.set_title(f"Roofline: {len(points)} costed programs, {roofs[0]['devices'] if roofs else '?'} devices")
+        ax.legend(fontsize=6, loc="lower right")
+    return fig
+
+
 def check_request(batches, repeats: int, seconds: float, schemes, robot: str | None) -> tuple:
     """The schemes a bench request times (None: all that apply to ``robot``), after its flags'
     rules: ConfigError naming the flag, before any work."""
@@ -318,9 +387,13 @@ def check_request(batches, repeats: int, seconds: float, schemes, robot: str | N
 
 
 def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float64"), repeats=3,
-          seconds=1.0, schemes=None, log=print, robot: str | None = None) -> list[dict]:
+          seconds=1.0, schemes=None, log=print, robot: str | None = None, roofline: bool = False,
+          profile: bool = False) -> list[dict]:
     """``robot``: robot.model of the kinematic and plant/cascade schemes (None: the paper's arm);
-    ``schemes``: None, every scheme that applies to it (:func:`check_request`)."""
+    ``schemes``: None, every scheme that applies to it (:func:`check_request`). ``roofline``: the
+    machine's roofs per dtype first (a "roofline" record, :func:`roofline.ceilings`), each step
+    scheme's cost per env-step, and ``roofline.png``; ``profile``: each step scheme's kernels by
+    time in its record and in ``kernels.csv``."""
     schemes = check_request(batches, repeats, seconds, schemes, robot)
     over = None if robot is None else {"robot": {"model": robot}}
     out = Path(out_dir)
@@ -329,12 +402,14 @@ def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float
     set_compile_cache("off")  # bench times compiles: it never reads the persistent cache
     try:
         with run_folder.claim(out, "bench"):  # a bench folder, locked until the bench ends
-            return _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over)
+            return _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over, roofline,
+                                      profile)
     finally:
         set_compile_cache(kept)
 
 
-def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over) -> list[dict]:
+def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over, roofline=False,
+                   profile=False) -> list[dict]:
     info = machine()
     records = []
     # All float32 points first: the first float64 point turns x64 on for the process.
@@ -347,15 +422,30 @@ def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, 
             f"{r['first_list_ms']:.1f} ms; a queue round, by name: {r['round_list_ms']:.2f} ms) ({out})")
         write_text(out / "bench.json", json.dumps(records, indent=2))
     for dtype in sorted(dtypes, key=lambda d: d != "float32"):
+        if roofline:
+            if dtype == "float64":
+                jax.config.update("jax_enable_x64", True)  # as the first float64 point would
+            r = {**roofline_cost.ceilings(dtype, seconds=min(seconds, 0.3), repeats=repeats), "machine": info}
+            records.append(r)
+            log(f"roofline  {dtype}: {r['dot_gflops_s']:.1f} GFLOP/s (matrix product), streaming "
+                f"L2 {r['l2_gbytes_s']:.1f}, L3 {r['l3_gbytes_s']:.1f}, memory {r['dram_gbytes_s']:.1f} GB/s, "
+                f"{r['kernel_us']:.2f} us per kernel, {r['devices']} devices")
         for scheme in (x for x in schemes if x != "queue"):
             for b in batches:
-                r = bench_point(dtype, b, repeats, seconds, overrides=over, scheme=scheme)
+                step_scheme = scheme in ROBOT_SCHEMES
+                r = bench_point(dtype, b, repeats, seconds, overrides=over, scheme=scheme,
+                                roofline=roofline and step_scheme, profile=profile and step_scheme)
                 r["robot"] = robot or "paper"
                 r["machine"] = info
                 records.append(r)
                 extra = (f", {r['grad_over_forward']:.1f}x the forward pass" if "grad_over_forward" in r else
                          f", {r['speedup_over_per_candidate']:.2f}x one batch per candidate"
                          if "speedup_over_per_candidate" in r else "")
+                if "gflops_s" in r:
+                    extra += (f"; {r['flops_per_env_step']:,.0f} flops and {r['bytes_per_env_step']:,.0f} bytes per "
+                              f"env-step: {r['gflops_s']:.1f} GFLOP/s, {r['gbytes_s']:.1f} GB/s")
+                if "kernels_per_step" in r:
+                    extra += f"; {r['kernels_per_step']:,.0f} kernels per step"
                 log(f"{robot or 'paper':6s} {scheme:13s}  {dtype}  batch {b:5d}: "
                     f"{r['env_steps_per_s']:12,.0f} env-steps/s  "
                     f"(compile {r['compile_s']:.1f} s, median of {repeats} x {r['steps_per_repeat']} steps{extra})")
@@ -363,5 +453,10 @@ def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, 
                 # what it measured
                 write_text(out / "bench.json", json.dumps(records, indent=2))
     write_text(out / "bench.json", json.dumps(records, indent=2))
+    if profile:
+        write_text(out / "kernels.csv", _kernels_csv(records))
+    if roofline:
+        from .figures import save
+        save(roofline_figure(records), out, "roofline.png")
     log(f"wrote {out / 'bench.json'}  ({info['cpu']}, {info['cores']} cores, jax {info['jax']})")
     return records

@@ -98,6 +98,12 @@ def _add_bench(sub):
     p.add_argument("--schemes", nargs="+", default=None, metavar="SCHEME",
                    help="subset of: kinematic plant-chain cascade-chain plant-mjx cascade-mjx sweep-block tune-grad "
                         "tune-grad-chain tune-step tune-cmaes queue (default: all)")
+    p.add_argument("--roofline", action="store_true",
+                   help="also measure this machine's roofs (multiply-add GFLOP/s; L2, L3 and memory GB/s) per dtype, "
+                        "each kinematic, plant and cascade scheme's XLA cost per env-step, and write roofline.png")
+    p.add_argument("--profile", action="store_true",
+                   help="also trace each kinematic, plant and cascade scheme's step program (jax.profiler) and "
+                        "write its kernels by time to kernels.csv")
 
 
 def _add_sweep(sub):
@@ -587,7 +593,7 @@ def _dispatch(args) -> int:
     if args.command == "bench":
         from .bench import bench
         bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
-              schemes=args.schemes, robot=args.robot)
+              schemes=args.schemes, robot=args.robot, roofline=args.roofline, profile=args.profile)
         return 0
     if args.command == "sweep":
         return _sweep(args)
