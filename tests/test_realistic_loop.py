@@ -27,7 +27,10 @@ def _build(*overrides):
 def test_the_ideal_realistic_loop_is_the_euler_loop_bit_for_bit():
     """Period = dt, no delay, no lag, an ideal sensor: the realistic loop's step is the kinematic
     loop's explicit-Euler step, as users get it (float32), with sensor noise and friction on:
-    every metric, the series and the whole trajectory equal to the bit."""
+    every metric and the series equal to the bit, and the whole trajectory with the guard per step
+    (integrator.guard = "step"). With the default guard per record period the two record programs
+    fuse their force terms differently: 1-ulp differences in a few recorded forces, which the
+    compliance adaptation carries into k_hat_s (docs/performance.md, the guard once per period)."""
     cfg = config.resolve(SHORT, {"integrator": {"method": "euler"},
                                  "scenario": {"force_noise_std": 0.01, "friction": 0.2}})
     lc, params, draw = scenario.build(cfg)
@@ -39,7 +42,8 @@ def test_the_ideal_realistic_loop_is_the_euler_loop_bit_for_bit():
     assert np.isfinite(np.asarray(sa.t_contact_s)), "the run must reach contact to test the force loop"
     same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b, equal_nan=True)), (sa, xa), (sb, xb))
     assert all(jax.tree_util.tree_leaves(same)), same
-    traj = lambda c: jax.jit(lambda p, d: rollout.rollout(c, p, d)[1])(params, draw)
+    traj = lambda c: jax.jit(lambda p, d: rollout.rollout(dataclasses.replace(c, guard="step"), p, d)[1])(params,
+                                                                                                        draw)
     ra, rb = traj(lc), traj(lr)
     for name in ("theta", "f", "f_n", "a_hat", "k_hat_s", "e_p", "e_q"):
         np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)

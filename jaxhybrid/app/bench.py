@@ -28,8 +28,11 @@ An env-step is one time step of one draw. Schemes:
   the default CVaR_0.9: the forward pass of the batch, then the gradients of its tail), against
   the forward pass alone; ``env_steps_per_s`` counts the batch's env-steps.
 
-The timed program is ``vmap(step)`` inside a ``fori_loop`` whose trip count is a runtime
-value, so one compile serves the pilot and every repeat.
+The timed program of the kinematic and cascade schemes is ``vmap`` of the rollout's record period
+(:func:`jaxhybrid.loop.rollout.record_period`: the probe with sigma_min(J_hat), ``record_every``
+steps and the non-finite guard, as every forward run executes them; ``--guard step`` times the
+guard per step), that of the plant schemes ``vmap(step)``, each inside a ``fori_loop`` whose trip
+count is a runtime value, so one compile serves the pilot and every repeat.
 
 ``--roofline`` and ``--profile`` (:mod:`jaxhybrid.app.roofline`): the machine's roofs, each step
 scheme's XLA cost per env-step and ``roofline.png``; its kernels by time in ``kernels.csv``.
@@ -49,6 +52,7 @@ from .. import provenance
 from ..errors import ConfigError
 from ..files import write_text
 from ..loop import cascade, devices, rollout, scenario
+from ..loop.base import GUARDS
 from ..plants.contact import no_contact
 from ..sweep import block
 from . import config, run_folder
@@ -116,10 +120,10 @@ def paired_ratio(times, reference_times) -> float:
     return statistics.median(t / r for t, r in zip(times, reference_times, strict=True))
 
 
-def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
+def bench_sweep_block(dtype: str, batch: int, repeats: int = 3, guard: str = "period") -> dict:
     """The sweep's block program on one device: ``batch`` distinct draws, 2 s of simulated time."""
     from . import sweep
-    sweep_case = sweep.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+    sweep_case = sweep.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S, "guard": guard},
                                 "sweep": {"block": batch, "draws": batch}})
     plan = block.plan(sweep_case)
     nums, keys, _ = block.numbers_for(sweep_case, plan, np.arange(batch))
@@ -131,7 +135,7 @@ def bench_sweep_block(dtype: str, batch: int, repeats: int = 3) -> dict:
     n = plan.config.n_steps
     return {"scheme": "sweep-block", "integrator": plan.config.integrator, "dt": plan.config.dt, "dtype": dtype,
             "batch": batch, "devices": 1, "env_steps_per_s": batch * n / med, "compile_s": compile_s,
-            "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times}
+            "steps_per_repeat": n, "repeats": repeats, "median_s": med, "times_s": times, "guard": guard}
 
 
 def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tune-grad") -> dict:
@@ -169,14 +173,14 @@ def bench_tune_grad(dtype: str, batch: int, repeats: int = 3, scheme: str = "tun
             "gradient_segment": seg}
 
 
-def bench_tune_cmaes(dtype: str, batch: int, repeats: int = 3) -> dict:
+def bench_tune_cmaes(dtype: str, batch: int, repeats: int = 3, guard: str = "period") -> dict:
     """One CMA-ES generation's evaluation (the default population of the paper's tuned entries,
     ``batch`` training draws, 2 s): as the tuner runs it (calls of population_block candidates x
     the draws, one per device at once) against one forward batch per candidate (jaxhybrid 0.3's
     way), interleaved."""
     from ..tune import cmaes, gain_space, optimizer
     from . import tune
-    tune_case = tune.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S},
+    tune_case = tune.resolve({"integrator": {"dtype": dtype, "duration": SWEEP_BLOCK_HORIZON_S, "guard": guard},
                               "tune": {"batch": batch, "method": "cmaes"}})
     setup = tune.setup_of(tune_case)
     lam = cmaes.popsize(tune_case.settings, tune_case.space.size())
@@ -197,22 +201,25 @@ def bench_tune_cmaes(dtype: str, batch: int, repeats: int = 3) -> dict:
             "per_candidate_env_steps_per_s": lam * batch * n / old,
             "speedup_over_per_candidate": paired_ratio(old_times, times), "compile_s": compile_s,
             "per_candidate_compile_s": old_compile, "steps_per_repeat": n, "repeats": repeats, "median_s": med,
-            "times_s": times, "per_candidate_median_s": old, "per_candidate_times_s": old_times}
+            "times_s": times, "per_candidate_median_s": old, "per_candidate_times_s": old_times, "guard": guard}
 
 
 def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, overrides=None,
-                scheme: str = "kinematic", roofline: bool = False, profile: bool = False) -> dict:
+                scheme: str = "kinematic", roofline: bool = False, profile: bool = False,
+                guard: str = "period") -> dict:
     """One scheme at one batch and dtype. ``roofline`` (the step schemes: kinematic, plant-*,
     cascade-*): also XLA's cost of one step (:func:`roofline.step_cost`) and the rates it
-    implies; ``profile``: also the step program's kernels by time (:func:`roofline.top_kernels`)."""
+    implies; ``profile``: also the step program's kernels by time (:func:`roofline.top_kernels`).
+    ``guard``: integrator.guard of the loop, sweep-block and tune-cmaes schemes (the tuner's
+    gradients guard every step whatever it says)."""
     if scheme == "sweep-block":
-        return bench_sweep_block(dtype, batch, repeats)
+        return bench_sweep_block(dtype, batch, repeats, guard)
     if scheme == "tune-cmaes":
-        return bench_tune_cmaes(dtype, batch, repeats)
+        return bench_tune_cmaes(dtype, batch, repeats, guard)
     if scheme.startswith("tune-"):
         return bench_tune_grad(dtype, batch, repeats, scheme)
     plant = "kinematic" if scheme == "kinematic" else scheme.split("-")[1]
-    cfg = config.resolve(overrides, {"integrator": {"dtype": dtype}, "plant": {"kind": plant}})
+    cfg = config.resolve(overrides, {"integrator": {"dtype": dtype, "guard": guard}, "plant": {"kind": plant}})
     lc, params, draw = scenario.build(cfg)
     draws = _batched(draw, batch)
     # Spread the draws a little so no two lanes are identical.
@@ -221,12 +228,14 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     if plant != "kinematic":  # and the masses, so per-draw dynamics are exercised
         draws = draws._replace(truth=draws.truth._replace(masses=draws.truth.masses * scale[:, None]))
     draws, _ = devices.shard_batch(draws, batch) if batch % len(jax.devices()) == 0 else (draws, batch)
+    per = 1  # env-steps of one timed iteration: a plant step, or a loop's record period
     if scheme.startswith("plant-"):
         init_one, step_one = _plant_only(lc, params)
     else:
         loop = rollout.select(lc)
         init_one = lambda d: loop.init(lc, params, d)
-        step_one = lambda d, s: loop.step(lc, params, d, s)
+        step_one = lambda d, s: rollout.record_period(lc, params, d, "probe")(s, None)[0]
+        per = lc.record_every
     init = jax.jit(jax.vmap(init_one))
     vstep = jax.vmap(step_one)
 
@@ -244,7 +253,7 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     t0 = time.perf_counter()
     jax.block_until_ready(run(draws, state, pilot))
     per_step = (time.perf_counter() - t0) / pilot
-    n = max(5, min(lc.n_steps, int(seconds / max(per_step, 1e-9))))
+    n = max(5, min(lc.n_steps // per, int(seconds / max(per_step, 1e-9))))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -254,19 +263,19 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     n_dev = len(jax.devices()) if batch % len(jax.devices()) == 0 else 1
     integ = lc.integrator if plant == "kinematic" else f"sampled+mj_step({lc.plant_integrator})"
     out = {"scheme": scheme, "integrator": integ, "dt": lc.dt, "dtype": dtype, "batch": batch, "devices": n_dev,
-           "env_steps_per_s": batch * n / med, "compile_s": compile_s, "steps_per_repeat": n,
-           "repeats": repeats, "median_s": med, "times_s": times}
+           "env_steps_per_s": batch * n * per / med, "compile_s": compile_s, "steps_per_repeat": n * per,
+           "repeats": repeats, "median_s": med, "times_s": times, "guard": lc.guard}
     if roofline:  # one device's step: its share of the batch
         shard = lambda t: jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct((batch // n_dev,) + x.shape[1:], x.dtype), t)
         out.update(roofline_cost.step_cost(jax.jit(vstep).lower(shard(draws), shard(state)).compile(),
-                                           batch // n_dev))
+                                           batch // n_dev * per))
         out["gflops_s"] = out["flops_per_env_step"] * out["env_steps_per_s"] / 1e9
         out["gbytes_s"] = out["bytes_per_env_step"] * out["env_steps_per_s"] / 1e9
     if profile:
-        k = min(n, 20)
+        k = max(1, min(n, 20 // per))
         text = run.lower(draws, state, k).compile().as_text()
-        out["top_kernels"], totals = roofline_cost.top_kernels(lambda: run(draws, state, k), text, k)
+        out["top_kernels"], totals = roofline_cost.top_kernels(lambda: run(draws, state, k), text, k * per)
         out.update(totals)
     return out
 
@@ -388,13 +397,15 @@ def check_request(batches, repeats: int, seconds: float, schemes, robot: str | N
 
 def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float64"), repeats=3,
           seconds=1.0, schemes=None, log=print, robot: str | None = None, roofline: bool = False,
-          profile: bool = False) -> list[dict]:
+          profile: bool = False, guard: str = "period") -> list[dict]:
     """``robot``: robot.model of the kinematic and plant/cascade schemes (None: the paper's arm);
     ``schemes``: None, every scheme that applies to it (:func:`check_request`). ``roofline``: the
     machine's roofs per dtype first (a "roofline" record, :func:`roofline.ceilings`), each step
     scheme's cost per env-step, and ``roofline.png``; ``profile``: each step scheme's kernels by
-    time in its record and in ``kernels.csv``."""
+    time in its record and in ``kernels.csv``. ``guard``: integrator.guard (:func:`bench_point`)."""
     schemes = check_request(batches, repeats, seconds, schemes, robot)
+    if guard not in GUARDS:
+        raise ConfigError(f"--guard {guard!r}: allowed: {', '.join(GUARDS)}", field="--guard")
     over = None if robot is None else {"robot": {"model": robot}}
     out = Path(out_dir)
     from .xla_flags import compile_cache_setting, set_compile_cache
@@ -403,13 +414,13 @@ def bench(out_dir="runs/bench", batches=(1, 64, 1024), dtypes=("float32", "float
     try:
         with run_folder.claim(out, "bench"):  # a bench folder, locked until the bench ends
             return _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over, roofline,
-                                      profile)
+                                  profile, guard)
     finally:
         set_compile_cache(kept)
 
 
 def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, over, roofline=False,
-                   profile=False) -> list[dict]:
+                   profile=False, guard="period") -> list[dict]:
     info = machine()
     records = []
     # All float32 points first: the first float64 point turns x64 on for the process.
@@ -434,7 +445,7 @@ def _bench_claimed(out, batches, dtypes, repeats, seconds, schemes, log, robot, 
             for b in batches:
                 step_scheme = scheme in ROBOT_SCHEMES
                 r = bench_point(dtype, b, repeats, seconds, overrides=over, scheme=scheme,
-                                roofline=roofline and step_scheme, profile=profile and step_scheme)
+                                roofline=roofline and step_scheme, profile=profile and step_scheme, guard=guard)
                 r["robot"] = robot or "paper"
                 r["machine"] = info
                 records.append(r)

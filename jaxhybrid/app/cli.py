@@ -104,6 +104,9 @@ def _add_bench(sub):
     p.add_argument("--profile", action="store_true",
                    help="also trace each kinematic, plant and cascade scheme's step program (jax.profiler) and "
                         "write its kernels by time to kernels.csv")
+    p.add_argument("--guard", default="period",
+                   help="period or step: integrator.guard of the loop, sweep-block and tune-cmaes schemes: the "
+                        "non-finite guard once per record period (default) or every step")
 
 
 def _add_sweep(sub):
@@ -593,7 +596,8 @@ def _dispatch(args) -> int:
     if args.command == "bench":
         from .bench import bench
         bench(args.out, batches=args.batches, dtypes=args.dtypes, repeats=args.repeats, seconds=args.seconds,
-              schemes=args.schemes, robot=args.robot, roofline=args.roofline, profile=args.profile)
+              schemes=args.schemes, robot=args.robot, roofline=args.roofline, profile=args.profile,
+              guard=args.guard)
         return 0
     if args.command == "sweep":
         return _sweep(args)

@@ -69,6 +69,8 @@ class LoopConfig:
     max_delay: int = 0            # the delay line's length - 1 [control periods] (loop.sampling)
     joint_friction: bool = False  # dynamic plants: step the draw's joint damping and Coulomb friction
                                   # (DynamicTruth.joint, plants.friction); False: the model's damping
+    guard: str = "period"         # the non-finite guard (step_guarded): "period" once per record period
+                                  # (the forward programs), "step" every step (always, when differentiable)
 
     @property
     def robot(self):
@@ -166,6 +168,45 @@ def select_tree(c, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), new, old)
 
 
+GUARDS = ("period", "step")  # LoopConfig.guard
+
+
+def step_guarded(config: LoopConfig) -> bool:
+    """Whether the non-finite guard acts every step (:func:`step_ok`): the differentiable programs
+    (a held step keeps NaN out of the reverse pass, where a later select would not) and
+    ``config.guard == "step"``; otherwise once per record period (:func:`period_guard`), which
+    spares the step a select on every state leaf (docs/performance.md)."""
+    return config.differentiable or config.guard == "step"
+
+
+def step_ok(config: LoopConfig, acc, new):
+    """The per-step non-finite guard: whether a step's new state (``new``: the leaves the loop
+    guards) is finite and the draw had not failed before. ``True`` (a Python constant: no select
+    compiled) where the record period guards instead (:func:`step_guarded`)."""
+    if not step_guarded(config):
+        return True
+    return metrics.all_finite(new) & ~metrics.failed(acc, metrics.NON_FINITE)
+
+
+def keep(ok, new, old):
+    """``new`` where ``ok`` (:func:`step_ok`), else ``old``, leaf by leaf; ``new`` itself where
+    ``ok`` is the constant True."""
+    return new if ok is True else select_tree(ok, new, old)
+
+
+def period_guard(config: LoopConfig, guarded: Callable, start, end):
+    """The non-finite guard of one record period (the forward programs, :func:`step_guarded`): a
+    draw whose state at the period's end is not finite (``guarded(state)``: the leaves its loop
+    guards), or that had failed before, is held at the period's ``start`` state with its step
+    count advanced and NON_FINITE flagged; from then on every period ends where it started.
+    Where the step guards itself, ``end`` unchanged."""
+    if step_guarded(config):
+        return end
+    ok = metrics.all_finite(guarded(end)) & ~metrics.failed(start.acc, metrics.NON_FINITE)
+    held = start._replace(k=end.k, acc=start.acc._replace(flags=start.acc.flags | metrics.NON_FINITE))
+    return select_tree(ok, end, held)
+
+
 def rate_limited(config: LoopConfig, theta_dot):
     """(theta_dot clipped to the rated speeds, whether one is at or above its speed); the rates
     unchanged and None without rated speeds (``config.rate_limit``)."""
@@ -213,7 +254,8 @@ class Loop(NamedTuple):
     * ``step(config, params, draw, state) -> state``: one time step dt;
     * ``record(config, params, draw, state) -> Record``: the signals at the state;
     * ``probe(config, params, draw, state) -> Probe``: the estimates and sigma_min(J_hat) only;
-    * ``estimates(state) -> ControllerODE``: the kinematic controller's ODE state (a_hat_k, phi_hat).
+    * ``estimates(state) -> ControllerODE``: the kinematic controller's ODE state (a_hat_k, phi_hat);
+    * ``guarded(state)``: the state leaves the non-finite guard checks.
 
     Each state is a NamedTuple with ``acc`` (the metrics' accumulators) and ``k`` (the step)."""
 
@@ -227,3 +269,5 @@ class Loop(NamedTuple):
     step_with_slopes: Callable[..., Any] | None = None  # (config, params, draw, state) -> (state, K): the step
                                                          # and what its reverse mode takes
     step_vjp: Callable[..., Any] | None = None  # (config, params, draw, state, K, ct) -> (params_bar, state_bar)
+    guarded: Callable[[Any], Any] | None = None  # state -> the leaves the non-finite guard checks
+                                                 # (step_ok, period_guard): the plant's and the controller's

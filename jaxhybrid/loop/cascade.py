@@ -30,8 +30,8 @@ from ..plants import dynamic
 from ..plants.base import Plant
 from ..plants.contact import filter_gain, sensor_reading
 from . import metrics, sampling
-from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, probe_from, range_margin,
-                   rate_limited, rate_load, select_tree, step_start)
+from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, keep, make_record, probe_from, range_margin,
+                   rate_limited, rate_load, select_tree, step_ok, step_start)
 
 
 class LoopState(NamedTuple):
@@ -106,12 +106,10 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
         tau = sampling.applied(line, d)
     ps_new = pl.step(draw.truth, ps, tau, contact, config.dt)
 
-    ok = metrics.all_finite((ps_new.q, ps_new.qd, cs_new.kin.ode, cs_new.dyn)) \
-        & ~metrics.failed(state.acc, metrics.NON_FINITE)
-    keep = lambda new, old: select_tree(ok, new, old)
-    ps_new = keep(ps_new, ps)
-    cs_new = cs_new._replace(kin=cs_new.kin._replace(ode=keep(cs_new.kin.ode, cs.kin.ode)),
-                             dyn=keep(cs_new.dyn, cs.dyn))
+    ok = step_ok(config, state.acc, (ps_new.q, ps_new.qd, cs_new.kin.ode, cs_new.dyn))
+    ps_new = keep(ok, ps_new, ps)
+    cs_new = cs_new._replace(kin=cs_new.kin._replace(ode=keep(ok, cs_new.kin.ode, cs.kin.ode)),
+                             dyn=keep(ok, cs_new.dyn, cs.dyn))
     sigma_norm = metrics.norm(out.sigma)  # a zero derivative at sigma = 0 (a law at rest commands u = 0)
     acc = metrics.update(config, params.settings, state.acc, t, cs.kin, switched, contact, out.kin, ok,
                          sigma_norm=sigma_norm, tau_abs_max=jnp.max(jnp.abs(tau)),
@@ -121,7 +119,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
                          range_margin=range_margin(config, meas.theta),
                          load=_load(config, params, tau, meas.theta_dot))
     if config.realistic:
-        return LoopState(ps_new, cs_new, state.k + 1, acc, keep(line, state.line), meas.f)
+        return LoopState(ps_new, cs_new, state.k + 1, acc, keep(ok, line, state.line), meas.f)
     return LoopState(ps_new, cs_new, state.k + 1, acc)
 
 
@@ -153,4 +151,9 @@ def estimates(state: LoopState):
     return state.ctrl.kin.ode
 
 
-LOOP = Loop(init, step, record, probe, estimates)
+def guarded(state: LoopState):
+    """The leaves the non-finite guard checks: the joints' q and qd and the controller's state."""
+    return state.plant.q, state.plant.qd, state.ctrl.kin.ode, state.ctrl.dyn
+
+
+LOOP = Loop(init, step, record, probe, estimates, guarded=guarded)

@@ -17,8 +17,8 @@ import numpy as np
 from ..control import controller
 from ..plants.kinematic import KinematicPlant, KinematicPlantState
 from . import integrators, metrics
-from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, make_record, probe_from, range_margin,
-                   rate_limited, rate_load, step_start)
+from .base import (Draw, Loop, LoopConfig, Params, Probe, Record, keep, make_record, probe_from, range_margin,
+                   rate_limited, rate_load, step_ok, step_start)
 
 
 
@@ -66,9 +66,8 @@ def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps
     ode_new = controller.project(params.settings, ode_new)
     _, contact, out = aux
 
-    ok = metrics.all_finite((theta_new, ode_new)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
-    theta_new = jnp.where(ok, theta_new, ps.theta)
-    ode_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), ode_new, cs.ode)
+    ok = step_ok(config, state.acc, (theta_new, ode_new))
+    theta_new, ode_new = keep(ok, (theta_new, ode_new), (ps.theta, cs.ode))
     u, rate_saturated = rate_limited(config, out.u)  # the rates the plant took at the step's start
     sampled = plant(config).step(draw.truth, ps, u, contact, config.dt)  # the friction direction's v_tool
 
@@ -76,7 +75,7 @@ def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps
                          sigma_norm=jnp.full((), jnp.nan, theta_new.dtype),
                          rate_saturated=rate_saturated, range_margin=range_margin(config, ps.theta),
                          load=rate_load(config, out.u))
-    ps = ps._replace(theta=theta_new, v_tool=jnp.where(ok, sampled.v_tool, ps.v_tool))
+    ps = ps._replace(theta=theta_new, v_tool=keep(ok, sampled.v_tool, ps.v_tool))
     return LoopState(ps, cs._replace(ode=ode_new), state.k + 1, acc)
 
 
@@ -184,4 +183,9 @@ def estimates(state: LoopState) -> controller.ControllerODE:
     return state.ctrl.ode
 
 
-LOOP = Loop(init, step, record, probe, estimates, own_adjoint, step_with_slopes, step_vjp)
+def guarded(state: LoopState):
+    """The leaves the non-finite guard checks: the joint angles and the controller's ODE state."""
+    return state.plant.theta, state.ctrl.ode
+
+
+LOOP = Loop(init, step, record, probe, estimates, own_adjoint, step_with_slopes, step_vjp, guarded)

@@ -30,8 +30,8 @@ from ..control import controller
 from ..plants.contact import filter_gain, sensor_reading
 from ..plants.kinematic import KinematicPlantState
 from . import metrics, sampling
-from .base import (Draw, Loop, LoopConfig, Params, Record, make_record, range_margin, rate_limited, rate_load,
-                   select_tree, step_start)
+from .base import (Draw, Loop, LoopConfig, Params, Record, keep, make_record, range_margin, rate_limited,
+                   rate_load, select_tree, step_ok, step_start)
 from . import kinematic
 from .kinematic import plant
 
@@ -84,14 +84,13 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     ps_new, rate = plant(config).step_lagged(draw.truth, ps, state.rate, u, config.dt)
 
     ode = select_tree(sample, ode, cs.ode)
-    ok = metrics.all_finite((ps_new.theta, rate, ode)) & ~metrics.failed(state.acc, metrics.NON_FINITE)
-    keep = lambda new, old: select_tree(ok, new, old)
+    ok = step_ok(config, state.acc, (ps_new.theta, rate, ode))
     acc = metrics.update(config, params.settings, state.acc, t, cs, switched, contact, out, ok,
                          sigma_norm=jnp.full((), jnp.nan, dtype), rate_saturated=rate_saturated,
                          range_margin=range_margin(config, ps.theta),
                          load=rate_load(config, applied))
-    return LoopState(keep(ps_new, ps), cs._replace(ode=keep(ode, cs.ode)), state.k + 1, acc,
-                     keep(rate, state.rate), keep(line, state.line), meas.f)
+    return LoopState(keep(ok, ps_new, ps), cs._replace(ode=keep(ok, ode, cs.ode)), state.k + 1, acc,
+                     keep(ok, rate, state.rate), keep(ok, line, state.line), meas.f)
 
 
 def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Record:
@@ -105,4 +104,9 @@ def record(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> 
 
 
 # The probe and the estimates read the same fields as the kinematic loop's.
-LOOP = Loop(init, step, record, kinematic.probe, kinematic.estimates)
+def guarded(state: LoopState):
+    """The leaves the non-finite guard checks: the joint angles and rates and the controller's ODE state."""
+    return state.plant.theta, state.rate, state.ctrl.ode
+
+
+LOOP = Loop(init, step, record, kinematic.probe, kinematic.estimates, guarded=guarded)

@@ -19,7 +19,7 @@ from jax.custom_derivatives import custom_vjp_primal_tree_values
 from jax.extend.core import Literal
 
 from . import cascade, devices, integrators, kinematic, metrics, realistic
-from .base import Draw, Loop, LoopConfig, Params
+from .base import Draw, Loop, LoopConfig, Params, period_guard
 
 LOOPS = {"kinematic": kinematic.LOOP, "chain": cascade.LOOP, "mjx": cascade.LOOP}
 
@@ -34,13 +34,14 @@ def select(config: LoopConfig) -> Loop:
 
 def record_period(config: LoopConfig, params: Params, draw: Draw, observe: str = "record"):
     """The scan body of one record period: observe (the loop's ``record`` or ``probe``, both
-    with sigma_min), fold sigma_min(J_hat) into the metrics, then ``record_every`` steps."""
+    with sigma_min), fold sigma_min(J_hat) into the metrics, then ``record_every`` steps, then
+    the non-finite guard (:func:`jaxhybrid.loop.base.period_guard`, where the step has none)."""
     loop = select(config)
 
     def period(state, _):
-        state, obs = observed(config, params, draw, state, observe)
-        state = jax.lax.fori_loop(0, config.record_every, lambda i, s: loop.step(config, params, draw, s), state)
-        return state, obs
+        start, obs = observed(config, params, draw, state, observe)
+        state = jax.lax.fori_loop(0, config.record_every, lambda i, s: loop.step(config, params, draw, s), start)
+        return period_guard(config, loop.guarded, start, state), obs
     return period
 
 
@@ -147,8 +148,9 @@ def _final_scan(config: LoopConfig, params: Params, draw: Draw, state, checkpoin
     step = jax.checkpoint(lambda x: pack(loop.step(config, params, draw, unpack(x))))
 
     def period(x, _):
-        x = pack(observed(config, params, draw, unpack(x), "probe")[0])
-        return jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x), x), None
+        start = observed(config, params, draw, unpack(x), "probe")[0]
+        x = jax.lax.fori_loop(0, config.record_every, lambda i, x: step(x), pack(start))
+        return pack(period_guard(config, loop.guarded, start, unpack(x))), None
     return pack(state), (jax.checkpoint(period) if checkpointed else period), unpack
 
 

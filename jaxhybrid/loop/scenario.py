@@ -241,7 +241,7 @@ def make_config(cfg: dict) -> LoopConfig:
                              robot=robot_of(cfg).robot, approach=tuple(s["approach"]),
                              surface=cfg["surface"]["kind"], task=task_spec(cfg["task"]))
     return LoopConfig(controller=opts, integrator=i["method"], dt=i["dt"], duration=i["duration"],
-                      record_every=i["record_every"], steady_start=m["steady_start"],
+                      record_every=i["record_every"], guard=i["guard"], steady_start=m["steady_start"],
                       settle=m["settle"], min_window=m["min_window"],
                       sensor_noise=s["force_noise_std"] > 0, sigma_singular=m["sigma_singular"],
                       sigma_margin=m["sigma_margin"], cost_start=m["cost_start"],

@@ -16,6 +16,7 @@ from ...control.cascade import REFERENCE_ACCELS
 from ...control.controller import ERROR_FEEDS, ESTIMATORS, FORCE_LAWS, HYBRID_LAWS, IK_MODES
 from ...control.frame import NORMAL_FILTERS
 from ...errors import ConfigError, did_you_mean
+from ...loop.base import GUARDS
 from ...loop.integrators import INTEGRATORS
 from ...plants.dynamic import BACKENDS, PLANT_INTEGRATORS
 from ...plants.dynamic import CONTACTS as PLANT_CONTACTS
@@ -407,6 +408,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "duration": Field(30.0, "horizon T [s]", 0.0, 3600.0, lo_open=True),
         "record_every": Field(10, "record one sample every this many steps", 1, 10**6, kind="int"),
         "dtype": Field("float32", "floating-point precision", choices=DTYPES),
+        "guard": Field("period", "the non-finite guard: 'period' checks the state once per record period and "
+                       "holds a failing draw at that period's start, 'step' checks every step and holds it at "
+                       "its last finite step (the tuner's gradients always do; same results for every draw "
+                       "that stays finite)", choices=GUARDS),
     },
     "metrics": {
         "steady_start": Field(None, "the steady-state window starts here at the earliest [s] (unset: half the "
