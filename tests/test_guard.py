@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import expect_exit_2
 
 from jaxhybrid.app import config
 from jaxhybrid.loop import base, metrics, scenario
@@ -102,3 +103,26 @@ def test_the_differentiable_programs_guard_every_step():
     assert base.step_guarded(dataclasses.replace(lc, guard="step"))
     with pytest.raises(Exception, match="integrator.guard"):
         config.resolve({"integrator": {"guard": "never"}})
+
+
+def test_a_mistyped_bench_guard_is_one_line_before_any_work(capsys, tmp_path, no_compile):
+    expect_exit_2(capsys, ["bench", "--guard", "steps", "--out", str(tmp_path / "b")], "--guard 'steps'",
+                  "period, step")
+    assert not (tmp_path / "b").exists()
+
+
+def test_a_non_finite_draw_has_no_held_out_cost_and_the_others_theirs(no_compile):
+    """Its cost integrals stop where the guard held it: J is NaN, left out of J's aggregates
+    (compare, the tuner's held-out rows) as the metric statistics leave it out."""
+    from jaxhybrid.app import tune
+    from jaxhybrid.tune import objective
+    case = tune.resolve({"integrator": {"duration": 2.0}})
+    cols = {f"m.cost_{k}": np.array([1.0, 2.0, 3.0]) * (i + 1) for i, k in enumerate(metrics.CostIntegrals._fields)}
+    res = {**cols, "m.flags": np.array([0, metrics.NON_FINITE | metrics.CONTACT_LOST, metrics.CONTACT_LOST])}
+    J = tune.draw_costs(case, res)
+    w = objective.CostWeights(**case.weights)
+    for i in (0, 2):
+        c = metrics.CostIntegrals(*(cols[f"m.cost_{k}"][i] for k in metrics.CostIntegrals._fields))
+        assert J[i] == pytest.approx(objective.draw_cost(w, c, 2.0), rel=1e-12)
+    assert np.isnan(J[1])
+    assert objective.aggregate(J, "mean", 0.9) == pytest.approx((J[0] + J[2]) / 2, rel=1e-12)

@@ -208,7 +208,7 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
                 scheme: str = "kinematic", roofline: bool = False, profile: bool = False,
                 guard: str = "period") -> dict:
     """One scheme at one batch and dtype. ``roofline`` (the step schemes: kinematic, plant-*,
-    cascade-*): also XLA's cost of one step (:func:`roofline.step_cost`) and the rates it
+    cascade-*): also XLA's cost of one step alone (:func:`roofline.step_cost`) and the rates it
     implies; ``profile``: also the step program's kernels by time (:func:`roofline.top_kernels`).
     ``guard``: integrator.guard of the loop, sweep-block and tune-cmaes schemes (the tuner's
     gradients guard every step whatever it says)."""
@@ -231,10 +231,12 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     per = 1  # env-steps of one timed iteration: a plant step, or a loop's record period
     if scheme.startswith("plant-"):
         init_one, step_one = _plant_only(lc, params)
+        cost_one = step_one
     else:
         loop = rollout.select(lc)
         init_one = lambda d: loop.init(lc, params, d)
         step_one = lambda d, s: rollout.record_period(lc, params, d, "probe")(s, None)[0]
+        cost_one = lambda d, s: loop.step(lc, params, d, s)  # XLA's cost analysis counts a loop's body once
         per = lc.record_every
     init = jax.jit(jax.vmap(init_one))
     vstep = jax.vmap(step_one)
@@ -268,8 +270,8 @@ def bench_point(dtype: str, batch: int, repeats: int = 3, seconds: float = 1.0, 
     if roofline:  # one device's step: its share of the batch
         shard = lambda t: jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct((batch // n_dev,) + x.shape[1:], x.dtype), t)
-        out.update(roofline_cost.step_cost(jax.jit(vstep).lower(shard(draws), shard(state)).compile(),
-                                           batch // n_dev * per))
+        out.update(roofline_cost.step_cost(jax.jit(jax.vmap(cost_one)).lower(shard(draws), shard(state)).compile(),
+                                           batch // n_dev))
         out["gflops_s"] = out["flops_per_env_step"] * out["env_steps_per_s"] / 1e9
         out["gbytes_s"] = out["bytes_per_env_step"] * out["env_steps_per_s"] / 1e9
     if profile:

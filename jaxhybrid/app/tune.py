@@ -24,7 +24,7 @@ from .. import provenance
 from ..control import law as control_law
 from ..errors import ConfigError, RunError, did_you_mean
 from ..files import write_atomic, write_text
-from ..loop.metrics import cost_integrals
+from ..loop.metrics import NON_FINITE, cost_integrals
 from ..loop.scenario import gain_vector, make_config
 from ..sweep.block import Sweep
 from ..tune import cmaes, gain_space, objective
@@ -628,11 +628,15 @@ def _strip_tune(ov):
 
 
 def draw_costs(tune_case: Tune, res: dict) -> np.ndarray:
-    """J per held-out draw from the sweep's cost_* columns (the tuner's cost, its horizon T)."""
+    """J per held-out draw from the sweep's cost_* columns (the tuner's cost, its horizon T); NaN
+    for a draw that went non-finite: its integrals stop where the guard held it (the start of that
+    record period, loop.base.period_guard), so they are not its cost, and J's aggregates leave it out
+    as the metric statistics do (its failure is counted with the others)."""
     c = cost_integrals({k[2:]: v for k, v in res.items() if k.startswith("m.cost_")})
     w = objective.CostWeights(**tune_case.weights)
-    return np.asarray(objective.draw_cost(w, jax.tree_util.tree_map(lambda x: np.asarray(x, float), c),
-                                          make_config(tune_case.sweep.cfg).horizon))
+    J = np.asarray(objective.draw_cost(w, jax.tree_util.tree_map(lambda x: np.asarray(x, float), c),
+                                       make_config(tune_case.sweep.cfg).horizon), float)
+    return np.where((np.asarray(res["m.flags"]).astype(np.int64) & NON_FINITE) != 0, np.nan, J)
 
 
 def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, figures=True,
