@@ -6,8 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from .figures import plt, save, styled
-from ..loop.metrics import NON_FINITE
-from ..sweep.results import HEADLINE, SERIES
+from ..sweep.results import HEADLINE, SERIES, finite_draws
 
 LABELS = {"peak_xi_m": ("peak |xi| [mm]", 1e3), "rms_xi_m": ("rms |xi| [mm]", 1e3),
           "peak_force_err_N": ("peak |f_n - f_d| [N]", 1.0), "rms_force_err_N": ("rms |f_n - f_d| [N]", 1.0),
@@ -161,9 +160,9 @@ def fig_margin(out: Path, margin: dict) -> Path:
 
 def write_all(out: Path, res: dict, env: dict, summary: dict, names) -> list[Path]:
     flags = res["m.flags"].astype(np.int64)
-    finite = int(np.count_nonzero((flags & NON_FINITE) == 0))
-    paths = [fig_envelopes(out, env, summary.get("steady_start_s"), len(flags), finite),
-             fig_histograms(out, res, (flags & NON_FINITE) == 0),
+    finite = finite_draws(res)
+    paths = [fig_envelopes(out, env, summary.get("steady_start_s"), len(flags), int(np.count_nonzero(finite))),
+             fig_histograms(out, res, finite),
              fig_sensitivity(out, res, names, flags)]
     if "margin" in summary:
         paths.append(fig_margin(out, summary["margin"]))

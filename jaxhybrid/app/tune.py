@@ -24,9 +24,10 @@ from .. import provenance
 from ..control import law as control_law
 from ..errors import ConfigError, RunError, did_you_mean
 from ..files import write_atomic, write_text
-from ..loop.metrics import NON_FINITE, cost_integrals
+from ..loop.metrics import cost_integrals
 from ..loop.scenario import gain_vector, make_config
 from ..sweep.block import Sweep
+from ..sweep.results import finite_draws
 from ..tune import cmaes, gain_space, objective
 from ..tune.falsify import noise_key
 from ..tune.optimizer import (Setup, TrainState, chosen_theta, make_optimizer, phase_bounds, phase_history,
@@ -636,7 +637,7 @@ def draw_costs(tune_case: Tune, res: dict) -> np.ndarray:
     w = objective.CostWeights(**tune_case.weights)
     J = np.asarray(objective.draw_cost(w, jax.tree_util.tree_map(lambda x: np.asarray(x, float), c),
                                        make_config(tune_case.sweep.cfg).horizon), float)
-    return np.where((np.asarray(res["m.flags"]).astype(np.int64) & NON_FINITE) != 0, np.nan, J)
+    return np.where(finite_draws(res), J, np.nan)
 
 
 def evaluate_heldout(out: Path, tune_case: Tune, table: dict, progress=True, figures=True,

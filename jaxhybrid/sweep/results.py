@@ -59,11 +59,16 @@ def table(res: dict) -> dict[str, np.ndarray]:
     return cols
 
 
+def finite_draws(res: dict) -> np.ndarray:
+    """Per draw of the per-draw results ``res``: whether it stayed finite (no ``non_finite`` flag)."""
+    return (np.asarray(res["m.flags"]).astype(np.int64) & NON_FINITE) == 0
+
+
 def summarize(res: dict) -> dict:
     """Per metric mean/p5/p50/p95/p99 over the draws that stayed finite (a non-finite draw is
-    frozen at its last finite state, so its errors mean nothing), and the failure probabilities."""
+    held where its guard stopped it, so its errors mean nothing), and the failure probabilities."""
     flags = res["m.flags"].astype(np.int64)
-    finite = (flags & NON_FINITE) == 0
+    finite = finite_draws(res)
     cols = _columns(res, SUMMARY_METRICS)
     status = [status_name(f) for f in flags]
     return {"failure": statistics.failure_summary(flags),
@@ -74,7 +79,7 @@ def summarize(res: dict) -> dict:
 
 def envelopes(res: dict, dt: float) -> dict[str, np.ndarray]:
     """Median and 5-95 % envelope over the finite draws at each sample time."""
-    finite = (res["m.flags"].astype(np.int64) & NON_FINITE) == 0
+    finite = finite_draws(res)
     n_t = res["s.xi_m"].shape[1]
     out = {"t_s": np.arange(n_t) * dt}
     for key, _, _ in SERIES:
