@@ -59,8 +59,8 @@ class LoopConfig:
                                       # flags joint_limit
     dynamics: Any = None          # dynamic plants: the arm's rigid bodies (plants.arm.Dynamics); None:
                                   # the kinematic plant (a dynamic plant built with None: the paper arm's)
-    differentiable: bool = False  # the tuner's program: RK4 stages as a scan (integrators.rk4_rolled,
-                                  # its gradient compiles 2x faster) and a differentiable sigma_min(J_hat)
+    differentiable: bool = False  # the tuner's program: the step's own adjoint and a differentiable
+                                  # sigma_min(J_hat)
     adjoint: str = "rk4"          # differentiable kinematic RK4 step's reverse mode: "rk4" the discrete
                                   # adjoint (loop.kinematic), "autodiff" JAX's through the rolled stages
     realistic: bool = False       # the realistic loop (loop.realistic, loop.cascade): the controller sampled

@@ -24,19 +24,11 @@ def euler(field, X, t, dt):
     return _axpy(dt, k1, X), aux
 
 
-def rk4(field, X, t, dt):
-    k1, aux = field(X, t)
-    k2, _ = field(_axpy(0.5 * dt, k1, X), t + 0.5 * dt)
-    k3, _ = field(_axpy(0.5 * dt, k2, X), t + 0.5 * dt)
-    k4, _ = field(_axpy(dt, k3, X), t + dt)
-    incr = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2 * b + 2 * c + d) / 6, k1, k2, k3, k4)
-    return _axpy(dt, incr, X), aux
-
-
 def rk4_rolled(field, X, t, dt):
-    """:func:`rk4` with its four stages as a ``lax.scan``: the field is traced once instead of
-    four times, so the program, and above all its gradient, compiles ~2x faster (measured for
-    the tuner's gradient: 70 s against 125 s). Same arithmetic up to the order of the sum."""
+    """Classical RK4 with its four stages as a ``lax.scan``: the field is traced once instead of
+    four times, so a program compiles ~2x faster (the tuner's gradient: 70 s against 125 s; a
+    30-s recording rollout: 3.3 s against 6.8 s) and runs as fast (docs/performance.md). The
+    increment is summed stage by stage, sum_s b_s k_s."""
     return rk4_slopes(field, X, t, dt)[:2]
 
 

@@ -86,7 +86,7 @@ def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> Lo
     field = _field(config, params, draw, ps, cs)
     X = (ps.theta, cs.ode)
     if config.integrator == "rk4":
-        X_new, aux = (integrators.rk4_rolled if config.differentiable else integrators.rk4)(field, X, t, config.dt)
+        X_new, aux = integrators.rk4_rolled(field, X, t, config.dt)
     else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
         X_new, aux = integrators.euler(field, X, t, config.dt)
     return _end(config, params, draw, state, t, ps, cs, switched, X_new, aux)

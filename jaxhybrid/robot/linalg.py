@@ -193,13 +193,18 @@ def spd_solve(A, b, matvec=None):
 
 
 def _jacobi_columns(A, sweeps: int, vectors: bool):
-    """One-sided (Hestenes) Jacobi on the columns of A, unrolled: returns (the rotated columns
-    A V, and V's columns when ``vectors``, else None)."""
+    """One-sided (Hestenes) Jacobi on the columns of A: returns (the rotated columns A V, and V's
+    columns when ``vectors``, else None). A sweep (the n(n-1)/2 plane rotations) is written out;
+    the sweeps are a ``fori_loop`` over it, so the program holds one sweep, not ``sweeps`` copies
+    (the unrolled sweeps were ~40 % of a recording rollout's traced program and of its compile,
+    docs/performance.md; the arithmetic is the same)."""
     n = A.shape[1]
-    cols = [A[:, k] for k in range(n)]
     eye = jnp.eye(n, dtype=A.dtype)
-    V = [eye[:, k] for k in range(n)] if vectors else None
-    for _ in range(sweeps):
+    cols = tuple(A[:, k] for k in range(n))
+    V = tuple(eye[:, k] for k in range(n)) if vectors else ()
+
+    def sweep(_, carry):
+        cols, V = list(carry[0]), list(carry[1])
         for p in range(n - 1):
             for q in range(p + 1, n):
                 a, b = cols[p], cols[q]
@@ -213,11 +218,13 @@ def _jacobi_columns(A, sweeps: int, vectors: bool):
                 cols[p], cols[q] = c * a - s * b, s * a + c * b
                 if vectors:
                     V[p], V[q] = c * V[p] - s * V[q], s * V[p] + c * V[q]
-    return cols, V
+        return tuple(cols), tuple(V)
+    cols, V = jax.lax.fori_loop(0, sweeps, sweep, (cols, V))
+    return list(cols), (list(V) if vectors else None)
 
 
 def min_singular_value(A, sweeps: int = 6):
-    """sigma_min(A) of a small square matrix by one-sided (Hestenes) Jacobi, unrolled.
+    """sigma_min(A) of a small square matrix by one-sided (Hestenes) Jacobi.
 
     ``jnp.linalg.svd`` is a LAPACK call per matrix on CPU: under ``vmap`` it dominated the
     loop, and in a program sharded over several CPU devices it deadlocked at batch >= 256
