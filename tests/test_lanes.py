@@ -89,10 +89,15 @@ def reference(tmp_path_factory):
     return out, ref
 
 
-def test_the_lane_of_a_draw_is_what_changes_its_float32_bits(reference):
-    """Why the lane grid matters (the premise of the tests below): in float32 a draw computed
-    in another lane of the same block program has other bits (round-off, grown over the
-    rollout), while the content of the other lanes (the padding) does not touch it."""
+def test_the_other_lanes_do_not_touch_a_draws_float32_bits(reference):
+    """The premise of the tests below: the content of the other lanes of a block (the padding,
+    other draws) does not touch a draw's bits. Whether a draw computed in another lane of the
+    same block program has other bits (round-off, grown over the rollout) depends on how XLA
+    vectorises the step: it had with the RK4 stages written out four times (the lane grid's
+    reason), and has not in this block since the stages are one scan (2026-12-25); the grid
+    keeps every draw in its lane, so a sweep reproduces itself either way. Here: draw i moved to
+    lane i + 1 is itself in lane i to float32 round-off (its bits not asserted), and draws 3.. in
+    their own lanes with other neighbours are equal to the bit."""
     _, ref = reference
     sw = _sweep()
     p = _plan(sw)
@@ -106,7 +111,8 @@ def test_the_lane_of_a_draw_is_what_changes_its_float32_bits(reference):
                 **{f"s.{k}": v for k, v in series._asdict().items()}}
 
     shifted = lanes(np.roll(np.arange(BLOCK), 1))  # draw i in lane i + 1
-    assert any(shifted[k][1:].tobytes() != ref[k][:BLOCK - 1].tobytes() for k in shifted)
+    for k in shifted:  # the same draws, whichever bits the lane gives: equal to float32 round-off grown
+        np.testing.assert_allclose(shifted[k][1:], ref[k][:BLOCK - 1], rtol=1e-3, atol=1e-6, err_msg=k)
     other = lanes([3] * 3 + list(range(3, BLOCK)))  # other neighbours; draws 3.. in their own lanes
     for k in other:
         assert other[k][3:].tobytes() == ref[k][3:BLOCK].tobytes(), k

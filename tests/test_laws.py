@@ -86,12 +86,19 @@ def test_baselines_track_the_paper_case_without_adapting():
 
 def test_the_paper_law_is_not_a_law_object_and_classical_names_its_hybrid_law():
     """The paper's law runs the controller of control.controller (ControllerOptions.law None), so its
-    program is the one from before the interface; 'classical' is it with eqs. (19)-(20)."""
+    program is the one from before the interface; 'classical' is it with eqs. (19)-(20): the same
+    static config (one compiled program), the orientation terms' weight 0 in its settings."""
     from jaxhybrid.loop import scenario
     assert ControllerOptions().law is None
-    for name, hybrid in (("paper", "orientation"), ("classical", "classical")):
-        lc = scenario.make_config(config.resolve({"controller": {"law": name}}))
-        assert lc.controller.law is None and lc.controller.hybrid_law == hybrid
+    configs = {}
+    for name, weight in (("paper", 1.0), ("classical", 0.0)):
+        cfg = config.resolve({"controller": {"law": name}})
+        configs[name] = scenario.make_config(cfg)
+        assert configs[name].controller.law is None
+        assert float(scenario.make_params(cfg, np.float32).settings.orientation_terms) == weight
+    assert configs["paper"] == configs["classical"] and hash(configs["paper"]) == hash(configs["classical"])
+    cfg = config.resolve({"controller": {"hybrid_law": "classical"}})
+    assert float(scenario.make_params(cfg, np.float32).settings.orientation_terms) == 0.0
     assert scenario.make_config(config.resolve({"controller": {"law": "admittance"}})).controller.law \
         is control_law.ADMITTANCE
 

@@ -94,3 +94,21 @@ def test_a_config_that_passed_is_not_checked_again_and_any_changed_digit_is(monk
     other = {**cfg, "scenario": {**cfg["scenario"], "links": np.asarray(cfg["scenario"]["links"]) * (1 + 1e-13)}}
     posture.check(other, loaded)
     assert len(calls) == 1
+    for section, name, value in (("integrator", "duration", 12.5), ("metrics", "sigma_margin", 0.02),
+                                 ("task", "scale", 0.9), ("controller", "rest_posture", [0.1] * 6)):
+        posture.check({**cfg, section: {**cfg[section], name: value}}, loaded)  # a setting the checks read
+    assert len(calls) == 5
+
+
+def test_the_ablations_of_one_case_are_checked_once(monkeypatch):
+    """The checks read the case (posture.read), not the gains or the law: reproduce's four runs and
+    compare's laws on one case pass the Newton path once."""
+    from jaxhybrid.app import reproduce
+    calls = []
+    real = posture._check
+    monkeypatch.setattr(posture, "_PASSED", set())
+    monkeypatch.setattr(posture, "_check", lambda c, arm: (calls.append(c), real(c, arm)))
+    cfgs = reproduce.run_configs(config.resolve({"integrator": {"duration": 7.0}}))
+    assert list(cfgs) == ["paper", "classical", "no_kinematic_adaptation", "no_force_adaptation"]
+    config.resolve({"integrator": {"duration": 7.0}, "controller": {"law": "admittance"}})
+    assert len(calls) == 1

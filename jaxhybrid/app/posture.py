@@ -66,14 +66,24 @@ def model_at(cfg: dict, loaded):
 _PASSED: set = set()  # the configs (and models) that passed, by key: a resolve repeats the check
 
 
+def read(cfg: dict) -> dict:
+    """The settings the checks read (the key's config part): the scenario, the arm, the task, the
+    horizon, sigma_margin and the rest posture; not the gains or the law, so the ablations of one
+    case (reproduce's runs, compare's laws) are checked once."""
+    return {"scenario": cfg["scenario"], "robot": cfg["robot"], "task": cfg["task"],
+            "duration": cfg["integrator"]["duration"], "sigma_margin": cfg["metrics"]["sigma_margin"],
+            "rest_posture": cfg["controller"]["rest_posture"]}
+
+
 def _key(cfg: dict, loaded) -> str:
-    """What the checks read: the resolved config and the arm as loaded (its chain, parameters, home
+    """What the checks read (:func:`read`) and the arm as loaded (its chain, parameters, home
     posture and limits; the model's file is read into ``loaded``)."""
     home = None if loaded.theta0 is None else loaded.theta0.tolist()
     whole = lambda x: np.asarray(x).tolist() if isinstance(x, (np.ndarray, np.generic)) else repr(x)  # every digit
-    return json.dumps(cfg, sort_keys=True, default=whole) + repr((loaded.robot, loaded.a_k.tolist(), home,
-                                                                loaded.limits, loaded.site_id, loaded.qpos_index,
-                                                                loaded.body_ids, loaded.mount, loaded.source))
+    return json.dumps(read(cfg), sort_keys=True, default=whole) + repr((loaded.robot, loaded.a_k.tolist(), home,
+                                                                      loaded.limits, loaded.site_id,
+                                                                      loaded.qpos_index, loaded.body_ids,
+                                                                      loaded.mount, loaded.source))
 
 
 def check(cfg: dict, loaded) -> None:

@@ -28,9 +28,10 @@ IK_MODES = ("inverse", "dls")
 
 @dataclasses.dataclass(frozen=True)
 class ControllerOptions:
-    """Static structure of the controller (changing it recompiles)."""
+    """Static structure of the controller (changing it recompiles). The hybrid law's variant,
+    eqs. (30)-(32) or the classical (19)-(20), is not here: it is ControllerSettings.orientation_terms,
+    so the paper's law and the classical one run the same compiled program."""
 
-    hybrid_law: str = "orientation"  # eqs. (30)-(32); "classical": eqs. (19)-(20)
     force_law: str = "mrac"          # eqs. (23)-(28); "fixed": eq. (22)
     e_h: str = "decoupled"           # e_h = P_p e_p; "coupled": - phi_hat eps_f n_in too
     estimator: str = "nominal"       # §4.5 (b); "force": §4.5 (a)
@@ -40,7 +41,7 @@ class ControllerOptions:
     approach: tuple = (1.0, 0.0, 0.0)  # unit direction from p(0) to the surface: placement and task plane
     surface: str = "cylinder"          # the surface's kind (surface.KINDS), nominal and true
     task: task.TaskSpec = task.TaskSpec()  # the path and the force profile (control.task)
-    law: Any = None  # None: the paper's law (hybrid_law, force_law); else a control.law.Law (issue 37)
+    law: Any = None  # None: the paper's law (force_law; the settings' orientation_terms); else a control.law.Law (issue 37)
 
 
 class Gains(NamedTuple):
@@ -73,6 +74,8 @@ class ControllerSettings(NamedTuple):
     nominal_axis_tilt_deg: jax.Array  # (2,) axis tilt about base x then z [deg]
     task_radius: jax.Array        # r [m]
     task_omega: jax.Array         # w [rad/s]
+    orientation_terms: jax.Array  # () 1: the hybrid law (30)-(32) with its terms c_p, c_f; 0: the
+                                  # classical (19)-(20) (controller.hybrid_law; HYBRID_LAWS)
     null_gain: jax.Array | None = None   # k_0 of the null-space posture term (n > 6) [1/s]
     theta_rest: jax.Array | None = None  # (n,) its rest posture [rad]
 
@@ -254,7 +257,7 @@ def rates(options: ControllerOptions, gains: Gains, settings: ControllerSettings
         v_p, e_p = pose.position_law(gains.K_p, p_d, p_d_dot, meas.p)
     with jax.named_scope("hybrid_eq30-32"):
         v_h = hybrid.hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, ode.f_m * n_in - meas.f, ode.phi_hat,
-                                     orientation_terms=options.hybrid_law == "orientation")
+                                     settings.orientation_terms)
     with jax.named_scope("orientation_eq10"):
         R_d = desired_attitude(state, R_bs)
         v_o, e_q = pose.orientation_law(gains.K_o, meas.R_be, R_d, mv(R_bs, omega_s))

@@ -13,8 +13,12 @@ S_P = np.array([1.0, 1.0, 0.0])  # numpy: no JAX backend at import time
 S_F = np.array([0.0, 0.0, 1.0])
 
 
-def hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, phi_hat, orientation_terms: bool):
-    """v_h = P_p v_p + P_f (v_f n_in) + c_p + c_f.
+def hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, phi_hat, orientation_terms):
+    """v_h = P_p v_p + P_f (v_f n_in) + g (c_p + c_f): eq. (30)-(32) with g = ``orientation_terms``
+    = 1, the classical hybrid law (19)-(20) with g = 0. g is a traced number (a controller
+    setting), not a Python switch, so both laws are one compiled program; x - 1 * y and
+    x - 0 * y are x - y and x exactly in floating point (y finite), so either law's arithmetic
+    is the one it had as a switch.
 
     c_p = -R_bs S_p Q(omega_s) R_bs^T e_p cancels the frame's rotation in
     xi = S_p R_bs^T e_p, so xi_dot = -K_p xi with exact kinematics and geometry.
@@ -32,12 +36,11 @@ def hybrid_velocity(R_bs, omega_s, v_p, v_f, e_p, e_f, phi_hat, orientation_term
     R = entries(R_bs)
     Rt = lambda v: [R[0][j] * v[0] + R[1][j] * v[1] + R[2][j] * v[2] for j in range(3)]  # R_bs^T v
     a = Rt(parts(v_p))
-    w = [a[0], a[1], v_f]
-    if orientation_terms:
-        om = parts(omega_s)
-        b = Rt(parts(e_p))
-        d = Rt(parts(phi_hat * e_f))
-        w[0] = w[0] - (om[1] * b[2] - om[2] * b[1])  # S_p (omega_s x b): its first two entries
-        w[1] = w[1] - (om[2] * b[0] - om[0] * b[2])
-        w[2] = w[2] - (om[0] * d[1] - om[1] * d[0])  # S_f (omega_s x d): its third
+    g = orientation_terms
+    om = parts(omega_s)
+    b = Rt(parts(e_p))
+    d = Rt(parts(phi_hat * e_f))
+    w = [a[0] - g * (om[1] * b[2] - om[2] * b[1]),  # S_p (omega_s x b): its first two entries
+         a[1] - g * (om[2] * b[0] - om[0] * b[2]),
+         v_f - g * (om[0] * d[1] - om[1] * d[0])]   # S_f (omega_s x d): its third
     return jnp.stack([R[i][0] * w[0] + R[i][1] * w[1] + R[i][2] * w[2] for i in range(3)])

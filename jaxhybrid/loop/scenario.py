@@ -180,6 +180,12 @@ def robot_of(cfg: dict) -> model.Loaded:
                       keyframe=r.get("keyframe", model.KEYFRAME_DEFAULT))
 
 
+def hybrid_law(cfg: dict) -> str:
+    """The hybrid law a config runs: ``controller.hybrid_law``, "classical" under ``law = "classical"``."""
+    c = cfg["controller"]
+    return "classical" if c["law"] == "classical" else c["hybrid_law"]
+
+
 def make_params(cfg: dict, dtype) -> Params:
     g, c, s = cfg["gains"], cfg["controller"], cfg["scenario"]
     f = lambda v: jnp.asarray(v, dtype)
@@ -198,6 +204,7 @@ def make_params(cfg: dict, dtype) -> Params:
         nominal_gap=f(s["nominal_gap"]), nominal_axis_tilt_deg=jnp.asarray(s["nominal_axis_tilt_deg"], dtype),
         task_radius=f(task_radius(cfg)),
         task_omega=f(s["task_omega"]),
+        orientation_terms=f(0.0 if hybrid_law(cfg) == "classical" else 1.0),
         null_gain=f(c["null_gain"]) if redundant else None,
         theta_rest=jnp.asarray(c["rest_posture"], dtype) if redundant else None)
     if cfg["plant"]["kind"] == "kinematic":
@@ -235,8 +242,7 @@ def parameter_sizes(links, masses, dynamics) -> np.ndarray:
 
 def make_config(cfg: dict) -> LoopConfig:
     c, i, m, s = cfg["controller"], cfg["integrator"], cfg["metrics"], cfg["scenario"]
-    opts = ControllerOptions(hybrid_law="classical" if c["law"] == "classical" else c["hybrid_law"],
-                             force_law=c["force_law"], e_h=c["e_h"], law=control_law.of(c["law"]),
+    opts = ControllerOptions(force_law=c["force_law"], e_h=c["e_h"], law=control_law.of(c["law"]),
                              estimator=c["estimator"], normal_filter=c["normal_filter"], ik=c["ik"],
                              robot=robot_of(cfg).robot, approach=tuple(s["approach"]),
                              surface=cfg["surface"]["kind"], task=task_spec(cfg["task"]))
