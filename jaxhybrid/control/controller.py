@@ -41,7 +41,7 @@ class ControllerOptions:
     approach: tuple = (1.0, 0.0, 0.0)  # unit direction from p(0) to the surface: placement and task plane
     surface: str = "cylinder"          # the surface's kind (surface.KINDS), nominal and true
     task: task.TaskSpec = task.TaskSpec()  # the path and the force profile (control.task)
-    law: Any = None  # None: the paper's law (force_law; the settings' orientation_terms); else a control.law.Law (issue 37)
+    law: Any = None  # None: the paper's law (force_law, settings.orientation_terms); else a control.law.Law
 
 
 class Gains(NamedTuple):
