@@ -264,10 +264,10 @@ class Loop(NamedTuple):
     record: Callable[..., Record]
     probe: Callable[..., Probe]
     estimates: Callable[[Any], Any]
+    guarded: Callable[[Any], Any]  # state -> the leaves the non-finite guard checks (step_ok, period_guard):
+                                   # the plant's and the controller's continuous state
     own_adjoint: Callable[[LoopConfig], bool] = lambda config: False  # step has its own reverse mode:
                                                                        # the rollout runs it (loop.rollout)
     step_with_slopes: Callable[..., Any] | None = None  # (config, params, draw, state) -> (state, K): the step
                                                          # and what its reverse mode takes
     step_vjp: Callable[..., Any] | None = None  # (config, params, draw, state, K, ct) -> (params_bar, state_bar)
-    guarded: Callable[[Any], Any] | None = None  # state -> the leaves the non-finite guard checks
-                                                 # (step_ok, period_guard): the plant's and the controller's

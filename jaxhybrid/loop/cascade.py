@@ -156,4 +156,4 @@ def guarded(state: LoopState):
     return state.plant.q, state.plant.qd, state.ctrl.kin.ode, state.ctrl.dyn
 
 
-LOOP = Loop(init, step, record, probe, estimates, guarded=guarded)
+LOOP = Loop(init, step, record, probe, estimates, guarded)

@@ -188,4 +188,4 @@ def guarded(state: LoopState):
     return state.plant.theta, state.ctrl.ode
 
 
-LOOP = Loop(init, step, record, probe, estimates, own_adjoint, step_with_slopes, step_vjp, guarded)
+LOOP = Loop(init, step, record, probe, estimates, guarded, own_adjoint, step_with_slopes, step_vjp)

@@ -109,4 +109,4 @@ def guarded(state: LoopState):
     return state.plant.theta, state.rate, state.ctrl.ode
 
 
-LOOP = Loop(init, step, record, kinematic.probe, kinematic.estimates, guarded=guarded)
+LOOP = Loop(init, step, record, kinematic.probe, kinematic.estimates, guarded)
