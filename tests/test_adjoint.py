@@ -46,9 +46,7 @@ def test_rk4_vjp_equals_reverse_mode_through_the_stages(x64):
     np.testing.assert_array_equal(X_new[0], step(X, W, consts[1])[0][0])  # the same arithmetic
     np.testing.assert_array_equal(integrators.rk4_increment(X, K, dt)[0], X_new[0])
     aux_bar = {"s": s_bar, "flag": np.zeros((), jax.dtypes.float0)}
-    _, first = jax.vjp(lambda Y, cs: _field_of(cs)(Y, t), X, consts)
-    got_X, (got_W, got_c, got_n) = integrators.rk4_vjp(_field_of, consts, X, t, dt, K, X_bar,
-                                                        lambda k1_bar: first((k1_bar, aux_bar)))
+    got_X, (got_W, got_c, got_n) = integrators.rk4_vjp(_field_of, consts, X, t, dt, K, X_bar, aux_bar)
     # Same sums in another order: round-off of a few ulps of the largest term.
     for got, ref in ((got_X[0], ref_X[0]), (got_X[1], ref_X[1]), (got_W, ref_W), (got_c, ref_c)):
         np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-14)

@@ -133,18 +133,18 @@ def rk4_increment(X, K, dt):
     return _axpy(dt, incr, X)
 
 
-def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp, flags=None):
+def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, aux_bar, flags=None):
     """The discrete adjoint of one RK4 step (:func:`rk4_slopes`): (X_bar, consts_bar) from the
-    cotangent of X_new, for the field ``field_of(consts)``; ``first_vjp(k_1_bar)`` is the VJP
-    of the first stage (taken by the caller, who also needs that stage's signals), returning
-    the cotangents of (X, consts). ``flags``: the leaves of consts differentiated
+    cotangent of X_new and ``aux_bar``, that of the first stage's signals (the aux the step's end
+    read), for the field ``field_of(consts)``. ``flags``: the leaves of consts differentiated
     (:func:`flagged_vjp`; None: all).
 
     Stages in reverse, s = 4..1: k_s's cotangent is b_s dt X_new_bar plus c_{s+1} dt times the
     cotangent of stage s+1's input X + c_{s+1} dt k_s; the field's VJP at stage s's input
-    (recomputed from X and the stored k_{s-1}) sends that input's cotangent to X and to
-    k_{s-1}, and its share to consts. Stages 4..2 are one reverse scan: each stage's residuals
-    live within one iteration, so nothing is stacked per residual leaf."""
+    (recomputed from X and the stored k_{s-1}) takes it with the signals' cotangent (aux_bar at
+    stage 1, zeros at the others) and sends the input's cotangent to X and to k_{s-1}, and its
+    share to consts. The four stages are one reverse scan: the field's VJP is traced once, and
+    each stage's residuals live within one iteration, so nothing is stacked per residual leaf."""
     dtype = jax.tree_util.tree_leaves(X)[0].dtype
     incr_bar = _scale(X_new_bar, dt)
     flat, unflat = cotangent_leaves(consts, None if flags is None else jax.tree_util.tree_leaves(flags))
@@ -154,16 +154,16 @@ def rk4_vjp(field_of, consts, X, t, dt, K, X_new_bar, first_vjp, flags=None):
         c, k_prev = xs
         k_bar = _axpy(c[1], incr_bar, back)
         Xs = _axpy(c[0] * dt, k_prev, X)
-        _, vjp = flagged_vjp(lambda Y, cs: field_of(cs)(Y, t + c[0] * dt)[0], (Xs, consts),
+        _, vjp = flagged_vjp(lambda Y, cs: field_of(cs)(Y, t + c[0] * dt), (Xs, consts),
                              None if flags is None else (jax.tree_util.tree_map(lambda _: True, Xs), flags))
-        Xs_bar, cs_bar = vjp(k_bar)
+        Xs_bar, cs_bar = vjp((k_bar, _scale(aux_bar, c[2])))
         return (_scale(Xs_bar, c[0] * dt), tree_add(X_acc, Xs_bar), [a + b for a, b in zip(c_acc, flat(cs_bar))]), None
 
     zero = jax.tree_util.tree_map(zeros_as, X)
-    K_prev = jax.tree_util.tree_map(lambda k: k[2::-1], K)  # k_3, k_2, k_1: the inputs of stages 4, 3, 2
+    # k_3, k_2, k_1, and 0: the inputs of stages 4, 3, 2, 1 (stage 1's is X + 0 dt 0 = X)
+    K_prev = jax.tree_util.tree_map(lambda k: jnp.concatenate([k[2::-1], jnp.zeros_like(k[:1])]), K)
     batched = zeros_as(jax.tree_util.tree_leaves(K)[0][0].ravel()[0])  # see zeros_as
     zero_c = [x + batched for x in flat(jax.tree_util.tree_map(zero_cotangent, consts))]
-    (back, X_acc, c_acc), _ = jax.lax.scan(stage, (zero, zero, zero_c), (jnp.array(_RK4[:0:-1], dtype), K_prev))
-    c_acc = unflat(c_acc)
-    X1_bar, c1_bar = first_vjp(_axpy(_RK4[0][1], incr_bar, back))
-    return tree_add(tree_add(X_new_bar, X_acc), X1_bar), tree_add(c_acc, c1_bar)
+    coef = jnp.array([(c, b, float(s == 0)) for s, (c, b) in enumerate(_RK4)][::-1], dtype)  # (c_s, b_s, first)
+    (_, X_acc, c_acc), _ = jax.lax.scan(stage, (zero, zero, zero_c), (coef, K_prev))
+    return tree_add(X_new_bar, X_acc), unflat(c_acc)

@@ -103,9 +103,10 @@ def _step_adjoint(config: LoopConfig, params: Params, draw: Draw, state: LoopSta
     """The tuner's RK4 step (:func:`integrators.rk4_slopes`, the stages as a scan) with a
     hand-composed reverse mode: the forward pass keeps the step's input state and its four stage
     slopes; the backward pass takes the VJPs of the step's start and end, and the discrete RK4
-    adjoint (:func:`integrators.rk4_vjp`). The field is evaluated four times per step in the
-    backward pass (one VJP per stage; the first also gives the signals the step's end read), the
-    step is not recomputed as a whole, and no residual is stacked per leaf."""
+    adjoint (:func:`integrators.rk4_vjp`). The field is evaluated five times per step in the
+    backward pass (once for the first stage's signals, which the step's end read, and one VJP per
+    stage, the four in one scan, so the field's VJP is traced once), the step is not recomputed as
+    a whole, and no residual is stacked per leaf."""
     return _step_adjoint_fwd(config, params, draw, state)[0]
 
 
@@ -131,15 +132,14 @@ def step_vjp(config: LoopConfig, params: Params, draw: Draw, state: LoopState, K
     X = (ps.theta, cs.ode)
     consts_f = None if flags is None else (p_f, ps_f, cs_f)
     field_of = lambda c: _field(config, c[0], draw, c[1], c[2])
-    (_, aux), vjp_first = vjp_of(lambda Y, c: field_of(c)(Y, t), (X, (params, ps, cs)),
-                                 None if flags is None else (every(X), consts_f))
+    _, aux = field_of((params, ps, cs))(X, t)  # the first stage's signals, which the step's end read
     X_new = integrators.rk4_increment(X, K, config.dt)
     _, vjp_end = vjp_of(lambda p, s, ps_, cs_, Xn, ax: _end(config, p, draw, s, t, ps_, cs_, switched, Xn, ax),
                         (params, state, ps, cs, X_new, aux),
                         None if flags is None else (p_f, s_f, ps_f, cs_f, every(X_new), every(aux)))
     p_end, s_end, ps_end, cs_end, X_new_bar, aux_bar = vjp_end(ct)
     X_bar, (p_rk, ps_rk, cs_rk) = integrators.rk4_vjp(field_of, (params, ps, cs), X, t, config.dt, K, X_new_bar,
-                                                       lambda k1_bar: vjp_first((k1_bar, aux_bar)), consts_f)
+                                                       aux_bar, consts_f)
     theta_bar, ode_bar = X_bar
     ps_bar = integrators.tree_add(ps_end, ps_rk)
     ps_bar = ps_bar._replace(theta=ps_bar.theta + theta_bar)
