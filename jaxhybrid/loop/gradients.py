@@ -12,7 +12,7 @@ the gradient costs a few forward passes
 (docs/performance.md) where JAX's plain reverse mode through :func:`~jaxhybrid.loop.rollout.rollout`
 keeps every record and every stage.
 
-The program is the tuner's (``LoopConfig.differentiable``: the RK4 stages as a scan and a smooth
+The program is the tuner's (``LoopConfig.differentiable``: the step's own adjoint and a smooth
 sigma_min(J_hat)), so its value is the forward pass of that program; it agrees with
 :func:`~jaxhybrid.loop.rollout.simulate`'s to round-off. A gain the configured laws never read
 (``K_f`` under the default adaptive force law, ``Gamma_d`` of a kinematic plant, ...) has an
