@@ -37,7 +37,7 @@ def test_rk4_vjp_equals_reverse_mode_through_the_stages(x64):
     s_bar = jnp.asarray(rng.normal(size=3))
 
     def step(X, W, c):  # what the step's end reads: X_new and the first stage's signal
-        X_new, aux = integrators.rk4_rolled(_field_of((W, c, consts[2])), X, t, dt)
+        X_new, aux, _ = integrators.rk4_slopes(_field_of((W, c, consts[2])), X, t, dt)
         return X_new, aux["s"]
     _, vjp = jax.vjp(step, X, W, consts[1])
     ref_X, ref_W, ref_c = vjp((X_bar, s_bar))

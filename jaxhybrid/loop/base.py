@@ -62,7 +62,7 @@ class LoopConfig:
     differentiable: bool = False  # the tuner's program: the step's own adjoint and a differentiable
                                   # sigma_min(J_hat)
     adjoint: str = "rk4"          # differentiable kinematic RK4 step's reverse mode: "rk4" the discrete
-                                  # adjoint (loop.kinematic), "autodiff" JAX's through the rolled stages
+                                  # adjoint (loop.kinematic), "autodiff" JAX's through the stage scan
     realistic: bool = False       # the realistic loop (loop.realistic, loop.cascade): the controller sampled
                                   # every control period (Draw.timing), its command delayed and held, the
                                   # joints' velocity lag and the force sensor's bias and filter

@@ -24,14 +24,6 @@ def euler(field, X, t, dt):
     return _axpy(dt, k1, X), aux
 
 
-def rk4_rolled(field, X, t, dt):
-    """Classical RK4 with its four stages as a ``lax.scan``: the field is traced once instead of
-    four times, so a program compiles ~2x faster (the tuner's gradient: 70 s against 125 s; a
-    30-s recording rollout: 3.3 s against 6.8 s) and runs as fast (docs/performance.md). The
-    increment is summed stage by stage, sum_s b_s k_s."""
-    return rk4_slopes(field, X, t, dt)[:2]
-
-
 _RK4 = ((0.0, 1 / 6), (0.5, 2 / 6), (0.5, 2 / 6), (1.0, 1 / 6))  # (c_s, b_s): stage s at X + c_s dt k_{s-1}
 
 
@@ -111,8 +103,10 @@ def _flagged_back(tree, flags, like, vjp, ct):
 
 
 def rk4_slopes(field, X, t, dt):
-    """:func:`rk4_rolled`, also returning its stage slopes K (k_1..k_4 stacked on a leading
-    axis): (X_new, aux of the first stage, K), what :func:`rk4_vjp` takes."""
+    """Classical RK4, its four stages a ``lax.scan``: the field is traced once instead of four
+    times, so a program compiles ~2x faster and runs as fast (docs/performance.md); the increment
+    is summed stage by stage, sum_s b_s k_s. Returns (X_new, aux of the first stage, K: the stage
+    slopes k_1..k_4 stacked on a leading axis, what :func:`rk4_vjp` takes)."""
     dtype = jax.tree_util.tree_leaves(X)[0].dtype
 
     def stage(carry, c):

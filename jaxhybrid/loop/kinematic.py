@@ -82,13 +82,11 @@ def _end(config: LoopConfig, params: Params, draw: Draw, state: LoopState, t, ps
 def step(config: LoopConfig, params: Params, draw: Draw, state: LoopState) -> LoopState:
     if own_adjoint(config):
         return _step_adjoint(config, params, draw, state)
-    t, ps, cs, switched = _begin(config, params, draw, state)
-    field = _field(config, params, draw, ps, cs)
-    X = (ps.theta, cs.ode)
     if config.integrator == "rk4":
-        X_new, aux = integrators.rk4_rolled(field, X, t, config.dt)
-    else:  # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
-        X_new, aux = integrators.euler(field, X, t, config.dt)
+        return step_with_slopes(config, params, draw, state)[0]
+    # "euler"; "sampled" holds u over the step, which for theta_dot = u is exact and equal
+    t, ps, cs, switched = _begin(config, params, draw, state)
+    X_new, aux = integrators.euler(_field(config, params, draw, ps, cs), (ps.theta, cs.ode), t, config.dt)
     return _end(config, params, draw, state, t, ps, cs, switched, X_new, aux)
 
 
